@@ -1,0 +1,35 @@
+//! `dimer info`: devices, the chosen one, and the capabilities that matter to dimer.
+
+use crate::gpu::{list_devices, Context, ContextOptions};
+
+pub fn run(opts: ContextOptions) -> anyhow::Result<()> {
+    let devices = list_devices()?;
+    println!("Vulkan devices:");
+    for d in &devices {
+        println!("  [{}] {} ({}, Vulkan {})", d.index, d.name, d.kind, d.api_version);
+    }
+    let ctx = Context::with_options(opts)?;
+    let i = ctx.info();
+    let c = ctx.caps();
+    println!("chosen: [{}] {} ({})", i.index, i.name, i.kind);
+    println!("  driver:                  {}", c.driver);
+    println!("  subgroup size:           {}", c.subgroup_size);
+    println!("  shared memory:           {} bytes", c.max_shared_memory);
+    println!("  work-group invocations:  {}", c.max_workgroup_invocations);
+    println!("  max storage range:       {} bytes (dimer binds by device address: not a tensor limit)", c.max_storage_buffer_range);
+    println!("  max allocation:          {} bytes", c.max_allocation_size);
+    println!("  push constants:          {} bytes", c.max_push_constants);
+    println!("  f16 arithmetic+storage:  {}", yes(c.shader_float16 && c.storage_16bit));
+    println!("  f32 atomic add:          {}", yes(c.atomic_float_add));
+    println!("  cooperative matrix:      {}", yes(c.cooperative_matrix));
+    println!("  unified memory:          {}", yes(c.unified_memory));
+    println!("  timestamps:              {} ({} ns/tick)", yes(c.timestamps), c.timestamp_period_ns);
+    for (k, (size, local)) in c.heaps.iter().enumerate() {
+        println!("  heap {k}:                  {:.2} GiB{}", *size as f64 / (1u64 << 30) as f64, if *local { " device-local" } else { "" });
+    }
+    Ok(())
+}
+
+fn yes(b: bool) -> &'static str {
+    if b { "yes" } else { "no" }
+}

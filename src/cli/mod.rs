@@ -1,0 +1,40 @@
+//! The `dimer` command line: one file per subcommand.
+
+use clap::{Parser, Subcommand};
+
+mod info;
+
+#[derive(Parser)]
+#[command(name = "dimer", version, about = "Vulkan-native DiMeR: feed-forward mesh reconstruction")]
+struct Cli {
+    /// Vulkan device: an index or a name substring (overrides DIMER_DEVICE).
+    #[arg(long, global = true)]
+    device: Option<String>,
+    /// Enable the Khronos validation layer (same as DIMER_VALIDATE=1).
+    #[arg(long, global = true)]
+    validate: bool,
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// List Vulkan devices, the chosen one, and the limits and features dimer uses.
+    Info,
+}
+
+/// Entry point of the binary; returns the process exit code.
+pub fn run() -> i32 {
+    let cli = Cli::parse();
+    let opts = crate::ContextOptions { device: cli.device, validate: cli.validate, profile: false };
+    let r = match cli.cmd {
+        Cmd::Info => info::run(opts),
+    };
+    match r {
+        Ok(()) => 0,
+        Err(e) => {
+            eprintln!("dimer: error: {e:#}");
+            1
+        }
+    }
+}

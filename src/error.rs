@@ -1,0 +1,28 @@
+//! The crate's error type: every variant names the op or file and the values involved.
+
+use crate::gpu::GpuError;
+use std::path::PathBuf;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error(transparent)]
+    Gpu(#[from] GpuError),
+    #[error("{op}: expected shape {expected}, got {got:?}")]
+    Shape { op: &'static str, expected: String, got: Vec<usize> },
+    #[error("{op}: expected dtype {expected:?}, got {got:?}")]
+    DType { op: &'static str, expected: crate::tensor::DType, got: crate::tensor::DType },
+    #[error("{op}: {msg}")]
+    Invalid { op: &'static str, msg: String },
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: {msg}")]
+    Format { path: PathBuf, msg: String },
+}
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl Error {
+    pub fn invalid(op: &'static str, msg: impl Into<String>) -> Self {
+        Error::Invalid { op, msg: msg.into() }
+    }
+}

@@ -1,0 +1,306 @@
+//! `Context`: the logical device, its queue, allocator, pipeline cache and recorder.
+
+use super::instance::{self, MessageSink};
+use super::memory::MemoryState;
+use super::pipeline::PipelineCache;
+use super::profile::Profiler;
+use super::record::Recorder;
+use super::GpuError;
+use ash::vk;
+use std::sync::{Arc, Mutex};
+
+/// One physical device as the loader reports it.
+#[derive(Clone, Debug)]
+pub struct DeviceInfo {
+    pub index: usize,
+    pub name: String,
+    pub kind: &'static str,
+    pub(crate) rank: u32,
+    pub vendor_id: u32,
+    pub device_id: u32,
+    pub driver_version: u32,
+    pub api_version: String,
+}
+
+/// Device facts probed once at creation; call sites read these, never the driver.
+#[derive(Clone, Debug)]
+pub struct Caps {
+    pub subgroup_size: u32,
+    pub max_shared_memory: u32,
+    pub max_workgroup_invocations: u32,
+    pub max_storage_buffer_range: u32,
+    pub max_allocation_size: u64,
+    pub max_push_constants: u32,
+    pub shader_float16: bool,
+    pub storage_16bit: bool,
+    pub atomic_float_add: bool,
+    pub cooperative_matrix: bool,
+    pub unified_memory: bool,
+    pub timestamp_period_ns: f32,
+    pub timestamps: bool,
+    /// (size in bytes, device-local) per memory heap.
+    pub heaps: Vec<(u64, bool)>,
+    pub driver: String,
+}
+
+/// How to create a `Context`.
+#[derive(Clone, Debug, Default)]
+pub struct ContextOptions {
+    /// Device index or name substring; falls back to `DIMER_DEVICE`, then to the best device.
+    pub device: Option<String>,
+    /// Enable VK_LAYER_KHRONOS_validation; also turned on by `DIMER_VALIDATE=1`.
+    pub validate: bool,
+    /// Per-kernel timestamps; also turned on by `DIMER_PROFILE=1`.
+    pub profile: bool,
+}
+
+pub(crate) struct Shared {
+    pub entry: ash::Entry,
+    pub instance: ash::Instance,
+    pub debug: Option<(ash::ext::debug_utils::Instance, vk::DebugUtilsMessengerEXT)>,
+    pub physical: vk::PhysicalDevice,
+    pub device: ash::Device,
+    pub queue: vk::Queue,
+    pub queue_family: u32,
+    pub info: DeviceInfo,
+    pub caps: Caps,
+    pub memory: Arc<MemoryState>,
+    pub pipelines: Mutex<PipelineCache>,
+    pub recorder: Mutex<Recorder>,
+    pub profiler: Option<Mutex<Profiler>>,
+    pub messages: Box<MessageSink>,
+}
+
+/// A Vulkan device ready for dimer's kernels. Cheap to clone (an `Arc`); `Send + Sync`.
+#[derive(Clone)]
+pub struct Context {
+    pub(crate) shared: Arc<Shared>,
+}
+
+fn env_flag(name: &str) -> bool {
+    std::env::var(name).map(|v| !v.is_empty() && v != "0").unwrap_or(false)
+}
+
+impl Context {
+    /// The default device (`DIMER_DEVICE`, `DIMER_VALIDATE`, `DIMER_PROFILE` honoured).
+    pub fn new() -> Result<Self, GpuError> {
+        Self::with_options(ContextOptions::default())
+    }
+
+    pub fn with_options(opts: ContextOptions) -> Result<Self, GpuError> {
+        let validate = opts.validate || env_flag("DIMER_VALIDATE");
+        let profile = opts.profile || env_flag("DIMER_PROFILE");
+        let query = opts.device.clone().or_else(|| std::env::var("DIMER_DEVICE").ok());
+        let messages: Box<MessageSink> = Box::new(Mutex::new(Vec::new()));
+        let b = instance::create_instance(validate, &*messages as *const MessageSink)?;
+        let (physical, info) = instance::choose(&b.instance, query.as_deref())?;
+        let inst = &b.instance;
+
+        // SAFETY: queries on a physical device of this instance.
+        let (props, mem_props, families, exts) = unsafe {
+            (
+                inst.get_physical_device_properties(physical),
+                inst.get_physical_device_memory_properties(physical),
+                inst.get_physical_device_queue_family_properties(physical),
+                inst.enumerate_device_extension_properties(physical)
+                    .map_err(|r| GpuError::vk("vkEnumerateDeviceExtensionProperties", r))?,
+            )
+        };
+        let has_ext = |name: &std::ffi::CStr| exts.iter().any(|e| e.extension_name_as_c_str().ok() == Some(name));
+        if props.api_version < vk::API_VERSION_1_2 {
+            return Err(GpuError::MissingFeature { device: info.name.clone(), feature: "Vulkan 1.2" });
+        }
+        let queue_family = families
+            .iter()
+            .position(|f| f.queue_flags.contains(vk::QueueFlags::COMPUTE))
+            .ok_or(GpuError::MissingFeature { device: info.name.clone(), feature: "a compute queue" })?
+            as u32;
+        let timestamps = families[queue_family as usize].timestamp_valid_bits > 0;
+
+        let mut f11 = vk::PhysicalDeviceVulkan11Features::default();
+        let mut f12 = vk::PhysicalDeviceVulkan12Features::default();
+        let mut fatomic = vk::PhysicalDeviceShaderAtomicFloatFeaturesEXT::default();
+        let has_atomic_ext = has_ext(ash::ext::shader_atomic_float::NAME);
+        let mut f2 = vk::PhysicalDeviceFeatures2::default().push_next(&mut f11).push_next(&mut f12);
+        if has_atomic_ext {
+            f2 = f2.push_next(&mut fatomic);
+        }
+        // SAFETY: the chain holds valid structs that live across the call.
+        unsafe { inst.get_physical_device_features2(physical, &mut f2) };
+        let base = f2.features;
+        if f12.buffer_device_address == vk::FALSE {
+            return Err(GpuError::MissingFeature { device: info.name.clone(), feature: "bufferDeviceAddress" });
+        }
+        if base.shader_int64 == vk::FALSE {
+            return Err(GpuError::MissingFeature { device: info.name.clone(), feature: "shaderInt64" });
+        }
+        let shader_float16 = f12.shader_float16 == vk::TRUE && !env_flag("DIMER_DISABLE_F16");
+        let storage_16bit = f11.storage_buffer16_bit_access == vk::TRUE && shader_float16;
+        let atomic_float_add = has_atomic_ext && fatomic.shader_buffer_float32_atomic_add == vk::TRUE;
+
+        let mut sub = vk::PhysicalDeviceSubgroupProperties::default();
+        let mut p11 = vk::PhysicalDeviceVulkan11Properties::default();
+        let mut p2 = vk::PhysicalDeviceProperties2::default().push_next(&mut sub).push_next(&mut p11);
+        // SAFETY: as above.
+        unsafe { inst.get_physical_device_properties2(physical, &mut p2) };
+        let limits = props.limits;
+        let heaps: Vec<(u64, bool)> = mem_props.memory_heaps[..mem_props.memory_heap_count as usize]
+            .iter()
+            .map(|h| (h.size, h.flags.contains(vk::MemoryHeapFlags::DEVICE_LOCAL)))
+            .collect();
+        let types = &mem_props.memory_types[..mem_props.memory_type_count as usize];
+        let unified_memory = types.iter().all(|t| {
+            !t.property_flags.contains(vk::MemoryPropertyFlags::DEVICE_LOCAL)
+                || t.property_flags.contains(vk::MemoryPropertyFlags::HOST_VISIBLE | vk::MemoryPropertyFlags::HOST_COHERENT)
+        });
+        let mut driver_props = vk::PhysicalDeviceDriverProperties::default();
+        let mut p2b = vk::PhysicalDeviceProperties2::default().push_next(&mut driver_props);
+        // SAFETY: as above.
+        unsafe { inst.get_physical_device_properties2(physical, &mut p2b) };
+        let driver = format!(
+            "{} {}",
+            driver_props.driver_name_as_c_str().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
+            driver_props.driver_info_as_c_str().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
+        );
+        let caps = Caps {
+            subgroup_size: sub.subgroup_size,
+            max_shared_memory: limits.max_compute_shared_memory_size,
+            max_workgroup_invocations: limits.max_compute_work_group_invocations,
+            max_storage_buffer_range: limits.max_storage_buffer_range,
+            max_allocation_size: p11.max_memory_allocation_size,
+            max_push_constants: limits.max_push_constants_size,
+            shader_float16,
+            storage_16bit,
+            atomic_float_add,
+            cooperative_matrix: has_ext(ash::khr::cooperative_matrix::NAME),
+            unified_memory,
+            timestamp_period_ns: limits.timestamp_period,
+            timestamps,
+            heaps,
+            driver: driver.trim().to_string(),
+        };
+        if caps.max_push_constants < 128 {
+            return Err(GpuError::MissingFeature { device: info.name.clone(), feature: "128 bytes of push constants" });
+        }
+
+        let prio = [1.0f32];
+        let qinfo = [vk::DeviceQueueCreateInfo::default().queue_family_index(queue_family).queue_priorities(&prio)];
+        let mut e11 = vk::PhysicalDeviceVulkan11Features::default().storage_buffer16_bit_access(storage_16bit);
+        let mut e12 = vk::PhysicalDeviceVulkan12Features::default()
+            .buffer_device_address(true)
+            .shader_float16(shader_float16)
+            .scalar_block_layout(f12.scalar_block_layout == vk::TRUE);
+        if f12.scalar_block_layout == vk::FALSE {
+            return Err(GpuError::MissingFeature { device: info.name.clone(), feature: "scalarBlockLayout" });
+        }
+        let mut eatomic = vk::PhysicalDeviceShaderAtomicFloatFeaturesEXT::default().shader_buffer_float32_atomic_add(true);
+        let base_enable = vk::PhysicalDeviceFeatures::default().shader_int64(true);
+        let mut dev_exts = vec![];
+        if atomic_float_add {
+            dev_exts.push(ash::ext::shader_atomic_float::NAME.as_ptr());
+        }
+        let mut dinfo = vk::DeviceCreateInfo::default()
+            .queue_create_infos(&qinfo)
+            .enabled_features(&base_enable)
+            .enabled_extension_names(&dev_exts)
+            .push_next(&mut e11)
+            .push_next(&mut e12);
+        if atomic_float_add {
+            dinfo = dinfo.push_next(&mut eatomic);
+        }
+        // SAFETY: every pointer in `dinfo` lives until the call returns.
+        let device = unsafe { inst.create_device(physical, &dinfo, None) }
+            .map_err(|r| GpuError::vk("vkCreateDevice", r))?;
+        // SAFETY: family and index were requested above.
+        let queue = unsafe { device.get_device_queue(queue_family, 0) };
+
+        let memory = MemoryState::new(inst, &device, physical, &caps)?;
+        let pipelines = PipelineCache::new(&device, &info)?;
+        let recorder = Recorder::new(&device, queue_family, profile && timestamps)?;
+        let profiler = (profile && timestamps).then(|| Mutex::new(Profiler::default()));
+        let shared = Shared {
+            entry: b.entry,
+            instance: b.instance,
+            debug: b.debug,
+            physical,
+            device,
+            queue,
+            queue_family,
+            info,
+            caps,
+            memory,
+            pipelines: Mutex::new(pipelines),
+            recorder: Mutex::new(recorder),
+            profiler,
+            messages,
+        };
+        Ok(Context { shared: Arc::new(shared) })
+    }
+
+    pub fn info(&self) -> &DeviceInfo {
+        &self.shared.info
+    }
+
+    pub fn caps(&self) -> &Caps {
+        &self.shared.caps
+    }
+
+    /// Validation messages (warnings and errors) received so far; empty without validation.
+    pub fn validation_messages(&self) -> Vec<String> {
+        self.shared.messages.lock().map(|v| v.clone()).unwrap_or_default()
+    }
+
+    pub fn validation_enabled(&self) -> bool {
+        self.shared.debug.is_some()
+    }
+
+    /// Submits everything recorded and waits for it. Reading a tensor back does this itself.
+    pub fn sync(&self) -> Result<(), GpuError> {
+        self.shared.recorder.lock().unwrap().flush(&self.shared)
+    }
+
+    /// The per-kernel table (kernel, calls, total ms, GFLOP/s) when profiling is on.
+    pub fn profile_report(&self) -> Option<String> {
+        let _ = self.sync();
+        self.shared.profiler.as_ref().map(|p| p.lock().unwrap().report())
+    }
+
+    /// Persists the VkPipelineCache now (it is also saved when the last Context clone drops).
+    pub fn save_pipeline_cache(&self) {
+        self.shared.pipelines.lock().unwrap().save(&self.shared.device);
+    }
+}
+
+impl Drop for Shared {
+    fn drop(&mut self) {
+        // Finish outstanding work so buffers kept alive by the recorder can go.
+        if let Ok(mut r) = self.recorder.lock() {
+            let _ = r.flush_raw(&self.device, self.queue, self.profiler.as_ref());
+        }
+        if let Some(p) = &self.profiler {
+            if let Ok(p) = p.lock() {
+                if p.has_rows() {
+                    eprintln!("{}", p.report());
+                }
+            }
+        }
+        // SAFETY: the device is idle after this call; children are destroyed before the device,
+        // and the device before the instance.
+        unsafe {
+            let _ = self.device.device_wait_idle();
+            self.recorder.get_mut().unwrap().destroy(&self.device);
+            let pc = self.pipelines.get_mut().unwrap();
+            pc.save(&self.device);
+            pc.destroy(&self.device);
+            self.memory.destroy();
+            self.device.destroy_device(None);
+            if let Some((du, m)) = self.debug.take() {
+                du.destroy_debug_utils_messenger(m, None);
+            }
+            self.instance.destroy_instance(None);
+        }
+        let _ = &self.entry;
+        let _ = self.physical;
+        let _ = self.queue_family;
+    }
+}

@@ -1,0 +1,346 @@
+//! The recorder: kernels are recorded into one command buffer with exactly the barriers their
+//! data dependencies need, and submitted when a result is read back (or every
+//! `MAX_PER_SUBMIT` dispatches). Buffers of recorded work are held until it completes.
+
+use super::device::{Context, Shared};
+use super::memory::Buffer;
+use super::pipeline::PUSH_BYTES;
+use super::profile::Profiler;
+use super::{GpuError, Shader};
+use ash::vk;
+use gpu_allocator::MemoryLocation;
+use std::collections::HashSet;
+use std::sync::Mutex;
+
+const MAX_PER_SUBMIT: u32 = 512;
+
+/// One dispatch: which shader, its specialization constants (ids 0..), the push-constant block
+/// (≤ 128 bytes, tensors as device addresses), the grid, and which buffers it reads and writes
+/// (used for barriers and for keeping them alive). `flops` feeds the profiler's GFLOP/s.
+pub struct Kernel<'a> {
+    pub shader: Shader,
+    pub spec: &'a [u32],
+    pub push: &'a [u8],
+    pub groups: [u32; 3],
+    pub reads: &'a [&'a Buffer],
+    pub writes: &'a [&'a Buffer],
+    pub flops: u64,
+}
+
+pub(crate) struct Recorder {
+    pool: vk::CommandPool,
+    cmd: vk::CommandBuffer,
+    fence: vk::Fence,
+    recording: bool,
+    count: u32,
+    keep: Vec<Buffer>,
+    pending: HashSet<u64>,
+    /// Buffers written / read since the last barrier.
+    written: HashSet<u64>,
+    read: HashSet<u64>,
+    query: Option<vk::QueryPool>,
+    labels: Vec<(Shader, u64)>,
+    pub barriers: u64,
+}
+
+impl Recorder {
+    pub(crate) fn new(device: &ash::Device, family: u32, profile: bool) -> Result<Self, GpuError> {
+        // SAFETY: plain object creation; destroyed in `destroy`.
+        unsafe {
+            let pool = device
+                .create_command_pool(
+                    &vk::CommandPoolCreateInfo::default()
+                        .queue_family_index(family)
+                        .flags(vk::CommandPoolCreateFlags::RESET_COMMAND_BUFFER),
+                    None,
+                )
+                .map_err(|r| GpuError::vk("vkCreateCommandPool", r))?;
+            let cmd = device
+                .allocate_command_buffers(
+                    &vk::CommandBufferAllocateInfo::default()
+                        .command_pool(pool)
+                        .level(vk::CommandBufferLevel::PRIMARY)
+                        .command_buffer_count(1),
+                )
+                .map_err(|r| GpuError::vk("vkAllocateCommandBuffers", r))?[0];
+            let fence =
+                device.create_fence(&vk::FenceCreateInfo::default(), None).map_err(|r| GpuError::vk("vkCreateFence", r))?;
+            let query = if profile {
+                Some(
+                    device
+                        .create_query_pool(
+                            &vk::QueryPoolCreateInfo::default()
+                                .query_type(vk::QueryType::TIMESTAMP)
+                                .query_count(MAX_PER_SUBMIT + 1),
+                            None,
+                        )
+                        .map_err(|r| GpuError::vk("vkCreateQueryPool", r))?,
+                )
+            } else {
+                None
+            };
+            Ok(Recorder {
+                pool,
+                cmd,
+                fence,
+                recording: false,
+                count: 0,
+                keep: Vec::new(),
+                pending: HashSet::new(),
+                written: HashSet::new(),
+                read: HashSet::new(),
+                query,
+                labels: Vec::new(),
+                barriers: 0,
+            })
+        }
+    }
+
+    fn begin(&mut self, device: &ash::Device) -> Result<(), GpuError> {
+        if self.recording {
+            return Ok(());
+        }
+        // SAFETY: the command buffer is not in use (the previous submit was waited for).
+        unsafe {
+            device
+                .begin_command_buffer(
+                    self.cmd,
+                    &vk::CommandBufferBeginInfo::default().flags(vk::CommandBufferUsageFlags::ONE_TIME_SUBMIT),
+                )
+                .map_err(|r| GpuError::vk("vkBeginCommandBuffer", r))?;
+            if let Some(q) = self.query {
+                device.cmd_reset_query_pool(self.cmd, q, 0, MAX_PER_SUBMIT + 1);
+                device.cmd_write_timestamp(self.cmd, vk::PipelineStageFlags::TOP_OF_PIPE, q, 0);
+            }
+        }
+        self.recording = true;
+        Ok(())
+    }
+
+    /// Inserts a barrier when this command touches a buffer in a way that conflicts with work
+    /// recorded since the last barrier: read-after-write, write-after-write or write-after-read.
+    fn hazard(&mut self, device: &ash::Device, reads: &[&Buffer], writes: &[&Buffer]) {
+        let conflict = reads.iter().any(|b| self.written.contains(&b.id()))
+            || writes.iter().any(|b| self.written.contains(&b.id()) || self.read.contains(&b.id()));
+        if conflict {
+            let mb = [vk::MemoryBarrier::default()
+                .src_access_mask(vk::AccessFlags::SHADER_WRITE | vk::AccessFlags::TRANSFER_WRITE)
+                .dst_access_mask(
+                    vk::AccessFlags::SHADER_READ
+                        | vk::AccessFlags::SHADER_WRITE
+                        | vk::AccessFlags::TRANSFER_READ
+                        | vk::AccessFlags::TRANSFER_WRITE,
+                )];
+            let stages = vk::PipelineStageFlags::COMPUTE_SHADER | vk::PipelineStageFlags::TRANSFER;
+            // SAFETY: recording is active.
+            unsafe {
+                device.cmd_pipeline_barrier(self.cmd, stages, stages, vk::DependencyFlags::empty(), &mb, &[], &[])
+            };
+            self.written.clear();
+            self.read.clear();
+            self.barriers += 1;
+        }
+        for b in reads {
+            self.read.insert(b.id());
+        }
+        for b in writes {
+            self.written.insert(b.id());
+        }
+        for b in reads.iter().chain(writes) {
+            if self.pending.insert(b.id()) {
+                self.keep.push((*b).clone());
+            }
+        }
+    }
+
+    fn after_command(&mut self, shared: &Shared, label: Option<(Shader, u64)>) -> Result<(), GpuError> {
+        if let (Some(q), Some(l)) = (self.query, label) {
+            self.labels.push(l);
+            // SAFETY: recording; index < MAX_PER_SUBMIT + 1.
+            unsafe {
+                shared.device.cmd_write_timestamp(self.cmd, vk::PipelineStageFlags::BOTTOM_OF_PIPE, q, self.labels.len() as u32)
+            };
+        }
+        self.count += 1;
+        if self.count >= MAX_PER_SUBMIT {
+            self.flush(shared)?;
+        }
+        Ok(())
+    }
+
+    pub(crate) fn flush(&mut self, shared: &Shared) -> Result<(), GpuError> {
+        self.flush_raw(&shared.device, shared.queue, shared.profiler.as_ref())
+    }
+
+    pub(crate) fn flush_raw(
+        &mut self,
+        device: &ash::Device,
+        queue: vk::Queue,
+        profiler: Option<&Mutex<Profiler>>,
+    ) -> Result<(), GpuError> {
+        if !self.recording {
+            return Ok(());
+        }
+        self.recording = false;
+        let result = (|| {
+            // SAFETY: recording was begun on this buffer; the fence is unsignalled; we wait for
+            // completion before touching the buffer or the kept resources again.
+            unsafe {
+                device.end_command_buffer(self.cmd).map_err(|r| GpuError::vk("vkEndCommandBuffer", r))?;
+                let cmds = [self.cmd];
+                let submit = [vk::SubmitInfo::default().command_buffers(&cmds)];
+                device.queue_submit(queue, &submit, self.fence).map_err(|r| GpuError::vk("vkQueueSubmit", r))?;
+                device.wait_for_fences(&[self.fence], true, u64::MAX).map_err(|r| GpuError::vk("vkWaitForFences", r))?;
+                device.reset_fences(&[self.fence]).map_err(|r| GpuError::vk("vkResetFences", r))?;
+                device
+                    .reset_command_buffer(self.cmd, vk::CommandBufferResetFlags::empty())
+                    .map_err(|r| GpuError::vk("vkResetCommandBuffer", r))?;
+            }
+            if let (Some(q), Some(p)) = (self.query, profiler) {
+                let n = self.labels.len();
+                if n > 0 {
+                    let mut ts = vec![0u64; n + 1];
+                    // SAFETY: the queries 0..=n were written by the completed submit.
+                    unsafe {
+                        device
+                            .get_query_pool_results(q, 0, &mut ts, vk::QueryResultFlags::TYPE_64 | vk::QueryResultFlags::WAIT)
+                            .map_err(|r| GpuError::vk("vkGetQueryPoolResults", r))?
+                    };
+                    let mut prof = p.lock().unwrap();
+                    for (i, (shader, flops)) in self.labels.iter().enumerate() {
+                        prof.add(*shader, ts[i + 1].saturating_sub(ts[i]), *flops);
+                    }
+                }
+            }
+            Ok(())
+        })();
+        self.labels.clear();
+        self.count = 0;
+        self.written.clear();
+        self.read.clear();
+        self.pending.clear();
+        self.keep.clear();
+        result
+    }
+
+    pub(crate) fn destroy(&mut self, device: &ash::Device) {
+        // SAFETY: the device is idle (Shared::drop).
+        unsafe {
+            if let Some(q) = self.query.take() {
+                device.destroy_query_pool(q, None);
+            }
+            device.destroy_fence(self.fence, None);
+            device.destroy_command_pool(self.pool, None);
+        }
+        self.keep.clear();
+    }
+}
+
+impl Context {
+    /// Records one kernel dispatch. Nothing runs until `sync` or a read-back.
+    pub fn dispatch(&self, k: &Kernel<'_>) -> Result<(), GpuError> {
+        assert!(k.push.len() as u32 <= PUSH_BYTES, "{}: push block of {} bytes exceeds {PUSH_BYTES}", k.shader.name(), k.push.len());
+        assert!(k.push.len() % 4 == 0, "{}: push block must be a multiple of 4 bytes", k.shader.name());
+        if k.groups.contains(&0) {
+            return Ok(());
+        }
+        let sh = &*self.shared;
+        let pipeline = sh.pipelines.lock().unwrap().get(&sh.device, k.shader, k.spec)?;
+        let layout = sh.pipelines.lock().unwrap().layout;
+        let mut r = sh.recorder.lock().unwrap();
+        r.begin(&sh.device)?;
+        r.hazard(&sh.device, k.reads, k.writes);
+        // SAFETY: recording is active; pipeline and layout are alive; the push block fits.
+        unsafe {
+            sh.device.cmd_bind_pipeline(r.cmd, vk::PipelineBindPoint::COMPUTE, pipeline);
+            if !k.push.is_empty() {
+                sh.device.cmd_push_constants(r.cmd, layout, vk::ShaderStageFlags::COMPUTE, 0, k.push);
+            }
+            sh.device.cmd_dispatch(r.cmd, k.groups[0], k.groups[1], k.groups[2]);
+        }
+        r.after_command(sh, Some((k.shader, k.flops)))
+    }
+
+    /// A new device buffer of `bytes` bytes (contents undefined).
+    pub fn alloc(&self, bytes: u64, name: &str) -> Result<Buffer, GpuError> {
+        self.shared.memory.create_buffer(bytes, MemoryLocation::GpuOnly, name)
+    }
+
+    /// Records a fill of the whole buffer with the 32-bit pattern `value` (0 for zeros).
+    pub fn fill(&self, buf: &Buffer, value: u32) -> Result<(), GpuError> {
+        let sh = &*self.shared;
+        let mut r = sh.recorder.lock().unwrap();
+        r.begin(&sh.device)?;
+        r.hazard(&sh.device, &[], &[buf]);
+        // SAFETY: recording; the buffer has TRANSFER_DST usage and a size that is a multiple of 4.
+        unsafe { sh.device.cmd_fill_buffer(r.cmd, buf.raw(), 0, vk::WHOLE_SIZE, value) };
+        r.after_command(sh, None)
+    }
+
+    /// Records a copy of `bytes` bytes between two buffers.
+    pub fn copy(&self, src: &Buffer, src_offset: u64, dst: &Buffer, dst_offset: u64, bytes: u64) -> Result<(), GpuError> {
+        if bytes == 0 {
+            return Ok(());
+        }
+        assert!(src_offset + bytes <= src.size() && dst_offset + bytes <= dst.size(), "copy out of bounds");
+        let sh = &*self.shared;
+        let mut r = sh.recorder.lock().unwrap();
+        r.begin(&sh.device)?;
+        r.hazard(&sh.device, &[src], &[dst]);
+        let region = [vk::BufferCopy::default().src_offset(src_offset).dst_offset(dst_offset).size(bytes)];
+        // SAFETY: recording; bounds checked above; both have transfer usage.
+        unsafe { sh.device.cmd_copy_buffer(r.cmd, src.raw(), dst.raw(), &region) };
+        r.after_command(sh, None)
+    }
+
+    /// Uploads `bytes` to the start of `buf`. On unified memory this is a plain memcpy (after
+    /// waiting for pending work that touches `buf`); elsewhere a staging copy is recorded.
+    pub fn upload(&self, buf: &Buffer, bytes: &[u8]) -> Result<(), GpuError> {
+        assert!(bytes.len() as u64 <= buf.size(), "upload of {} bytes into {buf:?}", bytes.len());
+        let sh = &*self.shared;
+        if sh.caps.unified_memory && buf.is_mapped() {
+            let busy = sh.recorder.lock().unwrap().pending.contains(&buf.id());
+            if busy {
+                self.sync()?;
+            }
+            buf.write_mapped(0, bytes);
+            return Ok(());
+        }
+        let staging = sh.memory.create_buffer(bytes.len() as u64, MemoryLocation::CpuToGpu, "staging-up")?;
+        if !staging.write_mapped(0, bytes) {
+            return Err(GpuError::MissingFeature { device: sh.info.name.clone(), feature: "host-visible staging memory" });
+        }
+        self.copy(&staging, 0, buf, 0, bytes.len() as u64)
+    }
+
+    /// Waits for all recorded work, then reads `out.len()` bytes from the start of `buf`.
+    pub fn download(&self, buf: &Buffer, out: &mut [u8]) -> Result<(), GpuError> {
+        assert!(out.len() as u64 <= buf.size(), "download of {} bytes from {buf:?}", out.len());
+        self.sync()?;
+        let sh = &*self.shared;
+        if sh.caps.unified_memory && buf.read_mapped(0, out) {
+            return Ok(());
+        }
+        let staging = sh.memory.create_buffer(out.len() as u64, MemoryLocation::GpuToCpu, "staging-down")?;
+        self.copy(buf, 0, &staging, 0, out.len() as u64)?;
+        self.sync()?;
+        if !staging.read_mapped(0, out) {
+            return Err(GpuError::MissingFeature { device: sh.info.name.clone(), feature: "host-visible staging memory" });
+        }
+        Ok(())
+    }
+
+    /// Device memory now in use, the peak, and the budget (largest device-local heap).
+    pub fn memory_stats(&self) -> super::MemoryStats {
+        self.shared.memory.stats()
+    }
+
+    pub fn reset_peak_memory(&self) {
+        self.shared.memory.reset_peak()
+    }
+
+    /// Barriers recorded since the context was created (for tests of the hazard tracking).
+    pub fn barrier_count(&self) -> u64 {
+        self.shared.recorder.lock().unwrap().barriers
+    }
+}

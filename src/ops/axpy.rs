@@ -1,0 +1,72 @@
+//! `glsl/axpy.comp`: out = a·x + b·y, elementwise over equal shapes.
+
+use crate::autodiff::{record, Backward};
+use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::tensor::{DType, Tensor};
+use crate::Result;
+
+/// Mirrors `Push` in glsl/axpy.comp.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Push {
+    x: u64,
+    y_in: u64,
+    y: u64,
+    n: u32,
+    a: f32,
+    b: f32,
+    _pad: u32,
+}
+
+const WG: u32 = 256;
+
+/// a·x + b·y: x, y: [..] f32 of the same shape.
+pub fn axpby(a: f32, x: &Tensor, b: f32, y: &Tensor) -> Result<Tensor> {
+    x.expect_dtype("axpby", DType::F32)?;
+    y.expect_dtype("axpby", DType::F32)?;
+    y.expect_shape("axpby", x.dims())?;
+    let out = Tensor::empty(x.ctx(), x.shape().clone(), DType::F32)?;
+    let n = x.numel() as u32;
+    let push = Push { x: x.addr(), y_in: y.addr(), y: out.addr(), n, a, b, _pad: 0 };
+    x.ctx().dispatch(&Kernel {
+        shader: Shader::Axpy,
+        spec: &[WG],
+        push: super::push_bytes(&push),
+        groups: grid_1d(n as u64, WG),
+        reads: &[x.buffer(), y.buffer()],
+        writes: &[out.buffer()],
+        flops: 3 * n as u64,
+    })?;
+    Ok(record(&[x, y], out, || Box::new(AxpbyBwd { a, b })))
+}
+
+struct AxpbyBwd {
+    a: f32,
+    b: f32,
+}
+
+impl Backward for AxpbyBwd {
+    fn backward(&self, gy: &Tensor, needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        let gx = if needs[0] { Some(scale(gy, self.a)?) } else { None };
+        let gyy = if needs[1] { Some(scale(gy, self.b)?) } else { None };
+        Ok(vec![gx, gyy])
+    }
+    fn name(&self) -> &'static str {
+        "axpby"
+    }
+}
+
+/// x + y (same shape).
+pub fn add(x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    axpby(1.0, x, 1.0, y)
+}
+
+/// x - y (same shape).
+pub fn sub(x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    axpby(1.0, x, -1.0, y)
+}
+
+/// a·x.
+pub fn scale(x: &Tensor, a: f32) -> Result<Tensor> {
+    axpby(a, x, 0.0, x)
+}

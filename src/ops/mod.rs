@@ -1,0 +1,10 @@
+//! One module per GLSL family (`glsl/<family>.comp`), each with its forward ops and, right
+//! under them, their `Backward` rules.
+
+pub mod axpy;
+pub mod unary;
+
+/// Views any `Pod` push struct as the bytes `Kernel::push` wants.
+pub(crate) fn push_bytes<T: bytemuck::Pod>(p: &T) -> &[u8] {
+    bytemuck::bytes_of(p)
+}

@@ -1,0 +1,112 @@
+//! `glsl/unary.comp`: elementwise activations, forward and backward.
+
+use crate::autodiff::{record, Backward};
+use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::tensor::{DType, Tensor};
+use crate::Result;
+
+/// Which function; the values mirror `op` in glsl/unary.comp.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Unary {
+    Relu,
+    /// The erf form, 0.5·x·(1 + erf(x/√2)), as PyTorch's default `GELU()`.
+    Gelu,
+    Silu,
+    Sigmoid,
+    Tanh,
+    /// a·x + b.
+    Affine(f32, f32),
+    Square,
+    Sqrt,
+}
+
+impl Unary {
+    fn code(self) -> (u32, f32, f32) {
+        match self {
+            Unary::Relu => (0, 0.0, 0.0),
+            Unary::Gelu => (1, 0.0, 0.0),
+            Unary::Silu => (2, 0.0, 0.0),
+            Unary::Sigmoid => (3, 0.0, 0.0),
+            Unary::Tanh => (4, 0.0, 0.0),
+            Unary::Affine(a, b) => (5, a, b),
+            Unary::Square => (6, 0.0, 0.0),
+            Unary::Sqrt => (7, 0.0, 0.0),
+        }
+    }
+}
+
+/// Mirrors `Push` in glsl/unary.comp.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Push {
+    x: u64,
+    dy: u64,
+    y: u64,
+    n: u32,
+    op: u32,
+    a: f32,
+    b: f32,
+}
+
+const WG: u32 = 256;
+
+fn launch(shader: Shader, f: Unary, x: &Tensor, dy: Option<&Tensor>) -> Result<Tensor> {
+    x.expect_dtype(shader.name(), DType::F32)?;
+    let out = Tensor::empty(x.ctx(), x.shape().clone(), DType::F32)?;
+    let (op, a, b) = f.code();
+    let n = x.numel() as u32;
+    let push = Push { x: x.addr(), dy: dy.map_or(0, |t| t.addr()), y: out.addr(), n, op, a, b };
+    let mut reads = vec![x.buffer()];
+    if let Some(dy) = dy {
+        dy.expect_shape(shader.name(), x.dims())?;
+        reads.push(dy.buffer());
+    }
+    x.ctx().dispatch(&Kernel {
+        shader,
+        spec: &[WG],
+        push: super::push_bytes(&push),
+        groups: grid_1d(n as u64, WG),
+        reads: &reads,
+        writes: &[out.buffer()],
+        flops: 0,
+    })?;
+    Ok(out)
+}
+
+/// y = f(x), elementwise. x: [..] f32.
+pub fn unary(f: Unary, x: &Tensor) -> Result<Tensor> {
+    let y = launch(Shader::UnaryFwdF32, f, x, None)?;
+    Ok(record(&[x], y, || Box::new(UnaryBwd { f, x: x.detach() })))
+}
+
+/// dx = dy · f'(x), the backward kernel on its own (tests call it directly).
+pub fn unary_bwd(f: Unary, x: &Tensor, dy: &Tensor) -> Result<Tensor> {
+    launch(Shader::UnaryBwdF32, f, x, Some(dy))
+}
+
+struct UnaryBwd {
+    f: Unary,
+    x: Tensor,
+}
+
+impl Backward for UnaryBwd {
+    fn backward(&self, gy: &Tensor, _needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        Ok(vec![Some(unary_bwd(self.f, &self.x, gy)?)])
+    }
+    fn name(&self) -> &'static str {
+        "unary"
+    }
+}
+
+pub fn relu(x: &Tensor) -> Result<Tensor> {
+    unary(Unary::Relu, x)
+}
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    unary(Unary::Gelu, x)
+}
+pub fn silu(x: &Tensor) -> Result<Tensor> {
+    unary(Unary::Silu, x)
+}
+pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
+    unary(Unary::Sigmoid, x)
+}

@@ -1,0 +1,162 @@
+//! Shared by every test binary: one validated Context, a seeded RNG, closeness checks, and the
+//! finite-difference gradient check. CPU references live next to the tests that use them, in f64.
+#![allow(dead_code)]
+
+use dimer::{Context, ContextOptions, Shape, Tape, Tensor};
+use std::sync::OnceLock;
+
+/// The test device, with VK_LAYER_KHRONOS_validation on (a missing layer fails the tests).
+pub fn ctx() -> Context {
+    static CTX: OnceLock<Context> = OnceLock::new();
+    CTX.get_or_init(|| {
+        let ctx = Context::with_options(ContextOptions { validate: true, ..Default::default() })
+            .unwrap_or_else(|e| panic!("cannot create a validated Vulkan context: {e}"));
+        eprintln!("test device: {} ({})", ctx.info().name, ctx.caps().driver);
+        ctx
+    })
+    .clone()
+}
+
+/// Runs `f` on the test device, then fails if the validation layer said anything.
+pub fn gpu_test(f: impl FnOnce(&Context)) {
+    let c = ctx();
+    f(&c);
+    c.sync().expect("sync");
+    let msgs = c.validation_messages();
+    assert!(msgs.is_empty(), "Vulkan validation messages:\n{}", msgs.join("\n"));
+}
+
+/// SplitMix64: small, seeded, and independent of the code under test.
+pub struct Rng(u64);
+
+impl Rng {
+    pub fn new(seed: u64) -> Self {
+        Rng(seed.wrapping_add(0x9E3779B97F4A7C15))
+    }
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E3779B97F4A7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
+        z ^ (z >> 31)
+    }
+    /// Uniform in [0, 1).
+    pub fn uniform(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+    pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * self.uniform()
+    }
+    pub fn normal(&mut self) -> f64 {
+        let u1 = self.uniform().max(1e-300);
+        let u2 = self.uniform();
+        (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+    }
+    pub fn vec_uniform(&mut self, n: usize, lo: f32, hi: f32) -> Vec<f32> {
+        (0..n).map(|_| self.range(lo as f64, hi as f64) as f32).collect()
+    }
+    pub fn vec_normal(&mut self, n: usize, std: f32) -> Vec<f32> {
+        (0..n).map(|_| (self.normal() * std as f64) as f32).collect()
+    }
+}
+
+pub fn to_f64(v: &[f32]) -> Vec<f64> {
+    v.iter().map(|&x| x as f64).collect()
+}
+
+/// Fails unless |got - want| <= atol + rtol·|want| everywhere; reports the worst element.
+pub fn assert_close(what: &str, got: &[f32], want: &[f64], rtol: f64, atol: f64) {
+    assert_eq!(got.len(), want.len(), "{what}: length mismatch");
+    let mut worst = (0usize, 0.0f64);
+    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
+        let g = g as f64;
+        assert!(g.is_finite() || !w.is_finite(), "{what}[{i}]: got {g}, want {w}");
+        let excess = (g - w).abs() - (atol + rtol * w.abs());
+        if excess > worst.1 {
+            worst = (i, excess);
+        }
+    }
+    if worst.1 > 0.0 {
+        let i = worst.0;
+        panic!(
+            "{what}: element {i} differs: got {}, want {} (|diff| {:.3e}, allowed {:.3e})",
+            got[i],
+            want[i],
+            (got[i] as f64 - want[i]).abs(),
+            atol + rtol * want[i].abs()
+        );
+    }
+}
+
+/// Largest |got - want| / max(|want|, floor): a relative error that stays sane near zero.
+pub fn max_rel_err(got: &[f32], want: &[f64], floor: f64) -> f64 {
+    got.iter().zip(want).map(|(&g, &w)| (g as f64 - w).abs() / w.abs().max(floor)).fold(0.0, f64::max)
+}
+
+/// Checks the tape's vector-Jacobian products of `f` against central finite differences.
+///
+/// `inputs` are host tensors (data, shape). The output is contracted with a fixed random
+/// weight vector `w`, so one backward pass gives d(w·f)/d(input) for every input; finite
+/// differences perturb each input element by ±eps (on a subset of at most `max_probe` elements
+/// per input, chosen at random) and evaluate w·f on the host in f64.
+pub fn gradcheck(
+    name: &str,
+    inputs: &[(Vec<f32>, Vec<usize>)],
+    f: impl Fn(&[Tensor]) -> dimer::Result<Tensor>,
+    eps: f32,
+    tol: f64,
+    max_probe: usize,
+) {
+    let c = ctx();
+    let tape = Tape::new();
+    let ts: Vec<Tensor> = inputs
+        .iter()
+        .map(|(d, s)| tape.watch(&Tensor::from_f32(&c, d, Shape::new(s.clone())).unwrap()))
+        .collect();
+    let out = f(&ts).unwrap();
+    let n_out = out.numel();
+    let mut rng = Rng::new(0xC0FFEE ^ n_out as u64);
+    let w = rng.vec_uniform(n_out, -1.0, 1.0);
+    let seed = Tensor::from_f32(&c, &w, out.shape().clone()).unwrap();
+    let grads = tape.backward_with(&out, &seed).unwrap();
+    let eval = |k: usize, data: &[f32]| -> f64 {
+        let mut ins: Vec<Tensor> = Vec::new();
+        for (j, (d, s)) in inputs.iter().enumerate() {
+            let src = if j == k { data } else { &d[..] };
+            ins.push(Tensor::from_f32(&c, src, Shape::new(s.clone())).unwrap());
+        }
+        let o = f(&ins).unwrap().to_vec_f32().unwrap();
+        o.iter().zip(&w).map(|(&a, &b)| a as f64 * b as f64).sum()
+    };
+    for (k, (d, _)) in inputs.iter().enumerate() {
+        let g = match grads.get(&ts[k]) {
+            Some(g) => g.to_vec_f32().unwrap(),
+            None => vec![0.0; d.len()],
+        };
+        assert_eq!(g.len(), d.len(), "{name}: gradient of input {k} has the wrong size");
+        let mut idx: Vec<usize> = (0..d.len()).collect();
+        if d.len() > max_probe {
+            for i in 0..max_probe {
+                let j = i + (rng.next_u64() as usize) % (d.len() - i);
+                idx.swap(i, j);
+            }
+            idx.truncate(max_probe);
+        }
+        for &i in &idx {
+            let mut p = d.clone();
+            p[i] = d[i] + eps;
+            let fp = eval(k, &p);
+            p[i] = d[i] - eps;
+            let fm = eval(k, &p);
+            let fd = (fp - fm) / (2.0 * eps as f64);
+            let err = (g[i] as f64 - fd).abs();
+            let scale = fd.abs().max(g[i].abs() as f64).max(1.0);
+            assert!(
+                err <= tol * scale,
+                "{name}: d/d input{k}[{i}]: tape {} vs finite difference {fd} (err {err:.3e}, tol {:.3e})",
+                g[i],
+                tol * scale
+            );
+        }
+    }
+}
