@@ -27,6 +27,24 @@ pub fn run(opts: ContextOptions) -> anyhow::Result<()> {
     for (k, (size, local)) in c.heaps.iter().enumerate() {
         println!("  heap {k}:                  {:.2} GiB{}", *size as f64 / (1u64 << 30) as f64, if *local { " device-local" } else { "" });
     }
+    smoke(&ctx)?;
+    let msgs = ctx.validation_messages();
+    if !msgs.is_empty() {
+        anyhow::bail!("{} validation message(s) during the smoke test", msgs.len());
+    }
+    Ok(())
+}
+
+/// Runs one kernel and checks it on the CPU, so `info` also proves the device executes work.
+fn smoke(ctx: &Context) -> anyhow::Result<()> {
+    let x: Vec<f32> = (0..4099).map(|i| (i as f32 - 2049.0) * 0.25).collect();
+    let t = crate::Tensor::from_f32(ctx, &x, x.len())?;
+    let y = crate::ops::unary::relu(&t)?.to_vec_f32()?;
+    let bad = x.iter().zip(&y).filter(|(a, b)| a.max(0.0) != **b).count();
+    if bad > 0 {
+        anyhow::bail!("smoke test: relu on {} elements gave {bad} wrong values", x.len());
+    }
+    println!("  smoke test:              ok (relu on {} elements matches the CPU)", x.len());
     Ok(())
 }
 

@@ -6,10 +6,13 @@ use dimer::{Context, ContextOptions, Shape, Tape, Tensor};
 use std::sync::OnceLock;
 
 /// The test device, with VK_LAYER_KHRONOS_validation on (a missing layer fails the tests).
+/// `DIMER_TEST_VALIDATE=0` turns validation off, for GPU machines without the layer
+/// (tools/gpu-check.sh says so in its log); CI never sets it.
 pub fn ctx() -> Context {
     static CTX: OnceLock<Context> = OnceLock::new();
     CTX.get_or_init(|| {
-        let ctx = Context::with_options(ContextOptions { validate: true, ..Default::default() })
+        let validate = std::env::var("DIMER_TEST_VALIDATE").map(|v| v != "0").unwrap_or(true);
+        let ctx = Context::with_options(ContextOptions { validate, ..Default::default() })
             .unwrap_or_else(|e| panic!("cannot create a validated Vulkan context: {e}"));
         eprintln!("test device: {} ({})", ctx.info().name, ctx.caps().driver);
         ctx

@@ -4,6 +4,7 @@
 #[path = "../common/mod.rs"]
 mod common;
 
+mod adamw;
 mod axpy;
 mod runtime;
 mod unary;

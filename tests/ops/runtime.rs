@@ -97,3 +97,15 @@ fn shape_mismatch_is_an_error_not_a_panic() {
         assert!(Tensor::from_f32(c, &[1.0, 2.0], 3).is_err());
     });
 }
+
+#[test]
+fn profiler_reports_each_kernel() {
+    let own = dimer::Context::with_options(dimer::ContextOptions { validate: true, profile: true, ..Default::default() }).unwrap();
+    let x = Tensor::from_f32(&own, &vec![1.0; 5000], 5000).unwrap();
+    let y = relu(&scale(&x, 2.0).unwrap()).unwrap();
+    let _ = y.to_vec_f32().unwrap();
+    let report = own.profile_report().expect("profiling was requested");
+    assert!(report.contains("unary_fwd_f32") && report.contains("axpy"), "{report}");
+    assert!(report.contains("total ms"), "{report}");
+    assert!(own.validation_messages().is_empty(), "{:?}", own.validation_messages());
+}
