@@ -8,6 +8,7 @@ pub mod cli;
 pub mod error;
 #[allow(unsafe_code)]
 pub mod gpu;
+pub mod mesh;
 pub mod ops;
 pub mod tensor;
 
