@@ -56,3 +56,16 @@ fn real_meshes_normalise_into_the_unit_box() {
         }
     }
 }
+
+#[test]
+fn frame_conversions_invert_and_keep_outward_orientation() {
+    let mut m = Mesh::load(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/spot/spot.obj")).unwrap();
+    m.normalize();
+    let v0 = m.volume();
+    assert!(v0 > 0.0, "spot is outward-oriented");
+    let orig = m.clone();
+    m.from_triplane_frame();
+    assert!((m.volume() - v0).abs() < 1e-9 * v0.abs().max(1.0), "orientation kept through the reflection");
+    m.to_triplane_frame();
+    assert_eq!(m, orig);
+}

@@ -122,6 +122,13 @@ impl Mesh {
         (c, s)
     }
 
+    /// Flips every triangle's orientation.
+    pub fn reverse_winding(&mut self) {
+        for t in &mut self.triangles {
+            t.swap(1, 2);
+        }
+    }
+
     /// Total surface area.
     pub fn area(&self) -> f64 {
         self.triangles
@@ -148,9 +155,10 @@ impl Mesh {
             .sum()
     }
 
-    /// File frame (Y-up, front toward +Z... as DiMeR's OBJ export) → triplane frame (Z-up).
-    /// Inverse of `from_triplane_frame`: OBJ (y_t, z_t, −x_t) → (x_t, y_t, z_t).
+    /// DiMeR's exported OBJ frame (Y-up, the azimuth-0 camera on −Z) → triplane frame (Z-up).
+    /// Inverse of `from_triplane_frame`: (y_t, z_t, −x_t) → (x_t, y_t, z_t).
     pub fn to_triplane_frame(&mut self) {
+        self.reverse_winding();
         for p in &mut self.positions {
             *p = [-p[2], p[0], p[1]];
         }
@@ -161,9 +169,10 @@ impl Mesh {
         }
     }
 
-    /// Triplane frame (Z-up) → DiMeR's exported OBJ frame: (x, y, z) ↦ (y, z, −x) (§2.6; a rotation,
-    /// so the winding is kept).
+    /// Triplane frame (Z-up) → DiMeR's exported OBJ frame: (x, y, z) ↦ (y, z, −x) (§2.6). The map
+    /// is a reflection (determinant −1), so faces are reversed to stay outward, as `save_obj` does.
     pub fn from_triplane_frame(&mut self) {
+        self.reverse_winding();
         for p in &mut self.positions {
             *p = [p[1], p[2], -p[0]];
         }
