@@ -10,6 +10,7 @@ pub mod error;
 pub mod gpu;
 pub mod mesh;
 pub mod ops;
+pub mod render;
 pub mod tensor;
 
 pub use autodiff::{Grads, Tape};
