@@ -2,6 +2,10 @@
 //! under them, their `Backward` rules.
 
 pub mod axpy;
+pub mod layer_norm;
+pub mod modulate;
+pub mod reduce;
+pub mod softmax;
 pub mod unary;
 
 /// Views any `Pod` push struct as the bytes `Kernel::push` wants.

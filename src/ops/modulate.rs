@@ -1,0 +1,114 @@
+//! `glsl/modulate.comp`: the adaLN modulation y = x·(1 + scale) + shift, with x [B, N, C] and
+//! scale, shift [B, C] broadcast over N. dscale and dshift are deterministic column sums over N
+//! (`reduce_cols` in glsl/reduce.comp).
+
+use crate::autodiff::{record, Backward};
+use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::ops::reduce::{check_u32, sum_cols};
+use crate::tensor::{DType, Shape, Tensor};
+use crate::Result;
+
+/// Mirrors `Push` in glsl/modulate.comp.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Push {
+    x: u64,
+    scale: u64,
+    shift: u64,
+    y: u64,
+    n: u32,
+    nc: u32,
+    cols: u32,
+    _pad: u32,
+}
+
+const WG: u32 = 256;
+const OP: &str = "modulate";
+
+fn launch(shader: Shader, x: &Tensor, scale: &Tensor, shift: Option<&Tensor>) -> Result<Tensor> {
+    let (_, n, c) = x.shape().dims3(OP)?;
+    let n_all = x.numel();
+    let out = Tensor::empty(x.ctx(), x.shape().clone(), DType::F32)?;
+    let mut reads = vec![x.buffer(), scale.buffer()];
+    if let Some(s) = shift {
+        reads.push(s.buffer());
+    }
+    let push = Push {
+        x: x.addr(),
+        scale: scale.addr(),
+        shift: shift.map_or(0, |t| t.addr()),
+        y: out.addr(),
+        n: n_all as u32,
+        nc: (n * c).max(1) as u32,
+        cols: c.max(1) as u32,
+        _pad: 0,
+    };
+    x.ctx().dispatch(&Kernel {
+        shader,
+        spec: &[WG],
+        push: super::push_bytes(&push),
+        groups: if n_all == 0 { [0, 1, 1] } else { grid_1d(n_all as u64, WG) },
+        reads: &reads,
+        writes: &[out.buffer()],
+        flops: 2 * n_all as u64,
+    })?;
+    Ok(out)
+}
+
+fn check(x: &Tensor, scale: &Tensor, shift: Option<&Tensor>) -> Result<(usize, usize, usize)> {
+    x.expect_dtype(OP, DType::F32)?;
+    scale.expect_dtype(OP, DType::F32)?;
+    check_u32(OP, x)?;
+    let (b, n, c) = x.shape().dims3(OP)?;
+    scale.expect_shape(OP, &[b, c])?;
+    if let Some(s) = shift {
+        s.expect_dtype(OP, DType::F32)?;
+        s.expect_shape(OP, &[b, c])?;
+    }
+    Ok((b, n, c))
+}
+
+/// y = x·(1 + scale) + shift. x: [B, N, C]; scale, shift: [B, C] (broadcast over N); f32.
+pub fn modulate(x: &Tensor, scale: &Tensor, shift: &Tensor) -> Result<Tensor> {
+    check(x, scale, Some(shift))?;
+    let y = launch(Shader::ModulateFwd, x, scale, Some(shift))?;
+    Ok(record(&[x, scale, shift], y, || Box::new(ModulateBwd { x: x.detach(), scale: scale.detach() })))
+}
+
+/// The backward kernels on their own: (dx, dscale, dshift) for upstream gradient dy [B, N, C].
+pub fn modulate_bwd(x: &Tensor, scale: &Tensor, dy: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+    let (b, n, c) = check(x, scale, None)?;
+    dy.expect_dtype(OP, DType::F32)?;
+    dy.expect_shape(OP, x.dims())?;
+    let dx = launch(Shader::ModulateBwd, dy, scale, None)?;
+    let (ds, dsh) = param_grads(x, dy, b, n, c)?;
+    Ok((dx, ds, dsh))
+}
+
+fn param_grads(x: &Tensor, dy: &Tensor, b: usize, n: usize, c: usize) -> Result<(Tensor, Tensor)> {
+    let shape = Shape::new([b, c]);
+    if n == 0 {
+        let z = Tensor::zeros(x.ctx(), shape.clone(), DType::F32)?;
+        return Ok((z.clone(), Tensor::zeros(x.ctx(), shape, DType::F32)?));
+    }
+    let ds = sum_cols(OP, dy, Some(x), b, n, c)?.with_shape(shape.clone());
+    let dsh = sum_cols(OP, dy, None, b, n, c)?.with_shape(shape);
+    Ok((ds, dsh))
+}
+
+struct ModulateBwd {
+    x: Tensor,
+    scale: Tensor,
+}
+
+impl Backward for ModulateBwd {
+    fn backward(&self, gy: &Tensor, needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        let (b, n, c) = self.x.shape().dims3(OP)?;
+        let dx = if needs[0] { Some(launch(Shader::ModulateBwd, gy, &self.scale, None)?) } else { None };
+        let (ds, dsh) = if needs[1] || needs[2] { param_grads(&self.x, gy, b, n, c)? } else { return Ok(vec![dx, None, None]) };
+        Ok(vec![dx, needs[1].then_some(ds), needs[2].then_some(dsh)])
+    }
+    fn name(&self) -> &'static str {
+        "modulate"
+    }
+}
