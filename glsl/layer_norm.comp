@@ -69,18 +69,18 @@ void main() {
     uint t = gl_LocalInvocationID.x;
     uint base = row * p.cols;
     bool has_w = (p.flags & 1u) != 0;
-    float inv_n = 1.0 / float(p.cols);
+    float fn = float(p.cols);
 #if defined(PASS_FWD)
     bool has_b = (p.flags & 2u) != 0;
     float s = 0.0;
     for (uint j = t; j < p.cols; j += WG) s += p.x.v[base + j];
-    float mu = wg_sum2(vec2(s, 0.0)).x * inv_n;
+    float mu = wg_sum2(vec2(s, 0.0)).x / fn;
     float q = 0.0;
     for (uint j = t; j < p.cols; j += WG) {
         float d = p.x.v[base + j] - mu;
         q += d * d;
     }
-    float var = wg_sum2(vec2(q, 0.0)).x * inv_n;
+    float var = wg_sum2(vec2(q, 0.0)).x / fn;
     float rs = inversesqrt(var + p.eps);
     for (uint j = t; j < p.cols; j += WG) {
         float v = (p.x.v[base + j] - mu) * rs;
@@ -102,7 +102,7 @@ void main() {
         float xh = (p.x.v[base + j] - mu) * rs;
         acc += vec2(g, g * xh);
     }
-    vec2 m = wg_sum2(acc) * inv_n;
+    vec2 m = wg_sum2(acc) / fn;
     for (uint j = t; j < p.cols; j += WG) {
         float g = p.b.v[base + j];
         if (has_w) g *= p.w.v[j];

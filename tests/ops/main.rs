@@ -7,3 +7,4 @@ mod common;
 mod axpy;
 mod runtime;
 mod unary;
+mod layer_norm;
