@@ -5,6 +5,7 @@
 mod common;
 
 mod axpy;
-mod runtime;
-mod unary;
 mod layer_norm;
+mod runtime;
+mod softmax;
+mod unary;
