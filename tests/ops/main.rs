@@ -6,6 +6,7 @@ mod common;
 
 mod axpy;
 mod layer_norm;
+mod modulate;
 mod reduce;
 mod runtime;
 mod softmax;
