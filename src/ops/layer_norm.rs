@@ -94,13 +94,7 @@ pub fn layer_norm(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, ep
     inputs.extend(weight);
     inputs.extend(bias);
     Ok(record(&inputs, y, || {
-        Box::new(LayerNormBwd {
-            x: x.detach(),
-            weight: weight.map(|t| t.detach()),
-            has_bias: bias.is_some(),
-            mean,
-            rstd,
-        })
+        Box::new(LayerNormBwd { x: x.detach(), weight: weight.map(|t| t.detach()), has_bias: bias.is_some(), mean, rstd })
     }))
 }
 

@@ -81,18 +81,27 @@ pub fn modulate_bwd(x: &Tensor, scale: &Tensor, dy: &Tensor) -> Result<(Tensor, 
     dy.expect_dtype(OP, DType::F32)?;
     dy.expect_shape(OP, x.dims())?;
     let dx = launch(Shader::ModulateBwd, dy, scale, None)?;
-    let (ds, dsh) = param_grads(x, dy, b, n, c)?;
-    Ok((dx, ds, dsh))
+    let (ds, dsh) = param_grads(x, dy, (b, n, c), true, true)?;
+    Ok((dx, ds.expect("requested"), dsh.expect("requested")))
 }
 
-fn param_grads(x: &Tensor, dy: &Tensor, b: usize, n: usize, c: usize) -> Result<(Tensor, Tensor)> {
+/// Σ_n dy·x (dscale) when `want_scale`, and Σ_n dy (dshift) when `want_shift`, as [B, C].
+fn param_grads(
+    x: &Tensor,
+    dy: &Tensor,
+    (b, n, c): (usize, usize, usize),
+    want_scale: bool,
+    want_shift: bool,
+) -> Result<(Option<Tensor>, Option<Tensor>)> {
     let shape = Shape::new([b, c]);
-    if n == 0 {
-        let z = Tensor::zeros(x.ctx(), shape.clone(), DType::F32)?;
-        return Ok((z.clone(), Tensor::zeros(x.ctx(), shape, DType::F32)?));
-    }
-    let ds = sum_cols(OP, dy, Some(x), b, n, c)?.with_shape(shape.clone());
-    let dsh = sum_cols(OP, dy, None, b, n, c)?.with_shape(shape);
+    let one = |mul: Option<&Tensor>| -> Result<Tensor> {
+        if n == 0 {
+            return Tensor::zeros(x.ctx(), shape.clone(), DType::F32);
+        }
+        Ok(sum_cols(OP, dy, mul, b, n, c)?.with_shape(shape.clone()))
+    };
+    let ds = if want_scale { Some(one(Some(x))?) } else { None };
+    let dsh = if want_shift { Some(one(None)?) } else { None };
     Ok((ds, dsh))
 }
 
@@ -103,10 +112,10 @@ struct ModulateBwd {
 
 impl Backward for ModulateBwd {
     fn backward(&self, gy: &Tensor, needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
-        let (b, n, c) = self.x.shape().dims3(OP)?;
+        let dims = self.x.shape().dims3(OP)?;
         let dx = if needs[0] { Some(launch(Shader::ModulateBwd, gy, &self.scale, None)?) } else { None };
-        let (ds, dsh) = if needs[1] || needs[2] { param_grads(&self.x, gy, b, n, c)? } else { return Ok(vec![dx, None, None]) };
-        Ok(vec![dx, needs[1].then_some(ds), needs[2].then_some(dsh)])
+        let (ds, dsh) = param_grads(&self.x, gy, dims, needs[1], needs[2])?;
+        Ok(vec![dx, ds, dsh])
     }
     fn name(&self) -> &'static str {
         "modulate"

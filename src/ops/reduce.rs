@@ -57,14 +57,7 @@ pub(crate) fn check_u32(op: &'static str, t: &Tensor) -> Result<()> {
 
 /// Reduces x viewed as [rows, cols] to one value per row (a flat [rows] tensor), with the argmax
 /// for `SegOp::Max`. `x2` is the second operand of `SqDiff`. The last pass multiplies by `scale`.
-fn reduce_rows(
-    x: &Tensor,
-    x2: Option<&Tensor>,
-    rows: usize,
-    cols: usize,
-    op: SegOp,
-    scale: f32,
-) -> Result<(Tensor, Option<Tensor>)> {
+fn reduce_rows(x: &Tensor, x2: Option<&Tensor>, rows: usize, cols: usize, op: SegOp, scale: f32) -> Result<(Tensor, Option<Tensor>)> {
     let ctx = x.ctx();
     let mut cur = x.detach();
     let mut cur_idx: Option<Tensor> = None;

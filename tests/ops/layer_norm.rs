@@ -70,8 +70,7 @@ fn layer_norm_fwd_matches_f64_reference() {
             let bt = Tensor::from_f32(c, &b, cols).unwrap();
             for (wo, bo) in [(None, None), (Some(&w), Some(&b)), (Some(&w), None), (None, Some(&b))] {
                 let what = format!("layer_norm {rows}x{cols} eps={eps} w={} b={}", wo.is_some(), bo.is_some());
-                let (y, mean, rstd) =
-                    layer_norm_fwd(&xt, wo.map(|_| &wt), bo.map(|_| &bt), eps).unwrap();
+                let (y, mean, rstd) = layer_norm_fwd(&xt, wo.map(|_| &wt), bo.map(|_| &bt), eps).unwrap();
                 assert_eq!(y.dims(), &[rows, cols]);
                 let (wy, wm, wr) = ln_ref(&x, cols, wo.map(|v| &v[..]), bo.map(|v| &v[..]), eps as f64);
                 if cols == 1 {

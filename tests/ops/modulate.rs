@@ -5,13 +5,7 @@ use dimer::{DType, Error, Tape, Tensor};
 /// f64 reference: y[b,n,c] = x·(1 + scale[b,c]) + shift[b,c]; dx = dy·(1 + scale);
 /// dscale[b,c] = Σ_n dy·x; dshift[b,c] = Σ_n dy.
 #[allow(clippy::type_complexity)]
-fn reference(
-    x: &[f32],
-    s: &[f32],
-    sh: &[f32],
-    dy: &[f32],
-    (b, n, c): (usize, usize, usize),
-) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
+fn reference(x: &[f32], s: &[f32], sh: &[f32], dy: &[f32], (b, n, c): (usize, usize, usize)) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
     let (mut y, mut dx, mut ds, mut dsh) = (vec![0.0; b * n * c], vec![0.0; b * n * c], vec![0.0; b * c], vec![0.0; b * c]);
     for bi in 0..b {
         for ni in 0..n {
@@ -32,7 +26,9 @@ fn reference(
 fn modulate_fwd_bwd_match_f64_reference() {
     gpu_test(|c| {
         let mut rng = Rng::new(51);
-        for &(b, n, cdim) in &[(1usize, 1usize, 1usize), (2, 7, 33), (3, 33, 7), (2, 1000, 33), (1, 300, 1000), (2, 70_000, 3), (1, 7, 3072)] {
+        for &(b, n, cdim) in
+            &[(1usize, 1usize, 1usize), (2, 7, 33), (3, 33, 7), (2, 1000, 33), (1, 300, 1000), (2, 70_000, 3), (1, 7, 3072)]
+        {
             let x = rng.vec_normal(b * n * cdim, 1.0);
             let s = rng.vec_normal(b * cdim, 0.5);
             let sh = rng.vec_normal(b * cdim, 0.5);
