@@ -6,5 +6,9 @@ mod common;
 
 mod adamw;
 mod axpy;
+mod layer_norm;
+mod modulate;
+mod reduce;
 mod runtime;
+mod softmax;
 mod unary;
