@@ -2,6 +2,9 @@
 //! under them, their `Backward` rules.
 
 pub mod axpy;
+pub mod binary;
+pub mod layout;
+mod strided;
 pub mod unary;
 
 /// Views any `Pod` push struct as the bytes `Kernel::push` wants.

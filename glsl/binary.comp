@@ -1,0 +1,105 @@
+#version 460
+//! variant binary_f32 PASS_BINARY
+//! variant sum_to_shape_f32 PASS_SUM
+// binary_f32: y[i] = a[ai] OP b[bi] over the (broadcast) output index space of rank <= 6,
+// leading dims padded with size 1; broadcast dims carry stride 0. OP: 0 add, 1 sub, 2 mul,
+// 3 div, 4 a + s, 5 a * s (b unread).
+// sum_to_shape_f32: deterministic reduction. Output t = j * chunks + c sums, in index order,
+// the reduced elements [c * chunk_len, min(r, (c + 1) * chunk_len)) of output j; j walks the
+// kept dims (kshape/kstr) and k walks the reduced dims (rshape/rstr), strides into x.
+#extension GL_GOOGLE_include_directive : require
+#include "common.glsl"
+
+layout(constant_id = 0) const uint WG = 256;
+layout(local_size_x_id = 0) in;
+
+#if defined(PASS_BINARY)
+layout(push_constant, scalar) uniform Push {
+    F32Buf a;
+    F32Buf b;
+    F32Buf y;
+    uint n;
+    uint op;
+    float s;
+    uint pad_;
+    uint shape[6];
+    uint astr[6];
+    uint bstr[6];
+} p;
+
+void main() {
+    uint i = linear_id(WG);
+    if (i >= p.n) return;
+    uint ai = 0u;
+    uint bi = 0u;
+    uint rem = i;
+    for (int d = 5; d >= 0; --d) {
+        uint c = rem % p.shape[d];
+        rem /= p.shape[d];
+        ai += c * p.astr[d];
+        bi += c * p.bstr[d];
+    }
+    float x = p.a.v[ai];
+    float r;
+    switch (p.op) {
+        case 0u: r = x + p.b.v[bi]; break;
+        case 1u: r = x - p.b.v[bi]; break;
+        case 2u: r = x * p.b.v[bi]; break;
+        case 3u: r = x / p.b.v[bi]; break;
+        case 4u: r = x + p.s; break;
+        default: r = x * p.s; break;
+    }
+    p.y.v[i] = r;
+}
+#else
+layout(push_constant, scalar) uniform Push {
+    F32Buf x;
+    F32Buf y;
+    uint n;
+    uint chunks;
+    uint chunk_len;
+    uint r;
+    uint kshape[6];
+    uint kstr[6];
+    uint rshape[6];
+    uint rstr[6];
+} p;
+
+void main() {
+    uint t = linear_id(WG);
+    if (t >= p.n) return;
+    uint j = t / p.chunks;
+    uint c = t % p.chunks;
+    uint off = 0u;
+    uint rem = j;
+    for (int d = 5; d >= 0; --d) {
+        off += (rem % p.kshape[d]) * p.kstr[d];
+        rem /= p.kshape[d];
+    }
+    uint k0 = c * p.chunk_len;
+    uint k1 = min(p.r, k0 + p.chunk_len);
+    uint idx[6];
+    uint q = k0;
+    for (int d = 5; d >= 0; --d) {
+        idx[d] = q % p.rshape[d];
+        q /= p.rshape[d];
+        off += idx[d] * p.rstr[d];
+    }
+    float acc = 0.0;
+    for (uint k = k0; k < k1; ++k) {
+        acc += p.x.v[off];
+        // Advance the reduced index (row-major), carrying into outer dims.
+        int d = 5;
+        idx[d] += 1u;
+        off += p.rstr[d];
+        while (d > 0 && idx[d] == p.rshape[d]) {
+            off -= p.rshape[d] * p.rstr[d];
+            idx[d] = 0u;
+            d -= 1;
+            idx[d] += 1u;
+            off += p.rstr[d];
+        }
+    }
+    p.y.v[t] = acc;
+}
+#endif
