@@ -5,5 +5,7 @@
 mod common;
 
 mod axpy;
+mod binary;
+mod layout;
 mod runtime;
 mod unary;
