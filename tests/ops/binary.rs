@@ -133,6 +133,7 @@ fn sum_to_shape_matches_reference_and_is_deterministic() {
         (&[2, 3, 4, 5, 6, 7], &[3, 1, 5, 1, 7]),
         (&[2, 3, 4, 5, 6, 7], &[2, 1, 4, 1, 6, 1]),
         (&[2, 3, 4, 5, 6, 7], &[1, 1, 1, 1, 1, 1]),
+        (&[2, 3, 2, 3, 2, 3, 2], &[3, 1, 3, 1, 3, 1]), // rank 7: four separate reduced dims
         (&[200_003], &[1]),       // chunked twice
         (&[3, 100_001], &[3, 1]), // chunked, contiguous rows
         (&[100_001, 3], &[1, 3]), // chunked, strided columns
