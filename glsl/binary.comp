@@ -21,7 +21,7 @@ layout(push_constant, scalar) uniform Push {
     uint n;
     uint op;
     float s;
-    uint pad_;
+    uint rank;   // dims in use (the last `rank` entries of the arrays)
     uint shape[6];
     uint astr[6];
     uint bstr[6];
@@ -33,7 +33,7 @@ void main() {
     uint ai = 0u;
     uint bi = 0u;
     uint rem = i;
-    for (int d = 5; d >= 0; --d) {
+    for (int d = 5; d >= 6 - int(p.rank); --d) {
         uint c = rem % p.shape[d];
         rem /= p.shape[d];
         ai += c * p.astr[d];
@@ -58,7 +58,7 @@ layout(push_constant, scalar) uniform Push {
     uint n;
     uint chunks;
     uint chunk_len;
-    uint r;
+    uint ranks;  // kept dims in use | reduced dims in use << 16 (last entries of the arrays)
     uint kshape[6];
     uint kstr[6];
     uint rshape[6];
@@ -70,17 +70,26 @@ void main() {
     if (t >= p.n) return;
     uint j = t / p.chunks;
     uint c = t % p.chunks;
+    int klo = 6 - int(p.ranks & 0xffffu);
+    int rlo = 6 - int(p.ranks >> 16);
     uint off = 0u;
     uint rem = j;
-    for (int d = 5; d >= 0; --d) {
+    for (int d = 5; d >= klo; --d) {
         off += (rem % p.kshape[d]) * p.kstr[d];
         rem /= p.kshape[d];
     }
+    uint r = 1u;
+    for (int d = 5; d >= rlo; --d) {
+        r *= p.rshape[d];
+    }
     uint k0 = c * p.chunk_len;
-    uint k1 = min(p.r, k0 + p.chunk_len);
+    uint k1 = min(r, k0 + p.chunk_len);
     uint idx[6];
     uint q = k0;
-    for (int d = 5; d >= 0; --d) {
+    for (int d = 0; d < 6; ++d) {
+        idx[d] = 0u;
+    }
+    for (int d = 5; d >= rlo; --d) {
         idx[d] = q % p.rshape[d];
         q /= p.rshape[d];
         off += idx[d] * p.rstr[d];

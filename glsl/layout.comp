@@ -17,6 +17,8 @@ layout(push_constant, scalar) uniform Push {
     uint src_off;
     uint dst_off;
     uint acc;
+    uint rank;   // dims in use (the last `rank` entries of the arrays)
+    uint pad_;
     uint shape[6];
     uint sstr[6];
     uint dstr[6];
@@ -28,7 +30,7 @@ void main() {
     uint si = p.src_off;
     uint di = p.dst_off;
     uint rem = i;
-    for (int d = 5; d >= 0; --d) {
+    for (int d = 5; d >= 6 - int(p.rank); --d) {
         uint c = rem % p.shape[d];
         rem /= p.shape[d];
         si += c * p.sstr[d];

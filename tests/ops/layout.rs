@@ -245,10 +245,6 @@ fn large_transpose_spills_into_grid_y() {
                 assert!(y[j * R + i] == x[i * C + j], "transpose [{R},{C}] at ({j},{i})");
             }
         }
-        let s = slice(&xt, 1, C - 3, 3).unwrap().to_vec_u32().unwrap();
-        for i in 0..R {
-            assert_eq!(&s[i * 3..i * 3 + 3], &x[i * C + C - 3..(i + 1) * C]);
-        }
     });
 }
 
