@@ -138,6 +138,8 @@ fn sum_to_shape_matches_reference_and_is_deterministic() {
         (&[3, 100_001], &[3, 1]), // chunked, contiguous rows
         (&[100_001, 3], &[1, 3]), // chunked, strided columns
         (&[0, 4], &[1, 4]),       // empty reduction: zeros
+        (&[1, 3], &[3]),          // only a size-1 leading dim goes
+        (&[1, 1], &[]),
     ];
     gpu_test(|c| {
         let mut rng = Rng::new(23);
