@@ -3,10 +3,13 @@
 
 pub mod adamw;
 pub mod axpy;
+pub mod binary;
 pub mod layer_norm;
+pub mod layout;
 pub mod modulate;
 pub mod reduce;
 pub mod softmax;
+mod strided;
 pub mod unary;
 
 /// Views any `Pod` push struct as the bytes `Kernel::push` wants.

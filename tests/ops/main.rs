@@ -6,7 +6,9 @@ mod common;
 
 mod adamw;
 mod axpy;
+mod binary;
 mod layer_norm;
+mod layout;
 mod modulate;
 mod reduce;
 mod runtime;
