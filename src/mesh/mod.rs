@@ -1,10 +1,43 @@
 //! Triangle meshes: the in-memory type every loader produces and every exporter consumes.
 //!
-//! Frames: files are usually Y-up; DiMeR's triplane frame is Z-up (see
-//! ../shared/design/dimer-architecture.md §2.6). A `Mesh` keeps the coordinates of its file;
-//! conversions are explicit (`to_triplane_frame`, `from_triplane_frame`).
+//! # Formats
+//! `Mesh::load` / `Mesh::save` dispatch by extension:
+//! * `.gltf` (external or `data:` URI buffers and images) and `.glb` — the default scene's whole
+//!   node graph is flattened with every node's transform applied (normals by the inverse
+//!   transpose; mirrored nodes get their winding reversed); one `Material` per glTF material
+//!   (base-colour factor and texture, metallic, roughness); `TEXCOORD_n` of the base-colour
+//!   texture, `NORMAL`, `COLOR_0`. Primitives without normals get area-weighted smooth normals.
+//! * `.obj` + `.mtl` — `Kd`, `d`, `map_Kd`, `Pm`, `Pr`; several materials via `usemtl`;
+//!   quads and n-gons fanned; `v x y z r g b` vertex colours.
+//! * `.ply` — ascii, binary little and big endian; vertex normals, colours (uchar or float),
+//!   uvs (`s t`, `u v` or `texture_u texture_v`); faces as lists, polygons fanned.
+//!
+//! Writers: GLB (metallic-roughness material, base-colour texture embedded as PNG or `COLOR_0`
+//! vertex colours), OBJ + MTL + PNG, binary little-endian PLY. Every file is written to a
+//! temporary file in the same folder and renamed into place.
+//!
+//! # Conventions
+//! * **Axes.** A `Mesh` keeps the coordinates of its file: loaders and writers never rotate.
+//!   glTF is Y-up by specification and OBJ/PLY files are usually Y-up as well (DiMeR's own OBJ
+//!   export is Y-up with the azimuth-0 camera on −Z). DiMeR's triplane and camera-embedding
+//!   frame is **Z-up** (../shared/design/dimer-architecture.md §2.6); convert explicitly with
+//!   `to_triplane_frame` (file/OBJ frame → triplane: (x, y, z) ↦ (−z, x, y)) and
+//!   `from_triplane_frame` (its inverse). Both are reflections, so they also reverse the winding.
+//! * **UVs** follow OBJ: v = 0 is the *bottom* row of the texture. glTF's v (0 at the top) is
+//!   flipped on load and on save.
+//! * **Colours.** `Material::base_color` and `Mesh::colors` are linear. glTF `COLOR_0` is linear by
+//!   specification and is taken as is. PLY and OBJ vertex colours are display (sRGB-encoded)
+//!   values, as MeshLab, trimesh and DiMeR's uint8 vertex colours write them: they are decoded
+//!   to linear on load and encoded back on save. Textures stay sRGB-encoded in memory; sampling
+//!   (`base_color_at`) decodes them.
+//! * **Missing textures and MTL files** are errors naming the missing file, unless
+//!   `LoadOptions::lenient` is set: then the material loses its texture and a warning is returned.
 
+pub mod gltf;
+pub mod mtl;
 pub mod obj;
+pub mod ply;
+pub mod texture;
 
 use crate::{Error, Result};
 use std::path::Path;
@@ -49,22 +82,94 @@ pub struct Mesh {
 }
 
 impl Mesh {
-    /// Loads a mesh by extension (.obj for now; glTF and PLY come with the mesh I/O work).
+    /// Loads a mesh by extension (`.obj`, `.gltf`, `.glb`, `.ply`), strictly: a missing texture
+    /// or MTL file is an error. Warnings (skipped point/line primitives, unknown materials...) go
+    /// to stderr; use `load_with` to get them instead.
     pub fn load(path: impl AsRef<Path>) -> Result<Mesh> {
-        let path = path.as_ref();
-        let ext = path.extension().map(|e| e.to_string_lossy().to_lowercase()).unwrap_or_default();
-        let mesh = match ext.as_str() {
-            "obj" => obj::load(path)?,
-            _ => return Err(Error::Format { path: path.into(), msg: format!("unsupported mesh format `.{ext}`") }),
-        };
-        mesh.validate(path)?;
+        let (mesh, warnings) = Mesh::load_with(path, &LoadOptions::default())?;
+        for w in warnings {
+            eprintln!("warning: {w}");
+        }
         Ok(mesh)
+    }
+
+    /// Loads a mesh by extension with options; returns the mesh and the warnings, each naming
+    /// its file. The mesh is validated (`validate`).
+    pub fn load_with(path: impl AsRef<Path>, opts: &LoadOptions) -> Result<(Mesh, Vec<String>)> {
+        let path = path.as_ref();
+        let mut warnings = Vec::new();
+        let mesh = match ext_of(path).as_str() {
+            "obj" => obj::load_with(path, opts, &mut warnings)?,
+            "gltf" | "glb" => gltf::load(path, opts, &mut warnings)?,
+            "ply" => ply::load(path)?,
+            ext => return Err(Error::Format { path: path.into(), msg: format!("unsupported mesh format `.{ext}`") }),
+        };
+        if mesh.triangles.is_empty() {
+            return Err(Error::Format { path: path.into(), msg: "no triangles".into() });
+        }
+        mesh.validate(path)?;
+        Ok((mesh, warnings))
+    }
+
+    /// Saves by extension: `.glb`, `.obj` (with `.mtl` and one PNG per textured material beside
+    /// it), `.ply` (binary little endian). Each file is written atomically.
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
+        let path = path.as_ref();
+        self.validate(path)?;
+        match ext_of(path).as_str() {
+            "glb" => gltf::save_glb(self, path),
+            "obj" => obj::save(self, path),
+            "ply" => ply::save(self, path),
+            ext => Err(Error::Format { path: path.into(), msg: format!("cannot write mesh format `.{ext}` (use .glb, .obj or .ply)") }),
+        }
+    }
+
+    /// Material index of triangle `tri` (0 when the mesh has no per-triangle ids).
+    pub fn material_of(&self, tri: usize) -> usize {
+        self.triangle_material.get(tri).map_or(0, |&m| m as usize)
+    }
+
+    /// Linear RGBA base colour at barycentric coordinates `bary` (weights of the triangle's
+    /// corners 0, 1, 2) of triangle `tri`: material factor × bilinear texture sample (texels
+    /// decoded sRGB → linear before filtering, see `texture`) × interpolated vertex colour.
+    /// Missing parts count as 1. Panics if `tri` is out of range.
+    pub fn base_color_at(&self, tri: usize, bary: [f32; 3]) -> [f32; 4] {
+        let t = self.triangles[tri];
+        let mut c = [1.0f32; 4];
+        if let Some(mat) = self.materials.get(self.material_of(tri)) {
+            c = mat.base_color;
+            if let (Some(tex), Some(uvs)) = (&mat.base_color_texture, &self.uvs) {
+                let mut uv = [0.0f32; 2];
+                for k in 0..3 {
+                    let q = uvs[t[k] as usize];
+                    uv[0] += bary[k] * q[0];
+                    uv[1] += bary[k] * q[1];
+                }
+                let s = tex.sample_linear(uv);
+                for k in 0..4 {
+                    c[k] *= s[k];
+                }
+            }
+        }
+        if let Some(cols) = &self.colors {
+            for ch in 0..4 {
+                c[ch] *= (0..3).map(|k| bary[k] * cols[t[k] as usize][ch]).sum::<f32>();
+            }
+        }
+        c
+    }
+
+    /// Area-weighted smooth vertex normals from the geometry (unit length; [0,0,1] where a vertex
+    /// only touches degenerate triangles).
+    pub fn compute_normals(&self) -> Vec<[f32; 3]> {
+        smooth_normals(&self.positions, &self.triangles)
     }
 
     /// Checks indices, attribute lengths and finiteness; the error names `path`.
     pub fn validate(&self, path: &Path) -> Result<()> {
         let n = self.positions.len();
         let bad = |msg: String| Err(Error::Format { path: path.into(), msg });
+
         if let Some((i, p)) = self.positions.iter().enumerate().find(|(_, p)| p.iter().any(|c| !c.is_finite())) {
             return bad(format!("vertex {i} is not finite: {p:?}"));
         }
@@ -182,4 +287,63 @@ impl Mesh {
             }
         }
     }
+}
+
+/// Options for `Mesh::load_with`.
+#[derive(Clone, Debug, Default)]
+pub struct LoadOptions {
+    /// Missing or undecodable texture files and missing MTL files become warnings (the material
+    /// is kept, untextured) instead of errors.
+    pub lenient: bool,
+}
+
+fn ext_of(path: &Path) -> String {
+    path.extension().map(|e| e.to_string_lossy().to_lowercase()).unwrap_or_default()
+}
+
+/// Area-weighted smooth normals of `tris` over `pos`.
+pub(crate) fn smooth_normals(pos: &[[f32; 3]], tris: &[[u32; 3]]) -> Vec<[f32; 3]> {
+    let mut acc = vec![[0.0f64; 3]; pos.len()];
+    for t in tris {
+        if t.iter().any(|&i| i as usize >= pos.len()) {
+            continue;
+        }
+        let [a, b, c] = t.map(|i| pos[i as usize].map(|x| x as f64));
+        let u = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+        let v = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
+        let n = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+        for &i in t {
+            for k in 0..3 {
+                acc[i as usize][k] += n[k];
+            }
+        }
+    }
+    acc.into_iter()
+        .map(|n| {
+            let l = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+            if l > 0.0 && l.is_finite() {
+                [(n[0] / l) as f32, (n[1] / l) as f32, (n[2] / l) as f32]
+            } else {
+                [0.0, 0.0, 1.0]
+            }
+        })
+        .collect()
+}
+
+/// Writes `bytes` to `path` atomically: a temporary file in the same folder, then a rename.
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    use std::io::Write;
+    let io = |e| Error::Io { path: path.into(), source: e };
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "mesh".into());
+    let tmp = path.with_file_name(format!(".{name}.{}.tmp", std::process::id()));
+    let res = (|| {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    if res.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    res.map_err(io)
 }
