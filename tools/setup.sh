@@ -17,4 +17,19 @@ if ! python3 -c "import numpy" >/dev/null 2>&1; then
   echo "setup: installing numpy"
   python3 -m pip install -q numpy || python3 -m pip install -q --break-system-packages numpy
 fi
+# trimesh cross-checks the mesh loaders (tests/mesh.rs, tools/mesh_stats.py).
+if ! python3 -c "import trimesh" >/dev/null 2>&1; then
+  echo "setup: installing trimesh"
+  python3 -m pip install -q trimesh || python3 -m pip install -q --break-system-packages trimesh
+fi
+# The Khronos glTF-Validator checks every GLB the tests write (tools/validate_gltf.mjs).
+HERE="$(cd "$(dirname "$0")" && pwd)"
+if command -v npm >/dev/null 2>&1; then
+  if [ ! -d "$HERE/node/node_modules/gltf-validator" ]; then
+    echo "setup: installing gltf-validator into tools/node"
+    npm install --silent --no-audit --no-fund --prefix "$HERE/node" gltf-validator
+  fi
+else
+  echo "setup: npm is absent; GLB validation tests will be skipped (apt-get install nodejs npm)"
+fi
 echo "setup: done"
