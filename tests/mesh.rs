@@ -397,3 +397,451 @@ fn written_glbs_pass_the_khronos_validator() {
     assert!(!out.status.success(), "a truncated GLB must not validate");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+// ---------------------------------------------------------------------------------------------
+// glTF specifics: scene graph, embedded and external buffers, bad files
+
+fn b64(data: &[u8]) -> String {
+    const A: &[u8] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+    let mut s = String::new();
+    for c in data.chunks(3) {
+        let n = (c[0] as u32) << 16 | (*c.get(1).unwrap_or(&0) as u32) << 8 | *c.get(2).unwrap_or(&0) as u32;
+        for k in 0..4 {
+            if k <= c.len() {
+                s.push(A[(n >> (18 - 6 * k) & 63) as usize] as char);
+            } else {
+                s.push('=');
+            }
+        }
+    }
+    s
+}
+
+/// One triangle (positions, normals +Z, u16 indices) in a buffer; `nodes` JSON supplied.
+fn tri_gltf(buffer_uri: &str, indices: [u16; 3], pos: [[f32; 3]; 3], nodes: &str, roots: &str) -> (String, Vec<u8>) {
+    let mut bin = Vec::new();
+    pos.iter().flatten().for_each(|x| bin.extend_from_slice(&x.to_le_bytes()));
+    for _ in 0..3 {
+        [0.0f32, 0.0, 1.0].iter().for_each(|x| bin.extend_from_slice(&x.to_le_bytes()));
+    }
+    indices.iter().for_each(|i| bin.extend_from_slice(&i.to_le_bytes()));
+    bin.extend_from_slice(&[0, 0]);
+    let uri = if buffer_uri.is_empty() { format!("data:application/octet-stream;base64,{}", b64(&bin)) } else { buffer_uri.to_string() };
+    let json = format!(
+        r#"{{"asset":{{"version":"2.0"}},"scene":0,"scenes":[{{"nodes":{roots}}}],"nodes":{nodes},
+        "meshes":[{{"primitives":[{{"attributes":{{"POSITION":0,"NORMAL":1}},"indices":2,"material":0}}]}}],
+        "materials":[{{"name":"red","pbrMetallicRoughness":{{"baseColorFactor":[1,0,0,1],"metallicFactor":0.5}}}}],
+        "accessors":[
+          {{"bufferView":0,"componentType":5126,"count":3,"type":"VEC3"}},
+          {{"bufferView":0,"byteOffset":36,"componentType":5126,"count":3,"type":"VEC3"}},
+          {{"bufferView":1,"componentType":5123,"count":3,"type":"SCALAR"}}],
+        "bufferViews":[{{"buffer":0,"byteOffset":0,"byteLength":72}},{{"buffer":0,"byteOffset":72,"byteLength":6}}],
+        "buffers":[{{"byteLength":{},"uri":"{uri}"}}]}}"#,
+        bin.len()
+    );
+    (json, bin)
+}
+
+const TRI: [[f32; 3]; 3] = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]];
+
+#[test]
+fn gltf_scene_graph_transforms_and_mirrors() {
+    let nodes = r#"[{"translation":[10,0,0],"children":[1]},{"scale":[2,2,2],"mesh":0},
+        {"matrix":[-1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,5,1],"mesh":0},
+        {"rotation":[0,0,0.7071067811865476,0.7071067811865476],"mesh":0}]"#;
+    let (json, _) = tri_gltf("", [0, 1, 2], TRI, nodes, "[0,2,3]");
+    let dir = scratch("gltf-graph");
+    let p = dir.join("graph.gltf");
+    std::fs::write(&p, &json).unwrap();
+    let m = Mesh::load(&p).unwrap();
+    assert_eq!(m.triangles.len(), 3, "three instances of one triangle");
+    assert_eq!(m.materials.len(), 1);
+    assert_eq!(m.materials[0].base_color, [1.0, 0.0, 0.0, 1.0]);
+    assert_eq!(m.materials[0].metallic, 0.5);
+    let c = corners(&m);
+    let close = |a: [f32; 3], b: [f32; 3]| (0..3).all(|k| (a[k] - b[k]).abs() < 1e-6);
+    // translate(10) ∘ scale(2)
+    assert!(close(c[0][1], [12.0, 0.0, 0.0]) && close(c[0][2], [10.0, 2.0, 0.0]), "{:?}", c[0]);
+    // mirror x, then z + 5: the triangle is reversed to stay consistent with its normal
+    assert!(c[1].iter().any(|&q| close(q, [-1.0, 0.0, 5.0])) && c[1].iter().all(|q| (q[2] - 5.0).abs() < 1e-6));
+    // 90° about z: (1,0,0) → (0,1,0)
+    assert!(close(c[2][1], [0.0, 1.0, 0.0]) && close(c[2][2], [-1.0, 0.0, 0.0]), "{:?}", c[2]);
+    let n = m.normals.as_ref().unwrap();
+    for (ti, t) in m.triangles.iter().enumerate() {
+        let [a, b, cc] = c[ti];
+        let e1 = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+        let e2 = [cc[0] - a[0], cc[1] - a[1], cc[2] - a[2]];
+        let g = e1[0] * e2[1] - e1[1] * e2[0];
+        let nz = n[t[0] as usize][2];
+        assert!(g > 0.0 && (nz - 1.0).abs() < 1e-6, "triangle {ti}: winding z {g}, normal z {nz}");
+    }
+    // External buffer: the same scene with tri.bin beside it; then missing.
+    let (json, bin) = tri_gltf("tri%20data.bin", [0, 1, 2], TRI, nodes, "[0,2,3]");
+    std::fs::write(dir.join("ext.gltf"), &json).unwrap();
+    std::fs::write(dir.join("tri data.bin"), &bin).unwrap();
+    let ext = Mesh::load(dir.join("ext.gltf")).unwrap();
+    assert_eq!(corners(&ext), c);
+    std::fs::remove_file(dir.join("tri data.bin")).unwrap();
+    let e = Mesh::load(dir.join("ext.gltf")).unwrap_err().to_string();
+    assert!(e.contains("ext.gltf") && e.contains("tri data.bin"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn bad_gltf_and_glb_files_name_the_file_and_problem() {
+    let dir = scratch("gltf-bad");
+    let opts = LoadOptions::default();
+    let parse = |bytes: &[u8], name: &str| mgltf::parse(bytes, None, Path::new(name), &opts, &mut Vec::new()).map(|_| ()).unwrap_err().to_string();
+    let nodes = r#"[{"mesh":0}]"#;
+    let (json, _) = tri_gltf("", [0, 1, 7], TRI, nodes, "[0]");
+    let e = parse(json.as_bytes(), "idx.gltf");
+    assert!(e.contains("idx.gltf") && e.contains("index 2 is 7, past the 3 vertices"), "{e}");
+    let (json, _) = tri_gltf("", [0, 1, 2], [[0.0, 0.0, 0.0], [f32::NAN, 0.0, 0.0], [0.0, 1.0, 0.0]], nodes, "[0]");
+    std::fs::write(dir.join("nan.gltf"), &json).unwrap();
+    let e = Mesh::load(dir.join("nan.gltf")).unwrap_err().to_string();
+    assert!(e.contains("nan.gltf") && e.contains("vertex 1 is not finite"), "{e}");
+    let e = parse(b"{\"asset\":{\"version\":\"2.0\"}, \"meshes\": [", "json.gltf");
+    assert!(e.contains("json.gltf") && e.contains("invalid glTF JSON"), "{e}");
+    let e = parse(br#"{"asset":{"version":"2.0"},"scenes":[{"nodes":[3]}]}"#, "ref.gltf");
+    assert!(e.contains("ref.gltf") && e.contains("invalid glTF"), "{e}");
+
+    let glb = mgltf::to_glb(&generated_mesh(true, true), Path::new("g.glb")).unwrap();
+    assert!(mgltf::parse(&glb, None, Path::new("g.glb"), &opts, &mut Vec::new()).is_ok());
+    for cut in [5, 11, 16, 40, glb.len() / 2, glb.len() - 1] {
+        let e = parse(&glb[..cut], "cut.glb");
+        assert!(e.contains("cut.glb") && e.contains("truncated"), "cut at {cut}: {e}");
+    }
+    let mut bad = glb.clone();
+    bad[0] = b'X';
+    let e = parse(&bad, "magic.glb");
+    assert!(e.contains("magic.glb") && e.contains("bad magic"), "{e}");
+    let mut v1 = glb.clone();
+    v1[4] = 1;
+    assert!(parse(&v1, "v1.glb").contains("version 1"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Missing textures: an error naming the file, or a warning with `lenient`
+
+#[test]
+fn missing_textures_and_mtl_are_errors_unless_lenient() {
+    let dir = scratch("missing-tex");
+    let src = spot_path();
+    std::fs::copy(&src, dir.join("spot.obj")).unwrap();
+    std::fs::copy(src.with_extension("mtl"), dir.join("spot.mtl")).unwrap();
+    let e = Mesh::load(dir.join("spot.obj")).unwrap_err().to_string();
+    assert!(e.contains("spot.obj") && e.contains("spot_texture.png"), "{e}");
+    let (m, w) = Mesh::load_with(dir.join("spot.obj"), &LoadOptions { lenient: true }).unwrap();
+    assert!(m.materials[0].base_color_texture.is_none());
+    assert!(w.iter().any(|w| w.contains("spot_texture.png")), "{w:?}");
+    std::fs::remove_file(dir.join("spot.mtl")).unwrap();
+    let e = Mesh::load(dir.join("spot.obj")).unwrap_err().to_string();
+    assert!(e.contains("spot.mtl"), "{e}");
+    let (_, w) = Mesh::load_with(dir.join("spot.obj"), &LoadOptions { lenient: true }).unwrap();
+    assert!(w.iter().any(|w| w.contains("spot.mtl")), "{w:?}");
+    // A corrupt texture is an error as well.
+    std::fs::copy(src.with_extension("mtl"), dir.join("spot.mtl")).unwrap();
+    std::fs::write(dir.join("spot_texture.png"), b"\x89PNG\r\n\x1a\nnot really").unwrap();
+    let e = Mesh::load(dir.join("spot.obj")).unwrap_err().to_string();
+    assert!(e.contains("spot_texture.png") && e.contains("decode"), "{e}");
+    // glTF with an external image that is missing.
+    if let Some(sh) = shared() {
+        let a = dir.join("avocado");
+        std::fs::create_dir_all(&a).unwrap();
+        for f in ["avocado.gltf", "avocado.bin"] {
+            std::fs::copy(sh.join("avocado").join(f), a.join(f)).unwrap();
+        }
+        let e = Mesh::load(a.join("avocado.gltf")).unwrap_err().to_string();
+        assert!(e.contains("avocado.gltf") && e.contains("Avocado_baseColor.png"), "{e}");
+        let (m, w) = Mesh::load_with(a.join("avocado.gltf"), &LoadOptions { lenient: true }).unwrap();
+        assert!(m.materials.iter().all(|m| m.base_color_texture.is_none()) && !w.is_empty());
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+// ---------------------------------------------------------------------------------------------
+// PLY: three encodings, colours, polygons, bad headers
+
+fn ply_bytes(fmt: &str, float_colours: bool) -> Vec<u8> {
+    let verts: [[f32; 3]; 6] = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0], [2.0, 0.5, 0.0], [0.5, 0.5, 1.5]];
+    let cols: [[u8; 3]; 6] = [[255, 0, 0], [0, 255, 0], [0, 0, 255], [10, 20, 30], [200, 100, 50], [128, 128, 128]];
+    let faces: Vec<Vec<i32>> = vec![vec![0, 1, 2, 3], vec![1, 4, 2], vec![0, 1, 5, 2, 3]];
+    let ct = if float_colours { "float" } else { "uchar" };
+    let mut h = format!(
+        "ply\r\nformat {fmt} 1.0\ncomment test\nelement vertex 6\nproperty float x\nproperty float y\nproperty float z\nproperty {ct} red\nproperty {ct} green\nproperty {ct} blue\nproperty double quality\n\
+         element face 3\nproperty list uchar int vertex_indices\nproperty uchar flags\nelement edge 1\nproperty int vertex1\nproperty int vertex2\nend_header\n"
+    );
+    if fmt == "ascii" {
+        for (v, c) in verts.iter().zip(cols) {
+            let c = if float_colours { c.map(|x| format!("{}", x as f32 / 255.0)).join(" ") } else { c.map(|x| x.to_string()).join(" ") };
+            h += &format!("{} {} {} {c} 0.5\n", v[0], v[1], v[2]);
+        }
+        for f in &faces {
+            h += &format!("{} {} 7\n", f.len(), f.iter().map(|i| i.to_string()).collect::<Vec<_>>().join(" "));
+        }
+        h += "0 1\n";
+        return h.into_bytes();
+    }
+    let be = fmt == "binary_big_endian";
+    let mut b = h.into_bytes();
+    let f32b = |x: f32| if be { x.to_be_bytes() } else { x.to_le_bytes() };
+    for (v, c) in verts.iter().zip(cols) {
+        v.iter().for_each(|&x| b.extend_from_slice(&f32b(x)));
+        for x in c {
+            if float_colours {
+                b.extend_from_slice(&f32b(x as f32 / 255.0));
+            } else {
+                b.push(x);
+            }
+        }
+        b.extend_from_slice(&if be { 0.5f64.to_be_bytes() } else { 0.5f64.to_le_bytes() });
+    }
+    for f in &faces {
+        b.push(f.len() as u8);
+        f.iter().for_each(|&i| b.extend_from_slice(&if be { i.to_be_bytes() } else { i.to_le_bytes() }));
+        b.push(7);
+    }
+    for i in [0i32, 1] {
+        b.extend_from_slice(&if be { i.to_be_bytes() } else { i.to_le_bytes() });
+    }
+    b
+}
+
+#[test]
+fn ply_encodings_agree_and_polygons_are_fanned() {
+    let reference = ply::parse(&ply_bytes("ascii", false), Path::new("a.ply")).unwrap();
+    assert_eq!(reference.positions.len(), 6);
+    assert_eq!(reference.triangles.len(), 2 + 1 + 3, "quad + triangle + pentagon");
+    assert!((reference.area() - (1.0 + 0.5 + ply_pentagon_area())).abs() < 1e-6);
+    let c = reference.colors.as_ref().unwrap();
+    assert_eq!(c[0], [1.0, 0.0, 0.0, 1.0]);
+    assert!((c[5][0] - texture::srgb8_to_linear(128)).abs() < 1e-7 && (c[5][0] - 0.2158605).abs() < 1e-6, "sRGB decoded: {:?}", c[5]);
+    for fmt in ["ascii", "binary_little_endian", "binary_big_endian"] {
+        for float_colours in [false, true] {
+            let m = ply::parse(&ply_bytes(fmt, float_colours), Path::new("x.ply")).unwrap();
+            assert_eq!(m.positions, reference.positions, "{fmt} {float_colours}");
+            assert_eq!(m.triangles, reference.triangles, "{fmt} {float_colours}");
+            let (a, b) = (m.colors.as_ref().unwrap(), reference.colors.as_ref().unwrap());
+            assert!(a.iter().flatten().zip(b.iter().flatten()).all(|(x, y)| (x - y).abs() < 1e-6), "{fmt} {float_colours}");
+        }
+    }
+}
+
+fn ply_pentagon_area() -> f64 {
+    // Fan of (0,1,5,2,3) as written: (0,1,5), (0,5,2), (0,2,3); computed independently here.
+    let p = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0], [2.0, 0.5, 0.0], [0.5, 0.5, 1.5f64]];
+    let tri = |a: usize, b: usize, c: usize| {
+        let u: Vec<f64> = (0..3).map(|k| p[b][k] - p[a][k]).collect();
+        let v: Vec<f64> = (0..3).map(|k| p[c][k] - p[a][k]).collect();
+        let x = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+        0.5 * (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt()
+    };
+    tri(0, 1, 5) + tri(0, 5, 2) + tri(0, 2, 3)
+}
+
+#[test]
+fn bad_ply_files_name_the_file_and_problem() {
+    let good = String::from_utf8(ply_bytes("ascii", false)).unwrap();
+    let cases: Vec<(String, &str)> = vec![
+        ("plx\n".into(), "no `ply` magic"),
+        (good.replace("end_header\n", ""), "missing `end_header`"),
+        (good.replace("end_header\n", "").lines().take(17).collect::<Vec<_>>().join("\n"), "no `end_header`"),
+        (good.replace("format ascii", "format binary_middle_endian"), "unknown format"),
+        (good.replace("property float x", "property quad x"), "unknown property type `quad`"),
+        (good.replace("element vertex 6", "element vertex 600000000"), "declares 600000000 rows"),
+        (good.replace("element vertex 6\n", "element vertex 6\nproperty list float int bad\n"), "list count type"),
+        (good.replace("\n4 0 1 2 3 7", "\n4 0 1 2 9 7"), "indexes past the 6 vertices"),
+        (good.replace("\n4 0 1 2 3 7", "\n2 0 1 7"), "face with 2 corners"),
+        (good.replace("0 0 0 255 0 0", "0 zero 0 255 0 0"), "bad number `zero`"),
+        (good.replace("property float x\n", ""), "lacks x, y or z"),
+        ("ply\nformat ascii 1.0\nproperty float x\nend_header\n".into(), "property before any element"),
+        (good.replace("element face 3", "element face 0"), "no faces"),
+    ];
+    for (text, want) in cases {
+        let e = ply::parse(text.as_bytes(), Path::new("bad.ply")).unwrap_err().to_string();
+        assert!(e.contains("bad.ply") && e.contains(want), "want `{want}`: {e}");
+    }
+    let bin = ply_bytes("binary_little_endian", false);
+    let e = ply::parse(&bin[..bin.len() - 12], Path::new("cut.ply")).unwrap_err().to_string();
+    assert!(e.contains("cut.ply") && e.contains("truncated"), "{e}");
+    let dir = scratch("ply-nan");
+    std::fs::write(dir.join("nan.ply"), good.replacen("0 0 0 255 0 0", "0 nan 0 255 0 0", 1)).unwrap();
+    let e = Mesh::load(dir.join("nan.ply")).unwrap_err().to_string();
+    assert!(e.contains("nan.ply") && e.contains("vertex 0 is not finite"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+// ---------------------------------------------------------------------------------------------
+// OBJ + MTL details and the base-colour sampler
+
+#[test]
+fn obj_mtl_materials_colours_and_ngons() {
+    let dir = scratch("obj-mtl");
+    std::fs::write(
+        dir.join("two.mtl"),
+        "newmtl red\nKd 1 0 0\nd 0.5\nnewmtl tex\nKd 0.5 0.5 0.5\nmap_Kd -s 1 1 1 -bm 1 sub dir/t x.png\n",
+    )
+    .unwrap();
+    std::fs::create_dir_all(dir.join("sub dir")).unwrap();
+    let t = image::RgbaImage::from_raw(2, 1, vec![10, 20, 30, 255, 40, 50, 60, 255]).unwrap();
+    t.save(dir.join("sub dir/t x.png")).unwrap();
+    std::fs::write(
+        dir.join("two.obj"),
+        "mtllib two.mtl\nv 0 0 0 1 0 0\nv 1 0 0 0 1 0\nv 1 1 0 0 0 1\nv 0 1 0 1 1 1\nv 0.5 1.5 0 0.5 0.5 0.5\nvt 0 0\nvt 1 0\nvt 1 1\n\
+         f 1 2 3 4\nusemtl red\nf 1 2 3 4 5\nusemtl tex\nf 1/1 2/2 3/3\nusemtl red\nf 3 4 5\n",
+    )
+    .unwrap();
+    let (m, w) = Mesh::load_with(dir.join("two.obj"), &LoadOptions::default()).unwrap();
+    assert_eq!(m.triangles.len(), 2 + 3 + 1 + 1);
+    let names: Vec<&str> = m.materials.iter().map(|x| x.name.as_str()).collect();
+    assert_eq!(names, ["red", "tex", "default"], "faces before usemtl get a default material");
+    assert_eq!(m.triangle_material, [2, 2, 0, 0, 0, 1, 0]);
+    assert_eq!(m.materials[0].base_color, [1.0, 0.0, 0.0, 0.5]);
+    let tex = m.materials[1].base_color_texture.as_ref().expect("map_Kd with options and a space in the path");
+    assert_eq!((tex.width, tex.height, &tex.rgba8[..4]), (2, 1, &[10u8, 20, 30, 255][..]));
+    assert!(w.iter().any(|w| w.contains("default")) || w.is_empty());
+    let c = m.colors.as_ref().unwrap();
+    assert_eq!(c[0], [1.0, 0.0, 0.0, 1.0]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn base_color_at_samples_bilinearly_in_linear_light() {
+    let tex = Texture { width: 2, height: 2, rgba8: vec![255, 0, 0, 255, 0, 255, 0, 255, 188, 188, 188, 255, 255, 255, 255, 0] };
+    let mut m = Mesh {
+        positions: TRI.to_vec(),
+        triangles: vec![[0, 1, 2]],
+        // Texel centres: top-left (0.25, 0.75), top-right (0.75, 0.75), bottom-left (0.25, 0.25).
+        uvs: Some(vec![[0.25, 0.75], [0.75, 0.75], [0.25, 0.25]]),
+        materials: vec![Material { base_color: [0.5, 1.0, 1.0, 1.0], base_color_texture: Some(tex), ..Default::default() }],
+        ..Default::default()
+    };
+    let close = |a: [f32; 4], b: [f32; 4]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
+    assert!(close(m.base_color_at(0, [1.0, 0.0, 0.0]), [0.5, 0.0, 0.0, 1.0]));
+    assert!(close(m.base_color_at(0, [0.0, 1.0, 0.0]), [0.0, 1.0, 0.0, 1.0]));
+    // sRGB 188 is 0.50289 linear (IEC 61966-2-1).
+    let g = m.base_color_at(0, [0.0, 0.0, 1.0]);
+    assert!(close(g, [0.5 * 0.502886, 0.502886, 0.502886, 1.0]), "{g:?}");
+    // Halfway between red and green, blended after decoding: 0.5 each, not 0.5^2.2.
+    assert!(close(m.base_color_at(0, [0.5, 0.5, 0.0]), [0.25, 0.5, 0.0, 1.0]));
+    // Vertex colours multiply; uvs wrap (repeat).
+    m.colors = Some(vec![[1.0, 1.0, 1.0, 1.0], [0.0, 0.5, 0.0, 1.0], [1.0, 1.0, 1.0, 1.0]]);
+    assert!(close(m.base_color_at(0, [0.0, 1.0, 0.0]), [0.0, 0.5, 0.0, 1.0]));
+    m.colors = None;
+    m.uvs = Some(vec![[1.25, 0.75], [-0.25, 1.75], [0.25, 0.25]]);
+    assert!(close(m.base_color_at(0, [1.0, 0.0, 0.0]), [0.5, 0.0, 0.0, 1.0]));
+    assert!(close(m.base_color_at(0, [0.0, 1.0, 0.0]), [0.0, 1.0, 0.0, 1.0]));
+    for b in 0..=255u8 {
+        assert_eq!(texture::linear_to_srgb8(texture::srgb8_to_linear(b)), b);
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Fuzz-ish: mutated and truncated real files never panic
+
+fn mutate(rng: &mut Rng, src: &[u8]) -> Vec<u8> {
+    let mut b = src.to_vec();
+    match rng.below(5) {
+        0 => b.truncate(rng.below(src.len())),
+        1 => {
+            for _ in 0..1 + rng.below(8) {
+                let i = rng.below(b.len());
+                b[i] = rng.next() as u8;
+            }
+        }
+        2 => {
+            let i = rng.below(b.len().saturating_sub(4));
+            let v = [0u32, 1, 0x7FFF_FFFF, 0xFFFF_FFFF, 0x8000_0000, rng.next() as u32][rng.below(6)];
+            b[i..i + 4].copy_from_slice(&v.to_le_bytes());
+        }
+        3 => {
+            let i = rng.below(b.len());
+            let n = 1 + rng.below(64);
+            let junk: Vec<u8> = (0..n).map(|_| rng.next() as u8).collect();
+            b.splice(i..i, junk);
+        }
+        _ => {
+            // Replace a digit run or a keyword-like byte with another ASCII digit/sign.
+            for _ in 0..1 + rng.below(4) {
+                let i = rng.below(b.len());
+                b[i] = b"0123456789-.e,:]}\n "[rng.below(19)];
+            }
+        }
+    }
+    b
+}
+
+#[test]
+fn mutated_files_never_panic_the_loaders() {
+    let start = std::time::Instant::now();
+    let budget = std::time::Duration::from_secs(90);
+    let mut rng = Rng(0x9E37_79B9_7F4A_7C15);
+    let spot = Mesh::load(spot_path()).unwrap();
+    let mut corpus: Vec<(String, Vec<u8>, Option<PathBuf>)> = Vec::new();
+    corpus.push(("spot.glb".into(), mgltf::to_glb(&spot, Path::new("spot.glb")).unwrap(), None));
+    corpus.push(("gen.glb".into(), mgltf::to_glb(&generated_mesh(true, true), Path::new("gen.glb")).unwrap(), None));
+    let dir = scratch("fuzz");
+    spot.save(dir.join("spot.ply")).unwrap();
+    corpus.push(("spot.ply".into(), std::fs::read(dir.join("spot.ply")).unwrap(), None));
+    corpus.push(("ascii.ply".into(), ply_bytes("ascii", false), None));
+    corpus.push(("be.ply".into(), ply_bytes("binary_big_endian", true), None));
+    corpus.push(("spot.obj".into(), std::fs::read(spot_path()).unwrap(), None));
+    corpus.push(("spot.mtl".into(), std::fs::read(spot_path().with_extension("mtl")).unwrap(), None));
+    let (graph, _) = tri_gltf("", [0, 1, 2], TRI, r#"[{"translation":[1,0,0],"children":[1]},{"mesh":0}]"#, "[0]");
+    corpus.push(("graph.gltf".into(), graph.into_bytes(), None));
+    if let Some(sh) = shared() {
+        corpus.push(("Duck.glb".into(), std::fs::read(sh.join("duck/Duck.glb")).unwrap(), None));
+        // Avocado's JSON against its buffer, without its (large) textures: lenient warnings.
+        let a = dir.join("avocado");
+        std::fs::create_dir_all(&a).unwrap();
+        std::fs::copy(sh.join("avocado/avocado.bin"), a.join("avocado.bin")).unwrap();
+        corpus.push(("avocado.gltf".into(), std::fs::read(sh.join("avocado/avocado.gltf")).unwrap(), Some(a)));
+        corpus.push(("pizza.mtl".into(), std::fs::read(sh.join("pizza/pizza.mtl")).unwrap(), None));
+    }
+    let lenient = LoadOptions { lenient: true };
+    let (mut ok, mut err, mut runs) = (0, 0, 0);
+    for (name, src, base) in &corpus {
+        for _ in 0..60 {
+            if start.elapsed() > budget {
+                break;
+            }
+            let bytes = mutate(&mut rng, src);
+            let p = Path::new(name.as_str());
+            let res = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| -> Result<(), String> {
+                let m = match p.extension().unwrap().to_str().unwrap() {
+                    "glb" | "gltf" => mgltf::parse(&bytes, base.as_deref(), p, &lenient, &mut Vec::new()),
+                    "ply" => ply::parse(&bytes, p),
+                    "obj" => obj::parse(&String::from_utf8_lossy(&bytes), p),
+                    _ => {
+                        return dimer::mesh::mtl::parse(&String::from_utf8_lossy(&bytes), p).map(|_| ()).map_err(|e| e.to_string());
+                    }
+                }
+                .map_err(|e| e.to_string())?;
+                m.validate(p).map_err(|e| e.to_string())?;
+                // Whatever loads must be usable downstream.
+                let _ = m.base_color_at(0, [0.2, 0.3, 0.5]);
+                let _ = m.bounds();
+                mgltf::to_glb(&m, p).map_err(|e| e.to_string())?;
+                Ok(())
+            }));
+            runs += 1;
+            match res {
+                Ok(Ok(())) => ok += 1,
+                Ok(Err(e)) => {
+                    assert!(e.contains(name.as_str()), "error does not name the file: {e}");
+                    err += 1
+                }
+                Err(_) => {
+                    let keep = dir.join(format!("crash-{name}"));
+                    std::fs::write(&keep, &bytes).unwrap();
+                    panic!("loader panicked on a mutation of {name} (kept in {})", keep.display());
+                }
+            }
+        }
+    }
+    eprintln!("fuzz: {runs} mutations, {ok} loaded, {err} rejected, {:.1}s", start.elapsed().as_secs_f64());
+    assert!(runs >= 400, "only {runs} mutations ran in the time budget");
+    assert!(ok > 0 && err > 0);
+    let _ = std::fs::remove_dir_all(&dir);
+}

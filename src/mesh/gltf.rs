@@ -37,7 +37,22 @@ pub fn parse(bytes: &[u8], base: Option<&Path>, path: &Path, opts: &LoadOptions,
     } else {
         (bytes, None)
     };
-    let root = ::gltf::json::Root::from_slice(json).map_err(|e| fail(format!("invalid glTF JSON: {e}")))?;
+    let mut root = ::gltf::json::Root::from_slice(json).map_err(|e| fail(format!("invalid glTF JSON: {e}")))?;
+    // POSITION accessors must carry min/max by the specification, but many exporters omit them
+    // and nothing here uses them: fill placeholders so validation checks everything else.
+    for acc in &mut root.accessors {
+        let n = match &acc.type_ {
+            ::gltf::json::validation::Checked::Valid(t) => t.multiplicity(),
+            _ => 1,
+        };
+        let zeros = || Some(serde_json::Value::Array(vec![serde_json::Value::from(0.0); n]));
+        if acc.min.is_none() {
+            acc.min = zeros();
+        }
+        if acc.max.is_none() {
+            acc.max = zeros();
+        }
+    }
     if !root.asset.version.starts_with("2.") {
         return Err(fail(format!("glTF version {} is not supported (need 2.x)", root.asset.version)));
     }
@@ -442,7 +457,9 @@ impl Loader<'_> {
                         }
                         n.chunks_exact(3)
                             .map(|v| {
-                                let w: [f64; 3] = std::array::from_fn(|r| cof[r][0] * v[0] + cof[r][1] * v[1] + cof[r][2] * v[2]);
+                                // cof = det · (M⁻¹)ᵀ: the sign of det matters, its magnitude does not.
+                                let sg = if det < 0.0 { -1.0 } else { 1.0 };
+                                let w: [f64; 3] = std::array::from_fn(|r| sg * (cof[r][0] * v[0] + cof[r][1] * v[1] + cof[r][2] * v[2]));
                                 let l = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
                                 if l > 0.0 && l.is_finite() { w.map(|x| (x / l) as f32) } else { [0.0, 0.0, 1.0] }
                             })

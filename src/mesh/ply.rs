@@ -188,7 +188,7 @@ pub fn parse(bytes: &[u8], path: &Path) -> Result<Mesh> {
                 ended = true;
                 break;
             }
-            Some(k) => return Err(herr(format!("unknown header keyword `{k}`"))),
+            Some(k) => return Err(herr(format!("unknown header keyword `{k}` (missing `end_header`?)"))),
         }
     }
     if !ended {
