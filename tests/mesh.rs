@@ -802,7 +802,7 @@ fn mutated_files_never_panic_the_loaders() {
     let lenient = LoadOptions { lenient: true };
     let (mut ok, mut err, mut runs) = (0, 0, 0);
     for (name, src, base) in &corpus {
-        for _ in 0..60 {
+        for _ in 0..120 {
             if start.elapsed() > budget {
                 break;
             }
