@@ -268,6 +268,7 @@ fn every_shared_mesh_loads_and_matches_trimesh() {
     }
     assert!(out.status.success(), "mesh_stats.py failed: {}", String::from_utf8_lossy(&out.stderr));
     let stats: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let mut uv_checked = 0;
     for (i, (f, m)) in files.iter().zip(&loaded).enumerate() {
         let s = &stats[i];
         let name = f.display();
@@ -282,9 +283,22 @@ fn every_shared_mesh_loads_and_matches_trimesh() {
             let (tl, th) = (s["min"][k].as_f64().unwrap(), s["max"][k].as_f64().unwrap());
             assert!((lo[k] as f64 - tl).abs() <= 1e-5 * ext && (hi[k] as f64 - th).abs() <= 1e-5 * ext, "{name}: bounds axis {k}: {lo:?}..{hi:?} vs trimesh {tl}..{th}");
         }
+        // The uv convention (glTF's v flipped into OBJ's) agrees with trimesh's. Only for one
+        // material: trimesh packs several textures into an atlas when it concatenates.
+        if let (Some(uvs), Some(tu), 1) = (&m.uvs, s["uv_mean"].as_array(), m.materials.len()) {
+            let n = (m.triangles.len() * 3) as f64;
+            for k in 0..2 {
+                let ours = m.triangles.iter().flatten().map(|&v| uvs[v as usize][k] as f64).sum::<f64>() / n;
+                let theirs = tu[k].as_f64().unwrap();
+                assert!((ours - theirs).abs() < 1e-4, "{name}: mean uv[{k}] {ours} vs trimesh {theirs}");
+            }
+            uv_checked += 1;
+        }
         let ta = s["area"].as_f64().unwrap();
         assert!((m.area() - ta).abs() <= 1e-4 * ta, "{name}: area {} vs trimesh {ta}", m.area());
     }
+    eprintln!("trimesh cross-check: {} meshes, uvs compared on {uv_checked}", files.len());
+    assert!(uv_checked >= 5, "trimesh gave uvs for only {uv_checked} meshes");
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -18,9 +18,9 @@ if ! python3 -c "import numpy" >/dev/null 2>&1; then
   python3 -m pip install -q numpy || python3 -m pip install -q --break-system-packages numpy
 fi
 # trimesh cross-checks the mesh loaders (tests/mesh.rs, tools/mesh_stats.py).
-if ! python3 -c "import trimesh" >/dev/null 2>&1; then
-  echo "setup: installing trimesh"
-  python3 -m pip install -q trimesh || python3 -m pip install -q --break-system-packages trimesh
+if ! python3 -c "import trimesh, PIL" >/dev/null 2>&1; then
+  echo "setup: installing trimesh and pillow"
+  python3 -m pip install -q trimesh pillow || python3 -m pip install -q --break-system-packages trimesh pillow
 fi
 # The Khronos glTF-Validator checks every GLB the tests write (tools/validate_gltf.mjs).
 HERE="$(cd "$(dirname "$0")" && pwd)"
