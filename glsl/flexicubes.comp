@@ -1,0 +1,363 @@
+#version 460
+//! variant fc_classify PASS_CLASSIFY
+//! variant fc_compact PASS_COMPACT
+//! variant fc_count PASS_COUNT
+//! variant fc_vertices PASS_VERTICES
+//! variant fc_faces PASS_FACES
+//! variant fc_bwd_centre PASS_BWD_CENTRE
+//! variant fc_bwd_sdf PASS_BWD_SDF
+// Mesh extraction from an SDF grid (src/geometry/flexicubes.rs): dual marching cubes (FlexiCubes
+// with fixed weights; mode 0 inference split, mode 1 training split) and marching cubes (mode 2).
+// Grid: n cubes per side, vertex (i/n - 0.5)*scale, flat index (ix*(n+1) + iy)*(n+1) + iz.
+// Corner k = (k&1, k>>1&1, k>>2&1); occupied (inside) when sdf < 0. Tables: flexicubes_tables.rs.
+#extension GL_GOOGLE_include_directive : require
+#include "common.glsl"
+
+layout(constant_id = 0) const uint WG = 256;
+layout(local_size_x_id = 0) in;
+
+layout(push_constant, scalar) uniform Push {
+    F32Buf sdf;
+    U32Buf tab;
+    U32Buf offs;    // [n^3]: surface flag, then (scanned in place) cube -> compact index
+    U32Buf counts;  // [0] surface cubes M, [1] vertices, [2] quads (dmc) / triangles (mc)
+    U32Buf list;    // [cap_m] compact index -> cube id
+    U32Buf cfg;     // [cap_m] table entry of each surface cube
+    U32Buf voff;    // [cap_m] vertex count, then (scanned) first vertex
+    U32Buf qoff;    // [cap_m] quad / triangle count, then (scanned) first one
+    F32Buf verts;   // fwd: out [cap_v,3]; bwd: dL/dvertices in
+    U32Buf faces;   // fwd: out [cap_f,3]
+    F32Buf aux;     // bwd_centre: out dL/d(dual vertex); bwd_sdf: out dL/dsdf
+    uint n;
+    float scale;
+    uint cap_m;
+    uint cap_v;
+    uint cap_f;
+    uint mode;
+} p;
+
+const uint EA[12] = uint[12](0, 1, 4, 0, 2, 3, 6, 2, 2, 3, 7, 6);
+const uint EB[12] = uint[12](1, 5, 5, 4, 3, 7, 7, 6, 0, 1, 5, 4);
+// Local edge along axis a at offsets (u + 2w) on the other two axes in lexicographic order:
+// x: (y,z), y: (x,z), z: (x,y).
+const uint AXIS_EDGE[12] = uint[12](0, 4, 2, 6, 8, 9, 11, 10, 3, 1, 7, 5);
+
+uint R() { return p.n + 1u; }
+uint vid(uvec3 v) { return (v.x * R() + v.y) * R() + v.z; }
+float S(uvec3 v) { return p.sdf.v[vid(v)]; }
+bool inside(uvec3 v) { return S(v) < 0.0; }
+uvec3 corner(uint k) { return uvec3(k & 1u, (k >> 1) & 1u, (k >> 2) & 1u); }
+uvec3 cube_xyz(uint c) { return uvec3(c / (p.n * p.n), (c / p.n) % p.n, c % p.n); }
+uint cube_id(uvec3 c) { return (c.x * p.n + c.y) * p.n + c.z; }
+vec3 gpos(uvec3 v) { return (vec3(v) / float(p.n) - 0.5) * p.scale; }
+uint axis_u(uint a) { return a == 0u ? 1u : 0u; }
+uint axis_w(uint a) { return a == 2u ? 1u : 2u; }
+uint edge_axis(uint e) { return findLSB(EA[e] ^ EB[e]); }
+uint lo_corner(uint e) { return min(EA[e], EB[e]); }
+
+uint case_of(uvec3 c) {
+    uint cs = 0u;
+    for (uint k = 0u; k < 8u; k++) {
+        if (inside(c + corner(k))) cs |= 1u << k;
+    }
+    return cs;
+}
+
+// The table entry of cube c (case cs), with the C16/C19 ambiguity resolved against neighbours.
+uint entry_of(uvec3 c, uint cs) {
+    uint h = p.tab.v[cs];
+    uint flags = h >> 16;
+    uint sub = 0u, bit = 0u;
+    for (uint f = 0u; f < 6u; f++) {
+        if (((flags >> f) & 1u) == 0u) continue;
+        uint a = f >> 1;
+        int coord = int(c[a]) + (((f & 1u) != 0u) ? 1 : -1);
+        if (coord >= 0 && coord < int(p.n)) {
+            uvec3 nb = c;
+            nb[a] = uint(coord);
+            uint h2 = p.tab.v[case_of(nb)];
+            if ((((h2 >> 16) >> (f ^ 1u)) & 1u) != 0u) sub |= 1u << bit;
+        }
+        bit++;
+    }
+    return (h & 0xFFFFu) + sub;
+}
+
+uint W(uint entry, uint k) { return p.tab.v[256u + entry * 8u + k]; }
+uint nloops(uint entry) { return W(entry, 0u) & 15u; }
+uint loop_len(uint entry, uint g) { return (W(entry, 0u) >> (4u + 4u * g)) & 15u; }
+uint group_of(uint entry, uint e) { return (W(entry, e < 8u ? 1u : 2u) >> (4u * (e & 7u))) & 15u; }
+uint loop_edge(uint entry, uint k) { return (W(entry, k < 8u ? 3u : 4u) >> (4u * (k & 7u))) & 15u; }
+
+// Zero crossing on local edge e of cube c: x0 + (x1 - x0)*s0/(s0 - s1) = (x0*s1 - x1*s0)/(s1 - s0).
+vec3 crossing(uvec3 c, uint e) {
+    uvec3 a = c + corner(EA[e]), b = c + corner(EB[e]);
+    float s0 = S(a), s1 = S(b);
+    vec3 x0 = gpos(a), x1 = gpos(b);
+    return x0 + (x1 - x0) * (s0 / (s0 - s1));
+}
+
+// DMC quads owned by cube c: the surface edges at its corner 0 (bit a = axis a) shared by 4 cubes.
+uint quad_mask(uvec3 c) {
+    uint m = 0u;
+    bool in0 = inside(c);
+    for (uint a = 0u; a < 3u; a++) {
+        uvec3 o = c;
+        o[a] += 1u;
+        if (c[axis_u(a)] >= 1u && c[axis_w(a)] >= 1u && inside(o) != in0) m |= 1u << a;
+    }
+    return m;
+}
+
+// MC: the surface edges of cube c (case cs) whose vertex it stores (bit e = local edge e): a
+// grid edge belongs to the lowest cube containing it.
+uint mc_owned(uvec3 c, uint cs) {
+    uint m = 0u;
+    for (uint e = 0u; e < 12u; e++) {
+        if ((((cs >> EA[e]) ^ (cs >> EB[e])) & 1u) == 0u) continue;
+        uint a = edge_axis(e);
+        uvec3 lc = corner(lo_corner(e));
+        uint u = axis_u(a), w = axis_w(a);
+        if ((lc[u] == 1u || c[u] == 0u) && (lc[w] == 1u || c[w] == 0u)) m |= 1u << e;
+    }
+    return m;
+}
+
+// MC: the vertex index of local edge e of cube c.
+uint mc_vertex(uvec3 c, uint e) {
+    uint a = edge_axis(e), u = axis_u(a), w = axis_w(a);
+    uvec3 g = c + corner(lo_corner(e));
+    uvec3 o = g;
+    o[u] = g[u] >= 1u ? g[u] - 1u : 0u;
+    o[w] = g[w] >= 1u ? g[w] - 1u : 0u;
+    uint le = AXIS_EDGE[a * 4u + (g[u] - o[u]) + 2u * (g[w] - o[w])];
+    uint oc = p.offs.v[cube_id(o)];
+    uint mask = mc_owned(o, case_of(o));
+    return p.voff.v[oc] + bitCount(mask & ((1u << le) - 1u));
+}
+
+// DMC: the dual vertex of cube cc that serves its local edge le.
+uint dmc_vertex(uvec3 cc, uint le) {
+    uint ci = p.offs.v[cube_id(cc)];
+    return p.voff.v[ci] + group_of(p.cfg.v[ci], le);
+}
+
+uint stride() { return gl_NumWorkGroups.x * WG; }
+uint surface_cubes() { return min(p.counts.v[0], p.cap_m); }
+
+void store_vert(uint v, vec3 x) {
+    if (v < p.cap_v) {
+        p.verts.v[3u * v] = x.x;
+        p.verts.v[3u * v + 1u] = x.y;
+        p.verts.v[3u * v + 2u] = x.z;
+    }
+}
+vec3 load_vert(uint v) { return vec3(p.verts.v[3u * v], p.verts.v[3u * v + 1u], p.verts.v[3u * v + 2u]); }
+void store_tri(uint t, uint a, uint b, uint c) {
+    if (t < p.cap_f) {
+        p.faces.v[3u * t] = a;
+        p.faces.v[3u * t + 1u] = b;
+        p.faces.v[3u * t + 2u] = c;
+    }
+}
+
+void main() {
+#if defined(PASS_CLASSIFY) || defined(PASS_COMPACT)
+    uint c = linear_id(WG);
+    if (c >= p.n * p.n * p.n) return;
+    uint cs = case_of(cube_xyz(c));
+    bool surf = cs != 0u && cs != 255u;
+#if defined(PASS_CLASSIFY)
+    p.offs.v[c] = surf ? 1u : 0u;
+#else
+    if (surf) {
+        uint i = p.offs.v[c];
+        if (i < p.cap_m) p.list.v[i] = c;
+    }
+#endif
+#elif defined(PASS_COUNT)
+    uint m = surface_cubes();
+    for (uint i = linear_id(WG); i < p.cap_m; i += stride()) {
+        if (i >= m) {
+            p.voff.v[i] = 0u;
+            p.qoff.v[i] = 0u;
+            continue;
+        }
+        uvec3 c = cube_xyz(p.list.v[i]);
+        uint cs = case_of(c);
+        uint en = entry_of(c, cs);
+        p.cfg.v[i] = en;
+        if (p.mode == 2u) {
+            p.voff.v[i] = bitCount(mc_owned(c, cs));
+            uint t = 0u;
+            for (uint g = 0u; g < nloops(en); g++) t += loop_len(en, g) - 2u;
+            p.qoff.v[i] = t;
+        } else {
+            p.voff.v[i] = nloops(en);
+            p.qoff.v[i] = bitCount(quad_mask(c));
+        }
+    }
+#elif defined(PASS_VERTICES)
+    uint m = surface_cubes();
+    for (uint i = linear_id(WG); i < m; i += stride()) {
+        uvec3 c = cube_xyz(p.list.v[i]);
+        uint base = p.voff.v[i];
+        if (p.mode == 2u) {
+            uint owned = mc_owned(c, case_of(c));
+            uint k = 0u;
+            for (uint e = 0u; e < 12u; e++) {
+                if (((owned >> e) & 1u) != 0u) store_vert(base + k++, crossing(c, e));
+            }
+        } else {
+            uint en = p.cfg.v[i];
+            uint k = 0u;
+            for (uint g = 0u; g < nloops(en); g++) {
+                uint len = loop_len(en, g);
+                vec3 acc = vec3(0.0);
+                for (uint j = 0u; j < len; j++) acc += crossing(c, loop_edge(en, k + j));
+                k += len;
+                store_vert(base + g, acc / float(len));
+            }
+        }
+    }
+#elif defined(PASS_FACES)
+    uint m = surface_cubes();
+    uint nv = p.counts.v[1];
+    for (uint i = linear_id(WG); i < m; i += stride()) {
+        uvec3 c = cube_xyz(p.list.v[i]);
+        if (p.mode == 2u) {
+            uint en = p.cfg.v[i];
+            uint t = p.qoff.v[i];
+            uint k = 0u;
+            for (uint g = 0u; g < nloops(en); g++) {
+                uint len = loop_len(en, g);
+                uint v0 = mc_vertex(c, loop_edge(en, k));
+                uint prev = mc_vertex(c, loop_edge(en, k + 1u));
+                for (uint j = 2u; j < len; j++) {
+                    uint cur = mc_vertex(c, loop_edge(en, k + j));
+                    store_tri(t++, v0, cur, prev);
+                    prev = cur;
+                }
+                k += len;
+            }
+        } else {
+            uint qm = quad_mask(c);
+            uint q = p.qoff.v[i];
+            bool in0 = inside(c);
+            for (uint a = 0u; a < 3u; a++) {
+                if (((qm >> a) & 1u) == 0u) continue;
+                uint u = axis_u(a), w = axis_w(a);
+                uint qv[4];
+                for (uint j = 0u; j < 4u; j++) {
+                    uint du = j >> 1, dw = j & 1u;
+                    uvec3 cc = c;
+                    cc[u] = c[u] - 1u + du;
+                    cc[w] = c[w] - 1u + dw;
+                    qv[j] = dmc_vertex(cc, AXIS_EDGE[a * 4u + (1u - du) + 2u * (1u - dw)]);
+                }
+                // Cycle [c0,c1,c3,c2] turns clockwise about +a in the (u,w) plane for a = x, z
+                // and counter-clockwise for a = y; faces must point toward positive SDF, i.e.
+                // toward +a when the low end of the edge is inside.
+                bool cyc_pos = a == 1u;
+                uint o[4];
+                if (in0 == cyc_pos) {
+                    o = uint[4](qv[0], qv[1], qv[3], qv[2]);
+                } else {
+                    o = uint[4](qv[2], qv[3], qv[1], qv[0]);
+                }
+                if (p.mode == 0u) {
+                    store_tri(2u * q, o[0], o[1], o[3]);
+                    store_tri(2u * q + 1u, o[3], o[1], o[2]);
+                } else {
+                    uint mid = nv + q;
+                    if (o[0] < p.cap_v && o[1] < p.cap_v && o[2] < p.cap_v && o[3] < p.cap_v) {
+                        store_vert(mid, 0.25 * (load_vert(o[0]) + load_vert(o[1]) + load_vert(o[2]) + load_vert(o[3])));
+                    }
+                    for (uint j = 0u; j < 4u; j++) store_tri(4u * q + j, o[j], o[(j + 1u) & 3u], mid);
+                }
+                q++;
+            }
+        }
+    }
+#elif defined(PASS_BWD_CENTRE)
+    // Training split: each quad's centre is the mean of its 4 dual vertices, so a dual vertex
+    // gathers 1/4 of the centre gradient of every quad around it (one per interior edge).
+    uint m = surface_cubes();
+    uint nv = p.counts.v[1];
+    for (uint i = linear_id(WG); i < m; i += stride()) {
+        uvec3 c = cube_xyz(p.list.v[i]);
+        uint en = p.cfg.v[i];
+        uint k = 0u;
+        for (uint g = 0u; g < nloops(en); g++) {
+            uint v = p.voff.v[i] + g;
+            vec3 acc = load_vert(v);
+            uint len = loop_len(en, g);
+            for (uint j = 0u; j < len; j++) {
+                uint e = loop_edge(en, k + j);
+                uint a = edge_axis(e);
+                uvec3 o = c + corner(lo_corner(e));
+                if (o[axis_u(a)] >= 1u && o[axis_u(a)] < p.n && o[axis_w(a)] >= 1u && o[axis_w(a)] < p.n) {
+                    uint oi = p.offs.v[cube_id(o)];
+                    uint q = p.qoff.v[oi] + bitCount(quad_mask(o) & ((1u << a) - 1u));
+                    acc += 0.25 * load_vert(nv + q);
+                }
+            }
+            k += len;
+            p.aux.v[3u * v] = acc.x;
+            p.aux.v[3u * v + 1u] = acc.y;
+            p.aux.v[3u * v + 2u] = acc.z;
+        }
+    }
+#elif defined(PASS_BWD_SDF)
+    // dL/ds at one grid vertex: over its (up to 6) surface edges, through the crossing
+    // u = x0 + h*s0/(s0 - s1) along the edge axis (du/ds0 = -h*s1/d^2, du/ds1 = h*s0/d^2,
+    // d = s0 - s1), and through the 1/|group| mean of every dual vertex using that edge.
+    uint r = R();
+    uint id = linear_id(WG);
+    if (id >= r * r * r) return;
+    uvec3 x = uvec3(id / (r * r), (id / r) % r, id % r);
+    float sx = S(x);
+    bool inx = sx < 0.0;
+    float h = p.scale / float(p.n);
+    float grad = 0.0;
+    for (uint a = 0u; a < 3u; a++) {
+        for (uint side = 0u; side < 2u; side++) {
+            if (side == 0u && x[a] == 0u) continue;
+            if (side == 1u && x[a] == p.n) continue;
+            uvec3 y = x;
+            y[a] = side == 1u ? x[a] + 1u : x[a] - 1u;
+            float sy = S(y);
+            if ((sy < 0.0) == inx) continue;
+            uvec3 g = side == 1u ? x : y;       // low end of the grid edge
+            float s0 = side == 1u ? sx : sy;
+            float s1 = side == 1u ? sy : sx;
+            float d = s0 - s1;
+            float du = side == 1u ? (-h * s1 / (d * d)) : (h * s0 / (d * d));
+            uint u = axis_u(a), w = axis_w(a);
+            if (p.mode == 2u) {
+                uvec3 o = g;
+                o[u] = g[u] >= 1u ? g[u] - 1u : 0u;
+                o[w] = g[w] >= 1u ? g[w] - 1u : 0u;
+                uint le = AXIS_EDGE[a * 4u + (g[u] - o[u]) + 2u * (g[w] - o[w])];
+                grad += p.verts.v[3u * mc_vertex(o, le) + a] * du;
+            } else {
+                for (uint j = 0u; j < 4u; j++) {
+                    uint dU = j >> 1, dW = j & 1u;
+                    if (g[u] + dU < 1u || g[u] + dU > p.n || g[w] + dW < 1u || g[w] + dW > p.n) continue;
+                    uvec3 cc = g;
+                    cc[u] = g[u] + dU - 1u;
+                    cc[w] = g[w] + dW - 1u;
+                    if (cc[a] >= p.n) continue;
+                    uint le = AXIS_EDGE[a * 4u + (1u - dU) + 2u * (1u - dW)];
+                    uint ci = p.offs.v[cube_id(cc)];
+                    uint en = p.cfg.v[ci];
+                    uint gr = group_of(en, le);
+                    uint v = p.voff.v[ci] + gr;
+                    grad += p.verts.v[3u * v + a] * du / float(loop_len(en, gr));
+                }
+            }
+        }
+    }
+    p.aux.v[id] = grad;
+#endif
+}

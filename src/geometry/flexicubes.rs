@@ -1,0 +1,429 @@
+//! Mesh extraction from a dense SDF grid on the GPU: FlexiCubes with its weights fixed
+//! (β = α = 1, γ = 0.5, no deformation), i.e. dual marching cubes, as DiMeR runs it; and classic
+//! marching cubes (`Method::Mc`, see `marching_cubes.rs`). Kernels: glsl/flexicubes.comp,
+//! glsl/geo_scan.comp; tables: `flexicubes_tables.rs`.
+//!
+//! Grid (../shared/design/dimer-architecture.md §2.5): `res` cubes per side, `(res+1)³` SDF
+//! values, vertex `(i/res − 0.5)·scale`, flat index `ix·(res+1)² + iy·(res+1) + iz`; a corner is
+//! occupied when its SDF is < 0, and faces point toward positive SDF.
+//!
+//! Pipeline, all on the GPU with one read-back of three counts at the end:
+//! 1. `fc_classify`: per cube, 1 if it has 1–7 occupied corners;
+//! 2. in-place exclusive scan (`geo_scan`): cube → compact index, total M;
+//! 3. `fc_compact`: compact list of surface cubes;
+//! 4. `fc_count`: per surface cube, its table entry (C16/C19 check against the neighbours), its
+//!    number of vertices and of quads (DMC) or triangles (MC); both scanned;
+//! 5. `fc_vertices`: each DMC dual vertex is the mean of its edge group's zero crossings
+//!    `(x0·s1 − x1·s0)/(s1 − s0)`; MC stores one vertex per surface grid edge (shared-edge dedup:
+//!    the lowest cube holding an edge owns its vertex);
+//! 6. `fc_faces`: DMC quads for every surface edge shared by 4 cubes, split (0,1,3),(3,1,2)
+//!    (inference) or into 4 triangles around the quad centre (training); MC fans over the loops.
+//!
+//! The compact buffers are sized by a guess (a multiple of (res+1)²); when the counts read back
+//! exceed it, the pipeline runs once more with the exact sizes, so a normal call never waits on
+//! the GPU between stages.
+
+use crate::autodiff::{record, Backward};
+use crate::gpu::{grid_1d, Buffer, Kernel, Shader};
+use crate::mesh::Mesh;
+use crate::tensor::{DType, Tensor};
+use crate::{Context, Error, Result};
+use std::sync::Arc;
+
+use super::flexicubes_tables::tables;
+
+/// Which surface to extract.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Method {
+    /// Dual marching cubes, quads split (0,1,3),(3,1,2): FlexiCubes in eval mode.
+    Dmc,
+    /// Dual marching cubes, each quad split into 4 triangles around its centre (training mode).
+    DmcTraining,
+    /// Classic marching cubes with shared-edge vertex deduplication.
+    Mc,
+}
+
+impl Method {
+    fn mode(self) -> u32 {
+        match self {
+            Method::Dmc => 0,
+            Method::DmcTraining => 1,
+            Method::Mc => 2,
+        }
+    }
+}
+
+/// An extracted mesh, on the GPU. `vertices` is recorded on the tape of a tracked `sdf`, so
+/// gradients flow back to the SDF values through the edge crossings and the group means.
+pub struct Extracted {
+    /// [V, 3] f32.
+    pub vertices: Tensor,
+    /// [F, 3] u32, counter-clockwise seen from the positive-SDF side.
+    pub faces: Tensor,
+    pub method: Method,
+    state: Arc<State>,
+}
+
+impl Extracted {
+    pub fn num_vertices(&self) -> usize {
+        self.vertices.dims()[0]
+    }
+    pub fn num_faces(&self) -> usize {
+        self.faces.dims()[0]
+    }
+    /// Number of surface cubes.
+    pub fn num_surface_cubes(&self) -> usize {
+        self.state.m as usize
+    }
+
+    /// Reads the mesh back.
+    pub fn to_mesh(&self) -> Result<Mesh> {
+        let v = if self.num_vertices() > 0 { self.vertices.to_vec_f32()? } else { Vec::new() };
+        let f = if self.num_faces() > 0 { self.faces.to_vec_u32()? } else { Vec::new() };
+        Ok(Mesh {
+            positions: v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+            triangles: f.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+            ..Default::default()
+        })
+    }
+
+    /// d(loss)/d(sdf) from d(loss)/d(vertices) ([V, 3]), without a tape.
+    pub fn backward(&self, d_vertices: &Tensor) -> Result<Tensor> {
+        extract_bwd(&self.state, d_vertices)
+    }
+}
+
+/// Mirrors `Push` in glsl/flexicubes.comp.
+#[repr(C)]
+#[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
+struct Push {
+    sdf: u64,
+    tab: u64,
+    offs: u64,
+    counts: u64,
+    list: u64,
+    cfg: u64,
+    voff: u64,
+    qoff: u64,
+    verts: u64,
+    faces: u64,
+    aux: u64,
+    n: u32,
+    scale: f32,
+    cap_m: u32,
+    cap_v: u32,
+    cap_f: u32,
+    mode: u32,
+}
+
+/// Mirrors `Push` in glsl/geo_scan.comp.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct ScanPush {
+    data: u64,
+    sums: u64,
+    total: u64,
+    n: u32,
+    slot: u32,
+    write_total: u32,
+    pad: u32,
+}
+
+const WG: u32 = 256;
+const SCAN_BLOCK: u64 = WG as u64 * 4;
+/// Work groups of the grid-stride kernels over the compact list.
+const STRIDE_GROUPS: u64 = 1024;
+
+/// In-place exclusive prefix sum of `n` u32 in `data`; the total goes to `total[slot]`.
+pub(crate) fn scan(ctx: &Context, data: &Buffer, n: u64, total: &Buffer, slot: u32) -> Result<()> {
+    let blocks = n.div_ceil(SCAN_BLOCK).max(1);
+    let sums = ctx.alloc(blocks * 4, "scan sums")?;
+    let push = ScanPush {
+        data: data.address(),
+        sums: sums.address(),
+        total: total.address(),
+        n: n as u32,
+        slot,
+        write_total: (blocks == 1) as u32,
+        pad: 0,
+    };
+    ctx.dispatch(&Kernel {
+        shader: Shader::GeoScanBlock,
+        spec: &[WG],
+        push: bytemuck::bytes_of(&push),
+        groups: grid_1d(blocks * WG as u64, WG),
+        reads: &[data],
+        writes: &[data, &sums, total],
+        flops: 0,
+    })?;
+    if blocks > 1 {
+        scan(ctx, &sums, blocks, total, slot)?;
+        ctx.dispatch(&Kernel {
+            shader: Shader::GeoScanAdd,
+            spec: &[WG],
+            push: bytemuck::bytes_of(&push),
+            groups: grid_1d(blocks * WG as u64, WG),
+            reads: &[data, &sums],
+            writes: &[data],
+            flops: 0,
+        })?;
+    }
+    Ok(())
+}
+
+/// What the backward pass needs from the forward one.
+struct State {
+    ctx: Context,
+    sdf: Tensor,
+    tab: Tensor,
+    offs: Buffer,
+    counts: Buffer,
+    list: Buffer,
+    cfg: Buffer,
+    voff: Buffer,
+    qoff: Buffer,
+    res: u32,
+    scale: f32,
+    method: Method,
+    cap_m: u32,
+    m: u32,
+    /// Dual (or MC) vertices, before any training centres.
+    nv: u32,
+    nq: u32,
+}
+
+impl State {
+    fn push(&self) -> Push {
+        Push {
+            sdf: self.sdf.addr(),
+            tab: self.tab.addr(),
+            offs: self.offs.address(),
+            counts: self.counts.address(),
+            list: self.list.address(),
+            cfg: self.cfg.address(),
+            voff: self.voff.address(),
+            qoff: self.qoff.address(),
+            n: self.res,
+            scale: self.scale,
+            cap_m: self.cap_m,
+            mode: self.method.mode(),
+            ..Default::default()
+        }
+    }
+}
+
+fn table_tensor(ctx: &Context) -> Result<Tensor> {
+    let t = tables();
+    Tensor::from_u32(ctx, &t.words, [t.words.len()])
+}
+
+/// Vertex and face counts for `nv` base vertices and `nq` quads (DMC) or triangles (MC).
+fn totals(method: Method, nv: u64, nq: u64) -> (u64, u64) {
+    match method {
+        Method::Dmc => (nv, 2 * nq),
+        Method::DmcTraining => (nv + nq, 4 * nq),
+        Method::Mc => (nv, nq),
+    }
+}
+
+/// Extracts the iso-surface sdf = 0 of a grid of `res` cubes per side spanning
+/// `[-scale/2, scale/2]³`. `sdf`: [(res+1)³] (or [res+1, res+1, res+1]) f32. An SDF without a
+/// sign change gives an empty mesh.
+pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<Extracted> {
+    const OP: &str = "extract";
+    sdf.expect_dtype(OP, DType::F32)?;
+    if res == 0 || res > 1000 {
+        return Err(Error::invalid(OP, format!("grid resolution {res} is outside 1..=1000")));
+    }
+    if !(scale.is_finite() && scale > 0.0) {
+        return Err(Error::invalid(OP, format!("grid scale {scale} must be finite and positive")));
+    }
+    let r = res + 1;
+    if sdf.numel() != r * r * r {
+        return Err(Error::Shape { op: OP, expected: format!("[{}] ({r}³ values)", r * r * r), got: sdf.dims().to_vec() });
+    }
+    let ctx = sdf.ctx().clone();
+    let tab = table_tensor(&ctx)?;
+    let n3 = (res * res * res) as u64;
+    let offs = ctx.alloc(n3 * 4, "extract offs")?;
+    let counts = ctx.alloc(16, "extract counts")?;
+    let base = Push {
+        sdf: sdf.addr(),
+        tab: tab.addr(),
+        offs: offs.address(),
+        counts: counts.address(),
+        n: res as u32,
+        scale,
+        mode: method.mode(),
+        ..Default::default()
+    };
+    ctx.dispatch(&Kernel {
+        shader: Shader::FcClassify,
+        spec: &[WG],
+        push: bytemuck::bytes_of(&base),
+        groups: grid_1d(n3, WG),
+        reads: &[sdf.buffer()],
+        writes: &[&offs],
+        flops: 0,
+    })?;
+    scan(&ctx, &offs, n3, &counts, 0)?;
+
+    let guess = (12 * r * r).max(4096) as u64;
+    let mut caps = (guess.min(n3), 0u64, 0u64);
+    caps.1 = 4 * caps.0;
+    caps.2 = 6 * caps.0;
+    loop {
+        let (cap_m, cap_v, cap_f) = caps;
+        let list = ctx.alloc(cap_m * 4, "extract list")?;
+        let cfg = ctx.alloc(cap_m * 4, "extract cfg")?;
+        let voff = ctx.alloc(cap_m * 4, "extract voff")?;
+        let qoff = ctx.alloc(cap_m * 4, "extract qoff")?;
+        let verts = ctx.alloc(cap_v * 12, "extract vertices")?;
+        let faces = ctx.alloc(cap_f * 12, "extract faces")?;
+        let p = Push {
+            list: list.address(),
+            cfg: cfg.address(),
+            voff: voff.address(),
+            qoff: qoff.address(),
+            verts: verts.address(),
+            faces: faces.address(),
+            cap_m: cap_m as u32,
+            cap_v: cap_v as u32,
+            cap_f: cap_f as u32,
+            ..base
+        };
+        let pb = bytemuck::bytes_of(&p);
+        let sg = [STRIDE_GROUPS.min(cap_m.div_ceil(WG as u64)).max(1) as u32, 1, 1];
+        ctx.dispatch(&Kernel {
+            shader: Shader::FcCompact,
+            spec: &[WG],
+            push: pb,
+            groups: grid_1d(n3, WG),
+            reads: &[sdf.buffer(), &offs],
+            writes: &[&list],
+            flops: 0,
+        })?;
+        ctx.dispatch(&Kernel {
+            shader: Shader::FcCount,
+            spec: &[WG],
+            push: pb,
+            groups: sg,
+            reads: &[sdf.buffer(), tab.buffer(), &counts, &list],
+            writes: &[&cfg, &voff, &qoff],
+            flops: 0,
+        })?;
+        scan(&ctx, &voff, cap_m, &counts, 1)?;
+        scan(&ctx, &qoff, cap_m, &counts, 2)?;
+        ctx.dispatch(&Kernel {
+            shader: Shader::FcVertices,
+            spec: &[WG],
+            push: pb,
+            groups: sg,
+            reads: &[sdf.buffer(), tab.buffer(), &counts, &list, &cfg, &voff],
+            writes: &[&verts],
+            flops: 0,
+        })?;
+        ctx.dispatch(&Kernel {
+            shader: Shader::FcFaces,
+            spec: &[WG],
+            push: pb,
+            groups: sg,
+            reads: &[sdf.buffer(), tab.buffer(), &counts, &list, &cfg, &voff, &qoff, &offs, &verts],
+            writes: &[&faces, &verts],
+            flops: 0,
+        })?;
+        let mut c = [0u32; 4];
+        ctx.download(&counts, bytemuck::cast_slice_mut(&mut c))?;
+        let (m, nv, nq) = (c[0] as u64, c[1] as u64, c[2] as u64);
+        if m > cap_m {
+            // Counts of vertices and quads are partial; size by the worst case and run again.
+            caps = (m, 4 * m + 3 * m, 6 * m);
+            continue;
+        }
+        let (tv, tf) = totals(method, nv, nq);
+        if tv > cap_v || tf > cap_f {
+            caps = (cap_m, tv.max(1), tf.max(1));
+            continue;
+        }
+        let vertices = Tensor::empty(&ctx, [tv as usize, 3], DType::F32)?;
+        let faces_t = Tensor::empty(&ctx, [tf as usize, 3], DType::U32)?;
+        if tv > 0 {
+            ctx.copy(&verts, 0, vertices.buffer(), 0, tv * 12)?;
+        }
+        if tf > 0 {
+            ctx.copy(&faces, 0, faces_t.buffer(), 0, tf * 12)?;
+        }
+        let state = Arc::new(State {
+            ctx: ctx.clone(),
+            sdf: sdf.detach(),
+            tab,
+            offs,
+            counts,
+            list,
+            cfg,
+            voff,
+            qoff,
+            res: res as u32,
+            scale,
+            method,
+            cap_m: cap_m as u32,
+            m: m as u32,
+            nv: nv as u32,
+            nq: nq as u32,
+        });
+        let st = state.clone();
+        let vertices = record(&[sdf], vertices, move || Box::new(ExtractBwd { state: st }));
+        return Ok(Extracted { vertices, faces: faces_t, method, state });
+    }
+}
+
+fn extract_bwd(st: &State, gy: &Tensor) -> Result<Tensor> {
+    const OP: &str = "extract_bwd";
+    gy.expect_dtype(OP, DType::F32)?;
+    let (tv, _) = totals(st.method, st.nv as u64, st.nq as u64);
+    gy.expect_shape(OP, &[tv as usize, 3])?;
+    let ctx = &st.ctx;
+    let r = st.res as u64 + 1;
+    let out = Tensor::empty(ctx, st.sdf.shape().clone(), DType::F32)?;
+    let sg = [STRIDE_GROUPS.min((st.m as u64).div_ceil(WG as u64)).max(1) as u32, 1, 1];
+    let geff = if st.method == Method::DmcTraining {
+        let geff = Tensor::empty(ctx, [st.nv as usize, 3], DType::F32)?;
+        let p = Push { verts: gy.addr(), aux: geff.addr(), ..st.push() };
+        ctx.dispatch(&Kernel {
+            shader: Shader::FcBwdCentre,
+            spec: &[WG],
+            push: bytemuck::bytes_of(&p),
+            groups: sg,
+            reads: &[st.sdf.buffer(), st.tab.buffer(), &st.counts, &st.list, &st.cfg, &st.voff, &st.qoff, &st.offs, gy.buffer()],
+            writes: &[geff.buffer()],
+            flops: 0,
+        })?;
+        geff
+    } else {
+        gy.clone()
+    };
+    let p = Push { verts: geff.addr(), aux: out.addr(), ..st.push() };
+    ctx.dispatch(&Kernel {
+        shader: Shader::FcBwdSdf,
+        spec: &[WG],
+        push: bytemuck::bytes_of(&p),
+        groups: grid_1d(r * r * r, WG),
+        reads: &[st.sdf.buffer(), st.tab.buffer(), &st.counts, &st.cfg, &st.voff, &st.offs, geff.buffer()],
+        writes: &[out.buffer()],
+        flops: 0,
+    })?;
+    Ok(out)
+}
+
+struct ExtractBwd {
+    state: Arc<State>,
+}
+
+impl Backward for ExtractBwd {
+    fn backward(&self, gy: &Tensor, _needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        Ok(vec![Some(extract_bwd(&self.state, gy)?)])
+    }
+    fn name(&self) -> &'static str {
+        "extract"
+    }
+}
