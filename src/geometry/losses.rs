@@ -94,8 +94,9 @@ pub fn eikonal_loss(grid: &Tensor, res: usize, scale: f32, opts: Eikonal) -> Res
         return Err(Error::invalid(OP, format!("{} points: need 1..={}", opts.points, u32::MAX / 3)));
     }
     let h = opts.h.unwrap_or(scale / res as f32);
-    if !(h.is_finite() && h > 0.0 && 1.0 + h <= scale / 2.0 + 1e-6) {
-        return Err(Error::invalid(OP, format!("step h = {h} must be positive and keep x ± h inside the grid (|x| ≤ 1)")));
+    // Samples x ± h beyond the grid are extrapolated linearly from its border cells.
+    if !(h.is_finite() && h > 0.0 && h <= scale / 2.0) {
+        return Err(Error::invalid(OP, format!("step h = {h} must be in (0, scale/2]")));
     }
     let ctx = grid.ctx();
     let terms = Tensor::empty(ctx, [opts.points], DType::F32)?;
