@@ -36,24 +36,33 @@ layout(push_constant, scalar) uniform Push {
     uint mode;
 } p;
 
-const uint EA[12] = uint[12](0, 1, 4, 0, 2, 3, 6, 2, 2, 3, 7, 6);
-const uint EB[12] = uint[12](1, 5, 5, 4, 3, 7, 7, 6, 0, 1, 5, 4);
-// Local edge along axis a at offsets (u + 2w) on the other two axes in lexicographic order:
-// x: (y,z), y: (x,z), z: (x,y).
-const uint AXIS_EDGE[12] = uint[12](0, 4, 2, 6, 8, 9, 11, 10, 3, 1, 7, 5);
+// Small tables as packed nibbles (lavapipe spills dynamically indexed constant arrays to memory
+// on every use). Edge corners EA(e), EB(e):
+//   EA = (0, 1, 4, 0, 2, 3, 6, 2, 2, 3, 7, 6), EB = (1, 5, 5, 4, 3, 7, 7, 6, 0, 1, 5, 4).
+// AXIS_EDGE(4a + u + 2w): local edge along axis a at offsets (u, w) on the other two axes in
+// lexicographic order (x: (y,z), y: (x,z), z: (x,y)) = (0, 4, 2, 6, 8, 9, 11, 10, 3, 1, 7, 5).
+const uint64_t EA_P = 0x673226320410ul;
+const uint64_t EB_P = 0x451067734551ul;
+const uint64_t AE_P = 0x5713ab986240ul;
+uint nib(uint64_t t, uint i) { return uint(t >> (4u * i)) & 15u; }
+#define EA(e) nib(EA_P, e)
+#define EB(e) nib(EB_P, e)
+#define AXIS_EDGE(i) nib(AE_P, i)
 
 uint R() { return p.n + 1u; }
 uint vid(uvec3 v) { return (v.x * R() + v.y) * R() + v.z; }
 float S(uvec3 v) { return p.sdf.v[vid(v)]; }
 bool inside(uvec3 v) { return S(v) < 0.0; }
 uvec3 corner(uint k) { return uvec3(k & 1u, (k >> 1) & 1u, (k >> 2) & 1u); }
-uvec3 cube_xyz(uint c) { return uvec3(c / (p.n * p.n), (c / p.n) % p.n, c % p.n); }
 uint cube_id(uvec3 c) { return (c.x * p.n + c.y) * p.n + c.z; }
+// The compact list stores cubes as x << 20 | y << 10 | z (no integer division on the way back).
+uint pack_xyz(uvec3 c) { return (c.x << 20) | (c.y << 10) | c.z; }
+uvec3 unpack_xyz(uint v) { return uvec3(v >> 20, (v >> 10) & 1023u, v & 1023u); }
 vec3 gpos(uvec3 v) { return (vec3(v) / float(p.n) - 0.5) * p.scale; }
 uint axis_u(uint a) { return a == 0u ? 1u : 0u; }
 uint axis_w(uint a) { return a == 2u ? 1u : 2u; }
-uint edge_axis(uint e) { return findLSB(EA[e] ^ EB[e]); }
-uint lo_corner(uint e) { return min(EA[e], EB[e]); }
+uint edge_axis(uint e) { return findLSB(EA(e) ^ EB(e)); }
+uint lo_corner(uint e) { return min(EA(e), EB(e)); }
 
 uint case_of(uvec3 c) {
     uint cs = 0u;
@@ -91,7 +100,7 @@ uint loop_edge(uint entry, uint k) { return (W(entry, k < 8u ? 3u : 4u) >> (4u *
 
 // Zero crossing on local edge e of cube c: x0 + (x1 - x0)*s0/(s0 - s1) = (x0*s1 - x1*s0)/(s1 - s0).
 vec3 crossing(uvec3 c, uint e) {
-    uvec3 a = c + corner(EA[e]), b = c + corner(EB[e]);
+    uvec3 a = c + corner(EA(e)), b = c + corner(EB(e));
     float s0 = S(a), s1 = S(b);
     vec3 x0 = gpos(a), x1 = gpos(b);
     return x0 + (x1 - x0) * (s0 / (s0 - s1));
@@ -114,7 +123,7 @@ uint quad_mask(uvec3 c) {
 uint mc_owned(uvec3 c, uint cs) {
     uint m = 0u;
     for (uint e = 0u; e < 12u; e++) {
-        if ((((cs >> EA[e]) ^ (cs >> EB[e])) & 1u) == 0u) continue;
+        if ((((cs >> EA(e)) ^ (cs >> EB(e))) & 1u) == 0u) continue;
         uint a = edge_axis(e);
         uvec3 lc = corner(lo_corner(e));
         uint u = axis_u(a), w = axis_w(a);
@@ -130,7 +139,7 @@ uint mc_vertex(uvec3 c, uint e) {
     uvec3 o = g;
     o[u] = g[u] >= 1u ? g[u] - 1u : 0u;
     o[w] = g[w] >= 1u ? g[w] - 1u : 0u;
-    uint le = AXIS_EDGE[a * 4u + (g[u] - o[u]) + 2u * (g[w] - o[w])];
+    uint le = AXIS_EDGE(a * 4u + (g[u] - o[u]) + 2u * (g[w] - o[w]));
     uint oc = p.offs.v[cube_id(o)];
     uint mask = mc_owned(o, case_of(o));
     return p.voff.v[oc] + bitCount(mask & ((1u << le) - 1u));
@@ -163,16 +172,18 @@ void store_tri(uint t, uint a, uint b, uint c) {
 
 void main() {
 #if defined(PASS_CLASSIFY) || defined(PASS_COMPACT)
-    uint c = linear_id(WG);
-    if (c >= p.n * p.n * p.n) return;
-    uint cs = case_of(cube_xyz(c));
+    // 3-D dispatch: x covers iz in groups of WG, y = iy, z = ix.
+    uvec3 cx = uvec3(gl_WorkGroupID.z, gl_WorkGroupID.y, gl_WorkGroupID.x * WG + gl_LocalInvocationID.x);
+    if (cx.z >= p.n) return;
+    uint c = cube_id(cx);
+    uint cs = case_of(cx);
     bool surf = cs != 0u && cs != 255u;
 #if defined(PASS_CLASSIFY)
     p.offs.v[c] = surf ? 1u : 0u;
 #else
     if (surf) {
         uint i = p.offs.v[c];
-        if (i < p.cap_m) p.list.v[i] = c;
+        if (i < p.cap_m) p.list.v[i] = pack_xyz(cx);
     }
 #endif
 #elif defined(PASS_COUNT)
@@ -183,7 +194,7 @@ void main() {
             p.qoff.v[i] = 0u;
             continue;
         }
-        uvec3 c = cube_xyz(p.list.v[i]);
+        uvec3 c = unpack_xyz(p.list.v[i]);
         uint cs = case_of(c);
         uint en = entry_of(c, cs);
         p.cfg.v[i] = en;
@@ -200,7 +211,7 @@ void main() {
 #elif defined(PASS_VERTICES)
     uint m = surface_cubes();
     for (uint i = linear_id(WG); i < m; i += stride()) {
-        uvec3 c = cube_xyz(p.list.v[i]);
+        uvec3 c = unpack_xyz(p.list.v[i]);
         uint base = p.voff.v[i];
         if (p.mode == 2u) {
             uint owned = mc_owned(c, case_of(c));
@@ -224,7 +235,7 @@ void main() {
     uint m = surface_cubes();
     uint nv = p.counts.v[1];
     for (uint i = linear_id(WG); i < m; i += stride()) {
-        uvec3 c = cube_xyz(p.list.v[i]);
+        uvec3 c = unpack_xyz(p.list.v[i]);
         if (p.mode == 2u) {
             uint en = p.cfg.v[i];
             uint t = p.qoff.v[i];
@@ -253,7 +264,7 @@ void main() {
                     uvec3 cc = c;
                     cc[u] = c[u] - 1u + du;
                     cc[w] = c[w] - 1u + dw;
-                    qv[j] = dmc_vertex(cc, AXIS_EDGE[a * 4u + (1u - du) + 2u * (1u - dw)]);
+                    qv[j] = dmc_vertex(cc, AXIS_EDGE(a * 4u + (1u - du) + 2u * (1u - dw)));
                 }
                 // Cycle [c0,c1,c3,c2] turns clockwise about +a in the (u,w) plane for a = x, z
                 // and counter-clockwise for a = y; faces must point toward positive SDF, i.e.
@@ -285,7 +296,7 @@ void main() {
     uint m = surface_cubes();
     uint nv = p.counts.v[1];
     for (uint i = linear_id(WG); i < m; i += stride()) {
-        uvec3 c = cube_xyz(p.list.v[i]);
+        uvec3 c = unpack_xyz(p.list.v[i]);
         uint en = p.cfg.v[i];
         uint k = 0u;
         for (uint g = 0u; g < nloops(en); g++) {
@@ -313,9 +324,9 @@ void main() {
     // u = x0 + h*s0/(s0 - s1) along the edge axis (du/ds0 = -h*s1/d^2, du/ds1 = h*s0/d^2,
     // d = s0 - s1), and through the 1/|group| mean of every dual vertex using that edge.
     uint r = R();
-    uint id = linear_id(WG);
-    if (id >= r * r * r) return;
-    uvec3 x = uvec3(id / (r * r), (id / r) % r, id % r);
+    uvec3 x = uvec3(gl_WorkGroupID.z, gl_WorkGroupID.y, gl_WorkGroupID.x * WG + gl_LocalInvocationID.x);
+    if (x.z >= r) return;
+    uint id = vid(x);
     float sx = S(x);
     bool inx = sx < 0.0;
     float h = p.scale / float(p.n);
@@ -338,7 +349,7 @@ void main() {
                 uvec3 o = g;
                 o[u] = g[u] >= 1u ? g[u] - 1u : 0u;
                 o[w] = g[w] >= 1u ? g[w] - 1u : 0u;
-                uint le = AXIS_EDGE[a * 4u + (g[u] - o[u]) + 2u * (g[w] - o[w])];
+                uint le = AXIS_EDGE(a * 4u + (g[u] - o[u]) + 2u * (g[w] - o[w]));
                 grad += p.verts.v[3u * mc_vertex(o, le) + a] * du;
             } else {
                 for (uint j = 0u; j < 4u; j++) {
@@ -348,7 +359,7 @@ void main() {
                     cc[u] = g[u] + dU - 1u;
                     cc[w] = g[w] + dW - 1u;
                     if (cc[a] >= p.n) continue;
-                    uint le = AXIS_EDGE[a * 4u + (1u - dU) + 2u * (1u - dW)];
+                    uint le = AXIS_EDGE(a * 4u + (1u - dU) + 2u * (1u - dW));
                     uint ci = p.offs.v[cube_id(cc)];
                     uint en = p.cfg.v[ci];
                     uint gr = group_of(en, le);

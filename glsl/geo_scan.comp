@@ -2,7 +2,7 @@
 //! variant geo_scan_block PASS_BLOCK
 //! variant geo_scan_add PASS_ADD
 // In-place exclusive prefix sum of u32 (src/geometry/flexicubes.rs::scan). Each work group scans
-// WG*4 elements and writes its total to sums[block]; the host recurses on `sums` and then adds
+// WG*16 elements and writes its total to sums[block]; the host recurses on `sums` and then adds
 // the scanned block offsets back (PASS_ADD). The single top-level block writes the grand total to
 // total[slot], so the count never leaves the GPU until the caller reads it.
 #extension GL_GOOGLE_include_directive : require
@@ -21,7 +21,7 @@ layout(push_constant, scalar) uniform Push {
     uint pad;
 } p;
 
-const uint PER = 4;
+const uint PER = 16;
 shared uint sh[WG];
 
 void main() {

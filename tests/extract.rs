@@ -126,7 +126,10 @@ fn analytic_shapes_area_volume_closed_outward() {
         let h = SCALE as f64 / res as f64;
         for s in shapes() {
             let sdf = field(res, s.sdf);
-            for method in METHODS {
+            // The training split shares vertices and crossings with Dmc; one shape covers it here
+            // (the random-field, scikit-image and gradient tests run it everywhere).
+            let methods: &[Method] = if s.name == "sphere" { &METHODS } else { &[Method::Dmc, Method::Mc] };
+            for &method in methods {
                 let what = format!("{} {method:?}", s.name);
                 let m = run(ctx, &sdf, res, method);
                 assert!(!m.triangles.is_empty(), "{what}: empty");

@@ -130,9 +130,17 @@ struct ScanPush {
 }
 
 const WG: u32 = 256;
-const SCAN_BLOCK: u64 = WG as u64 * 4;
+const SCAN_BLOCK: u64 = WG as u64 * 16;
 /// Work groups of the grid-stride kernels over the compact list.
 const STRIDE_GROUPS: u64 = 1024;
+
+/// Work-group size of the 3-D passes (one row of z per group, WG3 wide).
+const WG3: u32 = 64;
+
+/// Groups for a 3-D pass over `n` points per side (z in rows of WG3, then y, then x).
+fn grid_3d(n: u32) -> [u32; 3] {
+    [n.div_ceil(WG3), n, n]
+}
 
 /// In-place exclusive prefix sum of `n` u32 in `data`; the total goes to `total[slot]`.
 pub(crate) fn scan(ctx: &Context, data: &Buffer, n: u64, total: &Buffer, slot: u32) -> Result<()> {
@@ -259,9 +267,9 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
     };
     ctx.dispatch(&Kernel {
         shader: Shader::FcClassify,
-        spec: &[WG],
+        spec: &[WG3],
         push: bytemuck::bytes_of(&base),
-        groups: grid_1d(n3, WG),
+        groups: grid_3d(res as u32),
         reads: &[sdf.buffer()],
         writes: &[&offs],
         flops: 0,
@@ -296,9 +304,9 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
         let sg = [STRIDE_GROUPS.min(cap_m.div_ceil(WG as u64)).max(1) as u32, 1, 1];
         ctx.dispatch(&Kernel {
             shader: Shader::FcCompact,
-            spec: &[WG],
+            spec: &[WG3],
             push: pb,
-            groups: grid_1d(n3, WG),
+            groups: grid_3d(res as u32),
             reads: &[sdf.buffer(), &offs],
             writes: &[&list],
             flops: 0,
@@ -405,9 +413,9 @@ fn extract_bwd(st: &State, gy: &Tensor) -> Result<Tensor> {
     let p = Push { verts: geff.addr(), aux: out.addr(), ..st.push() };
     ctx.dispatch(&Kernel {
         shader: Shader::FcBwdSdf,
-        spec: &[WG],
+        spec: &[WG3],
         push: bytemuck::bytes_of(&p),
-        groups: grid_1d(r * r * r, WG),
+        groups: grid_3d(r as u32),
         reads: &[st.sdf.buffer(), st.tab.buffer(), &st.counts, &st.cfg, &st.voff, &st.offs, geff.buffer()],
         writes: &[out.buffer()],
         flops: 0,
