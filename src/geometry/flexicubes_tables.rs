@@ -220,7 +220,7 @@ mod tests {
     }
 
     #[test]
-    fn complement_symmetry_and_switch_stats() {
+    fn ambiguous_cases_match_check_table_and_switch_splits_loops() {
         let t = tables();
         let flagged = t.base.iter().filter(|c| c.double_faces != 0).count();
         let multi = t.base.iter().filter(|c| c.double_faces.count_ones() > 1).count();
@@ -237,6 +237,8 @@ mod tests {
             }
         }
         eprintln!("flagged cases {flagged}, with >1 flagged face {multi}, switch leaves double {still}, variants {}", t.variants);
+        assert_eq!(flagged, 36, "FlexiCubes' check_table flags 36 cases");
+        assert_eq!(multi, 0);
         assert_eq!(still, 0);
     }
 
