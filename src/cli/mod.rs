@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 
 mod info;
+mod render;
 
 #[derive(Parser)]
 #[command(name = "dimer", version, about = "Vulkan-native DiMeR: feed-forward mesh reconstruction")]
@@ -21,6 +22,8 @@ struct Cli {
 enum Cmd {
     /// List Vulkan devices, the chosen one, and the limits and features dimer uses.
     Info,
+    /// Ground-truth renders (normals, depth, mask, RGB) of a mesh from a view set.
+    Render(render::RenderArgs),
 }
 
 /// Entry point of the binary; returns the process exit code.
@@ -29,6 +32,7 @@ pub fn run() -> i32 {
     let opts = crate::ContextOptions { device: cli.device, validate: cli.validate, profile: false };
     let r = match cli.cmd {
         Cmd::Info => info::run(opts),
+        Cmd::Render(a) => render::run(opts, a),
     };
     match r {
         Ok(()) => 0,

@@ -1,3 +1,7 @@
-//! Cameras, view sets and (later) the rasterizer and shading passes.
+//! Cameras, the compute rasterizer and the ground-truth shading passes.
 
 pub mod camera;
+pub mod gt;
+pub mod interpolate;
+pub mod raster;
+pub mod texture;

@@ -1,0 +1,96 @@
+//! Ground-truth rendering benchmark: 6 views (zero123++) at 512² with every pass (raster at
+//! 1024² for 2×2 supersampling, shading, read-back) of a ~100K-triangle mesh:
+//! ../shared/data/meshes/shape_tower_holes/tower_holes.obj when present, else a subdivided
+//! icosphere (81,920 triangles, level 6 — a bit under 100K; the shared mesh has 97K).
+//!
+//! `cargo bench --bench render` (env: DIMER_BENCH_MESH=path, DIMER_BENCH_SS=n, DIMER_BENCH_RES=n).
+
+use dimer::mesh::Mesh;
+use dimer::render::camera::ViewSet;
+use dimer::render::gt::{render_view, GtOptions};
+use dimer::render::raster::{rasterize, GpuMesh, NormalMode};
+use dimer::{Context, ContextOptions};
+use std::time::Instant;
+
+fn icosphere(level: u32) -> Mesh {
+    let t = (1.0 + 5f32.sqrt()) / 2.0;
+    let norm = |p: [f32; 3]| {
+        let l = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+        [p[0] / l, p[1] / l, p[2] / l]
+    };
+    let mut v: Vec<[f32; 3]> = [
+        [-1.0, t, 0.0], [1.0, t, 0.0], [-1.0, -t, 0.0], [1.0, -t, 0.0], [0.0, -1.0, t], [0.0, 1.0, t],
+        [0.0, -1.0, -t], [0.0, 1.0, -t], [t, 0.0, -1.0], [t, 0.0, 1.0], [-t, 0.0, -1.0], [-t, 0.0, 1.0],
+    ]
+    .map(norm)
+    .to_vec();
+    let mut f: Vec<[u32; 3]> = vec![
+        [0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8],
+        [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1],
+    ];
+    for _ in 0..level {
+        let mut mid = std::collections::HashMap::new();
+        let mut nf = Vec::new();
+        for [a, b, c] in f {
+            let mut m = |x: u32, y: u32| -> u32 {
+                *mid.entry((x.min(y), x.max(y))).or_insert_with(|| {
+                    let (p, q) = (v[x as usize], v[y as usize]);
+                    v.push(norm([(p[0] + q[0]) * 0.5, (p[1] + q[1]) * 0.5, (p[2] + q[2]) * 0.5]));
+                    v.len() as u32 - 1
+                })
+            };
+            let (ab, bc, ca) = (m(a, b), m(b, c), m(c, a));
+            nf.extend_from_slice(&[[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]);
+        }
+        f = nf;
+    }
+    Mesh { positions: v, triangles: f, ..Default::default() }
+}
+
+fn main() -> dimer::Result<()> {
+    let env_u32 = |k: &str, d: u32| std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
+    let res = env_u32("DIMER_BENCH_RES", 512);
+    let ss = env_u32("DIMER_BENCH_SS", 2);
+    let path = std::env::var("DIMER_BENCH_MESH")
+        .unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/meshes/shape_tower_holes/tower_holes.obj").into());
+    let (name, mut mesh) = match Mesh::load(&path) {
+        Ok(m) => (path.clone(), m),
+        Err(e) => {
+            eprintln!("({e}; using a level-6 icosphere)");
+            ("icosphere level 6".to_string(), icosphere(6))
+        }
+    };
+    mesh.normalize();
+    mesh.to_triplane_frame();
+    let ctx = Context::with_options(ContextOptions::default())?;
+    let gpu = GpuMesh::upload(&ctx, &mesh, NormalMode::Vertex)?;
+    let cams = ViewSet::Zero123pp.cameras();
+    let opts = GtOptions { res, ss, ..Default::default() };
+    // Warm-up: pipeline creation.
+    render_view(&gpu, &cams[0], &opts)?;
+    let mut best_all = f64::INFINITY;
+    let mut best_raster = f64::INFINITY;
+    for _ in 0..3 {
+        let t0 = Instant::now();
+        for c in &cams {
+            render_view(&gpu, c, &opts)?;
+        }
+        best_all = best_all.min(t0.elapsed().as_secs_f64());
+        let t0 = Instant::now();
+        for c in &cams {
+            let r = rasterize(&gpu, c, res)?;
+            r.ids.to_vec_u32()?;
+        }
+        best_raster = best_raster.min(t0.elapsed().as_secs_f64());
+    }
+    println!(
+        "render: {name} ({} triangles) on {}: 6 views at {res}² all passes (ss {ss}, raster {}²) {:.3} s ({:.1} ms/view); raster only at {res}²: {:.1} ms/view (best of 3)",
+        mesh.triangles.len(),
+        ctx.info().name,
+        res * ss,
+        best_all,
+        best_all * 1000.0 / 6.0,
+        best_raster * 1000.0 / 6.0
+    );
+    Ok(())
+}

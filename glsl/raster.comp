@@ -1,0 +1,186 @@
+#version 460
+//! variant raster_setup PASS_SETUP
+//! variant raster_tri PASS_TRI
+//! variant raster_resolve PASS_RESOLVE
+// Compute rasterizer (nvdiffrast-like output), see src/render/raster.rs.
+//
+// Every pixel's ray d = ((x+0.5)/S - 0.5)/f, (0.5 - (y+0.5)/S)/f, -1) in camera space (pixel
+// centres at +0.5, row 0 at the top). For a triangle (a, b, c) in camera space the weights
+// w_a = d.(b x c), w_b = d.(c x a), w_c = d.(a x b) are the unnormalised perspective-correct
+// barycentrics (homogeneous 2-D rasterization); the ray meets the triangle's plane at
+// z-depth t = det(a, b, c) / (w_a + w_b + w_c). Both orientations are rasterized (two-sided).
+// On a shared edge the two triangles' edge normals are exact negations (all products are
+// `precise`, no FMA contraction), so a pixel on the edge (w == 0) belongs to exactly one of them:
+// the one whose inward edge normal n satisfies n.x > 0 || (n.x == 0 && n.y > 0) (a top-left rule).
+// Near plane: samples with t < near are rejected per pixel, which is exact clipping at the near
+// plane; a triangle with all vertices in front of it gets its projected bounding box, one that
+// crosses it the whole screen, one entirely behind it none.
+//
+// setup:   per triangle -> 4 vec4: (n_a, det), (n_b, 0), (n_c, 0), bbox (x0, y0, x1, y1 as uint bits)
+// tri:     per triangle, loop over its bbox; pass 0: atomicMin(depth, t bits); pass 1: where the
+//          depth equals this triangle's, atomicMin(id, triangle) (ties -> lowest index).
+// resolve: per pixel -> id + 1 (0 = empty) in place, and (u, v, z-depth, distance) with
+//          u = lambda_0, v = lambda_1 (the hit is u*v0 + v*v1 + (1-u-v)*v2).
+#extension GL_GOOGLE_include_directive : require
+#include "common.glsl"
+
+layout(constant_id = 0) const uint WG = 64;
+layout(local_size_x_id = 0) in;
+
+#if defined(PASS_SETUP)
+layout(push_constant, scalar) uniform Push {
+    F32Buf pos;
+    U32Buf tris;
+    Vec4Buf setup;
+    uint ntri;
+    uint S;
+    float focal;
+    float near;
+    float w2c[12];   // rows of [R | t]
+} p;
+#else
+layout(push_constant, scalar) uniform Push {
+    Vec4Buf setup;
+    U32Buf depth;
+    U32Buf ids;
+    Vec4Buf bary;
+    uint ntri;
+    uint S;
+    float focal;
+    uint pass;
+} p;
+#endif
+
+vec3 xcross(vec3 a, vec3 b) {
+    precise vec3 r = vec3(a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x);
+    return r;
+}
+
+float xdot(vec3 a, vec3 b) {
+    precise float r = a.x * b.x + a.y * b.y + a.z * b.z;
+    return r;
+}
+
+vec3 pixel_dir(uint x, uint y, uint S, float focal) {
+    precise float fs = float(S);
+    precise float u = ((float(x) + 0.5) / fs - 0.5) / focal;
+    precise float v = (0.5 - (float(y) + 0.5) / fs) / focal;
+    return vec3(u, v, -1.0);
+}
+
+bool edge_in(float w, vec3 n) {
+    return w > 0.0 || (w == 0.0 && (n.x > 0.0 || (n.x == 0.0 && n.y > 0.0)));
+}
+
+#if defined(PASS_SETUP)
+vec3 to_cam(uint v) {
+    precise vec3 q = vec3(p.pos.v[3 * v], p.pos.v[3 * v + 1], p.pos.v[3 * v + 2]);
+    precise vec3 r;
+    r.x = p.w2c[0] * q.x + p.w2c[1] * q.y + p.w2c[2] * q.z + p.w2c[3];
+    r.y = p.w2c[4] * q.x + p.w2c[5] * q.y + p.w2c[6] * q.z + p.w2c[7];
+    r.z = p.w2c[8] * q.x + p.w2c[9] * q.y + p.w2c[10] * q.z + p.w2c[11];
+    return r;
+}
+
+void main() {
+    uint t = linear_id(WG);
+    if (t >= p.ntri) return;
+    vec3 a = to_cam(p.tris.v[3 * t]);
+    vec3 b = to_cam(p.tris.v[3 * t + 1]);
+    vec3 c = to_cam(p.tris.v[3 * t + 2]);
+    precise vec3 na = xcross(b, c);
+    precise vec3 nb = xcross(c, a);
+    precise vec3 nc = xcross(a, b);
+    precise float det = xdot(a, na);
+    // Bounding box in continuous pixel coordinates (pixel i's centre at i).
+    int S = int(p.S);
+    ivec4 box = ivec4(1, 1, 0, 0);   // empty
+    float za = -a.z, zb = -b.z, zc = -c.z;
+    if (za >= p.near && zb >= p.near && zc >= p.near) {
+        vec3 xs = vec3(a.x / za, b.x / zb, c.x / zc) * p.focal;
+        vec3 ys = vec3(a.y / za, b.y / zb, c.y / zc) * p.focal;
+        float fs = float(S);
+        float x0 = (min(xs.x, min(xs.y, xs.z)) + 0.5) * fs - 0.5;
+        float x1 = (max(xs.x, max(xs.y, xs.z)) + 0.5) * fs - 0.5;
+        float y0 = (0.5 - max(ys.x, max(ys.y, ys.z))) * fs - 0.5;
+        float y1 = (0.5 - min(ys.x, min(ys.y, ys.z))) * fs - 0.5;
+        // One pixel of slack: the exact inside test decides; the box only bounds the loop.
+        if (x1 >= -1.0 && y1 >= -1.0 && x0 <= fs && y0 <= fs) {
+            box = ivec4(max(int(floor(x0)) - 1, 0), max(int(floor(y0)) - 1, 0),
+                        min(int(ceil(x1)) + 1, S - 1), min(int(ceil(y1)) + 1, S - 1));
+        }
+    } else if (za >= p.near || zb >= p.near || zc >= p.near) {
+        box = ivec4(0, 0, S - 1, S - 1);
+    }
+    if (det == 0.0) box = ivec4(1, 1, 0, 0);   // degenerate or edge-on through the eye
+    p.setup.v[4 * t] = vec4(na, det);
+    p.setup.v[4 * t + 1] = vec4(nb, 0.0);
+    p.setup.v[4 * t + 2] = vec4(nc, 0.0);
+    p.setup.v[4 * t + 3] = intBitsToFloat(box);
+}
+#else
+
+// The sample test shared by pass 0, pass 1 and resolve: inside and in front of the near plane?
+// Returns t (z-depth) and the normalised barycentrics.
+bool sample_tri(uint t, uint x, uint y, out float depth, out vec3 lambda) {
+    vec4 s0 = p.setup.v[4 * t];
+    vec3 na = s0.xyz;
+    vec3 nb = p.setup.v[4 * t + 1].xyz;
+    vec3 nc = p.setup.v[4 * t + 2].xyz;
+    precise vec3 d = pixel_dir(x, y, p.S, p.focal);
+    precise float wa = xdot(na, d);
+    precise float wb = xdot(nb, d);
+    precise float wc = xdot(nc, d);
+    precise float total = wa + wb + wc;
+    depth = 0.0;
+    lambda = vec3(0.0);
+    if (total == 0.0) return false;
+    float sg = total > 0.0 ? 1.0 : -1.0;
+    if (!(edge_in(sg * wa, sg * na) && edge_in(sg * wb, sg * nb) && edge_in(sg * wc, sg * nc))) return false;
+    precise float z = s0.w / total;
+    depth = z;
+    lambda = vec3(wa, wb, wc) / total;
+    return z >= 0.1;   // the camera's near plane (Camera::projection)
+}
+
+#if defined(PASS_TRI)
+void main() {
+    uint t = linear_id(WG);
+    if (t >= p.ntri) return;
+    ivec4 box = floatBitsToInt(p.setup.v[4 * t + 3]);
+    for (int y = box.y; y <= box.w; ++y) {
+        for (int x = box.x; x <= box.z; ++x) {
+            float z;
+            vec3 l;
+            if (!sample_tri(t, uint(x), uint(y), z, l)) continue;
+            uint pix = uint(y) * p.S + uint(x);
+            uint bits = floatBitsToUint(z);
+            if (p.pass == 0u) {
+                atomicMin(p.depth.v[pix], bits);
+            } else if (p.depth.v[pix] == bits) {
+                atomicMin(p.ids.v[pix], t);
+            }
+        }
+    }
+}
+#else
+void main() {
+    uint i = linear_id(WG);
+    if (i >= p.S * p.S) return;
+    uint t = p.ids.v[i];
+    vec4 outv = vec4(0.0);
+    uint id = 0u;
+    if (t != 0xFFFFFFFFu) {
+        uint x = i % p.S, y = i / p.S;
+        float z;
+        vec3 l;
+        sample_tri(t, x, y, z, l);
+        vec3 d = pixel_dir(x, y, p.S, p.focal);
+        outv = vec4(l.x, l.y, z, z * length(d));
+        id = t + 1u;
+    }
+    p.ids.v[i] = id;
+    p.bary.v[i] = outv;
+}
+#endif
+#endif

@@ -1,0 +1,126 @@
+//! `dimer render MESH --views SET --res N --out DIR`: ground-truth renders of a mesh file.
+//!
+//! Transform applied to the file's vertices (documented in cameras.json too):
+//! 1. unless `--no-normalize`: DiMeR's normalisation, p ← (p − c)·s with c the AABB centre and
+//!    s = 2 / (longest AABB side), so the mesh spans [−1, 1] along its longest axis;
+//! 2. always: the file is read as DiMeR's exported OBJ/GLB frame (Y-up, the azimuth-0 camera on
+//!    −Z, §2.6) and converted to the triplane frame (Z-up) by `Mesh::to_triplane_frame`:
+//!    (x, y, z)_file ↦ (−z, x, y)_triplane. The cameras of the view set live in that frame.
+
+use crate::gpu::{Context, ContextOptions};
+use crate::mesh::{Mesh, Texture};
+use crate::render::camera::ViewSet;
+use crate::render::gt::{render_view, write_views, GtOptions, Provenance};
+use crate::render::raster::{GpuMesh, NormalMode};
+use anyhow::{anyhow, Context as _};
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct RenderArgs {
+    /// Mesh file (.obj; more formats as the mesh loaders grow).
+    pub mesh: PathBuf,
+    /// View set: demo4, zero123pp, eval8 or random:N[:SEED].
+    #[arg(long, default_value = "zero123pp")]
+    pub views: String,
+    /// Output resolution (square).
+    #[arg(long, default_value_t = 512)]
+    pub res: u32,
+    /// Output folder (created).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Keep the file's scale and position (skip DiMeR's [-1, 1] normalisation).
+    #[arg(long)]
+    pub no_normalize: bool,
+    /// Supersampling per axis for antialiasing (ss² samples a pixel, 1..=8).
+    #[arg(long, default_value_t = 2)]
+    pub ss: u32,
+    /// Shading normals: vertex (interpolated; the file's or area-weighted) or face (flat).
+    #[arg(long, default_value = "vertex")]
+    pub normals: String,
+    /// Base-colour texture (PNG/JPEG, sRGB) applied to every material, replacing the mesh's.
+    #[arg(long)]
+    pub texture: Option<PathBuf>,
+}
+
+pub fn load_texture(path: &std::path::Path) -> anyhow::Result<Texture> {
+    let img = image::open(path).with_context(|| format!("{}: cannot read the texture", path.display()))?.to_rgba8();
+    Ok(Texture { width: img.width(), height: img.height(), rgba8: img.into_raw() })
+}
+
+pub fn run(opts: ContextOptions, a: RenderArgs) -> anyhow::Result<()> {
+    let set = ViewSet::parse(&a.views)
+        .ok_or_else(|| anyhow!("--views `{}`: expected demo4, zero123pp, eval8 or random:N[:SEED] with N > 0", a.views))?;
+    let normals = match a.normals.as_str() {
+        "vertex" => NormalMode::Vertex,
+        "face" => NormalMode::Face,
+        s => return Err(anyhow!("--normals `{s}`: expected vertex or face")),
+    };
+    if a.res == 0 || a.res.saturating_mul(a.ss) > crate::render::raster::MAX_RES {
+        return Err(anyhow!("--res {} with --ss {}: res·ss must be in 1..={}", a.res, a.ss, crate::render::raster::MAX_RES));
+    }
+    if a.ss == 0 || a.ss > 8 {
+        return Err(anyhow!("--ss {}: expected 1..=8", a.ss));
+    }
+    let mut mesh = Mesh::load(&a.mesh)?;
+    if mesh.triangles.is_empty() {
+        return Err(anyhow!("{}: the mesh has no triangles", a.mesh.display()));
+    }
+    if let Some(t) = &a.texture {
+        let tex = load_texture(t)?;
+        if mesh.materials.is_empty() {
+            mesh.materials.push(Default::default());
+        }
+        for m in &mut mesh.materials {
+            m.base_color_texture = Some(tex.clone());
+        }
+    }
+    let (center, scale) = if a.no_normalize {
+        (None, None)
+    } else {
+        let (c, s) = mesh.normalize();
+        (Some(c), Some(s))
+    };
+    mesh.to_triplane_frame();
+    let transform = format!(
+        "{}file frame = DiMeR's exported OBJ frame (Y-up, azimuth-0 camera on -Z) -> triplane frame (Z-up): (x, y, z) -> (-z, x, y)",
+        if a.no_normalize { "" } else { "p <- (p - normalize_center) * normalize_scale (AABB centre, longest side to [-1, 1]); then " }
+    );
+    let ctx = Context::with_options(opts)?;
+    let gpu = GpuMesh::upload(&ctx, &mesh, normals)?;
+    let gt = GtOptions { res: a.res, ss: a.ss, ..Default::default() };
+    let cams = set.cameras();
+    let bar = indicatif::ProgressBar::new(cams.len() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} views ({elapsed})")
+            .map_err(|e| anyhow!("progress template: {e}"))?
+            .progress_chars("=> "),
+    );
+    bar.set_message("rendering");
+    let t0 = std::time::Instant::now();
+    let mut views = Vec::with_capacity(cams.len());
+    for c in &cams {
+        views.push(render_view(&gpu, c, &gt)?);
+        bar.inc(1);
+    }
+    let render_s = t0.elapsed().as_secs_f64();
+    bar.set_message("writing");
+    let prov = Provenance { mesh: a.mesh.display().to_string(), transform, normalize_center: center, normalize_scale: scale };
+    let files = write_views(&a.out, &views, &gt, &prov)?;
+    bar.finish_and_clear();
+    let msgs = ctx.validation_messages();
+    if !msgs.is_empty() {
+        return Err(anyhow!("{} Vulkan validation message(s):\n{}", msgs.len(), msgs.join("\n")));
+    }
+    println!(
+        "rendered {} views of {} ({} triangles) at {}² (ss {}) in {:.2} s; wrote {} files to {}",
+        views.len(),
+        a.mesh.display(),
+        mesh.triangles.len(),
+        a.res,
+        a.ss,
+        render_s,
+        files.len(),
+        a.out.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,479 @@
+//! Ground-truth renders, as DiMeR's training/visualisation renders (dimer-architecture.md §4.3,
+//! §5.1): world-space and local (Lotus) normal maps, depth (Euclidean distance and z-depth), an
+//! antialiased mask, unlit albedo and a simple lit image, composited over a white background.
+//!
+//! Pipeline per view: `rasterize` at `res·ss` (the shared first pass) → `glsl/gt_shade.comp`
+//! shades every sample and box-filters each `ss×ss` block to one output pixel. Antialiasing is
+//! plain supersampling: the mask is the covered fraction of the ss² samples; colours and
+//! normals are averaged over the covered samples and composited over white with that mask
+//! (`mask·value + (1 − mask)·1`), as nvdiffrast's antialias + `lerp(background, ·, mask)`.
+//! Depth is averaged over covered samples too (foreground only, 0 on the background).
+//!
+//! Frames: the mesh and cameras are in the triplane frame (Z-up, `Camera`). World normal maps
+//! are written in the official render frame `(y_t, z_t, x_t)` encoded `(n + 1)/2`, as DiMeR's
+//! `gb_normal`; local normals are `n_l = diag(−1,1,1)·R_w2c·n`, encoded `(n_l + 1)/2`. Normals
+//! are two-sided: flipped to face the camera. Lit = albedo · (a + (1 − a)·max(n·l, 0)) with a
+//! headlight l (towards the camera) and ambient a = `GtOptions::ambient`. Colour is computed in
+//! linear space and stored sRGB-encoded in 8-bit images (linear in EXR).
+
+use super::camera::{triplane_to_render, Camera};
+use super::raster::{rasterize, w2c_rows, GpuMesh};
+use super::texture::{linear_to_srgb, to_u8};
+use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::tensor::{DType, Tensor};
+use crate::{Error, Result};
+use glam::Vec3;
+use std::path::{Path, PathBuf};
+
+/// Render settings.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GtOptions {
+    /// Output side in pixels.
+    pub res: u32,
+    /// Supersampling factor per axis (ss² samples a pixel); 1 disables antialiasing.
+    pub ss: u32,
+    /// Ambient term of the lit image.
+    pub ambient: f32,
+}
+
+impl Default for GtOptions {
+    fn default() -> Self {
+        GtOptions { res: 512, ss: 2, ambient: 0.25 }
+    }
+}
+
+/// Channels per pixel of `GtView::data` (the layout of glsl/gt_shade.comp).
+pub const CHANNELS: usize = 16;
+
+/// One rendered view: float maps, not composited.
+#[derive(Clone, Debug)]
+pub struct GtView {
+    pub camera: Camera,
+    pub res: u32,
+    /// [res, res, 16]: mask, world normal (triplane frame) ×3, local normal ×3, albedo ×3,
+    /// lit ×3, distance, z-depth, covered sample count.
+    pub data: Vec<f32>,
+}
+
+/// The passes written as images.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Pass {
+    Lit,
+    Albedo,
+    NormalWorld,
+    NormalLocal,
+    Mask,
+    Depth,
+    ZDepth,
+}
+
+impl Pass {
+    pub const ALL: [Pass; 7] = [Pass::Lit, Pass::Albedo, Pass::NormalWorld, Pass::NormalLocal, Pass::Mask, Pass::Depth, Pass::ZDepth];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Pass::Lit => "rgb",
+            Pass::Albedo => "albedo",
+            Pass::NormalWorld => "normal_world",
+            Pass::NormalLocal => "normal_local",
+            Pass::Mask => "mask",
+            Pass::Depth => "depth",
+            Pass::ZDepth => "zdepth",
+        }
+    }
+}
+
+impl GtView {
+    fn px(&self, i: usize) -> &[f32] {
+        &self.data[i * CHANNELS..(i + 1) * CHANNELS]
+    }
+    pub fn mask(&self, i: usize) -> f32 {
+        self.px(i)[0]
+    }
+    /// Unit world normal in the triplane frame (zero on the background).
+    pub fn normal_world(&self, i: usize) -> Vec3 {
+        let p = self.px(i);
+        Vec3::new(p[1], p[2], p[3])
+    }
+    /// World normal in the official render frame (y_t, z_t, x_t).
+    pub fn normal_render(&self, i: usize) -> Vec3 {
+        triplane_to_render(self.normal_world(i))
+    }
+    pub fn normal_local(&self, i: usize) -> Vec3 {
+        let p = self.px(i);
+        Vec3::new(p[4], p[5], p[6])
+    }
+    pub fn albedo(&self, i: usize) -> Vec3 {
+        let p = self.px(i);
+        Vec3::new(p[7], p[8], p[9])
+    }
+    pub fn lit(&self, i: usize) -> Vec3 {
+        let p = self.px(i);
+        Vec3::new(p[10], p[11], p[12])
+    }
+    pub fn distance(&self, i: usize) -> f32 {
+        self.px(i)[13]
+    }
+    pub fn zdepth(&self, i: usize) -> f32 {
+        self.px(i)[14]
+    }
+
+    /// The composited 8-bit RGB image of a colour or normal pass (white background), or the
+    /// mask replicated to RGB; depth passes give a visualisation (near bright, far dark).
+    pub fn rgb8(&self, pass: Pass) -> Vec<u8> {
+        let n = (self.res * self.res) as usize;
+        let mut out = Vec::with_capacity(n * 3);
+        let (lo, hi) = self.depth_range(pass);
+        for i in 0..n {
+            let m = self.mask(i);
+            let v: Vec3 = match pass {
+                Pass::Lit => self.lit(i).to_array().map(linear_to_srgb).into(),
+                Pass::Albedo => self.albedo(i).to_array().map(linear_to_srgb).into(),
+                Pass::NormalWorld => (self.normal_render(i) + Vec3::ONE) * 0.5,
+                Pass::NormalLocal => (self.normal_local(i) + Vec3::ONE) * 0.5,
+                Pass::Mask => Vec3::ONE,
+                Pass::Depth | Pass::ZDepth => {
+                    let d = if pass == Pass::Depth { self.distance(i) } else { self.zdepth(i) };
+                    let t = if hi > lo { ((d - lo) / (hi - lo)).clamp(0.0, 1.0) } else { 0.0 };
+                    Vec3::splat(0.9 - 0.8 * t)
+                }
+            };
+            let c = if pass == Pass::Mask { Vec3::splat(m) } else { v * m + Vec3::splat(1.0 - m) };
+            out.extend_from_slice(&[to_u8(c.x), to_u8(c.y), to_u8(c.z)]);
+        }
+        out
+    }
+
+    fn depth_range(&self, pass: Pass) -> (f32, f32) {
+        let n = (self.res * self.res) as usize;
+        let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+        for i in 0..n {
+            if self.mask(i) > 0.0 {
+                let d = if pass == Pass::ZDepth { self.zdepth(i) } else { self.distance(i) };
+                lo = lo.min(d);
+                hi = hi.max(d);
+            }
+        }
+        (lo, hi)
+    }
+
+    /// 16-bit depth (Euclidean distance or z-depth): value = round(depth / scale), 0 on the
+    /// background; the scale is 1e-4 (so 6.5535 at most) unless the depth is larger, then
+    /// max/65535. Returns (pixels, scale).
+    pub fn depth16(&self, pass: Pass) -> (Vec<u16>, f32) {
+        let n = (self.res * self.res) as usize;
+        let get = |i: usize| if pass == Pass::ZDepth { self.zdepth(i) } else { self.distance(i) };
+        let max = (0..n).filter(|&i| self.mask(i) > 0.0).map(get).fold(0.0f32, f32::max);
+        let scale = if max <= 6.5535 { 1e-4 } else { max / 65535.0 };
+        let px = (0..n).map(|i| if self.mask(i) > 0.0 { (get(i) / scale).round().clamp(1.0, 65535.0) as u16 } else { 0 }).collect();
+        (px, scale)
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct ShadePush {
+    ids: u64,
+    bary: u64,
+    pos: u64,
+    tris: u64,
+    nrm: u64,
+    uv: u64,
+    col: u64,
+    tmat: u64,
+    mats: u64,
+    texels: u64,
+    cam: u64,
+    out: u64,
+    r: u32,
+    ss: u32,
+    flags: u32,
+    ambient: f32,
+}
+
+/// Renders one view of `mesh` (triplane frame) from `cam`.
+pub fn render_view(mesh: &GpuMesh, cam: &Camera, opts: &GtOptions) -> Result<GtView> {
+    if opts.ss == 0 || opts.ss > 8 {
+        return Err(Error::invalid("render_view", format!("supersampling {} is outside 1..=8", opts.ss)));
+    }
+    if opts.res == 0 {
+        return Err(Error::invalid("render_view", "resolution 0"));
+    }
+    let s = opts.res.checked_mul(opts.ss).ok_or_else(|| Error::invalid("render_view", "resolution overflow"))?;
+    let raster = rasterize(mesh, cam, s)?;
+    let ctx = mesh.ctx();
+    let mut camv = w2c_rows(cam).to_vec();
+    camv.extend_from_slice(&cam.position().to_array());
+    camv.push(0.0);
+    let camt = Tensor::from_f32(ctx, &camv, camv.len())?;
+    let npix = opts.res as usize * opts.res as usize;
+    let out = Tensor::empty(ctx, vec![npix, CHANNELS], DType::F32)?;
+    let mut flags = 16u32;
+    let mut reads = vec![
+        raster.ids.buffer(),
+        raster.bary.buffer(),
+        mesh.positions.buffer(),
+        mesh.triangles.buffer(),
+        mesh.materials.buffer(),
+        mesh.texels.buffer(),
+        camt.buffer(),
+    ];
+    let mut addr = |t: &Option<Tensor>, bit: u32, reads: &mut Vec<_>| -> u64 {
+        match t {
+            Some(t) => {
+                flags |= bit;
+                reads.push(t.buffer().clone());
+                t.addr()
+            }
+            None => 0,
+        }
+    };
+    let mut extra = Vec::new();
+    let nrm = addr(&mesh.normals, 1, &mut extra);
+    let uv = addr(&mesh.uvs, 2, &mut extra);
+    let col = addr(&mesh.colors, 4, &mut extra);
+    let tmat = addr(&mesh.triangle_material, 8, &mut extra);
+    reads.extend(extra.iter());
+    let p = ShadePush {
+        ids: raster.ids.addr(),
+        bary: raster.bary.addr(),
+        pos: mesh.positions.addr(),
+        tris: mesh.triangles.addr(),
+        nrm,
+        uv,
+        col,
+        tmat,
+        mats: mesh.materials.addr(),
+        texels: mesh.texels.addr(),
+        cam: camt.addr(),
+        out: out.addr(),
+        r: opts.res,
+        ss: opts.ss,
+        flags,
+        ambient: opts.ambient,
+    };
+    ctx.dispatch(&Kernel {
+        shader: Shader::GtShade,
+        spec: &[64],
+        push: bytemuck::bytes_of(&p),
+        groups: grid_1d(npix as u64, 64),
+        reads: &reads,
+        writes: &[out.buffer()],
+        flops: 0,
+    })?;
+    let data = out.to_vec_f32()?;
+    Ok(GtView { camera: *cam, res: opts.res, data })
+}
+
+/// Writes `bytes` to `path` atomically: a temporary file in the same folder, then a rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = tmp_path(path);
+    std::fs::write(&tmp, bytes).map_err(|e| Error::Io { path: tmp.clone(), source: e })?;
+    std::fs::rename(&tmp, path).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        Error::Io { path: path.into(), source: e }
+    })
+}
+
+fn tmp_path(path: &Path) -> PathBuf {
+    let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+    path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
+}
+
+fn png_bytes(path: &Path, w: u32, h: u32, data: &[u8], color: image::ExtendedColorType) -> Result<Vec<u8>> {
+    use image::ImageEncoder;
+    let mut buf = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut buf)
+        .write_image(data, w, h, color)
+        .map_err(|e| Error::Format { path: path.into(), msg: format!("PNG encoding: {e}") })?;
+    Ok(buf)
+}
+
+/// Writes an 8-bit RGB PNG atomically.
+pub fn write_png_rgb8(path: &Path, w: u32, h: u32, rgb: &[u8]) -> Result<()> {
+    let b = png_bytes(path, w, h, rgb, image::ExtendedColorType::Rgb8)?;
+    write_atomic(path, &b)
+}
+
+/// Writes an 8-bit grey PNG atomically.
+pub fn write_png_gray8(path: &Path, w: u32, h: u32, g: &[u8]) -> Result<()> {
+    let b = png_bytes(path, w, h, g, image::ExtendedColorType::L8)?;
+    write_atomic(path, &b)
+}
+
+/// Writes a 16-bit grey PNG atomically (PNG stores big-endian samples; the encoder takes native).
+pub fn write_png_gray16(path: &Path, w: u32, h: u32, g: &[u16]) -> Result<()> {
+    let b = png_bytes(path, w, h, bytemuck::cast_slice(g), image::ExtendedColorType::L16)?;
+    write_atomic(path, &b)
+}
+
+/// Writes one float32 EXR with every map of the view as a named channel: `mask`,
+/// `normal_world.{X,Y,Z}` (render frame, raw [−1,1]), `normal_local.{X,Y,Z}`, `albedo.{R,G,B}`
+/// and `rgb.{R,G,B}` (linear, not composited), `depth` (Euclidean) and `zdepth`; 0 on the
+/// background.
+pub fn write_exr(path: &Path, v: &GtView) -> crate::Result<()> {
+    use exr::prelude::{AnyChannel, AnyChannels, Encoding, FlatSamples, Image, Layer, LayerAttributes, SmallVec, WritableImage};
+    let n = (v.res * v.res) as usize;
+    let ch = |name: &str, f: &dyn Fn(usize) -> f32| AnyChannel::new(name, FlatSamples::F32((0..n).map(f).collect()));
+    let chans = vec![
+        ch("mask", &|i| v.mask(i)),
+        ch("normal_world.X", &|i| v.normal_render(i).x),
+        ch("normal_world.Y", &|i| v.normal_render(i).y),
+        ch("normal_world.Z", &|i| v.normal_render(i).z),
+        ch("normal_local.X", &|i| v.normal_local(i).x),
+        ch("normal_local.Y", &|i| v.normal_local(i).y),
+        ch("normal_local.Z", &|i| v.normal_local(i).z),
+        ch("albedo.R", &|i| v.albedo(i).x),
+        ch("albedo.G", &|i| v.albedo(i).y),
+        ch("albedo.B", &|i| v.albedo(i).z),
+        ch("rgb.R", &|i| v.lit(i).x),
+        ch("rgb.G", &|i| v.lit(i).y),
+        ch("rgb.B", &|i| v.lit(i).z),
+        ch("depth", &|i| v.distance(i)),
+        ch("zdepth", &|i| v.zdepth(i)),
+    ];
+    let layer = Layer::new(
+        (v.res as usize, v.res as usize),
+        LayerAttributes::named("dimer-gt"),
+        Encoding::FAST_LOSSLESS,
+        AnyChannels::sort(SmallVec::from_vec(chans)),
+    );
+    let tmp = tmp_path(path);
+    Image::from_layer(layer)
+        .write()
+        .to_file(&tmp)
+        .map_err(|e| Error::Format { path: path.into(), msg: format!("EXR writing: {e}") })?;
+    std::fs::rename(&tmp, path).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        Error::Io { path: path.into(), source: e }
+    })
+}
+
+/// The contact sheet: one row per view, one column per pass (rgb, albedo, normal_world,
+/// normal_local, mask, depth), each tile box-downsampled to at most `tile` pixels, 4-px gaps.
+pub fn contact_sheet(views: &[GtView], tile: u32) -> (u32, u32, Vec<u8>) {
+    let cols = [Pass::Lit, Pass::Albedo, Pass::NormalWorld, Pass::NormalLocal, Pass::Mask, Pass::Depth];
+    let res = views.first().map_or(1, |v| v.res);
+    let f = res.div_ceil(tile.max(1)).max(1);
+    let t = res / f;
+    let gap = 4u32;
+    let w = cols.len() as u32 * (t + gap) + gap;
+    let h = views.len() as u32 * (t + gap) + gap;
+    let mut img = vec![128u8; (w * h * 3) as usize];
+    for (r, v) in views.iter().enumerate() {
+        for (c, &pass) in cols.iter().enumerate() {
+            let src = v.rgb8(pass);
+            let (ox, oy) = (gap + c as u32 * (t + gap), gap + r as u32 * (t + gap));
+            for y in 0..t {
+                for x in 0..t {
+                    let mut acc = [0u32; 3];
+                    for sy in 0..f {
+                        for sx in 0..f {
+                            let i = (((y * f + sy) * res + x * f + sx) * 3) as usize;
+                            for k in 0..3 {
+                                acc[k] += src[i + k] as u32;
+                            }
+                        }
+                    }
+                    let o = (((oy + y) * w + ox + x) * 3) as usize;
+                    for k in 0..3 {
+                        img[o + k] = ((acc[k] + f * f / 2) / (f * f)) as u8;
+                    }
+                }
+            }
+        }
+    }
+    (w, h, img)
+}
+
+fn mat_json(m: glam::Mat4) -> String {
+    let rows: Vec<String> = (0..4)
+        .map(|r| format!("[{}]", (0..4).map(|c| fmt_f(m.col(c)[r])).collect::<Vec<_>>().join(", ")))
+        .collect();
+    format!("[{}]", rows.join(", "))
+}
+
+fn fmt_f(x: f32) -> String {
+    if x == 0.0 {
+        "0.0".into()
+    } else {
+        format!("{x:?}")
+    }
+}
+
+/// What `write_views` records about how the mesh was prepared (goes into cameras.json).
+#[derive(Clone, Debug, Default)]
+pub struct Provenance {
+    pub mesh: String,
+    pub transform: String,
+    pub normalize_center: Option<[f32; 3]>,
+    pub normalize_scale: Option<f32>,
+}
+
+/// Writes every view's files into `dir` (created if needed), `cameras.json` and
+/// `contact_sheet.png`. Per view `i`: `view_{i:02}_{rgb,albedo,normal_world,normal_local}.png`
+/// (8-bit RGB, white background), `view_{i:02}_mask.png` (8-bit grey), `view_{i:02}_{depth,
+/// zdepth}.png` (16-bit grey, see `GtView::depth16`) and `view_{i:02}.exr`. Returns the paths.
+pub fn write_views(dir: &Path, views: &[GtView], opts: &GtOptions, prov: &Provenance) -> Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::Io { path: dir.into(), source: e })?;
+    let mut written = Vec::new();
+    let mut cams = Vec::new();
+    for (i, v) in views.iter().enumerate() {
+        let r = v.res;
+        let stem = format!("view_{i:02}");
+        for pass in [Pass::Lit, Pass::Albedo, Pass::NormalWorld, Pass::NormalLocal] {
+            let p = dir.join(format!("{stem}_{}.png", pass.name()));
+            write_png_rgb8(&p, r, r, &v.rgb8(pass))?;
+            written.push(p);
+        }
+        let mask: Vec<u8> = (0..(r * r) as usize).map(|k| to_u8(v.mask(k))).collect();
+        let p = dir.join(format!("{stem}_mask.png"));
+        write_png_gray8(&p, r, r, &mask)?;
+        written.push(p);
+        let mut scales = Vec::new();
+        for pass in [Pass::Depth, Pass::ZDepth] {
+            let (d, scale) = v.depth16(pass);
+            let p = dir.join(format!("{stem}_{}.png", pass.name()));
+            write_png_gray16(&p, r, r, &d)?;
+            written.push(p);
+            scales.push(scale);
+        }
+        let p = dir.join(format!("{stem}.exr"));
+        write_exr(&p, v)?;
+        written.push(p);
+        let c = &v.camera;
+        let emb: Vec<String> = c.embedding().iter().map(|&x| fmt_f(x)).collect();
+        cams.push(format!(
+            "    {{\"index\": {i}, \"name\": \"{stem}\", \"azimuth_deg\": {}, \"elevation_deg\": {}, \"radius\": {}, \"fov_deg\": {},\n     \"embedding\": [{}],\n     \"c2w\": {},\n     \"w2c\": {},\n     \"projection\": {},\n     \"depth_png_scale\": {}, \"zdepth_png_scale\": {}}}",
+            fmt_f(c.azimuth_deg),
+            fmt_f(c.elevation_deg),
+            fmt_f(c.radius),
+            fmt_f(c.fov_deg),
+            emb.join(", "),
+            mat_json(c.c2w),
+            mat_json(c.w2c()),
+            mat_json(c.projection()),
+            fmt_f(scales[0]),
+            fmt_f(scales[1]),
+        ));
+    }
+    let js = |s: &str| serde_json::to_string(s).unwrap_or_else(|_| "\"\"".into());
+    let json = format!(
+        "{{\n  \"mesh\": {},\n  \"transform\": {},\n  \"normalize_center\": {},\n  \"normalize_scale\": {},\n  \"resolution\": {},\n  \"supersampling\": {},\n  \"world_frame\": \"triplane (Z-up); cameras are OpenGL (x right, y up, z backward)\",\n  \"normal_world_frame\": \"render frame (y_t, z_t, x_t), encoded (n+1)/2, white background\",\n  \"normal_local\": \"n_l = diag(-1,1,1) R_w2c n, encoded (n_l+1)/2\",\n  \"depth\": \"depth = Euclidean distance to the camera centre, zdepth = camera-space depth; PNG value * scale, 0 = background\",\n  \"matrices\": \"row-major 4x4; projection is OpenGL (near 0.1, far 1000)\",\n  \"views\": [\n{}\n  ]\n}}\n",
+        js(&prov.mesh),
+        js(&prov.transform),
+        prov.normalize_center.map_or("null".into(), |c| format!("[{}, {}, {}]", fmt_f(c[0]), fmt_f(c[1]), fmt_f(c[2]))),
+        prov.normalize_scale.map_or("null".into(), fmt_f),
+        opts.res,
+        opts.ss,
+        cams.join(",\n")
+    );
+    let p = dir.join("cameras.json");
+    write_atomic(&p, json.as_bytes())?;
+    written.push(p);
+    let (w, h, sheet) = contact_sheet(views, 256);
+    let p = dir.join("contact_sheet.png");
+    write_png_rgb8(&p, w, h, &sheet)?;
+    written.push(p);
+    Ok(written)
+}

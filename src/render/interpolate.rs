@@ -1,0 +1,52 @@
+//! Attribute interpolation over a `Raster` (nvdiffrast's `interpolate`, forward):
+//! `out[pixel] = u·attr[v0] + v·attr[v1] + (1−u−v)·attr[v2]` for the pixel's triangle, zeros
+//! where the pixel is empty. The barycentrics are perspective-correct, so interpolating
+//! positions gives the exact ray–triangle hit point.
+
+use super::raster::{GpuMesh, Raster};
+use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::tensor::{DType, Tensor};
+use crate::{Error, Result};
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Push {
+    attr: u64,
+    tris: u64,
+    ids: u64,
+    bary: u64,
+    out: u64,
+    npix: u32,
+    c: u32,
+}
+
+/// attr: [V, C] f32 per vertex of `mesh` → [res, res, C].
+pub fn interpolate(mesh: &GpuMesh, raster: &Raster, attr: &Tensor) -> Result<Tensor> {
+    attr.expect_dtype("interpolate", DType::F32)?;
+    let d = attr.dims();
+    if d.len() != 2 || d[0] != mesh.num_vertices || d[1] == 0 {
+        return Err(Error::Shape { op: "interpolate", expected: format!("[{}, C]", mesh.num_vertices), got: d.to_vec() });
+    }
+    let c = d[1];
+    let r = raster.res as usize;
+    let out = Tensor::empty(&mesh.ctx, vec![r, r, c], DType::F32)?;
+    let p = Push {
+        attr: attr.addr(),
+        tris: mesh.triangles.addr(),
+        ids: raster.ids.addr(),
+        bary: raster.bary.addr(),
+        out: out.addr(),
+        npix: (r * r) as u32,
+        c: c as u32,
+    };
+    mesh.ctx.dispatch(&Kernel {
+        shader: Shader::Interpolate,
+        spec: &[256],
+        push: bytemuck::bytes_of(&p),
+        groups: grid_1d((r * r) as u64, 256),
+        reads: &[attr.buffer(), mesh.triangles.buffer(), raster.ids.buffer(), raster.bary.buffer()],
+        writes: &[out.buffer()],
+        flops: 0,
+    })?;
+    Ok(out)
+}

@@ -1,0 +1,273 @@
+//! The compute rasterizer: per pixel the triangle id (+1, 0 = empty), perspective-correct
+//! barycentrics and depth, nvdiffrast-style. This is the shared first pass: ground-truth
+//! shading (`gt`) and the differentiable renderer build on its output.
+//!
+//! Method (`glsl/raster.comp`): a setup kernel transforms every triangle to camera space and
+//! stores its three edge normals (b×c, c×a, a×b), det(a,b,c) and a pixel bounding box. A
+//! per-triangle kernel then loops over the box twice: pass 0 takes `atomicMin` of the z-depth
+//! bits (positive floats order like their bit patterns), pass 1 writes the triangle index with
+//! `atomicMin` where its depth equals the stored one (ties between coplanar duplicates → the
+//! lowest index). A per-pixel resolve recomputes the barycentrics of the winning triangle.
+//!
+//! Conventions: pixel centres at +0.5, row 0 at the top (as `Camera::ray`); the pixel ray is
+//! `d = ((x+.5)/S − .5)/f, (.5 − (y+.5)/S)/f, −1)` in camera space; both triangle
+//! orientations are rasterized; pixels exactly on a shared edge go to exactly one triangle (a
+//! top-left rule on the edge's inward normal, exact because the edge functions are computed
+//! without FMA contraction); samples nearer than the camera's near plane (0.1) are discarded
+//! per pixel, which is exact near-plane clipping. `bary = (u, v, z, dist)`: the hit is
+//! `u·v0 + v·v1 + (1−u−v)·v2`, z is the camera-space depth (along −z) and dist the Euclidean
+//! distance from the camera centre.
+
+use super::camera::Camera;
+use super::texture::pack_materials;
+use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::mesh::Mesh;
+use crate::tensor::{DType, Tensor};
+use crate::{Context, Error, Result};
+
+/// Largest raster side (the depth, id and barycentric buffers are 24 bytes a pixel).
+pub const MAX_RES: u32 = 8192;
+
+/// Which normal the shading uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NormalMode {
+    /// Geometric face normals (flat).
+    Face,
+    /// Interpolated vertex normals: the mesh's own, or, when it has none, area-weighted face
+    /// normals splatted to vertices (nvdiffrec's `auto_normals`; a degenerate one → +Z).
+    Vertex,
+}
+
+/// A mesh on the device, in the frame it is rendered in (the triplane frame for `Camera`s).
+pub struct GpuMesh {
+    pub(crate) ctx: Context,
+    pub positions: Tensor,
+    pub triangles: Tensor,
+    pub normals: Option<Tensor>,
+    pub uvs: Option<Tensor>,
+    pub colors: Option<Tensor>,
+    pub triangle_material: Option<Tensor>,
+    pub materials: Tensor,
+    pub texels: Tensor,
+    pub num_vertices: usize,
+    pub num_triangles: usize,
+}
+
+/// Area-weighted vertex normals (nvdiffrec `auto_normals`).
+pub fn auto_normals(mesh: &Mesh) -> Vec<[f32; 3]> {
+    let mut acc = vec![[0.0f64; 3]; mesh.positions.len()];
+    for t in &mesh.triangles {
+        let [a, b, c] = t.map(|i| mesh.positions[i as usize].map(|x| x as f64));
+        let u = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+        let v = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
+        let n = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+        for &i in t {
+            for k in 0..3 {
+                acc[i as usize][k] += n[k];
+            }
+        }
+    }
+    acc.iter()
+        .map(|n| {
+            let l = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+            if l > 1e-20 {
+                [(n[0] / l) as f32, (n[1] / l) as f32, (n[2] / l) as f32]
+            } else {
+                [0.0, 0.0, 1.0]
+            }
+        })
+        .collect()
+}
+
+impl GpuMesh {
+    /// Uploads positions, triangles and the shading attributes. The mesh must be valid
+    /// (`Mesh::validate`); an empty mesh is allowed and renders nothing.
+    pub fn upload(ctx: &Context, mesh: &Mesh, normals: NormalMode) -> Result<GpuMesh> {
+        let nv = mesh.positions.len();
+        let nt = mesh.triangles.len();
+        if let Some(t) = mesh.triangles.iter().find(|t| t.iter().any(|&i| i as usize >= nv)) {
+            return Err(Error::invalid("GpuMesh::upload", format!("triangle {t:?} indexes past the {nv} vertices")));
+        }
+        if nv > (u32::MAX / 4) as usize || nt > (u32::MAX / 4) as usize {
+            return Err(Error::invalid("GpuMesh::upload", format!("{nv} vertices / {nt} triangles is too many")));
+        }
+        let flat = |v: &[[f32; 3]]| -> Vec<f32> { v.iter().flatten().copied().collect() };
+        let pos = if nv == 0 { vec![0.0; 3] } else { flat(&mesh.positions) };
+        let tris: Vec<u32> = if nt == 0 { vec![0; 3] } else { mesh.triangles.iter().flatten().copied().collect() };
+        let positions = Tensor::from_f32(ctx, &pos, vec![pos.len() / 3, 3])?;
+        let triangles = Tensor::from_u32(ctx, &tris, vec![tris.len() / 3, 3])?;
+        let normals = match normals {
+            NormalMode::Face => None,
+            NormalMode::Vertex if nv == 0 => None,
+            NormalMode::Vertex => {
+                let n = match &mesh.normals {
+                    Some(n) => n.clone(),
+                    None => auto_normals(mesh),
+                };
+                Some(Tensor::from_f32(ctx, &flat(&n), vec![nv, 3])?)
+            }
+        };
+        let uvs = match &mesh.uvs {
+            Some(uv) if nv > 0 => {
+                let d: Vec<f32> = uv.iter().flatten().copied().collect();
+                Some(Tensor::from_f32(ctx, &d, vec![nv, 2])?)
+            }
+            _ => None,
+        };
+        let colors = match &mesh.colors {
+            Some(c) if nv > 0 => {
+                let d: Vec<f32> = c.iter().flatten().copied().collect();
+                Some(Tensor::from_f32(ctx, &d, vec![nv, 4])?)
+            }
+            _ => None,
+        };
+        let triangle_material = if !mesh.triangle_material.is_empty() && nt > 0 {
+            let nm = mesh.materials.len().max(1) as u32;
+            if let Some(m) = mesh.triangle_material.iter().find(|&&m| m >= nm) {
+                return Err(Error::invalid("GpuMesh::upload", format!("material index {m} past the {nm} materials")));
+            }
+            Some(Tensor::from_u32(ctx, &mesh.triangle_material, nt)?)
+        } else {
+            None
+        };
+        let table = pack_materials(mesh);
+        let materials = Tensor::from_f32(ctx, &table.records, table.records.len())?;
+        let texels = Tensor::from_u32(ctx, &table.texels, table.texels.len())?;
+        Ok(GpuMesh {
+            ctx: ctx.clone(),
+            positions,
+            triangles,
+            normals,
+            uvs,
+            colors,
+            triangle_material,
+            materials,
+            texels,
+            num_vertices: nv,
+            num_triangles: nt,
+        })
+    }
+
+    pub fn ctx(&self) -> &Context {
+        &self.ctx
+    }
+}
+
+/// The rasterizer's output at `res`² pixels.
+pub struct Raster {
+    pub res: u32,
+    /// [res, res] u32: triangle index + 1, 0 where no triangle covers the pixel centre.
+    pub ids: Tensor,
+    /// [res, res, 4] f32: (u, v, z-depth, Euclidean distance); zeros where empty.
+    pub bary: Tensor,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct SetupPush {
+    pos: u64,
+    tris: u64,
+    setup: u64,
+    ntri: u32,
+    s: u32,
+    focal: f32,
+    near: f32,
+    w2c: [f32; 12],
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct TriPush {
+    setup: u64,
+    depth: u64,
+    ids: u64,
+    bary: u64,
+    ntri: u32,
+    s: u32,
+    focal: f32,
+    pass: u32,
+}
+
+/// Camera-space near plane, as `Camera::projection`.
+pub const NEAR: f32 = 0.1;
+
+/// Rows of the 3×4 world-to-camera matrix.
+pub(crate) fn w2c_rows(cam: &Camera) -> [f32; 12] {
+    let m = cam.w2c();
+    let mut r = [0.0; 12];
+    for row in 0..3 {
+        for col in 0..4 {
+            r[row * 4 + col] = m.col(col)[row];
+        }
+    }
+    r
+}
+
+/// Rasterizes `mesh` (world = the camera's frame) from `cam` at `res`² pixels.
+pub fn rasterize(mesh: &GpuMesh, cam: &Camera, res: u32) -> Result<Raster> {
+    if res == 0 || res > MAX_RES {
+        return Err(Error::invalid("rasterize", format!("resolution {res} is outside 1..={MAX_RES}")));
+    }
+    if !(cam.fov_deg > 0.0 && cam.fov_deg < 180.0) {
+        return Err(Error::invalid("rasterize", format!("field of view {}° is outside (0, 180)", cam.fov_deg)));
+    }
+    let ctx = &mesh.ctx;
+    let npix = res as usize * res as usize;
+    let nt = mesh.num_triangles as u32;
+    let setup = Tensor::empty(ctx, vec![(nt as usize).max(1), 16], DType::F32)?;
+    let depth = Tensor::empty(ctx, npix, DType::U32)?;
+    let ids = Tensor::empty(ctx, vec![res as usize, res as usize], DType::U32)?;
+    let bary = Tensor::empty(ctx, vec![res as usize, res as usize, 4], DType::F32)?;
+    ctx.fill(depth.buffer(), f32::INFINITY.to_bits())?;
+    ctx.fill(ids.buffer(), u32::MAX)?;
+    let focal = cam.focal();
+    if nt > 0 {
+        let sp = SetupPush {
+            pos: mesh.positions.addr(),
+            tris: mesh.triangles.addr(),
+            setup: setup.addr(),
+            ntri: nt,
+            s: res,
+            focal,
+            near: NEAR,
+            w2c: w2c_rows(cam),
+        };
+        ctx.dispatch(&Kernel {
+            shader: Shader::RasterSetup,
+            spec: &[64],
+            push: bytemuck::bytes_of(&sp),
+            groups: grid_1d(nt as u64, 64),
+            reads: &[mesh.positions.buffer(), mesh.triangles.buffer()],
+            writes: &[setup.buffer()],
+            flops: 0,
+        })?;
+        for pass in 0..2u32 {
+            let tp = TriPush { setup: setup.addr(), depth: depth.addr(), ids: ids.addr(), bary: bary.addr(), ntri: nt, s: res, focal, pass };
+            let (reads, writes): (Vec<_>, Vec<_>) = if pass == 0 {
+                (vec![setup.buffer()], vec![depth.buffer()])
+            } else {
+                (vec![setup.buffer(), depth.buffer()], vec![ids.buffer()])
+            };
+            ctx.dispatch(&Kernel {
+                shader: Shader::RasterTri,
+                spec: &[64],
+                push: bytemuck::bytes_of(&tp),
+                groups: grid_1d(nt as u64, 64),
+                reads: &reads,
+                writes: &writes,
+                flops: 0,
+            })?;
+        }
+    }
+    let tp = TriPush { setup: setup.addr(), depth: depth.addr(), ids: ids.addr(), bary: bary.addr(), ntri: nt, s: res, focal, pass: 2 };
+    ctx.dispatch(&Kernel {
+        shader: Shader::RasterResolve,
+        spec: &[256],
+        push: bytemuck::bytes_of(&tp),
+        groups: grid_1d(npix as u64, 256),
+        reads: &[setup.buffer()],
+        writes: &[ids.buffer(), bary.buffer()],
+        flops: 0,
+    })?;
+    Ok(Raster { res, ids, bary })
+}
