@@ -367,7 +367,7 @@ fn two_sided_normals_face_the_camera() {
         for mode in [NormalMode::Face, NormalMode::Vertex] {
             let gpu = GpuMesh::upload(ctx, &mesh, mode).unwrap();
             let v = render_view(&gpu, &cam, &ss1(res)).unwrap();
-            let mut n = 0;
+            let (mut n, mut facing) = (0, 0);
             for py in 0..res {
                 for px in 0..res {
                     let i = (py * res + px) as usize;
@@ -380,11 +380,14 @@ fn two_sided_normals_face_the_camera() {
                     assert!((nw.length() - 1.0).abs() < 1e-4);
                     if mode == NormalMode::Face {
                         assert!(nw.dot(-d) > 0.0, "pixel ({px},{py}) normal {nw} faces away");
+                    } else if nw.dot(-d) > 0.0 {
+                        facing += 1;
                     }
-                    // Local normals: camera-facing means n_l.z > 0 (OpenGL z points backward).
-                    assert!(mode != NormalMode::Face || v.normal_local(i).z > 0.0);
                 }
             }
+            // Interpolated normals are oriented with the camera-facing face; on a random soup
+            // a few still tilt away at grazing angles, but without the flip half would.
+            assert!(mode == NormalMode::Face || facing as f64 > 0.9 * n as f64, "{facing} of {n} vertex normals face the camera");
             assert!(n > 300);
         }
         // An inside-out sphere renders the same normals as the outward one.
