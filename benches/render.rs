@@ -47,6 +47,17 @@ fn icosphere(level: u32) -> Mesh {
     Mesh { positions: v, triangles: f, ..Default::default() }
 }
 
+/// CPU seconds (user + system, all threads) this process has used: on lavapipe the GPU is the
+/// CPU, so this is the cost independent of how busy the machine is.
+fn cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let rest = stat.rsplit(')').next().unwrap_or("");
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let tick = 100.0; // USER_HZ
+    let get = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0);
+    (get(11) + get(12)) / tick
+}
+
 fn main() -> dimer::Result<()> {
     let env_u32 = |k: &str, d: u32| std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
     let res = env_u32("DIMER_BENCH_RES", 512);
@@ -62,7 +73,8 @@ fn main() -> dimer::Result<()> {
     };
     mesh.normalize();
     mesh.to_triplane_frame();
-    let ctx = Context::with_options(ContextOptions::default())?;
+    let profile = std::env::var("DIMER_BENCH_PROFILE").is_ok_and(|v| v == "1");
+    let ctx = Context::with_options(ContextOptions { profile, ..Default::default() })?;
     let gpu = GpuMesh::upload(&ctx, &mesh, NormalMode::Vertex)?;
     let cams = ViewSet::Zero123pp.cameras();
     let opts = GtOptions { res, ss, ..Default::default() };
@@ -70,12 +82,15 @@ fn main() -> dimer::Result<()> {
     render_view(&gpu, &cams[0], &opts)?;
     let mut best_all = f64::INFINITY;
     let mut best_raster = f64::INFINITY;
-    for _ in 0..3 {
-        let t0 = Instant::now();
+    let mut cpu_all = f64::INFINITY;
+    let reps = env_u32("DIMER_BENCH_REPS", 3);
+    for _ in 0..reps {
+        let (t0, c0) = (Instant::now(), cpu_seconds());
         for c in &cams {
             render_view(&gpu, c, &opts)?;
         }
         best_all = best_all.min(t0.elapsed().as_secs_f64());
+        cpu_all = cpu_all.min(cpu_seconds() - c0);
         let t0 = Instant::now();
         for c in &cams {
             let r = rasterize(&gpu, c, res)?;
@@ -84,13 +99,18 @@ fn main() -> dimer::Result<()> {
         best_raster = best_raster.min(t0.elapsed().as_secs_f64());
     }
     println!(
-        "render: {name} ({} triangles) on {}: 6 views at {res}² all passes (ss {ss}, raster {}²) {:.3} s ({:.1} ms/view); raster only at {res}²: {:.1} ms/view (best of 3)",
+        "render: {name} ({} triangles) on {}: 6 views at {res}² all passes (ss {ss}, raster {}²) {:.3} s ({:.1} ms/view); raster only at {res}²: {:.1} ms/view (best of {reps}); CPU time of the 6 views {:.2} s on {} threads",
         mesh.triangles.len(),
         ctx.info().name,
         res * ss,
         best_all,
         best_all * 1000.0 / 6.0,
-        best_raster * 1000.0 / 6.0
+        best_raster * 1000.0 / 6.0,
+        cpu_all,
+        std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
     );
+    if let Some(r) = ctx.profile_report() {
+        println!("{r}");
+    }
     Ok(())
 }

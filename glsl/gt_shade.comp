@@ -24,7 +24,7 @@ layout(push_constant, scalar) uniform Push {
     U32Buf tmat;    // [T]     (flags & 8)
     F32Buf mats;    // [M, 8]: base rgba (linear), texel offset, width, height, has texture (uint bits)
     U32Buf texels;  // packed RGBA8, sRGB-encoded
-    F32Buf cam;     // w2c rows (12), camera position (3)
+    F32Buf cam;     // w2c rows (12), camera position (3), pad, sRGB->linear table (256)
     F32Buf out_;    // [R*R, 16]
     uint R;
     uint ss;
@@ -34,14 +34,10 @@ layout(push_constant, scalar) uniform Push {
 
 vec3 load3(F32Buf b, uint i) { return vec3(b.v[3 * i], b.v[3 * i + 1], b.v[3 * i + 2]); }
 
-float srgb_to_linear(float c) {
-    return c <= 0.04045 ? c / 12.92 : pow((c + 0.055) / 1.055, 2.4);
-}
-
 vec3 texel(uint off, int w, int x, int y) {
     uint t = p.texels.v[off + uint(y * w + x)];
-    vec3 s = vec3(float(t & 255u), float((t >> 8) & 255u), float((t >> 16) & 255u)) / 255.0;
-    return vec3(srgb_to_linear(s.x), srgb_to_linear(s.y), srgb_to_linear(s.z));
+    // sRGB decode through the 256-entry table in cam[16..272) (exact per byte, no pow()).
+    return vec3(p.cam.v[16u + (t & 255u)], p.cam.v[16u + ((t >> 8) & 255u)], p.cam.v[16u + ((t >> 16) & 255u)]);
 }
 
 // Bilinear, repeat wrap, decoded to linear before filtering.

@@ -104,10 +104,12 @@ void main() {
         float x1 = (max(xs.x, max(xs.y, xs.z)) + 0.5) * fs - 0.5;
         float y0 = (0.5 - max(ys.x, max(ys.y, ys.z))) * fs - 0.5;
         float y1 = (0.5 - min(ys.x, min(ys.y, ys.z))) * fs - 0.5;
-        // One pixel of slack: the exact inside test decides; the box only bounds the loop.
+        // Pixel i's centre is at continuous coordinate i: the box holds the centres inside the
+        // projected triangle, with 0.01 px of slack for the projection's rounding (the exact
+        // edge test decides).
         if (x1 >= -1.0 && y1 >= -1.0 && x0 <= fs && y0 <= fs) {
-            box = ivec4(max(int(floor(x0)) - 1, 0), max(int(floor(y0)) - 1, 0),
-                        min(int(ceil(x1)) + 1, S - 1), min(int(ceil(y1)) + 1, S - 1));
+            box = ivec4(max(int(ceil(x0 - 0.01)), 0), max(int(ceil(y0 - 0.01)), 0),
+                        min(int(floor(x1 + 0.01)), S - 1), min(int(floor(y1 + 0.01)), S - 1));
         }
     } else if (za >= p.near || zb >= p.near || zc >= p.near) {
         box = ivec4(0, 0, S - 1, S - 1);
@@ -122,11 +124,7 @@ void main() {
 
 // The sample test shared by pass 0, pass 1 and resolve: inside and in front of the near plane?
 // Returns t (z-depth) and the normalised barycentrics.
-bool sample_tri(uint t, uint x, uint y, out float depth, out vec3 lambda) {
-    vec4 s0 = p.setup.v[4 * t];
-    vec3 na = s0.xyz;
-    vec3 nb = p.setup.v[4 * t + 1].xyz;
-    vec3 nc = p.setup.v[4 * t + 2].xyz;
+bool sample_tri(vec3 na, vec3 nb, vec3 nc, float det, uint x, uint y, out float depth, out vec3 lambda) {
     precise vec3 d = pixel_dir(x, y, p.S, p.focal);
     precise float wa = xdot(na, d);
     precise float wb = xdot(nb, d);
@@ -137,7 +135,7 @@ bool sample_tri(uint t, uint x, uint y, out float depth, out vec3 lambda) {
     if (total == 0.0) return false;
     float sg = total > 0.0 ? 1.0 : -1.0;
     if (!(edge_in(sg * wa, sg * na) && edge_in(sg * wb, sg * nb) && edge_in(sg * wc, sg * nc))) return false;
-    precise float z = s0.w / total;
+    precise float z = det / total;
     depth = z;
     lambda = vec3(wa, wb, wc) / total;
     return z >= 0.1;   // the camera's near plane (Camera::projection)
@@ -148,15 +146,19 @@ void main() {
     uint t = linear_id(WG);
     if (t >= p.ntri) return;
     ivec4 box = floatBitsToInt(p.setup.v[4 * t + 3]);
+    if (box.x > box.z || box.y > box.w) return;
+    vec4 s0 = p.setup.v[4 * t];
+    vec3 na = s0.xyz, nb = p.setup.v[4 * t + 1].xyz, nc = p.setup.v[4 * t + 2].xyz;
+    float det = s0.w;
     for (int y = box.y; y <= box.w; ++y) {
         for (int x = box.x; x <= box.z; ++x) {
             float z;
             vec3 l;
-            if (!sample_tri(t, uint(x), uint(y), z, l)) continue;
+            if (!sample_tri(na, nb, nc, det, uint(x), uint(y), z, l)) continue;
             uint pix = uint(y) * p.S + uint(x);
             uint bits = floatBitsToUint(z);
             if (p.pass == 0u) {
-                atomicMin(p.depth.v[pix], bits);
+                if (bits < p.depth.v[pix]) atomicMin(p.depth.v[pix], bits);   // early out: fewer atomics
             } else if (p.depth.v[pix] == bits) {
                 atomicMin(p.ids.v[pix], t);
             }
@@ -174,7 +176,8 @@ void main() {
         uint x = i % p.S, y = i / p.S;
         float z;
         vec3 l;
-        sample_tri(t, x, y, z, l);
+        vec4 s0 = p.setup.v[4 * t];
+        sample_tri(s0.xyz, p.setup.v[4 * t + 1].xyz, p.setup.v[4 * t + 2].xyz, s0.w, x, y, z, l);
         vec3 d = pixel_dir(x, y, p.S, p.focal);
         outv = vec4(l.x, l.y, z, z * length(d));
         id = t + 1u;

@@ -205,6 +205,7 @@ pub fn render_view(mesh: &GpuMesh, cam: &Camera, opts: &GtOptions) -> Result<GtV
     let mut camv = w2c_rows(cam).to_vec();
     camv.extend_from_slice(&cam.position().to_array());
     camv.push(0.0);
+    camv.extend((0..256).map(|b| super::texture::srgb_to_linear(b as f32 / 255.0)));
     let camt = Tensor::from_f32(ctx, &camv, camv.len())?;
     let npix = opts.res as usize * opts.res as usize;
     let out = Tensor::empty(ctx, vec![npix, CHANNELS], DType::F32)?;
