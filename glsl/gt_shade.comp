@@ -16,7 +16,7 @@ layout(local_size_x_id = 0) in;
 layout(push_constant, scalar) uniform Push {
     U32Buf ids;     // [S*S] triangle + 1
     Vec4Buf bary;   // [S*S] (u, v, z, dist)
-    F32Buf pos;     // [V, 3]
+    F32Buf fnrm;    // [T, 3] unit face normals from the winding (zero if degenerate)
     U32Buf tris;    // [T, 3]
     F32Buf nrm;     // [V, 3]  (flags & 1)
     F32Buf uv;      // [V, 2]  (flags & 2), OBJ convention: v = 0 at the bottom row
@@ -24,7 +24,7 @@ layout(push_constant, scalar) uniform Push {
     U32Buf tmat;    // [T]     (flags & 8)
     F32Buf mats;    // [M, 8]: base rgba (linear), texel offset, width, height, has texture (uint bits)
     U32Buf texels;  // packed RGBA8, sRGB-encoded
-    F32Buf cam;     // w2c rows (12), camera position (3), pad, sRGB->linear table (256)
+    F32Buf cam;     // w2c rows (12), camera position (3), focal, sRGB->linear table (256), c2w rotation rows (9)
     F32Buf out_;    // [R*R, 16]
     uint R;
     uint ss;
@@ -58,7 +58,10 @@ void main() {
     if (i >= p.R * p.R) return;
     uint px = i % p.R, py = i / p.R;
     uint S = p.R * p.ss;
-    vec3 campos = vec3(p.cam.v[12], p.cam.v[13], p.cam.v[14]);
+    float focal = p.cam.v[15];
+    vec3 c2w0 = vec3(p.cam.v[272], p.cam.v[273], p.cam.v[274]);
+    vec3 c2w1 = vec3(p.cam.v[275], p.cam.v[276], p.cam.v[277]);
+    vec3 c2w2 = vec3(p.cam.v[278], p.cam.v[279], p.cam.v[280]);
     float cnt = 0.0, dist = 0.0, zd = 0.0;
     vec3 nsum = vec3(0.0), asum = vec3(0.0), lsum = vec3(0.0);
     for (uint sy = 0u; sy < p.ss; ++sy) {
@@ -70,12 +73,11 @@ void main() {
             vec4 b = p.bary.v[s];
             vec3 l = vec3(b.x, b.y, 1.0 - b.x - b.y);
             uint i0 = p.tris.v[3 * t], i1 = p.tris.v[3 * t + 1], i2 = p.tris.v[3 * t + 2];
-            vec3 a = load3(p.pos, i0), bb = load3(p.pos, i1), c = load3(p.pos, i2);
-            vec3 hit = l.x * a + l.y * bb + l.z * c;
-            vec3 view = normalize(campos - hit);
-            vec3 ng = cross(bb - a, c - a);
-            float lg = length(ng);
-            ng = lg > 0.0 ? ng / lg : view;
+            // View vector from the sample's ray (the same ray the rasterizer used).
+            vec3 dc = vec3((float(px * p.ss + sx) + 0.5) / float(S) - 0.5, 0.5 - (float(py * p.ss + sy) + 0.5) / float(S), -focal);
+            vec3 view = -normalize(vec3(dot(c2w0, dc), dot(c2w1, dc), dot(c2w2, dc)));
+            vec3 ng = load3(p.fnrm, t);
+            if (ng == vec3(0.0)) ng = view;
             if (dot(ng, view) < 0.0) ng = -ng;
             vec3 n = ng;
             if ((p.flags & 1u) != 0u) {

@@ -175,7 +175,7 @@ impl GtView {
 struct ShadePush {
     ids: u64,
     bary: u64,
-    pos: u64,
+    fnrm: u64,
     tris: u64,
     nrm: u64,
     uv: u64,
@@ -204,8 +204,13 @@ pub fn render_view(mesh: &GpuMesh, cam: &Camera, opts: &GtOptions) -> Result<GtV
     let ctx = mesh.ctx();
     let mut camv = w2c_rows(cam).to_vec();
     camv.extend_from_slice(&cam.position().to_array());
-    camv.push(0.0);
+    camv.push(cam.focal());
     camv.extend((0..256).map(|b| super::texture::srgb_to_linear(b as f32 / 255.0)));
+    for row in 0..3 {
+        for col in 0..3 {
+            camv.push(cam.c2w.col(col)[row]);
+        }
+    }
     let camt = Tensor::from_f32(ctx, &camv, camv.len())?;
     let npix = opts.res as usize * opts.res as usize;
     let out = Tensor::empty(ctx, vec![npix, CHANNELS], DType::F32)?;
@@ -213,7 +218,7 @@ pub fn render_view(mesh: &GpuMesh, cam: &Camera, opts: &GtOptions) -> Result<GtV
     let mut reads = vec![
         raster.ids.buffer(),
         raster.bary.buffer(),
-        mesh.positions.buffer(),
+        mesh.face_normals.buffer(),
         mesh.triangles.buffer(),
         mesh.materials.buffer(),
         mesh.texels.buffer(),
@@ -238,7 +243,7 @@ pub fn render_view(mesh: &GpuMesh, cam: &Camera, opts: &GtOptions) -> Result<GtV
     let p = ShadePush {
         ids: raster.ids.addr(),
         bary: raster.bary.addr(),
-        pos: mesh.positions.addr(),
+        fnrm: mesh.face_normals.addr(),
         tris: mesh.triangles.addr(),
         nrm,
         uv,

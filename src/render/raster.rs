@@ -43,6 +43,8 @@ pub struct GpuMesh {
     pub(crate) ctx: Context,
     pub positions: Tensor,
     pub triangles: Tensor,
+    /// [T, 3] unit geometric normals from the winding (zero for degenerate triangles).
+    pub face_normals: Tensor,
     pub normals: Option<Tensor>,
     pub uvs: Option<Tensor>,
     pub colors: Option<Tensor>,
@@ -96,6 +98,20 @@ impl GpuMesh {
         let tris: Vec<u32> = if nt == 0 { vec![0; 3] } else { mesh.triangles.iter().flatten().copied().collect() };
         let positions = Tensor::from_f32(ctx, &pos, vec![pos.len() / 3, 3])?;
         let triangles = Tensor::from_u32(ctx, &tris, vec![tris.len() / 3, 3])?;
+        let fnrm: Vec<f32> = if nt == 0 {
+            vec![0.0; 3]
+        } else {
+            mesh.triangles
+                .iter()
+                .flat_map(|t| {
+                    let [a, b, c] = t.map(|i| glam::Vec3::from_array(mesh.positions[i as usize]).as_dvec3());
+                    let n = (b - a).cross(c - a);
+                    let l = n.length();
+                    (if l > 0.0 { n / l } else { glam::DVec3::ZERO }).as_vec3().to_array()
+                })
+                .collect()
+        };
+        let face_normals = Tensor::from_f32(ctx, &fnrm, vec![fnrm.len() / 3, 3])?;
         let normals = match normals {
             NormalMode::Face => None,
             NormalMode::Vertex if nv == 0 => None,
@@ -137,6 +153,7 @@ impl GpuMesh {
             ctx: ctx.clone(),
             positions,
             triangles,
+            face_normals,
             normals,
             uvs,
             colors,
