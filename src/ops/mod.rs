@@ -1,6 +1,7 @@
 //! One module per GLSL family (`glsl/<family>.comp`), each with its forward ops and, right
 //! under them, their `Backward` rules.
 
+pub mod attention;
 pub mod axpy;
 pub mod unary;
 

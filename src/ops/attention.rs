@@ -1,0 +1,266 @@
+//! `glsl/attention.comp`: flash-style multi-head scaled-dot-product attention, forward and
+//! backward (FlashAttention-2 split: delta = rowsum(dO∘O), one pass over key blocks for dK/dV,
+//! one over query blocks for dQ). Memory is linear in the sequence lengths: the score matrix is
+//! never stored; the forward saves the per-row logsumexp for the backward.
+
+use crate::autodiff::{record, Backward};
+use crate::gpu::{grid_1d, Buffer, Kernel, Shader};
+use crate::tensor::{DType, Tensor};
+use crate::{Error, Result};
+
+/// Mirrors `Push` in glsl/attention.comp.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Push {
+    q: u64,
+    k: u64,
+    v: u64,
+    o: u64,
+    lse: u64,
+    dout: u64,
+    delta: u64,
+    g0: u64,
+    g1: u64,
+    nq: u32,
+    nk: u32,
+    bh: u32,
+    scale: f32,
+}
+
+/// Largest supported head dimension.
+pub const MAX_HEAD_DIM: usize = 128;
+/// Rows (queries, or keys in the dK/dV pass) per work group, one invocation each.
+const WG: u32 = 64;
+/// Threads per group of the delta pass.
+const WG_DELTA: u32 = 256;
+/// Shared memory per work group for the two streamed tiles, in floats (16 KiB).
+const TILE_FLOATS: usize = 4096;
+
+/// Rows per streamed tile for head dim `d`: two [BC, d] tiles fill at most 16 KiB.
+fn tile_rows(d: usize) -> u32 {
+    if let Ok(v) = std::env::var("DBG_BC") { return v.parse().unwrap(); }
+    (TILE_FLOATS / 2 / d).clamp(8, 64) as u32
+}
+
+/// Sizes of one attention problem.
+#[derive(Clone, Copy, Debug)]
+struct Dims {
+    b: usize,
+    h: usize,
+    nq: usize,
+    nk: usize,
+    d: usize,
+}
+
+impl Dims {
+    fn bh(&self) -> usize {
+        self.b * self.h
+    }
+    fn spec(&self) -> [u32; 3] {
+        let wg = std::env::var("DBG_WG").map(|v| v.parse().unwrap()).unwrap_or(WG);
+        [wg, self.d as u32, tile_rows(self.d)]
+    }
+    /// Groups for `rows` rows per head: x = row blocks, y + 65535·z = head.
+    fn groups(&self, rows: usize) -> [u32; 3] {
+        let bh = self.bh() as u32;
+        let (y, z) = if bh <= 65535 { (bh, 1) } else { (65535, bh.div_ceil(65535)) };
+        [(rows as u32).div_ceil(WG), y, z]
+    }
+}
+
+fn shape_err(expected: String, got: &Tensor) -> Error {
+    Error::Shape { op: "attention", expected, got: got.dims().to_vec() }
+}
+
+/// Validates q [B,H,Nq,D], k and v [B,H,Nk,D] (f32) and returns the sizes.
+fn check(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Dims> {
+    for t in [q, k, v] {
+        t.expect_dtype("attention", DType::F32)?;
+    }
+    let &[b, h, nq, d] = q.dims() else {
+        return Err(shape_err("q as [B, H, Nq, D]".into(), q));
+    };
+    let &[kb, kh, nk, kd] = k.dims() else {
+        return Err(shape_err(format!("k as [{b}, {h}, Nk, {d}]"), k));
+    };
+    if (kb, kh, kd) != (b, h, d) {
+        return Err(shape_err(format!("k as [{b}, {h}, Nk, {d}]"), k));
+    }
+    v.expect_shape("attention", k.dims())?;
+    if b == 0 || h == 0 || nq == 0 || nk == 0 || d == 0 {
+        return Err(shape_err("non-empty [B, H, Nq, D] and [B, H, Nk, D]".into(), q));
+    }
+    if d > MAX_HEAD_DIM {
+        return Err(shape_err(format!("head dim D <= {MAX_HEAD_DIM}"), q));
+    }
+    let dims = Dims { b, h, nq, nk, d };
+    // Kernels index within one head in 32 bits (heads are reached by 64-bit pointer offsets).
+    let n = nq.max(nk);
+    if dims.bh().checked_mul(n).is_none_or(|x| x > u32::MAX as usize) || (n + 64) * d > i32::MAX as usize {
+        return Err(shape_err("B·H·N < 2^32 and N·D < 2^31".into(), q));
+    }
+    Ok(dims)
+}
+
+fn resolve_scale(scale: Option<f32>, d: usize) -> f32 {
+    scale.unwrap_or(1.0 / (d as f32).sqrt())
+}
+
+/// Forward pass returning the output o [B,H,Nq,D] and the per-row logsumexp of the scaled
+/// scores, lse [B,H,Nq] (natural log), which the backward needs. Records nothing on a tape.
+pub fn attention_fwd(q: &Tensor, k: &Tensor, v: &Tensor, scale: Option<f32>) -> Result<(Tensor, Tensor)> {
+    let dm = check(q, k, v)?;
+    let scale = resolve_scale(scale, dm.d);
+    let ctx = q.ctx();
+    let o = Tensor::empty(ctx, q.shape().clone(), DType::F32)?;
+    let lse = Tensor::empty(ctx, [dm.b, dm.h, dm.nq], DType::F32)?;
+    let push = Push {
+        q: q.addr(),
+        k: k.addr(),
+        v: v.addr(),
+        o: o.addr(),
+        lse: lse.addr(),
+        nq: dm.nq as u32,
+        nk: dm.nk as u32,
+        bh: dm.bh() as u32,
+        scale,
+        ..bytemuck::Zeroable::zeroed()
+    };
+    ctx.dispatch(&Kernel {
+        shader: Shader::AttentionFwd,
+        spec: &dm.spec(),
+        push: super::push_bytes(&push),
+        groups: dm.groups(dm.nq),
+        reads: &[q.buffer(), k.buffer(), v.buffer()],
+        writes: &[o.buffer(), lse.buffer()],
+        flops: (4 * dm.bh() * dm.nq * dm.nk * dm.d) as u64,
+    })?;
+    Ok((o, lse))
+}
+
+/// softmax(q·kᵀ·scale)·v per batch and head. q: [B,H,Nq,D], k, v: [B,H,Nk,D] f32, D ≤ 128;
+/// `scale` defaults to 1/√D. Differentiable in q, k and v.
+pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: Option<f32>) -> Result<Tensor> {
+    let (o, lse) = attention_fwd(q, k, v, scale)?;
+    let saved = o.detach();
+    Ok(record(&[q, k, v], o, || {
+        Box::new(AttentionBwd { q: q.detach(), k: k.detach(), v: v.detach(), o: saved, lse, scale })
+    }))
+}
+
+/// Gradients of attention for one upstream gradient; `None` where not requested.
+pub struct AttentionGrads {
+    pub dq: Option<Tensor>,
+    pub dk: Option<Tensor>,
+    pub dv: Option<Tensor>,
+}
+
+/// The backward kernels on their own: given the forward's inputs, its output `o` and `lse`
+/// (from [`attention_fwd`]) and d(loss)/d(o), returns dq, dk, dv. `need_q` / `need_kv` skip
+/// the dQ pass or the dK/dV pass (dK and dV come from one pass).
+#[allow(clippy::too_many_arguments)]
+pub fn attention_bwd(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    o: &Tensor,
+    lse: &Tensor,
+    dout: &Tensor,
+    scale: Option<f32>,
+    need_q: bool,
+    need_kv: bool,
+) -> Result<AttentionGrads> {
+    let dm = check(q, k, v)?;
+    let scale = resolve_scale(scale, dm.d);
+    for t in [o, lse, dout] {
+        t.expect_dtype("attention", DType::F32)?;
+    }
+    o.expect_shape("attention", q.dims())?;
+    dout.expect_shape("attention", q.dims())?;
+    lse.expect_shape("attention", &[dm.b, dm.h, dm.nq])?;
+    let ctx = q.ctx();
+    let mut grads = AttentionGrads { dq: None, dk: None, dv: None };
+    if !need_q && !need_kv {
+        return Ok(grads);
+    }
+    let delta = Tensor::empty(ctx, [dm.b, dm.h, dm.nq], DType::F32)?;
+    let base = Push {
+        q: q.addr(),
+        k: k.addr(),
+        v: v.addr(),
+        o: o.addr(),
+        lse: lse.addr(),
+        dout: dout.addr(),
+        delta: delta.addr(),
+        g0: 0,
+        g1: 0,
+        nq: dm.nq as u32,
+        nk: dm.nk as u32,
+        bh: dm.bh() as u32,
+        scale,
+    };
+    let rows = (dm.bh() * dm.nq) as u64;
+    ctx.dispatch(&Kernel {
+        shader: Shader::AttentionBwdDelta,
+        spec: &[WG_DELTA, dm.d as u32, 8],
+        push: super::push_bytes(&base),
+        groups: grid_1d(rows, WG_DELTA),
+        reads: &[o.buffer(), dout.buffer()],
+        writes: &[delta.buffer()],
+        flops: 2 * rows * dm.d as u64,
+    })?;
+    let inputs: [&Buffer; 6] = [q.buffer(), k.buffer(), v.buffer(), lse.buffer(), dout.buffer(), delta.buffer()];
+    let pairs = (dm.bh() * dm.nq * dm.nk * dm.d) as u64;
+    if need_kv {
+        let dk = Tensor::empty(ctx, k.shape().clone(), DType::F32)?;
+        let dv = Tensor::empty(ctx, k.shape().clone(), DType::F32)?;
+        let push = Push { g0: dk.addr(), g1: dv.addr(), ..base };
+        ctx.dispatch(&Kernel {
+            shader: Shader::AttentionBwdDkdv,
+            spec: &dm.spec(),
+            push: super::push_bytes(&push),
+            groups: dm.groups(dm.nk),
+            reads: &inputs,
+            writes: &[dk.buffer(), dv.buffer()],
+            flops: 8 * pairs,
+        })?;
+        grads.dk = Some(dk);
+        grads.dv = Some(dv);
+    }
+    if need_q {
+        let dq = Tensor::empty(ctx, q.shape().clone(), DType::F32)?;
+        let push = Push { g0: dq.addr(), ..base };
+        ctx.dispatch(&Kernel {
+            shader: Shader::AttentionBwdDq,
+            spec: &dm.spec(),
+            push: super::push_bytes(&push),
+            groups: dm.groups(dm.nq),
+            reads: &inputs,
+            writes: &[dq.buffer()],
+            flops: 6 * pairs,
+        })?;
+        grads.dq = Some(dq);
+    }
+    Ok(grads)
+}
+
+struct AttentionBwd {
+    q: Tensor,
+    k: Tensor,
+    v: Tensor,
+    o: Tensor,
+    lse: Tensor,
+    scale: Option<f32>,
+}
+
+impl Backward for AttentionBwd {
+    fn backward(&self, gy: &Tensor, needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        let g = attention_bwd(&self.q, &self.k, &self.v, &self.o, &self.lse, gy, self.scale, needs[0], needs[1] || needs[2])?;
+        let dk = if needs[1] { g.dk } else { None };
+        let dv = if needs[2] { g.dv } else { None };
+        Ok(vec![g.dq, dk, dv])
+    }
+    fn name(&self) -> &'static str {
+        "attention"
+    }
+}
