@@ -5,29 +5,38 @@
 //! variant attention_bwd_dq PASS_DQ
 // Flash-style multi-head scaled-dot-product attention, f32, contiguous [BH, N, D] per tensor.
 //
-// Memory is linear in the sequence lengths: the Nq x Nk score matrix is never stored. A work
-// group owns WG rows (one invocation per row, the row's vectors in registers) and streams the
-// other side through shared memory in tiles of BC rows.
+// Memory is linear in the sequence lengths: the Nq x Nk score matrix is never stored. Each
+// invocation owns one row (its vectors in registers, fully unrolled over HD) and streams the
+// other side row by row. A streamed row is loaded once per subgroup, spread over its lanes
+// (lane l holds elements l, SG + l, ...), and each element reaches every lane by
+// subgroupBroadcast. This replaces a shared-memory tile: on lavapipe every shared or global
+// load inside a loop is a per-lane scalar loop, so one spread load per SG elements is ~3x
+// faster than tiles read back element by element, and there are no barriers.
 //
-//   fwd   (rows = queries, tiles = keys/values): online softmax; writes o and the per-row
-//         logsumexp lse = log(sum_j exp(scale * q.k_j)) (natural log).
+//   fwd   (rows = queries; streams k, v): online softmax in blocks of KB keys (one rescale per
+//         block); writes o and lse = log(sum_j exp(scale * q.k_j)) (natural log).
 //   delta (one invocation per query row): delta_i = sum_d dO_id * O_id.
-//   dkdv  (rows = keys, tiles = queries, dO, lse, delta): recomputes P from q, k and lse;
+//   dkdv  (rows = keys; streams q, dO, lse, delta): recomputes P from q, k and lse;
 //         dv_j = sum_i p_ij dO_i, dk_j = scale * sum_i p_ij (dO_i.v_j - delta_i) q_i.
-//   dq    (rows = queries, tiles = keys/values): dq_i = scale * sum_j p_ij (dO_i.v_j - delta_i) k_j.
+//   dq    (rows = queries; streams k, v): dq_i = scale * sum_j p_ij (dO_i.v_j - delta_i) k_j.
 // Every output element is written by exactly one invocation: no atomics, deterministic.
 //
-// Specialization constants: 0 WG (rows per group), 1 HD (head dim D), 2 BC (tile rows).
-// Grid: x = row blocks, y/z = head index (y + 65535 z), heads >= bh exit (uniformly per group).
-// Exponentials run in base 2: scores are pre-multiplied by scale * log2(e).
+// Lavapipe caps the iterations of all loops of one invocation together at 65535 (its
+// LP_MAX_TGSI_LOOP_ITERATIONS; past it loops silently exit). Hence every loop but the one over
+// the streamed rows is unrolled ([[unroll]] with spec-constant bounds), and the host rejects
+// streamed lengths above that cap on llvmpipe.
+//
+// Specialization constants: 0 WG (rows per group, a multiple of SG), 1 HD (head dim D),
+// 2 SG (the device's subgroup size). Grid: x = row blocks, y + 65535 z = head; groups past
+// the heads exit (uniformly). Exponentials run in base 2: scores carry scale * log2(e).
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 #extension GL_EXT_control_flow_attributes : require
-#extension GL_KHR_shader_subgroup_vote : require
+#extension GL_KHR_shader_subgroup_ballot : require
 
 layout(constant_id = 0) const uint WG = 64;
 layout(constant_id = 1) const uint HD = 64;
-layout(constant_id = 2) const uint BC = 32;
+layout(constant_id = 2) const uint SG = 8;  // subgroup size (the device's, fixed)
 layout(local_size_x_id = 0) in;
 
 layout(push_constant, scalar) uniform Push {
@@ -65,99 +74,109 @@ void main() {
 }
 #else
 
-shared float sa[BC * HD];  // fwd, dq: k tile; dkdv: q tile
-shared float sb[BC * HD];  // fwd, dq: v tile; dkdv: dO tile
-#if defined(PASS_DKDV)
-shared float sl[BC];       // lse * log2(e) of the tile's queries (+huge past the end: p = 0)
-shared float sd[BC];       // delta of the tile's queries
-#endif
+const uint NC = (HD + SG - 1) / SG;  // row chunks of SG elements
+const uint KB = 4;                    // forward: keys per softmax block
 
-// Loads rows [r0, r0 + BC) of two [n, HD] matrices into sa, sb; rows past n read as 0.
-void load_tile(F32Buf a, F32Buf b, uint r0, uint n) {
-    uint lim = (min(r0 + BC, n) - r0) * HD;
-    uint off = r0 * HD;
-    [[unroll]] for (uint c = 0; c < (BC * HD + WG - 1) / WG; c++) {
-        uint e = c * WG + gl_LocalInvocationID.x;
-        if (e < BC * HD) {
-            bool in_range = e < lim;
-            sa[e] = in_range ? a.v[off + e] : 0.0;
-            sb[e] = in_range ? b.v[off + e] : 0.0;
-        }
-    }
+// Loads chunk c of row r of a [*, HD] matrix spread over the subgroup: lane l gets element
+// c*SG + l (0 past HD). Every lane of the subgroup then reads element c*SG + i with
+// subgroupBroadcast(part, i): one load per SG elements instead of one per element.
+float chunk(F32Buf m, uint r, uint c) {
+    uint e = c * SG + gl_SubgroupInvocationID;
+    return e < HD ? m.v[r * HD + min(e, HD - 1)] : 0.0;
 }
 
 void main() {
     uint head = gl_WorkGroupID.z * 65535u + gl_WorkGroupID.y;
-    if (head >= p.bh) return;  // uniform over the group: before any barrier
+    if (head >= p.bh) return;  // uniform over the group
     uint row = gl_WorkGroupID.x * WG + gl_LocalInvocationID.x;
     uint64_t qoff = uint64_t(head) * p.nq * HD;
     uint64_t koff = uint64_t(head) * p.nk * HD;
     F32Buf Q = at(p.q, qoff);
     F32Buf K = at(p.k, koff);
     F32Buf V = at(p.v, koff);
+    F32Buf DO = at(p.dout, qoff);
+    F32Buf LSE = at(p.lse, uint64_t(head) * p.nq);
+    F32Buf DL = at(p.delta, uint64_t(head) * p.nq);
     float qs = p.scale * LOG2E;
+    // Rows past the end compute on a clamped row (every lane must take part in the subgroup
+    // broadcasts) and write nothing.
 
 #if defined(PASS_FWD) || defined(PASS_DQ)
     // ---- rows are queries; stream keys and values ----
     bool live = row < p.nq;
-    uint r = live ? row : 0;
+    uint r = min(row, p.nq - 1);
     float qr[HD];
-    [[unroll]] for (uint d = 0; d < HD; d++) qr[d] = live ? Q.v[r * HD + d] * qs : 0.0;
     float acc[HD];
-    [[unroll]] for (uint d = 0; d < HD; d++) acc[d] = 0.0;
+    [[unroll]] for (uint d = 0; d < HD; d++) {
+        qr[d] = Q.v[r * HD + d] * qs;
+        acc[d] = 0.0;
+    }
 #if defined(PASS_FWD)
     float m = NEG;
     float l = 0.0;
-#else
-    F32Buf DO = at(p.dout, qoff);
-    float dor[HD];
-    [[unroll]] for (uint d = 0; d < HD; d++) dor[d] = live ? DO.v[r * HD + d] : 0.0;
-    float l2 = live ? at(p.lse, uint64_t(head) * p.nq).v[r] * LOG2E : 0.0;
-    float dl = live ? at(p.delta, uint64_t(head) * p.nq).v[r] : 0.0;
-#endif
-    for (uint j0 = 0; j0 < p.nk; j0 += BC) {
-        barrier();
-        load_tile(K, V, j0, p.nk);
-        barrier();
-        uint jn = min(BC, p.nk - j0);
-#if defined(PASS_FWD)
-        for (uint j = 0; j < jn; j++) {
-            float x = 0.0;
-            [[unroll]] for (uint d = 0; d < HD; d++) x += qr[d] * sa[j * HD + d];
-            // Rescale only when the running max grows (rarely after the first keys); the vote
-            // keeps the branch uniform, so SIMD implementations skip it as a whole.
-            if (subgroupAny(x > m)) {
-                float mn = max(m, x);
-                float corr = exp2(m - mn);
-                l *= corr;
-                [[unroll]] for (uint d = 0; d < HD; d++) acc[d] *= corr;
-                m = mn;
+    for (uint j0 = 0; j0 < p.nk; j0 += KB) {
+        float x[KB];
+        float mt = m;
+        [[unroll]] for (uint b = 0; b < KB; b++) {
+            uint j = min(j0 + b, p.nk - 1);
+            float s = 0.0;
+            [[unroll]] for (uint c = 0; c < NC; c++) {
+                float part = chunk(K, j, c);
+                [[unroll]] for (uint i = 0; i < SG; i++) {
+                    if (c * SG + i < HD) s += qr[c * SG + i] * subgroupBroadcast(part, i);
+                }
             }
-            float pj = exp2(x - m);
+            x[b] = j0 + b < p.nk ? s : NEG;
+            mt = max(mt, x[b]);
+        }
+        float corr = exp2(m - mt);
+        l *= corr;
+        [[unroll]] for (uint d = 0; d < HD; d++) acc[d] *= corr;
+        m = mt;
+        [[unroll]] for (uint b = 0; b < KB; b++) {
+            uint j = min(j0 + b, p.nk - 1);
+            float pj = exp2(x[b] - m);
             l += pj;
-            [[unroll]] for (uint d = 0; d < HD; d++) acc[d] += pj * sb[j * HD + d];
-        }
-#else
-        for (uint j = 0; j < jn; j++) {
-            float x = 0.0;
-            float dp = 0.0;
-            [[unroll]] for (uint d = 0; d < HD; d++) {
-                x += qr[d] * sa[j * HD + d];
-                dp += dor[d] * sb[j * HD + d];
+            [[unroll]] for (uint c = 0; c < NC; c++) {
+                float part = chunk(V, j, c);
+                [[unroll]] for (uint i = 0; i < SG; i++) {
+                    if (c * SG + i < HD) acc[c * SG + i] += pj * subgroupBroadcast(part, i);
+                }
             }
-            float pj = exp2(x - l2);
-            float ds = pj * (dp - dl);
-            [[unroll]] for (uint d = 0; d < HD; d++) acc[d] += ds * sa[j * HD + d];
         }
-#endif
     }
     if (!live) return;
-#if defined(PASS_FWD)
     float inv = 1.0 / l;
     F32Buf O = at(p.o, qoff);
     [[unroll]] for (uint d = 0; d < HD; d++) O.v[row * HD + d] = acc[d] * inv;
-    at(p.lse, uint64_t(head) * p.nq).v[row] = m * LN2 + log(l);
+    LSE.v[row] = m * LN2 + log(l);
 #else
+    float dor[HD];
+    [[unroll]] for (uint d = 0; d < HD; d++) dor[d] = DO.v[r * HD + d];
+    float l2 = LSE.v[r] * LOG2E;
+    float dl = DL.v[r];
+    for (uint j = 0; j < p.nk; j++) {
+        float kp[NC];
+        float s = 0.0;
+        float dp = 0.0;
+        [[unroll]] for (uint c = 0; c < NC; c++) {
+            kp[c] = chunk(K, j, c);
+            float vp = chunk(V, j, c);
+            [[unroll]] for (uint i = 0; i < SG; i++) {
+                if (c * SG + i < HD) {
+                    s += qr[c * SG + i] * subgroupBroadcast(kp[c], i);
+                    dp += dor[c * SG + i] * subgroupBroadcast(vp, i);
+                }
+            }
+        }
+        float ds = exp2(s - l2) * (dp - dl);
+        [[unroll]] for (uint c = 0; c < NC; c++) {
+            [[unroll]] for (uint i = 0; i < SG; i++) {
+                if (c * SG + i < HD) acc[c * SG + i] += ds * subgroupBroadcast(kp[c], i);
+            }
+        }
+    }
+    if (!live) return;
     F32Buf DQ = at(p.g0, qoff);
     [[unroll]] for (uint d = 0; d < HD; d++) DQ.v[row * HD + d] = acc[d] * p.scale;
 #endif
@@ -165,44 +184,40 @@ void main() {
 #elif defined(PASS_DKDV)
     // ---- rows are keys; stream queries, dO, lse and delta ----
     bool live = row < p.nk;
-    uint r = live ? row : 0;
+    uint r = min(row, p.nk - 1);
     float kr[HD];
     float vr[HD];
     float dk[HD];
     float dv[HD];
     [[unroll]] for (uint d = 0; d < HD; d++) {
-        kr[d] = live ? K.v[r * HD + d] * qs : 0.0;
-        vr[d] = live ? V.v[r * HD + d] : 0.0;
+        kr[d] = K.v[r * HD + d] * qs;
+        vr[d] = V.v[r * HD + d];
         dk[d] = 0.0;
         dv[d] = 0.0;
     }
-    F32Buf DO = at(p.dout, qoff);
-    F32Buf LSE = at(p.lse, uint64_t(head) * p.nq);
-    F32Buf DL = at(p.delta, uint64_t(head) * p.nq);
-    for (uint i0 = 0; i0 < p.nq; i0 += BC) {
-        barrier();
-        load_tile(Q, DO, i0, p.nq);
-        // BC <= WG (host side): one element per invocation.
-        uint e = gl_LocalInvocationID.x;
-        if (e < BC) {
-            bool in_range = i0 + e < p.nq;
-            sl[e] = in_range ? LSE.v[i0 + e] * LOG2E : -NEG;
-            sd[e] = in_range ? DL.v[i0 + e] : 0.0;
-        }
-        barrier();
-        uint in_ = min(BC, p.nq - i0);
-        for (uint i = 0; i < in_; i++) {
-            float x = 0.0;
-            float dp = 0.0;
-            [[unroll]] for (uint d = 0; d < HD; d++) {
-                x += kr[d] * sa[i * HD + d];
-                dp += vr[d] * sb[i * HD + d];
+    for (uint i = 0; i < p.nq; i++) {
+        float qp[NC];
+        float gp[NC];
+        float s = 0.0;
+        float dp = 0.0;
+        [[unroll]] for (uint c = 0; c < NC; c++) {
+            qp[c] = chunk(Q, i, c);
+            gp[c] = chunk(DO, i, c);
+            [[unroll]] for (uint t = 0; t < SG; t++) {
+                if (c * SG + t < HD) {
+                    s += kr[c * SG + t] * subgroupBroadcast(qp[c], t);
+                    dp += vr[c * SG + t] * subgroupBroadcast(gp[c], t);
+                }
             }
-            float pi = exp2(x - sl[i]);
-            float ds = pi * (dp - sd[i]);
-            [[unroll]] for (uint d = 0; d < HD; d++) {
-                dv[d] += pi * sb[i * HD + d];
-                dk[d] += ds * sa[i * HD + d];
+        }
+        float pi = exp2(s - LSE.v[i] * LOG2E);
+        float ds = pi * (dp - DL.v[i]);
+        [[unroll]] for (uint c = 0; c < NC; c++) {
+            [[unroll]] for (uint t = 0; t < SG; t++) {
+                if (c * SG + t < HD) {
+                    dv[c * SG + t] += pi * subgroupBroadcast(gp[c], t);
+                    dk[c * SG + t] += ds * subgroupBroadcast(qp[c], t);
+                }
             }
         }
     }

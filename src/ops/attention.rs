@@ -29,19 +29,11 @@ struct Push {
 
 /// Largest supported head dimension.
 pub const MAX_HEAD_DIM: usize = 128;
-/// Rows (queries, or keys in the dK/dV pass) per work group, one invocation each.
+/// Rows (queries, or keys in the dK/dV pass) per work group, one invocation each (at least
+/// one subgroup).
 const WG: u32 = 64;
 /// Threads per group of the delta pass.
 const WG_DELTA: u32 = 256;
-/// Shared memory per work group for the two streamed tiles, in floats (16 KiB).
-const TILE_FLOATS: usize = 4096;
-
-/// Rows per streamed tile for head dim `d`: two [BC, d] tiles fill at most 16 KiB.
-fn tile_rows(d: usize) -> u32 {
-    if let Ok(v) = std::env::var("DBG_BC") { return v.parse().unwrap(); }
-    (TILE_FLOATS / 2 / d).clamp(8, 64) as u32
-}
-
 /// Sizes of one attention problem.
 #[derive(Clone, Copy, Debug)]
 struct Dims {
@@ -50,6 +42,9 @@ struct Dims {
     nq: usize,
     nk: usize,
     d: usize,
+    /// Subgroup size (rows stream through subgroup broadcasts) and rows per group.
+    sg: u32,
+    wg: u32,
 }
 
 impl Dims {
@@ -57,14 +52,13 @@ impl Dims {
         self.b * self.h
     }
     fn spec(&self) -> [u32; 3] {
-        let wg = std::env::var("DBG_WG").map(|v| v.parse().unwrap()).unwrap_or(WG);
-        [wg, self.d as u32, tile_rows(self.d)]
+        [self.wg, self.d as u32, self.sg]
     }
     /// Groups for `rows` rows per head: x = row blocks, y + 65535·z = head.
     fn groups(&self, rows: usize) -> [u32; 3] {
         let bh = self.bh() as u32;
         let (y, z) = if bh <= 65535 { (bh, 1) } else { (65535, bh.div_ceil(65535)) };
-        [(rows as u32).div_ceil(WG), y, z]
+        [(rows as u32).div_ceil(self.wg), y, z]
     }
 }
 
@@ -93,13 +87,29 @@ fn check(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Dims> {
     if d > MAX_HEAD_DIM {
         return Err(shape_err(format!("head dim D <= {MAX_HEAD_DIM}"), q));
     }
-    let dims = Dims { b, h, nq, nk, d };
+    let sg = q.ctx().caps().subgroup_size.max(1);
+    let dims = Dims { b, h, nq, nk, d, sg, wg: WG.max(sg) };
     // Kernels index within one head in 32 bits (heads are reached by 64-bit pointer offsets).
     let n = nq.max(nk);
     if dims.bh().checked_mul(n).is_none_or(|x| x > u32::MAX as usize) || (n + 64) * d > i32::MAX as usize {
         return Err(shape_err("B·H·N < 2^32 and N·D < 2^31".into(), q));
     }
     Ok(dims)
+}
+
+/// Lavapipe stops every loop of an invocation once they have run 65535 iterations together
+/// (LP_MAX_TGSI_LOOP_ITERATIONS); the kernels loop once per streamed row (plus a few), so the
+/// streamed length is capped there rather than returning silently wrong results.
+const LLVMPIPE_MAX_STREAM: usize = 65000;
+
+fn check_stream(q: &Tensor, what: &str, n: usize) -> Result<()> {
+    if n > LLVMPIPE_MAX_STREAM && q.ctx().caps().driver.contains("llvmpipe") {
+        return Err(Error::invalid(
+            "attention",
+            format!("{what} = {n} exceeds {LLVMPIPE_MAX_STREAM}, lavapipe's loop-iteration cap for one invocation"),
+        ));
+    }
+    Ok(())
 }
 
 fn resolve_scale(scale: Option<f32>, d: usize) -> f32 {
@@ -110,6 +120,7 @@ fn resolve_scale(scale: Option<f32>, d: usize) -> f32 {
 /// scores, lse [B,H,Nq] (natural log), which the backward needs. Records nothing on a tape.
 pub fn attention_fwd(q: &Tensor, k: &Tensor, v: &Tensor, scale: Option<f32>) -> Result<(Tensor, Tensor)> {
     let dm = check(q, k, v)?;
+    check_stream(q, "Nk", dm.nk)?;
     let scale = resolve_scale(scale, dm.d);
     let ctx = q.ctx();
     let o = Tensor::empty(ctx, q.shape().clone(), DType::F32)?;
@@ -171,6 +182,8 @@ pub fn attention_bwd(
     need_kv: bool,
 ) -> Result<AttentionGrads> {
     let dm = check(q, k, v)?;
+    check_stream(q, "Nk", dm.nk)?;
+    check_stream(q, "Nq", dm.nq)?;
     let scale = resolve_scale(scale, dm.d);
     for t in [o, lse, dout] {
         t.expect_dtype("attention", DType::F32)?;
@@ -202,7 +215,7 @@ pub fn attention_bwd(
     let rows = (dm.bh() * dm.nq) as u64;
     ctx.dispatch(&Kernel {
         shader: Shader::AttentionBwdDelta,
-        spec: &[WG_DELTA, dm.d as u32, 8],
+        spec: &[WG_DELTA, dm.d as u32, dm.sg],
         push: super::push_bytes(&base),
         groups: grid_1d(rows, WG_DELTA),
         reads: &[o.buffer(), dout.buffer()],

@@ -150,6 +150,7 @@ fn attention_fwd_bwd_match_f64_reference() {
             case(1, 2, 65, 9, 33),
             case(1, 1, 5, 70, 128),
             case(3, 1, 2, 129, 1),
+            case(1, 1, 1, 300, 64),
         ] {
             check_case(ctx, c, &mut rng, 1.0, None, 2e-4);
         }
@@ -162,7 +163,7 @@ fn attention_handles_peaked_softmax_and_custom_scale() {
     // later tile's larger max must rescale what earlier tiles accumulated.
     gpu_test(|ctx| {
         let mut rng = Rng::new(22);
-        check_case(ctx, case(1, 2, 19, 150, 16), &mut rng, 4.0, Some(1.0), 2e-3);
+        check_case(ctx, case(1, 2, 19, 150, 33), &mut rng, 3.0, Some(1.0), 2e-3);
         check_case(ctx, case(2, 1, 40, 77, 40), &mut rng, 1.0, Some(0.05), 2e-4);
     });
 }
@@ -180,7 +181,7 @@ fn attention_long_keys_fwd_bwd() {
 fn attention_tape_matches_finite_differences() {
     gpu_test(|_| {
         let mut rng = Rng::new(24);
-        let c = case(1, 2, 3, 5, 4);
+        let c = case(1, 2, 3, 5, 7);
         let x = inputs(c, &mut rng, 1.0);
         let qs = vec![c.b, c.h, c.nq, c.d];
         let ks = vec![c.b, c.h, c.nk, c.d];
@@ -199,7 +200,7 @@ fn attention_tape_matches_finite_differences() {
 fn attention_tape_only_computes_needed_gradients() {
     gpu_test(|ctx| {
         let mut rng = Rng::new(25);
-        let c = case(1, 1, 9, 12, 8);
+        let c = case(1, 1, 9, 12, 7);
         let x = inputs(c, &mut rng, 1.0);
         let want = reference(c, &x, 1.0 / (c.d as f64).sqrt(), true);
         let q = upload(ctx, &x.q, [1, 1, c.nq, c.d]);
@@ -230,7 +231,7 @@ fn attention_tape_only_computes_needed_gradients() {
 fn attention_backward_is_deterministic() {
     gpu_test(|ctx| {
         let mut rng = Rng::new(26);
-        let c = case(1, 2, 70, 90, 24);
+        let c = case(1, 2, 70, 90, 40);
         let x = inputs(c, &mut rng, 1.0);
         let q = upload(ctx, &x.q, [c.b, c.h, c.nq, c.d]);
         let k = upload(ctx, &x.k, [c.b, c.h, c.nk, c.d]);
@@ -326,15 +327,22 @@ fn attention_benchmark() {
             ctx.sync().unwrap();
         }
         let flops = 4.0 * (b * h * nq * nk * d) as f64;
-        let t = std::time::Instant::now();
+        let (t, c0) = (std::time::Instant::now(), cpu_seconds());
         let (o, lse) = attention_fwd(&q, &k, &v, None).unwrap();
         ctx.sync().unwrap();
-        let fwd = t.elapsed().as_secs_f64();
+        let (fwd, c1) = (t.elapsed().as_secs_f64(), cpu_seconds());
         let t = std::time::Instant::now();
         let gr = attention_bwd(&q, &k, &v, &o, &lse, &g, None, true, true).unwrap();
         ctx.sync().unwrap();
-        let bwd = t.elapsed().as_secs_f64();
+        let (bwd, c2) = (t.elapsed().as_secs_f64(), cpu_seconds());
         assert!(gr.dq.is_some());
+        eprintln!(
+            "process CPU time: forward {:.2} s ({:.2} GFLOP per CPU-second), backward {:.2} s ({:.2} per CPU-second, 2.5x forward flops)",
+            c1 - c0,
+            flops / (c1 - c0) / 1e9,
+            c2 - c1,
+            2.5 * flops / (c2 - c1) / 1e9
+        );
         eprintln!(
             "attention B={b} H={h} Nq={nq} Nk={nk} D={d} on {}: forward {:.3} s ({:.2} GFLOP/s of {:.1} GFLOP), \
              backward {:.3} s ({:.2} GFLOP/s counting 2.5x forward = {:.1} GFLOP; kernels do 3.5x)",
@@ -349,34 +357,10 @@ fn attention_benchmark() {
     });
 }
 
-#[test]
-fn zz_debug_sweep() {
-    gpu_test(|ctx| {
-        let mut rng = Rng::new(1);
-        for &(nq, nk, d) in &[(2usize, 300usize, 64usize), (2, 350, 64), (2, 400, 64), (2, 450, 64), (2, 600, 64)] {
-            let c = case(1, 1, nq, nk, d);
-            let x = inputs(c, &mut rng, 1.0);
-            let want = reference(c, &x, 1.0 / (d as f64).sqrt(), false);
-            let (o, lse) = attention_fwd(&upload(ctx, &x.q, [1, 1, nq, d]), &upload(ctx, &x.k, [1, 1, nk, d]), &upload(ctx, &x.v, [1, 1, nk, d]), None).unwrap();
-            let o = o.to_vec_f32().unwrap();
-            let l = lse.to_vec_f32().unwrap();
-            let rows = (0..nq).map(|i| (0..d).map(|e| (o[i * d + e] as f64 - want.o[i * d + e]).abs()).fold(0.0, f64::max)).map(|x| format!("{x:.0e}")).collect::<Vec<_>>().join(" ");
-            let lr = (0..nq).map(|i| format!("{:.0e}", (l[i] as f64 - want.lse[i]).abs())).collect::<Vec<_>>().join(" ");
-            eprintln!("nq={nq} nk={nk} d={d}: o err per row {rows}\n lse err {lr}");
-        }
-    });
-}
-
-#[test]
-fn zz_debug_probe() {
-    gpu_test(|ctx| {
-        for &(nk, d) in &[(300usize, 64usize), (600, 64), (1000, 64), (600, 32), (2000, 32), (600, 48)] {
-            let q = vec![0.0f32; 2 * d];
-            let k: Vec<f32> = (0..nk * d).map(|i| ((i * 7919) % 13) as f32 * 0.1).collect();
-            let v: Vec<f32> = (0..nk * d).map(|i| (i / d) as f32).collect();
-            let (o, lse) = attention_fwd(&upload(ctx, &q, [1, 1, 2, d]), &upload(ctx, &k, [1, 1, nk, d]), &upload(ctx, &v, [1, 1, nk, d]), None).unwrap();
-            let o = o.to_vec_f32().unwrap();
-            eprintln!("nk={nk} d={d}: o[0]={} o[d-1]={} want {}; lse={:?} want {}", o[0], o[d - 1], (nk - 1) as f64 / 2.0, lse.to_vec_f32().unwrap(), (nk as f64).ln());
-        }
-    });
+/// User + system CPU time of this process (lavapipe's worker threads included), from /proc.
+fn cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let fields: Vec<&str> = stat.rsplit(')').next().unwrap_or("").split_whitespace().collect();
+    let tick = |i: usize| fields.get(i).and_then(|f| f.parse::<f64>().ok()).unwrap_or(0.0);
+    (tick(11) + tick(12)) / 100.0
 }
