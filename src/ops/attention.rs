@@ -34,6 +34,7 @@ pub const MAX_HEAD_DIM: usize = 128;
 const WG: u32 = 64;
 /// Threads per group of the delta pass.
 const WG_DELTA: u32 = 256;
+
 /// Sizes of one attention problem.
 #[derive(Clone, Copy, Debug)]
 struct Dims {
@@ -91,8 +92,11 @@ fn check(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Dims> {
     let dims = Dims { b, h, nq, nk, d, sg, wg: WG.max(sg) };
     // Kernels index within one head in 32 bits (heads are reached by 64-bit pointer offsets).
     let n = nq.max(nk);
-    if dims.bh().checked_mul(n).is_none_or(|x| x > u32::MAX as usize) || (n + 64) * d > i32::MAX as usize {
-        return Err(shape_err("B·H·N < 2^32 and N·D < 2^31".into(), q));
+    let too_big = dims.bh().checked_mul(n).is_none_or(|x| x > u32::MAX as usize)
+        || (n + 64) * d > i32::MAX as usize
+        || n.div_ceil(dims.wg as usize) > 65535;
+    if too_big {
+        return Err(shape_err(format!("B·H·N < 2^32, N·D < 2^31 and N <= {}", 65535 * dims.wg as usize), q));
     }
     Ok(dims)
 }
