@@ -2,6 +2,7 @@
 //! under them, their `Backward` rules.
 
 pub mod adamw;
+pub mod attention;
 pub mod axpy;
 pub mod binary;
 pub mod layer_norm;

@@ -5,6 +5,7 @@
 mod common;
 
 mod adamw;
+mod attention;
 mod axpy;
 mod binary;
 mod layer_norm;

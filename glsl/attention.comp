@@ -1,0 +1,233 @@
+#version 460
+//! variant attention_fwd PASS_FWD
+//! variant attention_bwd_delta PASS_DELTA
+//! variant attention_bwd_dkdv PASS_DKDV
+//! variant attention_bwd_dq PASS_DQ
+// Flash-style multi-head scaled-dot-product attention, f32, contiguous [BH, N, D] per tensor.
+//
+// Memory is linear in the sequence lengths: the Nq x Nk score matrix is never stored. Each
+// invocation owns one row (its vectors in registers, fully unrolled over HD) and streams the
+// other side row by row. A streamed row is loaded once per subgroup, spread over its lanes
+// (lane l holds elements l, SG + l, ...), and each element reaches every lane by
+// subgroupBroadcast. This replaces a shared-memory tile: on lavapipe every shared or global
+// load inside a loop is a per-lane scalar loop, so one spread load per SG elements is ~3x
+// faster than tiles read back element by element, and there are no barriers.
+//
+//   fwd   (rows = queries; streams k, v): online softmax in blocks of KB keys (one rescale per
+//         block); writes o and lse = log(sum_j exp(scale * q.k_j)) (natural log).
+//   delta (one invocation per query row): delta_i = sum_d dO_id * O_id.
+//   dkdv  (rows = keys; streams q, dO, lse, delta): recomputes P from q, k and lse;
+//         dv_j = sum_i p_ij dO_i, dk_j = scale * sum_i p_ij (dO_i.v_j - delta_i) q_i.
+//   dq    (rows = queries; streams k, v): dq_i = scale * sum_j p_ij (dO_i.v_j - delta_i) k_j.
+// Every output element is written by exactly one invocation: no atomics, deterministic.
+//
+// Lavapipe caps the iterations of all loops of one invocation together at 65535 (its
+// LP_MAX_TGSI_LOOP_ITERATIONS; past it loops silently exit). Hence every loop but the one over
+// the streamed rows is unrolled ([[unroll]] with spec-constant bounds), and the host rejects
+// streamed lengths above that cap on llvmpipe.
+//
+// Specialization constants: 0 WG (rows per group, a multiple of SG), 1 HD (head dim D),
+// 2 SG (the device's subgroup size). Grid: x = row blocks, y + 65535 z = head; groups past
+// the heads exit (uniformly). Exponentials run in base 2: scores carry scale * log2(e).
+#extension GL_GOOGLE_include_directive : require
+#include "common.glsl"
+#extension GL_EXT_control_flow_attributes : require
+#extension GL_KHR_shader_subgroup_ballot : require
+
+layout(constant_id = 0) const uint WG = 64;
+layout(constant_id = 1) const uint HD = 64;
+layout(constant_id = 2) const uint SG = 8;  // subgroup size (the device's, fixed)
+layout(local_size_x_id = 0) in;
+
+layout(push_constant, scalar) uniform Push {
+    F32Buf q;      // [BH, NQ, HD]
+    F32Buf k;      // [BH, NK, HD]
+    F32Buf v;      // [BH, NK, HD]
+    F32Buf o;      // [BH, NQ, HD]  fwd: written; delta: read
+    F32Buf lse;    // [BH, NQ]      fwd: written; dkdv, dq: read
+    F32Buf dout;   // [BH, NQ, HD]  backward passes
+    F32Buf delta;  // [BH, NQ]      delta: written; dkdv, dq: read
+    F32Buf g0;     // dkdv: dk [BH, NK, HD]; dq: dq [BH, NQ, HD]
+    F32Buf g1;     // dkdv: dv [BH, NK, HD]
+    uint nq;
+    uint nk;
+    uint bh;
+    float scale;
+} p;
+
+const float LOG2E = 1.4426950408889634;
+const float LN2 = 0.6931471805599453;
+// A finite "minus infinity": exp2(NEG - m) is 0 for any finite m, and NEG - NEG is not NaN.
+const float NEG = -1e30;
+
+F32Buf at(F32Buf b, uint64_t elem) { return F32Buf(uint64_t(b) + elem * 4ul); }
+
+#if defined(PASS_DELTA)
+void main() {
+    uint i = linear_id(WG);
+    if (i >= p.bh * p.nq) return;
+    F32Buf G = at(p.dout, uint64_t(i) * HD);
+    F32Buf O = at(p.o, uint64_t(i) * HD);
+    float s = 0.0;
+    [[unroll]] for (uint d = 0; d < HD; d++) s += G.v[d] * O.v[d];
+    p.delta.v[i] = s;
+}
+#else
+
+const uint NC = (HD + SG - 1) / SG;  // row chunks of SG elements
+const uint KB = 4;                    // forward: keys per softmax block
+
+// Loads chunk c of row r of a [*, HD] matrix spread over the subgroup: lane l gets element
+// c*SG + l (0 past HD). Every lane of the subgroup then reads element c*SG + i with
+// subgroupBroadcast(part, i): one load per SG elements instead of one per element.
+float chunk(F32Buf m, uint r, uint c) {
+    uint e = c * SG + gl_SubgroupInvocationID;
+    return e < HD ? m.v[r * HD + min(e, HD - 1)] : 0.0;
+}
+
+void main() {
+    uint head = gl_WorkGroupID.z * 65535u + gl_WorkGroupID.y;
+    if (head >= p.bh) return;  // uniform over the group
+    uint row = gl_WorkGroupID.x * WG + gl_LocalInvocationID.x;
+    uint64_t qoff = uint64_t(head) * p.nq * HD;
+    uint64_t koff = uint64_t(head) * p.nk * HD;
+    F32Buf Q = at(p.q, qoff);
+    F32Buf K = at(p.k, koff);
+    F32Buf V = at(p.v, koff);
+    F32Buf DO = at(p.dout, qoff);
+    F32Buf LSE = at(p.lse, uint64_t(head) * p.nq);
+    F32Buf DL = at(p.delta, uint64_t(head) * p.nq);
+    float qs = p.scale * LOG2E;
+    // Rows past the end compute on a clamped row (every lane must take part in the subgroup
+    // broadcasts) and write nothing.
+
+#if defined(PASS_FWD) || defined(PASS_DQ)
+    // ---- rows are queries; stream keys and values ----
+    bool live = row < p.nq;
+    uint r = min(row, p.nq - 1);
+    float qr[HD];
+    float acc[HD];
+    [[unroll]] for (uint d = 0; d < HD; d++) {
+        qr[d] = Q.v[r * HD + d] * qs;
+        acc[d] = 0.0;
+    }
+#if defined(PASS_FWD)
+    float m = NEG;
+    float l = 0.0;
+    for (uint j0 = 0; j0 < p.nk; j0 += KB) {
+        float x[KB];
+        float mt = m;
+        [[unroll]] for (uint b = 0; b < KB; b++) {
+            uint j = min(j0 + b, p.nk - 1);
+            float s = 0.0;
+            [[unroll]] for (uint c = 0; c < NC; c++) {
+                float part = chunk(K, j, c);
+                [[unroll]] for (uint i = 0; i < SG; i++) {
+                    if (c * SG + i < HD) s += qr[c * SG + i] * subgroupBroadcast(part, i);
+                }
+            }
+            x[b] = j0 + b < p.nk ? s : NEG;
+            mt = max(mt, x[b]);
+        }
+        float corr = exp2(m - mt);
+        l *= corr;
+        [[unroll]] for (uint d = 0; d < HD; d++) acc[d] *= corr;
+        m = mt;
+        [[unroll]] for (uint b = 0; b < KB; b++) {
+            uint j = min(j0 + b, p.nk - 1);
+            float pj = exp2(x[b] - m);
+            l += pj;
+            [[unroll]] for (uint c = 0; c < NC; c++) {
+                float part = chunk(V, j, c);
+                [[unroll]] for (uint i = 0; i < SG; i++) {
+                    if (c * SG + i < HD) acc[c * SG + i] += pj * subgroupBroadcast(part, i);
+                }
+            }
+        }
+    }
+    if (!live) return;
+    float inv = 1.0 / l;
+    F32Buf O = at(p.o, qoff);
+    [[unroll]] for (uint d = 0; d < HD; d++) O.v[row * HD + d] = acc[d] * inv;
+    LSE.v[row] = m * LN2 + log(l);
+#else
+    float dor[HD];
+    [[unroll]] for (uint d = 0; d < HD; d++) dor[d] = DO.v[r * HD + d];
+    float l2 = LSE.v[r] * LOG2E;
+    float dl = DL.v[r];
+    for (uint j = 0; j < p.nk; j++) {
+        float kp[NC];
+        float s = 0.0;
+        float dp = 0.0;
+        [[unroll]] for (uint c = 0; c < NC; c++) {
+            kp[c] = chunk(K, j, c);
+            float vp = chunk(V, j, c);
+            [[unroll]] for (uint i = 0; i < SG; i++) {
+                if (c * SG + i < HD) {
+                    s += qr[c * SG + i] * subgroupBroadcast(kp[c], i);
+                    dp += dor[c * SG + i] * subgroupBroadcast(vp, i);
+                }
+            }
+        }
+        float ds = exp2(s - l2) * (dp - dl);
+        [[unroll]] for (uint c = 0; c < NC; c++) {
+            [[unroll]] for (uint i = 0; i < SG; i++) {
+                if (c * SG + i < HD) acc[c * SG + i] += ds * subgroupBroadcast(kp[c], i);
+            }
+        }
+    }
+    if (!live) return;
+    F32Buf DQ = at(p.g0, qoff);
+    [[unroll]] for (uint d = 0; d < HD; d++) DQ.v[row * HD + d] = acc[d] * p.scale;
+#endif
+
+#elif defined(PASS_DKDV)
+    // ---- rows are keys; stream queries, dO, lse and delta ----
+    bool live = row < p.nk;
+    uint r = min(row, p.nk - 1);
+    float kr[HD];
+    float vr[HD];
+    float dk[HD];
+    float dv[HD];
+    [[unroll]] for (uint d = 0; d < HD; d++) {
+        kr[d] = K.v[r * HD + d] * qs;
+        vr[d] = V.v[r * HD + d];
+        dk[d] = 0.0;
+        dv[d] = 0.0;
+    }
+    for (uint i = 0; i < p.nq; i++) {
+        float qp[NC];
+        float gp[NC];
+        float s = 0.0;
+        float dp = 0.0;
+        [[unroll]] for (uint c = 0; c < NC; c++) {
+            qp[c] = chunk(Q, i, c);
+            gp[c] = chunk(DO, i, c);
+            [[unroll]] for (uint t = 0; t < SG; t++) {
+                if (c * SG + t < HD) {
+                    s += kr[c * SG + t] * subgroupBroadcast(qp[c], t);
+                    dp += vr[c * SG + t] * subgroupBroadcast(gp[c], t);
+                }
+            }
+        }
+        float pi = exp2(s - LSE.v[i] * LOG2E);
+        float ds = pi * (dp - DL.v[i]);
+        [[unroll]] for (uint c = 0; c < NC; c++) {
+            [[unroll]] for (uint t = 0; t < SG; t++) {
+                if (c * SG + t < HD) {
+                    dv[c * SG + t] += pi * subgroupBroadcast(gp[c], t);
+                    dk[c * SG + t] += ds * subgroupBroadcast(qp[c], t);
+                }
+            }
+        }
+    }
+    if (!live) return;
+    F32Buf DK = at(p.g0, koff);
+    F32Buf DV = at(p.g1, koff);
+    [[unroll]] for (uint d = 0; d < HD; d++) {
+        DK.v[row * HD + d] = dk[d] * p.scale;
+        DV.v[row * HD + d] = dv[d];
+    }
+#endif
+}
+#endif
