@@ -2,6 +2,8 @@
 //! under them, their `Backward` rules.
 
 pub mod axpy;
+pub mod cast;
+pub mod gemm;
 pub mod unary;
 
 /// Views any `Pod` push struct as the bytes `Kernel::push` wants.

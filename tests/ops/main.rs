@@ -5,5 +5,6 @@
 mod common;
 
 mod axpy;
+mod gemm;
 mod runtime;
 mod unary;

@@ -1,0 +1,188 @@
+#version 460
+//! variant gemm_f32
+//! variant gemm_f16 T_F16
+// C[b] = act(alpha * op(A[b]) . op(B[b]) + bias), row-major, f32 accumulation.
+//   op(A) is [M, K] (stored [M, K], or [K, M] when TRANS_A), op(B) is [K, N] (stored [K, N], or
+//   [N, K] when TRANS_B). bias is [N] f32 (address 0: none). C is [M, N] f32 in both variants:
+//   gemm_f16 reads A and B as f16 and accumulates and writes in f32.
+//   Batch b = gl_WorkGroupID.z; batch strides are in elements, 0 broadcasts one matrix.
+//
+// Design ("direct-sg", tuned for llvmpipe/lavapipe, correct everywhere): no shared memory and no
+// barriers. Each subgroup owns TM rows of C, so every A load has a subgroup-uniform address
+// (llvmpipe turns those into one scalar load plus a broadcast, while per-lane addresses become
+// gathers); a lane owns TN columns strided by LANES, so the arithmetic is lane-parallel and
+// the TM x TN accumulators stay in registers. K is consumed 4 at a time with vec4 loads where
+// the data is contiguous along K (A not transposed; B transposed, i.e. `linear`), scalar
+// strided loads otherwise. Out-of-range rows/columns are clamped on load and masked on store,
+// so edge tiles need no branches in the inner loop. There is no BK: nothing is staged.
+//
+// A work group is (BM/TM) x (BN/(LANES*TN)) subgroups of LANES lanes; WG = their product * LANES.
+// The host sets LANES to the device's subgroup size; if the pipeline's actual subgroup size
+// differs, lanes are assigned from gl_LocalInvocationID instead (still correct, just without
+// the uniform-load advantage).
+#extension GL_GOOGLE_include_directive : require
+#extension GL_KHR_shader_subgroup_basic : require
+#include "common.glsl"
+
+layout(constant_id = 0) const uint WG = 64;
+layout(constant_id = 1) const uint BM = 32;
+layout(constant_id = 2) const uint BN = 64;
+layout(constant_id = 3) const uint TM = 8;
+layout(constant_id = 4) const uint TN = 4;
+layout(constant_id = 5) const uint LANES = 8;
+layout(local_size_x_id = 0) in;
+
+#if defined(T_F16)
+layout(buffer_reference, std430, buffer_reference_align = 8) buffer V4Buf { f16vec4 v[]; };
+#define ESZ 2u
+#else
+layout(buffer_reference, std430, buffer_reference_align = 16) buffer V4Buf { vec4 v[]; };
+#define ESZ 4u
+#endif
+
+// flags
+const uint TRANS_A = 1u;
+const uint TRANS_B = 2u;
+const uint VEC_A = 4u;   // A rows contiguous along K, K % 4 == 0, A 16-byte (f16: 8-byte) aligned
+const uint VEC_B = 8u;   // same for B stored [N, K] (TRANS_B)
+
+layout(push_constant, scalar) uniform Push {
+    uint64_t a;
+    uint64_t b;
+    uint64_t bias;   // 0: none
+    uint64_t c;
+    uint m, n, k;
+    uint flags;
+    uint batch;
+    uint sa, sb, sc; // batch strides in elements
+    uint act;        // 0 none, 1 relu, 2 gelu (erf), 3 silu
+    float alpha;
+} p;
+
+float erf_approx(float x) {
+    // Same rational fit as glsl/unary.comp (Numerical Recipes erfc, ~1.2e-7 relative).
+    float z = abs(x);
+    float t = 1.0 / (1.0 + 0.5 * z);
+    float r = t * exp(-z * z - 1.26551223 + t * (1.00002368 + t * (0.37409196 + t * (0.09678418 +
+              t * (-0.18628806 + t * (0.27886807 + t * (-1.13520398 + t * (1.48851587 +
+              t * (-0.82215223 + t * 0.17087277)))))))));
+    return x >= 0.0 ? 1.0 - r : r - 1.0;
+}
+
+float activate(float x) {
+    switch (p.act) {
+        case 1: return max(x, 0.0);
+        case 2: return 0.5 * x * (1.0 + erf_approx(x * 0.70710678118654752));
+        case 3: return x / (1.0 + exp(-x));
+        default: return x;
+    }
+}
+
+void main() {
+    const uint SG_COLS = BN / (LANES * TN);
+    uint tiles_n = (p.n + BN - 1) / BN;
+    uint tiles_m = (p.m + BM - 1) / BM;
+    uint tile = gl_WorkGroupID.y * gl_NumWorkGroups.x + gl_WorkGroupID.x;
+    if (tile >= tiles_n * tiles_m) return;
+    uint tn = tile % tiles_n;
+    uint tm = tile / tiles_n;
+    uint bz = gl_WorkGroupID.z;
+
+    uint sg, lane;
+    if (gl_SubgroupSize == LANES) {
+        sg = gl_SubgroupID;
+        lane = gl_SubgroupInvocationID;
+    } else {
+        sg = gl_LocalInvocationID.x / LANES;
+        lane = gl_LocalInvocationID.x % LANES;
+    }
+    uint row0 = tm * BM + (sg / SG_COLS) * TM;
+    uint col0 = tn * BN + (sg % SG_COLS) * (LANES * TN) + lane;
+    if (row0 >= p.m) return;   // subgroup-uniform; there are no barriers
+
+    uint M = p.m, N = p.n, K = p.k;
+    uint64_t abase = p.a + uint64_t(bz * p.sa) * ESZ;
+    uint64_t bbase = p.b + uint64_t(bz * p.sb) * ESZ;
+    TBuf A = TBuf(abase);
+    TBuf B = TBuf(bbase);
+    V4Buf A4 = V4Buf(abase);
+    V4Buf B4 = V4Buf(bbase);
+
+    // Clamped row / column indices (loads stay in bounds; stores are masked).
+    uint ri[TM];
+    for (uint i = 0; i < TM; i++) ri[i] = min(row0 + i, M - 1);
+    uint cj[TN];
+    for (uint j = 0; j < TN; j++) cj[j] = min(col0 + LANES * j, N - 1);
+
+    float acc[TM * TN];
+    for (uint x = 0; x < TM * TN; x++) acc[x] = 0.0;
+
+    bool ta = (p.flags & TRANS_A) != 0;
+    bool tb = (p.flags & TRANS_B) != 0;
+    // Element strides of op(A)(i, k) and op(B)(k, j).
+    uint a_rs = ta ? 1 : K, a_ks = ta ? M : 1;
+    uint b_ks = tb ? 1 : N, b_cs = tb ? K : 1;
+    uint k4 = K & ~3u;
+    uint k = 0;
+
+    if ((p.flags & (VEC_A | VEC_B)) == (VEC_A | VEC_B)) {
+        // linear(): A [M, K] and B [N, K], both contiguous along K: dot products of vec4s.
+        for (; k < k4; k += 4) {
+            vec4 bv[TN];
+            for (uint j = 0; j < TN; j++) bv[j] = vec4(B4.v[(cj[j] * K + k) >> 2]);
+            for (uint i = 0; i < TM; i++) {
+                vec4 av = vec4(A4.v[(ri[i] * K + k) >> 2]);
+                for (uint j = 0; j < TN; j++) acc[i * TN + j] += dot(av, bv[j]);
+            }
+        }
+    } else if ((p.flags & VEC_A) != 0) {
+        // A [M, K] contiguous along K (uniform vec4), B strided (per-lane scalar loads).
+        for (; k < k4; k += 4) {
+            vec4 bv[TN];
+            for (uint j = 0; j < TN; j++) {
+                uint o = k * b_ks + cj[j] * b_cs;
+                bv[j] = vec4(LOAD_T(B, o), LOAD_T(B, o + b_ks), LOAD_T(B, o + 2 * b_ks), LOAD_T(B, o + 3 * b_ks));
+            }
+            for (uint i = 0; i < TM; i++) {
+                vec4 av = vec4(A4.v[(ri[i] * K + k) >> 2]);
+                for (uint j = 0; j < TN; j++) acc[i * TN + j] += dot(av, bv[j]);
+            }
+        }
+    } else {
+        // General strides (transposed A, unaligned or K % 4 != 0).
+        for (; k < k4; k += 4) {
+            vec4 bv[TN];
+            for (uint j = 0; j < TN; j++) {
+                uint o = k * b_ks + cj[j] * b_cs;
+                bv[j] = vec4(LOAD_T(B, o), LOAD_T(B, o + b_ks), LOAD_T(B, o + 2 * b_ks), LOAD_T(B, o + 3 * b_ks));
+            }
+            for (uint i = 0; i < TM; i++) {
+                uint o = ri[i] * a_rs + k * a_ks;
+                vec4 av = vec4(LOAD_T(A, o), LOAD_T(A, o + a_ks), LOAD_T(A, o + 2 * a_ks), LOAD_T(A, o + 3 * a_ks));
+                for (uint j = 0; j < TN; j++) acc[i * TN + j] += dot(av, bv[j]);
+            }
+        }
+    }
+    for (; k < K; k++) {
+        float bs[TN];
+        for (uint j = 0; j < TN; j++) bs[j] = LOAD_T(B, k * b_ks + cj[j] * b_cs);
+        for (uint i = 0; i < TM; i++) {
+            float av = LOAD_T(A, ri[i] * a_rs + k * a_ks);
+            for (uint j = 0; j < TN; j++) acc[i * TN + j] += av * bs[j];
+        }
+    }
+
+    F32Buf C = F32Buf(p.c + uint64_t(bz * p.sc) * 4u);
+    bool has_bias = p.bias != 0;
+    F32Buf bias = F32Buf(p.bias);
+    for (uint j = 0; j < TN; j++) {
+        uint c = col0 + LANES * j;
+        if (c >= N) continue;
+        float bj = has_bias ? bias.v[c] : 0.0;
+        for (uint i = 0; i < TM; i++) {
+            uint r = row0 + i;
+            if (r >= M) break;
+            C.v[r * N + c] = activate(p.alpha * acc[i * TN + j] + bj);
+        }
+    }
+}

@@ -1,0 +1,72 @@
+//! `glsl/cast.comp`: f32 <-> f16 conversion (round to nearest even). Differentiable: the
+//! gradient of a cast is the cast back of the incoming gradient.
+
+use crate::autodiff::{record, Backward};
+use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::tensor::{DType, Tensor};
+use crate::{Error, Result};
+
+/// Mirrors `Push` in glsl/cast.comp.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Push {
+    x: u64,
+    y: u64,
+    n: u32,
+    _pad: u32,
+}
+
+const WG: u32 = 256;
+
+fn launch(op: &'static str, x: &Tensor, from: DType, to: DType, shader: Shader) -> Result<Tensor> {
+    x.expect_dtype(op, from)?;
+    if !x.ctx().caps().storage_16bit {
+        return Err(Error::invalid(op, format!("device `{}` lacks 16-bit storage", x.ctx().info().name)));
+    }
+    if x.numel() > u32::MAX as usize {
+        return Err(Error::invalid(op, format!("{} elements exceed the 2^32 index range", x.numel())));
+    }
+    let out = Tensor::empty(x.ctx(), x.shape().clone(), to)?;
+    let n = x.numel() as u32;
+    let push = Push { x: x.addr(), y: out.addr(), n, _pad: 0 };
+    x.ctx().dispatch(&Kernel {
+        shader,
+        spec: &[WG],
+        push: super::push_bytes(&push),
+        groups: grid_1d(n as u64, WG),
+        reads: &[x.buffer()],
+        writes: &[out.buffer()],
+        flops: 0,
+    })?;
+    Ok(out)
+}
+
+/// f32 [..] → f16 [..] (values beyond ±65504 become ±inf).
+pub fn to_f16(x: &Tensor) -> Result<Tensor> {
+    let y = launch("to_f16", x, DType::F32, DType::F16, Shader::CastF32ToF16)?;
+    Ok(record(&[x], y, || Box::new(CastBwd { to: DType::F32 })))
+}
+
+/// f16 [..] → f32 [..] (exact).
+pub fn to_f32(x: &Tensor) -> Result<Tensor> {
+    let y = launch("to_f32", x, DType::F16, DType::F32, Shader::CastF16ToF32)?;
+    Ok(record(&[x], y, || Box::new(CastBwd { to: DType::F16 })))
+}
+
+struct CastBwd {
+    /// The dtype of the input, which its gradient takes.
+    to: DType,
+}
+
+impl Backward for CastBwd {
+    fn backward(&self, gy: &Tensor, _needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        let g = match self.to {
+            DType::F32 => launch("to_f16 backward", gy, DType::F16, DType::F32, Shader::CastF16ToF32)?,
+            _ => launch("to_f32 backward", gy, DType::F32, DType::F16, Shader::CastF32ToF16)?,
+        };
+        Ok(vec![Some(g)])
+    }
+    fn name(&self) -> &'static str {
+        "cast"
+    }
+}

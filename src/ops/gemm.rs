@@ -1,0 +1,487 @@
+//! `glsl/gemm.comp` (+ `glsl/gemm_bias_bwd.comp`): matrix products, forward and backward.
+//!
+//! All matrices are row-major and contiguous. The kernel computes, per batch b,
+//! `C[b] = act(alpha · op(A[b]) · op(B[b]) + bias)` with f32 accumulation, where op(X) is X or
+//! Xᵀ. A batch stride of 0 broadcasts a 2-D operand over the batch.
+//!
+//! * f32 inputs → f32 output (`gemm_f32`), differentiable.
+//! * f16 inputs (both A and B f16) → **f32** output (`gemm_f16`: f16 storage, f32 accumulate and
+//!   store; bias stays f32). The f16 path is forward-only: calling it on tracked tensors is an
+//!   `Error::Invalid`.
+//!
+//! Backward: dA = alpha·G·op(B)ᵀ and dB = alpha·op(A)ᵀ·G, written with the same kernel and
+//! transpose flags; d(bias) = column sums of G; gradients of broadcast operands are summed over
+//! the batch. A fused activation is differentiated exactly by splitting the op when anything is
+//! tracked: the pre-activation comes from the kernel, the activation from `ops::unary`.
+
+use super::unary::{unary, Unary};
+use crate::autodiff::{record, Backward};
+use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::tensor::{DType, Shape, Tensor};
+use crate::{Error, Result};
+
+/// Activation fused into the GEMM epilogue.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Act {
+    #[default]
+    None,
+    Relu,
+    /// erf form, as PyTorch's default `GELU()`.
+    Gelu,
+    Silu,
+}
+
+impl Act {
+    /// Mirrors `act` in glsl/gemm.comp.
+    fn code(self) -> u32 {
+        match self {
+            Act::None => 0,
+            Act::Relu => 1,
+            Act::Gelu => 2,
+            Act::Silu => 3,
+        }
+    }
+    fn unary(self) -> Option<Unary> {
+        match self {
+            Act::None => None,
+            Act::Relu => Some(Unary::Relu),
+            Act::Gelu => Some(Unary::Gelu),
+            Act::Silu => Some(Unary::Silu),
+        }
+    }
+}
+
+/// Options of [`gemm`]: C = act(alpha · op(A) · op(B) + bias).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GemmOpts {
+    /// A is stored [K, M] (per batch) and used transposed.
+    pub trans_a: bool,
+    /// B is stored [N, K] (per batch) and used transposed.
+    pub trans_b: bool,
+    pub alpha: f32,
+    pub act: Act,
+}
+
+impl Default for GemmOpts {
+    fn default() -> Self {
+        GemmOpts { trans_a: false, trans_b: false, alpha: 1.0, act: Act::None }
+    }
+}
+
+/// Mirrors `Push` in glsl/gemm.comp (72 bytes).
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Push {
+    a: u64,
+    b: u64,
+    bias: u64,
+    c: u64,
+    m: u32,
+    n: u32,
+    k: u32,
+    flags: u32,
+    batch: u32,
+    sa: u32,
+    sb: u32,
+    sc: u32,
+    act: u32,
+    alpha: f32,
+}
+
+const TRANS_A: u32 = 1;
+const TRANS_B: u32 = 2;
+const VEC_A: u32 = 4;
+const VEC_B: u32 = 8;
+
+/// How a tensor is read as a stack of matrices: `batch` matrices stored [rows, cols] each
+/// (batch 1 with a batched partner = broadcast), used transposed when `trans`.
+#[derive(Clone, Copy, Debug)]
+struct View {
+    batch: usize,
+    rows: usize,
+    cols: usize,
+    trans: bool,
+}
+
+impl View {
+    fn op_rows(&self) -> usize {
+        if self.trans {
+            self.cols
+        } else {
+            self.rows
+        }
+    }
+    fn op_cols(&self) -> usize {
+        if self.trans {
+            self.rows
+        } else {
+            self.cols
+        }
+    }
+    fn t(self) -> View {
+        View { trans: !self.trans, ..self }
+    }
+}
+
+/// Tile configuration: the specialization constants of glsl/gemm.comp.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Tile {
+    wg: u32,
+    bm: u32,
+    bn: u32,
+    tm: u32,
+    tn: u32,
+    lanes: u32,
+}
+
+impl Tile {
+    /// `sg_rows` x `sg_cols` subgroups of `lanes`, each owning tm rows and lanes·tn columns.
+    fn new(lanes: u32, sg_rows: u32, sg_cols: u32, tm: u32, tn: u32) -> Tile {
+        Tile { wg: sg_rows * sg_cols * lanes, bm: sg_rows * tm, bn: sg_cols * lanes * tn, tm, tn, lanes }
+    }
+}
+
+/// Picks the tile for an M x N output. `DIMER_GEMM_TILE=sg_rows,sg_cols,tm,tn` overrides the
+/// large-matrix choice (for tuning with benches/gemm.rs).
+fn pick_tile(subgroup: u32, m: usize, n: usize) -> Tile {
+    // Lanes follow the subgroup so that A loads are subgroup-uniform (see the shader).
+    let lanes = if subgroup.is_power_of_two() && (1..=128).contains(&subgroup) { subgroup } else { 32 };
+    let lanes_n = lanes as usize;
+    if m >= 16 && n >= 2 * lanes_n {
+        if let Ok(s) = std::env::var("DIMER_GEMM_TILE") {
+            let v: Vec<u32> = s.split(',').filter_map(|x| x.trim().parse().ok()).collect();
+            if let [r, c, tm, tn] = v[..] {
+                if r * c * lanes <= 1024 && r * c > 0 && tm > 0 && tn > 0 {
+                    return Tile::new(lanes, r, c, tm, tn);
+                }
+            }
+        }
+    }
+    let sgs = (256 / lanes).max(1); // subgroups per work group for the bigger tiles
+    if m >= 64 && n >= 4 * lanes_n {
+        // Register-blocked: 8 rows x 4 columns per lane.
+        Tile::new(lanes, (sgs / 2).max(1), 2.min(sgs), 8, 4)
+    } else if m >= 16 && n >= 2 * lanes_n {
+        Tile::new(lanes, (sgs / 2).max(1), 2.min(sgs), 4, 2)
+    } else if m < 16 {
+        // Short and wide (M = 1 GEMV-like): one row group, columns spread over the work group.
+        let tm = (m as u32).clamp(1, 4);
+        let cols = n.div_ceil(lanes_n) as u32;
+        let sg_cols = cols.clamp(1, sgs);
+        Tile::new(lanes, 1, sg_cols, tm, 1)
+    } else {
+        // Tall and skinny (small N): columns fit in one or two subgroup widths, rows spread.
+        Tile::new(lanes, sgs, 1, 4, 1)
+    }
+}
+
+fn shader_for(op: &'static str, a: &Tensor, b: &Tensor) -> Result<Shader> {
+    match a.dtype() {
+        DType::F32 => {
+            b.expect_dtype(op, DType::F32)?;
+            Ok(Shader::GemmF32)
+        }
+        DType::F16 => {
+            b.expect_dtype(op, DType::F16)?;
+            Ok(Shader::GemmF16)
+        }
+        got => Err(Error::DType { op, expected: DType::F32, got }),
+    }
+}
+
+fn fits_u32(op: &'static str, t: &Tensor) -> Result<()> {
+    if t.numel() > u32::MAX as usize {
+        return Err(Error::invalid(op, format!("tensor of {} elements exceeds the 2^32-element index range", t.numel())));
+    }
+    Ok(())
+}
+
+/// The kernel, unrecorded: C (dims `out_dims`, f32) = act(alpha·op(A)·op(B) + bias).
+#[allow(clippy::too_many_arguments)]
+fn raw(
+    op: &'static str,
+    a: &Tensor,
+    va: View,
+    b: &Tensor,
+    vb: View,
+    bias: Option<&Tensor>,
+    alpha: f32,
+    act: Act,
+    out_dims: Vec<usize>,
+) -> Result<Tensor> {
+    let shader = shader_for(op, a, b)?;
+    fits_u32(op, a)?;
+    fits_u32(op, b)?;
+    let (m, k, n) = (va.op_rows(), va.op_cols(), vb.op_cols());
+    debug_assert_eq!(k, vb.op_rows());
+    let batch = va.batch.max(vb.batch);
+    debug_assert_eq!(out_dims.iter().product::<usize>(), batch * m * n);
+    let ctx = a.ctx();
+    let out = Tensor::empty(ctx, Shape::new(out_dims), DType::F32)?;
+    fits_u32(op, &out)?;
+    if out.numel() == 0 {
+        return Ok(out);
+    }
+    let esz = a.dtype().size() as u64;
+    let align = 4 * esz;
+    let mut flags = 0;
+    if va.trans {
+        flags |= TRANS_A;
+    } else if k % 4 == 0 && a.addr() % align == 0 {
+        flags |= VEC_A;
+    }
+    if vb.trans {
+        flags |= TRANS_B;
+        if k % 4 == 0 && b.addr() % align == 0 {
+            flags |= VEC_B;
+        }
+    }
+    let tile = pick_tile(ctx.caps().subgroup_size, m, n);
+    let push = Push {
+        a: a.addr(),
+        b: b.addr(),
+        bias: bias.map_or(0, |t| t.addr()),
+        c: out.addr(),
+        m: m as u32,
+        n: n as u32,
+        k: k as u32,
+        flags,
+        batch: batch as u32,
+        sa: if va.batch == 1 { 0 } else { (va.rows * va.cols) as u32 },
+        sb: if vb.batch == 1 { 0 } else { (vb.rows * vb.cols) as u32 },
+        sc: (m * n) as u32,
+        act: act.code(),
+        alpha,
+    };
+    let tiles = (m.div_ceil(tile.bm as usize) * n.div_ceil(tile.bn as usize)) as u64;
+    let mut groups = grid_1d(tiles, 1);
+    if batch > 65535 {
+        return Err(Error::invalid(op, format!("batch {batch} exceeds 65535")));
+    }
+    groups[2] = batch as u32;
+    let mut reads = vec![a.buffer(), b.buffer()];
+    if let Some(t) = bias {
+        reads.push(t.buffer());
+    }
+    ctx.dispatch(&Kernel {
+        shader,
+        spec: &[tile.wg, tile.bm, tile.bn, tile.tm, tile.tn, tile.lanes],
+        push: super::push_bytes(&push),
+        groups,
+        reads: &reads,
+        writes: &[out.buffer()],
+        flops: 2 * (batch * m * n * k) as u64,
+    })?;
+    Ok(out)
+}
+
+/// Mirrors `Push` in glsl/gemm_bias_bwd.comp.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct SumPush {
+    x: u64,
+    y: u64,
+    rows: u32,
+    cols: u32,
+}
+
+/// Column sums of `x` read as a row-major [rows, cols] f32 matrix, as a tensor of `out_dims`.
+fn col_sums(x: &Tensor, rows: usize, cols: usize, out_dims: &[usize]) -> Result<Tensor> {
+    let out = Tensor::empty(x.ctx(), Shape::new(out_dims.to_vec()), DType::F32)?;
+    const WG: u32 = 64;
+    let push = SumPush { x: x.addr(), y: out.addr(), rows: rows as u32, cols: cols as u32 };
+    x.ctx().dispatch(&Kernel {
+        shader: Shader::GemmBiasBwd,
+        spec: &[WG],
+        push: super::push_bytes(&push),
+        groups: grid_1d(cols as u64, WG),
+        reads: &[x.buffer()],
+        writes: &[out.buffer()],
+        flops: (rows * cols) as u64,
+    })?;
+    Ok(out)
+}
+
+/// Reads a 2-D or 3-D tensor as a stack of matrices.
+fn view_of(op: &'static str, t: &Tensor, trans: bool, what: &str) -> Result<View> {
+    match *t.dims() {
+        [r, c] => Ok(View { batch: 1, rows: r, cols: c, trans }),
+        [b, r, c] => Ok(View { batch: b, rows: r, cols: c, trans }),
+        _ => Err(Error::Shape { op, expected: format!("{what} as a 2-D or 3-D (batched) matrix"), got: t.dims().to_vec() }),
+    }
+}
+
+fn check_bias(op: &'static str, bias: Option<&Tensor>, n: usize) -> Result<()> {
+    if let Some(t) = bias {
+        t.expect_dtype(op, DType::F32)?;
+        t.expect_shape(op, &[n])?;
+    }
+    Ok(())
+}
+
+/// General matrix product: `act(alpha · op(a) · op(b) + bias)`.
+///
+/// Shapes (op(a) is [M, K], op(b) is [K, N]):
+/// * a: [M, K] (or [K, M] with `trans_a`), or batched [B, M, K] / [B, K, M];
+/// * b: [K, N] (or [N, K] with `trans_b`), or batched [B, K, N] / [B, N, K];
+///   when only one of them is batched the other is broadcast over the batch;
+/// * bias: [N] f32, added to every row;
+/// * result: [M, N], or [B, M, N] when either input is batched; always f32.
+///
+/// a and b must both be f32 (differentiable) or both f16 (forward only, f32 result).
+pub fn gemm(a: &Tensor, b: &Tensor, bias: Option<&Tensor>, opts: &GemmOpts) -> Result<Tensor> {
+    const OP: &str = "gemm";
+    let mut va = view_of(OP, a, opts.trans_a, "a")?;
+    let vb = view_of(OP, b, opts.trans_b, "b")?;
+    if va.op_cols() != vb.op_rows() {
+        return Err(Error::Shape {
+            op: OP,
+            expected: format!("b with {} rows after op() to match a's inner dimension (a {:?})", va.op_cols(), a.dims()),
+            got: b.dims().to_vec(),
+        });
+    }
+    if va.batch != vb.batch && va.batch != 1 && vb.batch != 1 {
+        return Err(Error::Shape { op: OP, expected: format!("b with batch {} or 1 (a {:?})", va.batch, a.dims()), got: b.dims().to_vec() });
+    }
+    let (m, n) = (va.op_rows(), vb.op_cols());
+    check_bias(OP, bias, n)?;
+    let batched = a.dims().len() == 3 || b.dims().len() == 3;
+    let batch = va.batch.max(vb.batch);
+    let out_dims = if batched { vec![batch, m, n] } else { vec![m, n] };
+    // A batched, untransposed A times one shared B is a single taller product.
+    if vb.batch == 1 && va.batch > 1 && !va.trans {
+        va = View { batch: 1, rows: va.batch * va.rows, cols: va.cols, trans: false };
+    }
+    product(OP, a, va, b, vb, bias, opts.alpha, opts.act, out_dims)
+}
+
+/// Records (or, when an activation meets a tracked input, splits) one product.
+#[allow(clippy::too_many_arguments)]
+fn product(
+    op: &'static str,
+    a: &Tensor,
+    va: View,
+    b: &Tensor,
+    vb: View,
+    bias: Option<&Tensor>,
+    alpha: f32,
+    act: Act,
+    out_dims: Vec<usize>,
+) -> Result<Tensor> {
+    let tracked = a.is_tracked() || b.is_tracked() || bias.is_some_and(|t| t.is_tracked());
+    if tracked && a.dtype() != DType::F32 {
+        return Err(Error::invalid(op, "the f16 GEMM path is forward-only; cast to f32 (ops::cast::to_f32) to differentiate"));
+    }
+    if tracked {
+        if let Some(u) = act.unary() {
+            let pre = product(op, a, va, b, vb, bias, alpha, Act::None, out_dims)?;
+            return unary(u, &pre);
+        }
+    }
+    let y = raw(op, a, va, b, vb, bias, alpha, act, out_dims)?;
+    let mut inputs = vec![a, b];
+    if let Some(t) = bias {
+        inputs.push(t);
+    }
+    Ok(record(&inputs, y, || {
+        Box::new(GemmBwd { a: a.detach(), va, b: b.detach(), vb, has_bias: bias.is_some(), alpha })
+    }))
+}
+
+struct GemmBwd {
+    a: Tensor,
+    va: View,
+    b: Tensor,
+    vb: View,
+    has_bias: bool,
+    alpha: f32,
+}
+
+impl GemmBwd {
+    /// A gradient computed per batch ([batch, rows, cols]) for an operand viewed as `v`:
+    /// summed over the batch when the operand was broadcast, then given the operand's dims.
+    fn fit(&self, g: Tensor, batch: usize, v: View, dims: &[usize]) -> Result<Tensor> {
+        let per = v.rows * v.cols;
+        if v.batch == 1 && batch > 1 {
+            col_sums(&g, batch, per, dims)
+        } else {
+            Ok(g.with_shape(Shape::new(dims.to_vec())))
+        }
+    }
+}
+
+impl Backward for GemmBwd {
+    fn backward(&self, gy: &Tensor, needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        const OP: &str = "gemm backward";
+        let (va, vb) = (self.va, self.vb);
+        let (m, k, n) = (va.op_rows(), va.op_cols(), vb.op_cols());
+        let batch = va.batch.max(vb.batch);
+        let vg = View { batch, rows: m, cols: n, trans: false };
+        let (a, b, g) = (&self.a, &self.b, gy);
+        let da = if needs[0] {
+            // d op(A) = G·op(B)ᵀ; stored transposed: dA = op(B)·Gᵀ.
+            let d = if !va.trans {
+                raw(OP, g, vg, b, vb.t(), None, self.alpha, Act::None, vec![batch, m, k])?
+            } else {
+                raw(OP, b, vb, g, vg.t(), None, self.alpha, Act::None, vec![batch, k, m])?
+            };
+            Some(self.fit(d, batch, va, a.dims())?)
+        } else {
+            None
+        };
+        let db = if needs[1] {
+            // d op(B) = op(A)ᵀ·G; stored transposed: dB = Gᵀ·op(A).
+            let d = if !vb.trans {
+                raw(OP, a, va.t(), g, vg, None, self.alpha, Act::None, vec![batch, k, n])?
+            } else {
+                raw(OP, g, vg.t(), a, va, None, self.alpha, Act::None, vec![batch, n, k])?
+            };
+            Some(self.fit(d, batch, vb, b.dims())?)
+        } else {
+            None
+        };
+        let mut out = vec![da, db];
+        if self.has_bias {
+            out.push(if needs[2] { Some(col_sums(g, batch * m, n, &[n])?) } else { None });
+        }
+        Ok(out)
+    }
+    fn name(&self) -> &'static str {
+        "gemm"
+    }
+}
+
+/// Matrix product a·b: [M, K]·[K, N] → [M, N], or batched [B, M, K]·[B, K, N] → [B, M, N];
+/// a 2-D b ([K, N]) is broadcast over a's batch (and a 2-D a over b's).
+pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    gemm(a, b, None, &GemmOpts::default())
+}
+
+/// PyTorch's `nn.Linear`: y = x·Wᵀ + b. x: [.., K] (any number of leading dims, flattened),
+/// w: [N, K], b: [N] → y: [.., N]. f32 (differentiable) or f16 x and w (forward only, f32 y).
+pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    linear_act(x, w, b, Act::None)
+}
+
+/// `act(linear(x, w, b))` with the activation fused into the GEMM epilogue (split into two
+/// recorded ops when an input is tracked, so the gradient is exact).
+pub fn linear_act(x: &Tensor, w: &Tensor, b: Option<&Tensor>, act: Act) -> Result<Tensor> {
+    const OP: &str = "linear";
+    let xd = x.dims();
+    let Some((&kx, lead)) = xd.split_last() else {
+        return Err(Error::Shape { op: OP, expected: "x with at least one dim [.., K]".into(), got: xd.to_vec() });
+    };
+    let [n, k] = *w.dims() else {
+        return Err(Error::Shape { op: OP, expected: format!("w as [N, {kx}]"), got: w.dims().to_vec() });
+    };
+    if k != kx {
+        return Err(Error::Shape { op: OP, expected: format!("w as [N, {kx}] to match x {xd:?}"), got: w.dims().to_vec() });
+    }
+    check_bias(OP, b, n)?;
+    let rows: usize = lead.iter().product();
+    let va = View { batch: 1, rows, cols: k, trans: false };
+    let vb = View { batch: 1, rows: n, cols: k, trans: true };
+    let mut out_dims = lead.to_vec();
+    out_dims.push(n);
+    product(OP, x, va, w, vb, b, 1.0, act, out_dims)
+}
