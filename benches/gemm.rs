@@ -1,1 +1,112 @@
-fn main() {}
+//! GEMM throughput: f32 and f16-storage `matmul` (and f32 `linear`, x·Wᵀ) at 1024³ and 2048³,
+//! min wall time of a few runs after a warm-up, timed around `ctx.sync()`; then numpy's
+//! `a @ b` on the same CPU (tools/bench_numpy.py) and the ratio.
+//!
+//! `cargo bench --bench gemm [-- SIZE ...]`. `DIMER_GEMM_TILE=sg_rows,sg_cols,tm,tn` overrides
+//! the large-matrix tile (see src/ops/gemm.rs) for tuning.
+
+use dimer::ops::cast::to_f16;
+use dimer::ops::gemm::{linear, matmul};
+use dimer::{Context, Tensor};
+use std::collections::HashMap;
+use std::process::Command;
+use std::time::Instant;
+
+fn random(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(0x9E3779B97F4A7C15) | 1;
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+/// This process's CPU time (user + system) in seconds, from /proc/self/stat (Linux; 0 elsewhere).
+fn cpu_seconds() -> f64 {
+    let Ok(s) = std::fs::read_to_string("/proc/self/stat") else { return 0.0 };
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = s.rsplit_once(')').map_or("", |r| r.1);
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = f.get(11).and_then(|x| x.parse().ok()).unwrap_or(0.0) + f.get(12).and_then(|x| x.parse().ok()).unwrap_or(0.0);
+    ticks / 100.0
+}
+
+/// Best wall-clock GFLOP/s of `reps` timed runs of `f` (after one warm-up run), and GFLOP per
+/// CPU-second of those runs (lavapipe runs on this process's threads; that figure does not
+/// move when other processes load the machine).
+fn time(ctx: &Context, n: usize, reps: usize, f: &dyn Fn() -> dimer::Result<Tensor>) -> dimer::Result<(f64, f64)> {
+    drop(f()?);
+    ctx.sync()?;
+    let mut best = f64::INFINITY;
+    let cpu0 = cpu_seconds();
+    for _ in 0..reps {
+        let t = Instant::now();
+        let y = f()?;
+        ctx.sync()?;
+        best = best.min(t.elapsed().as_secs_f64());
+        drop(y);
+    }
+    let cpu = (cpu_seconds() - cpu0).max(0.01);
+    let gflop = 2.0 * (n as f64).powi(3) / 1e9;
+    Ok((gflop / best, gflop * reps as f64 / cpu))
+}
+
+fn show(what: &str, n: usize, (wall, cpu): (f64, f64)) -> f64 {
+    println!("dimer {what:<28} {n}^3: {wall:7.2} GFLOP/s wall (min of runs), {cpu:6.2} GFLOP per CPU-second");
+    wall
+}
+
+fn main() -> dimer::Result<()> {
+    let sizes: Vec<usize> = std::env::args().skip(1).filter_map(|a| a.parse().ok()).collect();
+    let sizes = if sizes.is_empty() { vec![1024, 2048] } else { sizes };
+    let ctx = Context::new()?;
+    println!("device: {} ({}), subgroup {}", ctx.info().name, ctx.caps().driver, ctx.caps().subgroup_size);
+    if let Ok(t) = std::env::var("DIMER_GEMM_TILE") {
+        println!("tile override DIMER_GEMM_TILE={t}");
+    }
+    let f16 = ctx.caps().storage_16bit;
+    if !f16 {
+        println!("f16: skipped, the device lacks 16-bit storage");
+    }
+    let mut ours: HashMap<usize, f64> = HashMap::new();
+    for &n in &sizes {
+        let reps = if n <= 1024 { 3 } else { 2 };
+        let a = Tensor::from_f32(&ctx, &random(n * n, 1), [n, n])?;
+        let b = Tensor::from_f32(&ctx, &random(n * n, 2), [n, n])?;
+        let g = show("matmul f32", n, time(&ctx, n, reps, &|| matmul(&a, &b))?);
+        ours.insert(n, g);
+        show("linear f32 (x.Wt)", n, time(&ctx, n, reps, &|| linear(&a, &b, None))?);
+        if f16 {
+            let (ah, bh) = (to_f16(&a)?, to_f16(&b)?);
+            show("matmul f16 (f32 acc, f32 C)", n, time(&ctx, n, reps, &|| matmul(&ah, &bh))?);
+        }
+    }
+    let args: Vec<String> = sizes.iter().map(|s| s.to_string()).collect();
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tools/bench_numpy.py");
+    match Command::new("python3").arg(script).args(&args).output() {
+        Ok(out) if out.status.success() => {
+            for line in String::from_utf8_lossy(&out.stdout).lines() {
+                println!("{line}");
+                let parts: Vec<&str> = line.split_whitespace().collect();
+                if let ["numpy", n, g] = parts[..] {
+                    if let (Ok(n), Ok(g)) = (n.parse::<usize>(), g.parse::<f64>()) {
+                        if let Some(o) = ours.get(&n) {
+                            println!("ratio f32 {n}^3 dimer/numpy: {:.4}x", o / g);
+                        }
+                    }
+                }
+            }
+        }
+        Ok(out) => println!(
+            "numpy comparison unavailable (python3 exited with {}): {}{}",
+            out.status,
+            String::from_utf8_lossy(&out.stdout).trim(),
+            String::from_utf8_lossy(&out.stderr).trim()
+        ),
+        Err(e) => println!("numpy comparison unavailable: cannot run python3 ({e})"),
+    }
+    Ok(())
+}

@@ -22,6 +22,7 @@
 // the uniform-load advantage).
 #extension GL_GOOGLE_include_directive : require
 #extension GL_KHR_shader_subgroup_basic : require
+#extension GL_EXT_control_flow_attributes : require
 #include "common.glsl"
 
 layout(constant_id = 0) const uint WG = 64;
@@ -110,12 +111,12 @@ void main() {
 
     // Clamped row / column indices (loads stay in bounds; stores are masked).
     uint ri[TM];
-    for (uint i = 0; i < TM; i++) ri[i] = min(row0 + i, M - 1);
+    [[unroll]] for (uint i = 0; i < TM; i++) ri[i] = min(row0 + i, M - 1);
     uint cj[TN];
-    for (uint j = 0; j < TN; j++) cj[j] = min(col0 + LANES * j, N - 1);
+    [[unroll]] for (uint j = 0; j < TN; j++) cj[j] = min(col0 + LANES * j, N - 1);
 
     float acc[TM * TN];
-    for (uint x = 0; x < TM * TN; x++) acc[x] = 0.0;
+    [[unroll]] for (uint x = 0; x < TM * TN; x++) acc[x] = 0.0;
 
     bool ta = (p.flags & TRANS_A) != 0;
     bool tb = (p.flags & TRANS_B) != 0;
@@ -129,57 +130,57 @@ void main() {
         // linear(): A [M, K] and B [N, K], both contiguous along K: dot products of vec4s.
         for (; k < k4; k += 4) {
             vec4 bv[TN];
-            for (uint j = 0; j < TN; j++) bv[j] = vec4(B4.v[(cj[j] * K + k) >> 2]);
-            for (uint i = 0; i < TM; i++) {
+            [[unroll]] for (uint j = 0; j < TN; j++) bv[j] = vec4(B4.v[(cj[j] * K + k) >> 2]);
+            [[unroll]] for (uint i = 0; i < TM; i++) {
                 vec4 av = vec4(A4.v[(ri[i] * K + k) >> 2]);
-                for (uint j = 0; j < TN; j++) acc[i * TN + j] += dot(av, bv[j]);
+                [[unroll]] for (uint j = 0; j < TN; j++) acc[i * TN + j] += dot(av, bv[j]);
             }
         }
     } else if ((p.flags & VEC_A) != 0) {
         // A [M, K] contiguous along K (uniform vec4), B strided (per-lane scalar loads).
         for (; k < k4; k += 4) {
             vec4 bv[TN];
-            for (uint j = 0; j < TN; j++) {
+            [[unroll]] for (uint j = 0; j < TN; j++) {
                 uint o = k * b_ks + cj[j] * b_cs;
                 bv[j] = vec4(LOAD_T(B, o), LOAD_T(B, o + b_ks), LOAD_T(B, o + 2 * b_ks), LOAD_T(B, o + 3 * b_ks));
             }
-            for (uint i = 0; i < TM; i++) {
+            [[unroll]] for (uint i = 0; i < TM; i++) {
                 vec4 av = vec4(A4.v[(ri[i] * K + k) >> 2]);
-                for (uint j = 0; j < TN; j++) acc[i * TN + j] += dot(av, bv[j]);
+                [[unroll]] for (uint j = 0; j < TN; j++) acc[i * TN + j] += dot(av, bv[j]);
             }
         }
     } else {
         // General strides (transposed A, unaligned or K % 4 != 0).
         for (; k < k4; k += 4) {
             vec4 bv[TN];
-            for (uint j = 0; j < TN; j++) {
+            [[unroll]] for (uint j = 0; j < TN; j++) {
                 uint o = k * b_ks + cj[j] * b_cs;
                 bv[j] = vec4(LOAD_T(B, o), LOAD_T(B, o + b_ks), LOAD_T(B, o + 2 * b_ks), LOAD_T(B, o + 3 * b_ks));
             }
-            for (uint i = 0; i < TM; i++) {
+            [[unroll]] for (uint i = 0; i < TM; i++) {
                 uint o = ri[i] * a_rs + k * a_ks;
                 vec4 av = vec4(LOAD_T(A, o), LOAD_T(A, o + a_ks), LOAD_T(A, o + 2 * a_ks), LOAD_T(A, o + 3 * a_ks));
-                for (uint j = 0; j < TN; j++) acc[i * TN + j] += dot(av, bv[j]);
+                [[unroll]] for (uint j = 0; j < TN; j++) acc[i * TN + j] += dot(av, bv[j]);
             }
         }
     }
     for (; k < K; k++) {
         float bs[TN];
-        for (uint j = 0; j < TN; j++) bs[j] = LOAD_T(B, k * b_ks + cj[j] * b_cs);
-        for (uint i = 0; i < TM; i++) {
+        [[unroll]] for (uint j = 0; j < TN; j++) bs[j] = LOAD_T(B, k * b_ks + cj[j] * b_cs);
+        [[unroll]] for (uint i = 0; i < TM; i++) {
             float av = LOAD_T(A, ri[i] * a_rs + k * a_ks);
-            for (uint j = 0; j < TN; j++) acc[i * TN + j] += av * bs[j];
+            [[unroll]] for (uint j = 0; j < TN; j++) acc[i * TN + j] += av * bs[j];
         }
     }
 
     F32Buf C = F32Buf(p.c + uint64_t(bz * p.sc) * 4u);
     bool has_bias = p.bias != 0;
     F32Buf bias = F32Buf(p.bias);
-    for (uint j = 0; j < TN; j++) {
+    [[unroll]] for (uint j = 0; j < TN; j++) {
         uint c = col0 + LANES * j;
         if (c >= N) continue;
         float bj = has_bias ? bias.v[c] : 0.0;
-        for (uint i = 0; i < TM; i++) {
+        [[unroll]] for (uint i = 0; i < TM; i++) {
             uint r = row0 + i;
             if (r >= M) break;
             C.v[r * N + c] = activate(p.alpha * acc[i * TN + j] + bj);

@@ -266,13 +266,17 @@ fn gemm_tape_matches_finite_differences() {
         let x = rng.vec_normal(2 * 3 * 8, 1.0);
         let w = rng.vec_normal(5 * 8, 0.5);
         let bb = rng.vec_normal(5, 0.5);
+        // For relu, biases of ±3 and small weights keep every pre-activation away from the kink
+        // (so finite differences are valid) while both sides of it are exercised.
+        let w_small: Vec<f32> = w.iter().map(|v| v * 0.1).collect();
+        let b_far: Vec<f32> = (0..5).map(|i| if i % 2 == 0 { 3.0 } else { -3.0 }).collect();
         for act in [Act::None, Act::Relu, Act::Gelu, Act::Silu] {
+            let (w, bb) = if act == Act::Relu { (&w_small, &b_far) } else { (&w, &bb) };
             gradcheck(
                 &format!("linear {act:?}"),
                 &[(x.clone(), vec![2, 3, 8]), (w.clone(), vec![5, 8]), (bb.clone(), vec![5])],
                 |t| linear_act(&t[0], &t[1], Some(&t[2]), act),
-                // Small steps for relu so no probe straddles the kink.
-                if act == Act::Relu { 1e-3 } else { 1e-2 },
+                1e-2,
                 3e-3,
                 48,
             );
