@@ -22,6 +22,7 @@
 // the uniform-load advantage).
 #extension GL_GOOGLE_include_directive : require
 #extension GL_KHR_shader_subgroup_basic : require
+#extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_EXT_control_flow_attributes : require
 #include "common.glsl"
 
@@ -126,7 +127,25 @@ void main() {
     uint k4 = K & ~3u;
     uint k = 0;
 
-    if ((p.flags & (VEC_A | VEC_B)) == (VEC_A | VEC_B)) {
+    bool sg_ok = gl_SubgroupSize == LANES;
+    if (sg_ok && (p.flags & VEC_A) != 0) {
+        // A loads shared through the subgroup: for a block of LANES k-steps, lane l loads
+        // A(row i, k + l) once and the others read it with subgroupBroadcast (a register
+        // shuffle), instead of every lane loading the same (uniform) value.
+        uint kl = K - K % LANES;
+        for (; k < kl; k += LANES) {
+            float ar[TM];
+            [[unroll]] for (uint i = 0; i < TM; i++) ar[i] = LOAD_T(A, ri[i] * K + k + lane);
+            [[unroll]] for (uint t = 0; t < LANES; t++) {
+                float bs[TN];
+                [[unroll]] for (uint j = 0; j < TN; j++) bs[j] = LOAD_T(B, (k + t) * b_ks + cj[j] * b_cs);
+                [[unroll]] for (uint i = 0; i < TM; i++) {
+                    float av = subgroupBroadcast(ar[i], t);
+                    [[unroll]] for (uint j = 0; j < TN; j++) acc[i * TN + j] += av * bs[j];
+                }
+            }
+        }
+    } else if ((p.flags & (VEC_A | VEC_B)) == (VEC_A | VEC_B)) {
         // linear(): A [M, K] and B [N, K], both contiguous along K: dot products of vec4s.
         for (; k < k4; k += 4) {
             vec4 bv[TN];
