@@ -37,16 +37,23 @@ layout(local_size_x_id = 0) in;
 #if defined(T_F16)
 layout(buffer_reference, std430, buffer_reference_align = 8) buffer V4Buf { f16vec4 v[]; };
 #define ESZ 2u
+#define VW 4u   // elements per 64-bit load
 #else
 layout(buffer_reference, std430, buffer_reference_align = 16) buffer V4Buf { vec4 v[]; };
 #define ESZ 4u
+#define VW 2u
 #endif
+// 64-bit loads: llvmpipe turns every loaded component into a loop over the lanes, so one
+// uint64 component that carries VW elements costs what one element would.
+layout(buffer_reference, std430, buffer_reference_align = 8) buffer U64Buf { uint64_t v[]; };
 
 // flags
 const uint TRANS_A = 1u;
 const uint TRANS_B = 2u;
 const uint VEC_A = 4u;   // A rows contiguous along K, K % 4 == 0, A 16-byte (f16: 8-byte) aligned
 const uint VEC_B = 8u;   // same for B stored [N, K] (TRANS_B)
+const uint PAIR_B = 16u; // B [K, N] read VW columns per 64-bit load: N % VW == 0, B 8-byte
+                         // aligned, TN % VW == 0; a lane then owns runs of VW adjacent columns
 
 layout(push_constant, scalar) uniform Push {
     uint64_t a;
@@ -80,6 +87,11 @@ float activate(float x) {
     }
 }
 
+// The output column of a lane's j-th accumulator.
+uint col_of(uint j, uint cbase, uint lane, bool pair) {
+    return pair ? cbase + (j / VW) * (VW * LANES) + VW * lane + j % VW : cbase + lane + LANES * j;
+}
+
 void main() {
     const uint SG_COLS = BN / (LANES * TN);
     uint tiles_n = (p.n + BN - 1) / BN;
@@ -99,7 +111,8 @@ void main() {
         lane = gl_LocalInvocationID.x % LANES;
     }
     uint row0 = tm * BM + (sg / SG_COLS) * TM;
-    uint col0 = tn * BN + (sg % SG_COLS) * (LANES * TN) + lane;
+    uint cbase = tn * BN + (sg % SG_COLS) * (LANES * TN);
+    bool pair = (p.flags & PAIR_B) != 0;
     if (row0 >= p.m) return;   // subgroup-uniform; there are no barriers
 
     uint M = p.m, N = p.n, K = p.k;
@@ -114,7 +127,7 @@ void main() {
     uint ri[TM];
     [[unroll]] for (uint i = 0; i < TM; i++) ri[i] = min(row0 + i, M - 1);
     uint cj[TN];
-    [[unroll]] for (uint j = 0; j < TN; j++) cj[j] = min(col0 + LANES * j, N - 1);
+    [[unroll]] for (uint j = 0; j < TN; j++) cj[j] = min(col_of(j, cbase, lane, pair), N - 1);
 
     float acc[TM * TN];
     [[unroll]] for (uint x = 0; x < TM * TN; x++) acc[x] = 0.0;
@@ -138,7 +151,24 @@ void main() {
             [[unroll]] for (uint i = 0; i < TM; i++) ar[i] = LOAD_T(A, ri[i] * K + k + lane);
             [[unroll]] for (uint t = 0; t < LANES; t++) {
                 float bs[TN];
-                [[unroll]] for (uint j = 0; j < TN; j++) bs[j] = LOAD_T(B, (k + t) * b_ks + cj[j] * b_cs);
+                if (pair) {
+                    U64Buf B8 = U64Buf(bbase);
+                    [[unroll]] for (uint jp = 0; jp < TN / VW; jp++) {
+                        uint c = min(col_of(jp * VW, cbase, lane, true), N - VW);
+                        uint64_t u = B8.v[((k + t) * N + c) / VW];
+#if defined(T_F16)
+                        uvec2 w = unpackUint2x32(u);
+                        vec4 h = vec4(vec2(unpackFloat2x16(w.x)), vec2(unpackFloat2x16(w.y)));
+                        bs[jp * 4] = h.x; bs[jp * 4 + 1] = h.y; bs[jp * 4 + 2] = h.z; bs[jp * 4 + 3] = h.w;
+#else
+                        uvec2 w = unpackUint2x32(u);
+                        bs[jp * 2] = uintBitsToFloat(w.x);
+                        bs[jp * 2 + 1] = uintBitsToFloat(w.y);
+#endif
+                    }
+                } else {
+                    [[unroll]] for (uint j = 0; j < TN; j++) bs[j] = LOAD_T(B, (k + t) * b_ks + cj[j] * b_cs);
+                }
                 [[unroll]] for (uint i = 0; i < TM; i++) {
                     float av = subgroupBroadcast(ar[i], t);
                     [[unroll]] for (uint j = 0; j < TN; j++) acc[i * TN + j] += av * bs[j];
@@ -196,7 +226,7 @@ void main() {
     bool has_bias = p.bias != 0;
     F32Buf bias = F32Buf(p.bias);
     [[unroll]] for (uint j = 0; j < TN; j++) {
-        uint c = col0 + LANES * j;
+        uint c = col_of(j, cbase, lane, pair);
         if (c >= N) continue;
         float bj = has_bias ? bias.v[c] : 0.0;
         [[unroll]] for (uint i = 0; i < TM; i++) {

@@ -92,6 +92,7 @@ const TRANS_A: u32 = 1;
 const TRANS_B: u32 = 2;
 const VEC_A: u32 = 4;
 const VEC_B: u32 = 8;
+const PAIR_B: u32 = 16;
 
 /// How a tensor is read as a stack of matrices: `batch` matrices stored [rows, cols] each
 /// (batch 1 with a batched partner = broadcast), used transposed when `trans`.
@@ -237,6 +238,11 @@ fn raw(
         }
     }
     let tile = pick_tile(ctx.caps().subgroup_size, m, n);
+    // 64-bit loads of B rows: 2 (f32) or 4 (f16) adjacent columns per load.
+    let vw = 8 / esz as usize;
+    if !vb.trans && n % vw == 0 && b.addr() % 8 == 0 && tile.tn as usize % vw == 0 {
+        flags |= PAIR_B;
+    }
     let push = Push {
         a: a.addr(),
         b: b.addr(),
