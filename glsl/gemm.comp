@@ -32,6 +32,11 @@ layout(constant_id = 2) const uint BN = 64;
 layout(constant_id = 3) const uint TM = 8;
 layout(constant_id = 4) const uint TN = 4;
 layout(constant_id = 5) const uint LANES = 8;
+// Which inner loop (set by the host from the flags, so that a pipeline holds only the loop it
+// runs; the loops are fully unrolled over TM x TN and would be slow to JIT all together):
+// 0 general strides, 1 vec4 dot (A [M,K], B [N,K]), 2 vec4 A, B strided,
+// 3 subgroup-shared A + scalar B, 4 ... + 64-bit B rows (PAIR_B), 5 ... + 64-bit B along K.
+layout(constant_id = 6) const uint PATH = 0;
 layout(local_size_x_id = 0) in;
 
 #if defined(T_F16)
@@ -112,7 +117,7 @@ void main() {
     }
     uint row0 = tm * BM + (sg / SG_COLS) * TM;
     uint cbase = tn * BN + (sg % SG_COLS) * (LANES * TN);
-    bool pair = (p.flags & PAIR_B) != 0;
+    bool pair = PATH == 4;
     if (row0 >= p.m) return;   // subgroup-uniform; there are no barriers
 
     uint M = p.m, N = p.n, K = p.k;
@@ -141,7 +146,7 @@ void main() {
     uint k = 0;
 
     bool sg_ok = gl_SubgroupSize == LANES;
-    if (sg_ok && (p.flags & VEC_A) != 0) {
+    if (PATH >= 3 && sg_ok) {
         // A loads shared through the subgroup: for a block of LANES k-steps, lane l loads
         // A(row i, k + l) once and the others read it with subgroupBroadcast (a register
         // shuffle), instead of every lane loading the same (uniform) value.
@@ -149,7 +154,33 @@ void main() {
         for (; k < kl; k += LANES) {
             float ar[TM];
             [[unroll]] for (uint i = 0; i < TM; i++) ar[i] = LOAD_T(A, ri[i] * K + k + lane);
-            [[unroll]] for (uint t = 0; t < LANES; t++) {
+            if (PATH == 5 && LANES % VW == 0) {
+                // linear(): B [N, K], a lane's rows are contiguous along K: one 64-bit load
+                // brings VW k-steps of one column.
+                U64Buf B8 = U64Buf(bbase);
+                [[dont_unroll]] for (uint t0 = 0; t0 < LANES; t0 += VW) {
+                    float bk[TN * VW];
+                    [[unroll]] for (uint j = 0; j < TN; j++) {
+                        uint64_t u = B8.v[(cj[j] * K + k + t0) / VW];
+                        uvec2 w = unpackUint2x32(u);
+#if defined(T_F16)
+                        vec2 lo = vec2(unpackFloat2x16(w.x)), hi = vec2(unpackFloat2x16(w.y));
+                        bk[j * 4] = lo.x; bk[j * 4 + 1] = lo.y; bk[j * 4 + 2] = hi.x; bk[j * 4 + 3] = hi.y;
+#else
+                        bk[j * 2] = uintBitsToFloat(w.x);
+                        bk[j * 2 + 1] = uintBitsToFloat(w.y);
+#endif
+                    }
+                    [[unroll]] for (uint tt = 0; tt < VW; tt++) {
+                        [[unroll]] for (uint i = 0; i < TM; i++) {
+                            float av = subgroupBroadcast(ar[i], t0 + tt);
+                            [[unroll]] for (uint j = 0; j < TN; j++) acc[i * TN + j] += av * bk[j * VW + tt];
+                        }
+                    }
+                }
+                continue;
+            }
+            [[dont_unroll]] for (uint t = 0; t < LANES; t++) {
                 float bs[TN];
                 if (pair) {
                     U64Buf B8 = U64Buf(bbase);
@@ -175,7 +206,7 @@ void main() {
                 }
             }
         }
-    } else if ((p.flags & (VEC_A | VEC_B)) == (VEC_A | VEC_B)) {
+    } else if (PATH == 1) {
         // linear(): A [M, K] and B [N, K], both contiguous along K: dot products of vec4s.
         for (; k < k4; k += 4) {
             vec4 bv[TN];
@@ -185,7 +216,7 @@ void main() {
                 [[unroll]] for (uint j = 0; j < TN; j++) acc[i * TN + j] += dot(av, bv[j]);
             }
         }
-    } else if ((p.flags & VEC_A) != 0) {
+    } else if (PATH == 2) {
         // A [M, K] contiguous along K (uniform vec4), B strided (per-lane scalar loads).
         for (; k < k4; k += 4) {
             vec4 bv[TN];

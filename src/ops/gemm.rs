@@ -159,16 +159,19 @@ fn pick_tile(subgroup: u32, m: usize, n: usize) -> Tile {
         }
     }
     let sgs = (256 / lanes).max(1); // subgroups per work group for the bigger tiles
-    if m >= 64 && n >= 4 * lanes_n {
-        // Register-blocked: 8 rows x 4 columns per lane.
+    if m >= 32 && n >= 16 * lanes_n {
+        // Register-blocked: 32 rows x 8 columns per lane (measured best on lavapipe, where
+        // loads cost far more than the accumulators spilled to the stack).
+        Tile::new(lanes, 1, 2, 32, 8)
+    } else if m >= 64 && n >= 4 * lanes_n {
         Tile::new(lanes, (sgs / 2).max(1), 2.min(sgs), 8, 4)
     } else if m >= 16 && n >= 2 * lanes_n {
         Tile::new(lanes, (sgs / 2).max(1), 2.min(sgs), 4, 2)
     } else if m < 16 {
         // Short and wide (M = 1 GEMV-like): one row group, columns spread over the work group.
-        let tm = (m as u32).clamp(1, 4);
-        let cols = n.div_ceil(lanes_n) as u32;
-        let sg_cols = cols.clamp(1, sgs);
+        // Few distinct configurations (each is a pipeline to JIT): tm 1 or 4, sg_cols 1 or 8.
+        let tm = if m == 1 { 1 } else { 4 };
+        let sg_cols = if n > 2 * lanes_n { 8.min(sgs) } else { 1 };
         Tile::new(lanes, 1, sg_cols, tm, 1)
     } else {
         // Tall and skinny (small N): columns fit in one or two subgroup widths, rows spread.
@@ -243,6 +246,16 @@ fn raw(
     if !vb.trans && n % vw == 0 && b.addr() % 8 == 0 && tile.tn as usize % vw == 0 {
         flags |= PAIR_B;
     }
+    // The inner loop, a specialization constant (see PATH in the shader).
+    let sg = tile.lanes == ctx.caps().subgroup_size;
+    let path = match (flags & VEC_A != 0, sg, flags & VEC_B != 0, flags & PAIR_B != 0) {
+        (false, ..) => 0,
+        (true, true, true, _) => 5,
+        (true, true, false, true) => 4,
+        (true, true, false, false) => 3,
+        (true, false, true, _) => 1,
+        (true, false, false, _) => 2,
+    };
     let push = Push {
         a: a.addr(),
         b: b.addr(),
@@ -271,7 +284,7 @@ fn raw(
     }
     ctx.dispatch(&Kernel {
         shader,
-        spec: &[tile.wg, tile.bm, tile.bn, tile.tm, tile.tn, tile.lanes],
+        spec: &[tile.wg, tile.bm, tile.bn, tile.tm, tile.tn, tile.lanes, path],
         push: super::push_bytes(&push),
         groups,
         reads: &reads,

@@ -108,6 +108,10 @@ fn gemm_awkward_sizes_match_f64_reference() {
             check(&mut rng, None, None, 257, 100, 257, true, GemmOpts { trans_a: ta, trans_b: tb, ..Default::default() });
         }
         check(&mut rng, None, None, 130, 257, 64, false, GemmOpts::default());
+        // The large tile (32 x 8 per lane) with 64-bit B loads, for matmul and linear layouts.
+        check(&mut rng, None, None, 100, 258, 72, true, GemmOpts::default());
+        check(&mut rng, None, None, 70, 300, 36, true, GemmOpts { trans_b: true, ..Default::default() });
+        check(&mut rng, Some(2), Some(2), 33, 130, 40, false, GemmOpts { trans_b: true, ..Default::default() });
     });
 }
 
@@ -183,7 +187,7 @@ fn gemm_f16_storage_matches_reference_of_rounded_inputs() {
             return;
         }
         let mut rng = Rng::new(4);
-        for &(m, n, k, ta, tb) in &[(1usize, 7usize, 33usize, false, false), (100, 33, 64, false, true), (70, 130, 36, true, false), (33, 65, 100, false, false)] {
+        for &(m, n, k, ta, tb) in &[(1usize, 7usize, 33usize, false, false), (100, 33, 64, false, true), (70, 130, 36, true, false), (33, 65, 100, false, false), (96, 64, 40, false, false), (40, 132, 36, false, true), (64, 200, 20, false, false)] {
             let a = f16_round(&rng.vec_uniform(m * k, -1.0, 1.0));
             let b = f16_round(&rng.vec_uniform(k * n, -1.0, 1.0));
             let bias = rng.vec_uniform(n, -1.0, 1.0);
