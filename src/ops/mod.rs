@@ -11,6 +11,8 @@ pub mod modulate;
 pub mod reduce;
 pub mod softmax;
 mod strided;
+pub mod cast;
+pub mod gemm;
 pub mod unary;
 
 /// Views any `Pod` push struct as the bytes `Kernel::push` wants.

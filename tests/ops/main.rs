@@ -12,6 +12,7 @@ mod layer_norm;
 mod layout;
 mod modulate;
 mod reduce;
+mod gemm;
 mod runtime;
 mod softmax;
 mod unary;
