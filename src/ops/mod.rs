@@ -5,14 +5,14 @@ pub mod adamw;
 pub mod attention;
 pub mod axpy;
 pub mod binary;
+pub mod cast;
+pub mod gemm;
 pub mod layer_norm;
 pub mod layout;
 pub mod modulate;
 pub mod reduce;
 pub mod softmax;
 mod strided;
-pub mod cast;
-pub mod gemm;
 pub mod unary;
 
 /// Views any `Pod` push struct as the bytes `Kernel::push` wants.

@@ -62,7 +62,10 @@ fn dependent_dispatches_get_barriers_independent_ones_do_not() {
 
 #[test]
 fn memory_is_accounted_and_freed() {
-    gpu_test(|c| {
+    // A private context: other tests allocate and free on the shared one concurrently.
+    let own = dimer::Context::with_options(dimer::ContextOptions { validate: true, ..Default::default() }).unwrap();
+    {
+        let c = &own;
         c.sync().unwrap();
         let before = c.memory_stats().live;
         let t = Tensor::zeros(c, 1 << 20, DType::F32).unwrap();
@@ -74,7 +77,9 @@ fn memory_is_accounted_and_freed() {
         c.sync().unwrap(); // the recorder released its reference
         let after = c.memory_stats().live;
         assert!(after < during.live, "freed tensor memory must leave the live count");
-    });
+        assert_eq!(after, before);
+    }
+    assert!(own.validation_messages().is_empty(), "{:?}", own.validation_messages());
 }
 
 #[test]
