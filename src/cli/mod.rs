@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod eval;
 mod info;
 
 #[derive(Parser)]
@@ -21,6 +22,10 @@ struct Cli {
 enum Cmd {
     /// List Vulkan devices, the chosen one, and the limits and features dimer uses.
     Info,
+    /// Score predicted meshes (and optionally renders) against ground truth: CD, F1, PSNR, SSIM, LPIPS.
+    Eval(eval::EvalArgs),
+    /// Normal-map metrics (mean/median angular error, % within 11.25/22.5/30 degrees).
+    EvalNormals(eval::EvalNormalsArgs),
 }
 
 /// Entry point of the binary; returns the process exit code.
@@ -29,6 +34,8 @@ pub fn run() -> i32 {
     let opts = crate::ContextOptions { device: cli.device, validate: cli.validate, profile: false };
     let r = match cli.cmd {
         Cmd::Info => info::run(opts),
+        Cmd::Eval(a) => eval::run(opts, a),
+        Cmd::EvalNormals(a) => eval::run_normals(a),
     };
     match r {
         Ok(()) => 0,

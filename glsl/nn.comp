@@ -1,0 +1,77 @@
+#version 460
+// Exact nearest neighbour of each query point among reference points binned in a uniform grid
+// of cubic cells (built on the host, see src/eval/nn.rs). The search visits Chebyshev rings of
+// cells around the query's (clamped) cell, r = 0, 1, 2, ...; after ring r every unvisited point
+// lies at least r·h + m away (m: the query's distance to the nearest face of its own cell,
+// clamped at 0), so the search stops as soon as the best squared distance is ≤ (r·h + m)².
+// pts: reference points sorted by cell, xyz + original index (as float bits) in w.
+// cells: prefix offsets into pts, one per cell plus the end (cell id = (z·ny + y)·nx + x).
+// queries: xyz + original index bits in w; results go to out_d[idx] (squared) / out_i[idx].
+#extension GL_GOOGLE_include_directive : require
+#include "common.glsl"
+
+layout(constant_id = 0) const uint WG = 64;
+layout(local_size_x_id = 0) in;
+
+layout(push_constant, scalar) uniform Push {
+    Vec4Buf pts;
+    U32Buf cells;
+    Vec4Buf queries;
+    F32Buf out_d;
+    U32Buf out_i;
+    vec3 lo;
+    float h;
+    ivec3 dims;
+    uint nq;
+} p;
+
+void scan(uint a, uint b, vec3 q, inout float best, inout uint bi) {
+    for (uint j = a; j < b; ++j) {
+        vec4 r = p.pts.v[j];
+        vec3 d = r.xyz - q;
+        float d2 = dot(d, d);
+        if (d2 < best) { best = d2; bi = floatBitsToUint(r.w); }
+    }
+}
+
+void main() {
+    uint t = linear_id(WG);
+    if (t >= p.nq) return;
+    vec4 qv = p.queries.v[t];
+    vec3 q = qv.xyz;
+    vec3 rel = (q - p.lo) / p.h;
+    ivec3 c = clamp(ivec3(floor(rel)), ivec3(0), p.dims - 1);
+    vec3 f = rel - vec3(c);                       // position inside the cell, in cell units
+    float m = max(0.0, min(min(min(f.x, 1.0 - f.x), min(f.y, 1.0 - f.y)), min(f.z, 1.0 - f.z))) * p.h;
+    int maxr = max(max(p.dims.x, p.dims.y), p.dims.z);
+    float best = 1.0 / 0.0;
+    uint bi = 0xffffffffu;
+    for (int r = 0; r <= maxr; ++r) {
+        int z0 = max(c.z - r, 0), z1 = min(c.z + r, p.dims.z - 1);
+        int y0 = max(c.y - r, 0), y1 = min(c.y + r, p.dims.y - 1);
+        int x0 = max(c.x - r, 0), x1 = min(c.x + r, p.dims.x - 1);
+        for (int z = z0; z <= z1; ++z) {
+            bool zface = abs(z - c.z) == r;
+            for (int y = y0; y <= y1; ++y) {
+                uint row = uint((z * p.dims.y + y) * p.dims.x);
+                if (zface || abs(y - c.y) == r) {
+                    scan(p.cells.v[row + uint(x0)], p.cells.v[row + uint(x1) + 1u], q, best, bi);
+                } else {
+                    if (c.x - r >= 0) {
+                        uint k = row + uint(c.x - r);
+                        scan(p.cells.v[k], p.cells.v[k + 1u], q, best, bi);
+                    }
+                    if (c.x + r < p.dims.x) {
+                        uint k = row + uint(c.x + r);
+                        scan(p.cells.v[k], p.cells.v[k + 1u], q, best, bi);
+                    }
+                }
+            }
+        }
+        float lb = float(r) * p.h + m;
+        if (best <= lb * lb) break;
+    }
+    uint idx = floatBitsToUint(qv.w);
+    p.out_d.v[idx] = best;
+    p.out_i.v[idx] = bi;
+}

@@ -1,0 +1,199 @@
+//! Exact nearest neighbours on the GPU (`glsl/nn.comp`).
+//!
+//! The reference points are binned on the host into a uniform grid of cubic cells (a counting
+//! sort, O(n)); the grid and the sorted points live on the device and can be queried many times
+//! (ICP re-queries the same ground truth). Each query searches Chebyshev rings of cells outward
+//! and stops once the best distance is provably below anything in the next ring, so the result
+//! is the exact nearest neighbour (up to f32 rounding of the squared distances).
+
+use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::tensor::{DType, Tensor};
+use crate::{Context, Error, Result};
+
+const WG: u32 = 64;
+
+/// Mirrors `Push` in glsl/nn.comp.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Push {
+    pts: u64,
+    cells: u64,
+    queries: u64,
+    out_d: u64,
+    out_i: u64,
+    lo: [f32; 3],
+    h: f32,
+    dims: [i32; 3],
+    nq: u32,
+}
+
+/// Host-side binning: cell geometry, per-cell offsets and the points in cell order.
+struct Binned {
+    lo: [f32; 3],
+    h: f32,
+    dims: [i32; 3],
+    /// Offsets into `sorted`, one per cell plus the end.
+    starts: Vec<u32>,
+    /// xyz + original index (f32 bits) per point, in cell order.
+    sorted: Vec<f32>,
+}
+
+fn bin(points: &[[f32; 3]]) -> Binned {
+    let n = points.len();
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    for p in points {
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    let ext: Vec<f32> = (0..3).map(|k| hi[k] - lo[k]).collect();
+    let emax = ext.iter().cloned().fold(0.0f32, f32::max).max(1e-6);
+    // About 1.5·n^(1/3) cells along the longest side: for surface samples that leaves a few
+    // points per occupied cell. At most 2^24 cells in all.
+    let g = ((1.5 * (n as f64).cbrt()).ceil() as i32).clamp(1, 256);
+    let h = emax / g as f32 * (1.0 + 1e-5);
+    let dims = [0, 1, 2].map(|k| ((ext[k] / h).floor() as i32 + 1).clamp(1, 256));
+    let ncell = (dims[0] * dims[1] * dims[2]) as usize;
+    let cell_of = |p: &[f32; 3]| -> usize {
+        let c: Vec<i32> = (0..3).map(|k| (((p[k] - lo[k]) / h).floor() as i32).clamp(0, dims[k] - 1)).collect();
+        ((c[2] * dims[1] + c[1]) * dims[0] + c[0]) as usize
+    };
+    let cells: Vec<usize> = points.iter().map(cell_of).collect();
+    let mut starts = vec![0u32; ncell + 1];
+    for &c in &cells {
+        starts[c + 1] += 1;
+    }
+    for i in 0..ncell {
+        starts[i + 1] += starts[i];
+    }
+    let mut fill = starts.clone();
+    let mut sorted = vec![0f32; 4 * n];
+    for (i, (p, &c)) in points.iter().zip(&cells).enumerate() {
+        let j = fill[c] as usize;
+        fill[c] += 1;
+        sorted[4 * j..4 * j + 3].copy_from_slice(p);
+        sorted[4 * j + 3] = f32::from_bits(i as u32);
+    }
+    Binned { lo, h, dims, starts, sorted }
+}
+
+/// A point set uploaded with its grid, ready to answer nearest-neighbour queries.
+pub struct PointGrid {
+    ctx: Context,
+    n: usize,
+    lo: [f32; 3],
+    h: f32,
+    dims: [i32; 3],
+    pts: Tensor,
+    cells: Tensor,
+    /// The points themselves in cell order (as queries they are spatially coherent).
+    sorted_host: Vec<f32>,
+}
+
+/// Nearest neighbour of every query: squared distance and index into the reference set.
+#[derive(Clone, Debug)]
+pub struct Nearest {
+    pub dist2: Vec<f32>,
+    pub index: Vec<u32>,
+}
+
+fn check(op: &'static str, points: &[[f32; 3]]) -> Result<()> {
+    if points.len() >= (1 << 31) {
+        return Err(Error::invalid(op, format!("{} points exceed the 2^31 limit", points.len())));
+    }
+    if let Some((i, p)) = points.iter().enumerate().find(|(_, p)| p.iter().any(|c| !c.is_finite())) {
+        return Err(Error::invalid(op, format!("point {i} is not finite: {p:?}")));
+    }
+    Ok(())
+}
+
+impl PointGrid {
+    /// Bins and uploads `points` (at least one, all finite).
+    pub fn new(ctx: &Context, points: &[[f32; 3]]) -> Result<PointGrid> {
+        check("nn::PointGrid", points)?;
+        if points.is_empty() {
+            return Err(Error::invalid("nn::PointGrid", "the reference point set is empty"));
+        }
+        let b = bin(points);
+        let pts = Tensor::from_f32(ctx, &b.sorted, b.sorted.len())?;
+        let cells = Tensor::from_u32(ctx, &b.starts, b.starts.len())?;
+        Ok(PointGrid { ctx: ctx.clone(), n: points.len(), lo: b.lo, h: b.h, dims: b.dims, pts, cells, sorted_host: b.sorted })
+    }
+
+    pub fn len(&self) -> usize {
+        self.n
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.n == 0
+    }
+
+    /// Grid cells per axis (for diagnostics).
+    pub fn dims(&self) -> [i32; 3] {
+        self.dims
+    }
+
+    /// Nearest reference point of every query (exact).
+    pub fn query(&self, queries: &[[f32; 3]]) -> Result<Nearest> {
+        check("nn::query", queries)?;
+        // Spatially sorted queries make neighbouring invocations walk the same cells.
+        let packed = bin(queries).sorted;
+        self.query_packed(&packed, queries.len())
+    }
+
+    /// The grid's own points as queries against `other` (both directions of a Chamfer distance
+    /// reuse the binning done for the grids). Results are in the original order of `self`.
+    pub fn query_self_against(&self, other: &PointGrid) -> Result<Nearest> {
+        other.query_packed(&self.sorted_host, self.n)
+    }
+
+    fn query_packed(&self, packed: &[f32], nq: usize) -> Result<Nearest> {
+        if nq == 0 {
+            return Ok(Nearest { dist2: vec![], index: vec![] });
+        }
+        let q = Tensor::from_f32(&self.ctx, packed, packed.len())?;
+        let out_d = Tensor::empty(&self.ctx, nq, DType::F32)?;
+        let out_i = Tensor::empty(&self.ctx, nq, DType::U32)?;
+        let push = Push {
+            pts: self.pts.addr(),
+            cells: self.cells.addr(),
+            queries: q.addr(),
+            out_d: out_d.addr(),
+            out_i: out_i.addr(),
+            lo: self.lo,
+            h: self.h,
+            dims: self.dims,
+            nq: nq as u32,
+        };
+        self.ctx.dispatch(&Kernel {
+            shader: Shader::Nn,
+            spec: &[WG],
+            push: bytemuck::bytes_of(&push),
+            groups: grid_1d(nq as u64, WG),
+            reads: &[self.pts.buffer(), self.cells.buffer(), q.buffer()],
+            writes: &[out_d.buffer(), out_i.buffer()],
+            flops: 0,
+        })?;
+        Ok(Nearest { dist2: out_d.to_vec_f32()?, index: out_i.to_vec_u32()? })
+    }
+}
+
+/// Brute-force nearest neighbours on the host in f64 (for tests and tiny sets).
+pub fn brute_force(reference: &[[f32; 3]], queries: &[[f32; 3]]) -> Nearest {
+    let mut dist2 = Vec::with_capacity(queries.len());
+    let mut index = Vec::with_capacity(queries.len());
+    for q in queries {
+        let mut best = (f64::INFINITY, u32::MAX);
+        for (j, r) in reference.iter().enumerate() {
+            let d: f64 = (0..3).map(|k| (q[k] as f64 - r[k] as f64).powi(2)).sum();
+            if d < best.0 {
+                best = (d, j as u32);
+            }
+        }
+        dist2.push(best.0 as f32);
+        index.push(best.1);
+    }
+    Nearest { dist2, index }
+}
