@@ -1,0 +1,348 @@
+//! Eval metrics against independent references: brute-force NN, tools/eval_ref.py (scipy
+//! cKDTree, scikit-image), tools/lpips_ref.py (numpy LPIPS), and analytic cases.
+#[path = "common/mod.rs"]
+mod common;
+
+use common::{gpu_test, Rng};
+use dimer::eval::chamfer::{rigid_fit, transform};
+use dimer::eval::image::{psnr, ssim, Image};
+use dimer::eval::lpips::{weights_dir, Backbone, Lpips};
+use dimer::eval::nn::{brute_force, PointGrid};
+use dimer::eval::normals;
+use dimer::eval::sample::sample_surface;
+use dimer::eval::{score_points, Align};
+use dimer::mesh::Mesh;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn meshes_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/meshes")
+}
+
+fn tmpdir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("dimer-eval-test-{tag}-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn write_f32(path: &Path, v: impl IntoIterator<Item = f32>) {
+    let b: Vec<u8> = v.into_iter().flat_map(|x| x.to_le_bytes()).collect();
+    std::fs::write(path, b).unwrap();
+}
+
+/// Runs a tools/ script; None (with the reason printed) when python or its packages are missing.
+fn python(script: &str, args: &[String]) -> Option<serde_json::Value> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let probe = Command::new("python3").args(["-c", "import numpy, scipy, skimage"]).output();
+    match probe {
+        Ok(o) if o.status.success() => {}
+        _ => {
+            eprintln!("SKIP: python3 with numpy/scipy/scikit-image is not available (run tools/setup.sh)");
+            return None;
+        }
+    }
+    let o = Command::new("python3").arg(root.join("tools").join(script)).args(args).output().expect("python3");
+    assert!(o.status.success(), "{script} failed: {}", String::from_utf8_lossy(&o.stderr));
+    Some(serde_json::from_slice(&o.stdout).expect("reference JSON"))
+}
+
+fn rel(a: f64, b: f64) -> f64 {
+    (a - b).abs() / b.abs().max(1e-12)
+}
+
+fn cloud(rng: &mut Rng, n: usize, lo: f32, hi: f32) -> Vec<[f32; 3]> {
+    (0..n).map(|_| [0, 1, 2].map(|_| rng.range(lo as f64, hi as f64) as f32)).collect()
+}
+
+#[test]
+fn nn_matches_brute_force_awkward_sizes() {
+    gpu_test(|ctx| {
+        let mut rng = Rng::new(7);
+        for &n in &[1usize, 7, 1000, 33333] {
+            let mut refs = cloud(&mut rng, n, -1.0, 1.0);
+            if n == 33333 {
+                // a flat, clustered part as well: cells with many points and empty space
+                for p in refs.iter_mut().take(10000) {
+                    p[2] = 0.25;
+                    p[0] *= 0.1;
+                }
+            }
+            // queries inside, on and far outside the reference bounds
+            let mut qs = cloud(&mut rng, 700, -1.6, 1.6);
+            qs.push([10.0, -7.0, 3.0]);
+            qs.push(refs[0]);
+            let grid = PointGrid::new(ctx, &refs).unwrap();
+            let got = grid.query(&qs).unwrap();
+            let want = brute_force(&refs, &qs);
+            for i in 0..qs.len() {
+                let g = got.dist2[i] as f64;
+                let w = want.dist2[i] as f64;
+                assert!((g - w).abs() <= 1e-5 * w.max(1e-6), "n={n} query {i}: GPU d² {g} vs brute force {w}");
+                let j = got.index[i] as usize;
+                let dj: f64 = (0..3).map(|k| (qs[i][k] as f64 - refs[j][k] as f64).powi(2)).sum();
+                assert!((dj - w).abs() <= 1e-5 * w.max(1e-6), "n={n} query {i}: returned index {j} is at d² {dj}, best {w}");
+            }
+        }
+    });
+}
+
+fn load_normalized(rel_path: &str) -> Option<Mesh> {
+    let p = meshes_dir().join(rel_path);
+    if !p.exists() {
+        eprintln!("SKIP: {} not found (../shared absent)", p.display());
+        return None;
+    }
+    let mut m = Mesh::load(&p).unwrap();
+    m.normalize();
+    Some(m)
+}
+
+#[test]
+fn chamfer_and_fscore_match_scipy_on_real_meshes() {
+    gpu_test(|ctx| {
+        let dir = tmpdir("cd");
+        for (k, name) in ["shape_bunny/bunny.obj", "shape_torus/torus.obj", "spot/spot.obj"].iter().enumerate() {
+            let Some(m) = load_normalized(name) else { return };
+            let gt = sample_surface(&m, 32000, 11 + k as u64, false, name).unwrap().points;
+            let pred: Vec<[f32; 3]> = sample_surface(&m, 25000, 99 + k as u64, false, name)
+                .unwrap()
+                .points
+                .into_iter()
+                .map(|p| [p[0] * 1.05 + 0.03 * (6.0 * p[1]).sin(), p[1] + 0.02, p[2] * 0.97])
+                .collect();
+            write_f32(&dir.join("p.f32"), pred.iter().flatten().copied());
+            write_f32(&dir.join("g.f32"), gt.iter().flatten().copied());
+            let s = score_points(ctx, &pred, &gt, Align::None, 0.05).unwrap();
+            let args: Vec<String> = vec!["points".into(), "--pred".into(), dir.join("p.f32").display().to_string(), "--gt".into(), dir.join("g.f32").display().to_string(), "--tau".into(), "0.05".into()];
+            let Some(r) = python("eval_ref.py", &args) else { return };
+            let f = |k: &str| r[k].as_f64().unwrap();
+            for (what, got, want) in [
+                ("cd_l2_mean", s.cd_l2_mean, f("cd_l2_mean")),
+                ("cd_sq_sum", s.cd_sq_sum, f("cd_sq_sum")),
+                ("pred_to_gt", s.pred_to_gt, f("pred_to_gt")),
+                ("gt_to_pred", s.gt_to_pred, f("gt_to_pred")),
+                ("precision", s.fscore.precision, f("precision")),
+                ("recall", s.fscore.recall, f("recall")),
+                ("f1", s.fscore.f1, f("f1")),
+            ] {
+                eprintln!("{name} {what}: dimer {got:.8} scipy {want:.8} rel {:.2e}", rel(got, want));
+                assert!(rel(got, want) <= 1e-4, "{name} {what}: dimer {got} vs scipy {want}");
+            }
+            // the perturbation is large enough that F1 is neither 0 nor 1: the test can fail
+            assert!(s.fscore.f1 > 0.05 && s.fscore.f1 < 0.999, "{name}: degenerate F1 {}", s.fscore.f1);
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    });
+}
+
+#[test]
+fn sampling_is_seeded_area_weighted_and_on_the_surface() {
+    // two triangles of area 1 and 3 in the z=0 plane
+    let mesh = Mesh {
+        positions: vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [10.0, 0.0, 0.0], [13.0, 0.0, 0.0], [10.0, 2.0, 0.0]],
+        triangles: vec![[0, 1, 2], [3, 4, 5]],
+        ..Default::default()
+    };
+    let a = sample_surface(&mesh, 40000, 5, true, "two").unwrap();
+    let b = sample_surface(&mesh, 40000, 5, true, "two").unwrap();
+    assert_eq!(a.points, b.points, "same seed, different points");
+    let c = sample_surface(&mesh, 40000, 6, false, "two").unwrap();
+    assert_ne!(a.points, c.points);
+    let big = a.points.iter().filter(|p| p[0] >= 10.0).count() as f64 / 40000.0;
+    assert!((big - 0.75).abs() < 0.01, "area weighting: {big} of the samples on the 3x larger triangle");
+    for p in &a.points {
+        let (x, y) = if p[0] >= 10.0 { ((p[0] - 10.0) / 3.0, p[1] / 2.0) } else { (p[0], p[1] / 2.0) };
+        assert!(x >= -1e-6 && y >= -1e-6 && x + y <= 1.0 + 1e-6 && p[2] == 0.0, "{p:?} outside its triangle");
+    }
+    // uniform inside a triangle: the mean is the centroid
+    let small: Vec<&[f32; 3]> = a.points.iter().filter(|p| p[0] < 10.0).collect();
+    let mx = small.iter().map(|p| p[0] as f64).sum::<f64>() / small.len() as f64;
+    let my = small.iter().map(|p| p[1] as f64).sum::<f64>() / small.len() as f64;
+    assert!((mx - 1.0 / 3.0).abs() < 0.01 && (my - 2.0 / 3.0).abs() < 0.02, "centroid ({mx}, {my})");
+    assert!(a.normals.unwrap().iter().all(|n| n[2].abs() == 1.0));
+    let empty = Mesh { positions: vec![[0.0; 3]; 3], triangles: vec![[0, 1, 2]], ..Default::default() };
+    assert!(sample_surface(&empty, 10, 0, false, "degenerate.obj").unwrap_err().to_string().contains("degenerate.obj"));
+}
+
+#[test]
+fn icp_and_rigid_fit_recover_a_known_motion() {
+    gpu_test(|ctx| {
+        let mut rng = Rng::new(3);
+        let a = cloud(&mut rng, 500, -1.0, 1.0);
+        let (ang, axis) = (0.3f64, [0.0, 0.6, 0.8]);
+        let (s, c) = ang.sin_cos();
+        let [x, y, z] = axis;
+        let r = [
+            [c + x * x * (1.0 - c), x * y * (1.0 - c) - z * s, x * z * (1.0 - c) + y * s],
+            [y * x * (1.0 - c) + z * s, c + y * y * (1.0 - c), y * z * (1.0 - c) - x * s],
+            [z * x * (1.0 - c) - y * s, z * y * (1.0 - c) + x * s, c + z * z * (1.0 - c)],
+        ];
+        let t = [0.1, -0.2, 0.05];
+        let mut b = a.clone();
+        transform(&mut b, &r, &t);
+        let (rf, tf) = rigid_fit(&a, &b);
+        for i in 0..3 {
+            for j in 0..3 {
+                assert!((rf[i][j] - r[i][j]).abs() < 1e-5, "R[{i}][{j}] {} vs {}", rf[i][j], r[i][j]);
+            }
+            assert!((tf[i] - t[i]).abs() < 1e-5);
+        }
+        // ICP from a small rotation of a real surface back to ~0 Chamfer
+        let Some(m) = load_normalized("shape_bunny/bunny.obj") else { return };
+        let gt = sample_surface(&m, 8000, 1, false, "bunny").unwrap().points;
+        let small = [[0.9962, -0.0872, 0.0], [0.0872, 0.9962, 0.0], [0.0, 0.0, 1.0]]; // 5° about z
+        let mut pred = gt.clone();
+        transform(&mut pred, &small, &[0.0; 3]);
+        let none = score_points(ctx, &pred, &gt, Align::Rescale, 0.1).unwrap();
+        let icp = score_points(ctx, &pred, &gt, Align::Icp, 0.1).unwrap();
+        eprintln!("rescale CD {} -> icp CD {}", none.cd_l2_mean, icp.cd_l2_mean);
+        assert!(icp.cd_l2_mean < 0.2 * none.cd_l2_mean && icp.cd_l2_mean < 2e-3, "ICP did not converge: {} vs {}", icp.cd_l2_mean, none.cd_l2_mean);
+    });
+}
+
+fn test_image(rng: &mut Rng, w: usize, h: usize) -> Image {
+    // smooth structure plus texture, in [0,1]
+    let mut d = Vec::with_capacity(w * h * 3);
+    for y in 0..h {
+        for x in 0..w {
+            for c in 0..3 {
+                let v = 0.5 + 0.3 * ((x as f64 * 0.21 + c as f64) .sin() * (y as f64 * 0.13).cos()) + 0.1 * rng.uniform();
+                d.push(v.clamp(0.0, 1.0) as f32);
+            }
+        }
+    }
+    Image::new(w, h, 3, d).unwrap()
+}
+
+#[test]
+fn psnr_ssim_match_scikit_image_and_known_cases() {
+    gpu_test(|ctx| {
+        let mut rng = Rng::new(11);
+        let (w, h) = (67, 45);
+        let a = test_image(&mut rng, w, h);
+        // known cases
+        assert_eq!(psnr(&a, &a).unwrap(), f64::INFINITY);
+        assert!((ssim(ctx, &a, &a).unwrap() - 1.0).abs() < 1e-6);
+        let shifted = Image::new(w, h, 3, a.data.iter().map(|v| v - 0.05).collect()).unwrap();
+        let p = psnr(&a, &shifted).unwrap();
+        assert!((p - 20.0 * (1.0f64 / 0.05).log10()).abs() < 1e-3, "PSNR of a 0.05 offset: {p}");
+        let dir = tmpdir("img");
+        let noisy = Image::new(w, h, 3, a.data.iter().map(|v| (v + 0.1 * (rng.uniform() as f32 - 0.5)).clamp(0.0, 1.0)).collect()).unwrap();
+        let scaled = Image::new(w, h, 3, a.data.iter().map(|v| v * 0.8 + 0.1).collect()).unwrap();
+        let other = test_image(&mut rng, w, h);
+        for (what, b) in [("shifted", &shifted), ("noisy", &noisy), ("contrast", &scaled), ("other", &other)] {
+            write_f32(&dir.join("a.f32"), a.data.iter().copied());
+            write_f32(&dir.join("b.f32"), b.data.iter().copied());
+            let args: Vec<String> = ["images", "--a", &dir.join("a.f32").display().to_string(), "--b", &dir.join("b.f32").display().to_string(), "--w", &w.to_string(), "--h", &h.to_string(), "--c", "3"].iter().map(|s| s.to_string()).collect();
+            let Some(r) = python("eval_ref.py", &args) else { return };
+            let (gp, gs) = (psnr(&a, b).unwrap(), ssim(ctx, &a, b).unwrap());
+            let (wp, ws) = (r["psnr"].as_f64().unwrap(), r["ssim"].as_f64().unwrap());
+            eprintln!("{what}: PSNR {gp:.6} vs {wp:.6}, SSIM {gs:.7} vs {ws:.7}");
+            assert!(rel(gp, wp) <= 1e-4, "{what}: PSNR {gp} vs skimage-side {wp}");
+            assert!(rel(gs, ws) <= 1e-4, "{what}: SSIM {gs} vs skimage {ws}");
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    });
+}
+
+#[test]
+fn normal_metrics_match_reference_both_poolings() {
+    let mut rng = Rng::new(5);
+    let (w, h) = (40, 30);
+    let dir = tmpdir("nrm");
+    let mut pairs = Vec::new();
+    let (mut pa, mut ga, mut ma) = (vec![], vec![], vec![]);
+    for img in 0..3 {
+        let mut gd = Vec::new();
+        let mut pd = Vec::new();
+        let mut md = Vec::new();
+        for y in 0..h {
+            for x in 0..w {
+                let n = [rng.normal(), rng.normal(), rng.normal().abs() + 0.5];
+                let l = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+                let noise = 0.1 + 0.2 * img as f64;
+                let p = [n[0] / l + noise * rng.normal(), n[1] / l + noise * rng.normal(), n[2] / l];
+                let pl = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+                for k in 0..3 {
+                    gd.push(((n[k] / l + 1.0) / 2.0) as f32);
+                    pd.push(((p[k] / pl + 1.0) / 2.0) as f32);
+                }
+                md.push(if (x + y + img) % 3 == 0 || x < 5 * (img + 1) { 0.0 } else { 1.0 });
+            }
+        }
+        let f = |n: &str| dir.join(format!("{n}{img}.f32"));
+        write_f32(&f("p"), pd.iter().copied());
+        write_f32(&f("g"), gd.iter().copied());
+        write_f32(&f("m"), md.iter().copied());
+        pa.push(f("p").display().to_string());
+        ga.push(f("g").display().to_string());
+        ma.push(f("m").display().to_string());
+        pairs.push((Image::new(w, h, 3, pd).unwrap(), Image::new(w, h, 3, gd).unwrap(), Some(Image::new(w, h, 1, md).unwrap())));
+    }
+    let r = normals::evaluate(&pairs).unwrap();
+    let args: Vec<String> = vec!["normals".into(), "--pred".into(), pa.join(","), "--gt".into(), ga.join(","), "--mask".into(), ma.join(","), "--w".into(), w.to_string(), "--h".into(), h.to_string()];
+    let Some(want) = python("eval_ref.py", &args) else { return };
+    for (pool, got) in [("pooled", &r.pooled), ("per_image", &r.per_image)] {
+        let wv = &want[pool];
+        for (k, g) in [("mean", got.mean), ("median", got.median), ("rmse", got.rmse), ("within_11_25", got.within_11_25), ("within_22_5", got.within_22_5), ("within_30", got.within_30)] {
+            let wk = wv[k].as_f64().unwrap();
+            eprintln!("{pool} {k}: {g:.6} vs {wk:.6}");
+            assert!(rel(g, wk) <= 1e-4, "{pool} {k}: dimer {g} vs numpy {wk}");
+        }
+    }
+    assert!((r.pooled.median - r.per_image.median).abs() > 1e-3, "the poolings should differ on unequal images");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn lpips_matches_numpy_reference() {
+    gpu_test(|ctx| {
+        let mut any = false;
+        for bb in [Backbone::Alex, Backbone::Vgg] {
+            let path = weights_dir().join(bb.file_name());
+            let lp = match Lpips::load(ctx, bb) {
+                Ok(l) => l,
+                Err(e) => {
+                    assert!(e.to_string().contains(&path.display().to_string()), "error must name the file: {e}");
+                    eprintln!("SKIP LPIPS {}: {e}", bb.name());
+                    continue;
+                }
+            };
+            any = true;
+            let dir = tmpdir(&format!("lpips-{}", bb.name()));
+            let mut rng = Rng::new(21);
+            let mut vals = Vec::new();
+            for k in 0..3 {
+                let a = test_image(&mut rng, 64, 64);
+                let b = if k == 0 { test_image(&mut rng, 64, 64) } else {
+                    Image::new(64, 64, 3, a.data.iter().map(|v| (v + 0.15 * k as f32 * (rng.uniform() as f32 - 0.5)).clamp(0.0, 1.0)).collect()).unwrap()
+                };
+                let (got, gl) = lp.distance_layers(&a, &b).unwrap();
+                write_f32(&dir.join("a.f32"), a.data.iter().copied());
+                write_f32(&dir.join("b.f32"), b.data.iter().copied());
+                let args: Vec<String> = ["--net", bb.name(), "--a", &dir.join("a.f32").display().to_string(), "--b", &dir.join("b.f32").display().to_string(), "--w", "64", "--h", "64", "--weights", &path.display().to_string()].iter().map(|s| s.to_string()).collect();
+                let Some(r) = python("lpips_ref.py", &args) else { return };
+                let want = r["lpips"].as_f64().unwrap();
+                eprintln!("LPIPS {} pair {k}: dimer {got:.7} numpy {want:.7} rel {:.2e} layers {gl:?}", bb.name(), rel(got, want));
+                assert!(rel(got, want) <= 2e-4, "LPIPS {} pair {k}: {got} vs {want}", bb.name());
+                vals.push(got);
+            }
+            assert!(vals.iter().all(|&v| v > 1e-3), "LPIPS of different images must be > 0: {vals:?}");
+            assert!(lp.distance(&test_image(&mut Rng::new(1), 64, 64), &test_image(&mut Rng::new(1), 64, 64)).unwrap().abs() < 1e-6);
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+        if !any {
+            eprintln!("SKIP: no LPIPS weights in {} (python3 tools/convert_lpips.py)", weights_dir().display());
+        }
+    });
+}
+
+#[test]
+fn lpips_missing_weights_error_names_the_file() {
+    gpu_test(|ctx| {
+        let p = std::env::temp_dir().join("dimer-no-such-dir/alex.safetensors");
+        let e = Lpips::load_from(ctx, Backbone::Alex, &p).err().expect("must fail");
+        let s = e.to_string();
+        assert!(s.contains(&p.display().to_string()) && s.contains("convert_lpips.py"), "{s}");
+    });
+}
