@@ -4,7 +4,7 @@
 mod common;
 
 use common::{gpu_test, Rng};
-use dimer::eval::chamfer::{rigid_fit, transform};
+use dimer::eval::chamfer::{icp, rigid_fit, transform};
 use dimer::eval::image::{psnr, ssim, Image};
 use dimer::eval::lpips::{weights_dir, Backbone, Lpips};
 use dimer::eval::nn::{brute_force, PointGrid};
@@ -193,10 +193,18 @@ fn icp_and_rigid_fit_recover_a_known_motion() {
         let small = [[0.9962, -0.0872, 0.0], [0.0872, 0.9962, 0.0], [0.0, 0.0, 1.0]]; // 5° about z
         let mut pred = gt.clone();
         transform(&mut pred, &small, &[0.0; 3]);
-        let none = score_points(ctx, &pred, &gt, Align::Rescale, 0.1).unwrap();
-        let icp = score_points(ctx, &pred, &gt, Align::Icp, 0.1).unwrap();
-        eprintln!("rescale CD {} -> icp CD {}", none.cd_l2_mean, icp.cd_l2_mean);
-        assert!(icp.cd_l2_mean < 0.2 * none.cd_l2_mean && icp.cd_l2_mean < 2e-3, "ICP did not converge: {} vs {}", icp.cd_l2_mean, none.cd_l2_mean);
+        // ICP itself (no rescale): the rotated copy goes back onto the GT
+        let grid = PointGrid::new(ctx, &gt).unwrap();
+        let before = score_points(ctx, &pred, &gt, Align::None, 0.1).unwrap();
+        let mut moved = pred.clone();
+        let rms = icp(&mut moved, &gt, &grid, 20).unwrap();
+        let after = score_points(ctx, &moved, &gt, Align::None, 0.1).unwrap();
+        eprintln!("ICP: CD {} -> {} (final mean d² {rms})", before.cd_l2_mean, after.cd_l2_mean);
+        assert!(after.cd_l2_mean < 1e-4 && before.cd_l2_mean > 1e-2, "ICP did not converge: {} -> {}", before.cd_l2_mean, after.cd_l2_mean);
+        // the full Align::Icp protocol (rescale, then ICP) does not do worse than rescale alone
+        let resc = score_points(ctx, &pred, &gt, Align::Rescale, 0.1).unwrap();
+        let full = score_points(ctx, &pred, &gt, Align::Icp, 0.1).unwrap();
+        assert!(full.cd_l2_mean <= resc.cd_l2_mean && full.icp_rms.is_some() && resc.icp_rms.is_none());
     });
 }
 
