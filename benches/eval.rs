@@ -37,6 +37,15 @@ fn main() {
     println!("device: {}", ctx.info().name);
     // warm-up (pipeline creation)
     let s = score_points(&ctx, &pred, &gt, Align::None, 0.1).unwrap();
+    {
+        // where the time goes: binning + upload, and one query pass
+        let t = Instant::now();
+        let g = dimer::eval::PointGrid::new(&ctx, &gt).unwrap();
+        let tb = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let _ = g.query(&pred).unwrap();
+        println!("breakdown: grid build+upload {:.2} ms, one query pass (32K, incl. query binning) {:.2} ms, grid dims {:?}", tb * 1e3, t.elapsed().as_secs_f64() * 1e3, g.dims());
+    }
     let reps = 10;
     let mut times = Vec::new();
     for _ in 0..reps {

@@ -12,9 +12,10 @@ if [ -n "$missing" ]; then
   $SUDO apt-get update -qq
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends $missing
 fi
-# numpy is the independent reference for the GEMM benchmark and the reference scripts in tools/.
-if ! python3 -c "import numpy" >/dev/null 2>&1; then
-  echo "setup: installing numpy"
-  python3 -m pip install -q numpy || python3 -m pip install -q --break-system-packages numpy
+# numpy is the independent reference for the GEMM benchmark; numpy, scipy (cKDTree), trimesh and
+# scikit-image are the references of tools/eval_ref.py and tools/lpips_ref.py (tests/eval.rs).
+if ! python3 -c "import numpy, scipy, trimesh, skimage" >/dev/null 2>&1; then
+  echo "setup: installing numpy scipy trimesh scikit-image"
+  python3 -m pip install -q numpy scipy trimesh scikit-image || python3 -m pip install -q --break-system-packages numpy scipy trimesh scikit-image
 fi
 echo "setup: done"
