@@ -12,16 +12,13 @@ if [ -n "$missing" ]; then
   $SUDO apt-get update -qq
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends $missing
 fi
-# numpy is the independent reference for the GEMM benchmark and the reference scripts in tools/;
-# scikit-image's marching_cubes is the extraction reference (tools/ref_marching_cubes.py).
-if ! python3 -c "import numpy, skimage" >/dev/null 2>&1; then
-  echo "setup: installing numpy scikit-image"
-  python3 -m pip install -q numpy scikit-image || python3 -m pip install -q --break-system-packages numpy scikit-image
-fi
-# trimesh cross-checks the mesh loaders (tests/mesh.rs, tools/mesh_stats.py).
-if ! python3 -c "import trimesh, PIL" >/dev/null 2>&1; then
-  echo "setup: installing trimesh and pillow"
-  python3 -m pip install -q trimesh pillow || python3 -m pip install -q --break-system-packages trimesh pillow
+# Python references for the cross-check tests and benchmarks: numpy (GEMM benchmark), scipy
+# cKDTree and scikit-image (tools/eval_ref.py, tools/lpips_ref.py, tools/ref_marching_cubes.py),
+# trimesh and pillow (tools/mesh_stats.py).
+if ! python3 -c "import numpy, scipy, skimage, trimesh, PIL" >/dev/null 2>&1; then
+  echo "setup: installing numpy scipy scikit-image trimesh pillow"
+  python3 -m pip install -q numpy scipy scikit-image trimesh pillow \
+    || python3 -m pip install -q --break-system-packages numpy scipy scikit-image trimesh pillow
 fi
 # The Khronos glTF-Validator checks every GLB the tests write (tools/validate_gltf.mjs).
 HERE="$(cd "$(dirname "$0")" && pwd)"

@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod eval;
 mod info;
 mod render;
 
@@ -24,6 +25,10 @@ enum Cmd {
     Info,
     /// Ground-truth renders (normals, depth, mask, RGB) of a mesh from a view set.
     Render(render::RenderArgs),
+    /// Score predicted meshes (and optionally renders) against ground truth: CD, F1, PSNR, SSIM, LPIPS.
+    Eval(eval::EvalArgs),
+    /// Normal-map metrics (mean/median angular error, % within 11.25/22.5/30 degrees).
+    EvalNormals(eval::EvalNormalsArgs),
 }
 
 /// Entry point of the binary; returns the process exit code.
@@ -33,6 +38,8 @@ pub fn run() -> i32 {
     let r = match cli.cmd {
         Cmd::Info => info::run(opts),
         Cmd::Render(a) => render::run(opts, a),
+        Cmd::Eval(a) => eval::run(opts, a),
+        Cmd::EvalNormals(a) => eval::run_normals(a),
     };
     match r {
         Ok(()) => 0,
