@@ -11,6 +11,7 @@ pub mod geometry;
 #[allow(unsafe_code)]
 pub mod gpu;
 pub mod mesh;
+pub mod model;
 pub mod ops;
 pub mod render;
 pub mod tensor;

@@ -1,0 +1,174 @@
+//! The weight set: tensors by their official state-dict name (`lrm_generator.` stripped), and
+//! the key list with shapes that a config implies (§7.2). A loader checks a file against
+//! `expected_keys`; the model code takes tensors with `Weights::get`.
+
+use super::Config;
+use crate::gpu::Context;
+use crate::tensor::Tensor;
+use crate::{Error, Result};
+use std::collections::BTreeMap;
+
+/// Every parameter name and shape of one DiMeR model (geometry or texture: the same tree).
+pub fn expected_keys(c: &Config) -> Vec<(String, Vec<usize>)> {
+    let mut k: Vec<(String, Vec<usize>)> = Vec::new();
+    let mut add = |name: String, shape: &[usize]| k.push((name, shape.to_vec()));
+    let (d, t) = (c.enc_dim, c.tf_dim);
+    let e = "encoder.model";
+    add(format!("{e}.embeddings.cls_token"), &[1, 1, d]);
+    add(format!("{e}.embeddings.position_embeddings"), &[1, c.pos_grid * c.pos_grid + 1, d]);
+    add(format!("{e}.embeddings.patch_embeddings.projection.weight"), &[d, 3, c.patch, c.patch]);
+    add(format!("{e}.embeddings.patch_embeddings.projection.bias"), &[d]);
+    for i in 0..c.enc_layers {
+        let l = format!("{e}.encoder.layer.{i}");
+        for qkv in ["query", "key", "value"] {
+            add(format!("{l}.attention.attention.{qkv}.weight"), &[d, d]);
+            add(format!("{l}.attention.attention.{qkv}.bias"), &[d]);
+        }
+        add(format!("{l}.attention.output.dense.weight"), &[d, d]);
+        add(format!("{l}.attention.output.dense.bias"), &[d]);
+        add(format!("{l}.intermediate.dense.weight"), &[c.enc_mlp, d]);
+        add(format!("{l}.intermediate.dense.bias"), &[c.enc_mlp]);
+        add(format!("{l}.output.dense.weight"), &[d, c.enc_mlp]);
+        add(format!("{l}.output.dense.bias"), &[d]);
+        for ln in ["layernorm_before", "layernorm_after"] {
+            add(format!("{l}.{ln}.weight"), &[d]);
+            add(format!("{l}.{ln}.bias"), &[d]);
+        }
+        add(format!("{l}.adaLN_modulation.1.weight"), &[4 * d, d]);
+        add(format!("{l}.adaLN_modulation.1.bias"), &[4 * d]);
+    }
+    add(format!("{e}.layernorm.weight"), &[d]);
+    add(format!("{e}.layernorm.bias"), &[d]);
+    add("encoder.camera_embedder.0.weight".into(), &[d, c.camera_dim]);
+    add("encoder.camera_embedder.0.bias".into(), &[d]);
+    add("encoder.camera_embedder.2.weight".into(), &[d, d]);
+    add("encoder.camera_embedder.2.bias".into(), &[d]);
+    add("transformer.pos_embed".into(), &[1, c.triplane_tokens(), t]);
+    for j in 0..c.tf_layers {
+        let l = format!("transformer.layers.{j}");
+        for n in ["norm1", "norm2", "norm3"] {
+            add(format!("{l}.{n}.weight"), &[t]);
+            add(format!("{l}.{n}.bias"), &[t]);
+        }
+        add(format!("{l}.cross_attn.q_proj_weight"), &[t, t]);
+        add(format!("{l}.cross_attn.k_proj_weight"), &[t, d]);
+        add(format!("{l}.cross_attn.v_proj_weight"), &[t, d]);
+        add(format!("{l}.cross_attn.out_proj.weight"), &[t, t]);
+        add(format!("{l}.self_attn.in_proj_weight"), &[3 * t, t]);
+        add(format!("{l}.self_attn.out_proj.weight"), &[t, t]);
+        add(format!("{l}.mlp.0.weight"), &[c.tf_mlp, t]);
+        add(format!("{l}.mlp.0.bias"), &[c.tf_mlp]);
+        add(format!("{l}.mlp.3.weight"), &[t, c.tf_mlp]);
+        add(format!("{l}.mlp.3.bias"), &[t]);
+    }
+    add("transformer.norm.weight".into(), &[t]);
+    add("transformer.norm.bias".into(), &[t]);
+    add("transformer.deconv.weight".into(), &[t, c.triplane_dim, 2, 2]);
+    add("transformer.deconv.bias".into(), &[c.triplane_dim]);
+    for (head, out) in [("net_sdf", 1usize), ("net_rgb", 3), ("net_material", 2)] {
+        let h = c.mlp_hidden;
+        let p = format!("synthesizer.decoder.{head}");
+        add(format!("{p}.0.weight"), &[h, 3 * c.triplane_dim]);
+        add(format!("{p}.0.bias"), &[h]);
+        add(format!("{p}.2.weight"), &[h, h]);
+        add(format!("{p}.2.bias"), &[h]);
+        add(format!("{p}.4.weight"), &[h, h]);
+        add(format!("{p}.4.bias"), &[h]);
+        add(format!("{p}.6.weight"), &[out, h]);
+        add(format!("{p}.6.bias"), &[out]);
+    }
+    k
+}
+
+/// A model's tensors on the device, by official name, with the config they belong to.
+pub struct Weights {
+    pub config: Config,
+    tensors: BTreeMap<String, Tensor>,
+}
+
+impl Weights {
+    /// Wraps tensors after checking them against `expected_keys(config)`: every name present,
+    /// nothing unexpected, every shape right. The error lists all problems at once.
+    pub fn new(config: Config, tensors: BTreeMap<String, Tensor>, source: &str) -> Result<Weights> {
+        let expected = expected_keys(&config);
+        let mut problems = Vec::new();
+        for (name, shape) in &expected {
+            match tensors.get(name) {
+                None => problems.push(format!("missing `{name}` {shape:?}")),
+                Some(t) if t.dims() != &shape[..] => {
+                    problems.push(format!("`{name}` has shape {:?}, expected {shape:?}", t.dims()))
+                }
+                Some(_) => {}
+            }
+        }
+        let known: std::collections::HashSet<&str> = expected.iter().map(|(n, _)| n.as_str()).collect();
+        for name in tensors.keys() {
+            if !known.contains(name.as_str()) {
+                problems.push(format!("unexpected `{name}`"));
+            }
+        }
+        if !problems.is_empty() {
+            return Err(Error::Format {
+                path: source.into(),
+                msg: format!(
+                    "weights do not match the `{}` config ({} problems):\n  {}",
+                    config.name,
+                    problems.len(),
+                    problems.join("\n  ")
+                ),
+            });
+        }
+        Ok(Weights { config, tensors })
+    }
+
+    /// Seeded random weights with small normal values (N(0, 0.02²), LayerNorm weights 1, biases
+    /// 0): enough for shape and parity tests. PyTorch-default initialisation lives in the
+    /// `init-weights` code.
+    pub fn random(ctx: &Context, config: Config, seed: u64) -> Result<Weights> {
+        let mut s = seed.wrapping_mul(0x9E3779B97F4A7C15) ^ 0xD1B54A32D192ED03;
+        let mut uniform = move || {
+            s = s.wrapping_add(0x9E3779B97F4A7C15);
+            let mut z = s;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut tensors = BTreeMap::new();
+        for (name, shape) in expected_keys(&config) {
+            let n: usize = shape.iter().product();
+            let is_norm = name.contains("norm") && !name.contains("proj");
+            let data: Vec<f32> = if name.ends_with(".bias") {
+                vec![0.0; n]
+            } else if is_norm && name.ends_with(".weight") {
+                vec![1.0; n]
+            } else {
+                (0..n)
+                    .map(|_| {
+                        let (u1, u2) = (uniform().max(1e-300), uniform());
+                        ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos() * 0.02) as f32
+                    })
+                    .collect()
+            };
+            tensors.insert(name, Tensor::from_f32(ctx, &data, shape)?);
+        }
+        Weights::new(config, tensors, "<random>")
+    }
+
+    /// The tensor called `name`, or an error naming it.
+    pub fn get(&self, name: &str) -> Result<&Tensor> {
+        self.tensors.get(name).ok_or_else(|| Error::invalid("weights", format!("no tensor `{name}`")))
+    }
+
+    pub fn names(&self) -> impl Iterator<Item = &str> {
+        self.tensors.keys().map(|s| s.as_str())
+    }
+
+    pub fn iter(&self) -> impl Iterator<Item = (&str, &Tensor)> {
+        self.tensors.iter().map(|(k, v)| (k.as_str(), v))
+    }
+
+    /// Total parameter count.
+    pub fn num_params(&self) -> usize {
+        self.tensors.values().map(|t| t.numel()).sum()
+    }
+}
