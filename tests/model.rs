@@ -30,7 +30,7 @@ fn small_configs_keep_the_structure() {
         let official: std::collections::HashSet<String> = expected_keys(&Config::official()).into_iter().map(|k| k.0).collect();
         let keys = expected_keys(&c);
         assert!(keys.iter().all(|(k, _)| official.contains(k)), "{}: every name is an official name", c.name);
-        let per_enc = 16;
+        let per_enc = 18;
         let per_tf = 16;
         assert_eq!(keys.len(), 511 - 12 * per_enc - 16 * per_tf + c.enc_layers * per_enc + c.tf_layers * per_tf);
         let json = serde_json::to_string(&c).unwrap();
