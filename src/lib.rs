@@ -6,6 +6,7 @@
 pub mod autodiff;
 pub mod cli;
 pub mod error;
+pub mod geometry;
 #[allow(unsafe_code)]
 pub mod gpu;
 pub mod mesh;

@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 
 mod info;
+mod sdf;
 
 #[derive(Parser)]
 #[command(name = "dimer", version, about = "Vulkan-native DiMeR: feed-forward mesh reconstruction")]
@@ -21,6 +22,8 @@ struct Cli {
 enum Cmd {
     /// List Vulkan devices, the chosen one, and the limits and features dimer uses.
     Info,
+    /// Ground-truth SDF of a mesh at the (N+1)³ DiMeR grid vertices, saved as a .sdf cache file.
+    Sdf(sdf::Args),
 }
 
 /// Entry point of the binary; returns the process exit code.
@@ -29,6 +32,7 @@ pub fn run() -> i32 {
     let opts = crate::ContextOptions { device: cli.device, validate: cli.validate, profile: false };
     let r = match cli.cmd {
         Cmd::Info => info::run(opts),
+        Cmd::Sdf(a) => sdf::run(opts, a),
     };
     match r {
         Ok(()) => 0,

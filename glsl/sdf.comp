@@ -1,0 +1,179 @@
+#version 460
+//! variant sdf_points SDF_POINTS
+//! variant sdf_grid SDF_GRID
+// Signed distance of a triangle mesh at query points, through a BVH built on the host
+// (src/geometry/bvh.rs). Magnitude: exact point–triangle distance, nearest-first stack traversal
+// with box-distance pruning. Sign: generalised winding number (Barill et al. 2018, first-order
+// dipole far field, exact Van Oosterom–Strackee solid angles near field) through the same BVH;
+// inside where |w| > 0.5, and the distance is negated there.
+//
+// Node layout (4 vec4 = 64 bytes, mirrors `GpuNode` in bvh.rs):
+//   v[4i+0] = (lo.xyz, bits(first))   v[4i+1] = (hi.xyz, bits(count))
+//   v[4i+2] = (centre.xyz, radius)     v[4i+3] = (area-weighted normal sum .xyz, 0)
+// count > 0: leaf over triangles [first, first+count); count == 0: children i+1 and `first`.
+// Triangles: 3 vec4 each (a, b, c; w unused), in BVH order.
+#extension GL_GOOGLE_include_directive : require
+#include "common.glsl"
+
+layout(constant_id = 0) const uint WG = 64;
+layout(local_size_x_id = 0) in;
+
+layout(push_constant, scalar) uniform Push {
+    Vec4Buf nodes;
+    Vec4Buf tris;
+    F32Buf points;  // SDF_POINTS: [n, 3]
+    F32Buf out_sdf; // [n] (written at offset + i)
+    F32Buf out_w;   // optional winding numbers (address 0: not written)
+    uint offset;    // first point of this chunk
+    uint n;         // total points
+    uint count;     // points in this chunk
+    uint res;       // SDF_GRID: cubes per side
+    float scale;    // SDF_GRID: grid scale
+    float beta;     // far-field acceptance: |p - c| > beta * r
+} p;
+
+const uint STACK = 64;
+const float INV_4PI = 0.07957747154594767;
+
+// Squared distance from p to the triangle (a, b, c): Ericson, Real-Time Collision Detection 5.1.5.
+float tri_dist2(vec3 q, vec3 a, vec3 b, vec3 c) {
+    vec3 ab = b - a, ac = c - a, ap = q - a;
+    float d1 = dot(ab, ap), d2 = dot(ac, ap);
+    if (d1 <= 0.0 && d2 <= 0.0) return dot(ap, ap);
+    vec3 bp = q - b;
+    float d3 = dot(ab, bp), d4 = dot(ac, bp);
+    if (d3 >= 0.0 && d4 <= d3) return dot(bp, bp);
+    float vc = d1 * d4 - d3 * d2;
+    if (vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0) {
+        float v = d1 / (d1 - d3);
+        vec3 e = ap - v * ab;
+        return dot(e, e);
+    }
+    vec3 cp = q - c;
+    float d5 = dot(ab, cp), d6 = dot(ac, cp);
+    if (d6 >= 0.0 && d5 <= d6) return dot(cp, cp);
+    float vb = d5 * d2 - d1 * d6;
+    if (vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0) {
+        float w = d2 / (d2 - d6);
+        vec3 e = ap - w * ac;
+        return dot(e, e);
+    }
+    float va = d3 * d6 - d5 * d4;
+    if (va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0) {
+        float w = (d4 - d3) / ((d4 - d3) + (d5 - d6));
+        vec3 e = bp - w * (c - b);
+        return dot(e, e);
+    }
+    // Inside the face region: distance to the plane, computed from the projection directly
+    // (more accurate in f32 than subtracting the barycentric reconstruction).
+    vec3 nrm = cross(ab, ac);
+    float nn = dot(nrm, nrm);
+    if (nn <= 0.0) return dot(ap, ap);
+    float t = dot(ap, nrm);
+    return t * t / nn;
+}
+
+float box_dist2(vec3 q, vec3 lo, vec3 hi) {
+    vec3 d = max(max(lo - q, q - hi), vec3(0.0));
+    return dot(d, d);
+}
+
+float unsigned_dist2(vec3 q) {
+    uint stack[STACK];
+    float sdist[STACK];
+    uint sp = 0;
+    float best = 3.4e38;
+    vec4 r0 = p.nodes.v[0], r1 = p.nodes.v[1];
+    stack[0] = 0u;
+    sdist[0] = box_dist2(q, r0.xyz, r1.xyz);
+    sp = 1;
+    while (sp > 0) {
+        sp--;
+        if (sdist[sp] >= best) continue;
+        uint i = stack[sp];
+        vec4 a0 = p.nodes.v[4 * i];
+        vec4 a1 = p.nodes.v[4 * i + 1];
+        uint first = floatBitsToUint(a0.w);
+        uint cnt = floatBitsToUint(a1.w);
+        if (cnt > 0u) {
+            for (uint t = first; t < first + cnt; t++) {
+                vec3 ta = p.tris.v[3 * t].xyz, tb = p.tris.v[3 * t + 1].xyz, tc = p.tris.v[3 * t + 2].xyz;
+                best = min(best, tri_dist2(q, ta, tb, tc));
+            }
+        } else {
+            uint l = i + 1u, r = first;
+            float dl = box_dist2(q, p.nodes.v[4 * l].xyz, p.nodes.v[4 * l + 1].xyz);
+            float dr = box_dist2(q, p.nodes.v[4 * r].xyz, p.nodes.v[4 * r + 1].xyz);
+            // Push the farther child first so the nearer one is visited next.
+            uint nf = dl <= dr ? r : l, nn = dl <= dr ? l : r;
+            float df = max(dl, dr), dn = min(dl, dr);
+            if (df < best && sp < STACK) { stack[sp] = nf; sdist[sp] = df; sp++; }
+            if (dn < best && sp < STACK) { stack[sp] = nn; sdist[sp] = dn; sp++; }
+        }
+    }
+    return best;
+}
+
+// Signed solid angle of triangle (a, b, c) seen from q, divided by 4π.
+float tri_winding(vec3 q, vec3 a, vec3 b, vec3 c) {
+    vec3 x = a - q, y = b - q, z = c - q;
+    float lx = length(x), ly = length(y), lz = length(z);
+    float det = dot(x, cross(y, z));
+    float den = lx * ly * lz + dot(x, y) * lz + dot(x, z) * ly + dot(y, z) * lx;
+    if (det == 0.0 && den == 0.0) return 0.0;
+    return 2.0 * atan(det, den) * INV_4PI;
+}
+
+float winding(vec3 q) {
+    uint stack[STACK];
+    uint sp = 1;
+    stack[0] = 0u;
+    float w = 0.0;
+    while (sp > 0) {
+        sp--;
+        uint i = stack[sp];
+        vec4 a2 = p.nodes.v[4 * i + 2];
+        vec3 dc = a2.xyz - q;
+        float d2 = dot(dc, dc);
+        if (d2 > p.beta * p.beta * a2.w * a2.w) {
+            // Far field: the node's triangles as one dipole, N·(c − q) / (4π |c − q|³).
+            vec3 nsum = p.nodes.v[4 * i + 3].xyz;
+            w += dot(nsum, dc) * INV_4PI / (d2 * sqrt(d2));
+            continue;
+        }
+        vec4 a0 = p.nodes.v[4 * i];
+        vec4 a1 = p.nodes.v[4 * i + 1];
+        uint first = floatBitsToUint(a0.w);
+        uint cnt = floatBitsToUint(a1.w);
+        if (cnt > 0u) {
+            for (uint t = first; t < first + cnt; t++) {
+                w += tri_winding(q, p.tris.v[3 * t].xyz, p.tris.v[3 * t + 1].xyz, p.tris.v[3 * t + 2].xyz);
+            }
+        } else if (sp + 2u <= STACK) {
+            stack[sp++] = first;
+            stack[sp++] = i + 1u;
+        }
+    }
+    return w;
+}
+
+void main() {
+    uint local = linear_id(WG);
+    if (local >= p.count) return;
+    uint idx = p.offset + local;
+    if (idx >= p.n) return;
+#if defined(SDF_POINTS)
+    vec3 q = vec3(p.points.v[3 * idx], p.points.v[3 * idx + 1], p.points.v[3 * idx + 2]);
+#else
+    uint m = p.res + 1u;
+    uint ix = idx / (m * m);
+    uint rem = idx - ix * m * m;
+    uint iy = rem / m;
+    uint iz = rem - iy * m;
+    vec3 q = (vec3(ix, iy, iz) / float(p.res) - 0.5) * p.scale;
+#endif
+    float d = sqrt(unsigned_dist2(q));
+    float w = winding(q);
+    p.out_sdf.v[idx] = abs(w) > 0.5 ? -d : d;
+    if (uint64_t(p.out_w) != 0ul) p.out_w.v[idx] = w;
+}

@@ -1,0 +1,447 @@
+//! Ground-truth signed distance of a triangle mesh on the GPU (`glsl/sdf.comp`), at arbitrary
+//! points or at the vertices of DiMeR's grid, and its on-disk cache.
+//!
+//! **Magnitude** is the exact unsigned distance to the nearest triangle (f32 on the GPU), found
+//! by a nearest-first BVH traversal with box-distance pruning (`bvh.rs`).
+//!
+//! **Sign** is the generalised winding number w(p) = Σ solid angle / 4π (Jacobson et al. 2013),
+//! evaluated through the same BVH as Barill et al. 2018's fast winding number: a node whose
+//! enclosing sphere is far (|p − c| > β·r, β = 2) contributes as one dipole, nearer nodes are
+//! opened and their triangles' solid angles are summed exactly. A point is **inside** (negative
+//! SDF) when |w| > 0.5. What this means on real meshes:
+//! * closed, consistently oriented meshes: w is 1 inside and 0 outside, so the sign is exact up
+//!   to the far-field approximation (error a few 1e-3 in w, irrelevant next to the 0.5 cut);
+//! * **open meshes** (scans with holes, missing bottoms): w varies smoothly across the hole
+//!   instead of jumping, roughly 1 − (solid angle of the hole seen from p)/4π inside. Points
+//!   well inside stay inside; points that "see" the hole over about half their sphere (right at
+//!   a large hole's mouth) become outside. The distance stays exact either way, so the field is
+//!   continuous in magnitude and its zero set closes the hole along the w = 0.5 level set;
+//! * an open sheet (a single plane, a disk) has |w| < 0.5 everywhere: it is treated as outside
+//!   on both sides (an unsigned distance);
+//! * meshes that are inside-out as a whole give w ≈ −1 inside; |w| makes that inside too.
+//!   Locally flipped patches lower |w| near them, like a hole does;
+//! * nested or overlapping shells add up (w = 2): still inside.
+//!
+//! Grid vertex (i, j, k) is at ((i/N − 0.5)·scale, (j/N − 0.5)·scale, (k/N − 0.5)·scale), flat
+//! index i·(N+1)² + j·(N+1) + k (../shared/design/dimer-architecture.md §2.5).
+
+use super::bvh::Bvh;
+use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::mesh::Mesh;
+use crate::tensor::{DType, Tensor};
+use crate::{Context, Error, Result};
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+
+/// DiMeR's SDF grid: `res` cubes per side, `(res+1)³` vertices spanning [−scale/2, scale/2]³.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Grid {
+    pub res: u32,
+    pub scale: f32,
+}
+
+impl Default for Grid {
+    /// DiMeR's `grid_res: 192`, `grid_scale: 2.1`.
+    fn default() -> Self {
+        Grid { res: 192, scale: 2.1 }
+    }
+}
+
+impl Grid {
+    pub fn new(res: u32, scale: f32) -> Self {
+        Grid { res, scale }
+    }
+    /// Vertices per side, N + 1.
+    pub fn side(&self) -> usize {
+        self.res as usize + 1
+    }
+    /// (N + 1)³.
+    pub fn num_vertices(&self) -> usize {
+        self.side().pow(3)
+    }
+    /// Flat index of vertex (i, j, k).
+    pub fn index(&self, i: usize, j: usize, k: usize) -> usize {
+        (i * self.side() + j) * self.side() + k
+    }
+    /// Position of vertex (i, j, k), computed as the kernel does (f32).
+    pub fn position(&self, i: usize, j: usize, k: usize) -> [f32; 3] {
+        [i, j, k].map(|v| (v as f32 / self.res as f32 - 0.5) * self.scale)
+    }
+    fn check(&self, op: &'static str) -> Result<()> {
+        // (N+1)³ must fit a u32 index in the kernel.
+        if self.res == 0 || self.res > 1600 {
+            return Err(Error::invalid(op, format!("grid resolution {} is outside 1..=1600", self.res)));
+        }
+        if !(self.scale.is_finite() && self.scale > 0.0) {
+            return Err(Error::invalid(op, format!("grid scale {} must be positive and finite", self.scale)));
+        }
+        Ok(())
+    }
+}
+
+/// Far-field acceptance ratio of the winding number (libigl's default accuracy scale).
+const BETA: f32 = 2.0;
+/// Points per dispatch: keeps one dispatch well under 2 s on lavapipe for ~100K-triangle meshes.
+const CHUNK: u32 = 1 << 15;
+const WG: u32 = 64;
+
+/// Mirrors `Push` in glsl/sdf.comp.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Push {
+    nodes: u64,
+    tris: u64,
+    points: u64,
+    out_sdf: u64,
+    out_w: u64,
+    offset: u32,
+    n: u32,
+    count: u32,
+    res: u32,
+    scale: f32,
+    beta: f32,
+}
+
+/// The mesh's BVH on the device: build once, query many times.
+pub struct SdfMesh {
+    nodes: Tensor,
+    tris: Tensor,
+    pub num_nodes: usize,
+    pub num_triangles: usize,
+    pub depth: usize,
+}
+
+impl SdfMesh {
+    /// Builds the BVH on the host and uploads it. `op` names the caller in errors.
+    pub fn new(ctx: &Context, op: &'static str, mesh: &Mesh) -> Result<SdfMesh> {
+        let bvh = Bvh::build(op, mesh)?;
+        let node_f32: &[f32] = bytemuck::cast_slice(&bvh.nodes);
+        let tri_f32: &[f32] = bytemuck::cast_slice(&bvh.tris);
+        Ok(SdfMesh {
+            nodes: Tensor::from_f32(ctx, node_f32, [node_f32.len()])?,
+            tris: Tensor::from_f32(ctx, tri_f32, [tri_f32.len()])?,
+            num_nodes: bvh.nodes.len(),
+            num_triangles: bvh.tris.len(),
+            depth: bvh.depth,
+        })
+    }
+
+    /// Signed distances (and, with `with_winding`, winding numbers) at `points` [M, 3] f32.
+    pub fn points(&self, points: &Tensor, with_winding: bool) -> Result<(Tensor, Option<Tensor>)> {
+        const OP: &str = "sdf_points";
+        points.expect_dtype(OP, DType::F32)?;
+        let (m, three) = points.shape().dims2(OP)?;
+        if three != 3 {
+            return Err(Error::Shape { op: OP, expected: "[M, 3]".into(), got: points.dims().to_vec() });
+        }
+        self.run(Shader::SdfPoints, m, Some(points), Grid::default(), with_winding)
+    }
+
+    /// Signed distances at the (N+1)³ grid vertices, flat index i·(N+1)² + j·(N+1) + k.
+    pub fn grid(&self, grid: &Grid, with_winding: bool) -> Result<(Tensor, Option<Tensor>)> {
+        grid.check("sdf_grid")?;
+        self.run(Shader::SdfGrid, grid.num_vertices(), None, *grid, with_winding)
+    }
+
+    fn run(&self, shader: Shader, m: usize, points: Option<&Tensor>, grid: Grid, with_w: bool) -> Result<(Tensor, Option<Tensor>)> {
+        let ctx = self.nodes.ctx();
+        if m > u32::MAX as usize / 3 {
+            return Err(Error::invalid(shader.name(), format!("{m} points exceed the kernel's u32 indexing")));
+        }
+        let out = Tensor::empty(ctx, [m], DType::F32)?;
+        let w = if with_w { Some(Tensor::empty(ctx, [m], DType::F32)?) } else { None };
+        let mut reads = vec![self.nodes.buffer(), self.tris.buffer()];
+        if let Some(p) = points {
+            reads.push(p.buffer());
+        }
+        let mut writes = vec![out.buffer()];
+        if let Some(w) = &w {
+            writes.push(w.buffer());
+        }
+        let mut offset = 0u32;
+        while (offset as usize) < m {
+            let count = CHUNK.min(m as u32 - offset);
+            let push = Push {
+                nodes: self.nodes.addr(),
+                tris: self.tris.addr(),
+                points: points.map_or(0, |p| p.addr()),
+                out_sdf: out.addr(),
+                out_w: w.as_ref().map_or(0, |w| w.addr()),
+                offset,
+                n: m as u32,
+                count,
+                res: grid.res,
+                scale: grid.scale,
+                beta: BETA,
+            };
+            ctx.dispatch(&Kernel {
+                shader,
+                spec: &[WG],
+                push: crate::ops::push_bytes(&push),
+                groups: grid_1d(count as u64, WG),
+                reads: &reads,
+                writes: &writes,
+                flops: 0,
+            })?;
+            // One submit per chunk: no single submission runs long enough to trip a watchdog.
+            ctx.sync()?;
+            offset += count;
+        }
+        Ok((out, w))
+    }
+}
+
+/// Signed distance of `mesh` at `points` [M, 3] f32 → [M] f32, negative inside (module docs).
+pub fn sdf_points(ctx: &Context, mesh: &Mesh, points: &Tensor) -> Result<Tensor> {
+    Ok(SdfMesh::new(ctx, "sdf_points", mesh)?.points(points, false)?.0)
+}
+
+/// Signed distance of `mesh` at the (N+1)³ vertices of `grid` → [(N+1)³] f32, negative inside.
+pub fn sdf_grid(ctx: &Context, mesh: &Mesh, grid: &Grid) -> Result<Tensor> {
+    Ok(SdfMesh::new(ctx, "sdf_grid", mesh)?.grid(grid, false)?.0)
+}
+
+/// Generalised winding numbers of `mesh` at `points` [M, 3] → [M] (the sign's input).
+pub fn winding_points(ctx: &Context, mesh: &Mesh, points: &Tensor) -> Result<Tensor> {
+    let (_, w) = SdfMesh::new(ctx, "winding_points", mesh)?.points(points, true)?;
+    Ok(w.expect("winding requested"))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Cache
+
+/// 64-bit FNV-1a.
+pub struct Fnv1a(u64);
+
+impl Default for Fnv1a {
+    fn default() -> Self {
+        Fnv1a(0xcbf2_9ce4_8422_2325)
+    }
+}
+
+impl Fnv1a {
+    pub fn update(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.0 ^= b as u64;
+            self.0 = self.0.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+    pub fn finish(&self) -> u64 {
+        self.0
+    }
+}
+
+/// Content hash of a mesh's geometry: FNV-1a over the vertex and triangle counts, then the
+/// positions (f32 little-endian) and triangle indices (u32 little-endian). Attributes,
+/// materials and UVs do not affect the SDF and are not hashed.
+pub fn mesh_hash(mesh: &Mesh) -> u64 {
+    let mut h = Fnv1a::default();
+    h.update(&(mesh.positions.len() as u64).to_le_bytes());
+    h.update(&(mesh.triangles.len() as u64).to_le_bytes());
+    for p in &mesh.positions {
+        for c in p {
+            h.update(&c.to_le_bytes());
+        }
+    }
+    for t in &mesh.triangles {
+        for v in t {
+            h.update(&v.to_le_bytes());
+        }
+    }
+    h.finish()
+}
+
+/// Element type of a cache file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Precision {
+    F32,
+    F16,
+}
+
+impl Precision {
+    fn code(self) -> u32 {
+        match self {
+            Precision::F32 => 0,
+            Precision::F16 => 1,
+        }
+    }
+    fn bytes(self) -> usize {
+        match self {
+            Precision::F32 => 4,
+            Precision::F16 => 2,
+        }
+    }
+}
+
+/// `.sdf` cache file: a 48-byte little-endian header, then (N+1)³ values in grid order.
+///
+/// | offset | field |
+/// |---|---|
+/// | 0 | magic `DIMERSDF` |
+/// | 8 | version u32 (= 1) |
+/// | 12 | dtype u32: 0 f32, 1 f16 |
+/// | 16 | N u32 (cubes per side) |
+/// | 20 | scale f32 |
+/// | 24 | mesh hash u64 (`mesh_hash`) |
+/// | 32 | value count u64 (= (N+1)³) |
+/// | 40 | FNV-1a of the data bytes u64 |
+#[derive(Clone, Debug, PartialEq)]
+pub struct SdfCache {
+    pub grid: Grid,
+    pub mesh_hash: u64,
+    /// Precision the file was (or will be) stored in.
+    pub precision: Precision,
+    /// (N+1)³ values in grid order; f16 files are widened on load.
+    pub values: Vec<f32>,
+}
+
+pub const MAGIC: &[u8; 8] = b"DIMERSDF";
+pub const VERSION: u32 = 1;
+pub const HEADER_BYTES: usize = 48;
+
+impl SdfCache {
+    /// Downloads a grid SDF computed by `sdf_grid` for `mesh`.
+    pub fn from_tensor(sdf: &Tensor, mesh: &Mesh, grid: &Grid, precision: Precision) -> Result<SdfCache> {
+        sdf.expect_shape("SdfCache::from_tensor", &[grid.num_vertices()])?;
+        Ok(SdfCache { grid: *grid, mesh_hash: mesh_hash(mesh), precision, values: sdf.to_vec_f32()? })
+    }
+
+    /// The values as a [(N+1)³] f32 tensor.
+    pub fn to_tensor(&self, ctx: &Context) -> Result<Tensor> {
+        Tensor::from_f32(ctx, &self.values, [self.values.len()])
+    }
+
+    fn encode(&self) -> Vec<u8> {
+        let data: Vec<u8> = match self.precision {
+            Precision::F32 => self.values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            Precision::F16 => self.values.iter().flat_map(|&v| half::f16::from_f32(v).to_le_bytes()).collect(),
+        };
+        let mut h = Fnv1a::default();
+        h.update(&data);
+        let mut out = Vec::with_capacity(HEADER_BYTES + data.len());
+        out.extend_from_slice(MAGIC);
+        out.extend_from_slice(&VERSION.to_le_bytes());
+        out.extend_from_slice(&self.precision.code().to_le_bytes());
+        out.extend_from_slice(&self.grid.res.to_le_bytes());
+        out.extend_from_slice(&self.grid.scale.to_le_bytes());
+        out.extend_from_slice(&self.mesh_hash.to_le_bytes());
+        out.extend_from_slice(&(self.values.len() as u64).to_le_bytes());
+        out.extend_from_slice(&h.finish().to_le_bytes());
+        out.extend_from_slice(&data);
+        out
+    }
+
+    /// Writes the file atomically: a temporary file in the same folder, flushed, then renamed.
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
+        let path = path.as_ref();
+        if self.values.len() != self.grid.num_vertices() {
+            return Err(Error::Format {
+                path: path.into(),
+                msg: format!("{} values for a {}³-cube grid ({} vertices)", self.values.len(), self.grid.res, self.grid.num_vertices()),
+            });
+        }
+        let io = |source| Error::Io { path: path.into(), source };
+        let name = path.file_name().ok_or_else(|| Error::Format { path: path.into(), msg: "not a file path".into() })?;
+        let mut tmp_name = std::ffi::OsString::from(".");
+        tmp_name.push(name);
+        tmp_name.push(format!(".tmp{}", std::process::id()));
+        let tmp: PathBuf = path.with_file_name(tmp_name);
+        let write = || -> std::io::Result<()> {
+            let mut f = std::fs::File::create(&tmp)?;
+            f.write_all(&self.encode())?;
+            f.sync_all()
+        };
+        if let Err(e) = write() {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(io(e));
+        }
+        std::fs::rename(&tmp, path).map_err(|e| {
+            let _ = std::fs::remove_file(&tmp);
+            io(e)
+        })
+    }
+
+    /// Reads and validates a file: magic, version, dtype, size against the header, data hash.
+    pub fn load(path: impl AsRef<Path>) -> Result<SdfCache> {
+        let path = path.as_ref();
+        let bytes = std::fs::read(path).map_err(|source| Error::Io { path: path.into(), source })?;
+        let bad = |msg: String| Error::Format { path: path.into(), msg };
+        if bytes.len() < HEADER_BYTES {
+            return Err(bad(format!("truncated: {} bytes, shorter than the {HEADER_BYTES}-byte SDF header", bytes.len())));
+        }
+        if &bytes[0..8] != MAGIC {
+            return Err(bad(format!("not a dimer SDF file (magic {:?}, expected {:?})", String::from_utf8_lossy(&bytes[0..8]), "DIMERSDF")));
+        }
+        let u32_at = |o: usize| u32::from_le_bytes(bytes[o..o + 4].try_into().unwrap());
+        let u64_at = |o: usize| u64::from_le_bytes(bytes[o..o + 8].try_into().unwrap());
+        let version = u32_at(8);
+        if version != VERSION {
+            return Err(bad(format!("unsupported SDF file version {version} (this build reads {VERSION})")));
+        }
+        let precision = match u32_at(12) {
+            0 => Precision::F32,
+            1 => Precision::F16,
+            d => return Err(bad(format!("unknown dtype code {d} (0 = f32, 1 = f16)"))),
+        };
+        let grid = Grid { res: u32_at(16), scale: f32::from_le_bytes(bytes[20..24].try_into().unwrap()) };
+        let hash = u64_at(24);
+        let count = u64_at(32);
+        let data_hash = u64_at(40);
+        if grid.res == 0 || grid.res > 1600 || count != grid.num_vertices() as u64 {
+            return Err(bad(format!("header says {count} values for N = {}, expected (N+1)³", grid.res)));
+        }
+        let want = HEADER_BYTES as u64 + count * precision.bytes() as u64;
+        if bytes.len() as u64 != want {
+            let what = if (bytes.len() as u64) < want { "truncated" } else { "size mismatch" };
+            return Err(bad(format!(
+                "{what}: {} bytes, but the header ({count} {precision:?} values) needs {want}",
+                bytes.len()
+            )));
+        }
+        let data = &bytes[HEADER_BYTES..];
+        let mut h = Fnv1a::default();
+        h.update(data);
+        if h.finish() != data_hash {
+            return Err(bad(format!("data checksum mismatch (stored {data_hash:016x}, computed {:016x}): the file is corrupt", h.finish())));
+        }
+        let values = match precision {
+            Precision::F32 => data.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect(),
+            Precision::F16 => data.chunks_exact(2).map(|c| half::f16::from_le_bytes(c.try_into().unwrap()).to_f32()).collect(),
+        };
+        Ok(SdfCache { grid, mesh_hash: hash, precision, values })
+    }
+
+    /// `load`, then checks that the file was made for this mesh and grid.
+    pub fn load_for(path: impl AsRef<Path>, mesh: &Mesh, grid: &Grid) -> Result<SdfCache> {
+        let path = path.as_ref();
+        let c = SdfCache::load(path)?;
+        let h = mesh_hash(mesh);
+        if c.mesh_hash != h {
+            return Err(Error::Format {
+                path: path.into(),
+                msg: format!("stale cache: made for mesh hash {:016x}, this mesh hashes to {h:016x}", c.mesh_hash),
+            });
+        }
+        if c.grid != *grid {
+            return Err(Error::Format {
+                path: path.into(),
+                msg: format!("cache is for grid N = {} scale {}, wanted N = {} scale {}", c.grid.res, c.grid.scale, grid.res, grid.scale),
+            });
+        }
+        Ok(c)
+    }
+}
+
+/// The grid SDF of `mesh` from the cache at `path` when it matches (mesh hash, N, scale),
+/// otherwise computed on the GPU and saved there. Returns the values and whether the cache hit.
+pub fn sdf_grid_cached(ctx: &Context, mesh: &Mesh, grid: &Grid, path: impl AsRef<Path>, precision: Precision) -> Result<(Tensor, bool)> {
+    let path = path.as_ref();
+    if path.exists() {
+        if let Ok(c) = SdfCache::load_for(path, mesh, grid) {
+            return Ok((c.to_tensor(ctx)?, true));
+        }
+    }
+    let sdf = sdf_grid(ctx, mesh, grid)?;
+    SdfCache::from_tensor(&sdf, mesh, grid, precision)?.save(path)?;
+    Ok((sdf, false))
+}
