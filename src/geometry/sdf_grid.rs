@@ -10,7 +10,8 @@
 //! opened and their triangles' solid angles are summed exactly. A point is **inside** (negative
 //! SDF) when |w| > 0.5. What this means on real meshes:
 //! * closed, consistently oriented meshes: w is 1 inside and 0 outside, so the sign is exact up
-//!   to the far-field approximation (error a few 1e-3 in w, irrelevant next to the 0.5 cut);
+//!   to the far-field approximation. That first-order error is at most ~2e-2 in w (measured on
+//!   an open icosphere, where it does not cancel), far from mattering next to the 0.5 cut;
 //! * **open meshes** (scans with holes, missing bottoms): w varies smoothly across the hole
 //!   instead of jumping, roughly 1 − (solid angle of the hole seen from p)/4π inside. Points
 //!   well inside stay inside; points that "see" the hole over about half their sphere (right at
