@@ -24,15 +24,23 @@ layout(push_constant, scalar) uniform Push {
     F32Buf points;  // SDF_POINTS: [n, 3]
     F32Buf out_sdf; // [n] (written at offset + i)
     F32Buf out_w;   // optional winding numbers (address 0: not written)
-    uint offset;    // first point of this chunk
-    uint n;         // total points
+    uint offset;    // first work item of this chunk
+    uint n;         // SDF_POINTS: total points; SDF_GRID: total work items (bricks × 64)
     uint count;     // points in this chunk
     uint res;       // SDF_GRID: cubes per side
     float scale;    // SDF_GRID: grid scale
     float beta;     // far-field acceptance: |p - c| > beta * r
+    uint pad;
 } p;
 
-const uint STACK = 64;
+// Traversal stacks live in shared memory, one column per invocation (entry k of invocation l at
+// k·WG + l): private arrays indexed dynamically are lowered to select chains on lavapipe, which
+// made the traversal ~50× slower. A depth-first traversal needs at most depth + 1 entries, and
+// bvh.rs caps the depth at 30.
+const uint STACK = 32;
+shared uint s_node[STACK * WG];
+shared float s_dist[STACK * WG];
+#define PUSH_ND(node, dist) { s_node[sp * WG + lid] = (node); s_dist[sp * WG + lid] = (dist); sp++; }
 const float INV_4PI = 0.07957747154594767;
 
 // Squared distance from p to the triangle (a, b, c): Ericson, Real-Time Collision Detection 5.1.5.
@@ -79,18 +87,14 @@ float box_dist2(vec3 q, vec3 lo, vec3 hi) {
 }
 
 float unsigned_dist2(vec3 q) {
-    uint stack[STACK];
-    float sdist[STACK];
+    uint lid = gl_LocalInvocationID.x;
     uint sp = 0;
     float best = 3.4e38;
-    vec4 r0 = p.nodes.v[0], r1 = p.nodes.v[1];
-    stack[0] = 0u;
-    sdist[0] = box_dist2(q, r0.xyz, r1.xyz);
-    sp = 1;
+    PUSH_ND(0u, box_dist2(q, p.nodes.v[0].xyz, p.nodes.v[1].xyz));
     while (sp > 0) {
         sp--;
-        if (sdist[sp] >= best) continue;
-        uint i = stack[sp];
+        if (s_dist[sp * WG + lid] >= best) continue;
+        uint i = s_node[sp * WG + lid];
         vec4 a0 = p.nodes.v[4 * i];
         vec4 a1 = p.nodes.v[4 * i + 1];
         uint first = floatBitsToUint(a0.w);
@@ -107,8 +111,8 @@ float unsigned_dist2(vec3 q) {
             // Push the farther child first so the nearer one is visited next.
             uint nf = dl <= dr ? r : l, nn = dl <= dr ? l : r;
             float df = max(dl, dr), dn = min(dl, dr);
-            if (df < best && sp < STACK) { stack[sp] = nf; sdist[sp] = df; sp++; }
-            if (dn < best && sp < STACK) { stack[sp] = nn; sdist[sp] = dn; sp++; }
+            if (df < best && sp < STACK) PUSH_ND(nf, df);
+            if (dn < best && sp < STACK) PUSH_ND(nn, dn);
         }
     }
     return best;
@@ -125,13 +129,13 @@ float tri_winding(vec3 q, vec3 a, vec3 b, vec3 c) {
 }
 
 float winding(vec3 q) {
-    uint stack[STACK];
+    uint lid = gl_LocalInvocationID.x;
     uint sp = 1;
-    stack[0] = 0u;
+    s_node[lid] = 0u;
     float w = 0.0;
     while (sp > 0) {
         sp--;
-        uint i = stack[sp];
+        uint i = s_node[sp * WG + lid];
         vec4 a2 = p.nodes.v[4 * i + 2];
         vec3 dc = a2.xyz - q;
         float d2 = dot(dc, dc);
@@ -150,26 +154,34 @@ float winding(vec3 q) {
                 w += tri_winding(q, p.tris.v[3 * t].xyz, p.tris.v[3 * t + 1].xyz, p.tris.v[3 * t + 2].xyz);
             }
         } else if (sp + 2u <= STACK) {
-            stack[sp++] = first;
-            stack[sp++] = i + 1u;
+            s_node[sp * WG + lid] = first;
+            s_node[(sp + 1u) * WG + lid] = i + 1u;
+            sp += 2u;
         }
     }
     return w;
 }
 
 void main() {
+    // The shared stacks are per invocation and there are no barriers, so idle invocations may
+    // simply leave.
     uint local = linear_id(WG);
     if (local >= p.count) return;
-    uint idx = p.offset + local;
-    if (idx >= p.n) return;
+    uint g = p.offset + local;
+    if (g >= p.n) return;
 #if defined(SDF_POINTS)
+    uint idx = g;
     vec3 q = vec3(p.points.v[3 * idx], p.points.v[3 * idx + 1], p.points.v[3 * idx + 2]);
 #else
+    // Work items walk the grid in 4×4×4 bricks, so neighbouring invocations (SIMD lanes) query
+    // neighbouring points and follow nearly the same BVH path.
     uint m = p.res + 1u;
-    uint ix = idx / (m * m);
-    uint rem = idx - ix * m * m;
-    uint iy = rem / m;
-    uint iz = rem - iy * m;
+    uint nb = (m + 3u) / 4u;
+    uint brick = g / 64u, within = g % 64u;
+    uint bx = brick / (nb * nb), by = (brick / nb) % nb, bz = brick % nb;
+    uint ix = bx * 4u + (within >> 4), iy = by * 4u + ((within >> 2) & 3u), iz = bz * 4u + (within & 3u);
+    if (ix >= m || iy >= m || iz >= m) return;
+    uint idx = (ix * m + iy) * m + iz;
     vec3 q = (vec3(ix, iy, iz) / float(p.res) - 0.5) * p.scale;
 #endif
     float d = sqrt(unsigned_dist2(q));

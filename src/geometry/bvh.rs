@@ -9,10 +9,10 @@ use crate::mesh::Mesh;
 use crate::{Error, Result};
 
 /// Triangles per leaf, at most.
-pub const MAX_LEAF: usize = 4;
-/// Deepest node allowed; the GPU traversal stacks hold 64 entries and a depth-first traversal
+pub const MAX_LEAF: usize = 16;
+/// Deepest node allowed; the GPU traversal stacks hold 32 entries and a depth-first traversal
 /// needs at most depth + 1 of them. Deeper subtrees become (larger) leaves.
-pub const MAX_DEPTH: usize = 60;
+pub const MAX_DEPTH: usize = 30;
 const BINS: usize = 16;
 
 /// One flattened node, 64 bytes; mirrors the layout comment in glsl/sdf.comp.
@@ -292,3 +292,4 @@ mod tests {
         assert!(bvh.depth < MAX_DEPTH);
     }
 }
+

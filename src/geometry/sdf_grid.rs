@@ -82,8 +82,14 @@ impl Grid {
 
 /// Far-field acceptance ratio of the winding number (libigl's default accuracy scale).
 const BETA: f32 = 2.0;
-/// Points per dispatch: keeps one dispatch well under 2 s on lavapipe for ~100K-triangle meshes.
-const CHUNK: u32 = 1 << 15;
+/// Dispatch sizing: the first chunk has `FIRST_CHUNK` work items; later ones are scaled from the
+/// measured time of the previous one toward `TARGET_SECS` (at most ×4 per step, within
+/// [`MIN_CHUNK`, `MAX_CHUNK`]), so a single dispatch stays well under ~2 s on lavapipe whatever
+/// the mesh, while a fast GPU gets few, large dispatches.
+const FIRST_CHUNK: u32 = 1 << 12;
+const MIN_CHUNK: u32 = 1 << 8;
+const MAX_CHUNK: u32 = 1 << 22;
+const TARGET_SECS: f64 = 0.25;
 const WG: u32 = 64;
 
 /// Mirrors `Push` in glsl/sdf.comp.
@@ -135,18 +141,20 @@ impl SdfMesh {
         if three != 3 {
             return Err(Error::Shape { op: OP, expected: "[M, 3]".into(), got: points.dims().to_vec() });
         }
-        self.run(Shader::SdfPoints, m, Some(points), Grid::default(), with_winding)
+        self.run(Shader::SdfPoints, m, m, Some(points), Grid::default(), with_winding)
     }
 
     /// Signed distances at the (N+1)³ grid vertices, flat index i·(N+1)² + j·(N+1) + k.
     pub fn grid(&self, grid: &Grid, with_winding: bool) -> Result<(Tensor, Option<Tensor>)> {
         grid.check("sdf_grid")?;
-        self.run(Shader::SdfGrid, grid.num_vertices(), None, *grid, with_winding)
+        let bricks = grid.side().div_ceil(4).pow(3);
+        self.run(Shader::SdfGrid, grid.num_vertices(), bricks * 64, None, *grid, with_winding)
     }
 
-    fn run(&self, shader: Shader, m: usize, points: Option<&Tensor>, grid: Grid, with_w: bool) -> Result<(Tensor, Option<Tensor>)> {
+    /// `m` outputs from `items` work items (equal for points; bricks × 64 for the grid).
+    fn run(&self, shader: Shader, m: usize, items: usize, points: Option<&Tensor>, grid: Grid, with_w: bool) -> Result<(Tensor, Option<Tensor>)> {
         let ctx = self.nodes.ctx();
-        if m > u32::MAX as usize / 3 {
+        if m > u32::MAX as usize / 3 || items > u32::MAX as usize {
             return Err(Error::invalid(shader.name(), format!("{m} points exceed the kernel's u32 indexing")));
         }
         let out = Tensor::empty(ctx, [m], DType::F32)?;
@@ -160,8 +168,10 @@ impl SdfMesh {
             writes.push(w.buffer());
         }
         let mut offset = 0u32;
-        while (offset as usize) < m {
-            let count = CHUNK.min(m as u32 - offset);
+        let mut chunk = FIRST_CHUNK;
+        while (offset as usize) < items {
+            let count = chunk.min(items as u32 - offset);
+            let t0 = std::time::Instant::now();
             let push = Push {
                 nodes: self.nodes.addr(),
                 tris: self.tris.addr(),
@@ -169,7 +179,7 @@ impl SdfMesh {
                 out_sdf: out.addr(),
                 out_w: w.as_ref().map_or(0, |w| w.addr()),
                 offset,
-                n: m as u32,
+                n: items as u32,
                 count,
                 res: grid.res,
                 scale: grid.scale,
@@ -187,6 +197,9 @@ impl SdfMesh {
             // One submit per chunk: no single submission runs long enough to trip a watchdog.
             ctx.sync()?;
             offset += count;
+            let secs = t0.elapsed().as_secs_f64().max(1e-6);
+            let scaled = (count as f64 * (TARGET_SECS / secs).min(4.0)) as u32;
+            chunk = scaled.clamp(MIN_CHUNK, MAX_CHUNK).div_ceil(WG) * WG;
         }
         Ok((out, w))
     }
