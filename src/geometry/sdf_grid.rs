@@ -447,7 +447,9 @@ impl SdfCache {
 }
 
 /// The grid SDF of `mesh` from the cache at `path` when it matches (mesh hash, N, scale),
-/// otherwise computed on the GPU and saved there. Returns the values and whether the cache hit.
+/// otherwise (missing, stale, or failing validation: corrupt, truncated) computed on the GPU and
+/// saved there, replacing the bad file. Returns the values and whether the cache hit. Use
+/// `SdfCache::load_for` to get the validation error instead.
 pub fn sdf_grid_cached(ctx: &Context, mesh: &Mesh, grid: &Grid, path: impl AsRef<Path>, precision: Precision) -> Result<(Tensor, bool)> {
     let path = path.as_ref();
     if path.exists() {
