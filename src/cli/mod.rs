@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 mod eval;
 mod info;
 mod render;
+mod sdf;
 
 #[derive(Parser)]
 #[command(name = "dimer", version, about = "Vulkan-native DiMeR: feed-forward mesh reconstruction")]
@@ -29,6 +30,8 @@ enum Cmd {
     Eval(eval::EvalArgs),
     /// Normal-map metrics (mean/median angular error, % within 11.25/22.5/30 degrees).
     EvalNormals(eval::EvalNormalsArgs),
+    /// Ground-truth SDF of a mesh at the (N+1)³ DiMeR grid vertices, saved as a .sdf cache file.
+    Sdf(sdf::Args),
 }
 
 /// Entry point of the binary; returns the process exit code.
@@ -40,6 +43,7 @@ pub fn run() -> i32 {
         Cmd::Render(a) => render::run(opts, a),
         Cmd::Eval(a) => eval::run(opts, a),
         Cmd::EvalNormals(a) => eval::run_normals(a),
+        Cmd::Sdf(a) => sdf::run(opts, a),
     };
     match r {
         Ok(()) => 0,
