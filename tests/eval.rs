@@ -320,15 +320,18 @@ fn lpips_matches_numpy_reference() {
             let dir = tmpdir(&format!("lpips-{}", bb.name()));
             let mut rng = Rng::new(21);
             let mut vals = Vec::new();
-            for k in 0..3 {
-                let a = test_image(&mut rng, 64, 64);
-                let b = if k == 0 { test_image(&mut rng, 64, 64) } else {
-                    Image::new(64, 64, 3, a.data.iter().map(|v| (v + 0.15 * k as f32 * (rng.uniform() as f32 - 0.5)).clamp(0.0, 1.0)).collect()).unwrap()
+            // VGG is ~10x AlexNet's work and the numpy reference convolves naively: one smaller
+            // pair keeps the test short while still covering every layer.
+            let (pairs, side) = if bb == Backbone::Vgg { (2, 32) } else { (3, 64) };
+            for k in 0..pairs {
+                let a = test_image(&mut rng, side, side);
+                let b = if k == 0 { test_image(&mut rng, side, side) } else {
+                    Image::new(side, side, 3, a.data.iter().map(|v| (v + 0.15 * k as f32 * (rng.uniform() as f32 - 0.5)).clamp(0.0, 1.0)).collect()).unwrap()
                 };
                 let (got, gl) = lp.distance_layers(&a, &b).unwrap();
                 write_f32(&dir.join("a.f32"), a.data.iter().copied());
                 write_f32(&dir.join("b.f32"), b.data.iter().copied());
-                let args: Vec<String> = ["--net", bb.name(), "--a", &dir.join("a.f32").display().to_string(), "--b", &dir.join("b.f32").display().to_string(), "--w", "64", "--h", "64", "--weights", &path.display().to_string()].iter().map(|s| s.to_string()).collect();
+                let args: Vec<String> = ["--net", bb.name(), "--a", &dir.join("a.f32").display().to_string(), "--b", &dir.join("b.f32").display().to_string(), "--w", &side.to_string(), "--h", &side.to_string(), "--weights", &path.display().to_string()].iter().map(|s| s.to_string()).collect();
                 let Some(r) = python("lpips_ref.py", &args) else { return };
                 let want = r["lpips"].as_f64().unwrap();
                 eprintln!("LPIPS {} pair {k}: dimer {got:.7} numpy {want:.7} rel {:.2e} layers {gl:?}", bb.name(), rel(got, want));
@@ -336,7 +339,7 @@ fn lpips_matches_numpy_reference() {
                 vals.push(got);
             }
             assert!(vals.iter().all(|&v| v > 1e-3), "LPIPS of different images must be > 0: {vals:?}");
-            assert!(lp.distance(&test_image(&mut Rng::new(1), 64, 64), &test_image(&mut Rng::new(1), 64, 64)).unwrap().abs() < 1e-6);
+            assert!(lp.distance(&test_image(&mut Rng::new(1), side, side), &test_image(&mut Rng::new(1), side, side)).unwrap().abs() < 1e-6);
             let _ = std::fs::remove_dir_all(&dir);
         }
         if !any {
