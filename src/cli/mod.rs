@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 
 mod eval;
+mod extract;
 mod info;
 mod render;
 mod sdf;
@@ -32,6 +33,8 @@ enum Cmd {
     EvalNormals(eval::EvalNormalsArgs),
     /// Ground-truth SDF of a mesh at the (N+1)³ DiMeR grid vertices, saved as a .sdf cache file.
     Sdf(sdf::Args),
+    /// Extract a mesh (dual or classic marching cubes) from an .sdf grid.
+    Extract(extract::Args),
 }
 
 /// Entry point of the binary; returns the process exit code.
@@ -44,6 +47,7 @@ pub fn run() -> i32 {
         Cmd::Eval(a) => eval::run(opts, a),
         Cmd::EvalNormals(a) => eval::run_normals(a),
         Cmd::Sdf(a) => sdf::run(opts, a),
+        Cmd::Extract(a) => extract::run(opts, a),
     };
     match r {
         Ok(()) => 0,
