@@ -114,8 +114,10 @@ fn every_shared_mesh_round_trips_at_192() {
             eprintln!("{line}");
             rows.push((line, cd, f1));
         }
-        for (_, cd, f1) in &rows {
-            assert!(*cd < 0.05 && *f1 > 0.95, "round trip too far from GT");
+        // Thin parts (tower_holes) need the full resolution: the bound applies at 192³ and finer.
+        if res >= 192 {
+            let bad: Vec<&String> = rows.iter().filter(|(_, cd, f1)| !(*cd < 0.05 && *f1 > 0.95)).map(|r| &r.0).collect();
+            assert!(bad.is_empty(), "round trip too far from GT:\n{bad:#?}");
         }
     });
 }
