@@ -14,11 +14,12 @@ if [ -n "$missing" ]; then
 fi
 # Python references for the cross-check tests and benchmarks: numpy (GEMM benchmark), scipy
 # cKDTree and scikit-image (tools/eval_ref.py, tools/lpips_ref.py, tools/ref_marching_cubes.py),
-# trimesh and pillow (tools/mesh_stats.py).
-if ! python3 -c "import numpy, scipy, skimage, trimesh, PIL" >/dev/null 2>&1; then
-  echo "setup: installing numpy scipy scikit-image trimesh pillow"
-  python3 -m pip install -q numpy scipy scikit-image trimesh pillow \
-    || python3 -m pip install -q --break-system-packages numpy scipy scikit-image trimesh pillow
+# trimesh and pillow (tools/mesh_stats.py), safetensors (tools/reference_dimer.py,
+# tools/convert_checkpoint.py; PyTorch is needed only to convert the official .ckpt, not here).
+if ! python3 -c "import numpy, scipy, skimage, trimesh, PIL, safetensors" >/dev/null 2>&1; then
+  echo "setup: installing numpy scipy scikit-image trimesh pillow safetensors"
+  python3 -m pip install -q numpy scipy scikit-image trimesh pillow safetensors \
+    || python3 -m pip install -q --break-system-packages numpy scipy scikit-image trimesh pillow safetensors
 fi
 # The Khronos glTF-Validator checks every GLB the tests write (tools/validate_gltf.mjs).
 HERE="$(cd "$(dirname "$0")" && pwd)"

@@ -1,0 +1,48 @@
+//! `dimer init-weights`: seeded PyTorch-default weights for tests, benchmarks and training.
+
+use crate::model::checkpoint::FileDtype;
+use crate::model::{init, Config};
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct InitWeightsArgs {
+    /// Model size: tiny, small, official, or a JSON file holding a config.
+    #[arg(long, default_value = "tiny")]
+    config: String,
+    /// Random seed (same seed, same bytes).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output safetensors file (written atomically).
+    #[arg(long)]
+    out: PathBuf,
+    /// Store F16 instead of F32.
+    #[arg(long)]
+    f16: bool,
+}
+
+/// A config by name (tiny, small, official) or from a JSON file.
+pub fn resolve_config(spec: &str) -> anyhow::Result<Config> {
+    if let Some(c) = Config::by_name(spec) {
+        return Ok(c);
+    }
+    let path = std::path::Path::new(spec);
+    if path.is_file() {
+        let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{spec}: {e}"))?;
+        return serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{spec}: not a model config: {e}"));
+    }
+    anyhow::bail!("unknown config `{spec}`: use tiny, small, official or a JSON config file")
+}
+
+pub fn run(a: InitWeightsArgs) -> anyhow::Result<()> {
+    let config = resolve_config(&a.config)?;
+    let dtype = if a.f16 { FileDtype::F16 } else { FileDtype::F32 };
+    let params = init::write_init(&a.out, &config, a.seed, dtype)?;
+    println!(
+        "wrote {} ({} config, {} tensors, {params} parameters, {dtype:?}, seed {})",
+        a.out.display(),
+        config.name,
+        crate::model::expected_keys(&config).len(),
+        a.seed
+    );
+    Ok(())
+}
