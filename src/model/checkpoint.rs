@@ -193,6 +193,7 @@ pub fn check_header(path: impl AsRef<Path>, config: Option<&Config>) -> Result<H
     let mut entries: Vec<Entry> = Vec::new();
     let mut ignored = Vec::new();
     let mut seen: HashMap<String, String> = HashMap::new();
+    let mut present: Vec<(String, Vec<usize>)> = Vec::new(); // every model tensor, any dtype
     for file_name in names {
         let model_name = if prefixed {
             file_name.strip_prefix(OFFICIAL_PREFIX).map(str::to_string)
@@ -209,7 +210,8 @@ pub fn check_header(path: impl AsRef<Path>, config: Option<&Config>) -> Result<H
             problems.push(format!("`{name}` appears twice (`{other}` and `{file_name}`)"));
             continue;
         }
-        let info = meta.info(&file_name).expect("name from offset_keys");
+        let Some(info) = meta.info(&file_name) else { continue };
+        present.push((name.clone(), info.shape.clone()));
         let dtype = match info.dtype {
             StDtype::F32 => FileDtype::F32,
             StDtype::F16 => FileDtype::F16,
@@ -228,7 +230,7 @@ pub fn check_header(path: impl AsRef<Path>, config: Option<&Config>) -> Result<H
             end: data_start + info.data_offsets.1 as u64,
         });
     }
-    problems.extend(key_problems(&config, entries.iter().map(|e| (e.name.as_str(), e.shape.as_slice()))));
+    problems.extend(key_problems(&config, present.iter().map(|(n, s)| (n.as_str(), s.as_slice()))));
     if !problems.is_empty() {
         return Err(fmt_err(
             path,
