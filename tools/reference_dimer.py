@@ -107,18 +107,24 @@ def linear(x, w, b=None):
     return y if b is None else y + b
 
 
-def attention(q, k, v, heads):
-    """softmax(Q K^T / sqrt(hd)) V per head; q [Lq, D], k, v [Lk, D] -> [Lq, D]."""
+def attention(q, k, v, heads, max_scores=1 << 24):
+    """softmax(Q K^T / sqrt(hd)) V per head; q [Lq, D], k, v [Lk, D] -> [Lq, D]. Queries are
+    processed in chunks so the score matrix stays under `max_scores` entries (official cross-
+    attention is 16 x 3072 x 4100)."""
     lq, dim = q.shape
     hd = dim // heads
-    qh = q.reshape(lq, heads, hd).transpose(1, 0, 2)
     kh = k.reshape(-1, heads, hd).transpose(1, 0, 2)
     vh = v.reshape(-1, heads, hd).transpose(1, 0, 2)
-    s = qh @ kh.transpose(0, 2, 1) / math.sqrt(hd)
-    s = s - s.max(axis=-1, keepdims=True)
-    p = np.exp(s)
-    p /= p.sum(axis=-1, keepdims=True)
-    return (p @ vh).transpose(1, 0, 2).reshape(lq, dim)
+    out = np.empty((lq, dim))
+    step = max(1, max_scores // (heads * kh.shape[1]))
+    for a in range(0, lq, step):
+        qh = q[a:a + step].reshape(-1, heads, hd).transpose(1, 0, 2)
+        s = qh @ kh.transpose(0, 2, 1) / math.sqrt(hd)
+        s = s - s.max(axis=-1, keepdims=True)
+        p = np.exp(s)
+        p /= p.sum(axis=-1, keepdims=True)
+        out[a:a + step] = (p @ vh).transpose(1, 0, 2).reshape(-1, dim)
+    return out
 
 
 def cubic_coeffs(t, a=CUBIC_A):

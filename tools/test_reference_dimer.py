@@ -139,6 +139,7 @@ for h in range(2):
         p = np.exp(s) / np.exp(s).sum()
         loop[i, sl] = sum(p[j] * v[j, sl] for j in range(7))
 check(close(ref.attention(q, k, v, 2), loop), "multi-head attention = per-query loop")
+check(close(ref.attention(q, k, v, 2, max_scores=2 * 7 * 2), loop), "chunked attention (2 queries per chunk) = per-query loop")
 z = rng.normal(size=(4, 9)) * 3 + 1
 ln = ref.layer_norm(z, np.ones(9), np.zeros(9), 1e-12)
 check(close(ln.mean(-1), np.zeros(4), 1e-12) and close(ln.var(-1), np.ones(4), 1e-9), "LayerNorm: zero mean, unit (biased) variance")
