@@ -448,6 +448,16 @@ fn python_tools_read_rust_weight_files() {
         assert_eq!(b.config, c);
         assert_eq!(values(&a), values(&b));
 
+        // The converter's default config is exactly `Config::official()`.
+        let o = Command::new("python3")
+            .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("tools"))
+            .args(["-c", "import json, convert_checkpoint as c; print(json.dumps(c.OFFICIAL))"])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let official: Config = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(official, Config::official());
+
         // The reference runs on the Rust-written file (config from its metadata).
         let k = 2;
         let mut rng = common::Rng::new(5);
