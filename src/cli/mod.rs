@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 mod eval;
 mod extract;
 mod info;
+mod init_weights;
 mod render;
 mod sdf;
 
@@ -35,6 +36,8 @@ enum Cmd {
     Sdf(sdf::Args),
     /// Extract a mesh (dual or classic marching cubes) from an .sdf grid.
     Extract(extract::Args),
+    /// Seeded PyTorch-default random weights (safetensors, config in the metadata).
+    InitWeights(init_weights::InitWeightsArgs),
 }
 
 /// Entry point of the binary; returns the process exit code.
@@ -48,6 +51,7 @@ pub fn run() -> i32 {
         Cmd::EvalNormals(a) => eval::run_normals(a),
         Cmd::Sdf(a) => sdf::run(opts, a),
         Cmd::Extract(a) => extract::run(opts, a),
+        Cmd::InitWeights(a) => init_weights::run(a),
     };
     match r {
         Ok(()) => 0,
