@@ -6,3 +6,7 @@ pub mod weights;
 
 pub use config::Config;
 pub use weights::{expected_keys, Weights};
+pub mod heads;
+pub mod pipeline;
+pub mod triplane;
+pub mod vit;
