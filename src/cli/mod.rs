@@ -4,6 +4,7 @@ use clap::{Parser, Subcommand};
 
 mod eval;
 mod info;
+mod reconstruct;
 mod render;
 
 #[derive(Parser)]
@@ -29,6 +30,8 @@ enum Cmd {
     Eval(eval::EvalArgs),
     /// Normal-map metrics (mean/median angular error, % within 11.25/22.5/30 degrees).
     EvalNormals(eval::EvalNormalsArgs),
+    /// Mesh from normal maps (+ vertex colours from RGB views) with DiMeR: what `dimer render` writes in, a mesh out.
+    Reconstruct(reconstruct::ReconstructArgs),
 }
 
 /// Entry point of the binary; returns the process exit code.
@@ -40,6 +43,7 @@ pub fn run() -> i32 {
         Cmd::Render(a) => render::run(opts, a),
         Cmd::Eval(a) => eval::run(opts, a),
         Cmd::EvalNormals(a) => eval::run_normals(a),
+        Cmd::Reconstruct(a) => reconstruct::run(opts, a),
     };
     match r {
         Ok(()) => 0,

@@ -29,13 +29,20 @@ const OP: &str = "encoder";
 /// [g, g, d] grid (row-major, channels last) to [P, P, d], in f64: src = (dst + 0.5)·g/(P+0.1)
 /// − 0.5 (not clamped), taps floor(src)−1 … floor(src)+2 clamped to the border, A = −0.75.
 /// With P == g the embeddings are returned unchanged (DINO's shortcut).
-pub fn resize_pos_embed(grid: &[f64], g: usize, d: usize, p: usize) -> Vec<f64> {
-    assert_eq!(grid.len(), g * g * d, "resize_pos_embed: grid is not g·g·d");
+pub fn resize_pos_embed(grid: &[f64], g: usize, d: usize, p: usize) -> Result<Vec<f64>> {
+    resize_pos_embed_with(grid, g, d, p, -0.75)
+}
+
+/// `resize_pos_embed` with the cubic coefficient `a` as a parameter (PyTorch: −0.75).
+pub fn resize_pos_embed_with(grid: &[f64], g: usize, d: usize, p: usize, a: f64) -> Result<Vec<f64>> {
+    if grid.len() != g * g * d || g == 0 || p == 0 {
+        return Err(Error::invalid("resize_pos_embed", format!("{} values for a {g}×{g}×{d} grid resized to {p}×{p}", grid.len())));
+    }
     if p == g {
-        return grid.to_vec();
+        return Ok(grid.to_vec());
     }
     let scale = g as f64 / (p as f64 + 0.1);
-    let a = -0.75f64;
+
     let cc1 = |x: f64| ((a + 2.0) * x - (a + 3.0)) * x * x + 1.0;
     let cc2 = |x: f64| ((a * x - 5.0 * a) * x + 8.0 * a) * x - 4.0 * a;
     // (first tap, 4 weights) per output coordinate, shared by rows and columns.
@@ -65,7 +72,7 @@ pub fn resize_pos_embed(grid: &[f64], g: usize, d: usize, p: usize) -> Vec<f64> 
             }
         }
     }
-    out
+    Ok(out)
 }
 
 /// The position embeddings for this config's input size, [1, P²+1, d] (CLS entry first, kept).
@@ -74,7 +81,10 @@ pub fn position_embeddings(w: &Weights) -> Result<Tensor> {
     let (g, d, p) = (c.pos_grid, c.enc_dim, c.patches_per_side());
     let t = w.get("encoder.model.embeddings.position_embeddings")?;
     let host: Vec<f64> = t.to_vec_f32()?.iter().map(|&x| x as f64).collect();
-    let resized = resize_pos_embed(&host[d..], g, d, p);
+    if host.len() != (g * g + 1) * d {
+        return Err(Error::Shape { op: OP, expected: format!("position embeddings [1, {}, {d}]", g * g + 1), got: t.dims().to_vec() });
+    }
+    let resized = resize_pos_embed(&host[d..], g, d, p)?;
     let mut all: Vec<f32> = host[..d].iter().map(|&x| x as f32).collect();
     all.extend(resized.iter().map(|&x| x as f32));
     Tensor::from_f32(t.ctx(), &all, [1, p * p + 1, d])

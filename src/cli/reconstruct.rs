@@ -1,0 +1,230 @@
+//! `dimer reconstruct --normals DIR --cameras cameras.json --weights W --out mesh.glb
+//! [--rgb DIR --texture-weights T] [--encoding clean|demo] [--grid-res N]`: DiMeR inference on
+//! what `dimer render` writes: per view `NAME_normal_world.png` (clean encoding) or
+//! `NAME_normal_local.png` + `NAME_mask.png` (demo encoding), `NAME_rgb.png`, and cameras.json
+//! with a `views` array whose entries carry `name` and the 16-d `embedding`.
+//!
+//! Weights: `random:tiny[:SEED]`, `random:small[:SEED]`, `random:official[:SEED]` (seeded
+//! `Weights::random`), or a safetensors file (through `load_weights_file`).
+
+use crate::gpu::{Context, ContextOptions};
+use crate::model::pipeline::{reconstruct_geometry, stage_report, vertex_colors, CameraInput, Image, NormalEncoding, ReconstructOptions};
+use crate::model::{Config, Weights};
+use anyhow::{anyhow, bail, Context as _};
+use std::path::{Path, PathBuf};
+
+#[derive(clap::Args)]
+pub struct ReconstructArgs {
+    /// Folder with the normal maps (`view_NN_normal_world.png`, or `_normal_local.png` + `_mask.png` for --encoding demo).
+    #[arg(long)]
+    pub normals: PathBuf,
+    /// Folder with the RGB views (`view_NN_rgb.png`) for the texture model.
+    #[arg(long)]
+    pub rgb: Option<PathBuf>,
+    /// cameras.json as `dimer render` writes it.
+    #[arg(long)]
+    pub cameras: PathBuf,
+    /// Geometry model: a .safetensors file or random:tiny|small|official[:SEED].
+    #[arg(long)]
+    pub weights: String,
+    /// Texture model (same forms as --weights); with --rgb, gives per-vertex colours.
+    #[arg(long)]
+    pub texture_weights: Option<String>,
+    /// Output mesh (.glb, .obj or .ply), exported Y-up as DiMeR's OBJ (§2.6).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Normal-map encoding: clean ((n+1)/2 world normals) or demo (the official demo's preprocessing of local maps).
+    #[arg(long, default_value = "clean")]
+    pub encoding: String,
+    /// Extraction grid cubes per side (default: the config's grid_res).
+    #[arg(long)]
+    pub grid_res: Option<usize>,
+}
+
+/// A safetensors checkpoint. The loader is `crate::model::checkpoint::load(path, opts)` (being
+/// written on its own branch); until it lands this is the one place that will call it.
+fn load_weights_file(_ctx: &Context, path: &Path) -> anyhow::Result<Weights> {
+    bail!("{}: loading safetensors weights needs crate::model::checkpoint, which is not in this build; use random:tiny|small|official[:SEED]", path.display())
+}
+
+/// Parses `random:CONFIG[:SEED]` or loads a file.
+pub fn load_weights(ctx: &Context, spec: &str) -> anyhow::Result<Weights> {
+    if let Some(rest) = spec.strip_prefix("random:") {
+        let mut it = rest.split(':');
+        let name = it.next().unwrap_or("");
+        let config = Config::by_name(name).ok_or_else(|| anyhow!("weights `{spec}`: unknown config `{name}` (tiny, small or official)"))?;
+        let seed = match it.next() {
+            None => 0,
+            Some(s) => s.parse().map_err(|_| anyhow!("weights `{spec}`: seed `{s}` is not an integer"))?,
+        };
+        if it.next().is_some() {
+            bail!("weights `{spec}`: expected random:CONFIG[:SEED]");
+        }
+        return Ok(Weights::random(ctx, config, seed)?);
+    }
+    load_weights_file(ctx, Path::new(spec))
+}
+
+/// One view of cameras.json: its file stem and its camera.
+pub struct ViewEntry {
+    pub name: String,
+    pub camera: CameraInput,
+}
+
+/// Reads the `views` of cameras.json (each with `embedding`: 16 finite numbers; `name`
+/// defaults to `view_NN` from `index` or the position).
+pub fn read_cameras(path: &Path) -> anyhow::Result<Vec<ViewEntry>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the cameras file", path.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not valid JSON", path.display()))?;
+    let views = v.get("views").and_then(|x| x.as_array()).ok_or_else(|| anyhow!("{}: no `views` array", path.display()))?;
+    if views.is_empty() {
+        bail!("{}: `views` is empty", path.display());
+    }
+    let mut out = Vec::new();
+    for (i, view) in views.iter().enumerate() {
+        let emb = view
+            .get("embedding")
+            .and_then(|e| e.as_array())
+            .ok_or_else(|| anyhow!("{}: view {i} has no `embedding` array", path.display()))?;
+        if emb.len() != 16 {
+            bail!("{}: view {i}: `embedding` has {} values, expected 16", path.display(), emb.len());
+        }
+        let mut e = [0f32; 16];
+        for (k, x) in emb.iter().enumerate() {
+            let f = x.as_f64().ok_or_else(|| anyhow!("{}: view {i}: embedding[{k}] is not a number", path.display()))?;
+            if !f.is_finite() {
+                bail!("{}: view {i}: embedding[{k}] is not finite", path.display());
+            }
+            e[k] = f as f32;
+        }
+        let index = view.get("index").and_then(|x| x.as_u64()).map(|x| x as usize).unwrap_or(i);
+        let name = match view.get("name") {
+            Some(n) => n.as_str().ok_or_else(|| anyhow!("{}: view {i}: `name` is not a string", path.display()))?.to_string(),
+            None => format!("view_{index:02}"),
+        };
+        out.push(ViewEntry { name, camera: CameraInput::Embedding(e) });
+    }
+    Ok(out)
+}
+
+fn read_rgb(path: &Path) -> anyhow::Result<Image> {
+    if !path.is_file() {
+        bail!("{}: missing view image", path.display());
+    }
+    let img = image::open(path).with_context(|| format!("{}: cannot decode the image", path.display()))?.to_rgb8();
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let data = img.into_raw().iter().map(|&b| b as f32 / 255.0).collect();
+    Ok(Image::new(w, h, data)?)
+}
+
+fn read_mask(path: &Path) -> anyhow::Result<(usize, usize, Vec<f32>)> {
+    if !path.is_file() {
+        bail!("{}: missing mask (needed by --encoding demo)", path.display());
+    }
+    let img = image::open(path).with_context(|| format!("{}: cannot decode the mask", path.display()))?.to_luma8();
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    Ok((w, h, img.into_raw().iter().map(|&b| b as f32 / 255.0).collect()))
+}
+
+/// Reads one image per view from `dir` (`NAME_SUFFIX.png`); all must have the same size.
+fn read_views(dir: &Path, views: &[ViewEntry], suffix: &str) -> anyhow::Result<Vec<Image>> {
+    if !dir.is_dir() {
+        bail!("{}: not a folder", dir.display());
+    }
+    let mut out: Vec<Image> = Vec::new();
+    for v in views {
+        let p = dir.join(format!("{}_{suffix}.png", v.name));
+        let img = read_rgb(&p)?;
+        if let Some(first) = out.first() {
+            if (img.width, img.height) != (first.width, first.height) {
+                bail!("{}: {}×{} but {} is {}×{}: all views must have the same size", p.display(), img.width, img.height, views[0].name, first.width, first.height);
+            }
+        }
+        if img.width != img.height {
+            bail!("{}: {}×{} is not square", p.display(), img.width, img.height);
+        }
+        out.push(img);
+    }
+    Ok(out)
+}
+
+fn srgb_to_linear(c: f32) -> f32 {
+    if c <= 0.04045 {
+        c / 12.92
+    } else {
+        ((c + 0.055) / 1.055).powf(2.4)
+    }
+}
+
+pub fn run(opts: ContextOptions, a: ReconstructArgs) -> anyhow::Result<()> {
+    let encoding = NormalEncoding::parse(&a.encoding).ok_or_else(|| anyhow!("--encoding `{}`: expected clean or demo", a.encoding))?;
+    if a.rgb.is_some() != a.texture_weights.is_some() {
+        bail!("--rgb and --texture-weights go together (the texture model colours the mesh from the RGB views)");
+    }
+    let views = read_cameras(&a.cameras)?;
+    let (normals, masks) = match encoding {
+        NormalEncoding::Clean => (read_views(&a.normals, &views, "normal_world")?, None),
+        NormalEncoding::DemoExact => {
+            let n = read_views(&a.normals, &views, "normal_local")?;
+            let mut masks = Vec::new();
+            for (v, img) in views.iter().zip(&n) {
+                let p = a.normals.join(format!("{}_mask.png", v.name));
+                let (w, h, m) = read_mask(&p)?;
+                if (w, h) != (img.width, img.height) {
+                    bail!("{}: mask is {w}×{h}, the normal map {}×{}", p.display(), img.width, img.height);
+                }
+                masks.push(m);
+            }
+            (n, Some(masks))
+        }
+    };
+    let rgb = match &a.rgb {
+        Some(dir) => Some(read_views(dir, &views, "rgb")?),
+        None => None,
+    };
+    let ctx = Context::with_options(opts)?;
+    let t0 = std::time::Instant::now();
+    let geo_w = load_weights(&ctx, &a.weights)?;
+    let cams: Vec<CameraInput> = views.iter().map(|v| v.camera).collect();
+    let ropts = ReconstructOptions { encoding, grid_res: a.grid_res, masks };
+    let geo = reconstruct_geometry(&ctx, &geo_w, &normals, &cams, &ropts)?;
+    let mut stages = geo.stages.clone();
+    let mut mesh = geo.mesh;
+    if mesh.triangles.is_empty() {
+        bail!(
+            "reconstruction found no surface: the SDF of the `{}` model has no sign change on the {}³ grid ({} surface cubes)",
+            geo_w.config.name,
+            geo.grid_res,
+            geo.num_surface_cubes
+        );
+    }
+    if let (Some(rgb), Some(tw)) = (&rgb, &a.texture_weights) {
+        let tex_w = load_weights(&ctx, tw)?;
+        if tex_w.config != geo_w.config {
+            bail!("texture weights are config `{}`, geometry weights `{}`", tex_w.config.name, geo_w.config.name);
+        }
+        let col = vertex_colors(&ctx, &tex_w, rgb, &cams, &mesh, &mut stages)?;
+        mesh.colors = Some(col.iter().map(|c| [srgb_to_linear(c[0]), srgb_to_linear(c[1]), srgb_to_linear(c[2]), 1.0]).collect());
+    }
+    mesh.from_triplane_frame();
+    mesh.save(&a.out)?;
+    let msgs = ctx.validation_messages();
+    if !msgs.is_empty() {
+        bail!("{} Vulkan validation message(s):\n{}", msgs.len(), msgs.join("\n"));
+    }
+    print!("{}", stage_report(&stages));
+    if let Some(r) = ctx.profile_report() {
+        print!("{r}");
+    }
+    println!(
+        "reconstructed {} views ({} config, grid {}³) into {} vertices, {} triangles in {:.2} s; wrote {}",
+        views.len(),
+        geo_w.config.name,
+        geo.grid_res,
+        mesh.positions.len(),
+        mesh.triangles.len(),
+        t0.elapsed().as_secs_f64(),
+        a.out.display()
+    );
+    Ok(())
+}
