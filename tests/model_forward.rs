@@ -651,7 +651,7 @@ fn tiny_end_to_end_sdf_grid_matches_the_reference_and_extraction_runs() {
 }
 
 #[test]
-fn random_tiny_weights_give_a_nonempty_mesh_from_a_real_mesh_render_path() {
+fn random_tiny_weights_reconstruct_from_resized_views_and_embedding_cameras() {
     gpu_test(|ctx| {
         // Weights::random (zero biases, N(0, 0.02²)) as the CLI's random:tiny uses them.
         let w = Weights::random(ctx, Config::tiny(), 0).unwrap();
@@ -662,6 +662,7 @@ fn random_tiny_weights_give_a_nonempty_mesh_from_a_real_mesh_render_path() {
         assert_eq!(geo.sdf.dims(), &[33 * 33 * 33, 1]);
         assert!(host(&geo.sdf).iter().all(|v| v.is_finite()));
         eprintln!("random:tiny: {} triangles", geo.mesh.triangles.len());
+        assert!(!geo.mesh.triangles.is_empty(), "Weights::random(tiny, 0) has a sign change (the CLI tests rely on it)");
     });
 }
 
@@ -785,4 +786,106 @@ fn profile_tiny_and_small() {
             println!("{r}");
         }
     });
+}
+
+// ---------------------------------------------------------------------------------------------
+// CLI: `dimer render` → `dimer reconstruct`
+
+fn dimer() -> std::process::Command {
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_dimer"));
+    c.env_remove("DIMER_DEVICE");
+    c
+}
+
+fn run_ok(c: &mut std::process::Command) -> String {
+    let o = c.output().unwrap();
+    let (out, err) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success(), "{c:?} failed:\n{out}\n{err}");
+    assert!(!err.contains("[vulkan"), "validation messages:\n{err}");
+    out.into_owned()
+}
+
+fn run_err(c: &mut std::process::Command) -> String {
+    let o = c.output().unwrap();
+    assert!(!o.status.success(), "{c:?} should have failed");
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn cli_reconstructs_a_glb_from_dimer_render_output_and_reports_bad_inputs() {
+    let dir = std::env::temp_dir().join(format!("dimer-reconstruct-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let views = dir.join("views");
+    let spot = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/spot/spot.obj");
+    run_ok(dimer().args(["--validate", "render", spot, "--views", "demo4", "--res", "64", "--ss", "1", "--out"]).arg(&views));
+    let cams = views.join("cameras.json");
+    let out = dir.join("mesh.glb");
+    let base = |c: &mut std::process::Command| {
+        c.arg("--validate").arg("reconstruct").arg("--normals").arg(&views).arg("--cameras").arg(&cams);
+    };
+    // Clean encoding, geometry + texture.
+    let mut c = dimer();
+    base(&mut c);
+    c.args(["--weights", "random:tiny", "--rgb"]).arg(&views).args(["--texture-weights", "random:tiny:5", "--out"]).arg(&out);
+    let stdout = run_ok(&mut c);
+    assert!(stdout.contains("encoder") && stdout.contains("sdf grid") && stdout.contains("vertex colours"), "{stdout}");
+    let mesh = dimer::mesh::Mesh::load(&out).unwrap();
+    assert!(!mesh.triangles.is_empty());
+    let colors = mesh.colors.as_ref().expect("vertex colours in the GLB");
+    assert_eq!(colors.len(), mesh.positions.len());
+    assert!(colors.iter().flatten().all(|v| (0.0..=1.0).contains(v)));
+    // Exported Y-up: (y_t, z_t, −x_t) of vertices inside the ±1.05 grid.
+    assert!(mesh.positions.iter().flatten().all(|v| v.abs() <= 1.05 + 1e-5));
+    // Demo encoding (local maps + masks), another grid size, OBJ output.
+    let out_obj = dir.join("mesh_demo.obj");
+    let mut c = dimer();
+    base(&mut c);
+    c.args(["--weights", "random:tiny", "--encoding", "demo", "--grid-res", "24", "--out"]).arg(&out_obj);
+    run_ok(&mut c);
+    assert!(!dimer::mesh::Mesh::load(&out_obj).unwrap().triangles.is_empty());
+
+    // Errors: unknown encoding, bad weights spec, missing file loader, --rgb alone.
+    for (args, want) in [
+        (vec!["--weights", "random:tiny", "--encoding", "fancy"], "--encoding `fancy`"),
+        (vec!["--weights", "random:huge"], "unknown config `huge`"),
+        (vec!["--weights", "random:tiny:x"], "seed `x`"),
+        (vec!["--weights", "/nonexistent/w.safetensors"], "w.safetensors"),
+        (vec!["--weights", "random:tiny", "--texture-weights", "random:tiny"], "--rgb and --texture-weights"),
+    ] {
+        let mut c = dimer();
+        base(&mut c);
+        c.args(&args).arg("--out").arg(dir.join("x.glb"));
+        let err = run_err(&mut c);
+        assert!(err.contains(want), "{args:?}: {err}");
+    }
+    // A missing view.
+    let broken = dir.join("broken");
+    std::fs::create_dir_all(&broken).unwrap();
+    for e in std::fs::read_dir(&views).unwrap().flatten() {
+        std::fs::copy(e.path(), broken.join(e.file_name())).unwrap();
+    }
+    std::fs::remove_file(broken.join("view_02_normal_world.png")).unwrap();
+    let mut c = dimer();
+    c.args(["reconstruct", "--weights", "random:tiny", "--normals"]).arg(&broken).arg("--cameras").arg(&cams).arg("--out").arg(dir.join("x.glb"));
+    let err = run_err(&mut c);
+    assert!(err.contains("view_02_normal_world.png") && err.contains("missing"), "{err}");
+    // A size mismatch.
+    let small = image::RgbImage::from_pixel(32, 32, image::Rgb([128, 128, 255]));
+    small.save(broken.join("view_02_normal_world.png")).unwrap();
+    let err = run_err(&mut c);
+    assert!(err.contains("same size"), "{err}");
+    // Bad cameras.json: an embedding with 15 values, then not JSON.
+    let text = std::fs::read_to_string(&cams).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    v["views"][1]["embedding"].as_array_mut().unwrap().pop();
+    let bad = dir.join("bad_cameras.json");
+    std::fs::write(&bad, serde_json::to_string(&v).unwrap()).unwrap();
+    let mut c = dimer();
+    c.args(["reconstruct", "--weights", "random:tiny", "--normals"]).arg(&views).arg("--cameras").arg(&bad).arg("--out").arg(dir.join("x.glb"));
+    let err = run_err(&mut c);
+    assert!(err.contains("view 1") && err.contains("15 values"), "{err}");
+    std::fs::write(&bad, "{ not json").unwrap();
+    let err = run_err(&mut c);
+    assert!(err.contains("not valid JSON"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
 }
