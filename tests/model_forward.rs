@@ -889,3 +889,4 @@ fn cli_reconstructs_a_glb_from_dimer_render_output_and_reports_bad_inputs() {
     assert!(err.contains("not valid JSON"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
