@@ -699,7 +699,7 @@ fn demo_rotation_maps_decoded_local_normals_to_render_frame_world_normals() {
         let m = pipeline::demo_rotation(cam);
         // The same matrix from an embedding round trip.
         let m2 = pipeline::demo_rotation(&CameraInput::Embedding(cam.embedding()).camera());
-        assert!((m - m2).abs_diff_eq(glam::Mat3::ZERO, 1e-5) || m.abs_diff_eq(m2, 1e-5));
+        assert!(m.abs_diff_eq(m2, 1e-5), "{m} vs {m2}");
         for _ in 0..20 {
             let n = glam::Vec3::new(rng.normal() as f32, rng.normal() as f32, rng.normal() as f32).normalize();
             let l = (world_to_local_normal(cam, n) + 1.0) / 2.0;
