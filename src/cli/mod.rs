@@ -6,6 +6,7 @@ mod eval;
 mod extract;
 mod info;
 mod init_weights;
+mod reconstruct;
 mod render;
 mod sdf;
 
@@ -38,6 +39,8 @@ enum Cmd {
     Extract(extract::Args),
     /// Seeded PyTorch-default random weights (safetensors, config in the metadata).
     InitWeights(init_weights::InitWeightsArgs),
+    /// Mesh from normal maps (+ vertex colours from RGB views) with DiMeR: what `dimer render` writes in, a mesh out.
+    Reconstruct(reconstruct::ReconstructArgs),
 }
 
 /// Entry point of the binary; returns the process exit code.
@@ -52,6 +55,7 @@ pub fn run() -> i32 {
         Cmd::Sdf(a) => sdf::run(opts, a),
         Cmd::Extract(a) => extract::run(opts, a),
         Cmd::InitWeights(a) => init_weights::run(a),
+        Cmd::Reconstruct(a) => reconstruct::run(opts, a),
     };
     match r {
         Ok(()) => 0,

@@ -3,9 +3,13 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod heads;
 pub mod init;
+pub mod pipeline;
+pub mod triplane;
+pub mod vit;
 pub mod weights;
 
+pub use checkpoint::{check_header, load, save, FileDtype, LoadDtype, LoadOptions, SaveDtype};
 pub use config::Config;
-pub use checkpoint::{check_header, load, save, LoadDtype, LoadOptions, SaveDtype};
 pub use weights::{expected_keys, Weights};

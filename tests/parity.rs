@@ -1,0 +1,207 @@
+//! Parity of the Rust forward pass with `tools/reference_dimer.py`, an independent float64 numpy
+//! implementation written from the architecture notes. Both load the same safetensors file
+//! (PyTorch-default initialisation from `model::init`).
+//!
+//! - `tiny` end to end: encoder tokens, triplanes, SDF / RGB / material at random points and on
+//!   the whole extraction grid, and identical face counts after extraction;
+//! - `official` widths (768-d ViT layer with adaLN, 1024-d triplane block with 16 heads, 80-channel
+//!   planes, 240-64-64-64 heads) with one layer each, few tokens.
+//!
+//! Tolerance: max |rust − numpy| ≤ 1e-4 · max|numpy| per array (f32 against f64).
+
+#[path = "common/mod.rs"]
+mod common;
+
+use common::*;
+use dimer::geometry::flexicubes::{extract, Method};
+use dimer::model::heads::{Head, PackedHead};
+use dimer::model::init::write_init;
+use dimer::model::{load, triplane, vit, Config, FileDtype, LoadDtype, LoadOptions};
+use dimer::render::camera::ViewSet;
+use dimer::Tensor;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn have_python() -> bool {
+    let ok = Command::new("python3")
+        .args(["-c", "import numpy, safetensors, scipy"])
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false);
+    if !ok {
+        // CI installs these (tools/setup.sh); a bare user machine may not have them.
+        eprintln!("skipping parity: python3 with numpy, scipy and safetensors is needed (bash tools/setup.sh)");
+    }
+    ok
+}
+
+fn write_npy(path: &Path, shape: &[usize], data: &[f32]) {
+    let dims = shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ");
+    let dims = if shape.len() == 1 { format!("{dims},") } else { dims };
+    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': ({dims}), }}");
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+    bytes.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    bytes.extend_from_slice(header.as_bytes());
+    bytes.extend_from_slice(bytemuck::cast_slice(data));
+    std::fs::write(path, bytes).unwrap();
+}
+
+/// Runs the reference and returns its arrays as f32 (via raw dumps, no npz reader needed here).
+fn reference(dir: &Path, weights: &Path, extra: &[&str]) -> HashMap<String, Vec<f32>> {
+    let out = dir.join("ref.npz");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/reference_dimer.py");
+    let mut args: Vec<String> = vec![
+        script.display().to_string(),
+        "--weights".into(),
+        weights.display().to_string(),
+        "--images".into(),
+        dir.join("images.npy").display().to_string(),
+        "--cameras".into(),
+        dir.join("cameras.npy").display().to_string(),
+        "--points".into(),
+        dir.join("points.npy").display().to_string(),
+        "--out".into(),
+        out.display().to_string(),
+    ];
+    args.extend(extra.iter().map(|s| s.to_string()));
+    let o = Command::new("python3").args(&args).output().unwrap();
+    assert!(o.status.success(), "reference_dimer.py failed:\n{}", String::from_utf8_lossy(&o.stderr));
+    let dump = format!(
+        "import numpy as np\nd=np.load(r'{}')\nfor k in d.files:\n    np.ascontiguousarray(d[k], dtype='<f4').tofile(r'{}/'+k+'.f32')\nprint(' '.join(d.files))",
+        out.display(),
+        dir.display()
+    );
+    let o = Command::new("python3").args(["-c", &dump]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout)
+        .split_whitespace()
+        .map(|k| {
+            let b = std::fs::read(dir.join(format!("{k}.f32"))).unwrap();
+            (k.to_string(), bytemuck::cast_slice::<u8, f32>(&b).to_vec())
+        })
+        .collect()
+}
+
+fn compare(what: &str, got: &[f32], want: &[f32]) -> f64 {
+    assert_eq!(got.len(), want.len(), "{what}: {} values vs the reference's {}", got.len(), want.len());
+    let scale = want.iter().fold(0.0f64, |m, &v| m.max(v.abs() as f64)).max(1e-12);
+    let err = got.iter().zip(want).fold(0.0f64, |m, (&a, &b)| m.max((a as f64 - b as f64).abs()));
+    let rel = err / scale;
+    eprintln!("parity {what}: max |diff| {err:.3e} = {rel:.2e} of max |ref| {scale:.3e}");
+    assert!(rel <= 1e-4, "{what}: max error {rel:.3e} of the reference's scale exceeds 1e-4");
+    rel
+}
+
+struct Case {
+    dir: PathBuf,
+    weights: PathBuf,
+    images: Vec<f32>,
+    cameras: Vec<f32>,
+    points: Vec<f32>,
+    k: usize,
+}
+
+fn setup(tag: &str, config: &Config, k: usize, m: usize, seed: u64) -> Case {
+    let dir = std::env::temp_dir().join(format!("dimer-parity-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let weights = dir.join("w.safetensors");
+    write_init(&weights, config, seed, FileDtype::F32).unwrap();
+    let mut rng = Rng::new(seed ^ 0xABCD);
+    let s = config.input_res;
+    let images = rng.vec_uniform(k * s * s * 3, 0.0, 1.0);
+    let cams: Vec<f32> = ViewSet::Random { n: k, seed }.cameras().iter().flat_map(|c| c.embedding()).collect();
+    let points = rng.vec_uniform(m * 3, -1.1, 1.1);
+    write_npy(&dir.join("images.npy"), &[k, s, s, 3], &images);
+    write_npy(&dir.join("cameras.npy"), &[k, 16], &cams);
+    write_npy(&dir.join("points.npy"), &[m, 3], &points);
+    Case { dir, weights, images, cameras: cams, points, k }
+}
+
+#[test]
+fn tiny_end_to_end_matches_numpy_reference() {
+    if !have_python() {
+        return;
+    }
+    gpu_test(|ctx| {
+        let config = Config::tiny();
+        let case = setup("tiny", &config, 3, 1001, 7);
+        let w = load(ctx, &case.weights, &LoadOptions { dtype: LoadDtype::F32, config: None }).unwrap();
+        let r = reference(&case.dir, &case.weights, &[]);
+        let s = config.input_res;
+        let images = Tensor::from_f32(ctx, &case.images, [case.k, s, s, 3]).unwrap();
+        let cams = Tensor::from_f32(ctx, &case.cameras, [case.k, 16]).unwrap();
+        let tokens = vit::encode(&w, &images, &cams).unwrap();
+        compare("tiny tokens", &tokens.to_vec_f32().unwrap(), &r["tokens"]);
+        let planes = triplane::planes(&w, &tokens).unwrap();
+        compare("tiny planes", &planes.to_vec_f32().unwrap(), &r["planes"]);
+        let pts = Tensor::from_f32(ctx, &case.points, [case.points.len() / 3, 3]).unwrap();
+        for (head, key) in [(Head::Sdf, "sdf"), (Head::Rgb, "rgb"), (Head::Material, "material")] {
+            let got = PackedHead::new(&w, head).unwrap().query(&planes, &pts).unwrap().to_vec_f32().unwrap();
+            compare(&format!("tiny {key}"), &got, &r[key]);
+        }
+        // The whole extraction grid through the reference, then DMC on both SDFs.
+        let n = config.grid_res;
+        let mut grid = Vec::with_capacity((n + 1).pow(3) * 3);
+        for i in 0..=n {
+            for j in 0..=n {
+                for k in 0..=n {
+                    for c in [i, j, k] {
+                        grid.push(((c as f64 / n as f64 - 0.5) * config.grid_scale as f64) as f32);
+                    }
+                }
+            }
+        }
+        write_npy(&case.dir.join("points.npy"), &[(n + 1).pow(3), 3], &grid);
+        let r = reference(&case.dir, &case.weights, &[]);
+        let sdf = PackedHead::new(&w, Head::Sdf).unwrap().query_grid(&planes, n, config.grid_scale).unwrap();
+        let ours = sdf.to_vec_f32().unwrap();
+        compare("tiny SDF grid", &ours, &r["sdf"]);
+        let a = extract(&Tensor::from_f32(ctx, &ours, ours.len()).unwrap(), n, config.grid_scale, Method::Dmc).unwrap();
+        let b = extract(&Tensor::from_f32(ctx, &r["sdf"], ours.len()).unwrap(), n, config.grid_scale, Method::Dmc).unwrap();
+        eprintln!("parity tiny extraction: {} vs {} faces", a.num_faces(), b.num_faces());
+        assert!(a.num_faces() > 0, "random tiny weights should give a surface somewhere in the grid");
+        assert_eq!(a.num_faces(), b.num_faces(), "face counts after extraction");
+        let _ = std::fs::remove_dir_all(&case.dir);
+    });
+}
+
+#[test]
+fn official_widths_match_numpy_reference() {
+    if !have_python() {
+        return;
+    }
+    gpu_test(|ctx| {
+        // Official widths and heads; one layer each and few tokens so lavapipe stays quick.
+        let config = Config {
+            name: "official-widths".into(),
+            input_res: 32,
+            enc_layers: 1,
+            tf_layers: 1,
+            triplane_low_res: 4,
+            grid_res: 8,
+            ..Config::official()
+        };
+        let case = setup("official", &config, 2, 257, 11);
+        let w = load(ctx, &case.weights, &LoadOptions { dtype: LoadDtype::F32, config: None }).unwrap();
+        let r = reference(&case.dir, &case.weights, &[]);
+        let s = config.input_res;
+        let images = Tensor::from_f32(ctx, &case.images, [case.k, s, s, 3]).unwrap();
+        let cams = Tensor::from_f32(ctx, &case.cameras, [case.k, 16]).unwrap();
+        let tokens = vit::encode(&w, &images, &cams).unwrap();
+        compare("official-width tokens", &tokens.to_vec_f32().unwrap(), &r["tokens"]);
+        let planes = triplane::planes(&w, &tokens).unwrap();
+        compare("official-width planes", &planes.to_vec_f32().unwrap(), &r["planes"]);
+        let pts = Tensor::from_f32(ctx, &case.points, [case.points.len() / 3, 3]).unwrap();
+        for (head, key) in [(Head::Sdf, "sdf"), (Head::Rgb, "rgb"), (Head::Material, "material")] {
+            let got = PackedHead::new(&w, head).unwrap().query(&planes, &pts).unwrap().to_vec_f32().unwrap();
+            compare(&format!("official-width {key}"), &got, &r[key]);
+        }
+        let _ = std::fs::remove_dir_all(&case.dir);
+    });
+}
