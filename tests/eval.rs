@@ -357,3 +357,155 @@ fn lpips_missing_weights_error_names_the_file() {
         assert!(s.contains(&p.display().to_string()) && s.contains("convert_lpips.py"), "{s}");
     });
 }
+
+fn dimer_cmd() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_dimer"));
+    c.env_remove("DIMER_DEVICE");
+    c
+}
+
+fn run_ok(c: &mut Command, what: &str) -> String {
+    let o = c.output().unwrap();
+    let (so, se) = (String::from_utf8_lossy(&o.stdout).to_string(), String::from_utf8_lossy(&o.stderr).to_string());
+    assert!(o.status.success(), "{what} failed:\n{so}\n{se}");
+    assert!(!se.contains("[vulkan"), "{what}: validation messages:\n{se}");
+    so
+}
+
+/// Blue share of an sRGB pixel: viridis runs from blue-purple (≈0.55) to yellow (≈0.07), and a
+/// share is unchanged by the shading's uniform scaling up to the sRGB curve.
+fn blue_share(p: &[u8]) -> f64 {
+    p[2] as f64 / (p[0] as f64 + p[1] as f64 + p[2] as f64).max(1.0)
+}
+
+#[test]
+fn eval_sheet_colours_prediction_by_distance() {
+    let dir = tmpdir("sheet");
+    let (gd, pd, out) = (dir.join("gt"), dir.join("pred"), dir.join("out"));
+    for d in [&gd, &pd] {
+        std::fs::create_dir_all(d).unwrap();
+    }
+    let mut gt = Mesh::load(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/spot/spot.obj")).unwrap();
+    gt.normalize();
+    gt.uvs = None;
+    gt.materials.clear();
+    gt.triangle_material.clear();
+    // The prediction: the upper part (file Y-up; height t > 0.62) pushed out along the normal by
+    // 0.09, blended in over t in [0.5, 0.62]; the lower part untouched.
+    let (lo, hi) = gt.bounds().unwrap();
+    let nrm = gt.compute_normals();
+    let mut pred = gt.clone();
+    for (p, n) in pred.positions.iter_mut().zip(&nrm) {
+        let t = (p[1] - lo[1]) / (hi[1] - lo[1]);
+        let w = ((t - 0.5) / 0.12).clamp(0.0, 1.0);
+        for k in 0..3 {
+            p[k] += 0.09 * w * n[k];
+        }
+    }
+    pred.normals = None;
+    gt.save(gd.join("spot.obj")).unwrap();
+    pred.save(pd.join("spot.obj")).unwrap();
+    let res = 128u32;
+    let so = run_ok(
+        dimer_cmd()
+            .args(["--validate", "eval", "--align", "none", "--points", "20000", "--sheet-res", &res.to_string(), "--pred"])
+            .arg(&pd)
+            .arg("--gt")
+            .arg(&gd)
+            .arg("--out")
+            .arg(&out),
+        "dimer eval",
+    );
+    assert!(so.contains("sheets: top row GT") && so.contains("spot_sheet.png"), "report does not mention the sheet:\n{so}");
+    let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(doc["sheet"]["range"], serde_json::json!([0.0, 0.1]));
+    assert!(doc["pairs"][0]["sheet"].as_str().unwrap().ends_with("spot_sheet.png"));
+    let img = image::open(out.join("spot_sheet.png")).unwrap().to_rgb8();
+    let legend = (res / 6).max(24);
+    assert_eq!((img.width(), img.height()), (4 * res, 2 * res + legend));
+    let px = |x: u32, y: u32| img.get_pixel(x, y).0;
+    let fg = |p: [u8; 3]| p.iter().any(|&c| c < 245);
+    for v in 0..4 {
+        let (x0, x1) = (v * res, (v + 1) * res);
+        // GT panel: an object, not white.
+        let gt_fg = (0..res).flat_map(|y| (x0..x1).map(move |x| (x, y))).filter(|&(x, y)| fg(px(x, y))).count();
+        assert!(gt_fg > (res * res / 20) as usize, "view {v}: GT panel is almost white ({gt_fg} px)");
+        // Prediction panel: the top third of the object (displaced) is yellower than the bottom third.
+        let pts: Vec<(u32, u32)> = (res..2 * res).flat_map(|y| (x0..x1).map(move |x| (x, y))).filter(|&(x, y)| fg(px(x, y))).collect();
+        assert!(pts.len() > (res * res / 20) as usize, "view {v}: prediction panel is almost white");
+        let (ymin, ymax) = (pts.iter().map(|p| p.1).min().unwrap(), pts.iter().map(|p| p.1).max().unwrap());
+        let third = (ymax - ymin) / 3;
+        let mean = |sel: &dyn Fn(u32) -> bool| {
+            let v: Vec<f64> = pts.iter().filter(|p| sel(p.1)).map(|&(x, y)| blue_share(&px(x, y))).collect();
+            v.iter().sum::<f64>() / v.len().max(1) as f64
+        };
+        let (top, bottom) = (mean(&|y| y < ymin + third), mean(&|y| y > ymax - third));
+        eprintln!("view {v}: blue share top {top:.3} bottom {bottom:.3}");
+        assert!(bottom > 0.45, "view {v}: undisplaced part should be near viridis(0) (blue share {bottom:.3})");
+        assert!(top < bottom - 0.15, "view {v}: displaced part not yellower: top {top:.3} vs bottom {bottom:.3}");
+    }
+    // The legend: viridis from purple (left) to yellow (right).
+    let ly = 2 * res + legend / 4;
+    let (l, r) = (px(4 * res / 10 + 1, ly), px(4 * res - 4 * res / 10 - 2, ly));
+    assert!(blue_share(&l) > 0.5 && blue_share(&r) < 0.1, "legend ends {l:?} {r:?}");
+    // --no-sheet writes none.
+    let out2 = dir.join("out2");
+    run_ok(
+        dimer_cmd().args(["eval", "--no-sheet", "--points", "2000", "--pred"]).arg(pd.join("spot.obj")).arg("--gt").arg(gd.join("spot.obj")).arg("--out").arg(&out2),
+        "dimer eval --no-sheet",
+    );
+    assert!(out2.join("eval.json").exists() && !out2.join("spot_sheet.png").exists());
+}
+
+/// Every mesh of ../shared/data/meshes (the first .obj/.glb/.gltf/.ply of each folder) renders
+/// and scores perfectly against itself (independent samplings, so CD is small, not 0).
+#[test]
+fn every_shared_mesh_renders_and_evaluates() {
+    let root = meshes_dir();
+    if !root.is_dir() {
+        eprintln!("SKIP: {} not found (../shared absent)", root.display());
+        return;
+    }
+    let t0 = std::time::Instant::now();
+    let mut folders: Vec<PathBuf> = std::fs::read_dir(&root).unwrap().filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
+    folders.sort();
+    let dir = tmpdir("shared");
+    let mut done = 0;
+    for f in &folders {
+        let mut files: Vec<PathBuf> = std::fs::read_dir(f)
+            .unwrap()
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().map(|e| ["obj", "glb", "gltf", "ply"].contains(&e.to_string_lossy().to_lowercase().as_str())).unwrap_or(false))
+            .collect();
+        files.sort();
+        let Some(mesh) = files.first() else { continue };
+        let name = f.file_name().unwrap().to_string_lossy().to_string();
+        let (r_out, e_out) = (dir.join(format!("{name}-render")), dir.join(format!("{name}-eval")));
+        let t = std::time::Instant::now();
+        run_ok(dimer_cmd().args(["--validate", "render"]).arg(mesh).args(["--views", "demo4", "--res", "64", "--out"]).arg(&r_out), &format!("render {name}"));
+        for i in 0..4 {
+            let p = r_out.join(format!("view_{i:02}_rgb.png"));
+            let img = image::open(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display())).to_rgb8();
+            assert_eq!(img.dimensions(), (64, 64), "{}", p.display());
+            assert!(img.pixels().any(|p| p.0 != [255, 255, 255]), "{}: all white", p.display());
+        }
+        assert!(r_out.join("cameras.json").is_file() && r_out.join("contact_sheet.png").is_file(), "{name}: render outputs missing");
+        run_ok(
+            dimer_cmd().args(["--validate", "eval", "--pred"]).arg(mesh).arg("--gt").arg(mesh).args(["--points", "4000", "--no-sheet", "--out"]).arg(&e_out),
+            &format!("eval {name}"),
+        );
+        assert!(e_out.join("eval.csv").is_file(), "{name}: eval.csv missing");
+        let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(e_out.join("eval.json")).unwrap()).unwrap();
+        let p = &doc["pairs"][0];
+        let (cd, f1) = (p["cd_l2_mean"].as_f64().unwrap_or_else(|| panic!("{name}: no CD in {p}")), p["f1"].as_f64().unwrap());
+        eprintln!("{name:<20} {} CD {cd:.5} F1 {f1:.5} ({:.2} s)", mesh.file_name().unwrap().to_string_lossy(), t.elapsed().as_secs_f64());
+        // Two independent 4000-point samplings of one surface in the [-1,1] box: the mean
+        // nearest-neighbour gap is about half the sample spacing (sqrt(area/4000) <= 0.08).
+        assert!(cd > 0.0 && cd < 0.04, "{name}: self CD {cd}");
+        assert!(f1 > 0.995, "{name}: self F1 {f1}");
+        assert!(doc["sheet"].is_null() && !e_out.join(format!("{}_sheet.png", mesh.file_stem().unwrap().to_string_lossy())).exists());
+        done += 1;
+    }
+    assert!(done >= 10, "only {done} meshes found in {}", root.display());
+    eprintln!("{done} meshes rendered and evaluated in {:.1} s", t0.elapsed().as_secs_f64());
+}

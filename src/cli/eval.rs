@@ -4,7 +4,7 @@ use crate::eval::chamfer::Align;
 use crate::eval::image::load_png;
 use crate::eval::lpips::Backbone;
 use crate::eval::normals::{evaluate, NormalStats};
-use crate::eval::report::{evaluate_all, evaluate_images, write_report, EvalOptions};
+use crate::eval::report::{evaluate_all, evaluate_images, write_report, EvalOptions, SheetSpec};
 use crate::{Context, ContextOptions};
 use anyhow::{bail, Context as _};
 use clap::Args;
@@ -39,9 +39,15 @@ pub struct EvalArgs {
     /// LPIPS backbone: alex or vgg.
     #[arg(long, default_value = "alex")]
     lpips: String,
-    /// Where eval.json and eval.csv go.
+    /// Where eval.json, eval.csv and the sheets go.
     #[arg(long, default_value = "eval-out")]
     out: PathBuf,
+    /// Side of one view in the side-by-side PNG `<out>/<name>_sheet.png`.
+    #[arg(long, default_value_t = crate::eval::sheet::DEFAULT_SHEET_RES)]
+    sheet_res: u32,
+    /// Skip the side-by-side PNGs.
+    #[arg(long)]
+    no_sheet: bool,
 }
 
 pub fn run(opts: ContextOptions, a: EvalArgs) -> anyhow::Result<()> {
@@ -54,8 +60,12 @@ pub fn run(opts: ContextOptions, a: EvalArgs) -> anyhow::Result<()> {
         "vgg" => Backbone::Vgg,
         s => bail!("unknown LPIPS backbone `{s}` (alex or vgg)"),
     };
+    if !a.no_sheet && (a.sheet_res == 0 || a.sheet_res > 2048) {
+        bail!("--sheet-res {}: expected 1..=2048", a.sheet_res);
+    }
     let ctx = Context::with_options(opts)?;
-    let o = EvalOptions { align, points: a.points, seed: a.seed, tau: a.tau };
+    let sheet = if a.no_sheet { None } else { Some(SheetSpec { dir: a.out.clone(), res: a.sheet_res }) };
+    let o = EvalOptions { align, points: a.points, seed: a.seed, tau: a.tau, sheet };
     let pairs = evaluate_all(&ctx, &a.pred, &a.gt, &o)?;
     let images = match (&a.pred_views, &a.gt_views) {
         (Some(p), Some(g)) => Some(evaluate_images(&ctx, p, g, backbone)?),
@@ -64,8 +74,15 @@ pub fn run(opts: ContextOptions, a: EvalArgs) -> anyhow::Result<()> {
     let table = write_report(&a.out, &o, &pairs, images.as_ref())?;
     print!("{table}");
     println!("wrote {} and {}", a.out.join("eval.json").display(), a.out.join("eval.csv").display());
+    let msgs = ctx.validation_messages();
+    if !msgs.is_empty() {
+        bail!("{} Vulkan validation message(s):\n{}", msgs.len(), msgs.join("\n"));
+    }
     if pairs.iter().all(|p| p.scores.is_err()) {
         bail!("no pair could be scored");
+    }
+    if let Some(e) = pairs.iter().find_map(|p| p.sheet.as_ref().and_then(|s| s.as_ref().err())) {
+        bail!("a sheet could not be written: {e}");
     }
     Ok(())
 }

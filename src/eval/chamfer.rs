@@ -76,10 +76,11 @@ pub fn chamfer_from(p2g: &Nearest, g2p: &Nearest) -> (f64, f64, f64, f64) {
     ((a + b) / 2.0, sq, a, b)
 }
 
-/// Recentres and rescales a point set into the DiMeR box (in place).
-pub fn normalize_points(points: &mut [[f32; 3]]) {
+/// Recentres and rescales a point set into the DiMeR box (in place); returns the AABB centre c
+/// and the scale s of the map p ↦ (p − c)·s (identity for an empty set).
+pub fn normalize_points(points: &mut [[f32; 3]]) -> ([f64; 3], f64) {
     if points.is_empty() {
-        return;
+        return ([0.0; 3], 1.0);
     }
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
@@ -97,6 +98,7 @@ pub fn normalize_points(points: &mut [[f32; 3]]) {
             p[k] = ((p[k] as f64 - c[k]) * s) as f32;
         }
     }
+    (c, s)
 }
 
 /// Best rigid transform (R, t) minimising Σ‖R·a_i + t − b_i‖² (Horn's quaternion method; the
@@ -187,36 +189,111 @@ pub fn transform(points: &mut [[f32; 3]], r: &[[f64; 3]; 3], t: &[f64; 3]) {
 /// Rigid point-to-point ICP of `pred` onto the ground truth held in `gt_grid`; returns the final
 /// mean squared pred→gt distance.
 pub fn icp(pred: &mut [[f32; 3]], gt: &[[f32; 3]], gt_grid: &PointGrid, iters: usize) -> Result<f64> {
+    Ok(icp_motion(pred, gt, gt_grid, iters)?.0)
+}
+
+/// `icp`, also returning the accumulated rigid motion (R, t) it applied: pred_out = R·pred_in + t
+/// (up to the f32 rounding of the in-place steps).
+pub fn icp_motion(pred: &mut [[f32; 3]], gt: &[[f32; 3]], gt_grid: &PointGrid, iters: usize) -> Result<(f64, [[f64; 3]; 3], [f64; 3])> {
     let mut last = f64::INFINITY;
+    let mut rc = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    let mut tc = [0.0f64; 3];
     for _ in 0..iters {
         let nn = gt_grid.query(pred)?;
         let matched: Vec<[f32; 3]> = nn.index.iter().map(|&j| gt[j as usize]).collect();
         let (r, t) = rigid_fit(pred, &matched);
         transform(pred, &r, &t);
+        // (R, t) ∘ (rc, tc): x ↦ R·(rc·x + tc) + t.
+        let mut rn = [[0.0f64; 3]; 3];
+        for i in 0..3 {
+            for j in 0..3 {
+                rn[i][j] = (0..3).map(|k| r[i][k] * rc[k][j]).sum();
+            }
+        }
+        tc = [0, 1, 2].map(|i| (0..3).map(|k| r[i][k] * tc[k]).sum::<f64>() + t[i]);
+        rc = rn;
         last = nn.dist2.iter().map(|&d| d as f64).sum::<f64>() / nn.dist2.len().max(1) as f64;
     }
     let nn = gt_grid.query(pred)?;
     let fin = nn.dist2.iter().map(|&d| d as f64).sum::<f64>() / nn.dist2.len().max(1) as f64;
-    Ok(fin.min(last))
+    Ok((fin.min(last), rc, tc))
+}
+
+/// The transforms `score_points` applied before scoring: the GT goes through
+/// g ↦ (g − gt_center)·gt_scale, the prediction through p ↦ R·((p − pred_center)·pred_scale) + t
+/// (identity for `Align::None`; R, t the ICP motion, identity unless `Align::Icp`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Alignment {
+    pub pred_center: [f64; 3],
+    pub pred_scale: f64,
+    pub gt_center: [f64; 3],
+    pub gt_scale: f64,
+    pub rotation: [[f64; 3]; 3],
+    pub translation: [f64; 3],
+}
+
+impl Alignment {
+    pub fn identity() -> Alignment {
+        Alignment {
+            pred_center: [0.0; 3],
+            pred_scale: 1.0,
+            gt_center: [0.0; 3],
+            gt_scale: 1.0,
+            rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            translation: [0.0; 3],
+        }
+    }
+    /// A predicted point (file coordinates) in the scoring frame.
+    pub fn pred(&self, p: [f32; 3]) -> [f32; 3] {
+        let q = [0, 1, 2].map(|k| (p[k] as f64 - self.pred_center[k]) * self.pred_scale);
+        let r = &self.rotation;
+        [0, 1, 2].map(|i| (r[i][0] * q[0] + r[i][1] * q[1] + r[i][2] * q[2] + self.translation[i]) as f32)
+    }
+    /// A ground-truth point (file coordinates) in the scoring frame.
+    pub fn gt(&self, g: [f32; 3]) -> [f32; 3] {
+        [0, 1, 2].map(|k| ((g[k] as f64 - self.gt_center[k]) * self.gt_scale) as f32)
+    }
+}
+
+/// `score_points` with what it used kept: the alignment, and the GT points (scoring frame) on
+/// the device for further nearest-neighbour queries.
+pub struct Scored {
+    pub scores: GeometryScores,
+    pub alignment: Alignment,
+    pub gt_grid: PointGrid,
 }
 
 /// Aligns (per `align`), then computes both Chamfer forms and F1@`tau`. The inputs are not
 /// modified; `pred` and `gt` must be non-empty.
 pub fn score_points(ctx: &Context, pred: &[[f32; 3]], gt: &[[f32; 3]], align: Align, tau: f64) -> Result<GeometryScores> {
+    Ok(score_points_aligned(ctx, pred, gt, align, tau)?.scores)
+}
+
+/// `score_points`, also returning the alignment it applied and the GT grid.
+pub fn score_points_aligned(ctx: &Context, pred: &[[f32; 3]], gt: &[[f32; 3]], align: Align, tau: f64) -> Result<Scored> {
     if pred.is_empty() || gt.is_empty() {
         return Err(Error::invalid("eval::score_points", format!("empty point set ({} predicted, {} GT points)", pred.len(), gt.len())));
     }
     let mut p = pred.to_vec();
     let mut g = gt.to_vec();
+    let mut alignment = Alignment::identity();
     if align != Align::None {
-        normalize_points(&mut p);
-        normalize_points(&mut g);
+        (alignment.pred_center, alignment.pred_scale) = normalize_points(&mut p);
+        (alignment.gt_center, alignment.gt_scale) = normalize_points(&mut g);
     }
     let gt_grid = PointGrid::new(ctx, &g)?;
-    let icp_rms = if align == Align::Icp { Some(icp(&mut p, &g, &gt_grid, ICP_ITERS)?) } else { None };
+    let icp_rms = if align == Align::Icp {
+        let (rms, r, t) = icp_motion(&mut p, &g, &gt_grid, ICP_ITERS)?;
+        alignment.rotation = r;
+        alignment.translation = t;
+        Some(rms)
+    } else {
+        None
+    };
     let pred_grid = PointGrid::new(ctx, &p)?;
     let p2g = pred_grid.query_self_against(&gt_grid)?;
     let g2p = gt_grid.query_self_against(&pred_grid)?;
     let (cd_l2_mean, cd_sq_sum, pred_to_gt, gt_to_pred) = chamfer_from(&p2g, &g2p);
-    Ok(GeometryScores { cd_l2_mean, cd_sq_sum, pred_to_gt, gt_to_pred, fscore: fscore_from(&p2g, &g2p, tau), icp_rms })
+    let scores = GeometryScores { cd_l2_mean, cd_sq_sum, pred_to_gt, gt_to_pred, fscore: fscore_from(&p2g, &g2p, tau), icp_rms };
+    Ok(Scored { scores, alignment, gt_grid })
 }

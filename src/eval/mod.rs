@@ -14,6 +14,7 @@ pub mod nn;
 pub mod normals;
 pub mod report;
 pub mod sample;
+pub mod sheet;
 
 pub use chamfer::{score_points, Align, GeometryScores};
 pub use fscore::FScore;

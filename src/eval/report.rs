@@ -7,7 +7,8 @@
 //! SSIM and LPIPS per view and their means; LPIPS is reported as unavailable, with the reason,
 //! when its weights are missing.
 
-use super::chamfer::{score_points, Align, GeometryScores};
+use super::chamfer::{score_points_aligned, Align, GeometryScores};
+use super::sheet::{write_sheet, SheetInfo, SHEET_VIEWS};
 use super::image::{load_png, psnr, ssim};
 use super::lpips::{Backbone, Lpips};
 use super::sample::sample_surface;
@@ -22,11 +23,19 @@ pub struct EvalOptions {
     pub points: usize,
     pub seed: u64,
     pub tau: f64,
+    /// Write `<dir>/<name>_sheet.png` for every scored pair (`sheet` module), `res`² per view.
+    pub sheet: Option<SheetSpec>,
+}
+
+#[derive(Clone, Debug)]
+pub struct SheetSpec {
+    pub dir: PathBuf,
+    pub res: u32,
 }
 
 impl Default for EvalOptions {
     fn default() -> Self {
-        EvalOptions { align: Align::Rescale, points: super::sample::DEFAULT_POINTS, seed: 0, tau: super::fscore::DEFAULT_TAU }
+        EvalOptions { align: Align::Rescale, points: super::sample::DEFAULT_POINTS, seed: 0, tau: super::fscore::DEFAULT_TAU, sheet: None }
     }
 }
 
@@ -37,15 +46,36 @@ pub struct PairResult {
     pub pred: PathBuf,
     pub gt: PathBuf,
     pub scores: std::result::Result<GeometryScores, String>,
+    /// The side-by-side PNG, when one was asked for and the pair was scored.
+    pub sheet: Option<std::result::Result<SheetInfo, String>>,
 }
 
 /// Loads, samples (pred with `seed`, GT with `seed + 1`) and scores one pair.
 pub fn evaluate_pair(ctx: &Context, pred: &Path, gt: &Path, o: &EvalOptions) -> Result<GeometryScores> {
+    Ok(evaluate_pair_with_sheet(ctx, "pair", pred, gt, &EvalOptions { sheet: None, ..o.clone() })?.0)
+}
+
+/// `evaluate_pair`, then (when `o.sheet` is set) the pair's sheet `<dir>/<name>_sheet.png`. A
+/// sheet that cannot be made is reported in the second value, not as a scoring failure.
+pub fn evaluate_pair_with_sheet(
+    ctx: &Context,
+    name: &str,
+    pred: &Path,
+    gt: &Path,
+    o: &EvalOptions,
+) -> Result<(GeometryScores, Option<std::result::Result<SheetInfo, String>>)> {
     let pm = Mesh::load(pred)?;
     let gm = Mesh::load(gt)?;
     let ps = sample_surface(&pm, o.points, o.seed, false, &pred.display().to_string())?;
     let gs = sample_surface(&gm, o.points, o.seed.wrapping_add(1), false, &gt.display().to_string())?;
-    score_points(ctx, &ps.points, &gs.points, o.align, o.tau)
+    let scored = score_points_aligned(ctx, &ps.points, &gs.points, o.align, o.tau)?;
+    let sheet = o.sheet.as_ref().map(|sp| {
+        std::fs::create_dir_all(&sp.dir)
+            .map_err(|source| Error::Io { path: sp.dir.clone(), source })
+            .and_then(|_| write_sheet(ctx, &sp.dir.join(format!("{name}_sheet.png")), &pm, &gm, &scored, o.align, o.tau, sp.res))
+            .map_err(|e| e.to_string())
+    });
+    Ok((scored.scores, sheet))
 }
 
 const MESH_EXT: &[&str] = &["obj", "glb", "gltf", "ply"];
@@ -98,11 +128,14 @@ pub fn evaluate_all(ctx: &Context, pred: &Path, gt: &Path, o: &EvalOptions) -> R
     Ok(pairs
         .into_iter()
         .map(|(name, p, g, err)| {
-            let scores = match err {
-                Some(e) => Err(e),
-                None => evaluate_pair(ctx, &p, &g, o).map_err(|e| e.to_string()),
+            let (scores, sheet) = match err {
+                Some(e) => (Err(e), None),
+                None => match evaluate_pair_with_sheet(ctx, &name, &p, &g, o) {
+                    Ok((s, sh)) => (Ok(s), sh),
+                    Err(e) => (Err(e.to_string()), None),
+                },
             };
-            PairResult { name, pred: p, gt: g, scores }
+            PairResult { name, pred: p, gt: g, scores, sheet }
         })
         .collect())
 }
@@ -246,6 +279,46 @@ pub fn write_report(out: &Path, o: &EvalOptions, pairs: &[PairResult], images: O
             mean(|s| s.fscore.recall)
         );
     }
+    let mut sheet_json = Value::Null;
+    if let Some(sp) = &o.sheet {
+        let views = SHEET_VIEWS.iter().map(|&i| format!("{}", 45 * i)).collect::<Vec<_>>().join("/");
+        let legend = format!(
+            "top row GT (lit), bottom row prediction coloured by per-vertex distance to the nearest GT sample, \
+             viridis over [0, tau = {}] (purple 0 -> yellow >= tau); eval8 views azimuth {views} (elevation 20), {}^2 each",
+            o.tau, sp.res
+        );
+        table += &format!("\nsheets: {legend}\n");
+        for p in pairs {
+            match &p.sheet {
+                Some(Ok(si)) => {
+                    table += &format!(
+                        "  {:<22} {} (max vertex distance {:.4}, {:.1}% of vertices beyond tau)\n",
+                        p.name,
+                        si.path.display(),
+                        si.max_vertex_distance,
+                        100.0 * si.over_tau
+                    )
+                }
+                Some(Err(e)) => table += &format!("  {:<22} sheet FAILED: {e}\n", p.name),
+                None => {}
+            }
+        }
+        sheet_json = json!({
+            "description": legend, "colormap": "viridis", "range": [0.0, o.tau], "res": sp.res,
+            "views": SHEET_VIEWS.iter().map(|&i| json!({"set": "eval8", "index": i, "azimuth": 45 * i, "elevation": 20})).collect::<Vec<_>>(),
+        });
+    }
+    for (row, p) in rows.iter_mut().zip(pairs) {
+        match &p.sheet {
+            Some(Ok(si)) => {
+                row["sheet"] = json!(si.path.display().to_string());
+                row["sheet_max_vertex_distance"] = json!(si.max_vertex_distance);
+                row["sheet_over_tau"] = json!(si.over_tau);
+            }
+            Some(Err(e)) => row["sheet_error"] = json!(e),
+            None => {}
+        }
+    }
     let mut img_json = Value::Null;
     if let Some(ir) = images {
         table += &format!("\nimage metrics ({} views; PSNR on [0,1], SSIM 11x11 Gaussian as scikit-image, LPIPS v0.1 {}):\n", ir.views.len(), ir.lpips_backbone.name());
@@ -283,6 +356,7 @@ pub fn write_report(out: &Path, o: &EvalOptions, pairs: &[PairResult], images: O
         "cd_sq_sum_definition": "mean_p min_g |p-g|^2 + mean_g min_p |g-p|^2 (kaolin / pytorch3d)",
         "fscore_definition": "precision = frac(pred within tau of GT), recall = frac(GT within tau of pred), F1 = 2PR/(P+R)",
         "pairs": rows,
+        "sheet": sheet_json,
         "images": img_json,
     });
     std::fs::create_dir_all(out).map_err(|source| Error::Io { path: out.into(), source })?;
