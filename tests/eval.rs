@@ -502,7 +502,7 @@ fn every_shared_mesh_renders_and_evaluates() {
         // Two independent 4000-point samplings of one surface in the [-1,1] box: the mean
         // nearest-neighbour gap is about half the sample spacing (sqrt(area/4000) <= 0.08).
         assert!(cd > 0.0 && cd < 0.04, "{name}: self CD {cd}");
-        assert!(f1 > 0.995, "{name}: self F1 {f1}");
+        assert!(f1 >= 0.999, "{name}: self F1 {f1}");
         assert!(doc["sheet"].is_null() && !e_out.join(format!("{}_sheet.png", mesh.file_stem().unwrap().to_string_lossy())).exists());
         done += 1;
     }
