@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
 # The shipped example, end to end on the default Vulkan device (lavapipe without a GPU):
-# ground-truth views of the spot cow, its SDF grid, the mesh extracted from it (GLB), and its
-# score against the original mesh. Outputs land in ${1:-out/spot}.
+# ground-truth views of the spot cow, its SDF grid, the mesh extracted from it (GLB), its score
+# against the original mesh, and the DiMeR network run on the rendered views with freshly
+# initialised (untrained) `tiny` weights saved to and loaded from safetensors: that mesh is noise,
+# the run proves the reconstruction pipeline; real weights come from tools/convert_checkpoint.py.
+# Outputs land in ${1:-out/spot}.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out="${1:-out/spot}"
@@ -14,4 +17,9 @@ mesh=tests/data/spot/spot.obj
 "$bin" sdf "$mesh" --res 64 --out "$out/spot.sdf"
 "$bin" extract "$out/spot.sdf" --method dmc --out "$out/spot.glb"
 "$bin" eval --pred "$out/spot.glb" --gt "$mesh" --out "$out/eval"
-echo "demo: views and contact sheet in $out/views, mesh $out/spot.glb, scores in $out/eval"
+"$bin" render "$mesh" --views demo4 --res 64 --out "$out/demo4"
+"$bin" init-weights --config tiny --seed 0 --out "$out/tiny-untrained.safetensors"
+"$bin" reconstruct --normals "$out/demo4" --rgb "$out/demo4" --cameras "$out/demo4/cameras.json" \
+  --weights "$out/tiny-untrained.safetensors" --texture-weights "$out/tiny-untrained.safetensors" \
+  --out "$out/reconstruct-untrained.glb"
+echo "demo: views and contact sheet in $out/views, mesh $out/spot.glb, scores and sheet in $out/eval, untrained-network mesh $out/reconstruct-untrained.glb"
