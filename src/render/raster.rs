@@ -57,28 +57,7 @@ pub struct GpuMesh {
 
 /// Area-weighted vertex normals (nvdiffrec `auto_normals`).
 pub fn auto_normals(mesh: &Mesh) -> Vec<[f32; 3]> {
-    let mut acc = vec![[0.0f64; 3]; mesh.positions.len()];
-    for t in &mesh.triangles {
-        let [a, b, c] = t.map(|i| mesh.positions[i as usize].map(|x| x as f64));
-        let u = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
-        let v = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
-        let n = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
-        for &i in t {
-            for k in 0..3 {
-                acc[i as usize][k] += n[k];
-            }
-        }
-    }
-    acc.iter()
-        .map(|n| {
-            let l = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
-            if l > 1e-20 {
-                [(n[0] / l) as f32, (n[1] / l) as f32, (n[2] / l) as f32]
-            } else {
-                [0.0, 0.0, 1.0]
-            }
-        })
-        .collect()
+    mesh.compute_normals()
 }
 
 impl GpuMesh {

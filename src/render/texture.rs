@@ -9,24 +9,7 @@
 
 use crate::mesh::{Material, Mesh};
 
-/// sRGB-encoded [0,1] → linear [0,1] (IEC 61966-2-1).
-pub fn srgb_to_linear(c: f32) -> f32 {
-    if c <= 0.04045 {
-        c / 12.92
-    } else {
-        ((c + 0.055) / 1.055).powf(2.4)
-    }
-}
-
-/// Linear [0,1] → sRGB-encoded [0,1] (clamped).
-pub fn linear_to_srgb(c: f32) -> f32 {
-    let c = c.clamp(0.0, 1.0);
-    if c <= 0.0031308 {
-        c * 12.92
-    } else {
-        1.055 * c.powf(1.0 / 2.4) - 0.055
-    }
-}
+pub use crate::mesh::texture::{linear_to_srgb, srgb_to_linear};
 
 /// [0,1] → u8 with rounding.
 pub fn to_u8(c: f32) -> u8 {
