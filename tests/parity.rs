@@ -123,6 +123,24 @@ fn setup(tag: &str, config: &Config, k: usize, m: usize, seed: u64) -> Case {
     Case { dir, weights, images, cameras: cams, points, k }
 }
 
+/// Encoder tokens, triplanes and the three heads at the case's points, each compared with the
+/// reference's arrays; returns the planes.
+fn forward_and_compare(tag: &str, ctx: &dimer::Context, w: &dimer::model::Weights, case: &Case, r: &HashMap<String, Vec<f32>>) -> Tensor {
+    let s = w.config.input_res;
+    let images = Tensor::from_f32(ctx, &case.images, [case.k, s, s, 3]).unwrap();
+    let cams = Tensor::from_f32(ctx, &case.cameras, [case.k, 16]).unwrap();
+    let tokens = vit::encode(w, &images, &cams).unwrap();
+    compare(&format!("{tag} tokens"), &tokens.to_vec_f32().unwrap(), &r["tokens"]);
+    let planes = triplane::planes(w, &tokens).unwrap();
+    compare(&format!("{tag} planes"), &planes.to_vec_f32().unwrap(), &r["planes"]);
+    let pts = Tensor::from_f32(ctx, &case.points, [case.points.len() / 3, 3]).unwrap();
+    for (head, key) in [(Head::Sdf, "sdf"), (Head::Rgb, "rgb"), (Head::Material, "material")] {
+        let got = PackedHead::new(w, head).unwrap().query(&planes, &pts).unwrap().to_vec_f32().unwrap();
+        compare(&format!("{tag} {key}"), &got, &r[key]);
+    }
+    planes
+}
+
 #[test]
 fn tiny_end_to_end_matches_numpy_reference() {
     if !have_python() {
@@ -133,18 +151,7 @@ fn tiny_end_to_end_matches_numpy_reference() {
         let case = setup("tiny", &config, 3, 1001, 7);
         let w = load(ctx, &case.weights, &LoadOptions { dtype: LoadDtype::F32, config: None }).unwrap();
         let r = reference(&case.dir, &case.weights, &[]);
-        let s = config.input_res;
-        let images = Tensor::from_f32(ctx, &case.images, [case.k, s, s, 3]).unwrap();
-        let cams = Tensor::from_f32(ctx, &case.cameras, [case.k, 16]).unwrap();
-        let tokens = vit::encode(&w, &images, &cams).unwrap();
-        compare("tiny tokens", &tokens.to_vec_f32().unwrap(), &r["tokens"]);
-        let planes = triplane::planes(&w, &tokens).unwrap();
-        compare("tiny planes", &planes.to_vec_f32().unwrap(), &r["planes"]);
-        let pts = Tensor::from_f32(ctx, &case.points, [case.points.len() / 3, 3]).unwrap();
-        for (head, key) in [(Head::Sdf, "sdf"), (Head::Rgb, "rgb"), (Head::Material, "material")] {
-            let got = PackedHead::new(&w, head).unwrap().query(&planes, &pts).unwrap().to_vec_f32().unwrap();
-            compare(&format!("tiny {key}"), &got, &r[key]);
-        }
+        let planes = forward_and_compare("tiny", ctx, &w, &case, &r);
         // The whole extraction grid through the reference, then DMC on both SDFs.
         let n = config.grid_res;
         let mut grid = Vec::with_capacity((n + 1).pow(3) * 3);
@@ -190,18 +197,7 @@ fn official_widths_match_numpy_reference() {
         let case = setup("official", &config, 2, 257, 11);
         let w = load(ctx, &case.weights, &LoadOptions { dtype: LoadDtype::F32, config: None }).unwrap();
         let r = reference(&case.dir, &case.weights, &[]);
-        let s = config.input_res;
-        let images = Tensor::from_f32(ctx, &case.images, [case.k, s, s, 3]).unwrap();
-        let cams = Tensor::from_f32(ctx, &case.cameras, [case.k, 16]).unwrap();
-        let tokens = vit::encode(&w, &images, &cams).unwrap();
-        compare("official-width tokens", &tokens.to_vec_f32().unwrap(), &r["tokens"]);
-        let planes = triplane::planes(&w, &tokens).unwrap();
-        compare("official-width planes", &planes.to_vec_f32().unwrap(), &r["planes"]);
-        let pts = Tensor::from_f32(ctx, &case.points, [case.points.len() / 3, 3]).unwrap();
-        for (head, key) in [(Head::Sdf, "sdf"), (Head::Rgb, "rgb"), (Head::Material, "material")] {
-            let got = PackedHead::new(&w, head).unwrap().query(&planes, &pts).unwrap().to_vec_f32().unwrap();
-            compare(&format!("official-width {key}"), &got, &r[key]);
-        }
+        forward_and_compare("official-width", ctx, &w, &case, &r);
         let _ = std::fs::remove_dir_all(&case.dir);
     });
 }

@@ -34,8 +34,8 @@ fn tape_accumulates_a_tensor_used_twice() {
         let gx = g.get(&xt).unwrap().to_vec_f32().unwrap();
         let h = 1e-3f64;
         let gelu64 = |v: f64| {
-            // finite difference of an f64 gelu through its tanh-free definition via libm erf
-            let cdf = |z: f64| 0.5 * (1.0 + erf(z / 2f64.sqrt()));
+            // finite difference of an f64 gelu through its erf definition
+            let cdf = |z: f64| 0.5 * (1.0 + erf64(z / 2f64.sqrt()));
             v * cdf(v)
         };
         let want: Vec<f64> = x.iter().map(|&v| (gelu64(v as f64 + h) - gelu64(v as f64 - h)) / (2.0 * h) + 3.0).collect();
@@ -60,14 +60,3 @@ fn untracked_ops_record_nothing() {
     });
 }
 
-fn erf(x: f64) -> f64 {
-    // Abramowitz–Stegun 7.1.28 is too coarse; integrate exp(-t²) with Simpson's rule instead.
-    let n = 2000;
-    let h = x / n as f64;
-    let f = |t: f64| (-t * t).exp();
-    let mut s = f(0.0) + f(x);
-    for i in 1..n {
-        s += f(i as f64 * h) * if i % 2 == 1 { 4.0 } else { 2.0 };
-    }
-    s * h / 3.0 * 2.0 / std::f64::consts::PI.sqrt()
-}

@@ -14,29 +14,6 @@ fn act64(act: Act, x: f64) -> f64 {
     }
 }
 
-fn erf64(x: f64) -> f64 {
-    // Maclaurin series (|x| < 3) / continued fraction for erfc, in f64; independent of the kernel.
-    if x.abs() < 3.0 {
-        let (mut sum, mut term, mut n) = (x, x, 0.0);
-        loop {
-            n += 1.0;
-            term *= -x * x / n;
-            let add = term / (2.0 * n + 1.0);
-            sum += add;
-            if add.abs() < 1e-17 {
-                break;
-            }
-        }
-        sum * 2.0 / std::f64::consts::PI.sqrt()
-    } else {
-        let z = x.abs();
-        let mut f = 0.0;
-        for k in (1..60).rev() {
-            f = (k as f64 / 2.0) / (z + f);
-        }
-        x.signum() * (1.0 - (-z * z).exp() / std::f64::consts::PI.sqrt() / (z + f))
-    }
-}
 
 /// f64 reference of gemm on host data. a stored [ba, M, K] (or [ba, K, M] when ta), b stored
 /// [bb, K, N] (or [bb, N, K]); ba/bb is 1 (broadcast) or the batch.

@@ -2,32 +2,6 @@ use crate::common::*;
 use dimer::ops::unary::{unary, unary_bwd, Unary};
 use dimer::Tensor;
 
-fn erf64(x: f64) -> f64 {
-    // Independent reference: series for |x| < 3, continued fraction for larger |x| (f64).
-    if x.abs() < 3.0 {
-        let mut sum = x;
-        let mut term = x;
-        let mut n = 0.0;
-        loop {
-            n += 1.0;
-            term *= -x * x / n;
-            let add = term / (2.0 * n + 1.0);
-            sum += add;
-            if add.abs() < 1e-17 {
-                break;
-            }
-        }
-        sum * 2.0 / std::f64::consts::PI.sqrt()
-    } else {
-        let z = x.abs();
-        let mut f = 0.0;
-        for k in (1..60).rev() {
-            f = (k as f64 / 2.0) / (z + f);
-        }
-        let erfc = (-z * z).exp() / std::f64::consts::PI.sqrt() / (z + f);
-        x.signum() * (1.0 - erfc)
-    }
-}
 
 fn reference(f: Unary, x: f64) -> (f64, f64) {
     let s = 1.0 / (1.0 + (-x).exp());
