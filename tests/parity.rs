@@ -201,3 +201,41 @@ fn official_widths_match_numpy_reference() {
         let _ = std::fs::remove_dir_all(&case.dir);
     });
 }
+
+/// The f16 fast path (f16 projection weights and activations, f32 accumulation) against the
+/// exact f32 path on the same tiny model and inputs.
+#[test]
+fn f16_fast_path_tracks_the_f32_path() {
+    gpu_test(|ctx| {
+        if !ctx.caps().storage_16bit {
+            eprintln!("skipping: the device has no 16-bit storage / shaderFloat16");
+            return;
+        }
+        let config = Config::tiny();
+        let case = setup("f16", &config, 3, 1001, 5);
+        let w32 = load(ctx, &case.weights, &LoadOptions { dtype: LoadDtype::F32, config: None }).unwrap();
+        let w16 = w32.with_f16_projections().unwrap();
+        let n16 = w16.iter().filter(|(_, t)| t.dtype() == dimer::DType::F16).count();
+        assert!(n16 >= 2 * 6 + 2 * 6, "projection matrices should be f16 ({n16} are)");
+        let s = config.input_res;
+        let images = Tensor::from_f32(ctx, &case.images, [case.k, s, s, 3]).unwrap();
+        let cams = Tensor::from_f32(ctx, &case.cameras, [case.k, 16]).unwrap();
+        let run = |w: &dimer::model::Weights| {
+            let tokens = vit::encode(w, &images, &cams).unwrap();
+            let planes = triplane::planes(w, &tokens).unwrap();
+            let sdf = PackedHead::new(w, Head::Sdf).unwrap().query_grid(&planes, config.grid_res, config.grid_scale).unwrap();
+            (tokens.to_vec_f32().unwrap(), planes.to_vec_f32().unwrap(), sdf.to_vec_f32().unwrap())
+        };
+        let (t32, p32, s32) = run(&w32);
+        let (t16, p16, s16) = run(&w16);
+        let rel = |a: &[f32], b: &[f32]| {
+            let scale = b.iter().fold(0.0f64, |m, &v| m.max(v.abs() as f64));
+            a.iter().zip(b).fold(0.0f64, |m, (&x, &y)| m.max((x as f64 - y as f64).abs())) / scale
+        };
+        let (et, ep, es) = (rel(&t16, &t32), rel(&p16, &p32), rel(&s16, &s32));
+        eprintln!("f16 path vs f32: tokens {et:.2e}, planes {ep:.2e}, SDF grid {es:.2e} (of max |f32|)");
+        assert!(et > 0.0, "the f16 path must actually round (identical results mean it did not run)");
+        assert!(et < 2e-2 && ep < 2e-2 && es < 5e-2, "f16 fast path drifted: {et} {ep} {es}");
+        let _ = std::fs::remove_dir_all(&case.dir);
+    });
+}

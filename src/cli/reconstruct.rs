@@ -43,6 +43,10 @@ pub struct ReconstructArgs {
     /// JSON file); must agree with the metadata when the file has it.
     #[arg(long)]
     pub config: Option<String>,
+    /// f16 fast path: projection weights and their input activations in f16, f32 accumulation
+    /// (needs shaderFloat16 + 16-bit storage; the default f32 path is the exact one).
+    #[arg(long)]
+    pub f16: bool,
 }
 
 /// A safetensors checkpoint, checked name by name against the config and loaded as f32.
@@ -50,6 +54,14 @@ fn load_weights_file(ctx: &Context, path: &Path, config: Option<&str>) -> anyhow
     let config = config.map(super::init_weights::resolve_config).transpose()?;
     let opts = crate::model::LoadOptions { dtype: crate::model::LoadDtype::F32, config };
     Ok(crate::model::load(ctx, path, &opts)?)
+}
+
+/// The f16 fast path of `w`, or an error naming the missing device feature.
+fn half_precision(ctx: &Context, w: &Weights) -> anyhow::Result<Weights> {
+    if !ctx.caps().storage_16bit {
+        bail!("--f16: device `{}` lacks shaderFloat16 / 16-bit storage (or DIMER_DISABLE_F16 is set)", ctx.info().name);
+    }
+    Ok(w.with_f16_projections()?)
 }
 
 /// Parses `random:CONFIG[:SEED]` or loads a file.
@@ -190,6 +202,7 @@ pub fn run(opts: ContextOptions, a: ReconstructArgs) -> anyhow::Result<()> {
     let ctx = Context::with_options(opts)?;
     let t0 = std::time::Instant::now();
     let geo_w = load_weights(&ctx, &a.weights, a.config.as_deref())?;
+    let geo_w = if a.f16 { half_precision(&ctx, &geo_w)? } else { geo_w };
     let cams: Vec<CameraInput> = views.iter().map(|v| v.camera).collect();
     let ropts = ReconstructOptions { encoding, grid_res: a.grid_res, masks };
     let geo = reconstruct_geometry(&ctx, &geo_w, &normals, &cams, &ropts)?;
@@ -205,6 +218,7 @@ pub fn run(opts: ContextOptions, a: ReconstructArgs) -> anyhow::Result<()> {
     }
     if let (Some(rgb), Some(tw)) = (&rgb, &a.texture_weights) {
         let tex_w = load_weights(&ctx, tw, a.config.as_deref())?;
+        let tex_w = if a.f16 { half_precision(&ctx, &tex_w)? } else { tex_w };
         if tex_w.config != geo_w.config {
             bail!("texture weights are config `{}`, geometry weights `{}`", tex_w.config.name, geo_w.config.name);
         }

@@ -167,6 +167,20 @@ impl Weights {
         self.tensors.iter().map(|(k, v)| (k.as_str(), v))
     }
 
+    /// The f16 fast path: every 2-D projection matrix the transformer GEMMs read (`linear`) is
+    /// stored as f16, so those GEMMs run with f16 operands and f32 accumulation; LayerNorm and
+    /// embedding parameters, biases, the ConvTranspose and the triplane MLP heads (read by the
+    /// fused shader) stay f32. Forward only.
+    pub fn with_f16_projections(&self) -> Result<Weights> {
+        let mut tensors = BTreeMap::new();
+        for (name, t) in &self.tensors {
+            let projection = t.dims().len() == 2 && !name.starts_with("synthesizer.") && t.dtype() == crate::tensor::DType::F32;
+            let t = if projection { crate::ops::cast::to_f16(&t.detach())? } else { t.clone() };
+            tensors.insert(name.clone(), t);
+        }
+        Ok(Weights { config: self.config.clone(), tensors })
+    }
+
     /// Total parameter count.
     pub fn num_params(&self) -> usize {
         self.tensors.values().map(|t| t.numel()).sum()

@@ -497,6 +497,11 @@ pub fn linear_act(x: &Tensor, w: &Tensor, b: Option<&Tensor>, act: Act) -> Resul
         return Err(Error::Shape { op: OP, expected: format!("w as [N, {kx}] to match x {xd:?}"), got: w.dims().to_vec() });
     }
     check_bias(OP, b, n)?;
+    if w.dtype() == DType::F16 && x.dtype() == DType::F32 {
+        // Mixed precision for f16 weights: activations are rounded to f16 on the way in, the
+        // product accumulates in f32 and comes out f32 (the f16 fast path; forward only).
+        return linear_act(&super::cast::to_f16(x)?, w, b, act);
+    }
     let rows: usize = lead.iter().product();
     let va = View { batch: 1, rows, cols: k, trans: false };
     let vb = View { batch: 1, rows: n, cols: k, trans: true };
