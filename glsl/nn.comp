@@ -6,7 +6,10 @@
 // clamped at 0), so the search stops as soon as the best squared distance is ≤ (r·h + m)².
 // pts: reference points sorted by cell, xyz + original index (as float bits) in w.
 // cells: prefix offsets into pts, one per cell plus the end (cell id = (z·ny + y)·nx + x).
-// queries: xyz + original index bits in w; results go to out_d[idx] (squared) / out_i[idx].
+// Cells, rows and z slabs that lie entirely outside the ball of the current best distance are
+// skipped without loading their offsets, and row scans are clipped to the ball's x extent.
+// queries: xyz + original index bits in w (in Morton order of their cells, so neighbouring
+// invocations walk the same cells); results go to out_d[idx] (squared) / out_i[idx].
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 
@@ -34,6 +37,13 @@ void scan(uint a, uint b, vec3 q, inout float best, inout uint bi) {
     }
 }
 
+// Squared distance from coordinate v to cell slab [lo + i·h, lo + (i+1)·h) along one axis.
+float slab2(float v, float lo, float h, int i) {
+    float a = lo + float(i) * h;
+    float d = max(max(a - v, v - (a + h)), 0.0);
+    return d * d;
+}
+
 void main() {
     uint t = linear_id(WG);
     if (t >= p.nq) return;
@@ -52,16 +62,27 @@ void main() {
         int x0 = max(c.x - r, 0), x1 = min(c.x + r, p.dims.x - 1);
         for (int z = z0; z <= z1; ++z) {
             bool zface = abs(z - c.z) == r;
+            float dz2 = slab2(q.z, p.lo.z, p.h, z);
+            if (dz2 > best) continue;              // the whole slab is farther than the best
             for (int y = y0; y <= y1; ++y) {
+                float dyz2 = dz2 + slab2(q.y, p.lo.y, p.h, y);
+                if (dyz2 > best) continue;         // the whole row is
                 uint row = uint((z * p.dims.y + y) * p.dims.x);
                 if (zface || abs(y - c.y) == r) {
-                    scan(p.cells.v[row + uint(x0)], p.cells.v[row + uint(x1) + 1u], q, best, bi);
+                    // Only the cells of the row that reach into the ball of radius √best.
+                    int a = x0, b = x1;
+                    if (best < 1.0 / 0.0) {
+                        float s = sqrt(best - dyz2);
+                        a = max(a, int(floor((q.x - s - p.lo.x) / p.h)));
+                        b = min(b, int(floor((q.x + s - p.lo.x) / p.h)));
+                    }
+                    if (a <= b) scan(p.cells.v[row + uint(a)], p.cells.v[row + uint(b) + 1u], q, best, bi);
                 } else {
-                    if (c.x - r >= 0) {
+                    if (c.x - r >= 0 && dyz2 + slab2(q.x, p.lo.x, p.h, c.x - r) <= best) {
                         uint k = row + uint(c.x - r);
                         scan(p.cells.v[k], p.cells.v[k + 1u], q, best, bi);
                     }
-                    if (c.x + r < p.dims.x) {
+                    if (c.x + r < p.dims.x && dyz2 + slab2(q.x, p.lo.x, p.h, c.x + r) <= best) {
                         uint k = row + uint(c.x + r);
                         scan(p.cells.v[k], p.cells.v[k + 1u], q, best, bi);
                     }

@@ -41,6 +41,44 @@ struct Binned {
     sorted: Vec<f32>,
 }
 
+/// The (clamped) cell of a point.
+fn cell3(p: &[f32; 3], lo: [f32; 3], h: f32, dims: [i32; 3]) -> [i32; 3] {
+    [0, 1, 2].map(|k| (((p[k] - lo[k]) / h).floor() as i32).clamp(0, dims[k] - 1))
+}
+
+/// Spreads the low 10 bits of `v` to every third bit (Morton interleave).
+fn spread3(v: u32) -> u64 {
+    let mut x = (v & 0x3ff) as u64;
+    x = (x | (x << 16)) & 0x0300_00ff;
+    x = (x | (x << 8)) & 0x0300_f00f;
+    x = (x | (x << 4)) & 0x030c_30c3;
+    x = (x | (x << 2)) & 0x0924_9249;
+    x
+}
+
+/// xyz + original index (f32 bits) per point, ordered by the Morton code of its cell in the
+/// grid (`lo`, `h`, `dims`): consecutive queries then lie in a few neighbouring cells, which
+/// neighbouring invocations walk the same cells.
+fn morton_packed(points: &[[f32; 3]], lo: [f32; 3], h: f32, dims: [i32; 3]) -> Vec<f32> {
+    let mut keys: Vec<u64> = points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let c = cell3(p, lo, h, dims);
+            let m = spread3(c[0] as u32) | (spread3(c[1] as u32) << 1) | (spread3(c[2] as u32) << 2);
+            (m << 32) | i as u64
+        })
+        .collect();
+    keys.sort_unstable();
+    let mut out = vec![0f32; 4 * points.len()];
+    for (o, &k) in out.chunks_exact_mut(4).zip(&keys) {
+        let i = (k & 0xffff_ffff) as usize;
+        o[..3].copy_from_slice(&points[i]);
+        o[3] = f32::from_bits(i as u32);
+    }
+    out
+}
+
 fn bin(points: &[[f32; 3]]) -> Binned {
     let n = points.len();
     let mut lo = [f32::INFINITY; 3];
@@ -59,11 +97,13 @@ fn bin(points: &[[f32; 3]]) -> Binned {
     let h = emax / g as f32 * (1.0 + 1e-5);
     let dims = [0, 1, 2].map(|k| ((ext[k] / h).floor() as i32 + 1).clamp(1, 256));
     let ncell = (dims[0] * dims[1] * dims[2]) as usize;
-    let cell_of = |p: &[f32; 3]| -> usize {
-        let c: Vec<i32> = (0..3).map(|k| (((p[k] - lo[k]) / h).floor() as i32).clamp(0, dims[k] - 1)).collect();
-        ((c[2] * dims[1] + c[1]) * dims[0] + c[0]) as usize
-    };
-    let cells: Vec<usize> = points.iter().map(cell_of).collect();
+    let cells: Vec<usize> = points
+        .iter()
+        .map(|p| {
+            let c = cell3(p, lo, h, dims);
+            ((c[2] * dims[1] + c[1]) * dims[0] + c[0]) as usize
+        })
+        .collect();
     let mut starts = vec![0u32; ncell + 1];
     for &c in &cells {
         starts[c + 1] += 1;
@@ -91,8 +131,8 @@ pub struct PointGrid {
     dims: [i32; 3],
     pts: Tensor,
     cells: Tensor,
-    /// The points themselves in cell order (as queries they are spatially coherent).
-    sorted_host: Vec<f32>,
+    /// The points themselves in Morton order of their cells (spatially coherent queries).
+    morton_host: Vec<f32>,
 }
 
 /// Nearest neighbour of every query: squared distance and index into the reference set.
@@ -122,7 +162,8 @@ impl PointGrid {
         let b = bin(points);
         let pts = Tensor::from_f32(ctx, &b.sorted, b.sorted.len())?;
         let cells = Tensor::from_u32(ctx, &b.starts, b.starts.len())?;
-        Ok(PointGrid { ctx: ctx.clone(), n: points.len(), lo: b.lo, h: b.h, dims: b.dims, pts, cells, sorted_host: b.sorted })
+        let morton_host = morton_packed(points, b.lo, b.h, b.dims);
+        Ok(PointGrid { ctx: ctx.clone(), n: points.len(), lo: b.lo, h: b.h, dims: b.dims, pts, cells, morton_host })
     }
 
     pub fn len(&self) -> usize {
@@ -142,14 +183,14 @@ impl PointGrid {
     pub fn query(&self, queries: &[[f32; 3]]) -> Result<Nearest> {
         check("nn::query", queries)?;
         // Spatially sorted queries make neighbouring invocations walk the same cells.
-        let packed = bin(queries).sorted;
+        let packed = morton_packed(queries, self.lo, self.h, self.dims);
         self.query_packed(&packed, queries.len())
     }
 
     /// The grid's own points as queries against `other` (both directions of a Chamfer distance
     /// reuse the binning done for the grids). Results are in the original order of `self`.
     pub fn query_self_against(&self, other: &PointGrid) -> Result<Nearest> {
-        other.query_packed(&self.sorted_host, self.n)
+        other.query_packed(&self.morton_host, self.n)
     }
 
     fn query_packed(&self, packed: &[f32], nq: usize) -> Result<Nearest> {
