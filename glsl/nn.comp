@@ -12,8 +12,11 @@
 // invocations walk the same cells); results go to out_d[idx] (squared) / out_i[idx].
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
+#extension GL_EXT_control_flow_attributes : require
+#extension GL_KHR_shader_subgroup_ballot : require
 
 layout(constant_id = 0) const uint WG = 64;
+layout(constant_id = 1) const uint SG = 8;  // subgroup size (the device's; WG is a multiple)
 layout(local_size_x_id = 0) in;
 
 layout(push_constant, scalar) uniform Push {
@@ -28,12 +31,12 @@ layout(push_constant, scalar) uniform Push {
     uint nq;
 } p;
 
-void scan(uint a, uint b, vec3 q, inout float best, inout uint bi) {
+void scan(uint a, uint b, vec3 q, inout float best, inout uint bi, inout vec3 bp) {
     for (uint j = a; j < b; ++j) {
         vec4 r = p.pts.v[j];
         vec3 d = r.xyz - q;
         float d2 = dot(d, d);
-        if (d2 < best) { best = d2; bi = floatBitsToUint(r.w); }
+        if (d2 < best) { best = d2; bi = floatBitsToUint(r.w); bp = r.xyz; }
     }
 }
 
@@ -46,8 +49,10 @@ float slab2(float v, float lo, float h, int i) {
 
 void main() {
     uint t = linear_id(WG);
-    if (t >= p.nq) return;
-    vec4 qv = p.queries.v[t];
+    // Invocations past the end repeat the last query (the subgroup stays whole for the
+    // broadcasts below) and write nothing.
+    bool live = t < p.nq;
+    vec4 qv = p.queries.v[min(t, p.nq - 1u)];
     vec3 q = qv.xyz;
     vec3 rel = (q - p.lo) / p.h;
     ivec3 c = clamp(ivec3(floor(rel)), ivec3(0), p.dims - 1);
@@ -56,7 +61,22 @@ void main() {
     int maxr = max(max(p.dims.x, p.dims.y), p.dims.z);
     float best = 1.0 / 0.0;
     uint bi = 0xffffffffu;
-    for (int r = 0; r <= maxr; ++r) {
+    vec3 bp = vec3(0.0);
+    // Ring 0 (the query's own cell), then every lane tries the points its subgroup neighbours
+    // found: the queries are spatially sorted, so this usually gives a tight bound before the
+    // rings that cost the most loads.
+    uint own = uint((c.z * p.dims.y + c.y) * p.dims.x + c.x);
+    scan(p.cells.v[own], p.cells.v[own + 1u], q, best, bi, bp);
+    [[unroll]] for (uint k = 0u; k < SG; ++k) {
+        vec3 o = subgroupBroadcast(bp, k);
+        uint oi = subgroupBroadcast(bi, k);
+        vec3 d = o - q;
+        float d2 = dot(d, d);
+        if (oi != 0xffffffffu && d2 < best) { best = d2; bi = oi; bp = o; }
+    }
+    for (int r = 1; r <= maxr; ++r) {
+        float lb0 = float(r - 1) * p.h + m;
+        if (best <= lb0 * lb0) break;
         int z0 = max(c.z - r, 0), z1 = min(c.z + r, p.dims.z - 1);
         int y0 = max(c.y - r, 0), y1 = min(c.y + r, p.dims.y - 1);
         int x0 = max(c.x - r, 0), x1 = min(c.x + r, p.dims.x - 1);
@@ -76,23 +96,23 @@ void main() {
                         a = max(a, int(floor((q.x - s - p.lo.x) / p.h)));
                         b = min(b, int(floor((q.x + s - p.lo.x) / p.h)));
                     }
-                    if (a <= b) scan(p.cells.v[row + uint(a)], p.cells.v[row + uint(b) + 1u], q, best, bi);
+                    if (a <= b) scan(p.cells.v[row + uint(a)], p.cells.v[row + uint(b) + 1u], q, best, bi, bp);
                 } else {
                     if (c.x - r >= 0 && dyz2 + slab2(q.x, p.lo.x, p.h, c.x - r) <= best) {
                         uint k = row + uint(c.x - r);
-                        scan(p.cells.v[k], p.cells.v[k + 1u], q, best, bi);
+                        scan(p.cells.v[k], p.cells.v[k + 1u], q, best, bi, bp);
                     }
                     if (c.x + r < p.dims.x && dyz2 + slab2(q.x, p.lo.x, p.h, c.x + r) <= best) {
                         uint k = row + uint(c.x + r);
-                        scan(p.cells.v[k], p.cells.v[k + 1u], q, best, bi);
+                        scan(p.cells.v[k], p.cells.v[k + 1u], q, best, bi, bp);
                     }
                 }
             }
         }
-        float lb = float(r) * p.h + m;
-        if (best <= lb * lb) break;
     }
-    uint idx = floatBitsToUint(qv.w);
-    p.out_d.v[idx] = best;
-    p.out_i.v[idx] = bi;
+    if (live) {
+        uint idx = floatBitsToUint(qv.w);
+        p.out_d.v[idx] = best;
+        p.out_i.v[idx] = bi;
+    }
 }

@@ -104,18 +104,23 @@ fn bin(points: &[[f32; 3]]) -> Binned {
             ((c[2] * dims[1] + c[1]) * dims[0] + c[0]) as usize
         })
         .collect();
+    // Counting sort; each point's rank within its cell is taken while counting, so the scatter
+    // needs no second per-cell cursor array.
     let mut starts = vec![0u32; ncell + 1];
-    for &c in &cells {
-        starts[c + 1] += 1;
-    }
+    let rank: Vec<u32> = cells
+        .iter()
+        .map(|&c| {
+            let r = starts[c + 1];
+            starts[c + 1] += 1;
+            r
+        })
+        .collect();
     for i in 0..ncell {
         starts[i + 1] += starts[i];
     }
-    let mut fill = starts.clone();
     let mut sorted = vec![0f32; 4 * n];
-    for (i, (p, &c)) in points.iter().zip(&cells).enumerate() {
-        let j = fill[c] as usize;
-        fill[c] += 1;
+    for (i, ((p, &c), &r)) in points.iter().zip(&cells).zip(&rank).enumerate() {
+        let j = (starts[c] + r) as usize;
         sorted[4 * j..4 * j + 3].copy_from_slice(p);
         sorted[4 * j + 3] = f32::from_bits(i as u32);
     }
@@ -211,11 +216,14 @@ impl PointGrid {
             dims: self.dims,
             nq: nq as u32,
         };
+        // Whole subgroups: the shader shares candidates across a subgroup (WG a multiple of SG).
+        let sg = self.ctx.caps().subgroup_size.max(1);
+        let wg = WG.max(sg);
         self.ctx.dispatch(&Kernel {
             shader: Shader::Nn,
-            spec: &[WG],
+            spec: &[wg, sg],
             push: bytemuck::bytes_of(&push),
-            groups: grid_1d(nq as u64, WG),
+            groups: grid_1d(nq as u64, wg),
             reads: &[self.pts.buffer(), self.cells.buffer(), q.buffer()],
             writes: &[out_d.buffer(), out_i.buffer()],
             flops: 0,
