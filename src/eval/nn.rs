@@ -12,8 +12,9 @@ use crate::{Context, Error, Result};
 
 const WG: u32 = 64;
 /// Cells along the longest side per cube root of the point count (tuned on lavapipe with
-/// 32K-point surface samples; at most NN_CELL_FACTOR³·n cells in all).
-const NN_CELL_FACTOR: f64 = 3.0;
+/// 32K-point surface samples, `cargo bench --bench eval`: 1.5–2.5 is a plateau, 3 is ~15%
+/// slower; at most NN_CELL_FACTOR³·n cells in all).
+const NN_CELL_FACTOR: f64 = 2.0;
 
 /// Mirrors `Push` in glsl/nn.comp.
 #[repr(C)]
@@ -92,7 +93,7 @@ fn bin(points: &[[f32; 3]]) -> Binned {
     let ext: Vec<f32> = (0..3).map(|k| hi[k] - lo[k]).collect();
     let emax = ext.iter().cloned().fold(0.0f32, f32::max).max(1e-6);
     // NN_CELL_FACTOR·n^(1/3) cells along the longest side (at most 256): for surface samples
-    // that leaves about one or two points per occupied cell.
+    // that leaves a few points per occupied cell.
     let g = ((NN_CELL_FACTOR * (n as f64).cbrt()).ceil() as i32).clamp(1, 256);
     let h = emax / g as f32 * (1.0 + 1e-5);
     let dims = [0, 1, 2].map(|k| ((ext[k] / h).floor() as i32 + 1).clamp(1, 256));
