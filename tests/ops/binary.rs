@@ -5,19 +5,6 @@ use dimer::ops::binary::{add, add_scalar, div, mul, mul_scalar, sub, sum_to_shap
 use dimer::ops::layout::broadcast_to;
 use dimer::{DType, Error, Shape, Tape, Tensor};
 
-/// Row-major multi-index of linear index `i` in `dims`.
-fn unravel(mut i: usize, dims: &[usize]) -> Vec<usize> {
-    let mut idx = vec![0; dims.len()];
-    for d in (0..dims.len()).rev() {
-        idx[d] = i % dims[d];
-        i /= dims[d];
-    }
-    idx
-}
-
-fn ravel(idx: &[usize], dims: &[usize]) -> usize {
-    idx.iter().zip(dims).fold(0, |acc, (&i, &n)| acc * n + i)
-}
 
 /// The element of a tensor of shape `dims` that broadcast index `out_idx` reads.
 fn source_index(out_idx: &[usize], dims: &[usize]) -> usize {

@@ -5,18 +5,6 @@ use dimer::ops::binary::mul;
 use dimer::ops::layout::{broadcast_to, concat, copy, copy_strided, permute, reshape, slice, transpose, View};
 use dimer::{DType, Error, Tape, Tensor};
 
-fn unravel(mut i: usize, dims: &[usize]) -> Vec<usize> {
-    let mut idx = vec![0; dims.len()];
-    for d in (0..dims.len()).rev() {
-        idx[d] = i % dims[d];
-        i /= dims[d];
-    }
-    idx
-}
-
-fn ravel(idx: &[usize], dims: &[usize]) -> usize {
-    idx.iter().zip(dims).fold(0, |acc, (&i, &n)| acc * n + i)
-}
 
 /// Distinct, exactly representable values (bit-exact comparisons).
 fn iota(n: usize, salt: u32) -> Vec<u32> {
