@@ -12,40 +12,6 @@ use dimer::render::raster::{rasterize, GpuMesh, NormalMode};
 use dimer::{Context, ContextOptions};
 use std::time::Instant;
 
-fn icosphere(level: u32) -> Mesh {
-    let t = (1.0 + 5f32.sqrt()) / 2.0;
-    let norm = |p: [f32; 3]| {
-        let l = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
-        [p[0] / l, p[1] / l, p[2] / l]
-    };
-    let mut v: Vec<[f32; 3]> = [
-        [-1.0, t, 0.0], [1.0, t, 0.0], [-1.0, -t, 0.0], [1.0, -t, 0.0], [0.0, -1.0, t], [0.0, 1.0, t],
-        [0.0, -1.0, -t], [0.0, 1.0, -t], [t, 0.0, -1.0], [t, 0.0, 1.0], [-t, 0.0, -1.0], [-t, 0.0, 1.0],
-    ]
-    .map(norm)
-    .to_vec();
-    let mut f: Vec<[u32; 3]> = vec![
-        [0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8],
-        [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1],
-    ];
-    for _ in 0..level {
-        let mut mid = std::collections::HashMap::new();
-        let mut nf = Vec::new();
-        for [a, b, c] in f {
-            let mut m = |x: u32, y: u32| -> u32 {
-                *mid.entry((x.min(y), x.max(y))).or_insert_with(|| {
-                    let (p, q) = (v[x as usize], v[y as usize]);
-                    v.push(norm([(p[0] + q[0]) * 0.5, (p[1] + q[1]) * 0.5, (p[2] + q[2]) * 0.5]));
-                    v.len() as u32 - 1
-                })
-            };
-            let (ab, bc, ca) = (m(a, b), m(b, c), m(c, a));
-            nf.extend_from_slice(&[[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]);
-        }
-        f = nf;
-    }
-    Mesh { positions: v, triangles: f, ..Default::default() }
-}
 
 /// CPU seconds (user + system, all threads) this process has used: on lavapipe the GPU is the
 /// CPU, so this is the cost independent of how busy the machine is.
@@ -68,7 +34,7 @@ fn main() -> dimer::Result<()> {
         Ok(m) => (path.clone(), m),
         Err(e) => {
             eprintln!("({e}; using a level-6 icosphere)");
-            ("icosphere level 6".to_string(), icosphere(6))
+            ("icosphere level 6".to_string(), Mesh::icosphere(6, 1.0, [0.0; 3]))
         }
     };
     mesh.normalize();

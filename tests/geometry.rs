@@ -162,44 +162,6 @@ fn distances_and_signs_match_brute_force_on_shared_meshes() {
     });
 }
 
-/// Icosphere of `levels` subdivisions, outward-facing.
-fn icosphere(levels: u32, r: f32, centre: [f32; 3]) -> Mesh {
-    let t = (1.0 + 5f32.sqrt()) / 2.0;
-    let mut pos: Vec<[f32; 3]> = vec![
-        [-1., t, 0.], [1., t, 0.], [-1., -t, 0.], [1., -t, 0.], [0., -1., t], [0., 1., t],
-        [0., -1., -t], [0., 1., -t], [t, 0., -1.], [t, 0., 1.], [-t, 0., -1.], [-t, 0., 1.],
-    ];
-    let mut tris: Vec<[u32; 3]> = vec![
-        [0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6],
-        [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10],
-        [8, 6, 7], [9, 8, 1],
-    ];
-    let unit = |p: [f32; 3]| {
-        let l = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
-        p.map(|x| x / l)
-    };
-    for p in &mut pos {
-        *p = unit(*p);
-    }
-    for _ in 0..levels {
-        let mut mid = std::collections::HashMap::new();
-        let mut next = Vec::new();
-        for [a, b, c] in tris {
-            let mut m = |i: u32, j: u32| {
-                *mid.entry((i.min(j), i.max(j))).or_insert_with(|| {
-                    let (p, q) = (pos[i as usize], pos[j as usize]);
-                    pos.push(unit([p[0] + q[0], p[1] + q[1], p[2] + q[2]]));
-                    pos.len() as u32 - 1
-                })
-            };
-            let (ab, bc, ca) = (m(a, b), m(b, c), m(c, a));
-            next.extend([[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]);
-        }
-        tris = next;
-    }
-    let positions = pos.iter().map(|p| [0, 1, 2].map(|k| p[k] * r + centre[k])).collect();
-    Mesh { positions, triangles: tris, ..Default::default() }
-}
 
 /// Axis-aligned box [lo, hi], 12 outward triangles.
 fn box_mesh(lo: [f32; 3], hi: [f32; 3]) -> Mesh {
@@ -252,7 +214,7 @@ fn box_grid_equals_the_analytic_box_sdf_in_grid_order() {
 fn sphere_signs_and_distances_match_the_analytic_sphere() {
     gpu_test(|c| {
         let (r, centre) = (0.7f32, [0.1f32, -0.05, 0.2]);
-        let m = icosphere(4, r, centre);
+        let m = Mesh::icosphere(4, r, centre);
         // The polyhedron lies inside the sphere, at most the sagitta below it.
         let sag = m.triangles.iter().map(|t| {
             let [a, b, cc] = t.map(|i| m.positions[i as usize].map(|x| x as f64));
@@ -303,7 +265,7 @@ fn sphere_signs_and_distances_match_the_analytic_sphere() {
 #[test]
 fn open_meshes_keep_exact_distances_and_a_robust_sign() {
     gpu_test(|c| {
-        let sphere = icosphere(4, 0.8, [0.0; 3]);
+        let sphere = Mesh::icosphere(4, 0.8, [0.0; 3]);
         // Punch a hole: drop the cap of triangles whose centroid has z > 0.6 (about 41° wide).
         let mut holed = sphere.clone();
         holed.triangles.retain(|t| t.iter().map(|&i| sphere.positions[i as usize][2]).sum::<f32>() / 3.0 <= 0.6);
@@ -354,7 +316,7 @@ fn open_meshes_keep_exact_distances_and_a_robust_sign() {
 #[test]
 fn bad_inputs_are_errors() {
     gpu_test(|c| {
-        let m = icosphere(1, 0.5, [0.0; 3]);
+        let m = Mesh::icosphere(1, 0.5, [0.0; 3]);
         let bad = Tensor::from_f32(c, &[0.0; 8], [4, 2]).unwrap();
         let e = sdf_points(c, &m, &bad).unwrap_err().to_string();
         assert!(e.contains("sdf_points") && e.contains("[M, 3]"), "{e}");
@@ -374,7 +336,7 @@ fn tmp(name: &str) -> PathBuf {
 #[test]
 fn cache_round_trips_and_rejects_corrupt_files() {
     gpu_test(|c| {
-        let m = icosphere(3, 0.6, [0.05, 0.0, -0.1]);
+        let m = Mesh::icosphere(3, 0.6, [0.05, 0.0, -0.1]);
         let grid = Grid::new(16, 2.1);
         let sdf = sdf_grid(c, &m, &grid).unwrap();
         let vals = sdf.to_vec_f32().unwrap();
@@ -395,7 +357,7 @@ fn cache_round_trips_and_rejects_corrupt_files() {
         assert_eq!(std::fs::metadata(&p16).unwrap().len(), 48 + 17 * 17 * 17 * 2);
 
         // Wrong mesh or grid: stale.
-        let other = icosphere(3, 0.61, [0.05, 0.0, -0.1]);
+        let other = Mesh::icosphere(3, 0.61, [0.05, 0.0, -0.1]);
         let e = SdfCache::load_for(&p32, &other, &grid).unwrap_err().to_string();
         assert!(e.contains("sphere32.sdf") && e.contains("stale"), "{e}");
         let e = SdfCache::load_for(&p32, &m, &Grid::new(32, 2.1)).unwrap_err().to_string();

@@ -227,6 +227,47 @@ impl Mesh {
         (c, s)
     }
 
+    /// An icosphere: the icosahedron subdivided `levels` times (20·4^levels triangles), vertices
+    /// projected onto the sphere of radius `r` around `centre`, outward winding. For analytic
+    /// tests and benchmarks.
+    pub fn icosphere(levels: u32, r: f32, centre: [f32; 3]) -> Mesh {
+        let t = (1.0 + 5f32.sqrt()) / 2.0;
+        let mut pos: Vec<[f32; 3]> = vec![
+            [-1., t, 0.], [1., t, 0.], [-1., -t, 0.], [1., -t, 0.], [0., -1., t], [0., 1., t],
+            [0., -1., -t], [0., 1., -t], [t, 0., -1.], [t, 0., 1.], [-t, 0., -1.], [-t, 0., 1.],
+        ];
+        let mut tris: Vec<[u32; 3]> = vec![
+            [0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6],
+            [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10],
+            [8, 6, 7], [9, 8, 1],
+        ];
+        let unit = |p: [f32; 3]| {
+            let l = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+            p.map(|x| x / l)
+        };
+        for p in &mut pos {
+            *p = unit(*p);
+        }
+        for _ in 0..levels {
+            let mut mid = std::collections::HashMap::new();
+            let mut next = Vec::new();
+            for [a, b, c] in tris {
+                let mut m = |i: u32, j: u32| {
+                    *mid.entry((i.min(j), i.max(j))).or_insert_with(|| {
+                        let (p, q) = (pos[i as usize], pos[j as usize]);
+                        pos.push(unit([p[0] + q[0], p[1] + q[1], p[2] + q[2]]));
+                        pos.len() as u32 - 1
+                    })
+                };
+                let (ab, bc, ca) = (m(a, b), m(b, c), m(c, a));
+                next.extend([[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]);
+            }
+            tris = next;
+        }
+        let positions = pos.iter().map(|p| [0, 1, 2].map(|k| p[k] * r + centre[k])).collect();
+        Mesh { positions, triangles: tris, ..Default::default() }
+    }
+
     /// Flips every triangle's orientation.
     pub fn reverse_winding(&mut self) {
         for t in &mut self.triangles {
