@@ -18,6 +18,19 @@ pub trait Backward: Send + Sync {
     fn name(&self) -> &'static str;
 }
 
+/// The gradient of an op whose output changes like its one input (dy/dx = 1): gy passes
+/// through. `0` names the op.
+pub struct PassThrough(pub &'static str);
+
+impl Backward for PassThrough {
+    fn backward(&self, gy: &Tensor, _needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        Ok(vec![Some(gy.clone())])
+    }
+    fn name(&self) -> &'static str {
+        self.0
+    }
+}
+
 struct Entry {
     out: u64,
     inputs: Vec<Option<u64>>,

@@ -3,7 +3,7 @@
 //! broadcast gradients back to each input's shape.
 
 use super::strided::{check_rank, check_u32, coalesce, contiguous, pack, MAX_RANK};
-use crate::autodiff::{record, Backward};
+use crate::autodiff::{record, Backward, PassThrough};
 use crate::gpu::{grid_1d, Kernel, Shader};
 use crate::tensor::{DType, Shape, Tensor};
 use crate::{Error, Result};
@@ -225,24 +225,13 @@ fn scalar_op(op: &'static str, code: u32, x: &Tensor, s: f32) -> Result<Tensor> 
 /// x + s.
 pub fn add_scalar(x: &Tensor, s: f32) -> Result<Tensor> {
     let y = scalar_op("add_scalar", OP_ADD_SCALAR, x, s)?;
-    Ok(record(&[x], y, || Box::new(AddScalarBwd)))
+    Ok(record(&[x], y, || Box::new(PassThrough("add_scalar"))))
 }
 
 /// x · s.
 pub fn mul_scalar(x: &Tensor, s: f32) -> Result<Tensor> {
     let y = scalar_op("mul_scalar", OP_MUL_SCALAR, x, s)?;
     Ok(record(&[x], y, || Box::new(MulScalarBwd { s })))
-}
-
-struct AddScalarBwd;
-
-impl Backward for AddScalarBwd {
-    fn backward(&self, gy: &Tensor, _needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
-        Ok(vec![Some(gy.clone())])
-    }
-    fn name(&self) -> &'static str {
-        "add_scalar"
-    }
 }
 
 struct MulScalarBwd {

@@ -4,7 +4,7 @@
 
 use super::binary::{broadcast_strides, check_reducible, sum_to_shape};
 use super::strided::{check_rank, check_u32, coalesce, contiguous, pack, MAX_RANK};
-use crate::autodiff::{record, Backward};
+use crate::autodiff::{record, Backward, PassThrough};
 use crate::gpu::{grid_1d, Kernel, Shader};
 use crate::tensor::{DType, Shape, Tensor};
 use crate::{Error, Result};
@@ -144,18 +144,7 @@ pub fn copy(x: &Tensor) -> Result<Tensor> {
     let out = Tensor::empty(x.ctx(), x.shape().clone(), x.dtype())?;
     let s = contiguous(x.dims());
     launch("copy", x, 0, &s, &out, 0, &s, x.dims(), false)?;
-    Ok(record(&[x], out, || Box::new(CopyBwd)))
-}
-
-struct CopyBwd;
-
-impl Backward for CopyBwd {
-    fn backward(&self, gy: &Tensor, _needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
-        Ok(vec![Some(gy.clone())])
-    }
-    fn name(&self) -> &'static str {
-        "copy"
-    }
+    Ok(record(&[x], out, || Box::new(PassThrough("copy"))))
 }
 
 /// out[i_0, .., i_{r-1}] = x[.., i_k at position dims[k], ..]: output dim k is input dim
