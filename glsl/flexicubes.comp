@@ -1,4 +1,5 @@
 #version 460
+//! variant fc_occ PASS_OCC
 //! variant fc_classify PASS_CLASSIFY
 //! variant fc_compact PASS_COMPACT
 //! variant fc_count PASS_COUNT
@@ -10,6 +11,12 @@
 // with fixed weights; mode 0 inference split, mode 1 training split) and marching cubes (mode 2).
 // Grid: n cubes per side, vertex (i/n - 0.5)*scale, flat index (ix*(n+1) + iy)*(n+1) + iz.
 // Corner k = (k&1, k>>1&1, k>>2&1); occupied (inside) when sdf < 0. Tables: flexicubes_tables.rs.
+//
+// Occupancy is bit-packed along z: `occ` holds bit (z & 31) of word (x·R + y)·W + z/32 for every
+// grid vertex (R = n + 1, W = ⌈R/32⌉), so the grid is read once (PASS_OCC) and every later
+// corner test is a bit of a word. `smask` holds the surface-cube bits in the same layout over
+// cubes (n·n columns of CW = ⌈n/32⌉ words) and `cnt` their exclusive prefix sum of popcounts:
+// cube → compact index is cnt[word] + popcount of the lower bits, with no n³ array anywhere.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 
@@ -19,7 +26,9 @@ layout(local_size_x_id = 0) in;
 layout(push_constant, scalar) uniform Push {
     F32Buf sdf;
     U32Buf tab;
-    U32Buf offs;    // [n^3]: surface flag, then (scanned in place) cube -> compact index
+    U32Buf occ;     // [R*R*W] inside bits of the grid vertices
+    U32Buf smask;   // [n*n*CW] surface-cube bits
+    U32Buf cnt;     // [n*n*CW] popcount of smask, then (scanned in place) first compact index
     U32Buf counts;  // [0] surface cubes M, [1] vertices, [2] quads (dmc) / triangles (mc)
     U32Buf list;    // [cap_m] compact index -> cube id
     U32Buf cfg;     // [cap_m] table entry of each surface cube
@@ -52,9 +61,25 @@ uint nib(uint64_t t, uint i) { return uint(t >> (4u * i)) & 15u; }
 uint R() { return p.n + 1u; }
 uint vid(uvec3 v) { return (v.x * R() + v.y) * R() + v.z; }
 float S(uvec3 v) { return p.sdf.v[vid(v)]; }
-bool inside(uvec3 v) { return S(v) < 0.0; }
+uint VW() { return (R() + 31u) >> 5; }  // occupancy words per vertex column
+uint CW() { return (p.n + 31u) >> 5; }  // surface words per cube column
+uint occ_base(uint x, uint y) { return (x * R() + y) * VW(); }
+bool inside(uvec3 v) { return ((p.occ.v[occ_base(v.x, v.y) + (v.z >> 5)] >> (v.z & 31u)) & 1u) != 0u; }
 uvec3 corner(uint k) { return uvec3(k & 1u, (k >> 1) & 1u, (k >> 2) & 1u); }
-uint cube_id(uvec3 c) { return (c.x * p.n + c.y) * p.n + c.z; }
+// Inside bits of vertices z and z + 1 of column (x, y), as bits 0 and 1.
+uint occ_pair(uint x, uint y, uint z) {
+    uint b = occ_base(x, y) + (z >> 5);
+    uint w0 = p.occ.v[b];
+    uint s = z & 31u;
+    uint hi = s == 31u ? (p.occ.v[b + 1u] & 1u) : ((w0 >> (s + 1u)) & 1u);
+    return ((w0 >> s) & 1u) | (hi << 1);
+}
+uint cube_word(uvec3 c) { return (c.x * p.n + c.y) * CW() + (c.z >> 5); }
+// Compact index of surface cube c.
+uint cube_index(uvec3 c) {
+    uint wi = cube_word(c);
+    return p.cnt.v[wi] + bitCount(p.smask.v[wi] & ((1u << (c.z & 31u)) - 1u));
+}
 // The compact list stores cubes as x << 20 | y << 10 | z (no integer division on the way back).
 uint pack_xyz(uvec3 c) { return (c.x << 20) | (c.y << 10) | c.z; }
 uvec3 unpack_xyz(uint v) { return uvec3(v >> 20, (v >> 10) & 1023u, v & 1023u); }
@@ -66,8 +91,9 @@ uint lo_corner(uint e) { return min(EA(e), EB(e)); }
 
 uint case_of(uvec3 c) {
     uint cs = 0u;
-    for (uint k = 0u; k < 8u; k++) {
-        if (inside(c + corner(k))) cs |= 1u << k;
+    for (uint k = 0u; k < 4u; k++) {
+        uint pr = occ_pair(c.x + (k & 1u), c.y + (k >> 1), c.z);
+        cs |= ((pr & 1u) << k) | ((pr >> 1) << (k + 4u));
     }
     return cs;
 }
@@ -140,14 +166,14 @@ uint mc_vertex(uvec3 c, uint e) {
     o[u] = g[u] >= 1u ? g[u] - 1u : 0u;
     o[w] = g[w] >= 1u ? g[w] - 1u : 0u;
     uint le = AXIS_EDGE(a * 4u + (g[u] - o[u]) + 2u * (g[w] - o[w]));
-    uint oc = p.offs.v[cube_id(o)];
+    uint oc = cube_index(o);
     uint mask = mc_owned(o, case_of(o));
     return p.voff.v[oc] + bitCount(mask & ((1u << le) - 1u));
 }
 
 // DMC: the dual vertex of cube cc that serves its local edge le.
 uint dmc_vertex(uvec3 cc, uint le) {
-    uint ci = p.offs.v[cube_id(cc)];
+    uint ci = cube_index(cc);
     return p.voff.v[ci] + group_of(p.cfg.v[ci], le);
 }
 
@@ -170,22 +196,108 @@ void store_tri(uint t, uint a, uint b, uint c) {
     }
 }
 
-void main() {
-#if defined(PASS_CLASSIFY) || defined(PASS_COMPACT)
-    // 3-D dispatch: x covers iz in groups of WG, y = iy, z = ix.
-    uvec3 cx = uvec3(gl_WorkGroupID.z, gl_WorkGroupID.y, gl_WorkGroupID.x * WG + gl_LocalInvocationID.x);
-    if (cx.z >= p.n) return;
-    uint c = cube_id(cx);
-    uint cs = case_of(cx);
-    bool surf = cs != 0u && cs != 255u;
-#if defined(PASS_CLASSIFY)
-    p.offs.v[c] = surf ? 1u : 0u;
-#else
-    if (surf) {
-        uint i = p.offs.v[c];
-        if (i < p.cap_m) p.list.v[i] = pack_xyz(cx);
+#if defined(PASS_BWD_SDF)
+    // dL/ds at one grid vertex: over its (up to 6) surface edges, through the crossing
+    // u = x0 + h*s0/(s0 - s1) along the edge axis (du/ds0 = -h*s1/d^2, du/ds1 = h*s0/d^2,
+    // d = s0 - s1), and through the 1/|group| mean of every dual vertex using that edge.
+float grad_at(uvec3 x) {
+    float sx = S(x);
+    bool inx = sx < 0.0;
+    float h = p.scale / float(p.n);
+    float grad = 0.0;
+    for (uint a = 0u; a < 3u; a++) {
+        for (uint side = 0u; side < 2u; side++) {
+            if (side == 0u && x[a] == 0u) continue;
+            if (side == 1u && x[a] == p.n) continue;
+            uvec3 y = x;
+            y[a] = side == 1u ? x[a] + 1u : x[a] - 1u;
+            float sy = S(y);
+            if ((sy < 0.0) == inx) continue;
+            uvec3 g = side == 1u ? x : y;       // low end of the grid edge
+            float s0 = side == 1u ? sx : sy;
+            float s1 = side == 1u ? sy : sx;
+            float d = s0 - s1;
+            float du = side == 1u ? (-h * s1 / (d * d)) : (h * s0 / (d * d));
+            uint u = axis_u(a), w = axis_w(a);
+            if (p.mode == 2u) {
+                uvec3 o = g;
+                o[u] = g[u] >= 1u ? g[u] - 1u : 0u;
+                o[w] = g[w] >= 1u ? g[w] - 1u : 0u;
+                uint le = AXIS_EDGE(a * 4u + (g[u] - o[u]) + 2u * (g[w] - o[w]));
+                grad += p.verts.v[3u * mc_vertex(o, le) + a] * du;
+            } else {
+                for (uint j = 0u; j < 4u; j++) {
+                    uint dU = j >> 1, dW = j & 1u;
+                    if (g[u] + dU < 1u || g[u] + dU > p.n || g[w] + dW < 1u || g[w] + dW > p.n) continue;
+                    uvec3 cc = g;
+                    cc[u] = g[u] + dU - 1u;
+                    cc[w] = g[w] + dW - 1u;
+                    if (cc[a] >= p.n) continue;
+                    uint le = AXIS_EDGE(a * 4u + (1u - dU) + 2u * (1u - dW));
+                    uint ci = cube_index(cc);
+                    uint en = p.cfg.v[ci];
+                    uint gr = group_of(en, le);
+                    uint v = p.voff.v[ci] + gr;
+                    grad += p.verts.v[3u * v + a] * du / float(loop_len(en, gr));
+                }
+            }
+        }
     }
+    return grad;
+}
 #endif
+
+void main() {
+#if defined(PASS_OCC)
+    // One lane per occupancy word: 32 consecutive z of one vertex column.
+    uint id = linear_id(WG);
+    uint r = R(), vw = VW();
+    if (id >= r * r * vw) return;
+    uint col = id / vw, w = id % vw;
+    uint base = col * r + 32u * w;
+    uint len = min(32u, r - 32u * w);
+    uint bits = 0u;
+    for (uint k = 0u; k < len; k++) {
+        if (p.sdf.v[base + k] < 0.0) bits |= 1u << k;
+    }
+    p.occ.v[id] = bits;
+#elif defined(PASS_CLASSIFY)
+    // One lane per surface word: cubes z = 32w .. 32w+31 of column (x, y) from the 4 vertex
+    // columns around it. A cube is on the surface when its 8 corners are neither all inside nor
+    // all outside.
+    uint id = linear_id(WG);
+    uint cw = CW(), vw = VW();
+    if (id >= p.n * p.n * cw) return;
+    uint col = id / cw, w = id % cw;
+    uint x = col / p.n, y = col % p.n;
+    uint all_in = ~0u, any_in = 0u;
+    for (uint k = 0u; k < 4u; k++) {
+        uint b = occ_base(x + (k & 1u), y + (k >> 1)) + w;
+        uint lo = p.occ.v[b];
+        uint nx = w + 1u < vw ? p.occ.v[b + 1u] : 0u;
+        uint hi = (lo >> 1) | (nx << 31);
+        all_in &= lo & hi;
+        any_in |= lo | hi;
+    }
+    uint left = p.n - 32u * w;
+    uint valid = left >= 32u ? ~0u : ((1u << left) - 1u);
+    uint m = any_in & ~all_in & valid;
+    p.smask.v[id] = m;
+    p.cnt.v[id] = bitCount(m);
+#elif defined(PASS_COMPACT)
+    uint id = linear_id(WG);
+    uint cw = CW();
+    if (id >= p.n * p.n * cw) return;
+    uint col = id / cw, w = id % cw;
+    uvec3 c = uvec3(col / p.n, col % p.n, 32u * w);
+    uint m = p.smask.v[id];
+    uint i = p.cnt.v[id];
+    while (m != 0u) {
+        uint b = findLSB(m);
+        m &= m - 1u;
+        if (i < p.cap_m) p.list.v[i] = pack_xyz(uvec3(c.xy, c.z + b));
+        i++;
+    }
 #elif defined(PASS_COUNT)
     uint m = surface_cubes();
     for (uint i = linear_id(WG); i < p.cap_m; i += stride()) {
@@ -308,7 +420,7 @@ void main() {
                 uint a = edge_axis(e);
                 uvec3 o = c + corner(lo_corner(e));
                 if (o[axis_u(a)] >= 1u && o[axis_u(a)] < p.n && o[axis_w(a)] >= 1u && o[axis_w(a)] < p.n) {
-                    uint oi = p.offs.v[cube_id(o)];
+                    uint oi = cube_index(o);
                     uint q = p.qoff.v[oi] + bitCount(quad_mask(o) & ((1u << a) - 1u));
                     acc += 0.25 * load_vert(nv + q);
                 }
@@ -320,55 +432,26 @@ void main() {
         }
     }
 #elif defined(PASS_BWD_SDF)
-    // dL/ds at one grid vertex: over its (up to 6) surface edges, through the crossing
-    // u = x0 + h*s0/(s0 - s1) along the edge axis (du/ds0 = -h*s1/d^2, du/ds1 = h*s0/d^2,
-    // d = s0 - s1), and through the 1/|group| mean of every dual vertex using that edge.
-    uint r = R();
-    uvec3 x = uvec3(gl_WorkGroupID.z, gl_WorkGroupID.y, gl_WorkGroupID.x * WG + gl_LocalInvocationID.x);
-    if (x.z >= r) return;
-    uint id = vid(x);
-    float sx = S(x);
-    bool inx = sx < 0.0;
-    float h = p.scale / float(p.n);
-    float grad = 0.0;
-    for (uint a = 0u; a < 3u; a++) {
-        for (uint side = 0u; side < 2u; side++) {
-            if (side == 0u && x[a] == 0u) continue;
-            if (side == 1u && x[a] == p.n) continue;
-            uvec3 y = x;
-            y[a] = side == 1u ? x[a] + 1u : x[a] - 1u;
-            float sy = S(y);
-            if ((sy < 0.0) == inx) continue;
-            uvec3 g = side == 1u ? x : y;       // low end of the grid edge
-            float s0 = side == 1u ? sx : sy;
-            float s1 = side == 1u ? sy : sx;
-            float d = s0 - s1;
-            float du = side == 1u ? (-h * s1 / (d * d)) : (h * s0 / (d * d));
-            uint u = axis_u(a), w = axis_w(a);
-            if (p.mode == 2u) {
-                uvec3 o = g;
-                o[u] = g[u] >= 1u ? g[u] - 1u : 0u;
-                o[w] = g[w] >= 1u ? g[w] - 1u : 0u;
-                uint le = AXIS_EDGE(a * 4u + (g[u] - o[u]) + 2u * (g[w] - o[w]));
-                grad += p.verts.v[3u * mc_vertex(o, le) + a] * du;
-            } else {
-                for (uint j = 0u; j < 4u; j++) {
-                    uint dU = j >> 1, dW = j & 1u;
-                    if (g[u] + dU < 1u || g[u] + dU > p.n || g[w] + dW < 1u || g[w] + dW > p.n) continue;
-                    uvec3 cc = g;
-                    cc[u] = g[u] + dU - 1u;
-                    cc[w] = g[w] + dW - 1u;
-                    if (cc[a] >= p.n) continue;
-                    uint le = AXIS_EDGE(a * 4u + (1u - dU) + 2u * (1u - dW));
-                    uint ci = p.offs.v[cube_id(cc)];
-                    uint en = p.cfg.v[ci];
-                    uint gr = group_of(en, le);
-                    uint v = p.voff.v[ci] + gr;
-                    grad += p.verts.v[3u * v + a] * du / float(loop_len(en, gr));
-                }
-            }
-        }
+    // One lane per occupancy word (32 vertices along z). Only vertices with a neighbour of the
+    // other sign can touch a surface edge; the word-wide test below is a superset of those
+    // (missing neighbours count as unchanged or as outside), and the rest get 0 without loads.
+    uint id = linear_id(WG);
+    uint r = R(), vw = VW();
+    if (id >= r * r * vw) return;
+    uint col = id / vw, w = id % vw;
+    uint x = col / r, y = col % r;
+    uint A = p.occ.v[id];
+    uint prev = w > 0u ? p.occ.v[id - 1u] : 0u;
+    uint next = w + 1u < vw ? p.occ.v[id + 1u] : 0u;
+    uint e = (A ^ ((A << 1) | (prev >> 31))) | (A ^ ((A >> 1) | (next << 31)));
+    if (x > 0u) e |= A ^ p.occ.v[occ_base(x - 1u, y) + w];
+    if (x + 1u < r) e |= A ^ p.occ.v[occ_base(x + 1u, y) + w];
+    if (y > 0u) e |= A ^ p.occ.v[occ_base(x, y - 1u) + w];
+    if (y + 1u < r) e |= A ^ p.occ.v[occ_base(x, y + 1u) + w];
+    uint base = col * r + 32u * w;
+    uint len = min(32u, r - 32u * w);
+    for (uint k = 0u; k < len; k++) {
+        p.aux.v[base + k] = ((e >> k) & 1u) != 0u ? grad_at(uvec3(x, y, 32u * w + k)) : 0.0;
     }
-    p.aux.v[id] = grad;
 #endif
 }

@@ -280,6 +280,110 @@ fn matches_scikit_image_marching_cubes() {
     });
 }
 
+/// Sizes around the 32-bit word boundaries of the packed occupancy (R = res + 1 vertices per
+/// column, 32 per word): MC must give one vertex per sign-changing grid edge, each at one of
+/// scikit-image's crossings, and DMC a closed, consistently oriented mesh, on a noisy field with
+/// many ambiguous cubes.
+#[test]
+fn word_boundary_sizes_match_scikit_image() {
+    if let Err(why) = python_skimage() {
+        eprintln!("SKIPPED word_boundary_sizes_match_scikit_image: python3 with scikit-image is unavailable ({why}); run tools/setup.sh");
+        return;
+    }
+    gpu_test(|ctx| {
+        let dir = std::env::temp_dir().join(format!("dimer-extract-wb-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for (i, res) in [1usize, 30, 31, 32, 33, 63, 64, 65].into_iter().enumerate() {
+            let h = SCALE as f64 / res as f64;
+            let sdf = if res == 1 {
+                // One cube: corner 5 inside only.
+                (0..8).map(|k| if k == 5 { -0.3 } else { 0.4 + 0.1 * k as f32 }).collect()
+            } else {
+                small_field(res, 40 + i as u64, 0.0)
+            };
+            let path = dir.join("sdf.f32");
+            let vpath = dir.join("verts.f32");
+            std::fs::write(&path, bytemuck_bytes(&sdf)).unwrap();
+            let out = std::process::Command::new("python3")
+                .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tools/ref_marching_cubes.py"))
+                .args([path.to_str().unwrap(), &res.to_string(), &SCALE.to_string(), vpath.to_str().unwrap()])
+                .output()
+                .unwrap();
+            assert!(out.status.success(), "ref_marching_cubes.py failed: {}", String::from_utf8_lossy(&out.stderr));
+            let raw = std::fs::read(&vpath).unwrap();
+            let ref_v: Vec<[f32; 3]> = raw.chunks_exact(12).map(|c| [0, 1, 2].map(|k| f32::from_le_bytes(c[4 * k..4 * k + 4].try_into().unwrap()))).collect();
+            let mc = run(ctx, &sdf, res, Method::Mc);
+            // One MC vertex per grid edge with a sign change, counted here on the CPU.
+            let r = res + 1;
+            let at = |x: usize, y: usize, z: usize| sdf[(x * r + y) * r + z] < 0.0;
+            let mut edges = 0;
+            for x in 0..r {
+                for y in 0..r {
+                    for z in 0..r {
+                        edges += [(x + 1, y, z), (x, y + 1, z), (x, y, z + 1)]
+                            .iter()
+                            .filter(|&&(a, b, c)| a < r && b < r && c < r && at(a, b, c) != at(x, y, z))
+                            .count();
+                    }
+                }
+            }
+            assert_eq!(mc.positions.len(), edges, "res {res}: MC vertices vs sign-changing grid edges");
+            // Every one of them is one of scikit-image's crossings (Lewiner adds interior vertices
+            // for some ambiguous subcases, so only this direction is exact).
+            let hd = directed_hausdorff(&mc.positions, &ref_v, 2.0 * h);
+            assert!(hd < 1e-3 * h, "res {res}: MC vertex to skimage distance {hd}");
+            assert!(ref_v.len() >= edges, "res {res}: skimage has fewer vertices ({}) than surface edges ({edges})", ref_v.len());
+            for method in [Method::Dmc, Method::DmcTraining] {
+                let m = run(ctx, &sdf, res, method);
+                if res == 1 {
+                    // DMC quads live on grid edges shared by 4 cubes; a single cube has none.
+                    assert!(m.triangles.is_empty(), "res 1 {method:?}: a lone cube has no interior edge");
+                } else {
+                    check_closed(&format!("res {res} {method:?}"), &m);
+                    assert!(!m.triangles.is_empty(), "res {res} {method:?}: empty");
+                }
+            }
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    });
+}
+
+/// Extraction gradients at sizes whose columns straddle occupancy words, as a directional
+/// derivative over the whole grid: ⟨dL/ds, δ⟩ against (L(s + εδ) − L(s − εδ)) / 2ε for a random
+/// δ on every grid value and L = Σ w·vertices (random w), so every surface vertex is exercised.
+#[test]
+fn extraction_gradient_at_word_boundaries() {
+    gpu_test(|ctx| {
+        for res in [31usize, 32, 33] {
+            let sdf = small_field(res, 7 + res as u64, 0.02);
+            let mut rng = Rng::new(res as u64);
+            let delta = rng.vec_uniform(sdf.len(), -1.0, 1.0);
+            for method in METHODS {
+                let t = Tensor::from_f32(ctx, &sdf, [sdf.len()]).unwrap();
+                let ex = extract(&t, res, SCALE, method).unwrap();
+                let w = rng.vec_uniform(ex.num_vertices() * 3, -1.0, 1.0);
+                let wt = Tensor::from_f32(ctx, &w, [ex.num_vertices(), 3]).unwrap();
+                let g = ex.backward(&wt).unwrap().to_vec_f32().unwrap();
+                let analytic: f64 = g.iter().zip(&delta).map(|(&a, &b)| a as f64 * b as f64).sum();
+                let magnitude: f64 = g.iter().zip(&delta).map(|(&a, &b)| (a as f64 * b as f64).abs()).sum();
+                let eps = 2e-3f32;
+                let loss = |sign: f32| -> f64 {
+                    let s: Vec<f32> = sdf.iter().zip(&delta).map(|(&v, &d)| v + sign * eps * d).collect();
+                    let v = run(ctx, &s, res, method).positions;
+                    assert_eq!(v.len() * 3, w.len(), "res {res} {method:?}: the perturbation changed the topology");
+                    v.iter().flatten().zip(&w).map(|(&a, &b)| a as f64 * b as f64).sum()
+                };
+                let fd = (loss(1.0) - loss(-1.0)) / (2.0 * eps as f64);
+                // Relative to Σ|g·δ|: cancellation in the sum must not inflate the f32 noise.
+                let err = (analytic - fd).abs() / magnitude;
+                eprintln!("res {res} {method:?}: directional derivative {analytic:.6} vs finite difference {fd:.6} (rel {err:.2e})");
+                assert!(g.iter().any(|&x| x != 0.0));
+                assert!(err < 1e-2, "res {res} {method:?}: {analytic} vs {fd}");
+            }
+        }
+    });
+}
+
 fn bytemuck_bytes(v: &[f32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }

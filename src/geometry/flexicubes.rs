@@ -8,15 +8,19 @@
 //! occupied when its SDF is < 0, and faces point toward positive SDF.
 //!
 //! Pipeline, all on the GPU with one read-back of three counts at the end:
-//! 1. `fc_classify`: per cube, 1 if it has 1–7 occupied corners;
-//! 2. in-place exclusive scan (`geo_scan`): cube → compact index, total M;
-//! 3. `fc_compact`: compact list of surface cubes;
-//! 4. `fc_count`: per surface cube, its table entry (C16/C19 check against the neighbours), its
+//! 1. `fc_occ`: the grid's inside bits, packed 32 per word along z (the only pass that reads
+//!    every SDF value, once);
+//! 2. `fc_classify`: per word of 32 cubes along z, the bits of the surface cubes (1–7 occupied
+//!    corners) from four occupancy words, and their popcount;
+//! 3. in-place exclusive scan (`geo_scan`) of the popcounts, total M; a cube's compact index is
+//!    its word's offset plus the popcount of the lower bits (no n³ array);
+//! 4. `fc_compact`: compact list of surface cubes;
+//! 5. `fc_count`: per surface cube, its table entry (C16/C19 check against the neighbours), its
 //!    number of vertices and of quads (DMC) or triangles (MC); both scanned;
-//! 5. `fc_vertices`: each DMC dual vertex is the mean of its edge group's zero crossings
+//! 6. `fc_vertices`: each DMC dual vertex is the mean of its edge group's zero crossings
 //!    `(x0·s1 − x1·s0)/(s1 − s0)`; MC stores one vertex per surface grid edge (shared-edge dedup:
 //!    the lowest cube holding an edge owns its vertex);
-//! 6. `fc_faces`: DMC quads for every surface edge shared by 4 cubes, split (0,1,3),(3,1,2)
+//! 7. `fc_faces`: DMC quads for every surface edge shared by 4 cubes, split (0,1,3),(3,1,2)
 //!    (inference) or into 4 triangles around the quad centre (training); MC fans over the loops.
 //!
 //! The compact buffers are sized by a guess (a multiple of (res+1)²); when the counts read back
@@ -99,7 +103,9 @@ impl Extracted {
 struct Push {
     sdf: u64,
     tab: u64,
-    offs: u64,
+    occ: u64,
+    smask: u64,
+    cnt: u64,
     counts: u64,
     list: u64,
     cfg: u64,
@@ -133,14 +139,6 @@ const WG: u32 = 256;
 const SCAN_BLOCK: u64 = WG as u64 * 16;
 /// Work groups of the grid-stride kernels over the compact list.
 const STRIDE_GROUPS: u64 = 1024;
-
-/// Work-group size of the 3-D passes (one row of z per group, WG3 wide).
-const WG3: u32 = 64;
-
-/// Groups for a 3-D pass over `n` points per side (z in rows of WG3, then y, then x).
-fn grid_3d(n: u32) -> [u32; 3] {
-    [n.div_ceil(WG3), n, n]
-}
 
 /// In-place exclusive prefix sum of `n` u32 in `data`; the total goes to `total[slot]`.
 pub(crate) fn scan(ctx: &Context, data: &Buffer, n: u64, total: &Buffer, slot: u32) -> Result<()> {
@@ -184,7 +182,9 @@ struct State {
     ctx: Context,
     sdf: Tensor,
     tab: Tensor,
-    offs: Buffer,
+    occ: Buffer,
+    smask: Buffer,
+    cnt: Buffer,
     counts: Buffer,
     list: Buffer,
     cfg: Buffer,
@@ -205,7 +205,9 @@ impl State {
         Push {
             sdf: self.sdf.addr(),
             tab: self.tab.addr(),
-            offs: self.offs.address(),
+            occ: self.occ.address(),
+            smask: self.smask.address(),
+            cnt: self.cnt.address(),
             counts: self.counts.address(),
             list: self.list.address(),
             cfg: self.cfg.address(),
@@ -253,12 +255,21 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
     let ctx = sdf.ctx().clone();
     let tab = table_tensor(&ctx)?;
     let n3 = (res * res * res) as u64;
-    let offs = ctx.alloc(n3 * 4, "extract offs")?;
+    // Bit-packed occupancy (see glsl/flexicubes.comp): W words per vertex column, CW per cube
+    // column.
+    let (rw, cw) = ((r as u64).div_ceil(32), (res as u64).div_ceil(32));
+    let occ_words = (r * r) as u64 * rw;
+    let cube_words = (res * res) as u64 * cw;
+    let occ = ctx.alloc(occ_words * 4, "extract occupancy")?;
+    let smask = ctx.alloc(cube_words * 4, "extract surface mask")?;
+    let cnt = ctx.alloc(cube_words * 4, "extract surface offsets")?;
     let counts = ctx.alloc(16, "extract counts")?;
     let base = Push {
         sdf: sdf.addr(),
         tab: tab.addr(),
-        offs: offs.address(),
+        occ: occ.address(),
+        smask: smask.address(),
+        cnt: cnt.address(),
         counts: counts.address(),
         n: res as u32,
         scale,
@@ -266,15 +277,24 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
         ..Default::default()
     };
     ctx.dispatch(&Kernel {
-        shader: Shader::FcClassify,
-        spec: &[WG3],
+        shader: Shader::FcOcc,
+        spec: &[WG],
         push: bytemuck::bytes_of(&base),
-        groups: grid_3d(res as u32),
+        groups: grid_1d(occ_words, WG),
         reads: &[sdf.buffer()],
-        writes: &[&offs],
+        writes: &[&occ],
         flops: 0,
     })?;
-    scan(&ctx, &offs, n3, &counts, 0)?;
+    ctx.dispatch(&Kernel {
+        shader: Shader::FcClassify,
+        spec: &[WG],
+        push: bytemuck::bytes_of(&base),
+        groups: grid_1d(cube_words, WG),
+        reads: &[&occ],
+        writes: &[&smask, &cnt],
+        flops: 0,
+    })?;
+    scan(&ctx, &cnt, cube_words, &counts, 0)?;
 
     let guess = (12 * r * r).max(4096) as u64;
     let mut caps = (guess.min(n3), 0u64, 0u64);
@@ -304,10 +324,10 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
         let sg = [STRIDE_GROUPS.min(cap_m.div_ceil(WG as u64)).max(1) as u32, 1, 1];
         ctx.dispatch(&Kernel {
             shader: Shader::FcCompact,
-            spec: &[WG3],
+            spec: &[WG],
             push: pb,
-            groups: grid_3d(res as u32),
-            reads: &[sdf.buffer(), &offs],
+            groups: grid_1d(cube_words, WG),
+            reads: &[&smask, &cnt],
             writes: &[&list],
             flops: 0,
         })?;
@@ -316,7 +336,7 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
             spec: &[WG],
             push: pb,
             groups: sg,
-            reads: &[sdf.buffer(), tab.buffer(), &counts, &list],
+            reads: &[&occ, tab.buffer(), &counts, &list],
             writes: &[&cfg, &voff, &qoff],
             flops: 0,
         })?;
@@ -327,7 +347,7 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
             spec: &[WG],
             push: pb,
             groups: sg,
-            reads: &[sdf.buffer(), tab.buffer(), &counts, &list, &cfg, &voff],
+            reads: &[sdf.buffer(), &occ, tab.buffer(), &counts, &list, &cfg, &voff],
             writes: &[&verts],
             flops: 0,
         })?;
@@ -336,7 +356,7 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
             spec: &[WG],
             push: pb,
             groups: sg,
-            reads: &[sdf.buffer(), tab.buffer(), &counts, &list, &cfg, &voff, &qoff, &offs, &verts],
+            reads: &[&occ, &smask, &cnt, tab.buffer(), &counts, &list, &cfg, &voff, &qoff, &verts],
             writes: &[&faces, &verts],
             flops: 0,
         })?;
@@ -365,7 +385,9 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
             ctx: ctx.clone(),
             sdf: sdf.detach(),
             tab,
-            offs,
+            occ,
+            smask,
+            cnt,
             counts,
             list,
             cfg,
@@ -402,7 +424,7 @@ fn extract_bwd(st: &State, gy: &Tensor) -> Result<Tensor> {
             spec: &[WG],
             push: bytemuck::bytes_of(&p),
             groups: sg,
-            reads: &[st.sdf.buffer(), st.tab.buffer(), &st.counts, &st.list, &st.cfg, &st.voff, &st.qoff, &st.offs, gy.buffer()],
+            reads: &[&st.occ, &st.smask, &st.cnt, st.tab.buffer(), &st.counts, &st.list, &st.cfg, &st.voff, &st.qoff, gy.buffer()],
             writes: &[geff.buffer()],
             flops: 0,
         })?;
@@ -413,10 +435,10 @@ fn extract_bwd(st: &State, gy: &Tensor) -> Result<Tensor> {
     let p = Push { verts: geff.addr(), aux: out.addr(), ..st.push() };
     ctx.dispatch(&Kernel {
         shader: Shader::FcBwdSdf,
-        spec: &[WG3],
+        spec: &[WG],
         push: bytemuck::bytes_of(&p),
-        groups: grid_3d(r as u32),
-        reads: &[st.sdf.buffer(), st.tab.buffer(), &st.counts, &st.cfg, &st.voff, &st.offs, geff.buffer()],
+        groups: grid_1d(r * r * r.div_ceil(32), WG),
+        reads: &[st.sdf.buffer(), &st.occ, &st.smask, &st.cnt, st.tab.buffer(), &st.counts, &st.cfg, &st.voff, geff.buffer()],
         writes: &[out.buffer()],
         flops: 0,
     })?;
