@@ -21,6 +21,9 @@
 #include "common.glsl"
 
 layout(constant_id = 0) const uint WG = 256;
+// 0 DMC inference split, 1 DMC training split, 2 MC: a specialisation constant, so each pipeline
+// keeps only its own code path (llvmpipe runs both sides of a divergent-looking branch).
+layout(constant_id = 1) const uint MODE = 0;
 layout(local_size_x_id = 0) in;
 
 layout(push_constant, scalar) uniform Push {
@@ -42,7 +45,7 @@ layout(push_constant, scalar) uniform Push {
     uint cap_m;
     uint cap_v;
     uint cap_f;
-    uint mode;
+    uint pad;
 } p;
 
 // Small tables as packed nibbles (lavapipe spills dynamically indexed constant arrays to memory
@@ -171,13 +174,17 @@ uint mc_vertex(uvec3 c, uint e) {
     return p.voff.v[oc] + bitCount(mask & ((1u << le) - 1u));
 }
 
+// cfg[i] packs the table entry (bits 0-15), the DMC quad mask (16-18) and the case (24-31).
+uint entry_at(uint i) { return p.cfg.v[i] & 0xFFFFu; }
+// DMC: the dual vertex of compact cube ci that serves its local edge le.
+uint dmc_vertex_at(uint ci, uint le) { return p.voff.v[ci] + group_of(entry_at(ci), le); }
+
 // DMC: the dual vertex of cube cc that serves its local edge le.
 uint dmc_vertex(uvec3 cc, uint le) {
     uint ci = cube_index(cc);
-    return p.voff.v[ci] + group_of(p.cfg.v[ci], le);
+    return p.voff.v[ci] + group_of(entry_at(ci), le);
 }
 
-uint stride() { return gl_NumWorkGroups.x * WG; }
 uint surface_cubes() { return min(p.counts.v[0], p.cap_m); }
 
 void store_vert(uint v, vec3 x) {
@@ -219,7 +226,7 @@ float grad_at(uvec3 x) {
             float d = s0 - s1;
             float du = side == 1u ? (-h * s1 / (d * d)) : (h * s0 / (d * d));
             uint u = axis_u(a), w = axis_w(a);
-            if (p.mode == 2u) {
+            if (MODE == 2u) {
                 uvec3 o = g;
                 o[u] = g[u] >= 1u ? g[u] - 1u : 0u;
                 o[w] = g[w] >= 1u ? g[w] - 1u : 0u;
@@ -235,7 +242,7 @@ float grad_at(uvec3 x) {
                     if (cc[a] >= p.n) continue;
                     uint le = AXIS_EDGE(a * 4u + (1u - dU) + 2u * (1u - dW));
                     uint ci = cube_index(cc);
-                    uint en = p.cfg.v[ci];
+                    uint en = entry_at(ci);
                     uint gr = group_of(en, le);
                     uint v = p.voff.v[ci] + gr;
                     grad += p.verts.v[3u * v + a] * du / float(loop_len(en, gr));
@@ -300,39 +307,39 @@ void main() {
     }
 #elif defined(PASS_COUNT)
     uint m = surface_cubes();
-    for (uint i = linear_id(WG); i < p.cap_m; i += stride()) {
-        if (i >= m) {
-            p.voff.v[i] = 0u;
-            p.qoff.v[i] = 0u;
-            continue;
-        }
+    uint i = linear_id(WG);
+    if (i >= m) return;
+    {
         uvec3 c = unpack_xyz(p.list.v[i]);
         uint cs = case_of(c);
         uint en = entry_of(c, cs);
-        p.cfg.v[i] = en;
-        if (p.mode == 2u) {
+        uint qm = MODE == 2u ? 0u : quad_mask(c);
+        p.cfg.v[i] = en | (qm << 16) | (cs << 24);
+        if (MODE == 2u) {
             p.voff.v[i] = bitCount(mc_owned(c, cs));
             uint t = 0u;
             for (uint g = 0u; g < nloops(en); g++) t += loop_len(en, g) - 2u;
             p.qoff.v[i] = t;
         } else {
             p.voff.v[i] = nloops(en);
-            p.qoff.v[i] = bitCount(quad_mask(c));
+            p.qoff.v[i] = bitCount(qm);
         }
     }
 #elif defined(PASS_VERTICES)
     uint m = surface_cubes();
-    for (uint i = linear_id(WG); i < m; i += stride()) {
+    uint i = linear_id(WG);
+    if (i >= m) return;
+    {
         uvec3 c = unpack_xyz(p.list.v[i]);
         uint base = p.voff.v[i];
-        if (p.mode == 2u) {
+        if (MODE == 2u) {
             uint owned = mc_owned(c, case_of(c));
             uint k = 0u;
             for (uint e = 0u; e < 12u; e++) {
                 if (((owned >> e) & 1u) != 0u) store_vert(base + k++, crossing(c, e));
             }
         } else {
-            uint en = p.cfg.v[i];
+            uint en = entry_at(i);
             uint k = 0u;
             for (uint g = 0u; g < nloops(en); g++) {
                 uint len = loop_len(en, g);
@@ -346,10 +353,12 @@ void main() {
 #elif defined(PASS_FACES)
     uint m = surface_cubes();
     uint nv = p.counts.v[1];
-    for (uint i = linear_id(WG); i < m; i += stride()) {
+    uint i = linear_id(WG);
+    if (i >= m) return;
+    {
         uvec3 c = unpack_xyz(p.list.v[i]);
-        if (p.mode == 2u) {
-            uint en = p.cfg.v[i];
+        if (MODE == 2u) {
+            uint en = entry_at(i);
             uint t = p.qoff.v[i];
             uint k = 0u;
             for (uint g = 0u; g < nloops(en); g++) {
@@ -364,20 +373,27 @@ void main() {
                 k += len;
             }
         } else {
-            uint qm = quad_mask(c);
+            uint word = p.cfg.v[i];
+            uint qm = (word >> 16) & 7u;
             uint q = p.qoff.v[i];
-            bool in0 = inside(c);
+            bool in0 = ((word >> 24) & 1u) != 0u;
+            // The 4 cubes around the edge at corner 0 along a are c - (1 - du)·e_u - (1 - dw)·e_w.
+            // The compact list is in (x, y, z) order and all four are surface cubes, so the one
+            // below along z is the previous entry: only the x / y neighbours are looked up.
+            uint ix = (qm & 6u) != 0u ? cube_index(c - uvec3(1u, 0u, 0u)) : 0u;
+            uint iy = (qm & 5u) != 0u ? cube_index(c - uvec3(0u, 1u, 0u)) : 0u;
+            uint ixy = (qm & 4u) != 0u ? cube_index(c - uvec3(1u, 1u, 0u)) : 0u;
             for (uint a = 0u; a < 3u; a++) {
                 if (((qm >> a) & 1u) == 0u) continue;
-                uint u = axis_u(a), w = axis_w(a);
+                // Compact indices of the cubes at (du, dw) = (0,0), (0,1), (1,0), (1,1).
+                uint c00 = a == 0u ? iy - 1u : (a == 1u ? ix - 1u : ixy);
+                uint c01 = a == 0u ? iy : ix;
+                uint c10 = a == 2u ? iy : i - 1u;
                 uint qv[4];
-                for (uint j = 0u; j < 4u; j++) {
-                    uint du = j >> 1, dw = j & 1u;
-                    uvec3 cc = c;
-                    cc[u] = c[u] - 1u + du;
-                    cc[w] = c[w] - 1u + dw;
-                    qv[j] = dmc_vertex(cc, AXIS_EDGE(a * 4u + (1u - du) + 2u * (1u - dw)));
-                }
+                qv[0] = dmc_vertex_at(c00, AXIS_EDGE(a * 4u + 3u));
+                qv[1] = dmc_vertex_at(c01, AXIS_EDGE(a * 4u + 1u));
+                qv[2] = dmc_vertex_at(c10, AXIS_EDGE(a * 4u + 2u));
+                qv[3] = dmc_vertex_at(i, AXIS_EDGE(a * 4u));
                 // Cycle [c0,c1,c3,c2] turns clockwise about +a in the (u,w) plane for a = x, z
                 // and counter-clockwise for a = y; faces must point toward positive SDF, i.e.
                 // toward +a when the low end of the edge is inside.
@@ -388,7 +404,7 @@ void main() {
                 } else {
                     o = uint[4](qv[2], qv[3], qv[1], qv[0]);
                 }
-                if (p.mode == 0u) {
+                if (MODE == 0u) {
                     store_tri(2u * q, o[0], o[1], o[3]);
                     store_tri(2u * q + 1u, o[3], o[1], o[2]);
                 } else {
@@ -407,9 +423,11 @@ void main() {
     // gathers 1/4 of the centre gradient of every quad around it (one per interior edge).
     uint m = surface_cubes();
     uint nv = p.counts.v[1];
-    for (uint i = linear_id(WG); i < m; i += stride()) {
+    uint i = linear_id(WG);
+    if (i >= m) return;
+    {
         uvec3 c = unpack_xyz(p.list.v[i]);
-        uint en = p.cfg.v[i];
+        uint en = entry_at(i);
         uint k = 0u;
         for (uint g = 0u; g < nloops(en); g++) {
             uint v = p.voff.v[i] + g;
@@ -421,7 +439,7 @@ void main() {
                 uvec3 o = c + corner(lo_corner(e));
                 if (o[axis_u(a)] >= 1u && o[axis_u(a)] < p.n && o[axis_w(a)] >= 1u && o[axis_w(a)] < p.n) {
                     uint oi = cube_index(o);
-                    uint q = p.qoff.v[oi] + bitCount(quad_mask(o) & ((1u << a) - 1u));
+                    uint q = p.qoff.v[oi] + bitCount((p.cfg.v[oi] >> 16) & ((1u << a) - 1u));
                     acc += 0.25 * load_vert(nv + q);
                 }
             }

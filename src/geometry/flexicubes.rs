@@ -119,7 +119,7 @@ struct Push {
     cap_m: u32,
     cap_v: u32,
     cap_f: u32,
-    mode: u32,
+    pad: u32,
 }
 
 /// Mirrors `Push` in glsl/geo_scan.comp.
@@ -132,16 +132,15 @@ struct ScanPush {
     n: u32,
     slot: u32,
     write_total: u32,
-    pad: u32,
+    len_slot: u32,
 }
 
 const WG: u32 = 256;
 const SCAN_BLOCK: u64 = WG as u64 * 16;
-/// Work groups of the grid-stride kernels over the compact list.
-const STRIDE_GROUPS: u64 = 1024;
 
-/// In-place exclusive prefix sum of `n` u32 in `data`; the total goes to `total[slot]`.
-pub(crate) fn scan(ctx: &Context, data: &Buffer, n: u64, total: &Buffer, slot: u32) -> Result<()> {
+/// In-place exclusive prefix sum of `n` u32 in `data`; the total goes to `total[slot]`. With
+/// `len_slot = Some(k)` only the first min(n, total[k]) elements take part (k ≠ slot).
+pub(crate) fn scan(ctx: &Context, data: &Buffer, n: u64, total: &Buffer, slot: u32, len_slot: Option<u32>) -> Result<()> {
     let blocks = n.div_ceil(SCAN_BLOCK).max(1);
     let sums = ctx.alloc(blocks * 4, "scan sums")?;
     let push = ScanPush {
@@ -151,25 +150,25 @@ pub(crate) fn scan(ctx: &Context, data: &Buffer, n: u64, total: &Buffer, slot: u
         n: n as u32,
         slot,
         write_total: (blocks == 1) as u32,
-        pad: 0,
+        len_slot: len_slot.map_or(0, |k| k + 1),
     };
     ctx.dispatch(&Kernel {
         shader: Shader::GeoScanBlock,
         spec: &[WG],
         push: bytemuck::bytes_of(&push),
         groups: grid_1d(blocks * WG as u64, WG),
-        reads: &[data],
+        reads: &[data, total],
         writes: &[data, &sums, total],
         flops: 0,
     })?;
     if blocks > 1 {
-        scan(ctx, &sums, blocks, total, slot)?;
+        scan(ctx, &sums, blocks, total, slot, None)?;
         ctx.dispatch(&Kernel {
             shader: Shader::GeoScanAdd,
             spec: &[WG],
             push: bytemuck::bytes_of(&push),
             groups: grid_1d(blocks * WG as u64, WG),
-            reads: &[data, &sums],
+            reads: &[data, &sums, total],
             writes: &[data],
             flops: 0,
         })?;
@@ -216,7 +215,6 @@ impl State {
             n: self.res,
             scale: self.scale,
             cap_m: self.cap_m,
-            mode: self.method.mode(),
             ..Default::default()
         }
     }
@@ -273,7 +271,6 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
         counts: counts.address(),
         n: res as u32,
         scale,
-        mode: method.mode(),
         ..Default::default()
     };
     ctx.dispatch(&Kernel {
@@ -294,7 +291,7 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
         writes: &[&smask, &cnt],
         flops: 0,
     })?;
-    scan(&ctx, &cnt, cube_words, &counts, 0)?;
+    scan(&ctx, &cnt, cube_words, &counts, 0, None)?;
 
     let guess = (12 * r * r).max(4096) as u64;
     let mut caps = (guess.min(n3), 0u64, 0u64);
@@ -321,10 +318,10 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
             ..base
         };
         let pb = bytemuck::bytes_of(&p);
-        let sg = [STRIDE_GROUPS.min(cap_m.div_ceil(WG as u64)).max(1) as u32, 1, 1];
+        let sg = grid_1d(cap_m, WG);
         ctx.dispatch(&Kernel {
             shader: Shader::FcCompact,
-            spec: &[WG],
+            spec: &[WG, method.mode()],
             push: pb,
             groups: grid_1d(cube_words, WG),
             reads: &[&smask, &cnt],
@@ -333,18 +330,19 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
         })?;
         ctx.dispatch(&Kernel {
             shader: Shader::FcCount,
-            spec: &[WG],
+            spec: &[WG, method.mode()],
             push: pb,
             groups: sg,
             reads: &[&occ, tab.buffer(), &counts, &list],
             writes: &[&cfg, &voff, &qoff],
             flops: 0,
         })?;
-        scan(&ctx, &voff, cap_m, &counts, 1)?;
-        scan(&ctx, &qoff, cap_m, &counts, 2)?;
+        // Only the M surface cubes take part (M stays on the GPU in counts[0]).
+        scan(&ctx, &voff, cap_m, &counts, 1, Some(0))?;
+        scan(&ctx, &qoff, cap_m, &counts, 2, Some(0))?;
         ctx.dispatch(&Kernel {
             shader: Shader::FcVertices,
-            spec: &[WG],
+            spec: &[WG, method.mode()],
             push: pb,
             groups: sg,
             reads: &[sdf.buffer(), &occ, tab.buffer(), &counts, &list, &cfg, &voff],
@@ -353,7 +351,7 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
         })?;
         ctx.dispatch(&Kernel {
             shader: Shader::FcFaces,
-            spec: &[WG],
+            spec: &[WG, method.mode()],
             push: pb,
             groups: sg,
             reads: &[&occ, &smask, &cnt, tab.buffer(), &counts, &list, &cfg, &voff, &qoff, &verts],
@@ -415,13 +413,13 @@ fn extract_bwd(st: &State, gy: &Tensor) -> Result<Tensor> {
     let ctx = &st.ctx;
     let r = st.res as u64 + 1;
     let out = Tensor::empty(ctx, st.sdf.shape().clone(), DType::F32)?;
-    let sg = [STRIDE_GROUPS.min((st.m as u64).div_ceil(WG as u64)).max(1) as u32, 1, 1];
+    let sg = grid_1d(st.m as u64, WG);
     let geff = if st.method == Method::DmcTraining {
         let geff = Tensor::empty(ctx, [st.nv as usize, 3], DType::F32)?;
         let p = Push { verts: gy.addr(), aux: geff.addr(), ..st.push() };
         ctx.dispatch(&Kernel {
             shader: Shader::FcBwdCentre,
-            spec: &[WG],
+            spec: &[WG, st.method.mode()],
             push: bytemuck::bytes_of(&p),
             groups: sg,
             reads: &[&st.occ, &st.smask, &st.cnt, st.tab.buffer(), &st.counts, &st.list, &st.cfg, &st.voff, &st.qoff, gy.buffer()],
@@ -435,7 +433,7 @@ fn extract_bwd(st: &State, gy: &Tensor) -> Result<Tensor> {
     let p = Push { verts: geff.addr(), aux: out.addr(), ..st.push() };
     ctx.dispatch(&Kernel {
         shader: Shader::FcBwdSdf,
-        spec: &[WG],
+        spec: &[WG, st.method.mode()],
         push: bytemuck::bytes_of(&p),
         groups: grid_1d(r * r * r.div_ceil(32), WG),
         reads: &[st.sdf.buffer(), &st.occ, &st.smask, &st.cnt, st.tab.buffer(), &st.counts, &st.cfg, &st.voff, geff.buffer()],

@@ -265,6 +265,15 @@ impl Context {
         self.shared.profiler.as_ref().map(|p| p.lock().unwrap().report())
     }
 
+    /// Forgets the profile so far (after a warm-up, whose first dispatches include lavapipe's
+    /// lazy shader compilation).
+    pub fn profile_reset(&self) {
+        let _ = self.sync();
+        if let Some(p) = self.shared.profiler.as_ref() {
+            p.lock().unwrap().clear();
+        }
+    }
+
     /// Persists the VkPipelineCache now (it is also saved when the last Context clone drops).
     pub fn save_pipeline_cache(&self) {
         self.shared.pipelines.lock().unwrap().save(&self.shared.device);

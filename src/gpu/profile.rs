@@ -16,6 +16,10 @@ impl Profiler {
         e.2 += flops;
     }
 
+    pub(crate) fn clear(&mut self) {
+        self.rows.clear();
+    }
+
     pub(crate) fn has_rows(&self) -> bool {
         !self.rows.is_empty()
     }
