@@ -122,6 +122,16 @@ uint entry_of(uvec3 c, uint cs) {
 }
 
 uint W(uint entry, uint k) { return p.tab.v[256u + entry * 8u + k]; }
+// The five words of a table entry, loaded once where a pass walks its loops.
+struct Ent { uint w0; uint g0; uint g1; uint l0; uint l1; };
+Ent ent(uint entry) {
+    uint b = 256u + entry * 8u;
+    return Ent(p.tab.v[b], p.tab.v[b + 1u], p.tab.v[b + 2u], p.tab.v[b + 3u], p.tab.v[b + 4u]);
+}
+uint nloops(Ent E) { return E.w0 & 15u; }
+uint loop_len(Ent E, uint g) { return (E.w0 >> (4u + 4u * g)) & 15u; }
+uint group_of(Ent E, uint e) { return ((e < 8u ? E.g0 : E.g1) >> (4u * (e & 7u))) & 15u; }
+uint loop_edge(Ent E, uint k) { return ((k < 8u ? E.l0 : E.l1) >> (4u * (k & 7u))) & 15u; }
 uint nloops(uint entry) { return W(entry, 0u) & 15u; }
 uint loop_len(uint entry, uint g) { return (W(entry, 0u) >> (4u + 4u * g)) & 15u; }
 uint group_of(uint entry, uint e) { return (W(entry, e < 8u ? 1u : 2u) >> (4u * (e & 7u))) & 15u; }
@@ -135,14 +145,12 @@ vec3 crossing(uvec3 c, uint e) {
     return x0 + (x1 - x0) * (s0 / (s0 - s1));
 }
 
-// DMC quads owned by cube c: the surface edges at its corner 0 (bit a = axis a) shared by 4 cubes.
-uint quad_mask(uvec3 c) {
+// DMC quads owned by cube c (case cs): the surface edges at its corner 0 (bit a = axis a)
+// shared by 4 cubes. The far end of the edge along a is corner 1 << a.
+uint quad_mask(uvec3 c, uint cs) {
     uint m = 0u;
-    bool in0 = inside(c);
     for (uint a = 0u; a < 3u; a++) {
-        uvec3 o = c;
-        o[a] += 1u;
-        if (c[axis_u(a)] >= 1u && c[axis_w(a)] >= 1u && inside(o) != in0) m |= 1u << a;
+        if (c[axis_u(a)] >= 1u && c[axis_w(a)] >= 1u && ((cs ^ (cs >> (1u << a))) & 1u) != 0u) m |= 1u << a;
     }
     return m;
 }
@@ -313,12 +321,13 @@ void main() {
         uvec3 c = unpack_xyz(p.list.v[i]);
         uint cs = case_of(c);
         uint en = entry_of(c, cs);
-        uint qm = MODE == 2u ? 0u : quad_mask(c);
+        uint qm = MODE == 2u ? 0u : quad_mask(c, cs);
         p.cfg.v[i] = en | (qm << 16) | (cs << 24);
         if (MODE == 2u) {
             p.voff.v[i] = bitCount(mc_owned(c, cs));
             uint t = 0u;
-            for (uint g = 0u; g < nloops(en); g++) t += loop_len(en, g) - 2u;
+            uint w0 = W(en, 0u);
+            for (uint g = 0u; g < (w0 & 15u); g++) t += ((w0 >> (4u + 4u * g)) & 15u) - 2u;
             p.qoff.v[i] = t;
         } else {
             p.voff.v[i] = nloops(en);
@@ -339,12 +348,12 @@ void main() {
                 if (((owned >> e) & 1u) != 0u) store_vert(base + k++, crossing(c, e));
             }
         } else {
-            uint en = entry_at(i);
+            Ent E = ent(entry_at(i));
             uint k = 0u;
-            for (uint g = 0u; g < nloops(en); g++) {
-                uint len = loop_len(en, g);
+            for (uint g = 0u; g < nloops(E); g++) {
+                uint len = loop_len(E, g);
                 vec3 acc = vec3(0.0);
-                for (uint j = 0u; j < len; j++) acc += crossing(c, loop_edge(en, k + j));
+                for (uint j = 0u; j < len; j++) acc += crossing(c, loop_edge(E, k + j));
                 k += len;
                 store_vert(base + g, acc / float(len));
             }
@@ -358,15 +367,15 @@ void main() {
     {
         uvec3 c = unpack_xyz(p.list.v[i]);
         if (MODE == 2u) {
-            uint en = entry_at(i);
+            Ent E = ent(entry_at(i));
             uint t = p.qoff.v[i];
             uint k = 0u;
-            for (uint g = 0u; g < nloops(en); g++) {
-                uint len = loop_len(en, g);
-                uint v0 = mc_vertex(c, loop_edge(en, k));
-                uint prev = mc_vertex(c, loop_edge(en, k + 1u));
+            for (uint g = 0u; g < nloops(E); g++) {
+                uint len = loop_len(E, g);
+                uint v0 = mc_vertex(c, loop_edge(E, k));
+                uint prev = mc_vertex(c, loop_edge(E, k + 1u));
                 for (uint j = 2u; j < len; j++) {
-                    uint cur = mc_vertex(c, loop_edge(en, k + j));
+                    uint cur = mc_vertex(c, loop_edge(E, k + j));
                     store_tri(t++, v0, cur, prev);
                     prev = cur;
                 }
@@ -427,14 +436,14 @@ void main() {
     if (i >= m) return;
     {
         uvec3 c = unpack_xyz(p.list.v[i]);
-        uint en = entry_at(i);
+        Ent E = ent(entry_at(i));
         uint k = 0u;
-        for (uint g = 0u; g < nloops(en); g++) {
+        for (uint g = 0u; g < nloops(E); g++) {
             uint v = p.voff.v[i] + g;
             vec3 acc = load_vert(v);
-            uint len = loop_len(en, g);
+            uint len = loop_len(E, g);
             for (uint j = 0u; j < len; j++) {
-                uint e = loop_edge(en, k + j);
+                uint e = loop_edge(E, k + j);
                 uint a = edge_axis(e);
                 uvec3 o = c + corner(lo_corner(e));
                 if (o[axis_u(a)] >= 1u && o[axis_u(a)] < p.n && o[axis_w(a)] >= 1u && o[axis_w(a)] < p.n) {
