@@ -4,7 +4,9 @@
 //! variant fc_compact PASS_COMPACT
 //! variant fc_count PASS_COUNT
 //! variant fc_vertices PASS_VERTICES
+//! variant fc_quads PASS_QUADS
 //! variant fc_faces PASS_FACES
+//! variant fc_args PASS_ARGS
 //! variant fc_bwd_centre PASS_BWD_CENTRE
 //! variant fc_bwd_sdf PASS_BWD_SDF
 // Mesh extraction from an SDF grid (src/geometry/flexicubes.rs): dual marching cubes (FlexiCubes
@@ -39,13 +41,13 @@ layout(push_constant, scalar) uniform Push {
     U32Buf qoff;    // [cap_m] quad / triangle count, then (scanned) first one
     F32Buf verts;   // fwd: out [cap_v,3]; bwd: dL/dvertices in
     U32Buf faces;   // fwd: out [cap_f,3]
-    F32Buf aux;     // bwd_centre: out dL/d(dual vertex); bwd_sdf: out dL/dsdf
+    F32Buf aux;     // fwd DMC: quad list (u32); bwd_centre: out dL/d(dual vertex); bwd_sdf: out dL/dsdf
     uint n;
     float scale;
     uint cap_m;
     uint cap_v;
     uint cap_f;
-    uint pad;
+    uint pad;       // fc_args: which count
 } p;
 
 // Small tables as packed nibbles (lavapipe spills dynamically indexed constant arrays to memory
@@ -193,6 +195,7 @@ uint dmc_vertex(uvec3 cc, uint le) {
     return p.voff.v[ci] + group_of(entry_at(ci), le);
 }
 
+U32Buf quads() { return U32Buf(uint64_t(p.aux)); }
 uint surface_cubes() { return min(p.counts.v[0], p.cap_m); }
 
 void store_vert(uint v, vec3 x) {
@@ -360,73 +363,104 @@ void main() {
         }
     }
 #elif defined(PASS_FACES)
-    uint m = surface_cubes();
     uint nv = p.counts.v[1];
-    uint i = linear_id(WG);
-    if (i >= m) return;
-    {
+    if (MODE == 2u) {
+        // MC: one lane per surface cube, fanning its loops.
+        uint m = surface_cubes();
+        uint i = linear_id(WG);
+        if (i >= m) return;
         uvec3 c = unpack_xyz(p.list.v[i]);
-        if (MODE == 2u) {
-            Ent E = ent(entry_at(i));
-            uint t = p.qoff.v[i];
-            uint k = 0u;
-            for (uint g = 0u; g < nloops(E); g++) {
-                uint len = loop_len(E, g);
-                uint v0 = mc_vertex(c, loop_edge(E, k));
-                uint prev = mc_vertex(c, loop_edge(E, k + 1u));
-                for (uint j = 2u; j < len; j++) {
-                    uint cur = mc_vertex(c, loop_edge(E, k + j));
-                    store_tri(t++, v0, cur, prev);
-                    prev = cur;
-                }
-                k += len;
+        Ent E = ent(entry_at(i));
+        uint t = p.qoff.v[i];
+        uint k = 0u;
+        for (uint g = 0u; g < nloops(E); g++) {
+            uint len = loop_len(E, g);
+            uint v0 = mc_vertex(c, loop_edge(E, k));
+            uint prev = mc_vertex(c, loop_edge(E, k + 1u));
+            for (uint j = 2u; j < len; j++) {
+                uint cur = mc_vertex(c, loop_edge(E, k + j));
+                store_tri(t++, v0, cur, prev);
+                prev = cur;
             }
+            k += len;
+        }
+    } else {
+        // DMC: one lane per quad (PASS_QUADS listed them as cube << 2 | axis, in quad order).
+        uint nq = min(p.counts.v[2], 3u * p.cap_m);
+        uint q = linear_id(WG);
+        if (q >= nq) return;
+        uint e = quads().v[q];
+        uint i = e >> 2, a = e & 3u;
+        uvec3 c = unpack_xyz(p.list.v[i]);
+        bool in0 = ((p.cfg.v[i] >> 24) & 1u) != 0u;
+        // The 4 cubes around the edge at corner 0 along a are c - (1 - du)·e_u - (1 - dw)·e_w.
+        // The compact list is in (x, y, z) order and all four are surface cubes, so the one
+        // below along z is the previous entry: only the x / y neighbours are looked up.
+        // Compact indices of the cubes at (du, dw) = (0,0), (0,1), (1,0), (1,1):
+        uint c00, c01, c10;
+        if (a == 0u) {
+            c01 = cube_index(c - uvec3(0u, 1u, 0u));
+            c00 = c01 - 1u;
+            c10 = i - 1u;
+        } else if (a == 1u) {
+            c01 = cube_index(c - uvec3(1u, 0u, 0u));
+            c00 = c01 - 1u;
+            c10 = i - 1u;
         } else {
-            uint word = p.cfg.v[i];
-            uint qm = (word >> 16) & 7u;
-            uint q = p.qoff.v[i];
-            bool in0 = ((word >> 24) & 1u) != 0u;
-            // The 4 cubes around the edge at corner 0 along a are c - (1 - du)·e_u - (1 - dw)·e_w.
-            // The compact list is in (x, y, z) order and all four are surface cubes, so the one
-            // below along z is the previous entry: only the x / y neighbours are looked up.
-            uint ix = (qm & 6u) != 0u ? cube_index(c - uvec3(1u, 0u, 0u)) : 0u;
-            uint iy = (qm & 5u) != 0u ? cube_index(c - uvec3(0u, 1u, 0u)) : 0u;
-            uint ixy = (qm & 4u) != 0u ? cube_index(c - uvec3(1u, 1u, 0u)) : 0u;
-            for (uint a = 0u; a < 3u; a++) {
-                if (((qm >> a) & 1u) == 0u) continue;
-                // Compact indices of the cubes at (du, dw) = (0,0), (0,1), (1,0), (1,1).
-                uint c00 = a == 0u ? iy - 1u : (a == 1u ? ix - 1u : ixy);
-                uint c01 = a == 0u ? iy : ix;
-                uint c10 = a == 2u ? iy : i - 1u;
-                uint qv[4];
-                qv[0] = dmc_vertex_at(c00, AXIS_EDGE(a * 4u + 3u));
-                qv[1] = dmc_vertex_at(c01, AXIS_EDGE(a * 4u + 1u));
-                qv[2] = dmc_vertex_at(c10, AXIS_EDGE(a * 4u + 2u));
-                qv[3] = dmc_vertex_at(i, AXIS_EDGE(a * 4u));
-                // Cycle [c0,c1,c3,c2] turns clockwise about +a in the (u,w) plane for a = x, z
-                // and counter-clockwise for a = y; faces must point toward positive SDF, i.e.
-                // toward +a when the low end of the edge is inside.
-                bool cyc_pos = a == 1u;
-                uint o[4];
-                if (in0 == cyc_pos) {
-                    o = uint[4](qv[0], qv[1], qv[3], qv[2]);
-                } else {
-                    o = uint[4](qv[2], qv[3], qv[1], qv[0]);
-                }
-                if (MODE == 0u) {
-                    store_tri(2u * q, o[0], o[1], o[3]);
-                    store_tri(2u * q + 1u, o[3], o[1], o[2]);
-                } else {
-                    uint mid = nv + q;
-                    if (o[0] < p.cap_v && o[1] < p.cap_v && o[2] < p.cap_v && o[3] < p.cap_v) {
-                        store_vert(mid, 0.25 * (load_vert(o[0]) + load_vert(o[1]) + load_vert(o[2]) + load_vert(o[3])));
-                    }
-                    for (uint j = 0u; j < 4u; j++) store_tri(4u * q + j, o[j], o[(j + 1u) & 3u], mid);
-                }
-                q++;
+            c00 = cube_index(c - uvec3(1u, 1u, 0u));
+            c01 = cube_index(c - uvec3(1u, 0u, 0u));
+            c10 = cube_index(c - uvec3(0u, 1u, 0u));
+        }
+        uint qv[4];
+        qv[0] = dmc_vertex_at(c00, AXIS_EDGE(a * 4u + 3u));
+        qv[1] = dmc_vertex_at(c01, AXIS_EDGE(a * 4u + 1u));
+        qv[2] = dmc_vertex_at(c10, AXIS_EDGE(a * 4u + 2u));
+        qv[3] = dmc_vertex_at(i, AXIS_EDGE(a * 4u));
+        // Cycle [c0,c1,c3,c2] turns clockwise about +a in the (u,w) plane for a = x, z and
+        // counter-clockwise for a = y; faces must point toward positive SDF, i.e. toward +a
+        // when the low end of the edge is inside.
+        bool cyc_pos = a == 1u;
+        uint o[4];
+        if (in0 == cyc_pos) {
+            o = uint[4](qv[0], qv[1], qv[3], qv[2]);
+        } else {
+            o = uint[4](qv[2], qv[3], qv[1], qv[0]);
+        }
+        if (MODE == 0u) {
+            store_tri(2u * q, o[0], o[1], o[3]);
+            store_tri(2u * q + 1u, o[3], o[1], o[2]);
+        } else {
+            uint mid = nv + q;
+            if (o[0] < p.cap_v && o[1] < p.cap_v && o[2] < p.cap_v && o[3] < p.cap_v) {
+                store_vert(mid, 0.25 * (load_vert(o[0]) + load_vert(o[1]) + load_vert(o[2]) + load_vert(o[3])));
             }
+            store_tri(4u * q, o[0], o[1], mid);
+            store_tri(4u * q + 1u, o[1], o[2], mid);
+            store_tri(4u * q + 2u, o[2], o[3], mid);
+            store_tri(4u * q + 3u, o[3], o[0], mid);
         }
     }
+#elif defined(PASS_QUADS)
+    // DMC: the quad list, cube << 2 | axis at each quad's index.
+    uint m = surface_cubes();
+    uint i = linear_id(WG);
+    if (i >= m) return;
+    uint qm = (p.cfg.v[i] >> 16) & 7u;
+    uint q = p.qoff.v[i];
+    for (uint a = 0u; a < 3u; a++) {
+        if (((qm >> a) & 1u) != 0u) quads().v[q++] = (i << 2) | a;
+    }
+#elif defined(PASS_ARGS)
+    // Indirect dispatch arguments for a count on the GPU: pad = 0 surface cubes (counts[0]) into
+    // counts[4..6], pad = 1 quads (counts[2]) into counts[8..10], in grid_1d's layout.
+    if (linear_id(WG) != 0u) return;
+    uint v = p.pad == 0u ? surface_cubes() : min(p.counts.v[2], 3u * p.cap_m);
+    uint groups = (v + WG - 1u) / WG;
+    uint gx = min(groups, 65535u), gy = (groups + 65534u) / 65535u;
+    uint at = p.pad == 0u ? 4u : 8u;
+    p.counts.v[at] = gx;
+    p.counts.v[at + 1u] = gx == 0u ? 0u : gy;
+    p.counts.v[at + 2u] = 1u;
 #elif defined(PASS_BWD_CENTRE)
     // Training split: each quad's centre is the mean of its 4 dual vertices, so a dual vertex
     // gathers 1/4 of the centre gradient of every quad around it (one per interior edge).

@@ -261,7 +261,9 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
     let occ = ctx.alloc(occ_words * 4, "extract occupancy")?;
     let smask = ctx.alloc(cube_words * 4, "extract surface mask")?;
     let cnt = ctx.alloc(cube_words * 4, "extract surface offsets")?;
-    let counts = ctx.alloc(16, "extract counts")?;
+    // [0] surface cubes, [1] vertices, [2] quads / triangles; [4..7] and [8..11] indirect
+    // dispatch arguments over the surface cubes and over the quads (fc_args).
+    let counts = ctx.alloc(48, "extract counts")?;
     let base = Push {
         sdf: sdf.addr(),
         tab: tab.addr(),
@@ -317,48 +319,100 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
             cap_f: cap_f as u32,
             ..base
         };
+        let quads = if method == Method::Mc { None } else { Some(ctx.alloc(3 * cap_m * 4, "extract quad list")?) };
+        let p = Push { aux: quads.as_ref().map_or(0, |q| q.address()), ..p };
         let pb = bytemuck::bytes_of(&p);
-        let sg = grid_1d(cap_m, WG);
+        let mode = method.mode();
+        // The passes over surface cubes (or quads) are sized on the GPU from the counts.
+        let args = |which: u32| -> Result<()> {
+            let pa = Push { pad: which, ..p };
+            ctx.dispatch(&Kernel {
+                shader: Shader::FcArgs,
+                spec: &[WG, 0],
+                push: bytemuck::bytes_of(&pa),
+                groups: [1, 1, 1],
+                reads: &[&counts],
+                writes: &[&counts],
+                flops: 0,
+            })?;
+            Ok(())
+        };
+        const CUBE_ARGS: u64 = 16;
+        const QUAD_ARGS: u64 = 32;
+        args(0)?;
         ctx.dispatch(&Kernel {
             shader: Shader::FcCompact,
-            spec: &[WG, method.mode()],
+            spec: &[WG, 0],
             push: pb,
             groups: grid_1d(cube_words, WG),
             reads: &[&smask, &cnt],
             writes: &[&list],
             flops: 0,
         })?;
-        ctx.dispatch(&Kernel {
-            shader: Shader::FcCount,
-            spec: &[WG, method.mode()],
-            push: pb,
-            groups: sg,
-            reads: &[&occ, tab.buffer(), &counts, &list],
-            writes: &[&cfg, &voff, &qoff],
-            flops: 0,
-        })?;
+        ctx.dispatch_indirect(
+            &Kernel {
+                shader: Shader::FcCount,
+                spec: &[WG, mode],
+                push: pb,
+                groups: [0; 3],
+                reads: &[&occ, tab.buffer(), &counts, &list],
+                writes: &[&cfg, &voff, &qoff],
+                flops: 0,
+            },
+            &counts,
+            CUBE_ARGS,
+        )?;
         // Only the M surface cubes take part (M stays on the GPU in counts[0]).
         scan(&ctx, &voff, cap_m, &counts, 1, Some(0))?;
         scan(&ctx, &qoff, cap_m, &counts, 2, Some(0))?;
-        ctx.dispatch(&Kernel {
-            shader: Shader::FcVertices,
-            spec: &[WG, method.mode()],
-            push: pb,
-            groups: sg,
-            reads: &[sdf.buffer(), &occ, tab.buffer(), &counts, &list, &cfg, &voff],
-            writes: &[&verts],
-            flops: 0,
-        })?;
-        ctx.dispatch(&Kernel {
-            shader: Shader::FcFaces,
-            spec: &[WG, method.mode()],
-            push: pb,
-            groups: sg,
-            reads: &[&occ, &smask, &cnt, tab.buffer(), &counts, &list, &cfg, &voff, &qoff, &verts],
-            writes: &[&faces, &verts],
-            flops: 0,
-        })?;
-        let mut c = [0u32; 4];
+        ctx.dispatch_indirect(
+            &Kernel {
+                shader: Shader::FcVertices,
+                spec: &[WG, mode],
+                push: pb,
+                groups: [0; 3],
+                reads: &[sdf.buffer(), &occ, tab.buffer(), &counts, &list, &cfg, &voff],
+                writes: &[&verts],
+                flops: 0,
+            },
+            &counts,
+            CUBE_ARGS,
+        )?;
+        let face_args = if let Some(q) = &quads {
+            ctx.dispatch_indirect(
+                &Kernel {
+                    shader: Shader::FcQuads,
+                    spec: &[WG, mode],
+                    push: pb,
+                    groups: [0; 3],
+                    reads: &[&counts, &cfg, &qoff],
+                    writes: &[q],
+                    flops: 0,
+                },
+                &counts,
+                CUBE_ARGS,
+            )?;
+            args(1)?;
+            QUAD_ARGS
+        } else {
+            CUBE_ARGS
+        };
+        let mut face_reads: Vec<&Buffer> = vec![&occ, &smask, &cnt, tab.buffer(), &counts, &list, &cfg, &voff, &qoff, &verts];
+        face_reads.extend(quads.as_ref());
+        ctx.dispatch_indirect(
+            &Kernel {
+                shader: Shader::FcFaces,
+                spec: &[WG, mode],
+                push: pb,
+                groups: [0; 3],
+                reads: &face_reads,
+                writes: &[&faces, &verts],
+                flops: 0,
+            },
+            &counts,
+            face_args,
+        )?;
+        let mut c = [0u32; 12];
         ctx.download(&counts, bytemuck::cast_slice_mut(&mut c))?;
         let (m, nv, nq) = (c[0] as u64, c[1] as u64, c[2] as u64);
         if m > cap_m {

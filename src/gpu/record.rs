@@ -129,12 +129,15 @@ impl Recorder {
                     vk::AccessFlags::SHADER_READ
                         | vk::AccessFlags::SHADER_WRITE
                         | vk::AccessFlags::TRANSFER_READ
-                        | vk::AccessFlags::TRANSFER_WRITE,
+                        | vk::AccessFlags::TRANSFER_WRITE
+                        | vk::AccessFlags::INDIRECT_COMMAND_READ,
                 )];
             let stages = vk::PipelineStageFlags::COMPUTE_SHADER | vk::PipelineStageFlags::TRANSFER;
+            // Indirect dispatch arguments are read in DRAW_INDIRECT.
+            let dst = stages | vk::PipelineStageFlags::DRAW_INDIRECT;
             // SAFETY: recording is active.
             unsafe {
-                device.cmd_pipeline_barrier(self.cmd, stages, stages, vk::DependencyFlags::empty(), &mb, &[], &[])
+                device.cmd_pipeline_barrier(self.cmd, stages, dst, vk::DependencyFlags::empty(), &mb, &[], &[])
             };
             self.written.clear();
             self.read.clear();
@@ -257,6 +260,33 @@ impl Context {
                 sh.device.cmd_push_constants(r.cmd, layout, vk::ShaderStageFlags::COMPUTE, 0, k.push);
             }
             sh.device.cmd_dispatch(r.cmd, k.groups[0], k.groups[1], k.groups[2]);
+        }
+        r.after_command(sh, Some((k.shader, k.flops)))
+    }
+
+    /// Records a dispatch whose work-group counts are three u32 at byte `offset` of `args`,
+    /// written by an earlier kernel (so a count that lives on the GPU sizes the grid without a
+    /// read-back). `k.groups` is ignored; `args` is tracked as a read.
+    pub fn dispatch_indirect(&self, k: &Kernel<'_>, args: &Buffer, offset: u64) -> Result<(), GpuError> {
+        assert!(k.push.len() as u32 <= PUSH_BYTES, "{}: push block of {} bytes exceeds {PUSH_BYTES}", k.shader.name(), k.push.len());
+        assert!(k.push.len() % 4 == 0, "{}: push block must be a multiple of 4 bytes", k.shader.name());
+        assert!(offset % 4 == 0 && offset + 12 <= args.size(), "{}: indirect arguments out of bounds", k.shader.name());
+        let sh = &*self.shared;
+        let pipeline = sh.pipelines.lock().unwrap().get(&sh.device, k.shader, k.spec)?;
+        let layout = sh.pipelines.lock().unwrap().layout;
+        let mut r = sh.recorder.lock().unwrap();
+        r.begin(&sh.device)?;
+        let mut reads: Vec<&Buffer> = k.reads.to_vec();
+        reads.push(args);
+        r.hazard(&sh.device, &reads, k.writes);
+        // SAFETY: recording is active; pipeline and layout are alive; the push block fits; the
+        // arguments lie inside `args`, which has INDIRECT_BUFFER usage.
+        unsafe {
+            sh.device.cmd_bind_pipeline(r.cmd, vk::PipelineBindPoint::COMPUTE, pipeline);
+            if !k.push.is_empty() {
+                sh.device.cmd_push_constants(r.cmd, layout, vk::ShaderStageFlags::COMPUTE, 0, k.push);
+            }
+            sh.device.cmd_dispatch_indirect(r.cmd, args.raw(), offset);
         }
         r.after_command(sh, Some((k.shader, k.flops)))
     }
