@@ -33,7 +33,11 @@ void main() {
     uint n = p.len_slot > 0u ? min(p.n, p.total.v[p.len_slot - 1u]) : p.n;
     if (block * WG * PER >= n) {
 #if defined(PASS_BLOCK)
-        if (t == 0u) p.sums.v[block] = 0u;
+        if (t == 0u) {
+            p.sums.v[block] = 0u;
+            // An empty scan still reports its total.
+            if (p.write_total != 0u) p.total.v[p.slot] = 0u;
+        }
 #endif
         return;
     }
