@@ -63,7 +63,7 @@ uint nib(uint64_t t, uint i) { return uint(t >> (4u * i)) & 15u; }
 #define EB(e) nib(EB_P, e)
 #define AXIS_EDGE(i) nib(AE_P, i)
 
-layout(buffer_reference, scalar, buffer_reference_align = 4) buffer SdfVec4 { vec4 v; };
+layout(buffer_reference, std430, buffer_reference_align = 8) buffer SdfPair { uint64_t v; };
 uint R() { return p.n + 1u; }
 uint vid(uvec3 v) { return (v.x * R() + v.y) * R() + v.z; }
 float S(uvec3 v) { return p.sdf.v[vid(v)]; }
@@ -275,21 +275,20 @@ void main() {
     uint col = id / vw, w = id % vw;
     uint base = col * r + 32u * w;
     uint len = min(32u, r - 32u * w);
+    // Two values per 64-bit load (8-byte aligned: an odd start takes one value alone first);
+    // on llvmpipe a load costs the same per component whatever its width.
     uint bits = 0u;
-    if (len == 32u) {
-        // Four values per load (4-byte aligned vec4: scalar block layout).
-        for (uint k = 0u; k < 32u; k += 4u) {
-            vec4 v = SdfVec4(uint64_t(p.sdf) + 4ul * uint64_t(base + k)).v;
-            bits |= (v.x < 0.0 ? 1u : 0u) << k;
-            bits |= (v.y < 0.0 ? 1u : 0u) << (k + 1u);
-            bits |= (v.z < 0.0 ? 1u : 0u) << (k + 2u);
-            bits |= (v.w < 0.0 ? 1u : 0u) << (k + 3u);
-        }
-    } else {
-        for (uint k = 0u; k < len; k++) {
-            if (p.sdf.v[base + k] < 0.0) bits |= 1u << k;
-        }
+    uint k = 0u;
+    if ((base & 1u) != 0u) {
+        bits = p.sdf.v[base] < 0.0 ? 1u : 0u;
+        k = 1u;
     }
+    for (; k + 1u < len; k += 2u) {
+        uint64_t v = SdfPair(uint64_t(p.sdf) + 4ul * uint64_t(base + k)).v;
+        bits |= (uintBitsToFloat(uint(v)) < 0.0 ? 1u : 0u) << k;
+        bits |= (uintBitsToFloat(uint(v >> 32)) < 0.0 ? 1u : 0u) << (k + 1u);
+    }
+    if (k < len && p.sdf.v[base + k] < 0.0) bits |= 1u << k;
     p.occ.v[id] = bits;
 #elif defined(PASS_CLASSIFY)
     // One lane per surface word: cubes z = 32w .. 32w+31 of column (x, y) from the 4 vertex
