@@ -24,6 +24,9 @@ layout(push_constant, scalar) uniform Push {
 } p;
 
 const uint PER = 16;
+// Pairs of elements move as one 64-bit access where both are in range (a lane's PER elements
+// start 64-byte aligned): on llvmpipe an access costs the same per component whatever its width.
+layout(buffer_reference, std430, buffer_reference_align = 8) buffer U64Buf { uint64_t v[]; };
 shared uint sh[WG];
 
 void main() {
@@ -45,10 +48,18 @@ void main() {
 #if defined(PASS_BLOCK)
     uint v[PER];
     uint s = 0;
-    for (uint k = 0; k < PER; k++) {
+    U64Buf d2 = U64Buf(uint64_t(p.data));
+    for (uint k = 0; k < PER; k += 2u) {
         uint idx = base + k;
-        v[k] = idx < n ? p.data.v[idx] : 0u;
-        s += v[k];
+        if (idx + 1u < n) {
+            uint64_t x = d2.v[idx >> 1];
+            v[k] = uint(x);
+            v[k + 1u] = uint(x >> 32);
+        } else {
+            v[k] = idx < n ? p.data.v[idx] : 0u;
+            v[k + 1u] = 0u;
+        }
+        s += v[k] + v[k + 1u];
     }
     sh[t] = s;
     barrier();
@@ -59,10 +70,15 @@ void main() {
         barrier();
     }
     uint excl = sh[t] - s;
-    for (uint k = 0; k < PER; k++) {
+    for (uint k = 0; k < PER; k += 2u) {
         uint idx = base + k;
-        if (idx < n) p.data.v[idx] = excl;
-        excl += v[k];
+        uint e0 = excl, e1 = excl + v[k];
+        excl = e1 + v[k + 1u];
+        if (idx + 1u < n) {
+            d2.v[idx >> 1] = uint64_t(e0) | (uint64_t(e1) << 32);
+        } else if (idx < n) {
+            p.data.v[idx] = e0;
+        }
     }
     if (t == WG - 1) {
         p.sums.v[block] = sh[t];
@@ -70,9 +86,15 @@ void main() {
     }
 #else
     uint add = p.sums.v[block];
-    for (uint k = 0; k < PER; k++) {
+    U64Buf d2 = U64Buf(uint64_t(p.data));
+    for (uint k = 0; k < PER; k += 2u) {
         uint idx = base + k;
-        if (idx < n) p.data.v[idx] += add;
+        if (idx + 1u < n) {
+            uint64_t x = d2.v[idx >> 1];
+            d2.v[idx >> 1] = uint64_t(uint(x) + add) | (uint64_t(uint(x >> 32) + add) << 32);
+        } else if (idx < n) {
+            p.data.v[idx] += add;
+        }
     }
 #endif
 }
