@@ -33,7 +33,7 @@ layout(push_constant, scalar) uniform Push {
 
 void scan(uint a, uint b, vec3 q, inout float best, inout uint bi, inout vec3 bp) {
     for (uint j = a; j < b; ++j) {
-        vec4 r = p.pts.v[j];
+        vec4 r = load_vec4(p.pts, j);
         vec3 d = r.xyz - q;
         float d2 = dot(d, d);
         if (d2 < best) { best = d2; bi = floatBitsToUint(r.w); bp = r.xyz; }

@@ -39,13 +39,7 @@ layout(push_constant, scalar) uniform Push {
 // bvh.rs caps the depth at 30.
 const uint STACK = 32;
 
-// Node and triangle vec4s are read as two 64-bit components: on llvmpipe a load costs the same
-// per component whatever its width, so this halves the traversal's load work there.
-layout(buffer_reference, std430, buffer_reference_align = 16) buffer V64Buf { u64vec2 v[]; };
-vec4 L4(Vec4Buf b, uint i) {
-    u64vec2 x = V64Buf(uint64_t(b)).v[i];
-    return vec4(uintBitsToFloat(uint(x.x)), uintBitsToFloat(uint(x.x >> 32)), uintBitsToFloat(uint(x.y)), uintBitsToFloat(uint(x.y >> 32)));
-}
+// Node and triangle vec4s are read with load_vec4 (common.glsl: two 64-bit components).
 shared uint s_node[STACK * WG];
 shared float s_dist[STACK * WG];
 #define PUSH_ND(node, dist) { s_node[sp * WG + lid] = (node); s_dist[sp * WG + lid] = (dist); sp++; }
@@ -98,24 +92,24 @@ float unsigned_dist2(vec3 q) {
     uint lid = gl_LocalInvocationID.x;
     uint sp = 0;
     float best = 3.4e38;
-    PUSH_ND(0u, box_dist2(q, L4(p.nodes, 0).xyz, L4(p.nodes, 1).xyz));
+    PUSH_ND(0u, box_dist2(q, load_vec4(p.nodes, 0).xyz, load_vec4(p.nodes, 1).xyz));
     while (sp > 0) {
         sp--;
         if (s_dist[sp * WG + lid] >= best) continue;
         uint i = s_node[sp * WG + lid];
-        vec4 a0 = L4(p.nodes, 4 * i);
-        vec4 a1 = L4(p.nodes, 4 * i + 1);
+        vec4 a0 = load_vec4(p.nodes, 4 * i);
+        vec4 a1 = load_vec4(p.nodes, 4 * i + 1);
         uint first = floatBitsToUint(a0.w);
         uint cnt = floatBitsToUint(a1.w);
         if (cnt > 0u) {
             for (uint t = first; t < first + cnt; t++) {
-                vec3 ta = L4(p.tris, 3 * t).xyz, tb = L4(p.tris, 3 * t + 1).xyz, tc = L4(p.tris, 3 * t + 2).xyz;
+                vec3 ta = load_vec4(p.tris, 3 * t).xyz, tb = load_vec4(p.tris, 3 * t + 1).xyz, tc = load_vec4(p.tris, 3 * t + 2).xyz;
                 best = min(best, tri_dist2(q, ta, tb, tc));
             }
         } else {
             uint l = i + 1u, r = first;
-            float dl = box_dist2(q, L4(p.nodes, 4 * l).xyz, L4(p.nodes, 4 * l + 1).xyz);
-            float dr = box_dist2(q, L4(p.nodes, 4 * r).xyz, L4(p.nodes, 4 * r + 1).xyz);
+            float dl = box_dist2(q, load_vec4(p.nodes, 4 * l).xyz, load_vec4(p.nodes, 4 * l + 1).xyz);
+            float dr = box_dist2(q, load_vec4(p.nodes, 4 * r).xyz, load_vec4(p.nodes, 4 * r + 1).xyz);
             // Push the farther child first so the nearer one is visited next.
             uint nf = dl <= dr ? r : l, nn = dl <= dr ? l : r;
             float df = max(dl, dr), dn = min(dl, dr);
@@ -144,22 +138,22 @@ float winding(vec3 q) {
     while (sp > 0) {
         sp--;
         uint i = s_node[sp * WG + lid];
-        vec4 a2 = L4(p.nodes, 4 * i + 2);
+        vec4 a2 = load_vec4(p.nodes, 4 * i + 2);
         vec3 dc = a2.xyz - q;
         float d2 = dot(dc, dc);
         if (d2 > p.beta * p.beta * a2.w * a2.w) {
             // Far field: the node's triangles as one dipole, N·(c − q) / (4π |c − q|³).
-            vec3 nsum = L4(p.nodes, 4 * i + 3).xyz;
+            vec3 nsum = load_vec4(p.nodes, 4 * i + 3).xyz;
             w += dot(nsum, dc) * INV_4PI / (d2 * sqrt(d2));
             continue;
         }
-        vec4 a0 = L4(p.nodes, 4 * i);
-        vec4 a1 = L4(p.nodes, 4 * i + 1);
+        vec4 a0 = load_vec4(p.nodes, 4 * i);
+        vec4 a1 = load_vec4(p.nodes, 4 * i + 1);
         uint first = floatBitsToUint(a0.w);
         uint cnt = floatBitsToUint(a1.w);
         if (cnt > 0u) {
             for (uint t = first; t < first + cnt; t++) {
-                w += tri_winding(q, L4(p.tris, 3 * t).xyz, L4(p.tris, 3 * t + 1).xyz, L4(p.tris, 3 * t + 2).xyz);
+                w += tri_winding(q, load_vec4(p.tris, 3 * t).xyz, load_vec4(p.tris, 3 * t + 1).xyz, load_vec4(p.tris, 3 * t + 2).xyz);
             }
         } else if (sp + 2u <= STACK) {
             s_node[sp * WG + lid] = first;

@@ -21,6 +21,15 @@ layout(buffer_reference, std430, buffer_reference_align = 4) buffer TBuf { float
 #define STORE_T(b, i, x) (b).v[i] = (x)
 #endif
 
+// A vec4 read as two 64-bit components: on llvmpipe every load costs the same per component
+// whatever its width (each lane's access is a scalar loop), so this halves the load work there
+// and changes nothing on real GPUs.
+layout(buffer_reference, std430, buffer_reference_align = 16) buffer V64Buf { u64vec2 v[]; };
+vec4 load_vec4(Vec4Buf b, uint i) {
+    u64vec2 x = V64Buf(uint64_t(b)).v[i];
+    return vec4(uintBitsToFloat(uint(x.x)), uintBitsToFloat(uint(x.x >> 32)), uintBitsToFloat(uint(x.y)), uintBitsToFloat(uint(x.y >> 32)));
+}
+
 // Linear invocation index over a 2-D grid of work groups (x is capped at 65535 groups, so large
 // 1-D problems spill into y). The host side is `gpu::grid_1d`. `wg` is the work-group size
 // (pass the spec constant: lavapipe mis-evaluates gl_WorkGroupSize under local_size_x_id).
