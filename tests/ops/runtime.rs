@@ -114,3 +114,42 @@ fn profiler_reports_each_kernel() {
     assert!(report.contains("total ms"), "{report}");
     assert!(own.validation_messages().is_empty(), "{:?}", own.validation_messages());
 }
+
+/// An indirect dispatch takes its group counts from a buffer written on the GPU in the same
+/// submission (a transfer write, then a compute write), with the barrier validation expects.
+#[test]
+fn indirect_dispatch_reads_counts_written_on_the_gpu() {
+    use dimer::gpu::{Kernel, Shader};
+    #[repr(C)]
+    #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+    struct Axpy {
+        x: u64,
+        y_in: u64,
+        y: u64,
+        n: u32,
+        a: f32,
+        b: f32,
+        pad: u32,
+    }
+    let own = dimer::Context::with_options(dimer::ContextOptions { validate: true, ..Default::default() }).unwrap();
+    {
+        let c = &own;
+        let n = 5000usize;
+        let x = Tensor::from_f32(c, &vec![1.0; n], n).unwrap();
+        let y = Tensor::from_f32(c, &vec![0.0; n], n).unwrap();
+        // Group counts (3, 1, 1): the words are filled with 1 (a transfer write), then word 0
+        // becomes 3 through axpy (a compute write of the f32 whose bits are 3: y = a·1).
+        let args = c.alloc(16, "args").unwrap();
+        c.fill(&args, 1).unwrap();
+        let ones = Tensor::from_f32(c, &[1.0f32; 4], 4).unwrap();
+        let push = Axpy { x: ones.addr(), y_in: ones.addr(), y: args.address(), n: 1, a: f32::from_bits(3), b: 0.0, pad: 0 };
+        c.dispatch(&Kernel { shader: Shader::Axpy, spec: &[256], push: bytemuck::bytes_of(&push), groups: [1, 1, 1], reads: &[ones.buffer()], writes: &[&args], flops: 0 }).unwrap();
+        let push = Axpy { x: x.addr(), y_in: y.addr(), y: y.addr(), n: n as u32, a: 2.0, b: 1.0, pad: 0 };
+        c.dispatch_indirect(&Kernel { shader: Shader::Axpy, spec: &[256], push: bytemuck::bytes_of(&push), groups: [0; 3], reads: &[x.buffer(), y.buffer()], writes: &[y.buffer()], flops: 0 }, &args, 0).unwrap();
+        let out = y.to_vec_f32().unwrap();
+        let done = out.iter().take_while(|&&v| v == 2.0).count();
+        assert_eq!(done, 3 * 256, "3 groups of 256 must have run");
+        assert!(out[done..].iter().all(|&v| v == 0.0));
+    }
+    assert!(own.validation_messages().is_empty(), "{:?}", own.validation_messages());
+}
