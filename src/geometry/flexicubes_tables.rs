@@ -1,8 +1,8 @@
-//! Dual-marching-cubes case tables, derived here from first principles (not copied).
+//! Dual-marching-cubes case tables, derived here from first principles at start-up.
 //!
 //! FlexiCubes (nv-tlabs/FlexiCubes, Apache-2.0) ships `dmc_table`, `num_vd_table` and
-//! `check_table`; no copy of them was available on the build machine, so this module computes an
-//! equivalent set at start-up and documents how. Conventions are FlexiCubes' (and DiMeR's): corner
+//! `check_table`; this module computes an equivalent set and documents how, and the tests compare
+//! it with the published tables (a copy lives in tests/data/flexicubes for that purpose only). Conventions are FlexiCubes' (and DiMeR's): corner
 //! `c` sits at `(c&1, c>>1&1, c>>2&1)`, the 12 edges are [`EDGES`], and a corner is *occupied*
 //! (inside) when its SDF is < 0; `case = Σ occ_c·2^c`.
 //!
@@ -29,9 +29,12 @@
 //!    (FlexiCubes' "inverted case"), which splits the loop. Every case therefore has one variant
 //!    per subset of its flagged faces.
 //!
-//! Checked by tests: the loop-count histogram (2 cases with 0 vertices, 162 with 1, 82 with 2,
-//! 8 with 3, 2 with 4) equals FlexiCubes' `num_vd_table` histogram, and extraction of random and
-//! analytic fields gives closed, edge-manifold, outward-oriented meshes (tests/extract.rs).
+//! Checked by tests: against FlexiCubes' published `dmc_table`, `num_vd_table` and `check_table`
+//! (copied unchanged into tests/data/flexicubes with their Apache-2.0 notice), every case has the
+//! same edge groups, the same 36 cases are flagged with the same neighbour direction, and the
+//! switched resolution gives FlexiCubes' inverted case; the neighbour test the kernel uses agrees
+//! with FlexiCubes'. Extraction of random and analytic fields gives closed, edge-manifold,
+//! outward-oriented meshes (tests/extract.rs).
 //!
 //! The FlexiCubes method is © 2023 NVIDIA Corporation, Apache License 2.0
 //! (http://www.apache.org/licenses/LICENSE-2.0); this file re-derives its tables' content and
@@ -240,6 +243,98 @@ mod tests {
         assert_eq!(flagged, 36, "FlexiCubes' check_table flags 36 cases");
         assert_eq!(multi, 0);
         assert_eq!(still, 0);
+    }
+
+    /// FlexiCubes' published tables (tests/data/flexicubes, Apache-2.0, copied unchanged).
+    struct Official {
+        dmc: Vec<Vec<Vec<i64>>>,
+        check: Vec<Vec<i64>>,
+        num_vd: Vec<i64>,
+    }
+
+    fn official() -> Official {
+        let text = include_str!("../../tests/data/flexicubes/tables.json");
+        let v: serde_json::Value = serde_json::from_str(text).expect("tables.json parses");
+        let ints = |x: &serde_json::Value| -> Vec<i64> { x.as_array().unwrap().iter().map(|n| n.as_i64().unwrap()).collect() };
+        Official {
+            dmc: v["dmc_table"].as_array().unwrap().iter().map(|c| c.as_array().unwrap().iter().map(&ints).collect()).collect(),
+            check: v["check_table"].as_array().unwrap().iter().map(&ints).collect(),
+            num_vd: ints(&v["num_vd_table"]),
+        }
+    }
+
+    /// A configuration's edge groups as a sorted set of sorted edge lists.
+    fn groups_of(cfg: &Config) -> Vec<Vec<i64>> {
+        let mut g: Vec<Vec<i64>> = cfg.loops.iter().map(|l| {
+            let mut e: Vec<i64> = l.iter().map(|&x| x as i64).collect();
+            e.sort();
+            e
+        }).collect();
+        g.sort();
+        g
+    }
+
+    fn official_groups(rows: &[Vec<i64>]) -> Vec<Vec<i64>> {
+        let mut g: Vec<Vec<i64>> = rows.iter().filter(|r| r[0] >= 0).map(|r| r.iter().copied().filter(|&e| e >= 0).collect()).collect();
+        g.sort();
+        g
+    }
+
+    fn face_dir(f: usize) -> [i64; 3] {
+        let mut d = [0i64; 3];
+        d[f / 2] = if f % 2 == 1 { 1 } else { -1 };
+        d
+    }
+
+    /// The derived tables against FlexiCubes' own: same edge groups for every case, the same 36
+    /// flagged cases with the same neighbour direction, and the switched resolution equal to
+    /// FlexiCubes' inverted case.
+    #[test]
+    fn derived_tables_equal_flexicubes_tables() {
+        let o = official();
+        let t = tables();
+        for case in 0..256 {
+            let ours = &t.base[case];
+            assert_eq!(ours.loops.len() as i64, o.num_vd[case], "case {case}: num_vd");
+            let flagged = o.check[case][0] == 1;
+            if flagged {
+                assert_eq!(ours.double_faces.count_ones(), 1, "case {case}: one flagged face");
+                let f = ours.double_faces.trailing_zeros() as usize;
+                assert_eq!(face_dir(f).to_vec(), o.check[case][1..4].to_vec(), "case {case}: check direction");
+                let inv = o.check[case][4] as usize;
+                assert_eq!(groups_of(&resolve(case, 1 << f)), official_groups(&o.dmc[inv]), "case {case}: inverted case {inv}");
+            } else {
+                assert_eq!(ours.double_faces, 0, "case {case}: not flagged in check_table");
+            }
+            assert_eq!(groups_of(ours), official_groups(&o.dmc[case]), "case {case}: edge groups");
+        }
+    }
+
+    /// FlexiCubes inverts a flagged cube when the cube across its flagged face is flagged at all;
+    /// the kernel asks that the neighbour's flag point back across the same face. The two rules
+    /// agree: every flagged case that can sit across a flagged face (same 4 corners on the
+    /// shared face) is flagged toward it.
+    #[test]
+    fn neighbour_rule_matches_flexicubes() {
+        let o = official();
+        let corners = |case: usize, f: usize| -> Vec<usize> {
+            // Occupancy of the 4 corners of face f, keyed by their position within the face.
+            let a = f / 2;
+            let mut v: Vec<(usize, usize)> = (0..8).filter(|c| (c >> a) & 1 == f % 2).map(|c| (c & !(1 << a), (case >> c) & 1)).collect();
+            v.sort();
+            v.into_iter().map(|x| x.1).collect()
+        };
+        let mut pairs = 0;
+        for a in (0..256).filter(|&c| o.check[c][0] == 1) {
+            let f = tables().base[a].double_faces.trailing_zeros() as usize;
+            for b in (0..256).filter(|&c| o.check[c][0] == 1) {
+                if corners(a, f) == corners(b, f ^ 1) {
+                    pairs += 1;
+                    assert_eq!(tables().base[b].double_faces, 1 << (f ^ 1), "case {a} flagged toward face {f}; neighbour case {b} is flagged elsewhere");
+                }
+            }
+        }
+        assert!(pairs > 0);
     }
 
     #[test]
