@@ -384,6 +384,86 @@ fn extraction_gradient_at_word_boundaries() {
     });
 }
 
+/// Cyclic rotation that starts a triangle at its smallest index (orientation kept).
+fn canonical(t: [usize; 3]) -> [usize; 3] {
+    let k = (0..3).min_by_key(|&i| t[i]).unwrap();
+    [t[k], t[(k + 1) % 3], t[(k + 2) % 3]]
+}
+
+/// DMC against an independent numpy port of FlexiCubes' forward pass on FlexiCubes' published
+/// tables (tools/ref_flexicubes.py): every vertex at the same place (1e-5), and the same
+/// triangles with the same orientation, in both splits, on fields full of ambiguous cubes.
+#[test]
+fn dmc_matches_flexicubes_reference() {
+    if let Err(why) = python_skimage() {
+        eprintln!("SKIPPED dmc_matches_flexicubes_reference: python3 with numpy is unavailable ({why}); run tools/setup.sh");
+        return;
+    }
+    gpu_test(|ctx| {
+        let dir = std::env::temp_dir().join(format!("dimer-extract-fc-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut rng = Rng::new(77);
+        let fields: Vec<(&str, usize, Vec<f32>)> = vec![
+            ("noisy sphere", 20, small_field(20, 11, 0.0)),
+            ("noisy sphere", 33, small_field(33, 12, 0.0)),
+            ("uniform noise", 12, rng.vec_uniform(13 * 13 * 13, -1.0, 1.0)),
+            ("sphere", 32, field(32, |p| len3(p) - 0.7)),
+        ];
+        for (name, res, sdf) in &fields {
+            let path = dir.join("sdf.f32");
+            std::fs::write(&path, bytemuck_bytes(sdf)).unwrap();
+            for method in [Method::Dmc, Method::DmcTraining] {
+                let prefix = dir.join("ref");
+                let mut cmd = std::process::Command::new("python3");
+                cmd.arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tools/ref_flexicubes.py"))
+                    .args([path.to_str().unwrap(), &res.to_string(), &SCALE.to_string(), prefix.to_str().unwrap()]);
+                if method == Method::DmcTraining {
+                    cmd.arg("--training");
+                }
+                let out = cmd.output().unwrap();
+                assert!(out.status.success(), "ref_flexicubes.py failed: {}", String::from_utf8_lossy(&out.stderr));
+                let info = String::from_utf8_lossy(&out.stdout).trim().to_string();
+                let rv: Vec<[f64; 3]> = std::fs::read(dir.join("ref.verts.f64")).unwrap().chunks_exact(24)
+                    .map(|c| [0, 1, 2].map(|k| f64::from_le_bytes(c[8 * k..8 * k + 8].try_into().unwrap()))).collect();
+                let rf: Vec<[usize; 3]> = std::fs::read(dir.join("ref.faces.i64")).unwrap().chunks_exact(24)
+                    .map(|c| [0, 1, 2].map(|k| i64::from_le_bytes(c[8 * k..8 * k + 8].try_into().unwrap()) as usize)).collect();
+                let m = run(ctx, sdf, *res, method);
+                let what = format!("{name} {res}³ {method:?} (reference {info})");
+                assert_eq!(m.positions.len(), rv.len(), "{what}: vertex count");
+                assert_eq!(m.triangles.len(), rf.len(), "{what}: face count");
+                // Our vertex i -> the reference vertex at the same place (a bijection).
+                let mut order: Vec<usize> = (0..rv.len()).collect();
+                order.sort_by(|&a, &b| rv[a][0].partial_cmp(&rv[b][0]).unwrap());
+                let xs: Vec<f64> = order.iter().map(|&i| rv[i][0]).collect();
+                let mut map = vec![usize::MAX; m.positions.len()];
+                let mut taken = vec![false; rv.len()];
+                for (i, p) in m.positions.iter().enumerate() {
+                    let p = p.map(|v| v as f64);
+                    let lo = xs.partition_point(|&x| x < p[0] - 1e-5);
+                    let mut best = (f64::INFINITY, usize::MAX);
+                    for &j in order[lo..].iter().take_while(|&&j| rv[j][0] <= p[0] + 1e-5) {
+                        let d = (0..3).map(|k| (rv[j][k] - p[k]).powi(2)).sum::<f64>().sqrt();
+                        if d < best.0 && !taken[j] {
+                            best = (d, j);
+                        }
+                    }
+                    assert!(best.0 < 1e-5, "{what}: our vertex {i} at {p:?} has no reference vertex within 1e-5");
+                    taken[best.1] = true;
+                    map[i] = best.1;
+                }
+                let mut ours: Vec<[usize; 3]> = m.triangles.iter().map(|t| canonical(t.map(|v| map[v as usize]))).collect();
+                let mut theirs: Vec<[usize; 3]> = rf.iter().map(|&t| canonical(t)).collect();
+                ours.sort();
+                theirs.sort();
+                let diff = ours.iter().zip(&theirs).filter(|(a, b)| a != b).count();
+                assert!(diff == 0, "{what}: {diff} of {} triangles differ", ours.len());
+                eprintln!("{what}: identical ({} vertices, {} triangles)", rv.len(), rf.len());
+            }
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    });
+}
+
 fn bytemuck_bytes(v: &[f32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
