@@ -8,6 +8,8 @@
 //! variant fc_faces PASS_FACES
 //! variant fc_args PASS_ARGS
 //! variant fc_bwd_centre PASS_BWD_CENTRE
+//! variant fc_bwd_mark PASS_BWD_MARK
+//! variant fc_bwd_list PASS_BWD_LIST
 //! variant fc_bwd_sdf PASS_BWD_SDF
 // Mesh extraction from an SDF grid (src/geometry/flexicubes.rs): dual marching cubes (FlexiCubes
 // with fixed weights; mode 0 inference split, mode 1 training split) and marching cubes (mode 2).
@@ -214,6 +216,32 @@ void store_tri(uint t, uint a, uint b, uint c) {
         p.faces.v[3u * t + 2u] = c;
     }
 }
+
+#if defined(PASS_BWD_MARK) || defined(PASS_BWD_LIST) || defined(PASS_BWD_SDF)
+// Backward scratch (in the `faces` slot, unused by the backward): per occupancy word the count of
+// touched vertices, scanned into offsets, then at R·R·VW the list of touched vertex ids.
+U32Buf scratch() { return U32Buf(uint64_t(p.faces)); }
+
+// Bit k: vertex z = 32w + k of column (x, y) (word id) has a face neighbour of the other sign.
+uint touched_mask(uint id) {
+    uint r = R(), vw = VW();
+    uint col = id / vw, w = id % vw;
+    uint x = col / r, y = col % r;
+    uint len = min(32u, r - 32u * w);
+    uint valid = len == 32u ? ~0u : (1u << len) - 1u;
+    uint A = p.occ.v[id];
+    uint dn = (A << 1) | (w > 0u ? p.occ.v[id - 1u] >> 31 : (A & 1u));
+    uint up = (A >> 1) | (w + 1u < vw ? p.occ.v[id + 1u] << 31 : 0u);
+    uint top = 1u << (len - 1u);
+    if (w + 1u == vw) up = (up & ~top) | (A & top);
+    uint e = (A ^ dn) | (A ^ up);
+    if (x > 0u) e |= A ^ p.occ.v[occ_base(x - 1u, y) + w];
+    if (x + 1u < r) e |= A ^ p.occ.v[occ_base(x + 1u, y) + w];
+    if (y > 0u) e |= A ^ p.occ.v[occ_base(x, y - 1u) + w];
+    if (y + 1u < r) e |= A ^ p.occ.v[occ_base(x, y + 1u) + w];
+    return e & valid;
+}
+#endif
 
 #if defined(PASS_BWD_SDF)
     // dL/ds at one grid vertex: over its (up to 6) surface edges, through the crossing
@@ -463,9 +491,10 @@ void main() {
     }
 #elif defined(PASS_ARGS)
     // Indirect dispatch arguments for a count on the GPU: pad = 0 surface cubes (counts[0]) into
-    // counts[4..6], pad = 1 quads (counts[2]) into counts[8..10], in grid_1d's layout.
+    // counts[4..6], pad = 1 quads (counts[2]) or pad = 2 touched vertices (counts[3], backward)
+    // into counts[8..10], in grid_1d's layout.
     if (linear_id(WG) != 0u) return;
-    uint v = p.pad == 0u ? surface_cubes() : min(p.counts.v[2], 3u * p.cap_m);
+    uint v = p.pad == 0u ? surface_cubes() : (p.pad == 1u ? min(p.counts.v[2], 3u * p.cap_m) : p.counts.v[3]);
     uint groups = (v + WG - 1u) / WG;
     uint gx = min(groups, 65535u), gy = (groups + 65534u) / 65535u;
     uint at = p.pad == 0u ? 4u : 8u;
@@ -503,27 +532,32 @@ void main() {
             p.aux.v[3u * v + 2u] = acc.z;
         }
     }
-#elif defined(PASS_BWD_SDF)
-    // One lane per occupancy word (32 vertices along z). Only vertices with a neighbour of the
-    // other sign can touch a surface edge; the word-wide test below is a superset of those
-    // (missing neighbours count as unchanged or as outside), and the rest get 0 without loads.
+#elif defined(PASS_BWD_MARK) || defined(PASS_BWD_LIST)
+    // One lane per occupancy word (32 vertices along z): the vertices with a neighbour of the
+    // other sign, i.e. the ends of surface edges (exactly those: a missing neighbour counts as
+    // unchanged). MARK counts them per word, LIST writes their ids after the scan.
     uint id = linear_id(WG);
     uint r = R(), vw = VW();
     if (id >= r * r * vw) return;
+    uint e = touched_mask(id);
+#if defined(PASS_BWD_MARK)
+    scratch().v[id] = bitCount(e);
+#else
     uint col = id / vw, w = id % vw;
-    uint x = col / r, y = col % r;
-    uint A = p.occ.v[id];
-    uint prev = w > 0u ? p.occ.v[id - 1u] : 0u;
-    uint next = w + 1u < vw ? p.occ.v[id + 1u] : 0u;
-    uint e = (A ^ ((A << 1) | (prev >> 31))) | (A ^ ((A >> 1) | (next << 31)));
-    if (x > 0u) e |= A ^ p.occ.v[occ_base(x - 1u, y) + w];
-    if (x + 1u < r) e |= A ^ p.occ.v[occ_base(x + 1u, y) + w];
-    if (y > 0u) e |= A ^ p.occ.v[occ_base(x, y - 1u) + w];
-    if (y + 1u < r) e |= A ^ p.occ.v[occ_base(x, y + 1u) + w];
     uint base = col * r + 32u * w;
-    uint len = min(32u, r - 32u * w);
-    for (uint k = 0u; k < len; k++) {
-        p.aux.v[base + k] = ((e >> k) & 1u) != 0u ? grad_at(uvec3(x, y, 32u * w + k)) : 0.0;
+    uint i = r * r * vw + scratch().v[id];
+    while (e != 0u) {
+        uint k = findLSB(e);
+        e &= e - 1u;
+        scratch().v[i++] = base + k;
     }
+#endif
+#elif defined(PASS_BWD_SDF)
+    // One lane per touched vertex (an indirect dispatch over the list); the others stay 0.
+    uint r = R();
+    uint i = linear_id(WG);
+    if (i >= p.counts.v[3]) return;
+    uint v = scratch().v[r * r * VW() + i];
+    p.aux.v[v] = grad_at(uvec3(v / (r * r), (v / r) % r, v % r));
 #endif
 }

@@ -484,16 +484,32 @@ fn extract_bwd(st: &State, gy: &Tensor) -> Result<Tensor> {
     } else {
         gy.clone()
     };
-    let p = Push { verts: geff.addr(), aux: out.addr(), ..st.push() };
-    ctx.dispatch(&Kernel {
-        shader: Shader::FcBwdSdf,
-        spec: &[WG, st.method.mode()],
-        push: bytemuck::bytes_of(&p),
-        groups: grid_1d(r * r * r.div_ceil(32), WG),
-        reads: &[st.sdf.buffer(), &st.occ, &st.smask, &st.cnt, st.tab.buffer(), &st.counts, &st.cfg, &st.voff, geff.buffer()],
-        writes: &[out.buffer()],
-        flops: 0,
-    })?;
+    // The grid vertices that end a surface edge (at most 8 per surface cube) are listed on the
+    // GPU; only they get a gradient, the rest of `out` is zero-filled.
+    let occ_words = r * r * r.div_ceil(32);
+    let cap_t = (8 * st.m as u64).min(r * r * r);
+    let scratch = ctx.alloc((occ_words + cap_t + 1) * 4, "extract_bwd touched vertices")?;
+    let p = Push { verts: geff.addr(), aux: out.addr(), faces: scratch.address(), pad: 2, ..st.push() };
+    let pb = bytemuck::bytes_of(&p);
+    let mode = st.method.mode();
+    ctx.dispatch(&Kernel { shader: Shader::FcBwdMark, spec: &[WG, mode], push: pb, groups: grid_1d(occ_words, WG), reads: &[&st.occ], writes: &[&scratch], flops: 0 })?;
+    scan(ctx, &scratch, occ_words, &st.counts, 3, None)?;
+    ctx.dispatch(&Kernel { shader: Shader::FcBwdList, spec: &[WG, mode], push: pb, groups: grid_1d(occ_words, WG), reads: &[&st.occ, &scratch], writes: &[&scratch], flops: 0 })?;
+    ctx.dispatch(&Kernel { shader: Shader::FcArgs, spec: &[WG, 0], push: pb, groups: [1, 1, 1], reads: &[&st.counts], writes: &[&st.counts], flops: 0 })?;
+    ctx.fill(out.buffer(), 0)?;
+    ctx.dispatch_indirect(
+        &Kernel {
+            shader: Shader::FcBwdSdf,
+            spec: &[WG, mode],
+            push: pb,
+            groups: [0; 3],
+            reads: &[st.sdf.buffer(), &st.occ, &st.smask, &st.cnt, st.tab.buffer(), &st.counts, &st.cfg, &st.voff, geff.buffer(), &scratch],
+            writes: &[out.buffer()],
+            flops: 0,
+        },
+        &st.counts,
+        32,
+    )?;
     Ok(out)
 }
 
