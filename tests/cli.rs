@@ -67,3 +67,48 @@ fn no_vulkan_driver_is_a_clear_error() {
     assert!(err.contains("dimer: error:") && err.contains("install"), "{err}");
     assert!(!err.contains("panicked"), "{err}");
 }
+
+/// tools/roundtrip.sh over a folder with a good mesh and a corrupt one: the good one is scored
+/// (CSV row, eval.json, sheet), the bad one is a named failure, and the exit code says so.
+#[test]
+fn roundtrip_script_survives_a_bad_mesh() {
+    let root = std::env::temp_dir().join(format!("dimer-rt-script-{}", std::process::id()));
+    let meshes = root.join("meshes");
+    let out = root.join("out");
+    std::fs::create_dir_all(meshes.join("spot")).unwrap();
+    std::fs::create_dir_all(meshes.join("broken")).unwrap();
+    let spot = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/spot");
+    for f in std::fs::read_dir(&spot).unwrap().flatten() {
+        std::fs::copy(f.path(), meshes.join("spot").join(f.file_name())).unwrap();
+    }
+    std::fs::write(meshes.join("broken/broken.obj"), "v 0 0 0\nv 1 0 0\nf 1 2 9\n").unwrap();
+    let o = Command::new("bash")
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tools/roundtrip.sh"))
+        .args(["24", out.to_str().unwrap(), meshes.to_str().unwrap()])
+        .env("DIMER_VALIDATE", "1")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "one mesh failed: {stderr}");
+    assert!(stderr.contains("broken") && stderr.contains("broken.obj"), "the failure names the mesh and the file: {stderr}");
+    let table = std::fs::read_to_string(out.join("table.csv")).unwrap();
+    let spot_row = table.lines().find(|l| l.starts_with("spot,")).expect("a row for spot");
+    let cols: Vec<&str> = spot_row.split(',').collect();
+    assert_eq!(cols[6], "ok", "{table}");
+    let cd: f64 = cols[1].parse().unwrap();
+    let f1: f64 = cols[2].parse().unwrap();
+    assert!(cd < 0.03 && f1 > 0.98, "spot at 24³: CD {cd}, F1 {f1}");
+    assert!(table.lines().any(|l| l.starts_with("broken,") && l.ends_with("sdf failed")), "{table}");
+    assert!(out.join("eval/spot/spot_sheet.png").is_file());
+    // A rerun reuses the cached SDF grids (resumable) and gives the same scores.
+    let o2 = Command::new("bash")
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tools/roundtrip.sh"))
+        .args(["24", out.to_str().unwrap(), meshes.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(o2.status.code(), Some(1));
+    let table2 = std::fs::read_to_string(out.join("table.csv")).unwrap();
+    let row2 = table2.lines().find(|l| l.starts_with("spot,")).unwrap();
+    assert_eq!(row2.split(',').take(4).collect::<Vec<_>>(), cols[..4].to_vec());
+    let _ = std::fs::remove_dir_all(&root);
+}

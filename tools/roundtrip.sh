@@ -19,7 +19,7 @@ bin=target/release/dimer
 mkdir -p "$out/sdf" "$out/pred" "$out/eval"
 table="$out/table.csv"
 echo "mesh,cd_l2,f1,triangles,sdf_s,extract_s,status" >"$table"
-now() { date +%s.%N; }
+now() { date +%s%N; }
 failed=0
 for d in "$src"/*/; do
   name=$(basename "$d")
@@ -43,7 +43,7 @@ for d in "$src"/*/; do
     echo "$name,,,,,,eval failed" >>"$table"; failed=$((failed + 1)); continue
   fi
   tris=$(grep -o '[0-9]* triangles' "$out/eval/$name.extract.log" | head -1 | cut -d' ' -f1)
-  python3 - "$out/eval/$name/eval.json" "$tris" "$name" "$(echo "$t1 - $t0" | bc)" "$(echo "$t2 - $t1" | bc)" >>"$table" <<'EOF'
+  python3 - "$out/eval/$name/eval.json" "$tris" "$name" "$((t1 - t0))" "$((t2 - t1))" >>"$table" <<'EOF'
 import json, sys
 j = json.load(open(sys.argv[1]))
 def find(v, k):
@@ -60,7 +60,7 @@ def find(v, k):
             if r is not None:
                 return r
     return None
-print(f"{sys.argv[3]},{find(j, 'cd_l2_mean'):.5f},{find(j, 'f1'):.4f},{sys.argv[2]},{float(sys.argv[4]):.1f},{float(sys.argv[5]):.2f},ok")
+print(f"{sys.argv[3]},{find(j, 'cd_l2_mean'):.5f},{find(j, 'f1'):.4f},{sys.argv[2]},{int(sys.argv[4]) / 1e9:.1f},{int(sys.argv[5]) / 1e9:.2f},ok")
 EOF
   tail -1 "$table"
 done
