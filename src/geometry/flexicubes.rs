@@ -23,9 +23,8 @@
 //! 7. `fc_faces`: DMC quads for every surface edge shared by 4 cubes, split (0,1,3),(3,1,2)
 //!    (inference) or into 4 triangles around the quad centre (training); MC fans over the loops.
 //!
-//! The compact buffers are sized by a guess (a multiple of (res+1)²); when the counts read back
-//! exceed it, the pipeline runs once more with the exact sizes, so a normal call never waits on
-//! the GPU between stages.
+//! The number M of surface cubes is read back once after step 3; the later buffers are sized
+//! from it by their per-cube bounds (`capacities`), and the final counts are read at the end.
 
 use crate::autodiff::{record, Backward};
 use crate::gpu::{grid_1d, Buffer, Kernel, Shader};
@@ -225,6 +224,18 @@ fn table_tensor(ctx: &Context) -> Result<Tensor> {
     Tensor::from_u32(ctx, &t.words, [t.words.len()])
 }
 
+/// Buffer sizes for `m` surface cubes (at least 1 each): per cube DMC has at most 4 dual
+/// vertices and 3 quads (2 triangles each, or 4 around a centre vertex in training); MC at most
+/// 12 owned edge vertices and 10 triangles (its loops hold at most 12 edges, 3 or more each).
+fn capacities(method: Method, m: u64) -> (u64, u64, u64) {
+    let m = m.max(1);
+    match method {
+        Method::Dmc => (m, 4 * m, 6 * m),
+        Method::DmcTraining => (m, 7 * m, 12 * m),
+        Method::Mc => (m, 12 * m, 10 * m),
+    }
+}
+
 /// Vertex and face counts for `nv` base vertices and `nq` quads (DMC) or triangles (MC).
 fn totals(method: Method, nv: u64, nq: u64) -> (u64, u64) {
     match method {
@@ -295,12 +306,13 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
     })?;
     scan(&ctx, &cnt, cube_words, &counts, 0, None)?;
 
-    let guess = (12 * r * r).max(4096) as u64;
-    let mut caps = (guess.min(n3), 0u64, 0u64);
-    caps.1 = 4 * caps.0;
-    caps.2 = 6 * caps.0;
-    loop {
-        let (cap_m, cap_v, cap_f) = caps;
+    // One read-back: the number M of surface cubes sizes every later buffer by its per-cube
+    // bound, so nothing is over-allocated (fresh memory costs page faults on lavapipe) and no
+    // pass is ever repeated.
+    let mut m0 = [0u32; 1];
+    ctx.download(&counts, bytemuck::cast_slice_mut(&mut m0))?;
+    let (cap_m, cap_v, cap_f) = capacities(method, (m0[0] as u64).min(n3));
+    {
         let list = ctx.alloc(cap_m * 4, "extract list")?;
         let cfg = ctx.alloc(cap_m * 4, "extract cfg")?;
         let voff = ctx.alloc(cap_m * 4, "extract voff")?;
@@ -415,15 +427,9 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
         let mut c = [0u32; 12];
         ctx.download(&counts, bytemuck::cast_slice_mut(&mut c))?;
         let (m, nv, nq) = (c[0] as u64, c[1] as u64, c[2] as u64);
-        if m > cap_m {
-            // Counts of vertices and quads are partial; size by the worst case and run again.
-            caps = (m, 4 * m + 3 * m, 6 * m);
-            continue;
-        }
         let (tv, tf) = totals(method, nv, nq);
-        if tv > cap_v || tf > cap_f {
-            caps = (cap_m, tv.max(1), tf.max(1));
-            continue;
+        if m > cap_m || tv > cap_v || tf > cap_f {
+            return Err(Error::invalid(OP, format!("internal: {m} cubes, {tv} vertices, {tf} faces exceed the bounds {cap_m}, {cap_v}, {cap_f}")));
         }
         let vertices = Tensor::empty(&ctx, [tv as usize, 3], DType::F32)?;
         let faces_t = Tensor::empty(&ctx, [tf as usize, 3], DType::U32)?;
@@ -455,7 +461,7 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
         });
         let st = state.clone();
         let vertices = record(&[sdf], vertices, move || Box::new(ExtractBwd { state: st }));
-        return Ok(Extracted { vertices, faces: faces_t, method, state });
+        Ok(Extracted { vertices, faces: faces_t, method, state })
     }
 }
 
