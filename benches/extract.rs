@@ -1,6 +1,8 @@
 //! Extraction benchmark: DMC (inference and training split) and MC on the GPU at 128³, 192³ and
 //! 256³, against scikit-image `marching_cubes` (Lewiner) on the same grid in the same run
-//! (tools/ref_marching_cubes.py). Field: a torus with a low-frequency ripple.
+//! (tools/ref_marching_cubes.py). Field: a torus with a low-frequency ripple. Both sides report
+//! the fastest of 7 runs, ours after 1.5 s of warm-up runs (the machine this runs on in CI is shared
+//! and noisy).
 //! Run: `cargo bench --bench extract` (DIMER_BENCH_RES=128,192 to choose sizes).
 
 use dimer::geometry::flexicubes::{extract, Method};
@@ -54,7 +56,7 @@ fn main() -> anyhow::Result<()> {
         ctx.sync()?;
         let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tools/ref_marching_cubes.py");
         let sk = std::process::Command::new("python3")
-            .args([script, path.to_str().unwrap(), &res.to_string(), &SCALE.to_string(), "--repeat", "3"])
+            .args([script, path.to_str().unwrap(), &res.to_string(), &SCALE.to_string(), "--repeat", "7"])
             .output();
         let sk_time = match &sk {
             Ok(o) if o.status.success() => {
@@ -73,13 +75,19 @@ fn main() -> anyhow::Result<()> {
             }
         };
         for method in [Method::Dmc, Method::DmcTraining, Method::Mc] {
-            let warm = extract(&t, res, SCALE, method)?;
-            let (nv, nf) = (warm.num_vertices(), warm.num_faces());
-            drop(warm);
-            ctx.sync()?;
+            // Warm-up: repeated runs for at least 1.5 s (pipelines compiled, buffers allocated
+            // once, and this VM's CPUs clocked up: the first ~1 s of runs is up to 2× slower).
+            let t0 = Instant::now();
+            let (mut nv, mut nf) = (0, 0);
+            while nv == 0 || t0.elapsed().as_secs_f64() < 1.5 {
+                let warm = extract(&t, res, SCALE, method)?;
+                (nv, nf) = (warm.num_vertices().max(1), warm.num_faces());
+                drop(warm);
+                ctx.sync()?;
+            }
             ctx.reset_peak_memory();
             let base = ctx.memory_stats().live;
-            let secs = best_of(3, || {
+            let secs = best_of(7, || {
                 let e = extract(&t, res, SCALE, method).expect("extract");
                 ctx.sync().expect("sync");
                 drop(e);
