@@ -17,10 +17,11 @@
 // Corner k = (k&1, k>>1&1, k>>2&1); occupied (inside) when sdf < 0. Tables: flexicubes_tables.rs.
 //
 // Occupancy is bit-packed along z: `occ` holds bit (z & 31) of word (x·R + y)·W + z/32 for every
-// grid vertex (R = n + 1, W = ⌈R/32⌉), so the grid is read once (PASS_OCC) and every later
-// corner test is a bit of a word. `smask` holds the surface-cube bits in the same layout over
-// cubes (n·n columns of CW = ⌈n/32⌉ words) and `cnt` their exclusive prefix sum of popcounts:
-// cube → compact index is cnt[word] + popcount of the lower bits, with no n³ array anywhere.
+// grid vertex (R = n + 1, W = ⌈R/32⌉ rounded up to even; padding words are 0), so the grid is
+// read once (PASS_OCC) and every later corner test is a bit of a word. `smask` holds the
+// surface-cube bits in the same layout over cubes (n·n columns of CW = ⌈n/32⌉ words, even) and
+// `cnt` their exclusive prefix sum of popcounts: cube → compact index is cnt[word] + popcount of
+// the lower bits, with no n³ array anywhere.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 
@@ -69,8 +70,12 @@ layout(buffer_reference, std430, buffer_reference_align = 8) buffer SdfPair { ui
 uint R() { return p.n + 1u; }
 uint vid(uvec3 v) { return (v.x * R() + v.y) * R() + v.z; }
 float S(uvec3 v) { return p.sdf.v[vid(v)]; }
-uint VW() { return (R() + 31u) >> 5; }  // occupancy words per vertex column
-uint CW() { return (p.n + 31u) >> 5; }  // surface words per cube column
+// Words per column, padded to an even count so that words (2j, 2j + 1) of a column form one
+// 8-byte-aligned 64-bit word (classification reads them in pairs).
+uint even_words(uint bits) { return (((bits + 31u) >> 5) + 1u) & ~1u; }
+uint VW() { return even_words(R()); }  // occupancy words per vertex column
+uint CW() { return even_words(p.n); }  // surface words per cube column
+layout(buffer_reference, std430, buffer_reference_align = 8) buffer U64Buf { uint64_t v[]; };
 uint occ_base(uint x, uint y) { return (x * R() + y) * VW(); }
 bool inside(uvec3 v) { return ((p.occ.v[occ_base(v.x, v.y) + (v.z >> 5)] >> (v.z & 31u)) & 1u) != 0u; }
 uvec3 corner(uint k) { return uvec3(k & 1u, (k >> 1) & 1u, (k >> 2) & 1u); }
@@ -227,6 +232,7 @@ uint touched_mask(uint id) {
     uint r = R(), vw = VW();
     uint col = id / vw, w = id % vw;
     uint x = col / r, y = col % r;
+    if (32u * w >= r) return 0u;  // padding word
     uint len = min(32u, r - 32u * w);
     uint valid = len == 32u ? ~0u : (1u << len) - 1u;
     uint A = p.occ.v[id];
@@ -301,6 +307,10 @@ void main() {
     uint r = R(), vw = VW();
     if (id >= r * r * vw) return;
     uint col = id / vw, w = id % vw;
+    if (32u * w >= r) {  // padding word
+        p.occ.v[id] = 0u;
+        return;
+    }
     uint base = col * r + 32u * w;
     uint len = min(32u, r - 32u * w);
     // Two values per 64-bit load (8-byte aligned: an odd start takes one value alone first);
@@ -319,28 +329,35 @@ void main() {
     if (k < len && p.sdf.v[base + k] < 0.0) bits |= 1u << k;
     p.occ.v[id] = bits;
 #elif defined(PASS_CLASSIFY)
-    // One lane per surface word: cubes z = 32w .. 32w+31 of column (x, y) from the 4 vertex
-    // columns around it. A cube is on the surface when its 8 corners are neither all inside nor
-    // all outside.
+    // One lane per pair of surface words: cubes z = 64j .. 64j+63 of column (x, y) from the 4
+    // vertex columns around it, each read as one 64-bit pair of occupancy words plus the next
+    // word. A cube is on the surface when its 8 corners are neither all inside nor all outside.
     uint id = linear_id(WG);
     uint cw = CW(), vw = VW();
-    if (id >= p.n * p.n * cw) return;
-    uint col = id / cw, w = id % cw;
+    uint pairs = cw >> 1;
+    if (id >= p.n * p.n * pairs) return;
+    uint col = id / pairs, j = id % pairs;
     uint x = col / p.n, y = col % p.n;
-    uint all_in = ~0u, any_in = 0u;
+    uint w = 2u * j;
+    uvec2 all_in = uvec2(~0u), any_in = uvec2(0u);
     for (uint k = 0u; k < 4u; k++) {
-        uint b = occ_base(x + (k & 1u), y + (k >> 1)) + w;
-        uint lo = p.occ.v[b];
-        uint nx = w + 1u < vw ? p.occ.v[b + 1u] : 0u;
-        uint hi = (lo >> 1) | (nx << 31);
-        all_in &= lo & hi;
-        any_in |= lo | hi;
+        uint b = occ_base(x + (k & 1u), y + (k >> 1)) + w;  // even: VW is even
+        uint64_t pr = U64Buf(uint64_t(p.occ)).v[b >> 1];
+        uint lo0 = uint(pr), lo1 = uint(pr >> 32);
+        uint nx = w + 2u < vw ? p.occ.v[b + 2u] : 0u;
+        uint hi0 = (lo0 >> 1) | (lo1 << 31), hi1 = (lo1 >> 1) | (nx << 31);
+        all_in &= uvec2(lo0 & hi0, lo1 & hi1);
+        any_in |= uvec2(lo0 | hi0, lo1 | hi1);
     }
-    uint left = p.n - 32u * w;
-    uint valid = left >= 32u ? ~0u : ((1u << left) - 1u);
-    uint m = any_in & ~all_in & valid;
-    p.smask.v[id] = m;
-    p.cnt.v[id] = bitCount(m);
+    uvec2 valid;
+    for (uint h = 0u; h < 2u; h++) {
+        int left = int(p.n) - int(32u * (w + h));
+        valid[h] = left >= 32 ? ~0u : (left <= 0 ? 0u : ((1u << uint(left)) - 1u));
+    }
+    uvec2 m = any_in & ~all_in & valid;
+    uint o = col * cw + w;  // even
+    U64Buf(uint64_t(p.smask)).v[o >> 1] = uint64_t(m.x) | (uint64_t(m.y) << 32);
+    U64Buf(uint64_t(p.cnt)).v[o >> 1] = uint64_t(bitCount(m.x)) | (uint64_t(bitCount(m.y)) << 32);
 #elif defined(PASS_COMPACT)
     uint id = linear_id(WG);
     uint cw = CW();

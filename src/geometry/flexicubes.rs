@@ -224,6 +224,12 @@ fn table_tensor(ctx: &Context) -> Result<Tensor> {
     Tensor::from_u32(ctx, &t.words, [t.words.len()])
 }
 
+/// 32-bit words per grid column of `bits` bits, padded to an even count (glsl/flexicubes.comp
+/// reads word pairs as one 64-bit load).
+fn even_words(bits: u64) -> u64 {
+    (bits.div_ceil(32) + 1) & !1
+}
+
 /// Buffer sizes for `m` surface cubes (at least 1 each): per cube DMC has at most 4 dual
 /// vertices and 3 quads (2 triangles each, or 4 around a centre vertex in training); MC at most
 /// 12 owned edge vertices and 10 triangles (its loops hold at most 12 edges, 3 or more each).
@@ -266,7 +272,7 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
     let n3 = (res * res * res) as u64;
     // Bit-packed occupancy (see glsl/flexicubes.comp): W words per vertex column, CW per cube
     // column.
-    let (rw, cw) = ((r as u64).div_ceil(32), (res as u64).div_ceil(32));
+    let (rw, cw) = (even_words(r as u64), even_words(res as u64));
     let occ_words = (r * r) as u64 * rw;
     let cube_words = (res * res) as u64 * cw;
     let occ = ctx.alloc(occ_words * 4, "extract occupancy")?;
@@ -299,7 +305,7 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
         shader: Shader::FcClassify,
         spec: &[WG],
         push: bytemuck::bytes_of(&base),
-        groups: grid_1d(cube_words, WG),
+        groups: grid_1d(cube_words / 2, WG),
         reads: &[&occ],
         writes: &[&smask, &cnt],
         flops: 0,
@@ -492,7 +498,7 @@ fn extract_bwd(st: &State, gy: &Tensor) -> Result<Tensor> {
     };
     // The grid vertices that end a surface edge (at most 8 per surface cube) are listed on the
     // GPU; only they get a gradient, the rest of `out` is zero-filled.
-    let occ_words = r * r * r.div_ceil(32);
+    let occ_words = r * r * even_words(r);
     let cap_t = (8 * st.m as u64).min(r * r * r);
     let scratch = ctx.alloc((occ_words + cap_t + 1) * 4, "extract_bwd touched vertices")?;
     let p = Push { verts: geff.addr(), aux: out.addr(), faces: scratch.address(), pad: 2, ..st.push() };
