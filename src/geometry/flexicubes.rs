@@ -537,3 +537,43 @@ impl Backward for ExtractBwd {
         "extract"
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ContextOptions;
+
+    /// The GPU exclusive scan against a CPU prefix sum, at sizes around its 4096-element blocks
+    /// and odd tails (the 64-bit pair path), with the length given on the host and on the GPU.
+    #[test]
+    fn scan_matches_cpu_prefix_sum() {
+        let ctx = Context::with_options(ContextOptions { validate: true, ..Default::default() }).unwrap();
+        let mut seed = 0x9E37_79B9_7F4A_7C15u64;
+        let mut next = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed % 7) as u32
+        };
+        for &n in &[1usize, 2, 7, 4095, 4096, 4097, 8193, 70_001, 1_048_579] {
+            for gpu_len in [None, Some(n - n / 3), Some(0)] {
+                let data: Vec<u32> = (0..n).map(|_| next()).collect();
+                let buf = Tensor::from_u32(&ctx, &data, [n]).unwrap();
+                let len = gpu_len.unwrap_or(n);
+                let total = Tensor::from_u32(&ctx, &[len as u32, 0xDEAD, 0, 0], [4]).unwrap();
+                scan(&ctx, buf.buffer(), n as u64, total.buffer(), 1, gpu_len.map(|_| 0)).unwrap();
+                let got = buf.to_vec_u32().unwrap();
+                let mut acc = 0u32;
+                for i in 0..n {
+                    let want = if i < len { acc } else { data[i] };
+                    assert_eq!(got[i], want, "n {n}, length {len}: element {i}");
+                    if i < len {
+                        acc += data[i];
+                    }
+                }
+                assert_eq!(total.to_vec_u32().unwrap()[1], acc, "n {n}, length {len}: total");
+            }
+        }
+        assert!(ctx.validation_messages().is_empty(), "{:?}", ctx.validation_messages());
+    }
+}
