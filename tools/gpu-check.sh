@@ -37,7 +37,15 @@ if command -v cargo >/dev/null; then
   log "build"; cargo build --release 2>&1 | tail -3 | tee -a "$out/summary.txt"
   cargo test --release --no-run --message-format=json 2>>"$out/summary.txt" | list_bins test >target/release/gpu-check-tests.txt
   cargo bench --no-run --message-format=json 2>>"$out/summary.txt" | list_bins bench >target/release/gpu-check-benches.txt
+  pwd >target/release/gpu-check-root.txt
   [ "${1:-}" = "--build-only" ] && { log "built; carry target/release"; exit 0; }
+fi
+# Test and bench executables find tests/data and tools/ through the checkout path they were
+# built in (CARGO_MANIFEST_DIR); on a machine where the checkout lives elsewhere, point that
+# path here.
+built_in=$(cat target/release/gpu-check-root.txt 2>/dev/null || true)
+if [ -n "$built_in" ] && [ "$built_in" != "$(pwd)" ] && [ ! -e "$built_in" ]; then
+  mkdir -p "$(dirname "$built_in")" && ln -s "$(pwd)" "$built_in" && log "linked $built_in -> $(pwd) for the prebuilt binaries"
 fi
 bin=target/release/dimer
 [ -x "$bin" ] || { log "no $bin: build it first"; exit 1; }
