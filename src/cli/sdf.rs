@@ -47,7 +47,20 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     let t0 = Instant::now();
     let bvh = SdfMesh::new(&ctx, "dimer sdf", &mesh)?;
     let t_bvh = t0.elapsed().as_secs_f64();
-    let sdf = bvh.grid(&grid, false)?.0;
+    // A progress bar on a terminal (indicatif hides it when stderr is not one).
+    let bar = indicatif::ProgressBar::new(1);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {percent}% ({elapsed}, eta {eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_message(format!("sdf {}³", a.res + 1));
+    let sdf = bvh
+        .grid_with_progress(&grid, false, &mut |done, total| {
+            bar.set_length(total);
+            bar.set_position(done);
+        })?
+        .0;
+    bar.finish_and_clear();
     let precision = if a.f16 { Precision::F16 } else { Precision::F32 };
     let cache = SdfCache::from_tensor(&sdf, &mesh, &grid, precision)?;
     let t_all = t0.elapsed().as_secs_f64();

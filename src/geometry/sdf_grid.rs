@@ -141,18 +141,33 @@ impl SdfMesh {
         if three != 3 {
             return Err(Error::Shape { op: OP, expected: "[M, 3]".into(), got: points.dims().to_vec() });
         }
-        self.run(Shader::SdfPoints, m, m, Some(points), Grid::default(), with_winding)
+        self.run(Shader::SdfPoints, m, m, Some(points), Grid::default(), with_winding, &mut |_, _| {})
     }
 
     /// Signed distances at the (N+1)³ grid vertices, flat index i·(N+1)² + j·(N+1) + k.
     pub fn grid(&self, grid: &Grid, with_winding: bool) -> Result<(Tensor, Option<Tensor>)> {
+        self.grid_with_progress(grid, with_winding, &mut |_, _| {})
+    }
+
+    /// [`SdfMesh::grid`], calling `progress(done, total)` (work items) after each dispatch.
+    pub fn grid_with_progress(&self, grid: &Grid, with_winding: bool, progress: &mut dyn FnMut(u64, u64)) -> Result<(Tensor, Option<Tensor>)> {
         grid.check("sdf_grid")?;
         let bricks = grid.side().div_ceil(4).pow(3);
-        self.run(Shader::SdfGrid, grid.num_vertices(), bricks * 64, None, *grid, with_winding)
+        self.run(Shader::SdfGrid, grid.num_vertices(), bricks * 64, None, *grid, with_winding, progress)
     }
 
     /// `m` outputs from `items` work items (equal for points; bricks × 64 for the grid).
-    fn run(&self, shader: Shader, m: usize, items: usize, points: Option<&Tensor>, grid: Grid, with_w: bool) -> Result<(Tensor, Option<Tensor>)> {
+    #[allow(clippy::too_many_arguments)]
+    fn run(
+        &self,
+        shader: Shader,
+        m: usize,
+        items: usize,
+        points: Option<&Tensor>,
+        grid: Grid,
+        with_w: bool,
+        progress: &mut dyn FnMut(u64, u64),
+    ) -> Result<(Tensor, Option<Tensor>)> {
         let ctx = self.nodes.ctx();
         if m > u32::MAX as usize / 3 || items > u32::MAX as usize {
             return Err(Error::invalid(shader.name(), format!("{m} points exceed the kernel's u32 indexing")));
@@ -197,6 +212,7 @@ impl SdfMesh {
             // One submit per chunk: no single submission runs long enough to trip a watchdog.
             ctx.sync()?;
             offset += count;
+            progress(offset as u64, items as u64);
             let secs = t0.elapsed().as_secs_f64().max(1e-6);
             let scaled = (count as f64 * (TARGET_SECS / secs).min(4.0)) as u32;
             chunk = scaled.clamp(MIN_CHUNK, MAX_CHUNK).div_ceil(WG) * WG;
