@@ -188,7 +188,7 @@ uint mc_vertex(uvec3 c, uint e) {
     o[w] = g[w] >= 1u ? g[w] - 1u : 0u;
     uint le = AXIS_EDGE(a * 4u + (g[u] - o[u]) + 2u * (g[w] - o[w]));
     uint oc = cube_index(o);
-    uint mask = mc_owned(o, case_of(o));
+    uint mask = mc_owned(o, p.cfg.v[oc] >> 24);  // the case, stored by fc_count
     return p.voff.v[oc] + bitCount(mask & ((1u << le) - 1u));
 }
 
@@ -401,7 +401,7 @@ void main() {
         uvec3 c = unpack_xyz(p.list.v[i]);
         uint base = p.voff.v[i];
         if (MODE == 2u) {
-            uint owned = mc_owned(c, case_of(c));
+            uint owned = mc_owned(c, p.cfg.v[i] >> 24);
             uint k = 0u;
             for (uint e = 0u; e < 12u; e++) {
                 if (((owned >> e) & 1u) != 0u) store_vert(base + k++, crossing(c, e));
