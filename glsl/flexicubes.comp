@@ -315,19 +315,29 @@ void main() {
     uint len = min(32u, r - 32u * w);
     // Two values per 64-bit load (8-byte aligned: an odd start takes one value alone first);
     // on llvmpipe a load costs the same per component whatever its width.
-    uint bits = 0u;
+    // Non-finite values are counted into counts[7] (extraction refuses them).
+    uint bits = 0u, bad = 0u;
     uint k = 0u;
     if ((base & 1u) != 0u) {
-        bits = p.sdf.v[base] < 0.0 ? 1u : 0u;
+        float x = p.sdf.v[base];
+        bits = x < 0.0 ? 1u : 0u;
+        bad += (isnan(x) || isinf(x)) ? 1u : 0u;
         k = 1u;
     }
     for (; k + 1u < len; k += 2u) {
         uint64_t v = SdfPair(uint64_t(p.sdf) + 4ul * uint64_t(base + k)).v;
-        bits |= (uintBitsToFloat(uint(v)) < 0.0 ? 1u : 0u) << k;
-        bits |= (uintBitsToFloat(uint(v >> 32)) < 0.0 ? 1u : 0u) << (k + 1u);
+        float x0 = uintBitsToFloat(uint(v)), x1 = uintBitsToFloat(uint(v >> 32));
+        bits |= (x0 < 0.0 ? 1u : 0u) << k;
+        bits |= (x1 < 0.0 ? 1u : 0u) << (k + 1u);
+        bad += ((isnan(x0) || isinf(x0)) ? 1u : 0u) + ((isnan(x1) || isinf(x1)) ? 1u : 0u);
     }
-    if (k < len && p.sdf.v[base + k] < 0.0) bits |= 1u << k;
+    if (k < len) {
+        float x = p.sdf.v[base + k];
+        if (x < 0.0) bits |= 1u << k;
+        bad += (isnan(x) || isinf(x)) ? 1u : 0u;
+    }
     p.occ.v[id] = bits;
+    if (bad != 0u) atomicAdd(p.counts.v[7], bad);
 #elif defined(PASS_CLASSIFY)
     // One lane per pair of surface words: cubes z = 64j .. 64j+63 of column (x, y) from the 4
     // vertex columns around it, each read as one 64-bit pair of occupancy words plus the next

@@ -197,6 +197,17 @@ fn all_positive_field_is_empty_and_bad_inputs_are_errors() {
         assert!(e.to_string().contains("extract"), "{e}");
         let e = extract(&t, 16, -1.0, Method::Mc).err().expect("bad scale must fail");
         assert!(e.to_string().contains("extract"), "{e}");
+        // NaN or infinite values (e.g. from a diverged network) are an error, not NaN vertices.
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            let mut f = field(res, |p| len3(p) - 0.5);
+            f[(8 * 17 + 8) * 17 + 3] = bad;
+            f[5] = bad;
+            let t = Tensor::from_f32(ctx, &f, [f.len()]).unwrap();
+            for method in METHODS {
+                let e = extract(&t, res, SCALE, method).err().expect("non-finite SDF must fail").to_string();
+                assert!(e.contains("2 NaN or infinite"), "{method:?} {bad}: {e}");
+            }
+        }
     });
 }
 

@@ -391,6 +391,13 @@ fn cache_round_trips_and_rejects_corrupt_files() {
         assert!(e.contains("version 9"), "{e}");
         let e = SdfCache::load(tmp("missing.sdf")).unwrap_err().to_string();
         assert!(e.contains("missing.sdf"), "{e}");
+        // A well-formed file (valid checksum) holding a NaN: named, with the grid vertex.
+        let mut with_nan = SdfCache::load(&p32).unwrap();
+        with_nan.values[(3 * 17 + 4) * 17 + 5] = f32::NAN;
+        let pn = tmp("nan.sdf");
+        with_nan.save(&pn).unwrap();
+        let e = SdfCache::load(&pn).unwrap_err().to_string();
+        assert!(e.contains("nan.sdf") && e.contains("non-finite") && e.contains("(3, 4, 5)"), "{e}");
 
         // The cached entry point: a miss computes and saves, a hit reloads the same values.
         let pc = tmp("cached.sdf");

@@ -278,9 +278,11 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
     let occ = ctx.alloc(occ_words * 4, "extract occupancy")?;
     let smask = ctx.alloc(cube_words * 4, "extract surface mask")?;
     let cnt = ctx.alloc(cube_words * 4, "extract surface offsets")?;
-    // [0] surface cubes, [1] vertices, [2] quads / triangles; [4..7] and [8..11] indirect
-    // dispatch arguments over the surface cubes and over the quads (fc_args).
+    // [0] surface cubes, [1] vertices, [2] quads / triangles, [3] touched vertices (backward);
+    // [4..7) and [8..11) indirect dispatch arguments over the surface cubes and over the quads
+    // (fc_args); [7] non-finite SDF values (fc_occ).
     let counts = ctx.alloc(48, "extract counts")?;
+    ctx.fill(&counts, 0)?;
     let base = Push {
         sdf: sdf.addr(),
         tab: tab.addr(),
@@ -315,8 +317,11 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
     // One read-back: the number M of surface cubes sizes every later buffer by its per-cube
     // bound, so nothing is over-allocated (fresh memory costs page faults on lavapipe) and no
     // pass is ever repeated.
-    let mut m0 = [0u32; 1];
+    let mut m0 = [0u32; 8];
     ctx.download(&counts, bytemuck::cast_slice_mut(&mut m0))?;
+    if m0[7] != 0 {
+        return Err(Error::invalid(OP, format!("the SDF grid holds {} NaN or infinite value(s); extraction needs finite values", m0[7])));
+    }
     let (cap_m, cap_v, cap_f) = capacities(method, (m0[0] as u64).min(n3));
     {
         let list = ctx.alloc(cap_m * 4, "extract list")?;

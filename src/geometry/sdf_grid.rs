@@ -393,6 +393,7 @@ impl SdfCache {
 
     /// Reads and validates a file: magic, version, dtype, size against the header, data hash.
     pub fn load(path: impl AsRef<Path>) -> Result<SdfCache> {
+        let bad_value = |path: &Path, msg: String| Error::Format { path: path.into(), msg };
         let path = path.as_ref();
         let bytes = std::fs::read(path).map_err(|source| Error::Io { path: path.into(), source })?;
         let bad = |msg: String| Error::Format { path: path.into(), msg };
@@ -434,10 +435,21 @@ impl SdfCache {
         if h.finish() != data_hash {
             return Err(bad(format!("data checksum mismatch (stored {data_hash:016x}, computed {:016x}): the file is corrupt", h.finish())));
         }
-        let values = match precision {
+        let values: Vec<f32> = match precision {
             Precision::F32 => data.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect(),
             Precision::F16 => data.chunks_exact(2).map(|c| half::f16::from_le_bytes(c.try_into().unwrap()).to_f32()).collect(),
         };
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            let bad = values.iter().filter(|v| !v.is_finite()).count();
+            let s = grid.side();
+            return Err(bad_value(path, format!(
+                "{bad} non-finite value(s); the first, {}, is at grid vertex ({}, {}, {})",
+                values[i],
+                i / (s * s),
+                (i / s) % s,
+                i % s
+            )));
+        }
         Ok(SdfCache { grid, mesh_hash: hash, precision, values })
     }
 
