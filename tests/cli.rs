@@ -85,6 +85,7 @@ fn roundtrip_script_survives_a_bad_mesh() {
     let o = Command::new("bash")
         .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tools/roundtrip.sh"))
         .args(["24", out.to_str().unwrap(), meshes.to_str().unwrap()])
+        .env("DIMER_BIN", env!("CARGO_BIN_EXE_dimer"))
         .env("DIMER_VALIDATE", "1")
         .output()
         .unwrap();
@@ -104,6 +105,7 @@ fn roundtrip_script_survives_a_bad_mesh() {
     let o2 = Command::new("bash")
         .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tools/roundtrip.sh"))
         .args(["24", out.to_str().unwrap(), meshes.to_str().unwrap()])
+        .env("DIMER_BIN", env!("CARGO_BIN_EXE_dimer"))
         .output()
         .unwrap();
     assert_eq!(o2.status.code(), Some(1));

@@ -13,7 +13,7 @@ cd "$(dirname "$0")/.."
 res="${1:-192}"
 out="${2:-out/roundtrip-$res}"
 src="${3:-../shared/data/meshes}"
-bin=target/release/dimer
+bin="${DIMER_BIN:-target/release/dimer}"   # DIMER_BIN: another dimer binary (the tests pass theirs)
 [ -x "$bin" ] || cargo build --release --quiet || exit 1
 [ -d "$src" ] || { echo "roundtrip: $src is not a folder of meshes" >&2; exit 1; }
 mkdir -p "$out/sdf" "$out/pred" "$out/eval"
