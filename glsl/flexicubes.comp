@@ -66,7 +66,6 @@ uint nib(uint64_t t, uint i) { return uint(t >> (4u * i)) & 15u; }
 #define EB(e) nib(EB_P, e)
 #define AXIS_EDGE(i) nib(AE_P, i)
 
-layout(buffer_reference, std430, buffer_reference_align = 8) buffer SdfPair { uint64_t v; };
 uint R() { return p.n + 1u; }
 uint vid(uvec3 v) { return (v.x * R() + v.y) * R() + v.z; }
 float S(uvec3 v) { return p.sdf.v[vid(v)]; }
@@ -75,7 +74,6 @@ float S(uvec3 v) { return p.sdf.v[vid(v)]; }
 uint even_words(uint bits) { return (((bits + 31u) >> 5) + 1u) & ~1u; }
 uint VW() { return even_words(R()); }  // occupancy words per vertex column
 uint CW() { return even_words(p.n); }  // surface words per cube column
-layout(buffer_reference, std430, buffer_reference_align = 8) buffer U64Buf { uint64_t v[]; };
 uint occ_base(uint x, uint y) { return (x * R() + y) * VW(); }
 bool inside(uvec3 v) { return ((p.occ.v[occ_base(v.x, v.y) + (v.z >> 5)] >> (v.z & 31u)) & 1u) != 0u; }
 uvec3 corner(uint k) { return uvec3(k & 1u, (k >> 1) & 1u, (k >> 2) & 1u); }
@@ -325,7 +323,7 @@ void main() {
         k = 1u;
     }
     for (; k + 1u < len; k += 2u) {
-        uint64_t v = SdfPair(uint64_t(p.sdf) + 4ul * uint64_t(base + k)).v;
+        uint64_t v = U64Buf(uint64_t(p.sdf)).v[(base + k) >> 1];  // base + k is even
         float x0 = uintBitsToFloat(uint(v)), x1 = uintBitsToFloat(uint(v >> 32));
         bits |= (x0 < 0.0 ? 1u : 0u) << k;
         bits |= (x1 < 0.0 ? 1u : 0u) << (k + 1u);

@@ -48,9 +48,8 @@ layout(buffer_reference, std430, buffer_reference_align = 16) buffer V4Buf { vec
 #define ESZ 4u
 #define VW 2u
 #endif
-// 64-bit loads: llvmpipe turns every loaded component into a loop over the lanes, so one
-// uint64 component that carries VW elements costs what one element would.
-layout(buffer_reference, std430, buffer_reference_align = 8) buffer U64Buf { uint64_t v[]; };
+// 64-bit loads (U64Buf, common.glsl): llvmpipe turns every loaded component into a loop over the
+// lanes, so one uint64 component that carries VW elements costs what one element would.
 
 // flags
 const uint TRANS_A = 1u;

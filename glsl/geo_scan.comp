@@ -25,8 +25,8 @@ layout(push_constant, scalar) uniform Push {
 
 const uint PER = 16;
 // Pairs of elements move as one 64-bit access where both are in range (a lane's PER elements
-// start 64-byte aligned): on llvmpipe an access costs the same per component whatever its width.
-layout(buffer_reference, std430, buffer_reference_align = 8) buffer U64Buf { uint64_t v[]; };
+// start 64-byte aligned; U64Buf in common.glsl): on llvmpipe an access costs the same per
+// component whatever its width.
 shared uint sh[WG];
 
 void main() {

@@ -25,6 +25,8 @@ layout(buffer_reference, std430, buffer_reference_align = 4) buffer TBuf { float
 // whatever its width (each lane's access is a scalar loop), so this halves the load work there
 // and changes nothing on real GPUs.
 layout(buffer_reference, std430, buffer_reference_align = 16) buffer V64Buf { u64vec2 v[]; };
+// The same trick for pairs of 32-bit elements (8-byte aligned): U64Buf(uint64_t(buf)).v[i / 2].
+layout(buffer_reference, std430, buffer_reference_align = 8) buffer U64Buf { uint64_t v[]; };
 vec4 load_vec4(Vec4Buf b, uint i) {
     u64vec2 x = V64Buf(uint64_t(b)).v[i];
     return vec4(uintBitsToFloat(uint(x.x)), uintBitsToFloat(uint(x.x >> 32)), uintBitsToFloat(uint(x.y)), uintBitsToFloat(uint(x.y >> 32)));
