@@ -67,6 +67,7 @@ uint nib(uint64_t t, uint i) { return uint(t >> (4u * i)) & 15u; }
 #define AXIS_EDGE(i) nib(AE_P, i)
 
 uint R() { return p.n + 1u; }
+uint nonfinite(float x) { return (isnan(x) || isinf(x)) ? 1u : 0u; }
 uint vid(uvec3 v) { return (v.x * R() + v.y) * R() + v.z; }
 float S(uvec3 v) { return p.sdf.v[vid(v)]; }
 // Words per column, padded to an even count so that words (2j, 2j + 1) of a column form one
@@ -75,7 +76,6 @@ uint even_words(uint bits) { return (((bits + 31u) >> 5) + 1u) & ~1u; }
 uint VW() { return even_words(R()); }  // occupancy words per vertex column
 uint CW() { return even_words(p.n); }  // surface words per cube column
 uint occ_base(uint x, uint y) { return (x * R() + y) * VW(); }
-bool inside(uvec3 v) { return ((p.occ.v[occ_base(v.x, v.y) + (v.z >> 5)] >> (v.z & 31u)) & 1u) != 0u; }
 uvec3 corner(uint k) { return uvec3(k & 1u, (k >> 1) & 1u, (k >> 2) & 1u); }
 // Inside bits of vertices z and z + 1 of column (x, y), as bits 0 and 1.
 uint occ_pair(uint x, uint y, uint z) {
@@ -136,14 +136,17 @@ Ent ent(uint entry) {
     uint b = 256u + entry * 8u;
     return Ent(p.tab.v[b], p.tab.v[b + 1u], p.tab.v[b + 2u], p.tab.v[b + 3u], p.tab.v[b + 4u]);
 }
-uint nloops(Ent E) { return E.w0 & 15u; }
-uint loop_len(Ent E, uint g) { return (E.w0 >> (4u + 4u * g)) & 15u; }
+// Word 0 of an entry: loop count | loop lengths (4 bits each) << 4.
+uint nloops_w0(uint w0) { return w0 & 15u; }
+uint loop_len_w0(uint w0, uint g) { return (w0 >> (4u + 4u * g)) & 15u; }
+uint nloops(Ent E) { return nloops_w0(E.w0); }
+uint loop_len(Ent E, uint g) { return loop_len_w0(E.w0, g); }
 uint group_of(Ent E, uint e) { return ((e < 8u ? E.g0 : E.g1) >> (4u * (e & 7u))) & 15u; }
 uint loop_edge(Ent E, uint k) { return ((k < 8u ? E.l0 : E.l1) >> (4u * (k & 7u))) & 15u; }
-uint nloops(uint entry) { return W(entry, 0u) & 15u; }
-uint loop_len(uint entry, uint g) { return (W(entry, 0u) >> (4u + 4u * g)) & 15u; }
+// Single-word lookups where a pass needs one field of an entry.
+uint nloops(uint entry) { return nloops_w0(W(entry, 0u)); }
+uint loop_len(uint entry, uint g) { return loop_len_w0(W(entry, 0u), g); }
 uint group_of(uint entry, uint e) { return (W(entry, e < 8u ? 1u : 2u) >> (4u * (e & 7u))) & 15u; }
-uint loop_edge(uint entry, uint k) { return (W(entry, k < 8u ? 3u : 4u) >> (4u * (k & 7u))) & 15u; }
 
 // Zero crossing on local edge e of cube c: x0 + (x1 - x0)*s0/(s0 - s1) = (x0*s1 - x1*s0)/(s1 - s0).
 vec3 crossing(uvec3 c, uint e) {
@@ -194,12 +197,6 @@ uint mc_vertex(uvec3 c, uint e) {
 uint entry_at(uint i) { return p.cfg.v[i] & 0xFFFFu; }
 // DMC: the dual vertex of compact cube ci that serves its local edge le.
 uint dmc_vertex_at(uint ci, uint le) { return p.voff.v[ci] + group_of(entry_at(ci), le); }
-
-// DMC: the dual vertex of cube cc that serves its local edge le.
-uint dmc_vertex(uvec3 cc, uint le) {
-    uint ci = cube_index(cc);
-    return p.voff.v[ci] + group_of(entry_at(ci), le);
-}
 
 U32Buf quads() { return U32Buf(uint64_t(p.aux)); }
 uint surface_cubes() { return min(p.counts.v[0], p.cap_m); }
@@ -319,7 +316,7 @@ void main() {
     if ((base & 1u) != 0u) {
         float x = p.sdf.v[base];
         bits = x < 0.0 ? 1u : 0u;
-        bad += (isnan(x) || isinf(x)) ? 1u : 0u;
+        bad += nonfinite(x);
         k = 1u;
     }
     for (; k + 1u < len; k += 2u) {
@@ -327,12 +324,12 @@ void main() {
         float x0 = uintBitsToFloat(uint(v)), x1 = uintBitsToFloat(uint(v >> 32));
         bits |= (x0 < 0.0 ? 1u : 0u) << k;
         bits |= (x1 < 0.0 ? 1u : 0u) << (k + 1u);
-        bad += ((isnan(x0) || isinf(x0)) ? 1u : 0u) + ((isnan(x1) || isinf(x1)) ? 1u : 0u);
+        bad += nonfinite(x0) + nonfinite(x1);
     }
     if (k < len) {
         float x = p.sdf.v[base + k];
         if (x < 0.0) bits |= 1u << k;
-        bad += (isnan(x) || isinf(x)) ? 1u : 0u;
+        bad += nonfinite(x);
     }
     p.occ.v[id] = bits;
     if (bad != 0u) atomicAdd(p.counts.v[7], bad);
@@ -394,7 +391,7 @@ void main() {
             p.voff.v[i] = bitCount(mc_owned(c, cs));
             uint t = 0u;
             uint w0 = W(en, 0u);
-            for (uint g = 0u; g < (w0 & 15u); g++) t += ((w0 >> (4u + 4u * g)) & 15u) - 2u;
+            for (uint g = 0u; g < nloops_w0(w0); g++) t += loop_len_w0(w0, g) - 2u;
             p.qoff.v[i] = t;
         } else {
             p.voff.v[i] = nloops(en);

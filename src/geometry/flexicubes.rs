@@ -323,157 +323,120 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
         return Err(Error::invalid(OP, format!("the SDF grid holds {} NaN or infinite value(s); extraction needs finite values", m0[7])));
     }
     let (cap_m, cap_v, cap_f) = capacities(method, (m0[0] as u64).min(n3));
-    {
-        let list = ctx.alloc(cap_m * 4, "extract list")?;
-        let cfg = ctx.alloc(cap_m * 4, "extract cfg")?;
-        let voff = ctx.alloc(cap_m * 4, "extract voff")?;
-        let qoff = ctx.alloc(cap_m * 4, "extract qoff")?;
-        let verts = ctx.alloc(cap_v * 12, "extract vertices")?;
-        let faces = ctx.alloc(cap_f * 12, "extract faces")?;
-        let p = Push {
-            list: list.address(),
-            cfg: cfg.address(),
-            voff: voff.address(),
-            qoff: qoff.address(),
-            verts: verts.address(),
-            faces: faces.address(),
-            cap_m: cap_m as u32,
-            cap_v: cap_v as u32,
-            cap_f: cap_f as u32,
-            ..base
-        };
-        let quads = if method == Method::Mc { None } else { Some(ctx.alloc(3 * cap_m * 4, "extract quad list")?) };
-        let p = Push { aux: quads.as_ref().map_or(0, |q| q.address()), ..p };
-        let pb = bytemuck::bytes_of(&p);
-        let mode = method.mode();
-        // The passes over surface cubes (or quads) are sized on the GPU from the counts.
-        let args = |which: u32| -> Result<()> {
-            let pa = Push { pad: which, ..p };
-            ctx.dispatch(&Kernel {
-                shader: Shader::FcArgs,
-                spec: &[WG, 0],
-                push: bytemuck::bytes_of(&pa),
-                groups: [1, 1, 1],
-                reads: &[&counts],
-                writes: &[&counts],
-                flops: 0,
-            })?;
-            Ok(())
-        };
-        const CUBE_ARGS: u64 = 16;
-        const QUAD_ARGS: u64 = 32;
-        args(0)?;
-        ctx.dispatch(&Kernel {
-            shader: Shader::FcCompact,
-            spec: &[WG, 0],
-            push: pb,
-            groups: grid_1d(cube_words, WG),
-            reads: &[&smask, &cnt],
-            writes: &[&list],
-            flops: 0,
-        })?;
-        ctx.dispatch_indirect(
-            &Kernel {
-                shader: Shader::FcCount,
-                spec: &[WG, mode],
-                push: pb,
-                groups: [0; 3],
-                reads: &[&occ, tab.buffer(), &counts, &list],
-                writes: &[&cfg, &voff, &qoff],
-                flops: 0,
-            },
-            &counts,
-            CUBE_ARGS,
-        )?;
-        // Only the M surface cubes take part (M stays on the GPU in counts[0]).
-        scan(&ctx, &voff, cap_m, &counts, 1, Some(0))?;
-        scan(&ctx, &qoff, cap_m, &counts, 2, Some(0))?;
-        ctx.dispatch_indirect(
-            &Kernel {
-                shader: Shader::FcVertices,
-                spec: &[WG, mode],
-                push: pb,
-                groups: [0; 3],
-                reads: &[sdf.buffer(), &occ, tab.buffer(), &counts, &list, &cfg, &voff],
-                writes: &[&verts],
-                flops: 0,
-            },
-            &counts,
-            CUBE_ARGS,
-        )?;
-        let face_args = if let Some(q) = &quads {
-            ctx.dispatch_indirect(
-                &Kernel {
-                    shader: Shader::FcQuads,
-                    spec: &[WG, mode],
-                    push: pb,
-                    groups: [0; 3],
-                    reads: &[&counts, &cfg, &qoff],
-                    writes: &[q],
-                    flops: 0,
-                },
-                &counts,
-                CUBE_ARGS,
-            )?;
-            args(1)?;
-            QUAD_ARGS
-        } else {
-            CUBE_ARGS
-        };
-        let mut face_reads: Vec<&Buffer> = vec![&occ, &smask, &cnt, tab.buffer(), &counts, &list, &cfg, &voff, &qoff, &verts];
-        face_reads.extend(quads.as_ref());
-        ctx.dispatch_indirect(
-            &Kernel {
-                shader: Shader::FcFaces,
-                spec: &[WG, mode],
-                push: pb,
-                groups: [0; 3],
-                reads: &face_reads,
-                writes: &[&faces, &verts],
-                flops: 0,
-            },
-            &counts,
-            face_args,
-        )?;
-        let mut c = [0u32; 12];
-        ctx.download(&counts, bytemuck::cast_slice_mut(&mut c))?;
-        let (m, nv, nq) = (c[0] as u64, c[1] as u64, c[2] as u64);
-        let (tv, tf) = totals(method, nv, nq);
-        if m > cap_m || tv > cap_v || tf > cap_f {
-            return Err(Error::invalid(OP, format!("internal: {m} cubes, {tv} vertices, {tf} faces exceed the bounds {cap_m}, {cap_v}, {cap_f}")));
-        }
-        let vertices = Tensor::empty(&ctx, [tv as usize, 3], DType::F32)?;
-        let faces_t = Tensor::empty(&ctx, [tf as usize, 3], DType::U32)?;
-        if tv > 0 {
-            ctx.copy(&verts, 0, vertices.buffer(), 0, tv * 12)?;
-        }
-        if tf > 0 {
-            ctx.copy(&faces, 0, faces_t.buffer(), 0, tf * 12)?;
-        }
-        let state = Arc::new(State {
-            ctx: ctx.clone(),
-            sdf: sdf.detach(),
-            tab,
-            occ,
-            smask,
-            cnt,
-            counts,
-            list,
-            cfg,
-            voff,
-            qoff,
-            res: res as u32,
-            scale,
-            method,
-            cap_m: cap_m as u32,
-            m: m as u32,
-            nv: nv as u32,
-            nq: nq as u32,
-        });
-        let st = state.clone();
-        let vertices = record(&[sdf], vertices, move || Box::new(ExtractBwd { state: st }));
-        Ok(Extracted { vertices, faces: faces_t, method, state })
+    let list = ctx.alloc(cap_m * 4, "extract list")?;
+    let cfg = ctx.alloc(cap_m * 4, "extract cfg")?;
+    let voff = ctx.alloc(cap_m * 4, "extract voff")?;
+    let qoff = ctx.alloc(cap_m * 4, "extract qoff")?;
+    let verts = ctx.alloc(cap_v * 12, "extract vertices")?;
+    let faces = ctx.alloc(cap_f * 12, "extract faces")?;
+    let quads = if method == Method::Mc { None } else { Some(ctx.alloc(3 * cap_m * 4, "extract quad list")?) };
+    let p = Push {
+        aux: quads.as_ref().map_or(0, |q| q.address()),
+        list: list.address(),
+        cfg: cfg.address(),
+        voff: voff.address(),
+        qoff: qoff.address(),
+        verts: verts.address(),
+        faces: faces.address(),
+        cap_m: cap_m as u32,
+        cap_v: cap_v as u32,
+        cap_f: cap_f as u32,
+        ..base
+    };
+    let pb = bytemuck::bytes_of(&p);
+    let mode = method.mode();
+    // The passes over surface cubes (or quads) are sized on the GPU from the counts.
+    write_args(&ctx, &p, &counts, 0)?;
+    ctx.dispatch(&Kernel {
+        shader: Shader::FcCompact,
+        spec: &[WG, 0],
+        push: pb,
+        groups: grid_1d(cube_words, WG),
+        reads: &[&smask, &cnt],
+        writes: &[&list],
+        flops: 0,
+    })?;
+    indirect(&ctx, Shader::FcCount, mode, pb, &counts, CUBE_ARGS, &[&occ, tab.buffer(), &list], &[&cfg, &voff, &qoff])?;
+    // Only the M surface cubes take part (M stays on the GPU in counts[0]).
+    scan(&ctx, &voff, cap_m, &counts, 1, Some(0))?;
+    scan(&ctx, &qoff, cap_m, &counts, 2, Some(0))?;
+    indirect(&ctx, Shader::FcVertices, mode, pb, &counts, CUBE_ARGS, &[sdf.buffer(), &occ, tab.buffer(), &list, &cfg, &voff], &[&verts])?;
+    let face_args = if let Some(q) = &quads {
+        indirect(&ctx, Shader::FcQuads, mode, pb, &counts, CUBE_ARGS, &[&cfg, &qoff], &[q])?;
+        write_args(&ctx, &p, &counts, 1)?
+    } else {
+        CUBE_ARGS
+    };
+    let mut face_reads: Vec<&Buffer> = vec![&occ, &smask, &cnt, tab.buffer(), &list, &cfg, &voff, &qoff, &verts];
+    face_reads.extend(quads.as_ref());
+    indirect(&ctx, Shader::FcFaces, mode, pb, &counts, face_args, &face_reads, &[&faces, &verts])?;
+    let mut c = [0u32; 3];
+    ctx.download(&counts, bytemuck::cast_slice_mut(&mut c))?;
+    let (m, nv, nq) = (c[0] as u64, c[1] as u64, c[2] as u64);
+    let (tv, tf) = totals(method, nv, nq);
+    if m > cap_m || tv > cap_v || tf > cap_f {
+        return Err(Error::invalid(OP, format!("internal: {m} cubes, {tv} vertices, {tf} faces exceed the bounds {cap_m}, {cap_v}, {cap_f}")));
     }
+    let vertices = Tensor::empty(&ctx, [tv as usize, 3], DType::F32)?;
+    let faces_t = Tensor::empty(&ctx, [tf as usize, 3], DType::U32)?;
+    if tv > 0 {
+        ctx.copy(&verts, 0, vertices.buffer(), 0, tv * 12)?;
+    }
+    if tf > 0 {
+        ctx.copy(&faces, 0, faces_t.buffer(), 0, tf * 12)?;
+    }
+    let state = Arc::new(State {
+        ctx: ctx.clone(),
+        sdf: sdf.detach(),
+        tab,
+        occ,
+        smask,
+        cnt,
+        counts,
+        list,
+        cfg,
+        voff,
+        qoff,
+        res: res as u32,
+        scale,
+        method,
+        cap_m: cap_m as u32,
+        m: m as u32,
+        nv: nv as u32,
+        nq: nq as u32,
+    });
+    let st = state.clone();
+    let vertices = record(&[sdf], vertices, move || Box::new(ExtractBwd { state: st }));
+    Ok(Extracted { vertices, faces: faces_t, method, state })
+}
+
+/// Byte offsets in `counts` of the indirect dispatch arguments that `fc_args` writes: over the
+/// surface cubes, and over the quads (forward) or the touched vertices (backward).
+const CUBE_ARGS: u64 = 16;
+const QUAD_ARGS: u64 = 32;
+
+/// `fc_args`: dispatch arguments in `counts` for count `which` (0 surface cubes → CUBE_ARGS,
+/// 1 quads or 2 touched vertices → QUAD_ARGS). Returns the arguments' offset.
+fn write_args(ctx: &Context, p: &Push, counts: &Buffer, which: u32) -> Result<u64> {
+    let pa = Push { pad: which, ..*p };
+    ctx.dispatch(&Kernel {
+        shader: Shader::FcArgs,
+        spec: &[WG, 0],
+        push: bytemuck::bytes_of(&pa),
+        groups: [1, 1, 1],
+        reads: &[counts],
+        writes: &[counts],
+        flops: 0,
+    })?;
+    Ok(if which == 0 { CUBE_ARGS } else { QUAD_ARGS })
+}
+
+/// A pass of glsl/flexicubes.comp sized by the arguments at byte `args` of `counts` (tracked as
+/// a read by `dispatch_indirect`, which covers the kernels' own reads of the counts).
+#[allow(clippy::too_many_arguments)]
+fn indirect(ctx: &Context, shader: Shader, mode: u32, push: &[u8], counts: &Buffer, args: u64, reads: &[&Buffer], writes: &[&Buffer]) -> Result<()> {
+    ctx.dispatch_indirect(&Kernel { shader, spec: &[WG, mode], push, groups: [0; 3], reads, writes, flops: 0 }, counts, args)?;
+    Ok(())
 }
 
 fn extract_bwd(st: &State, gy: &Tensor) -> Result<Tensor> {
@@ -506,27 +469,16 @@ fn extract_bwd(st: &State, gy: &Tensor) -> Result<Tensor> {
     let occ_words = r * r * even_words(r);
     let cap_t = (8 * st.m as u64).min(r * r * r);
     let scratch = ctx.alloc((occ_words + cap_t + 1) * 4, "extract_bwd touched vertices")?;
-    let p = Push { verts: geff.addr(), aux: out.addr(), faces: scratch.address(), pad: 2, ..st.push() };
+    let p = Push { verts: geff.addr(), aux: out.addr(), faces: scratch.address(), ..st.push() };
     let pb = bytemuck::bytes_of(&p);
     let mode = st.method.mode();
     ctx.dispatch(&Kernel { shader: Shader::FcBwdMark, spec: &[WG, mode], push: pb, groups: grid_1d(occ_words, WG), reads: &[&st.occ], writes: &[&scratch], flops: 0 })?;
     scan(ctx, &scratch, occ_words, &st.counts, 3, None)?;
     ctx.dispatch(&Kernel { shader: Shader::FcBwdList, spec: &[WG, mode], push: pb, groups: grid_1d(occ_words, WG), reads: &[&st.occ, &scratch], writes: &[&scratch], flops: 0 })?;
-    ctx.dispatch(&Kernel { shader: Shader::FcArgs, spec: &[WG, 0], push: pb, groups: [1, 1, 1], reads: &[&st.counts], writes: &[&st.counts], flops: 0 })?;
+    let args = write_args(ctx, &p, &st.counts, 2)?;
     ctx.fill(out.buffer(), 0)?;
-    ctx.dispatch_indirect(
-        &Kernel {
-            shader: Shader::FcBwdSdf,
-            spec: &[WG, mode],
-            push: pb,
-            groups: [0; 3],
-            reads: &[st.sdf.buffer(), &st.occ, &st.smask, &st.cnt, st.tab.buffer(), &st.counts, &st.cfg, &st.voff, geff.buffer(), &scratch],
-            writes: &[out.buffer()],
-            flops: 0,
-        },
-        &st.counts,
-        32,
-    )?;
+    let reads = [st.sdf.buffer(), &st.occ, &st.smask, &st.cnt, st.tab.buffer(), &st.cfg, &st.voff, geff.buffer(), &scratch];
+    indirect(ctx, Shader::FcBwdSdf, mode, pb, &st.counts, args, &reads, &[out.buffer()])?;
     Ok(out)
 }
 
