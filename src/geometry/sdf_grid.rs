@@ -393,7 +393,6 @@ impl SdfCache {
 
     /// Reads and validates a file: magic, version, dtype, size against the header, data hash.
     pub fn load(path: impl AsRef<Path>) -> Result<SdfCache> {
-        let bad_value = |path: &Path, msg: String| Error::Format { path: path.into(), msg };
         let path = path.as_ref();
         let bytes = std::fs::read(path).map_err(|source| Error::Io { path: path.into(), source })?;
         let bad = |msg: String| Error::Format { path: path.into(), msg };
@@ -440,10 +439,10 @@ impl SdfCache {
             Precision::F16 => data.chunks_exact(2).map(|c| half::f16::from_le_bytes(c.try_into().unwrap()).to_f32()).collect(),
         };
         if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-            let bad = values.iter().filter(|v| !v.is_finite()).count();
+            let n_bad = values.iter().filter(|v| !v.is_finite()).count();
             let s = grid.side();
-            return Err(bad_value(path, format!(
-                "{bad} non-finite value(s); the first, {}, is at grid vertex ({}, {}, {})",
+            return Err(bad(format!(
+                "{n_bad} non-finite value(s); the first, {}, is at grid vertex ({}, {}, {})",
                 values[i],
                 i / (s * s),
                 (i / s) % s,
