@@ -82,13 +82,16 @@ fn roundtrip_script_survives_a_bad_mesh() {
         std::fs::copy(f.path(), meshes.join("spot").join(f.file_name())).unwrap();
     }
     std::fs::write(meshes.join("broken/broken.obj"), "v 0 0 0\nv 1 0 0\nf 1 2 9\n").unwrap();
-    let o = Command::new("bash")
-        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tools/roundtrip.sh"))
-        .args(["24", out.to_str().unwrap(), meshes.to_str().unwrap()])
-        .env("DIMER_BIN", env!("CARGO_BIN_EXE_dimer"))
-        .env("DIMER_VALIDATE", "1")
-        .output()
-        .unwrap();
+    let script = || {
+        Command::new("bash")
+            .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tools/roundtrip.sh"))
+            .args(["24", out.to_str().unwrap(), meshes.to_str().unwrap()])
+            .env("DIMER_BIN", env!("CARGO_BIN_EXE_dimer"))
+            .env("DIMER_VALIDATE", "1")
+            .output()
+            .unwrap()
+    };
+    let o = script();
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(1), "one mesh failed: {stderr}");
     assert!(stderr.contains("broken") && stderr.contains("broken.obj"), "the failure names the mesh and the file: {stderr}");
@@ -102,12 +105,7 @@ fn roundtrip_script_survives_a_bad_mesh() {
     assert!(table.lines().any(|l| l.starts_with("broken,") && l.ends_with("sdf failed")), "{table}");
     assert!(out.join("eval/spot/spot_sheet.png").is_file());
     // A rerun reuses the cached SDF grids (resumable) and gives the same scores.
-    let o2 = Command::new("bash")
-        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tools/roundtrip.sh"))
-        .args(["24", out.to_str().unwrap(), meshes.to_str().unwrap()])
-        .env("DIMER_BIN", env!("CARGO_BIN_EXE_dimer"))
-        .output()
-        .unwrap();
+    let o2 = script();
     assert_eq!(o2.status.code(), Some(1));
     let table2 = std::fs::read_to_string(out.join("table.csv")).unwrap();
     let row2 = table2.lines().find(|l| l.starts_with("spot,")).unwrap();

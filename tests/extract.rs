@@ -249,6 +249,25 @@ fn directed_hausdorff(a: &[[f32; 3]], b: &[[f32; 3]], cell: f64) -> f64 {
     worst
 }
 
+/// scikit-image marching cubes (tools/ref_marching_cubes.py) on `sdf` at `res`, through files in
+/// `dir`: (surface area, vertices in the grid frame).
+fn skimage_marching_cubes(dir: &std::path::Path, sdf: &[f32], res: usize) -> (f64, Vec<[f32; 3]>) {
+    let path = dir.join("sdf.f32");
+    let vpath = dir.join("verts.f32");
+    std::fs::write(&path, bytemuck_bytes(sdf)).unwrap();
+    let out = std::process::Command::new("python3")
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tools/ref_marching_cubes.py"))
+        .args([path.to_str().unwrap(), &res.to_string(), &SCALE.to_string(), vpath.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "ref_marching_cubes.py failed: {}", String::from_utf8_lossy(&out.stderr));
+    let line = String::from_utf8_lossy(&out.stdout).to_string();
+    let area: f64 = line.split("\"area\": ").nth(1).unwrap().split([',', '}']).next().unwrap().trim().parse().unwrap();
+    let raw = std::fs::read(&vpath).unwrap();
+    let verts = raw.chunks_exact(12).map(|c| [0, 1, 2].map(|k| f32::from_le_bytes(c[4 * k..4 * k + 4].try_into().unwrap()))).collect();
+    (area, verts)
+}
+
 #[test]
 fn matches_scikit_image_marching_cubes() {
     if let Err(why) = python_skimage() {
@@ -262,19 +281,7 @@ fn matches_scikit_image_marching_cubes() {
         std::fs::create_dir_all(&dir).unwrap();
         for s in [&shapes()[0], &shapes()[2]] {
             let sdf = field(res, s.sdf);
-            let path = dir.join("sdf.f32");
-            let vpath = dir.join("verts.f32");
-            std::fs::write(&path, bytemuck_bytes(&sdf)).unwrap();
-            let out = std::process::Command::new("python3")
-                .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tools/ref_marching_cubes.py"))
-                .args([path.to_str().unwrap(), &res.to_string(), &SCALE.to_string(), vpath.to_str().unwrap()])
-                .output()
-                .unwrap();
-            assert!(out.status.success(), "ref_marching_cubes.py failed: {}", String::from_utf8_lossy(&out.stderr));
-            let line = String::from_utf8_lossy(&out.stdout).to_string();
-            let ref_area: f64 = line.split("\"area\": ").nth(1).unwrap().split([',', '}']).next().unwrap().trim().parse().unwrap();
-            let raw = std::fs::read(&vpath).unwrap();
-            let ref_v: Vec<[f32; 3]> = raw.chunks_exact(12).map(|c| [0, 1, 2].map(|k| f32::from_le_bytes(c[4 * k..4 * k + 4].try_into().unwrap()))).collect();
+            let (ref_area, ref_v) = skimage_marching_cubes(&dir, &sdf, res);
             for method in METHODS {
                 let m = run(ctx, &sdf, res, method);
                 let (area, _) = area_volume(&m);
@@ -312,17 +319,7 @@ fn word_boundary_sizes_match_scikit_image() {
             } else {
                 small_field(res, 40 + i as u64, 0.0)
             };
-            let path = dir.join("sdf.f32");
-            let vpath = dir.join("verts.f32");
-            std::fs::write(&path, bytemuck_bytes(&sdf)).unwrap();
-            let out = std::process::Command::new("python3")
-                .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tools/ref_marching_cubes.py"))
-                .args([path.to_str().unwrap(), &res.to_string(), &SCALE.to_string(), vpath.to_str().unwrap()])
-                .output()
-                .unwrap();
-            assert!(out.status.success(), "ref_marching_cubes.py failed: {}", String::from_utf8_lossy(&out.stderr));
-            let raw = std::fs::read(&vpath).unwrap();
-            let ref_v: Vec<[f32; 3]> = raw.chunks_exact(12).map(|c| [0, 1, 2].map(|k| f32::from_le_bytes(c[4 * k..4 * k + 4].try_into().unwrap()))).collect();
+            let (_, ref_v) = skimage_marching_cubes(&dir, &sdf, res);
             let mc = run(ctx, &sdf, res, Method::Mc);
             // One MC vertex per grid edge with a sign change, counted here on the CPU.
             let r = res + 1;
