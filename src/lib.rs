@@ -14,6 +14,7 @@ pub mod mesh;
 pub mod model;
 pub mod ops;
 pub mod render;
+pub mod seeded;
 pub mod tensor;
 
 pub use autodiff::{Grads, Tape};

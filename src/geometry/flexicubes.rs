@@ -505,13 +505,8 @@ mod tests {
     #[test]
     fn scan_matches_cpu_prefix_sum() {
         let ctx = Context::with_options(ContextOptions { validate: true, ..Default::default() }).unwrap();
-        let mut seed = 0x9E37_79B9_7F4A_7C15u64;
-        let mut next = || {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (seed % 7) as u32
-        };
+        let mut rng = crate::seeded::SplitMix64::new(7);
+        let mut next = || (rng.next_u64() % 7) as u32;
         for &n in &[1usize, 2, 7, 4095, 4096, 4097, 8193, 70_001, 1_048_579] {
             for gpu_len in [None, Some(n - n / 3), Some(0)] {
                 let data: Vec<u32> = (0..n).map(|_| next()).collect();

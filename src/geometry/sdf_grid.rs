@@ -240,26 +240,7 @@ pub fn winding_points(ctx: &Context, mesh: &Mesh, points: &Tensor) -> Result<Ten
 // ---------------------------------------------------------------------------------------------
 // Cache
 
-/// 64-bit FNV-1a.
-pub struct Fnv1a(u64);
-
-impl Default for Fnv1a {
-    fn default() -> Self {
-        Fnv1a(0xcbf2_9ce4_8422_2325)
-    }
-}
-
-impl Fnv1a {
-    pub fn update(&mut self, bytes: &[u8]) {
-        for &b in bytes {
-            self.0 ^= b as u64;
-            self.0 = self.0.wrapping_mul(0x0000_0100_0000_01b3);
-        }
-    }
-    pub fn finish(&self) -> u64 {
-        self.0
-    }
-}
+pub use crate::seeded::Fnv1a;
 
 /// Content hash of a mesh's geometry: FNV-1a over the vertex and triangle counts, then the
 /// positions (f32 little-endian) and triangle indices (u32 little-endian). Attributes,

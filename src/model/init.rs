@@ -21,6 +21,7 @@
 use super::checkpoint::{encode_f32, write_tensors, FileDtype, WriteEntry};
 use super::{expected_keys, Config, Weights};
 use crate::gpu::Context;
+use crate::seeded::{Fnv1a, SplitMix64};
 use crate::tensor::Tensor;
 use crate::{Error, Result};
 use std::collections::BTreeMap;
@@ -78,35 +79,19 @@ pub fn rule(config: &Config, name: &str, shape: &[usize], weight_shape: Option<&
     }
 }
 
-/// SplitMix64 stream for one tensor: the seed mixed with an FNV-1a hash of the name.
-struct Stream(u64);
-
-impl Stream {
-    fn new(seed: u64, name: &str) -> Stream {
-        let mut h: u64 = 0xcbf29ce484222325;
-        for b in name.bytes() {
-            h = (h ^ b as u64).wrapping_mul(0x100000001b3);
-        }
-        let mut s = Stream(seed ^ h.rotate_left(17));
-        s.next();
-        s
-    }
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E3779B97F4A7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [0, 1).
-    fn uniform(&mut self) -> f64 {
-        (self.next() >> 11) as f64 / (1u64 << 53) as f64
-    }
+/// SplitMix64 stream for one tensor: the seed mixed with an FNV-1a hash of the name, advanced
+/// once.
+fn stream(seed: u64, name: &str) -> SplitMix64 {
+    let mut h = Fnv1a::default();
+    h.update(name.as_bytes());
+    let mut s = SplitMix64::new(seed ^ h.finish().rotate_left(17));
+    s.next_u64();
+    s
 }
 
 /// Draws the values of one tensor.
 pub fn sample(init: Init, n: usize, seed: u64, name: &str) -> Vec<f32> {
-    let mut s = Stream::new(seed, name);
+    let mut s = stream(seed, name);
     match init {
         Init::Const(v) => vec![v; n],
         Init::Uniform(b) => (0..n).map(|_| ((2.0 * s.uniform() - 1.0) * b) as f32).collect(),

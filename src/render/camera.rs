@@ -111,15 +111,8 @@ impl ViewSet {
                 .map(|i| Camera::orbit(45.0 * i as f32, if i % 2 == 0 { 20.0 } else { -10.0 }, 4.0, 30.0))
                 .collect(),
             ViewSet::Random { n, seed } => {
-                let mut s = *seed ^ 0x5DEECE66D;
-                let mut next = || {
-                    // SplitMix64
-                    s = s.wrapping_add(0x9E3779B97F4A7C15);
-                    let mut z = s;
-                    z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
-                    z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
-                    ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-                };
+                let mut rng = crate::seeded::SplitMix64::new(*seed ^ 0x5DEECE66D);
+                let mut next = || rng.uniform();
                 (0..*n)
                     .map(|_| {
                         let az = 360.0 * next();
