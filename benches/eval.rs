@@ -44,7 +44,12 @@ fn main() {
         let tb = t.elapsed().as_secs_f64();
         let t = Instant::now();
         let _ = g.query(&pred).unwrap();
-        println!("breakdown: grid build+upload {:.2} ms, one query pass (32K, incl. query binning) {:.2} ms, grid dims {:?}", tb * 1e3, t.elapsed().as_secs_f64() * 1e3, g.dims());
+        println!(
+            "breakdown: grid build+upload {:.2} ms, one query pass (32K, incl. query binning) {:.2} ms, grid dims {:?}",
+            tb * 1e3,
+            t.elapsed().as_secs_f64() * 1e3,
+            g.dims()
+        );
     }
     let reps = 10;
     let mut times = Vec::new();
@@ -56,7 +61,14 @@ fn main() {
     }
     times.sort_by(f64::total_cmp);
     let ours = times[reps / 2];
-    println!("dimer GPU grid NN: CD-L2 {:.6} CD-sq {:.6} F1 {:.4}; median {:.2} ms over {reps} runs (min {:.2} ms)", s.cd_l2_mean, s.cd_sq_sum, s.fscore.f1, ours * 1e3, times[0] * 1e3);
+    println!(
+        "dimer GPU grid NN: CD-L2 {:.6} CD-sq {:.6} F1 {:.4}; median {:.2} ms over {reps} runs (min {:.2} ms)",
+        s.cd_l2_mean,
+        s.cd_sq_sum,
+        s.fscore.f1,
+        ours * 1e3,
+        times[0] * 1e3
+    );
     let dir = std::env::temp_dir().join(format!("dimer-eval-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     write_pts(&dir.join("pred.f32"), &pred);

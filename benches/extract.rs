@@ -61,12 +61,20 @@ fn main() -> anyhow::Result<()> {
         let sk_time = match &sk {
             Ok(o) if o.status.success() => {
                 let line = String::from_utf8_lossy(&o.stdout).to_string();
-                let secs: f64 = line.split("\"seconds\": ").nth(1).and_then(|s| s.split(['}', ',']).next()).and_then(|s| s.trim().parse().ok()).unwrap_or(f64::NAN);
+                let secs: f64 = line
+                    .split("\"seconds\": ")
+                    .nth(1)
+                    .and_then(|s| s.split(['}', ',']).next())
+                    .and_then(|s| s.trim().parse().ok())
+                    .unwrap_or(f64::NAN);
                 println!("{res}³ skimage marching_cubes (lewiner): {:.1} ms  {}", secs * 1e3, line.trim());
                 Some(secs)
             }
             Ok(o) => {
-                println!("{res}³ skimage unavailable: {}", String::from_utf8_lossy(&o.stderr).lines().last().unwrap_or(""));
+                println!(
+                    "{res}³ skimage unavailable: {}",
+                    String::from_utf8_lossy(&o.stderr).lines().last().unwrap_or("")
+                );
                 None
             }
             Err(e) => {
@@ -93,7 +101,8 @@ fn main() -> anyhow::Result<()> {
                 drop(e);
             });
             let peak = ctx.memory_stats().peak;
-            let ratio = sk_time.map(|s| format!("{:.2}× vs skimage", s / secs)).unwrap_or_else(|| "no reference".into());
+            let ratio =
+                sk_time.map(|s| format!("{:.2}× vs skimage", s / secs)).unwrap_or_else(|| "no reference".into());
             println!(
                 "{res}³ {method:?}: {:.1} ms, V {nv} F {nf}, {ratio}, peak GPU memory {:.1} MiB ({:.1} MiB above the SDF)",
                 secs * 1e3,

@@ -12,7 +12,6 @@ use dimer::render::raster::{rasterize, GpuMesh, NormalMode};
 use dimer::{Context, ContextOptions};
 use std::time::Instant;
 
-
 /// CPU seconds (user + system, all threads) this process has used: on lavapipe the GPU is the
 /// CPU, so this is the cost independent of how busy the machine is.
 fn cpu_seconds() -> f64 {
@@ -28,8 +27,9 @@ fn main() -> dimer::Result<()> {
     let env_u32 = |k: &str, d: u32| std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
     let res = env_u32("DIMER_BENCH_RES", 512);
     let ss = env_u32("DIMER_BENCH_SS", 2);
-    let path = std::env::var("DIMER_BENCH_MESH")
-        .unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/meshes/shape_tower_holes/tower_holes.obj").into());
+    let path = std::env::var("DIMER_BENCH_MESH").unwrap_or_else(|_| {
+        concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/meshes/shape_tower_holes/tower_holes.obj").into()
+    });
     let (name, mut mesh) = match Mesh::load(&path) {
         Ok(m) => (path.clone(), m),
         Err(e) => {

@@ -74,7 +74,8 @@ fn main() {
     } else if tower.exists() {
         ("tower_holes", Mesh::load(&tower).expect("tower_holes.obj"))
     } else {
-        let spot = Mesh::load(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/spot/spot.obj")).expect("spot.obj");
+        let spot =
+            Mesh::load(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/spot/spot.obj")).expect("spot.obj");
         ("spot subdivided ×16", subdivide(&subdivide(&spot)))
     };
     mesh.normalize();

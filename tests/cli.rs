@@ -21,7 +21,11 @@ fn info_reports_the_device_and_runs_a_kernel_with_validation() {
     assert!(out.contains("smoke test:              ok"), "{out}");
     assert!(!err.contains("[vulkan"), "validation messages:\n{err}");
     let saved: Vec<_> = std::fs::read_dir(&cache).map(|d| d.flatten().collect()).unwrap_or_default();
-    assert!(saved.iter().any(|e| e.file_name().to_string_lossy().starts_with("pipelines-")), "pipeline cache not saved in {}", cache.display());
+    assert!(
+        saved.iter().any(|e| e.file_name().to_string_lossy().starts_with("pipelines-")),
+        "pipeline cache not saved in {}",
+        cache.display()
+    );
     // A second run loads the saved cache without complaint.
     let o2 = dimer().arg("info").env("DIMER_CACHE_DIR", &cache).output().unwrap();
     assert!(o2.status.success());
@@ -94,7 +98,10 @@ fn roundtrip_script_survives_a_bad_mesh() {
     let o = script();
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(1), "one mesh failed: {stderr}");
-    assert!(stderr.contains("broken") && stderr.contains("broken.obj"), "the failure names the mesh and the file: {stderr}");
+    assert!(
+        stderr.contains("broken") && stderr.contains("broken.obj"),
+        "the failure names the mesh and the file: {stderr}"
+    );
     let table = std::fs::read_to_string(out.join("table.csv")).unwrap();
     let spot_row = table.lines().find(|l| l.starts_with("spot,")).expect("a row for spot");
     let cols: Vec<&str> = spot_row.split(',').collect();

@@ -80,7 +80,10 @@ fn nn_matches_brute_force_awkward_sizes() {
                 assert!((g - w).abs() <= 1e-5 * w.max(1e-6), "n={n} query {i}: GPU d² {g} vs brute force {w}");
                 let j = got.index[i] as usize;
                 let dj: f64 = (0..3).map(|k| (qs[i][k] as f64 - refs[j][k] as f64).powi(2)).sum();
-                assert!((dj - w).abs() <= 1e-5 * w.max(1e-6), "n={n} query {i}: returned index {j} is at d² {dj}, best {w}");
+                assert!(
+                    (dj - w).abs() <= 1e-5 * w.max(1e-6),
+                    "n={n} query {i}: returned index {j} is at d² {dj}, best {w}"
+                );
             }
         }
     });
@@ -113,7 +116,15 @@ fn chamfer_and_fscore_match_scipy_on_real_meshes() {
             write_f32(&dir.join("p.f32"), pred.iter().flatten().copied());
             write_f32(&dir.join("g.f32"), gt.iter().flatten().copied());
             let s = score_points(ctx, &pred, &gt, Align::None, 0.05).unwrap();
-            let args: Vec<String> = vec!["points".into(), "--pred".into(), dir.join("p.f32").display().to_string(), "--gt".into(), dir.join("g.f32").display().to_string(), "--tau".into(), "0.05".into()];
+            let args: Vec<String> = vec![
+                "points".into(),
+                "--pred".into(),
+                dir.join("p.f32").display().to_string(),
+                "--gt".into(),
+                dir.join("g.f32").display().to_string(),
+                "--tau".into(),
+                "0.05".into(),
+            ];
             let Some(r) = python("eval_ref.py", &args) else { return };
             let f = |k: &str| r[k].as_f64().unwrap();
             for (what, got, want) in [
@@ -139,7 +150,14 @@ fn chamfer_and_fscore_match_scipy_on_real_meshes() {
 fn sampling_is_seeded_area_weighted_and_on_the_surface() {
     // two triangles of area 1 and 3 in the z=0 plane
     let mesh = Mesh {
-        positions: vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [10.0, 0.0, 0.0], [13.0, 0.0, 0.0], [10.0, 2.0, 0.0]],
+        positions: vec![
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+            [0.0, 2.0, 0.0],
+            [10.0, 0.0, 0.0],
+            [13.0, 0.0, 0.0],
+            [10.0, 2.0, 0.0],
+        ],
         triangles: vec![[0, 1, 2], [3, 4, 5]],
         ..Default::default()
     };
@@ -200,7 +218,12 @@ fn icp_and_rigid_fit_recover_a_known_motion() {
         let rms = icp(&mut moved, &gt, &grid, 20).unwrap();
         let after = score_points(ctx, &moved, &gt, Align::None, 0.1).unwrap();
         eprintln!("ICP: CD {} -> {} (final mean d² {rms})", before.cd_l2_mean, after.cd_l2_mean);
-        assert!(after.cd_l2_mean < 1e-4 && before.cd_l2_mean > 1e-2, "ICP did not converge: {} -> {}", before.cd_l2_mean, after.cd_l2_mean);
+        assert!(
+            after.cd_l2_mean < 1e-4 && before.cd_l2_mean > 1e-2,
+            "ICP did not converge: {} -> {}",
+            before.cd_l2_mean,
+            after.cd_l2_mean
+        );
         // the full Align::Icp protocol (rescale, then ICP) does not do worse than rescale alone
         let resc = score_points(ctx, &pred, &gt, Align::Rescale, 0.1).unwrap();
         let full = score_points(ctx, &pred, &gt, Align::Icp, 0.1).unwrap();
@@ -214,7 +237,8 @@ fn test_image(rng: &mut Rng, w: usize, h: usize) -> Image {
     for y in 0..h {
         for x in 0..w {
             for c in 0..3 {
-                let v = 0.5 + 0.3 * ((x as f64 * 0.21 + c as f64) .sin() * (y as f64 * 0.13).cos()) + 0.1 * rng.uniform();
+                let v =
+                    0.5 + 0.3 * ((x as f64 * 0.21 + c as f64).sin() * (y as f64 * 0.13).cos()) + 0.1 * rng.uniform();
                 d.push(v.clamp(0.0, 1.0) as f32);
             }
         }
@@ -235,13 +259,34 @@ fn psnr_ssim_match_scikit_image_and_known_cases() {
         let p = psnr(&a, &shifted).unwrap();
         assert!((p - 20.0 * (1.0f64 / 0.05).log10()).abs() < 1e-3, "PSNR of a 0.05 offset: {p}");
         let dir = tmpdir("img");
-        let noisy = Image::new(w, h, 3, a.data.iter().map(|v| (v + 0.1 * (rng.uniform() as f32 - 0.5)).clamp(0.0, 1.0)).collect()).unwrap();
+        let noisy = Image::new(
+            w,
+            h,
+            3,
+            a.data.iter().map(|v| (v + 0.1 * (rng.uniform() as f32 - 0.5)).clamp(0.0, 1.0)).collect(),
+        )
+        .unwrap();
         let scaled = Image::new(w, h, 3, a.data.iter().map(|v| v * 0.8 + 0.1).collect()).unwrap();
         let other = test_image(&mut rng, w, h);
         for (what, b) in [("shifted", &shifted), ("noisy", &noisy), ("contrast", &scaled), ("other", &other)] {
             write_f32(&dir.join("a.f32"), a.data.iter().copied());
             write_f32(&dir.join("b.f32"), b.data.iter().copied());
-            let args: Vec<String> = ["images", "--a", &dir.join("a.f32").display().to_string(), "--b", &dir.join("b.f32").display().to_string(), "--w", &w.to_string(), "--h", &h.to_string(), "--c", "3"].iter().map(|s| s.to_string()).collect();
+            let args: Vec<String> = [
+                "images",
+                "--a",
+                &dir.join("a.f32").display().to_string(),
+                "--b",
+                &dir.join("b.f32").display().to_string(),
+                "--w",
+                &w.to_string(),
+                "--h",
+                &h.to_string(),
+                "--c",
+                "3",
+            ]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
             let Some(r) = python("eval_ref.py", &args) else { return };
             let (gp, gs) = (psnr(&a, b).unwrap(), ssim(ctx, &a, b).unwrap());
             let (wp, ws) = (r["psnr"].as_f64().unwrap(), r["ssim"].as_f64().unwrap());
@@ -285,14 +330,37 @@ fn normal_metrics_match_reference_both_poolings() {
         pa.push(f("p").display().to_string());
         ga.push(f("g").display().to_string());
         ma.push(f("m").display().to_string());
-        pairs.push((Image::new(w, h, 3, pd).unwrap(), Image::new(w, h, 3, gd).unwrap(), Some(Image::new(w, h, 1, md).unwrap())));
+        pairs.push((
+            Image::new(w, h, 3, pd).unwrap(),
+            Image::new(w, h, 3, gd).unwrap(),
+            Some(Image::new(w, h, 1, md).unwrap()),
+        ));
     }
     let r = normals::evaluate(&pairs).unwrap();
-    let args: Vec<String> = vec!["normals".into(), "--pred".into(), pa.join(","), "--gt".into(), ga.join(","), "--mask".into(), ma.join(","), "--w".into(), w.to_string(), "--h".into(), h.to_string()];
+    let args: Vec<String> = vec![
+        "normals".into(),
+        "--pred".into(),
+        pa.join(","),
+        "--gt".into(),
+        ga.join(","),
+        "--mask".into(),
+        ma.join(","),
+        "--w".into(),
+        w.to_string(),
+        "--h".into(),
+        h.to_string(),
+    ];
     let Some(want) = python("eval_ref.py", &args) else { return };
     for (pool, got) in [("pooled", &r.pooled), ("per_image", &r.per_image)] {
         let wv = &want[pool];
-        for (k, g) in [("mean", got.mean), ("median", got.median), ("rmse", got.rmse), ("within_11_25", got.within_11_25), ("within_22_5", got.within_22_5), ("within_30", got.within_30)] {
+        for (k, g) in [
+            ("mean", got.mean),
+            ("median", got.median),
+            ("rmse", got.rmse),
+            ("within_11_25", got.within_11_25),
+            ("within_22_5", got.within_22_5),
+            ("within_30", got.within_30),
+        ] {
             let wk = wv[k].as_f64().unwrap();
             eprintln!("{pool} {k}: {g:.6} vs {wk:.6}");
             assert!(rel(g, wk) <= 1e-4, "{pool} {k}: dimer {g} vs numpy {wk}");
@@ -325,21 +393,57 @@ fn lpips_matches_numpy_reference() {
             let (pairs, side) = if bb == Backbone::Vgg { (2, 32) } else { (3, 64) };
             for k in 0..pairs {
                 let a = test_image(&mut rng, side, side);
-                let b = if k == 0 { test_image(&mut rng, side, side) } else {
-                    Image::new(side, side, 3, a.data.iter().map(|v| (v + 0.15 * k as f32 * (rng.uniform() as f32 - 0.5)).clamp(0.0, 1.0)).collect()).unwrap()
+                let b = if k == 0 {
+                    test_image(&mut rng, side, side)
+                } else {
+                    Image::new(
+                        side,
+                        side,
+                        3,
+                        a.data
+                            .iter()
+                            .map(|v| (v + 0.15 * k as f32 * (rng.uniform() as f32 - 0.5)).clamp(0.0, 1.0))
+                            .collect(),
+                    )
+                    .unwrap()
                 };
                 let (got, gl) = lp.distance_layers(&a, &b).unwrap();
                 write_f32(&dir.join("a.f32"), a.data.iter().copied());
                 write_f32(&dir.join("b.f32"), b.data.iter().copied());
-                let args: Vec<String> = ["--net", bb.name(), "--a", &dir.join("a.f32").display().to_string(), "--b", &dir.join("b.f32").display().to_string(), "--w", &side.to_string(), "--h", &side.to_string(), "--weights", &path.display().to_string()].iter().map(|s| s.to_string()).collect();
+                let args: Vec<String> = [
+                    "--net",
+                    bb.name(),
+                    "--a",
+                    &dir.join("a.f32").display().to_string(),
+                    "--b",
+                    &dir.join("b.f32").display().to_string(),
+                    "--w",
+                    &side.to_string(),
+                    "--h",
+                    &side.to_string(),
+                    "--weights",
+                    &path.display().to_string(),
+                ]
+                .iter()
+                .map(|s| s.to_string())
+                .collect();
                 let Some(r) = python("lpips_ref.py", &args) else { return };
                 let want = r["lpips"].as_f64().unwrap();
-                eprintln!("LPIPS {} pair {k}: dimer {got:.7} numpy {want:.7} rel {:.2e} layers {gl:?}", bb.name(), rel(got, want));
+                eprintln!(
+                    "LPIPS {} pair {k}: dimer {got:.7} numpy {want:.7} rel {:.2e} layers {gl:?}",
+                    bb.name(),
+                    rel(got, want)
+                );
                 assert!(rel(got, want) <= 2e-4, "LPIPS {} pair {k}: {got} vs {want}", bb.name());
                 vals.push(got);
             }
             assert!(vals.iter().all(|&v| v > 1e-3), "LPIPS of different images must be > 0: {vals:?}");
-            assert!(lp.distance(&test_image(&mut Rng::new(1), side, side), &test_image(&mut Rng::new(1), side, side)).unwrap().abs() < 1e-6);
+            assert!(
+                lp.distance(&test_image(&mut Rng::new(1), side, side), &test_image(&mut Rng::new(1), side, side))
+                    .unwrap()
+                    .abs()
+                    < 1e-6
+            );
             let _ = std::fs::remove_dir_all(&dir);
         }
         if !any {
@@ -408,7 +512,17 @@ fn eval_sheet_colours_prediction_by_distance() {
     let res = 128u32;
     let so = run_ok(
         dimer_cmd()
-            .args(["--validate", "eval", "--align", "none", "--points", "20000", "--sheet-res", &res.to_string(), "--pred"])
+            .args([
+                "--validate",
+                "eval",
+                "--align",
+                "none",
+                "--points",
+                "20000",
+                "--sheet-res",
+                &res.to_string(),
+                "--pred",
+            ])
             .arg(&pd)
             .arg("--gt")
             .arg(&gd)
@@ -416,8 +530,12 @@ fn eval_sheet_colours_prediction_by_distance() {
             .arg(&out),
         "dimer eval",
     );
-    assert!(so.contains("sheets: top row GT") && so.contains("spot_sheet.png"), "report does not mention the sheet:\n{so}");
-    let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("eval.json")).unwrap()).unwrap();
+    assert!(
+        so.contains("sheets: top row GT") && so.contains("spot_sheet.png"),
+        "report does not mention the sheet:\n{so}"
+    );
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("eval.json")).unwrap()).unwrap();
     assert_eq!(doc["sheet"]["range"], serde_json::json!([0.0, 0.1]));
     assert!(doc["pairs"][0]["sheet"].as_str().unwrap().ends_with("spot_sheet.png"));
     let img = image::open(out.join("spot_sheet.png")).unwrap().to_rgb8();
@@ -431,7 +549,8 @@ fn eval_sheet_colours_prediction_by_distance() {
         let gt_fg = (0..res).flat_map(|y| (x0..x1).map(move |x| (x, y))).filter(|&(x, y)| fg(px(x, y))).count();
         assert!(gt_fg > (res * res / 20) as usize, "view {v}: GT panel is almost white ({gt_fg} px)");
         // Prediction panel: the top third of the object (displaced) is yellower than the bottom third.
-        let pts: Vec<(u32, u32)> = (res..2 * res).flat_map(|y| (x0..x1).map(move |x| (x, y))).filter(|&(x, y)| fg(px(x, y))).collect();
+        let pts: Vec<(u32, u32)> =
+            (res..2 * res).flat_map(|y| (x0..x1).map(move |x| (x, y))).filter(|&(x, y)| fg(px(x, y))).collect();
         assert!(pts.len() > (res * res / 20) as usize, "view {v}: prediction panel is almost white");
         let (ymin, ymax) = (pts.iter().map(|p| p.1).min().unwrap(), pts.iter().map(|p| p.1).max().unwrap());
         let third = (ymax - ymin) / 3;
@@ -451,7 +570,13 @@ fn eval_sheet_colours_prediction_by_distance() {
     // --no-sheet writes none.
     let out2 = dir.join("out2");
     run_ok(
-        dimer_cmd().args(["eval", "--no-sheet", "--points", "2000", "--pred"]).arg(pd.join("spot.obj")).arg("--gt").arg(gd.join("spot.obj")).arg("--out").arg(&out2),
+        dimer_cmd()
+            .args(["eval", "--no-sheet", "--points", "2000", "--pred"])
+            .arg(pd.join("spot.obj"))
+            .arg("--gt")
+            .arg(gd.join("spot.obj"))
+            .arg("--out")
+            .arg(&out2),
         "dimer eval --no-sheet",
     );
     assert!(out2.join("eval.json").exists() && !out2.join("spot_sheet.png").exists());
@@ -467,7 +592,8 @@ fn every_shared_mesh_renders_and_evaluates() {
         return;
     }
     let t0 = std::time::Instant::now();
-    let mut folders: Vec<PathBuf> = std::fs::read_dir(&root).unwrap().filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
+    let mut folders: Vec<PathBuf> =
+        std::fs::read_dir(&root).unwrap().filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
     folders.sort();
     let dir = tmpdir("shared");
     let mut done = 0;
@@ -475,35 +601,64 @@ fn every_shared_mesh_renders_and_evaluates() {
         let mut files: Vec<PathBuf> = std::fs::read_dir(f)
             .unwrap()
             .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().map(|e| ["obj", "glb", "gltf", "ply"].contains(&e.to_string_lossy().to_lowercase().as_str())).unwrap_or(false))
+            .filter(|p| {
+                p.extension()
+                    .map(|e| ["obj", "glb", "gltf", "ply"].contains(&e.to_string_lossy().to_lowercase().as_str()))
+                    .unwrap_or(false)
+            })
             .collect();
         files.sort();
         let Some(mesh) = files.first() else { continue };
         let name = f.file_name().unwrap().to_string_lossy().to_string();
         let (r_out, e_out) = (dir.join(format!("{name}-render")), dir.join(format!("{name}-eval")));
         let t = std::time::Instant::now();
-        run_ok(dimer_cmd().args(["--validate", "render"]).arg(mesh).args(["--views", "demo4", "--res", "64", "--out"]).arg(&r_out), &format!("render {name}"));
+        run_ok(
+            dimer_cmd()
+                .args(["--validate", "render"])
+                .arg(mesh)
+                .args(["--views", "demo4", "--res", "64", "--out"])
+                .arg(&r_out),
+            &format!("render {name}"),
+        );
         for i in 0..4 {
             let p = r_out.join(format!("view_{i:02}_rgb.png"));
             let img = image::open(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display())).to_rgb8();
             assert_eq!(img.dimensions(), (64, 64), "{}", p.display());
             assert!(img.pixels().any(|p| p.0 != [255, 255, 255]), "{}: all white", p.display());
         }
-        assert!(r_out.join("cameras.json").is_file() && r_out.join("contact_sheet.png").is_file(), "{name}: render outputs missing");
+        assert!(
+            r_out.join("cameras.json").is_file() && r_out.join("contact_sheet.png").is_file(),
+            "{name}: render outputs missing"
+        );
         run_ok(
-            dimer_cmd().args(["--validate", "eval", "--pred"]).arg(mesh).arg("--gt").arg(mesh).args(["--points", "4000", "--no-sheet", "--out"]).arg(&e_out),
+            dimer_cmd()
+                .args(["--validate", "eval", "--pred"])
+                .arg(mesh)
+                .arg("--gt")
+                .arg(mesh)
+                .args(["--points", "4000", "--no-sheet", "--out"])
+                .arg(&e_out),
             &format!("eval {name}"),
         );
         assert!(e_out.join("eval.csv").is_file(), "{name}: eval.csv missing");
-        let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(e_out.join("eval.json")).unwrap()).unwrap();
+        let doc: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(e_out.join("eval.json")).unwrap()).unwrap();
         let p = &doc["pairs"][0];
-        let (cd, f1) = (p["cd_l2_mean"].as_f64().unwrap_or_else(|| panic!("{name}: no CD in {p}")), p["f1"].as_f64().unwrap());
-        eprintln!("{name:<20} {} CD {cd:.5} F1 {f1:.5} ({:.2} s)", mesh.file_name().unwrap().to_string_lossy(), t.elapsed().as_secs_f64());
+        let (cd, f1) =
+            (p["cd_l2_mean"].as_f64().unwrap_or_else(|| panic!("{name}: no CD in {p}")), p["f1"].as_f64().unwrap());
+        eprintln!(
+            "{name:<20} {} CD {cd:.5} F1 {f1:.5} ({:.2} s)",
+            mesh.file_name().unwrap().to_string_lossy(),
+            t.elapsed().as_secs_f64()
+        );
         // Two independent 4000-point samplings of one surface in the [-1,1] box: the mean
         // nearest-neighbour gap is about half the sample spacing (sqrt(area/4000) <= 0.08).
         assert!(cd > 0.0 && cd < 0.04, "{name}: self CD {cd}");
         assert!(f1 >= 0.999, "{name}: self F1 {f1}");
-        assert!(doc["sheet"].is_null() && !e_out.join(format!("{}_sheet.png", mesh.file_stem().unwrap().to_string_lossy())).exists());
+        assert!(
+            doc["sheet"].is_null()
+                && !e_out.join(format!("{}_sheet.png", mesh.file_stem().unwrap().to_string_lossy())).exists()
+        );
         done += 1;
     }
     assert!(done >= 10, "only {done} meshes found in {}", root.display());

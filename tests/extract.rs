@@ -64,7 +64,10 @@ fn shapes() -> Vec<Shape> {
                 len3([q[0].max(0.0), q[1].max(0.0), q[2].max(0.0)]) + q[0].max(q[1]).max(q[2]).min(0.0) - RB
             },
             area: 8.0 * (A * B + B * C + C * A) + 4.0 * PI * RB * (A + B + C) + 4.0 * PI * RB * RB,
-            volume: 8.0 * A * B * C + 8.0 * RB * (A * B + B * C + C * A) + 2.0 * PI * RB * RB * (A + B + C) + 4.0 / 3.0 * PI * RB.powi(3),
+            volume: 8.0 * A * B * C
+                + 8.0 * RB * (A * B + B * C + C * A)
+                + 2.0 * PI * RB * RB * (A + B + C)
+                + 4.0 / 3.0 * PI * RB.powi(3),
         },
         Shape {
             name: "torus",
@@ -92,7 +95,9 @@ fn area_volume(m: &Mesh) -> (f64, f64) {
         let v = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
         let n = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
         area += 0.5 * len3(n);
-        vol += (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) + a[2] * (b[0] * c[1] - b[1] * c[0])) / 6.0;
+        vol += (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
+            + a[2] * (b[0] * c[1] - b[1] * c[0]))
+            / 6.0;
     }
     (area, vol)
 }
@@ -136,7 +141,13 @@ fn analytic_shapes_area_volume_closed_outward() {
                 let edges = check_closed(&what, &m);
                 let (area, vol) = area_volume(&m);
                 let (ea, ev) = ((area - s.area) / s.area, (vol - s.volume) / s.volume);
-                eprintln!("{what}: V {} F {} area {area:.5} ({:+.3}%) volume {vol:.5} ({:+.3}%)", m.positions.len(), m.triangles.len(), ea * 100.0, ev * 100.0);
+                eprintln!(
+                    "{what}: V {} F {} area {area:.5} ({:+.3}%) volume {vol:.5} ({:+.3}%)",
+                    m.positions.len(),
+                    m.triangles.len(),
+                    ea * 100.0,
+                    ev * 100.0
+                );
                 assert!(vol > 0.0, "{what}: signed volume {vol} is not positive (faces point inward)");
                 assert!(ea.abs() < 0.01, "{what}: area {area} vs analytic {} ({:+.3}%)", s.area, ea * 100.0);
                 assert!(ev.abs() < 0.01, "{what}: volume {vol} vs analytic {} ({:+.3}%)", s.volume, ev * 100.0);
@@ -212,7 +223,10 @@ fn all_positive_field_is_empty_and_bad_inputs_are_errors() {
 }
 
 fn python_skimage() -> Result<(), String> {
-    let out = std::process::Command::new("python3").args(["-c", "import skimage.measure"]).output().map_err(|e| format!("python3: {e}"))?;
+    let out = std::process::Command::new("python3")
+        .args(["-c", "import skimage.measure"])
+        .output()
+        .map_err(|e| format!("python3: {e}"))?;
     if out.status.success() {
         Ok(())
     } else {
@@ -264,7 +278,10 @@ fn skimage_marching_cubes(dir: &std::path::Path, sdf: &[f32], res: usize) -> (f6
     let line = String::from_utf8_lossy(&out.stdout).to_string();
     let area: f64 = line.split("\"area\": ").nth(1).unwrap().split([',', '}']).next().unwrap().trim().parse().unwrap();
     let raw = std::fs::read(&vpath).unwrap();
-    let verts = raw.chunks_exact(12).map(|c| [0, 1, 2].map(|k| f32::from_le_bytes(c[4 * k..4 * k + 4].try_into().unwrap()))).collect();
+    let verts = raw
+        .chunks_exact(12)
+        .map(|c| [0, 1, 2].map(|k| f32::from_le_bytes(c[4 * k..4 * k + 4].try_into().unwrap())))
+        .collect();
     (area, verts)
 }
 
@@ -286,8 +303,17 @@ fn matches_scikit_image_marching_cubes() {
                 let m = run(ctx, &sdf, res, method);
                 let (area, _) = area_volume(&m);
                 let rel = (area - ref_area) / ref_area;
-                let hd = directed_hausdorff(&m.positions, &ref_v, 2.0 * h).max(directed_hausdorff(&ref_v, &m.positions, 2.0 * h));
-                eprintln!("{} {method:?}: area {area:.5} vs skimage {ref_area:.5} ({:+.3}%), vertex Hausdorff {:.3} h", s.name, rel * 100.0, hd / h);
+                let hd = directed_hausdorff(&m.positions, &ref_v, 2.0 * h).max(directed_hausdorff(
+                    &ref_v,
+                    &m.positions,
+                    2.0 * h,
+                ));
+                eprintln!(
+                    "{} {method:?}: area {area:.5} vs skimage {ref_area:.5} ({:+.3}%), vertex Hausdorff {:.3} h",
+                    s.name,
+                    rel * 100.0,
+                    hd / h
+                );
                 assert!(rel.abs() < 0.01, "{} {method:?}: area {area} vs skimage {ref_area}", s.name);
                 // MC shares skimage's edge crossings; dual vertices sit inside cubes, within a cell.
                 let allowed = if method == Method::Mc { 1e-3 * h } else { h };
@@ -340,7 +366,11 @@ fn word_boundary_sizes_match_scikit_image() {
             // for some ambiguous subcases, so only this direction is exact).
             let hd = directed_hausdorff(&mc.positions, &ref_v, 2.0 * h);
             assert!(hd < 1e-3 * h, "res {res}: MC vertex to skimage distance {hd}");
-            assert!(ref_v.len() >= edges, "res {res}: skimage has fewer vertices ({}) than surface edges ({edges})", ref_v.len());
+            assert!(
+                ref_v.len() >= edges,
+                "res {res}: skimage has fewer vertices ({}) than surface edges ({edges})",
+                ref_v.len()
+            );
             for method in [Method::Dmc, Method::DmcTraining] {
                 let m = run(ctx, &sdf, res, method);
                 if res == 1 {
@@ -404,7 +434,9 @@ fn canonical(t: [usize; 3]) -> [usize; 3] {
 #[test]
 fn dmc_matches_flexicubes_reference() {
     if let Err(why) = python_skimage() {
-        eprintln!("SKIPPED dmc_matches_flexicubes_reference: python3 with numpy is unavailable ({why}); run tools/setup.sh");
+        eprintln!(
+            "SKIPPED dmc_matches_flexicubes_reference: python3 with numpy is unavailable ({why}); run tools/setup.sh"
+        );
         return;
     }
     gpu_test(|ctx| {
@@ -423,18 +455,28 @@ fn dmc_matches_flexicubes_reference() {
             for method in [Method::Dmc, Method::DmcTraining] {
                 let prefix = dir.join("ref");
                 let mut cmd = std::process::Command::new("python3");
-                cmd.arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tools/ref_flexicubes.py"))
-                    .args([path.to_str().unwrap(), &res.to_string(), &SCALE.to_string(), prefix.to_str().unwrap()]);
+                cmd.arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tools/ref_flexicubes.py")).args([
+                    path.to_str().unwrap(),
+                    &res.to_string(),
+                    &SCALE.to_string(),
+                    prefix.to_str().unwrap(),
+                ]);
                 if method == Method::DmcTraining {
                     cmd.arg("--training");
                 }
                 let out = cmd.output().unwrap();
                 assert!(out.status.success(), "ref_flexicubes.py failed: {}", String::from_utf8_lossy(&out.stderr));
                 let info = String::from_utf8_lossy(&out.stdout).trim().to_string();
-                let rv: Vec<[f64; 3]> = std::fs::read(dir.join("ref.verts.f64")).unwrap().chunks_exact(24)
-                    .map(|c| [0, 1, 2].map(|k| f64::from_le_bytes(c[8 * k..8 * k + 8].try_into().unwrap()))).collect();
-                let rf: Vec<[usize; 3]> = std::fs::read(dir.join("ref.faces.i64")).unwrap().chunks_exact(24)
-                    .map(|c| [0, 1, 2].map(|k| i64::from_le_bytes(c[8 * k..8 * k + 8].try_into().unwrap()) as usize)).collect();
+                let rv: Vec<[f64; 3]> = std::fs::read(dir.join("ref.verts.f64"))
+                    .unwrap()
+                    .chunks_exact(24)
+                    .map(|c| [0, 1, 2].map(|k| f64::from_le_bytes(c[8 * k..8 * k + 8].try_into().unwrap())))
+                    .collect();
+                let rf: Vec<[usize; 3]> = std::fs::read(dir.join("ref.faces.i64"))
+                    .unwrap()
+                    .chunks_exact(24)
+                    .map(|c| [0, 1, 2].map(|k| i64::from_le_bytes(c[8 * k..8 * k + 8].try_into().unwrap()) as usize))
+                    .collect();
                 let m = run(ctx, sdf, *res, method);
                 let what = format!("{name} {res}³ {method:?} (reference {info})");
                 assert_eq!(m.positions.len(), rv.len(), "{what}: vertex count");
@@ -459,7 +501,8 @@ fn dmc_matches_flexicubes_reference() {
                     taken[best.1] = true;
                     map[i] = best.1;
                 }
-                let mut ours: Vec<[usize; 3]> = m.triangles.iter().map(|t| canonical(t.map(|v| map[v as usize]))).collect();
+                let mut ours: Vec<[usize; 3]> =
+                    m.triangles.iter().map(|t| canonical(t.map(|v| map[v as usize]))).collect();
                 let mut theirs: Vec<[usize; 3]> = rf.iter().map(|&t| canonical(t)).collect();
                 ours.sort();
                 theirs.sort();
@@ -485,7 +528,11 @@ fn small_field(res: usize, seed: u64, gap: f32) -> Vec<f32> {
         .map(|v| {
             let v = v + rng.range(-0.08, 0.08) as f32;
             if v.abs() < gap {
-                if v < 0.0 { -gap } else { gap }
+                if v < 0.0 {
+                    -gap
+                } else {
+                    gap
+                }
             } else {
                 v
             }
@@ -539,7 +586,8 @@ fn losses_values_and_gradients() {
         for (k, want) in [(1.0f64, 0.0f64), (2.0, 1.0), (0.5, 0.25)] {
             let f = field(res, |p| k * (0.6 * p[0] - 0.8 * p[2]));
             let t = Tensor::from_f32(ctx, &f, [f.len()]).unwrap();
-            let l = eikonal_loss(&t, res, SCALE, Eikonal { points: 5000, seed: 9, h: None }).unwrap().item().unwrap() as f64;
+            let l = eikonal_loss(&t, res, SCALE, Eikonal { points: 5000, seed: 9, h: None }).unwrap().item().unwrap()
+                as f64;
             assert!((l - want).abs() < 1e-4, "eikonal of a field with |grad| = {k}: {l}, want {want}");
         }
         let mut rng = Rng::new(11);
@@ -551,7 +599,14 @@ fn losses_values_and_gradients() {
         let got = sdf_l2_loss(&ta, &tb).unwrap().item().unwrap() as f64;
         assert!((got - want).abs() < 1e-5 * want, "sdf_l2 {got} vs {want}");
 
-        gradcheck("sdf_l2_loss", &[(a.clone(), vec![1000]), (b.clone(), vec![1000])], |x| sdf_l2_loss(&x[0], &x[1]), 1e-2, 1e-3, 50);
+        gradcheck(
+            "sdf_l2_loss",
+            &[(a.clone(), vec![1000]), (b.clone(), vec![1000])],
+            |x| sdf_l2_loss(&x[0], &x[1]),
+            1e-2,
+            1e-3,
+            50,
+        );
         let res = 6;
         let g = small_field(res, 13, 0.0);
         let n = g.len();

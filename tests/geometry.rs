@@ -126,7 +126,10 @@ fn check_against_reference(c: &Context, name: &str, m: &Mesh, pts: &[[f32; 3]], 
             assert_eq!(got[i] < 0.0, want_inside, "{name}: point {i} {p:?}: sdf {} but winding number {w}", got[i]);
         }
     }
-    eprintln!("{name}: {} points, worst distance error {worst:.2e}, {sign_checked} signs checked ({inside} inside)", pts.len());
+    eprintln!(
+        "{name}: {} points, worst distance error {worst:.2e}, {sign_checked} signs checked ({inside} inside)",
+        pts.len()
+    );
     assert!(inside > 0 && inside < sign_checked, "{name}: the sample should have points on both sides");
 }
 
@@ -153,7 +156,8 @@ fn distances_and_signs_match_brute_force_on_shared_meshes() {
         return;
     }
     gpu_test(|c| {
-        for (k, f) in ["shape_bunny/bunny.obj", "shape_torus/torus.obj", "shape_wingnut/wingnut.obj"].iter().enumerate() {
+        for (k, f) in ["shape_bunny/bunny.obj", "shape_torus/torus.obj", "shape_wingnut/wingnut.obj"].iter().enumerate()
+        {
             let mut m = Mesh::load(dir.join(f)).unwrap();
             m.normalize();
             let pts = sample_points(&m, &mut Rng::new(10 + k as u64), 300, 400);
@@ -161,7 +165,6 @@ fn distances_and_signs_match_brute_force_on_shared_meshes() {
         }
     });
 }
-
 
 /// Axis-aligned box [lo, hi], 12 outward triangles.
 fn box_mesh(lo: [f32; 3], hi: [f32; 3]) -> Mesh {
@@ -216,11 +219,15 @@ fn sphere_signs_and_distances_match_the_analytic_sphere() {
         let (r, centre) = (0.7f32, [0.1f32, -0.05, 0.2]);
         let m = Mesh::icosphere(4, r, centre);
         // The polyhedron lies inside the sphere, at most the sagitta below it.
-        let sag = m.triangles.iter().map(|t| {
-            let [a, b, cc] = t.map(|i| m.positions[i as usize].map(|x| x as f64));
-            let g = [0, 1, 2].map(|k| (a[k] + b[k] + cc[k]) / 3.0 - centre[k] as f64);
-            r as f64 - norm(g)
-        }).fold(0.0, f64::max);
+        let sag = m
+            .triangles
+            .iter()
+            .map(|t| {
+                let [a, b, cc] = t.map(|i| m.positions[i as usize].map(|x| x as f64));
+                let g = [0, 1, 2].map(|k| (a[k] + b[k] + cc[k]) / 3.0 - centre[k] as f64);
+                r as f64 - norm(g)
+            })
+            .fold(0.0, f64::max);
         let mut rng = Rng::new(7);
         let pts: Vec<[f32; 3]> = (0..4000).map(|_| [0; 3].map(|_| rng.range(-1.05, 1.05) as f32)).collect();
         let got = sdf_points(c, &m, &upload_points(c, &pts)).unwrap().to_vec_f32().unwrap();

@@ -143,8 +143,20 @@ fn generated_mesh(textured: bool, colored: bool) -> Mesh {
     }
     let tex = Texture { width: 8, height: 4, rgba8: (0..8 * 4 * 4).map(|k| (k * 37 % 251) as u8 | 1).collect() };
     m.materials = vec![
-        Material { name: "top".into(), base_color: [1.0, 0.9, 0.8, 1.0], base_color_texture: textured.then_some(tex), metallic: 0.0, roughness: 0.5 },
-        Material { name: "bottom".into(), base_color: [0.2, 0.4, 0.6, 1.0], base_color_texture: None, metallic: 0.25, roughness: 0.75 },
+        Material {
+            name: "top".into(),
+            base_color: [1.0, 0.9, 0.8, 1.0],
+            base_color_texture: textured.then_some(tex),
+            metallic: 0.0,
+            roughness: 0.5,
+        },
+        Material {
+            name: "bottom".into(),
+            base_color: [0.2, 0.4, 0.6, 1.0],
+            base_color_texture: None,
+            metallic: 0.25,
+            roughness: 0.75,
+        },
     ];
     m.validate(Path::new("generated")).unwrap();
     m
@@ -163,17 +175,26 @@ fn assert_same_surface(a: &Mesh, b: &Mesh, what: &str, check_uv: bool, check_col
             let (ia, ib) = (ta[k] as usize, tb[k] as usize);
             if check_uv {
                 let (ua, ub) = (a.uvs.as_ref().unwrap()[ia], b.uvs.as_ref().unwrap()[ib]);
-                assert!((ua[0] - ub[0]).abs() < 1e-6 && (ua[1] - ub[1]).abs() < 1e-6, "{what}: tri {ti} uv {ua:?} vs {ub:?}");
+                assert!(
+                    (ua[0] - ub[0]).abs() < 1e-6 && (ua[1] - ub[1]).abs() < 1e-6,
+                    "{what}: tri {ti} uv {ua:?} vs {ub:?}"
+                );
             }
             if check_color {
                 let (ca, cb) = (a.colors.as_ref().unwrap()[ia], b.colors.as_ref().unwrap()[ib]);
-                assert!(ca.iter().zip(cb).all(|(x, y)| (x - y).abs() < 1e-6), "{what}: tri {ti} colour {ca:?} vs {cb:?}");
+                assert!(
+                    ca.iter().zip(cb).all(|(x, y)| (x - y).abs() < 1e-6),
+                    "{what}: tri {ti} colour {ca:?} vs {cb:?}"
+                );
             }
         }
         // Material appearance through the public sampler, at the centroid.
         let (ca, cb) = (a.base_color_at(ti, [1.0 / 3.0; 3]), b.base_color_at(ti, [1.0 / 3.0; 3]));
         if check_uv {
-            assert!(ca.iter().zip(cb).all(|(x, y)| (x - y).abs() < 1e-4), "{what}: tri {ti} base colour {ca:?} vs {cb:?}");
+            assert!(
+                ca.iter().zip(cb).all(|(x, y)| (x - y).abs() < 1e-4),
+                "{what}: tri {ti} base colour {ca:?} vs {cb:?}"
+            );
         }
     }
 }
@@ -273,15 +294,23 @@ fn every_shared_mesh_loads_and_matches_trimesh() {
         let s = &stats[i];
         let name = f.display();
         assert_eq!(m.triangles.len() as u64, s["triangles"].as_u64().unwrap(), "{name}: triangles vs trimesh");
-        let mut distinct: Vec<[u32; 3]> = m.triangles.iter().flatten().map(|&v| m.positions[v as usize].map(f32::to_bits)).collect();
+        let mut distinct: Vec<[u32; 3]> =
+            m.triangles.iter().flatten().map(|&v| m.positions[v as usize].map(f32::to_bits)).collect();
         distinct.sort_unstable();
         distinct.dedup();
-        assert_eq!(distinct.len() as u64, s["distinct_positions"].as_u64().unwrap(), "{name}: distinct positions vs trimesh");
+        assert_eq!(
+            distinct.len() as u64,
+            s["distinct_positions"].as_u64().unwrap(),
+            "{name}: distinct positions vs trimesh"
+        );
         let (lo, hi) = m.bounds().unwrap();
         let ext = (0..3).map(|k| hi[k] - lo[k]).fold(0.0f32, f32::max) as f64;
         for k in 0..3 {
             let (tl, th) = (s["min"][k].as_f64().unwrap(), s["max"][k].as_f64().unwrap());
-            assert!((lo[k] as f64 - tl).abs() <= 1e-5 * ext && (hi[k] as f64 - th).abs() <= 1e-5 * ext, "{name}: bounds axis {k}: {lo:?}..{hi:?} vs trimesh {tl}..{th}");
+            assert!(
+                (lo[k] as f64 - tl).abs() <= 1e-5 * ext && (hi[k] as f64 - th).abs() <= 1e-5 * ext,
+                "{name}: bounds axis {k}: {lo:?}..{hi:?} vs trimesh {tl}..{th}"
+            );
         }
         // The uv convention (glTF's v flipped into OBJ's) agrees with trimesh's. Only for one
         // material: trimesh packs several textures into an atlas when it concatenates.
@@ -346,7 +375,11 @@ fn round_trips_keep_geometry_colours_and_texture_pixels() {
     assert_eq!(back.materials[0].base_color_texture.as_ref(), Some(&spot_tex));
     assert!(dir.join("spot.mtl").is_file() && dir.join("spot_initialShadingGroup.png").is_file());
     // No temporary files left behind.
-    let leftovers: Vec<_> = std::fs::read_dir(&dir).unwrap().flatten().filter(|e| e.file_name().to_string_lossy().ends_with(".tmp")).collect();
+    let leftovers: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".tmp"))
+        .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -361,7 +394,9 @@ fn written_glbs_pass_the_khronos_validator() {
     spot_col.materials.clear();
     spot_col.triangle_material.clear();
     spot_col.uvs = None;
-    spot_col.colors = Some(spot.positions.iter().map(|p| [p[0].abs().min(1.0), p[1].abs().min(1.0), p[2].abs().min(1.0), 1.0]).collect());
+    spot_col.colors = Some(
+        spot.positions.iter().map(|p| [p[0].abs().min(1.0), p[1].abs().min(1.0), p[2].abs().min(1.0), 1.0]).collect(),
+    );
     let mut bare = generated_mesh(false, false);
     bare.normals = None;
     bare.uvs = None;
@@ -440,7 +475,11 @@ fn tri_gltf(buffer_uri: &str, indices: [u16; 3], pos: [[f32; 3]; 3], nodes: &str
     }
     indices.iter().for_each(|i| bin.extend_from_slice(&i.to_le_bytes()));
     bin.extend_from_slice(&[0, 0]);
-    let uri = if buffer_uri.is_empty() { format!("data:application/octet-stream;base64,{}", b64(&bin)) } else { buffer_uri.to_string() };
+    let uri = if buffer_uri.is_empty() {
+        format!("data:application/octet-stream;base64,{}", b64(&bin))
+    } else {
+        buffer_uri.to_string()
+    };
     let json = format!(
         r#"{{"asset":{{"version":"2.0"}},"scene":0,"scenes":[{{"nodes":{roots}}}],"nodes":{nodes},
         "meshes":[{{"primitives":[{{"attributes":{{"POSITION":0,"NORMAL":1}},"indices":2,"material":0}}]}}],
@@ -505,7 +544,9 @@ fn gltf_scene_graph_transforms_and_mirrors() {
 fn bad_gltf_and_glb_files_name_the_file_and_problem() {
     let dir = scratch("gltf-bad");
     let opts = LoadOptions::default();
-    let parse = |bytes: &[u8], name: &str| mgltf::parse(bytes, None, Path::new(name), &opts, &mut Vec::new()).map(|_| ()).unwrap_err().to_string();
+    let parse = |bytes: &[u8], name: &str| {
+        mgltf::parse(bytes, None, Path::new(name), &opts, &mut Vec::new()).map(|_| ()).unwrap_err().to_string()
+    };
     let nodes = r#"[{"mesh":0}]"#;
     let (json, _) = tri_gltf("", [0, 1, 7], TRI, nodes, "[0]");
     let e = parse(json.as_bytes(), "idx.gltf");
@@ -578,7 +619,8 @@ fn missing_textures_and_mtl_are_errors_unless_lenient() {
 // PLY: three encodings, colours, polygons, bad headers
 
 fn ply_bytes(fmt: &str, float_colours: bool) -> Vec<u8> {
-    let verts: [[f32; 3]; 6] = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0], [2.0, 0.5, 0.0], [0.5, 0.5, 1.5]];
+    let verts: [[f32; 3]; 6] =
+        [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0], [2.0, 0.5, 0.0], [0.5, 0.5, 1.5]];
     let cols: [[u8; 3]; 6] = [[255, 0, 0], [0, 255, 0], [0, 0, 255], [10, 20, 30], [200, 100, 50], [128, 128, 128]];
     let faces: Vec<Vec<i32>> = vec![vec![0, 1, 2, 3], vec![1, 4, 2], vec![0, 1, 5, 2, 3]];
     let ct = if float_colours { "float" } else { "uchar" };
@@ -588,7 +630,11 @@ fn ply_bytes(fmt: &str, float_colours: bool) -> Vec<u8> {
     );
     if fmt == "ascii" {
         for (v, c) in verts.iter().zip(cols) {
-            let c = if float_colours { c.map(|x| format!("{}", x as f32 / 255.0)).join(" ") } else { c.map(|x| x.to_string()).join(" ") };
+            let c = if float_colours {
+                c.map(|x| format!("{}", x as f32 / 255.0)).join(" ")
+            } else {
+                c.map(|x| x.to_string()).join(" ")
+            };
             h += &format!("{} {} {} {c} 0.5\n", v[0], v[1], v[2]);
         }
         for f in &faces {
@@ -630,14 +676,21 @@ fn ply_encodings_agree_and_polygons_are_fanned() {
     assert!((reference.area() - (1.0 + 0.5 + ply_pentagon_area())).abs() < 1e-6);
     let c = reference.colors.as_ref().unwrap();
     assert_eq!(c[0], [1.0, 0.0, 0.0, 1.0]);
-    assert!((c[5][0] - texture::srgb8_to_linear(128)).abs() < 1e-7 && (c[5][0] - 0.2158605).abs() < 1e-6, "sRGB decoded: {:?}", c[5]);
+    assert!(
+        (c[5][0] - texture::srgb8_to_linear(128)).abs() < 1e-7 && (c[5][0] - 0.2158605).abs() < 1e-6,
+        "sRGB decoded: {:?}",
+        c[5]
+    );
     for fmt in ["ascii", "binary_little_endian", "binary_big_endian"] {
         for float_colours in [false, true] {
             let m = ply::parse(&ply_bytes(fmt, float_colours), Path::new("x.ply")).unwrap();
             assert_eq!(m.positions, reference.positions, "{fmt} {float_colours}");
             assert_eq!(m.triangles, reference.triangles, "{fmt} {float_colours}");
             let (a, b) = (m.colors.as_ref().unwrap(), reference.colors.as_ref().unwrap());
-            assert!(a.iter().flatten().zip(b.iter().flatten()).all(|(x, y)| (x - y).abs() < 1e-6), "{fmt} {float_colours}");
+            assert!(
+                a.iter().flatten().zip(b.iter().flatten()).all(|(x, y)| (x - y).abs() < 1e-6),
+                "{fmt} {float_colours}"
+            );
         }
     }
 }
@@ -722,13 +775,21 @@ fn obj_mtl_materials_colours_and_ngons() {
 
 #[test]
 fn base_color_at_samples_bilinearly_in_linear_light() {
-    let tex = Texture { width: 2, height: 2, rgba8: vec![255, 0, 0, 255, 0, 255, 0, 255, 188, 188, 188, 255, 255, 255, 255, 0] };
+    let tex = Texture {
+        width: 2,
+        height: 2,
+        rgba8: vec![255, 0, 0, 255, 0, 255, 0, 255, 188, 188, 188, 255, 255, 255, 255, 0],
+    };
     let mut m = Mesh {
         positions: TRI.to_vec(),
         triangles: vec![[0, 1, 2]],
         // Texel centres: top-left (0.25, 0.75), top-right (0.75, 0.75), bottom-left (0.25, 0.25).
         uvs: Some(vec![[0.25, 0.75], [0.75, 0.75], [0.25, 0.25]]),
-        materials: vec![Material { base_color: [0.5, 1.0, 1.0, 1.0], base_color_texture: Some(tex), ..Default::default() }],
+        materials: vec![Material {
+            base_color: [0.5, 1.0, 1.0, 1.0],
+            base_color_texture: Some(tex),
+            ..Default::default()
+        }],
         ..Default::default()
     };
     let close = |a: [f32; 4], b: [f32; 4]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
@@ -828,7 +889,9 @@ fn mutated_files_never_panic_the_loaders() {
                     "ply" => ply::parse(&bytes, p),
                     "obj" => obj::parse(&String::from_utf8_lossy(&bytes), p),
                     _ => {
-                        return dimer::mesh::mtl::parse(&String::from_utf8_lossy(&bytes), p).map(|_| ()).map_err(|e| e.to_string());
+                        return dimer::mesh::mtl::parse(&String::from_utf8_lossy(&bytes), p)
+                            .map(|_| ())
+                            .map_err(|e| e.to_string());
                     }
                 }
                 .map_err(|e| e.to_string())?;

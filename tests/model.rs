@@ -27,7 +27,8 @@ fn small_configs_keep_the_structure() {
         assert_eq!(c.input_res % c.patch, 0);
         assert_eq!(c.enc_dim % c.enc_heads, 0);
         assert_eq!(c.tf_dim % c.tf_heads, 0);
-        let official: std::collections::HashSet<String> = expected_keys(&Config::official()).into_iter().map(|k| k.0).collect();
+        let official: std::collections::HashSet<String> =
+            expected_keys(&Config::official()).into_iter().map(|k| k.0).collect();
         let keys = expected_keys(&c);
         assert!(keys.iter().all(|(k, _)| official.contains(k)), "{}: every name is an official name", c.name);
         let per_enc = 18;
@@ -57,7 +58,12 @@ fn tmp(tag: &str) -> PathBuf {
 
 /// A safetensors file written by hand (independent of the crate's writer): `tensors` are
 /// (name, dtype, shape, bytes). `sparse` leaves the data area as a hole of the right size.
-fn write_st(path: &Path, config: Option<&str>, tensors: &[(String, &str, Vec<usize>, Vec<u8>)], sparse_len: Option<u64>) {
+fn write_st(
+    path: &Path,
+    config: Option<&str>,
+    tensors: &[(String, &str, Vec<usize>, Vec<u8>)],
+    sparse_len: Option<u64>,
+) {
     let mut header = serde_json::Map::new();
     if let Some(c) = config {
         header.insert("__metadata__".into(), serde_json::json!({ "dimer_config": c }));
@@ -65,7 +71,10 @@ fn write_st(path: &Path, config: Option<&str>, tensors: &[(String, &str, Vec<usi
     let mut off = 0u64;
     for (name, dtype, shape, bytes) in tensors {
         let len = sparse_len.map(|s| shape.iter().product::<usize>() as u64 * s).unwrap_or(bytes.len() as u64);
-        header.insert(name.clone(), serde_json::json!({ "dtype": dtype, "shape": shape, "data_offsets": [off, off + len] }));
+        header.insert(
+            name.clone(),
+            serde_json::json!({ "dtype": dtype, "shape": shape, "data_offsets": [off, off + len] }),
+        );
         off += len;
     }
     let h = serde_json::to_vec(&header).unwrap();
@@ -186,8 +195,14 @@ fn init_weights_is_seeded_and_follows_pytorch_defaults() {
     uniform_ok("encoder.model.encoder.layer.0.attention.attention.query.weight", 1.0 / dd.sqrt());
     uniform_ok("encoder.model.encoder.layer.0.intermediate.dense.bias", 1.0 / dd.sqrt());
     uniform_ok("encoder.model.encoder.layer.1.output.dense.weight", 1.0 / (c.enc_mlp as f64).sqrt());
-    uniform_ok("encoder.model.embeddings.patch_embeddings.projection.weight", 1.0 / ((3 * c.patch * c.patch) as f64).sqrt());
-    uniform_ok("encoder.model.embeddings.patch_embeddings.projection.bias", 1.0 / ((3 * c.patch * c.patch) as f64).sqrt());
+    uniform_ok(
+        "encoder.model.embeddings.patch_embeddings.projection.weight",
+        1.0 / ((3 * c.patch * c.patch) as f64).sqrt(),
+    );
+    uniform_ok(
+        "encoder.model.embeddings.patch_embeddings.projection.bias",
+        1.0 / ((3 * c.patch * c.patch) as f64).sqrt(),
+    );
     uniform_ok("transformer.deconv.weight", 1.0 / ((c.triplane_dim * 4) as f64).sqrt());
     uniform_ok("transformer.deconv.bias", 1.0 / ((c.triplane_dim * 4) as f64).sqrt());
     uniform_ok("transformer.layers.0.cross_attn.k_proj_weight", (6.0 / (t + dd)).sqrt());
@@ -288,7 +303,8 @@ fn loader_lists_every_problem_and_names_the_file() {
 
         // NaN and Inf: every bad tensor is named.
         let mut nan = good.clone();
-        for (name, v) in [("transformer.pos_embed", f32::NAN), ("synthesizer.decoder.net_rgb.0.weight", f32::INFINITY)] {
+        for (name, v) in [("transformer.pos_embed", f32::NAN), ("synthesizer.decoder.net_rgb.0.weight", f32::INFINITY)]
+        {
             let i = nan.iter().position(|e| e.0 == name).unwrap();
             nan[i].3[8..12].copy_from_slice(&v.to_le_bytes());
         }
@@ -438,8 +454,10 @@ fn python_tools_read_rust_weight_files() {
         let cfg = d.join("tiny.json");
         std::fs::write(&cfg, serde_json::to_string(&c).unwrap()).unwrap();
         let out = d.join("conv.safetensors");
-        let Some(o) = python("convert_checkpoint.py", &[w.as_os_str(), out.as_os_str(), "--config-json".as_ref(), cfg.as_os_str()])
-        else {
+        let Some(o) = python(
+            "convert_checkpoint.py",
+            &[w.as_os_str(), out.as_os_str(), "--config-json".as_ref(), cfg.as_os_str()],
+        ) else {
             return;
         };
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -463,7 +481,10 @@ fn python_tools_read_rust_weight_files() {
         let mut rng = common::Rng::new(5);
         let npy = |name: &str, shape: &[usize], v: Vec<f32>| -> PathBuf {
             let p = d.join(name);
-            let mut h = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': ({}), }}", shape.iter().map(|s| format!("{s},")).collect::<String>());
+            let mut h = format!(
+                "{{'descr': '<f4', 'fortran_order': False, 'shape': ({}), }}",
+                shape.iter().map(|s| format!("{s},")).collect::<String>()
+            );
             while (10 + h.len() + 1) % 64 != 0 {
                 h.push(' ');
             }
@@ -481,8 +502,16 @@ fn python_tools_read_rust_weight_files() {
         let pts = npy("points.npy", &[10, 3], rng.vec_uniform(30, -1.0, 1.0));
         let outz = d.join("ref.npz");
         let args: Vec<&std::ffi::OsStr> = vec![
-            "--weights".as_ref(), w.as_os_str(), "--images".as_ref(), images.as_os_str(), "--cameras".as_ref(),
-            cams.as_os_str(), "--points".as_ref(), pts.as_os_str(), "--out".as_ref(), outz.as_os_str(),
+            "--weights".as_ref(),
+            w.as_os_str(),
+            "--images".as_ref(),
+            images.as_os_str(),
+            "--cameras".as_ref(),
+            cams.as_os_str(),
+            "--points".as_ref(),
+            pts.as_os_str(),
+            "--out".as_ref(),
+            outz.as_os_str(),
         ];
         let o = python("reference_dimer.py", &args).unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -492,7 +521,12 @@ fn python_tools_read_rust_weight_files() {
              assert z['planes'].shape == (3, {}, {}, {}), z['planes'].shape; \
              assert z['sdf'].shape == (10,) and z['rgb'].shape == (10, 3) and z['material'].shape == (10, 2); \
              assert all(np.isfinite(z[k]).all() for k in z.files); print('ok')",
-            outz.display().to_string(), k * c.tokens_per_view(), c.enc_dim, c.triplane_dim, c.plane_res(), c.plane_res()
+            outz.display().to_string(),
+            k * c.tokens_per_view(),
+            c.enc_dim,
+            c.triplane_dim,
+            c.plane_res(),
+            c.plane_res()
         );
         let o = Command::new("python3").args(["-c", &check]).output().unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

@@ -125,7 +125,9 @@ fn mha(q: &[f64], k: &[f64], v: &[f64], c: usize, h: usize) -> Vec<f64> {
     for hd in 0..h {
         for i in 0..nq {
             let qi = &q[i * c + hd * dh..i * c + hd * dh + dh];
-            let s: Vec<f64> = (0..nk).map(|j| qi.iter().zip(&k[j * c + hd * dh..]).map(|(a, b)| a * b).sum::<f64>() * scale).collect();
+            let s: Vec<f64> = (0..nk)
+                .map(|j| qi.iter().zip(&k[j * c + hd * dh..]).map(|(a, b)| a * b).sum::<f64>() * scale)
+                .collect();
             let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
             let e: Vec<f64> = s.iter().map(|x| (x - m).exp()).collect();
             let z: f64 = e.iter().sum();
@@ -222,7 +224,11 @@ fn ref_embed(c: &Config, h: &Host, images: &[f64], k: usize) -> Vec<f64> {
 }
 
 fn ref_camera(h: &Host, cams: &[f64], d: usize) -> Vec<f64> {
-    let x: Vec<f64> = lin(cams, 16, h.get("encoder.camera_embedder.0.weight"), Some(h.get("encoder.camera_embedder.0.bias"))).into_iter().map(silu).collect();
+    let x: Vec<f64> =
+        lin(cams, 16, h.get("encoder.camera_embedder.0.weight"), Some(h.get("encoder.camera_embedder.0.bias")))
+            .into_iter()
+            .map(silu)
+            .collect();
     lin(&x, d, h.get("encoder.camera_embedder.2.weight"), Some(h.get("encoder.camera_embedder.2.bias")))
 }
 
@@ -241,14 +247,30 @@ fn ref_encoder_layer(c: &Config, h: &Host, i: usize, x: &[f64], cond: &[f64], k:
         let modulate = |y: Vec<f64>, scale: &[f64], shift: &[f64]| -> Vec<f64> {
             y.iter().enumerate().map(|(j, val)| val * (1.0 + scale[j % d]) + shift[j % d]).collect()
         };
-        let hh = modulate(ln(xv, d, g("layernorm_before.weight"), g("layernorm_before.bias"), c.enc_eps as f64), scale_msa, shift_msa);
+        let hh = modulate(
+            ln(xv, d, g("layernorm_before.weight"), g("layernorm_before.bias"), c.enc_eps as f64),
+            scale_msa,
+            shift_msa,
+        );
         let q = lin(&hh, d, g("attention.attention.query.weight"), Some(g("attention.attention.query.bias")));
         let kk = lin(&hh, d, g("attention.attention.key.weight"), Some(g("attention.attention.key.bias")));
         let vv = lin(&hh, d, g("attention.attention.value.weight"), Some(g("attention.attention.value.bias")));
-        let a = lin(&mha(&q, &kk, &vv, d, c.enc_heads), d, g("attention.output.dense.weight"), Some(g("attention.output.dense.bias")));
+        let a = lin(
+            &mha(&q, &kk, &vv, d, c.enc_heads),
+            d,
+            g("attention.output.dense.weight"),
+            Some(g("attention.output.dense.bias")),
+        );
         let x1 = add(xv, &a);
-        let hh = modulate(ln(&x1, d, g("layernorm_after.weight"), g("layernorm_after.bias"), c.enc_eps as f64), scale_mlp, shift_mlp);
-        let hh: Vec<f64> = lin(&hh, d, g("intermediate.dense.weight"), Some(g("intermediate.dense.bias"))).into_iter().map(gelu).collect();
+        let hh = modulate(
+            ln(&x1, d, g("layernorm_after.weight"), g("layernorm_after.bias"), c.enc_eps as f64),
+            scale_mlp,
+            shift_mlp,
+        );
+        let hh: Vec<f64> = lin(&hh, d, g("intermediate.dense.weight"), Some(g("intermediate.dense.bias")))
+            .into_iter()
+            .map(gelu)
+            .collect();
         let hh = lin(&hh, c.enc_mlp, g("output.dense.weight"), Some(g("output.dense.bias")));
         out.extend(add(&x1, &hh));
     }
@@ -275,7 +297,8 @@ fn ref_block(c: &Config, h: &Host, j: usize, x: &[f64], ctx: &[f64]) -> Vec<f64>
     let x = add(x, &lin(&mha(&q, &k, &v, t, c.tf_heads), t, g("cross_attn.out_proj.weight"), None));
     let hh = norm(&x, "norm2");
     let w = g("self_attn.in_proj_weight");
-    let (q, k, v) = (lin(&hh, t, &w[..t * t], None), lin(&hh, t, &w[t * t..2 * t * t], None), lin(&hh, t, &w[2 * t * t..], None));
+    let (q, k, v) =
+        (lin(&hh, t, &w[..t * t], None), lin(&hh, t, &w[t * t..2 * t * t], None), lin(&hh, t, &w[2 * t * t..], None));
     let x = add(&x, &lin(&mha(&q, &k, &v, t, c.tf_heads), t, g("self_attn.out_proj.weight"), None));
     let hh = norm(&x, "norm3");
     let hh: Vec<f64> = lin(&hh, t, g("mlp.0.weight"), Some(g("mlp.0.bias"))).into_iter().map(gelu).collect();
@@ -370,7 +393,11 @@ fn check(what: &str, got: &[f32], want: &[f64]) {
     let rms = (want.iter().map(|x| x * x).sum::<f64>() / want.len().max(1) as f64).sqrt();
     assert!(rms > 1e-6, "{what}: the reference is all (near) zero, the test would be vacuous");
     common::assert_close(what, got, want, 1e-4, 1e-4 * rms);
-    eprintln!("{what}: {} values, max |err|/rms {:.2e}", want.len(), got.iter().zip(want).map(|(&g, w)| (g as f64 - w).abs()).fold(0.0, f64::max) / rms);
+    eprintln!(
+        "{what}: {} values, max |err|/rms {:.2e}",
+        want.len(),
+        got.iter().zip(want).map(|(&g, w)| (g as f64 - w).abs()).fold(0.0, f64::max) / rms
+    );
 }
 
 fn host(t: &Tensor) -> Vec<f32> {
@@ -416,7 +443,12 @@ fn pos_embed_resize_reproduces_quadratics_with_keys_a_half_and_has_the_known_lin
         for ox in (0..p).filter(|&o| interior(o)) {
             let (sx, sy) = (src(ox), src(oy));
             let o = (oy * p + ox) * d;
-            assert!((half[o] - quad(sx, sy)).abs() < 1e-12, "A=-0.5 quadratic at ({ox},{oy}): {} vs {}", half[o], quad(sx, sy));
+            assert!(
+                (half[o] - quad(sx, sy)).abs() < 1e-12,
+                "A=-0.5 quadratic at ({ox},{oy}): {} vs {}",
+                half[o],
+                quad(sx, sy)
+            );
             let (bx, by) = (bias(sx - sx.floor()), bias(sy - sy.floor()));
             let want = affine(sx + bx, sy + by);
             assert!((torch[o + 1] - want).abs() < 1e-12, "A=-0.75 affine at ({ox},{oy}): {} vs {want}", torch[o + 1]);
@@ -484,7 +516,9 @@ fn whole_encoder_matches_the_reference() {
         let k = 4;
         let imgs = rand_f64(&mut rng, k * c.input_res * c.input_res * 3, 0.0, 1.0);
         let cams = demo_cams();
-        let got = vit::encode(&w, &upload(ctx, &imgs, &[k, c.input_res, c.input_res, 3]), &upload(ctx, &cams, &[k, 16])).unwrap();
+        let got =
+            vit::encode(&w, &upload(ctx, &imgs, &[k, c.input_res, c.input_res, 3]), &upload(ctx, &cams, &[k, 16]))
+                .unwrap();
         assert_eq!(got.dims(), &[1, k * c.tokens_per_view(), c.enc_dim]);
         check("encoder", &host(&got), &ref_encode(&c, &h, &imgs, &cams, k));
     });
@@ -499,7 +533,8 @@ fn one_triplane_block_and_the_deconv_scatter_match_the_reference() {
         let (n, l) = (c.triplane_tokens(), 37);
         let x = rand_f64(&mut rng, n * c.tf_dim, -1.0, 1.0);
         let cx = rand_f64(&mut rng, l * c.enc_dim, -1.0, 1.0);
-        let got = triplane::block(&w, 1, &upload(ctx, &x, &[1, n, c.tf_dim]), &upload(ctx, &cx, &[1, l, c.enc_dim])).unwrap();
+        let got =
+            triplane::block(&w, 1, &upload(ctx, &x, &[1, n, c.tf_dim]), &upload(ctx, &cx, &[1, l, c.enc_dim])).unwrap();
         check("triplane block 1", &host(&got), &ref_block(&c, &h, 1, &x, &cx));
         let planes = triplane::deconv(&w, &upload(ctx, &x, &[1, n, c.tf_dim])).unwrap();
         assert_eq!(planes.dims(), &[3, c.triplane_dim, c.plane_res(), c.plane_res()]);
@@ -538,8 +573,15 @@ fn fused_triplane_sampler_and_mlp_match_the_reference_at_awkward_sizes() {
         let planes = rand_f64(&mut rng, 3 * c.triplane_dim * r * r, -2.0, 2.0);
         let pt = upload(ctx, &planes, &[3, c.triplane_dim, r, r]);
         let m = 1037;
-        let mut pts: Vec<[f64; 3]> = (0..m - 5).map(|_| [0; 3].map(|_: i32| rng.range(-1.3, 1.3) as f32 as f64)).collect();
-        pts.extend([[-1.0, 1.0, 0.0], [1.0, -1.0, 1.0], [1.0 / 6.0 - 1.0, 0.0, 0.5], [0.0, 0.0, 0.0], [-1.2, 0.3, 1.05]]);
+        let mut pts: Vec<[f64; 3]> =
+            (0..m - 5).map(|_| [0; 3].map(|_: i32| rng.range(-1.3, 1.3) as f32 as f64)).collect();
+        pts.extend([
+            [-1.0, 1.0, 0.0],
+            [1.0, -1.0, 1.0],
+            [1.0 / 6.0 - 1.0, 0.0, 0.5],
+            [0.0, 0.0, 0.0],
+            [-1.2, 0.3, 1.05],
+        ]);
         let flat: Vec<f64> = pts.iter().flatten().copied().collect();
         let ptens = upload(ctx, &flat, &[m, 3]);
         for head in [Head::Sdf, Head::Rgb, Head::Material] {
@@ -586,7 +628,8 @@ fn official_widths_one_encoder_layer_one_triplane_block_and_the_heads() {
         let n = c.triplane_tokens();
         assert_eq!(n, 48);
         let q = rand_f64(&mut rng, n * c.tf_dim, -1.0, 1.0);
-        let got = triplane::block(&w, 0, &upload(ctx, &q, &[1, n, c.tf_dim]), &upload(ctx, &enc_ref, &[1, k * t, d])).unwrap();
+        let got = triplane::block(&w, 0, &upload(ctx, &q, &[1, n, c.tf_dim]), &upload(ctx, &enc_ref, &[1, k * t, d]))
+            .unwrap();
         check("official triplane block", &host(&got), &ref_block(&c, &h, 0, &q, &enc_ref));
         let planes = triplane::deconv(&w, &upload(ctx, &q, &[n, c.tf_dim])).unwrap();
         let planes_ref = ref_deconv(&c, &h, &q);
@@ -594,8 +637,15 @@ fn official_widths_one_encoder_layer_one_triplane_block_and_the_heads() {
         let pts: Vec<[f64; 3]> = (0..301).map(|_| [0; 3].map(|_: i32| rng.range(-1.1, 1.1) as f32 as f64)).collect();
         let flat: Vec<f64> = pts.iter().flatten().copied().collect();
         for head in [Head::Sdf, Head::Rgb, Head::Material] {
-            let got = PackedHead::new(&w, head).unwrap().query(&upload(ctx, &planes_ref, planes.dims()), &upload(ctx, &flat, &[301, 3])).unwrap();
-            check(&format!("official {head:?} (240-64-64-64)"), &host(&got), &ref_head(&c, &h, head, &planes_ref, &pts));
+            let got = PackedHead::new(&w, head)
+                .unwrap()
+                .query(&upload(ctx, &planes_ref, planes.dims()), &upload(ctx, &flat, &[301, 3]))
+                .unwrap();
+            check(
+                &format!("official {head:?} (240-64-64-64)"),
+                &host(&got),
+                &ref_head(&c, &h, head, &planes_ref, &pts),
+            );
         }
     });
 }
@@ -616,7 +666,14 @@ fn tiny_end_to_end_sdf_grid_matches_the_reference_and_extraction_runs() {
         let imgs = random_images(&mut rng, 4, c.input_res);
         let cams: Vec<CameraInput> = ViewSet::Demo4.cameras().into_iter().map(CameraInput::Camera).collect();
         let n = 20;
-        let geo = pipeline::reconstruct_geometry(ctx, &w, &imgs, &cams, &ReconstructOptions { grid_res: Some(n), ..Default::default() }).unwrap();
+        let geo = pipeline::reconstruct_geometry(
+            ctx,
+            &w,
+            &imgs,
+            &cams,
+            &ReconstructOptions { grid_res: Some(n), ..Default::default() },
+        )
+        .unwrap();
         let sdf = host(&geo.sdf);
         assert_eq!(geo.sdf.dims(), &[(n + 1).pow(3), 1]);
         assert!(sdf.iter().all(|v| v.is_finite()));
@@ -627,7 +684,13 @@ fn tiny_end_to_end_sdf_grid_matches_the_reference_and_extraction_runs() {
         let sdf_ref = ref_head(&c, &h, Head::Sdf, &planes_ref, &grid_points(n, c.grid_scale));
         check("end-to-end SDF grid", &sdf, &sdf_ref);
         let neg = sdf.iter().filter(|&&v| v < 0.0).count();
-        eprintln!("SDF: {neg} of {} negative; {} surface cubes, {} vertices, {} triangles", sdf.len(), geo.num_surface_cubes, geo.mesh.positions.len(), geo.mesh.triangles.len());
+        eprintln!(
+            "SDF: {neg} of {} negative; {} surface cubes, {} vertices, {} triangles",
+            sdf.len(),
+            geo.num_surface_cubes,
+            geo.mesh.positions.len(),
+            geo.mesh.triangles.len()
+        );
         if neg == 0 || neg == sdf.len() {
             assert!(geo.mesh.triangles.is_empty() && geo.num_surface_cubes == 0);
         } else {
@@ -643,7 +706,8 @@ fn tiny_end_to_end_sdf_grid_matches_the_reference_and_extraction_runs() {
         assert_eq!(col.len(), geo.mesh.positions.len());
         if !geo.mesh.positions.is_empty() {
             let pts: Vec<[f64; 3]> = geo.mesh.positions.iter().map(|p| p.map(|x| x as f64)).collect();
-            let want: Vec<f64> = ref_head(&c, &h, Head::Rgb, &planes_ref, &pts).into_iter().map(|x| x.clamp(0.0, 1.0)).collect();
+            let want: Vec<f64> =
+                ref_head(&c, &h, Head::Rgb, &planes_ref, &pts).into_iter().map(|x| x.clamp(0.0, 1.0)).collect();
             let got: Vec<f32> = col.iter().flatten().copied().collect();
             check("vertex colours", &got, &want);
         }
@@ -657,12 +721,16 @@ fn random_tiny_weights_reconstruct_from_resized_views_and_embedding_cameras() {
         let w = Weights::random(ctx, Config::tiny(), 0).unwrap();
         let mut rng = Rng::new(9);
         let imgs = random_images(&mut rng, 4, 80); // not input_res: resized bilinearly
-        let cams: Vec<CameraInput> = demo_cams().chunks(16).map(|e| CameraInput::Embedding(std::array::from_fn(|i| e[i] as f32))).collect();
+        let cams: Vec<CameraInput> =
+            demo_cams().chunks(16).map(|e| CameraInput::Embedding(std::array::from_fn(|i| e[i] as f32))).collect();
         let geo = pipeline::reconstruct_geometry(ctx, &w, &imgs, &cams, &Default::default()).unwrap();
         assert_eq!(geo.sdf.dims(), &[33 * 33 * 33, 1]);
         assert!(host(&geo.sdf).iter().all(|v| v.is_finite()));
         eprintln!("random:tiny: {} triangles", geo.mesh.triangles.len());
-        assert!(!geo.mesh.triangles.is_empty(), "Weights::random(tiny, 0) has a sign change (the CLI tests rely on it)");
+        assert!(
+            !geo.mesh.triangles.is_empty(),
+            "Weights::random(tiny, 0) has a sign change (the CLI tests rely on it)"
+        );
     });
 }
 
@@ -674,7 +742,9 @@ fn pipeline_input_errors_are_reported() {
         let mut rng = Rng::new(10);
         let imgs = random_images(&mut rng, 2, c.input_res);
         let cams: Vec<CameraInput> = ViewSet::Demo4.cameras().into_iter().map(CameraInput::Camera).collect();
-        let e = pipeline::reconstruct_geometry(ctx, &w, &imgs, &cams, &Default::default()).err().expect("2 images, 4 cameras");
+        let e = pipeline::reconstruct_geometry(ctx, &w, &imgs, &cams, &Default::default())
+            .err()
+            .expect("2 images, 4 cameras");
         assert!(e.to_string().contains("2 images but 4 cameras"), "{e}");
         assert!(pipeline::reconstruct_geometry(ctx, &w, &[], &[], &Default::default()).is_err());
         let opts = ReconstructOptions { encoding: NormalEncoding::DemoExact, ..Default::default() };
@@ -704,7 +774,12 @@ fn demo_rotation_maps_decoded_local_normals_to_render_frame_world_normals() {
             let n = glam::Vec3::new(rng.normal() as f32, rng.normal() as f32, rng.normal() as f32).normalize();
             let l = (world_to_local_normal(cam, n) + 1.0) / 2.0;
             let g = m * (2.0 * l - 1.0);
-            assert!(g.abs_diff_eq(triplane_to_render(n), 1e-5), "az {}: {g} vs {}", cam.azimuth_deg, triplane_to_render(n));
+            assert!(
+                g.abs_diff_eq(triplane_to_render(n), 1e-5),
+                "az {}: {g} vs {}",
+                cam.azimuth_deg,
+                triplane_to_render(n)
+            );
         }
     }
     // §4.3: at azimuth 0 the composite is ≈ diag(−1, 1, 1): a camera-facing surface's [0,1]
@@ -779,7 +854,14 @@ fn profile_tiny_and_small() {
             let geo = pipeline::reconstruct_geometry(ctx, &w, &imgs, &cams, &Default::default()).unwrap();
             let mut stages = geo.stages.clone();
             let _ = pipeline::vertex_colors(ctx, &w, &imgs, &cams, &geo.mesh, &mut stages).unwrap();
-            println!("== {} ({} params, grid {}³, {} triangles) on {}", c.name, w.num_params(), geo.grid_res, geo.mesh.triangles.len(), ctx.info().name);
+            println!(
+                "== {} ({} params, grid {}³, {} triangles) on {}",
+                c.name,
+                w.num_params(),
+                geo.grid_res,
+                geo.mesh.triangles.len(),
+                ctx.info().name
+            );
             print!("{}", pipeline::stage_report(&stages));
         }
         if let Some(r) = ctx.profile_report() {
@@ -817,7 +899,11 @@ fn cli_reconstructs_a_glb_from_dimer_render_output_and_reports_bad_inputs() {
     let _ = std::fs::remove_dir_all(&dir);
     let views = dir.join("views");
     let spot = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/spot/spot.obj");
-    run_ok(dimer().args(["--validate", "render", spot, "--views", "demo4", "--res", "64", "--ss", "1", "--out"]).arg(&views));
+    run_ok(
+        dimer()
+            .args(["--validate", "render", spot, "--views", "demo4", "--res", "64", "--ss", "1", "--out"])
+            .arg(&views),
+    );
     let cams = views.join("cameras.json");
     let out = dir.join("mesh.glb");
     let base = |c: &mut std::process::Command| {
@@ -826,7 +912,10 @@ fn cli_reconstructs_a_glb_from_dimer_render_output_and_reports_bad_inputs() {
     // Clean encoding, geometry + texture.
     let mut c = dimer();
     base(&mut c);
-    c.args(["--weights", "random:tiny", "--rgb"]).arg(&views).args(["--texture-weights", "random:tiny:5", "--out"]).arg(&out);
+    c.args(["--weights", "random:tiny", "--rgb"])
+        .arg(&views)
+        .args(["--texture-weights", "random:tiny:5", "--out"])
+        .arg(&out);
     let stdout = run_ok(&mut c);
     assert!(stdout.contains("encoder") && stdout.contains("sdf grid") && stdout.contains("vertex colours"), "{stdout}");
     let mesh = dimer::mesh::Mesh::load(&out).unwrap();
@@ -866,7 +955,12 @@ fn cli_reconstructs_a_glb_from_dimer_render_output_and_reports_bad_inputs() {
     }
     std::fs::remove_file(broken.join("view_02_normal_world.png")).unwrap();
     let mut c = dimer();
-    c.args(["reconstruct", "--weights", "random:tiny", "--normals"]).arg(&broken).arg("--cameras").arg(&cams).arg("--out").arg(dir.join("x.glb"));
+    c.args(["reconstruct", "--weights", "random:tiny", "--normals"])
+        .arg(&broken)
+        .arg("--cameras")
+        .arg(&cams)
+        .arg("--out")
+        .arg(dir.join("x.glb"));
     let err = run_err(&mut c);
     assert!(err.contains("view_02_normal_world.png") && err.contains("missing"), "{err}");
     // A size mismatch.
@@ -881,7 +975,12 @@ fn cli_reconstructs_a_glb_from_dimer_render_output_and_reports_bad_inputs() {
     let bad = dir.join("bad_cameras.json");
     std::fs::write(&bad, serde_json::to_string(&v).unwrap()).unwrap();
     let mut c = dimer();
-    c.args(["reconstruct", "--weights", "random:tiny", "--normals"]).arg(&views).arg("--cameras").arg(&bad).arg("--out").arg(dir.join("x.glb"));
+    c.args(["reconstruct", "--weights", "random:tiny", "--normals"])
+        .arg(&views)
+        .arg("--cameras")
+        .arg(&bad)
+        .arg("--out")
+        .arg(dir.join("x.glb"));
     let err = run_err(&mut c);
     assert!(err.contains("view 1") && err.contains("15 values"), "{err}");
     std::fs::write(&bad, "{ not json").unwrap();
@@ -889,4 +988,3 @@ fn cli_reconstructs_a_glb_from_dimer_render_output_and_reports_bad_inputs() {
     assert!(err.contains("not valid JSON"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
-

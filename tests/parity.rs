@@ -125,7 +125,13 @@ fn setup(tag: &str, config: &Config, k: usize, m: usize, seed: u64) -> Case {
 
 /// Encoder tokens, triplanes and the three heads at the case's points, each compared with the
 /// reference's arrays; returns the planes.
-fn forward_and_compare(tag: &str, ctx: &dimer::Context, w: &dimer::model::Weights, case: &Case, r: &HashMap<String, Vec<f32>>) -> Tensor {
+fn forward_and_compare(
+    tag: &str,
+    ctx: &dimer::Context,
+    w: &dimer::model::Weights,
+    case: &Case,
+    r: &HashMap<String, Vec<f32>>,
+) -> Tensor {
     let s = w.config.input_res;
     let images = Tensor::from_f32(ctx, &case.images, [case.k, s, s, 3]).unwrap();
     let cams = Tensor::from_f32(ctx, &case.cameras, [case.k, 16]).unwrap();
@@ -170,7 +176,8 @@ fn tiny_end_to_end_matches_numpy_reference() {
         let ours = sdf.to_vec_f32().unwrap();
         compare("tiny SDF grid", &ours, &r["sdf"]);
         let a = extract(&Tensor::from_f32(ctx, &ours, ours.len()).unwrap(), n, config.grid_scale, Method::Dmc).unwrap();
-        let b = extract(&Tensor::from_f32(ctx, &r["sdf"], ours.len()).unwrap(), n, config.grid_scale, Method::Dmc).unwrap();
+        let b =
+            extract(&Tensor::from_f32(ctx, &r["sdf"], ours.len()).unwrap(), n, config.grid_scale, Method::Dmc).unwrap();
         eprintln!("parity tiny extraction: {} vs {} faces", a.num_faces(), b.num_faces());
         assert!(a.num_faces() > 0, "random tiny weights should give a surface somewhere in the grid");
         assert_eq!(a.num_faces(), b.num_faces(), "face counts after extraction");
@@ -223,7 +230,8 @@ fn f16_fast_path_tracks_the_f32_path() {
         let run = |w: &dimer::model::Weights| {
             let tokens = vit::encode(w, &images, &cams).unwrap();
             let planes = triplane::planes(w, &tokens).unwrap();
-            let sdf = PackedHead::new(w, Head::Sdf).unwrap().query_grid(&planes, config.grid_res, config.grid_scale).unwrap();
+            let sdf =
+                PackedHead::new(w, Head::Sdf).unwrap().query_grid(&planes, config.grid_res, config.grid_scale).unwrap();
             (tokens.to_vec_f32().unwrap(), planes.to_vec_f32().unwrap(), sdf.to_vec_f32().unwrap())
         };
         let (t32, p32, s32) = run(&w32);

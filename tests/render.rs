@@ -20,16 +20,43 @@ use std::process::Command;
 fn icosphere(r: f32, level: u32) -> Mesh {
     let t = (1.0 + 5f32.sqrt()) / 2.0;
     let mut v: Vec<Vec3> = [
-        [-1.0, t, 0.0], [1.0, t, 0.0], [-1.0, -t, 0.0], [1.0, -t, 0.0],
-        [0.0, -1.0, t], [0.0, 1.0, t], [0.0, -1.0, -t], [0.0, 1.0, -t],
-        [t, 0.0, -1.0], [t, 0.0, 1.0], [-t, 0.0, -1.0], [-t, 0.0, 1.0],
+        [-1.0, t, 0.0],
+        [1.0, t, 0.0],
+        [-1.0, -t, 0.0],
+        [1.0, -t, 0.0],
+        [0.0, -1.0, t],
+        [0.0, 1.0, t],
+        [0.0, -1.0, -t],
+        [0.0, 1.0, -t],
+        [t, 0.0, -1.0],
+        [t, 0.0, 1.0],
+        [-t, 0.0, -1.0],
+        [-t, 0.0, 1.0],
     ]
     .iter()
     .map(|p| Vec3::from_array(*p).normalize())
     .collect();
     let mut f: Vec<[u32; 3]> = vec![
-        [0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8],
-        [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1],
+        [0, 11, 5],
+        [0, 5, 1],
+        [0, 1, 7],
+        [0, 7, 10],
+        [0, 10, 11],
+        [1, 5, 9],
+        [5, 11, 4],
+        [11, 10, 2],
+        [10, 7, 6],
+        [7, 1, 8],
+        [3, 9, 4],
+        [3, 4, 2],
+        [3, 2, 6],
+        [3, 6, 8],
+        [3, 8, 9],
+        [4, 9, 5],
+        [2, 4, 11],
+        [6, 2, 10],
+        [8, 6, 7],
+        [9, 8, 1],
     ];
     for _ in 0..level {
         let mut mid = std::collections::HashMap::new();
@@ -53,7 +80,11 @@ fn icosphere(r: f32, level: u32) -> Mesh {
 fn cube(h: f32) -> Mesh {
     let mut positions = Vec::new();
     for i in 0..8u32 {
-        positions.push([if i & 1 != 0 { h } else { -h }, if i & 2 != 0 { h } else { -h }, if i & 4 != 0 { h } else { -h }]);
+        positions.push([
+            if i & 1 != 0 { h } else { -h },
+            if i & 2 != 0 { h } else { -h },
+            if i & 4 != 0 { h } else { -h },
+        ]);
     }
     let quads = [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]];
     let triangles = quads.iter().flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]]).collect();
@@ -173,7 +204,8 @@ fn hull_area(p: &mut [(f64, f64)]) -> f64 {
     let mut h: Vec<(f64, f64)> = Vec::new();
     for pass in 0..2 {
         let start = h.len();
-        let it: Box<dyn Iterator<Item = &(f64, f64)>> = if pass == 0 { Box::new(p.iter()) } else { Box::new(p.iter().rev()) };
+        let it: Box<dyn Iterator<Item = &(f64, f64)>> =
+            if pass == 0 { Box::new(p.iter()) } else { Box::new(p.iter().rev()) };
         for &q in it {
             while h.len() >= start + 2 && cross(h[h.len() - 2], h[h.len() - 1], q) <= 0.0 {
                 h.pop();
@@ -225,7 +257,8 @@ fn soup(rng: &mut Rng, n: usize) -> Mesh {
     let mut m = Mesh::default();
     for _ in 0..n {
         let c = Vec3::new(rng.range(-0.8, 0.8) as f32, rng.range(-0.8, 0.8) as f32, rng.range(-0.8, 0.8) as f32);
-        let mut p = || c + Vec3::new(rng.range(-0.3, 0.3) as f32, rng.range(-0.3, 0.3) as f32, rng.range(-0.3, 0.3) as f32);
+        let mut p =
+            || c + Vec3::new(rng.range(-0.3, 0.3) as f32, rng.range(-0.3, 0.3) as f32, rng.range(-0.3, 0.3) as f32);
         let (a, b, cc, d) = (p(), p(), p(), p());
         let k = m.positions.len() as u32;
         m.positions.extend([a, b, cc, d].map(|v| v.to_array()));
@@ -277,7 +310,8 @@ fn triangle_ids_and_barycentrics_reproduce_the_nearest_hit() {
         let ids = rast.ids.to_vec_u32().unwrap();
         let bary = rast.bary.to_vec_f32().unwrap();
         let pos: Vec<f32> = mesh.positions.iter().flatten().copied().collect();
-        let hit = interpolate(&gpu, &rast, &Tensor::from_f32(ctx, &pos, vec![mesh.positions.len(), 3]).unwrap()).unwrap();
+        let hit =
+            interpolate(&gpu, &rast, &Tensor::from_f32(ctx, &pos, vec![mesh.positions.len(), 3]).unwrap()).unwrap();
         let hit = hit.to_vec_f32().unwrap();
         let (mut covered, mut wrong, mut coverage_diff) = (0, 0, 0u32);
         for py in 0..res {
@@ -303,7 +337,11 @@ fn triangle_ids_and_barycentrics_reproduce_the_nearest_hit() {
                         assert!((zc - z).abs() < 1e-4, "z-depth {z} vs {zc}");
                         if id - 1 != k as u32 {
                             wrong += 1; // only legitimate where two triangles meet at that depth
-                            assert!(((t as f32) - dist).abs() < 1e-4, "pixel ({px},{py}): triangle {} at {dist}, CPU {k} at {t}", id - 1);
+                            assert!(
+                                ((t as f32) - dist).abs() < 1e-4,
+                                "pixel ({px},{py}): triangle {} at {dist}, CPU {k} at {t}",
+                                id - 1
+                            );
                         }
                     }
                 }
@@ -323,7 +361,14 @@ fn shared_edges_are_watertight_and_never_double_counted() {
         // per-pixel sum over separately rasterized halves equals the whole.
         let cam = Camera::orbit(0.0, 0.0, 4.0, 30.0);
         let mut m = Mesh::default();
-        m.positions = vec![[0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 1.0]];
+        m.positions = vec![
+            [0.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0],
+            [0.0, 0.0, 1.0],
+            [0.0, -1.0, 0.0],
+            [0.0, 0.0, -1.0],
+            [0.0, 1.0, 1.0],
+        ];
         m.triangles = vec![[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1], [1, 5, 2]];
         // Odd resolution: the centre row and column rays have d.x = 0 / d.y = 0 exactly, so the
         // edges along the world axes give edge functions that are exactly zero there.
@@ -387,7 +432,10 @@ fn two_sided_normals_face_the_camera() {
             }
             // Interpolated normals are oriented with the camera-facing face; on a random soup
             // a few still tilt away at grazing angles, but without the flip half would.
-            assert!(mode == NormalMode::Face || facing as f64 > 0.9 * n as f64, "{facing} of {n} vertex normals face the camera");
+            assert!(
+                mode == NormalMode::Face || facing as f64 > 0.9 * n as f64,
+                "{facing} of {n} vertex normals face the camera"
+            );
             assert!(n > 300);
         }
         // An inside-out sphere renders the same normals as the outward one.
@@ -466,7 +514,9 @@ fn textured_quad_renders_the_checkerboard_srgb_correctly() {
                 }
                 // Filtering the encoded values (the sRGB-incorrect way) would be visibly off.
                 let enc_at = |x: i32, y: i32| lin(x, y).map(linear_to_srgb);
-                let wrong = enc_at(x0, y0).lerp(enc_at(x0 + 1, y0), ax).lerp(enc_at(x0, y0 + 1).lerp(enc_at(x0 + 1, y0 + 1), ax), ay);
+                let wrong = enc_at(x0, y0)
+                    .lerp(enc_at(x0 + 1, y0), ax)
+                    .lerp(enc_at(x0, y0 + 1).lerp(enc_at(x0 + 1, y0 + 1), ax), ay);
                 let wrong = wrong.map(srgb_to_linear) * Vec3::new(factor[0], factor[1], factor[2]);
                 if (wrong - want).abs().max_element() > 0.02 {
                     srgb_wrong += 1;
@@ -504,7 +554,9 @@ fn local_and_world_normal_maps_agree_with_the_camera_conversions() {
                 assert!(local_to_world_normal(&cam, nl).distance(nw) < 1e-4);
                 assert!(world_to_local_normal(&cam, nw).distance(nl) < 1e-4);
                 // The PNGs decode back to the render-frame world normal and the local normal.
-                let dec = |img: &[u8]| Vec3::new(img[3 * i] as f32, img[3 * i + 1] as f32, img[3 * i + 2] as f32) / 127.5 - Vec3::ONE;
+                let dec = |img: &[u8]| {
+                    Vec3::new(img[3 * i] as f32, img[3 * i + 1] as f32, img[3 * i + 2] as f32) / 127.5 - Vec3::ONE
+                };
                 assert!(dec(&wimg).distance(triplane_to_render(nw)) < 0.02);
                 assert!(dec(&limg).distance(nl) < 0.02);
             }
@@ -539,7 +591,8 @@ fn cli_renders_spot_zero123pp_end_to_end() {
     assert!(o.status.success(), "dimer render failed:\n{so}\n{se}");
     assert!(!se.contains("[vulkan"), "validation messages:\n{se}");
     assert!(so.contains("rendered 6 views"), "{so}");
-    let js: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("cameras.json")).unwrap()).unwrap();
+    let js: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("cameras.json")).unwrap()).unwrap();
     let views = js["views"].as_array().unwrap();
     assert_eq!(views.len(), 6);
     assert_eq!(js["resolution"], 128);
@@ -584,7 +637,11 @@ fn cli_renders_spot_zero123pp_end_to_end() {
         }
         // The texture made it: spot's albedo is not uniform white.
         let alb = image::open(out.join(format!("{stem}_albedo.png"))).unwrap().to_rgb8();
-        let colourful = alb.pixels().zip(mask.pixels()).filter(|(c, m)| m[0] == 255 && (c[0] as i32 - c[2] as i32).abs() > 30).count();
+        let colourful = alb
+            .pixels()
+            .zip(mask.pixels())
+            .filter(|(c, m)| m[0] == 255 && (c[0] as i32 - c[2] as i32).abs() > 30)
+            .count();
         assert!(colourful > 100, "view {i}: the texture does not show ({colourful} coloured pixels)");
     }
     let sheet = image::open(out.join("contact_sheet.png")).unwrap();

@@ -32,10 +32,14 @@ fn shared() -> Option<PathBuf> {
 /// split normals do not count).
 fn hole_perimeter(m: &Mesh) -> f64 {
     let mut id = std::collections::HashMap::new();
-    let weld: Vec<usize> = m.positions.iter().map(|p| {
-        let n = id.len();
-        *id.entry(p.map(f32::to_bits)).or_insert(n)
-    }).collect();
+    let weld: Vec<usize> = m
+        .positions
+        .iter()
+        .map(|p| {
+            let n = id.len();
+            *id.entry(p.map(f32::to_bits)).or_insert(n)
+        })
+        .collect();
     let mut uses: std::collections::HashMap<(usize, usize), (u32, usize, usize)> = std::collections::HashMap::new();
     for t in &m.triangles {
         for k in 0..3 {
@@ -44,10 +48,14 @@ fn hole_perimeter(m: &Mesh) -> f64 {
             uses.entry((wa.min(wb), wa.max(wb))).or_insert((0, a, b)).0 += 1;
         }
     }
-    uses.values().filter(|u| u.0 == 1).map(|&(_, a, b)| {
-        let (p, q) = (m.positions[a], m.positions[b]);
-        (0..3).map(|k| (p[k] as f64 - q[k] as f64).powi(2)).sum::<f64>().sqrt()
-    }).sum::<f64>() + 0.0 // an empty f64 sum is -0.0
+    uses.values()
+        .filter(|u| u.0 == 1)
+        .map(|&(_, a, b)| {
+            let (p, q) = (m.positions[a], m.positions[b]);
+            (0..3).map(|k| (p[k] as f64 - q[k] as f64).powi(2)).sum::<f64>().sqrt()
+        })
+        .sum::<f64>()
+        + 0.0 // an empty f64 sum is -0.0
 }
 
 /// (CD-L2, F1@0.1, triangles, hole perimeter) of the round trip of `path` at `res`³, both meshes
@@ -81,8 +89,17 @@ fn spot_round_trips_through_the_cli() {
     };
     run(&["sdf", spot.to_str().unwrap(), "--res", "48", "--out", sdf.to_str().unwrap()]);
     run(&["extract", sdf.to_str().unwrap(), "--method", "dmc", "--out", glb.to_str().unwrap()]);
-    let report = run(&["eval", "--pred", glb.to_str().unwrap(), "--gt", spot.to_str().unwrap(), "--out", dir.join("ev").to_str().unwrap()]);
-    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("ev/eval.json")).unwrap()).unwrap();
+    let report = run(&[
+        "eval",
+        "--pred",
+        glb.to_str().unwrap(),
+        "--gt",
+        spot.to_str().unwrap(),
+        "--out",
+        dir.join("ev").to_str().unwrap(),
+    ]);
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("ev/eval.json")).unwrap()).unwrap();
     let text = json.to_string();
     assert!(text.contains("cd_l2"), "{report}\n{text}");
     let cd = find_number(&json, "cd_l2_mean").expect("eval.json has cd_l2_mean");
@@ -92,7 +109,8 @@ fn spot_round_trips_through_the_cli() {
     assert!(f1 > 0.99, "F1 {f1}");
     // A corrupt .sdf is a clear error.
     std::fs::write(&sdf, b"DIMERSDF junk").unwrap();
-    let o = Command::new(bin).args(["extract", sdf.to_str().unwrap(), "--out", glb.to_str().unwrap()]).output().unwrap();
+    let o =
+        Command::new(bin).args(["extract", sdf.to_str().unwrap(), "--out", glb.to_str().unwrap()]).output().unwrap();
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("spot.sdf"));
     let _ = std::fs::remove_dir_all(&dir);
@@ -100,7 +118,9 @@ fn spot_round_trips_through_the_cli() {
 
 fn find_number(v: &serde_json::Value, key: &str) -> Option<f64> {
     match v {
-        serde_json::Value::Object(m) => m.get(key).and_then(|x| x.as_f64()).or_else(|| m.values().find_map(|x| find_number(x, key))),
+        serde_json::Value::Object(m) => {
+            m.get(key).and_then(|x| x.as_f64()).or_else(|| m.values().find_map(|x| find_number(x, key)))
+        }
         serde_json::Value::Array(a) => a.iter().find_map(|x| find_number(x, key)),
         _ => None,
     }
@@ -128,9 +148,12 @@ fn every_shared_mesh_round_trips_at_192() {
         let mut entries: Vec<_> = std::fs::read_dir(&dir).unwrap().flatten().filter(|e| e.path().is_dir()).collect();
         entries.sort_by_key(|e| e.file_name());
         for e in entries {
-            let Some(file) = std::fs::read_dir(e.path()).unwrap().flatten().map(|f| f.path()).find(|p| {
-                matches!(p.extension().and_then(|x| x.to_str()), Some("obj" | "glb" | "gltf" | "ply"))
-            }) else {
+            let Some(file) = std::fs::read_dir(e.path())
+                .unwrap()
+                .flatten()
+                .map(|f| f.path())
+                .find(|p| matches!(p.extension().and_then(|x| x.to_str()), Some("obj" | "glb" | "gltf" | "ply")))
+            else {
                 continue;
             };
             let t = std::time::Instant::now();

@@ -90,7 +90,11 @@ impl Tape {
     /// Gradients of a one-element `loss` with respect to every tracked tensor it depends on.
     pub fn backward(&self, loss: &Tensor) -> Result<Grads> {
         if loss.numel() != 1 {
-            return Err(crate::Error::Shape { op: "Tape::backward", expected: "a one-element loss".into(), got: loss.dims().to_vec() });
+            return Err(crate::Error::Shape {
+                op: "Tape::backward",
+                expected: "a one-element loss".into(),
+                got: loss.dims().to_vec(),
+            });
         }
         let seed = Tensor::full(loss.ctx(), loss.shape().clone(), 1.0)?;
         self.backward_with(loss, &seed)

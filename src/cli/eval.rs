@@ -145,8 +145,14 @@ pub fn run_normals(a: EvalNormalsArgs) -> anyhow::Result<()> {
         bail!("no normal-map pairs to score in {} and {}", a.pred.display(), a.gt.display());
     }
     let r = evaluate(&pairs)?;
-    println!("{} images, {} foreground pixels; angular error in degrees, within-thresholds in %", r.images, r.pooled.pixels);
-    println!("{:<12} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}", "pooling", "mean", "median", "rmse", "<11.25", "<22.5", "<30");
+    println!(
+        "{} images, {} foreground pixels; angular error in degrees, within-thresholds in %",
+        r.images, r.pooled.pixels
+    );
+    println!(
+        "{:<12} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}",
+        "pooling", "mean", "median", "rmse", "<11.25", "<22.5", "<30"
+    );
     println!("{}", row("pixels", &r.pooled));
     println!("{}", row("per-image", &r.per_image));
     if let Some(j) = &a.json {

@@ -16,7 +16,10 @@ pub fn run(opts: ContextOptions) -> anyhow::Result<()> {
     println!("  subgroup size:           {}", c.subgroup_size);
     println!("  shared memory:           {} bytes", c.max_shared_memory);
     println!("  work-group invocations:  {}", c.max_workgroup_invocations);
-    println!("  max storage range:       {} bytes (dimer binds by device address: not a tensor limit)", c.max_storage_buffer_range);
+    println!(
+        "  max storage range:       {} bytes (dimer binds by device address: not a tensor limit)",
+        c.max_storage_buffer_range
+    );
     println!("  max allocation:          {} bytes", c.max_allocation_size);
     println!("  push constants:          {} bytes", c.max_push_constants);
     println!("  f16 arithmetic+storage:  {}", yes(c.shader_float16 && c.storage_16bit));
@@ -25,7 +28,11 @@ pub fn run(opts: ContextOptions) -> anyhow::Result<()> {
     println!("  unified memory:          {}", yes(c.unified_memory));
     println!("  timestamps:              {} ({} ns/tick)", yes(c.timestamps), c.timestamp_period_ns);
     for (k, (size, local)) in c.heaps.iter().enumerate() {
-        println!("  heap {k}:                  {:.2} GiB{}", *size as f64 / (1u64 << 30) as f64, if *local { " device-local" } else { "" });
+        println!(
+            "  heap {k}:                  {:.2} GiB{}",
+            *size as f64 / (1u64 << 30) as f64,
+            if *local { " device-local" } else { "" }
+        );
     }
     smoke(&ctx)?;
     let msgs = ctx.validation_messages();
@@ -49,5 +56,9 @@ fn smoke(ctx: &Context) -> anyhow::Result<()> {
 }
 
 fn yes(b: bool) -> &'static str {
-    if b { "yes" } else { "no" }
+    if b {
+        "yes"
+    } else {
+        "no"
+    }
 }

@@ -8,7 +8,9 @@
 //! `Weights::random`), or a safetensors file (through `load_weights_file`).
 
 use crate::gpu::{Context, ContextOptions};
-use crate::model::pipeline::{reconstruct_geometry, stage_report, vertex_colors, CameraInput, Image, NormalEncoding, ReconstructOptions};
+use crate::model::pipeline::{
+    reconstruct_geometry, stage_report, vertex_colors, CameraInput, Image, NormalEncoding, ReconstructOptions,
+};
 use crate::model::{Config, Weights};
 use anyhow::{anyhow, bail, Context as _};
 use std::path::{Path, PathBuf};
@@ -69,7 +71,8 @@ pub fn load_weights(ctx: &Context, spec: &str, config: Option<&str>) -> anyhow::
     if let Some(rest) = spec.strip_prefix("random:") {
         let mut it = rest.split(':');
         let name = it.next().unwrap_or("");
-        let config = Config::by_name(name).ok_or_else(|| anyhow!("weights `{spec}`: unknown config `{name}` (tiny, small or official)"))?;
+        let config = Config::by_name(name)
+            .ok_or_else(|| anyhow!("weights `{spec}`: unknown config `{name}` (tiny, small or official)"))?;
         let seed = match it.next() {
             None => 0,
             Some(s) => s.parse().map_err(|_| anyhow!("weights `{spec}`: seed `{s}` is not an integer"))?,
@@ -91,9 +94,12 @@ pub struct ViewEntry {
 /// Reads the `views` of cameras.json (each with `embedding`: 16 finite numbers; `name`
 /// defaults to `view_NN` from `index` or the position).
 pub fn read_cameras(path: &Path) -> anyhow::Result<Vec<ViewEntry>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the cameras file", path.display()))?;
-    let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not valid JSON", path.display()))?;
-    let views = v.get("views").and_then(|x| x.as_array()).ok_or_else(|| anyhow!("{}: no `views` array", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the cameras file", path.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}: not valid JSON", path.display()))?;
+    let views =
+        v.get("views").and_then(|x| x.as_array()).ok_or_else(|| anyhow!("{}: no `views` array", path.display()))?;
     if views.is_empty() {
         bail!("{}: `views` is empty", path.display());
     }
@@ -108,7 +114,8 @@ pub fn read_cameras(path: &Path) -> anyhow::Result<Vec<ViewEntry>> {
         }
         let mut e = [0f32; 16];
         for (k, x) in emb.iter().enumerate() {
-            let f = x.as_f64().ok_or_else(|| anyhow!("{}: view {i}: embedding[{k}] is not a number", path.display()))?;
+            let f =
+                x.as_f64().ok_or_else(|| anyhow!("{}: view {i}: embedding[{k}] is not a number", path.display()))?;
             if !f.is_finite() {
                 bail!("{}: view {i}: embedding[{k}] is not finite", path.display());
             }
@@ -116,7 +123,9 @@ pub fn read_cameras(path: &Path) -> anyhow::Result<Vec<ViewEntry>> {
         }
         let index = view.get("index").and_then(|x| x.as_u64()).map(|x| x as usize).unwrap_or(i);
         let name = match view.get("name") {
-            Some(n) => n.as_str().ok_or_else(|| anyhow!("{}: view {i}: `name` is not a string", path.display()))?.to_string(),
+            Some(n) => {
+                n.as_str().ok_or_else(|| anyhow!("{}: view {i}: `name` is not a string", path.display()))?.to_string()
+            }
             None => format!("view_{index:02}"),
         };
         out.push(ViewEntry { name, camera: CameraInput::Embedding(e) });
@@ -154,7 +163,15 @@ fn read_views(dir: &Path, views: &[ViewEntry], suffix: &str) -> anyhow::Result<V
         let img = read_rgb(&p)?;
         if let Some(first) = out.first() {
             if (img.width, img.height) != (first.width, first.height) {
-                bail!("{}: {}×{} but {} is {}×{}: all views must have the same size", p.display(), img.width, img.height, views[0].name, first.width, first.height);
+                bail!(
+                    "{}: {}×{} but {} is {}×{}: all views must have the same size",
+                    p.display(),
+                    img.width,
+                    img.height,
+                    views[0].name,
+                    first.width,
+                    first.height
+                );
             }
         }
         if img.width != img.height {
@@ -174,7 +191,8 @@ fn srgb_to_linear(c: f32) -> f32 {
 }
 
 pub fn run(opts: ContextOptions, a: ReconstructArgs) -> anyhow::Result<()> {
-    let encoding = NormalEncoding::parse(&a.encoding).ok_or_else(|| anyhow!("--encoding `{}`: expected clean or demo", a.encoding))?;
+    let encoding = NormalEncoding::parse(&a.encoding)
+        .ok_or_else(|| anyhow!("--encoding `{}`: expected clean or demo", a.encoding))?;
     if a.rgb.is_some() != a.texture_weights.is_some() {
         bail!("--rgb and --texture-weights go together (the texture model colours the mesh from the RGB views)");
     }
@@ -223,7 +241,8 @@ pub fn run(opts: ContextOptions, a: ReconstructArgs) -> anyhow::Result<()> {
             bail!("texture weights are config `{}`, geometry weights `{}`", tex_w.config.name, geo_w.config.name);
         }
         let col = vertex_colors(&ctx, &tex_w, rgb, &cams, &mesh, &mut stages)?;
-        mesh.colors = Some(col.iter().map(|c| [srgb_to_linear(c[0]), srgb_to_linear(c[1]), srgb_to_linear(c[2]), 1.0]).collect());
+        mesh.colors =
+            Some(col.iter().map(|c| [srgb_to_linear(c[0]), srgb_to_linear(c[1]), srgb_to_linear(c[2]), 1.0]).collect());
     }
     mesh.from_triplane_frame();
     mesh.save(&a.out)?;

@@ -48,15 +48,21 @@ pub fn load_texture(path: &std::path::Path) -> anyhow::Result<Texture> {
 }
 
 pub fn run(opts: ContextOptions, a: RenderArgs) -> anyhow::Result<()> {
-    let set = ViewSet::parse(&a.views)
-        .ok_or_else(|| anyhow!("--views `{}`: expected demo4, zero123pp, eval8 or random:N[:SEED] with N > 0", a.views))?;
+    let set = ViewSet::parse(&a.views).ok_or_else(|| {
+        anyhow!("--views `{}`: expected demo4, zero123pp, eval8 or random:N[:SEED] with N > 0", a.views)
+    })?;
     let normals = match a.normals.as_str() {
         "vertex" => NormalMode::Vertex,
         "face" => NormalMode::Face,
         s => return Err(anyhow!("--normals `{s}`: expected vertex or face")),
     };
     if a.res == 0 || a.res.saturating_mul(a.ss) > crate::render::raster::MAX_RES {
-        return Err(anyhow!("--res {} with --ss {}: res·ss must be in 1..={}", a.res, a.ss, crate::render::raster::MAX_RES));
+        return Err(anyhow!(
+            "--res {} with --ss {}: res·ss must be in 1..={}",
+            a.res,
+            a.ss,
+            crate::render::raster::MAX_RES
+        ));
     }
     if a.ss == 0 || a.ss > 8 {
         return Err(anyhow!("--ss {}: expected 1..=8", a.ss));
@@ -104,7 +110,8 @@ pub fn run(opts: ContextOptions, a: RenderArgs) -> anyhow::Result<()> {
     }
     let render_s = t0.elapsed().as_secs_f64();
     bar.set_message("writing");
-    let prov = Provenance { mesh: a.mesh.display().to_string(), transform, normalize_center: center, normalize_scale: scale };
+    let prov =
+        Provenance { mesh: a.mesh.display().to_string(), transform, normalize_center: center, normalize_scale: scale };
     let files = write_views(&a.out, &views, &gt, &prov)?;
     bar.finish_and_clear();
     let msgs = ctx.validation_messages();

@@ -48,7 +48,9 @@ impl Align {
         match self {
             Align::None => "none (coordinates as given)".into(),
             Align::Rescale => "rescale (each set: AABB centre to origin, longest side to [-1,1])".into(),
-            Align::Icp => format!("icp (rescale, then {ICP_ITERS} iterations of rigid point-to-point ICP, prediction onto GT)"),
+            Align::Icp => {
+                format!("icp (rescale, then {ICP_ITERS} iterations of rigid point-to-point ICP, prediction onto GT)")
+            }
         }
     }
 }
@@ -135,7 +137,10 @@ pub fn rigid_fit(a: &[[f32; 3]], b: &[[f32; 3]]) -> ([[f64; 3]; 3], [f64; 3]) {
         row[i] = 1.0;
     }
     for _sweep in 0..50 {
-        let off: f64 = (0..4).flat_map(|i| (0..4).filter(move |&j| j != i).map(move |j| (i, j))).map(|(i, j)| m[i][j] * m[i][j]).sum();
+        let off: f64 = (0..4)
+            .flat_map(|i| (0..4).filter(move |&j| j != i).map(move |j| (i, j)))
+            .map(|(i, j)| m[i][j] * m[i][j])
+            .sum();
         if off < 1e-30 {
             break;
         }
@@ -194,7 +199,12 @@ pub fn icp(pred: &mut [[f32; 3]], gt: &[[f32; 3]], gt_grid: &PointGrid, iters: u
 
 /// `icp`, also returning the accumulated rigid motion (R, t) it applied: pred_out = R·pred_in + t
 /// (up to the f32 rounding of the in-place steps).
-pub fn icp_motion(pred: &mut [[f32; 3]], gt: &[[f32; 3]], gt_grid: &PointGrid, iters: usize) -> Result<(f64, [[f64; 3]; 3], [f64; 3])> {
+pub fn icp_motion(
+    pred: &mut [[f32; 3]],
+    gt: &[[f32; 3]],
+    gt_grid: &PointGrid,
+    iters: usize,
+) -> Result<(f64, [[f64; 3]; 3], [f64; 3])> {
     let mut last = f64::INFINITY;
     let mut rc = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
     let mut tc = [0.0f64; 3];
@@ -265,14 +275,29 @@ pub struct Scored {
 
 /// Aligns (per `align`), then computes both Chamfer forms and F1@`tau`. The inputs are not
 /// modified; `pred` and `gt` must be non-empty.
-pub fn score_points(ctx: &Context, pred: &[[f32; 3]], gt: &[[f32; 3]], align: Align, tau: f64) -> Result<GeometryScores> {
+pub fn score_points(
+    ctx: &Context,
+    pred: &[[f32; 3]],
+    gt: &[[f32; 3]],
+    align: Align,
+    tau: f64,
+) -> Result<GeometryScores> {
     Ok(score_points_aligned(ctx, pred, gt, align, tau)?.scores)
 }
 
 /// `score_points`, also returning the alignment it applied and the GT grid.
-pub fn score_points_aligned(ctx: &Context, pred: &[[f32; 3]], gt: &[[f32; 3]], align: Align, tau: f64) -> Result<Scored> {
+pub fn score_points_aligned(
+    ctx: &Context,
+    pred: &[[f32; 3]],
+    gt: &[[f32; 3]],
+    align: Align,
+    tau: f64,
+) -> Result<Scored> {
     if pred.is_empty() || gt.is_empty() {
-        return Err(Error::invalid("eval::score_points", format!("empty point set ({} predicted, {} GT points)", pred.len(), gt.len())));
+        return Err(Error::invalid(
+            "eval::score_points",
+            format!("empty point set ({} predicted, {} GT points)", pred.len(), gt.len()),
+        ));
     }
     let mut p = pred.to_vec();
     let mut g = gt.to_vec();
@@ -294,6 +319,7 @@ pub fn score_points_aligned(ctx: &Context, pred: &[[f32; 3]], gt: &[[f32; 3]], a
     let p2g = pred_grid.query_self_against(&gt_grid)?;
     let g2p = gt_grid.query_self_against(&pred_grid)?;
     let (cd_l2_mean, cd_sq_sum, pred_to_gt, gt_to_pred) = chamfer_from(&p2g, &g2p);
-    let scores = GeometryScores { cd_l2_mean, cd_sq_sum, pred_to_gt, gt_to_pred, fscore: fscore_from(&p2g, &g2p, tau), icp_rms };
+    let scores =
+        GeometryScores { cd_l2_mean, cd_sq_sum, pred_to_gt, gt_to_pred, fscore: fscore_from(&p2g, &g2p, tau), icp_rms };
     Ok(Scored { scores, alignment, gt_grid })
 }

@@ -24,7 +24,10 @@ pub struct Image {
 impl Image {
     pub fn new(width: usize, height: usize, channels: usize, data: Vec<f32>) -> Result<Image> {
         if data.len() != width * height * channels {
-            return Err(Error::invalid("eval::Image", format!("{} values for {width}x{height}x{channels}", data.len())));
+            return Err(Error::invalid(
+                "eval::Image",
+                format!("{} values for {width}x{height}x{channels}", data.len()),
+            ));
         }
         Ok(Image { width, height, channels, data })
     }
@@ -87,7 +90,9 @@ pub fn load_png(path: &Path) -> Result<Image> {
     let (w, h) = (info.width as usize, info.height as usize);
     let n = w * h * channels;
     let data: Vec<f32> = match info.bit_depth {
-        png::BitDepth::Sixteen => (0..n).map(|i| u16::from_be_bytes([buf[2 * i], buf[2 * i + 1]]) as f32 / 65535.0).collect(),
+        png::BitDepth::Sixteen => {
+            (0..n).map(|i| u16::from_be_bytes([buf[2 * i], buf[2 * i + 1]]) as f32 / 65535.0).collect()
+        }
         png::BitDepth::Eight => buf[..n].iter().map(|&v| v as f32 / 255.0).collect(),
         d => return Err(fmt(format!("unexpected bit depth {d:?} after expansion"))),
     };
@@ -116,7 +121,10 @@ fn same_size(op: &'static str, a: &Image, b: &Image) -> Result<()> {
     if (a.width, a.height, a.channels) != (b.width, b.height, b.channels) {
         return Err(Error::invalid(
             op,
-            format!("image sizes differ: {}x{}x{} vs {}x{}x{}", a.width, a.height, a.channels, b.width, b.height, b.channels),
+            format!(
+                "image sizes differ: {}x{}x{} vs {}x{}x{}",
+                a.width, a.height, a.channels, b.width, b.height, b.channels
+            ),
         ));
     }
     Ok(())
@@ -125,7 +133,8 @@ fn same_size(op: &'static str, a: &Image, b: &Image) -> Result<()> {
 /// PSNR in dB for data range 1 (+∞ for identical images).
 pub fn psnr(a: &Image, b: &Image) -> Result<f64> {
     same_size("eval::psnr", a, b)?;
-    let mse = a.data.iter().zip(&b.data).map(|(&x, &y)| (x as f64 - y as f64).powi(2)).sum::<f64>() / a.data.len().max(1) as f64;
+    let mse = a.data.iter().zip(&b.data).map(|(&x, &y)| (x as f64 - y as f64).powi(2)).sum::<f64>()
+        / a.data.len().max(1) as f64;
     Ok(if mse == 0.0 { f64::INFINITY } else { 10.0 * (1.0 / mse).log10() })
 }
 
@@ -151,7 +160,8 @@ const WG: u32 = 256;
 /// scipy.ndimage's 1-D Gaussian (sigma 1.5, radius 5), normalised in f64.
 fn gaussian_taps() -> [f32; 11] {
     let sigma = 1.5f64;
-    let w: Vec<f64> = (-(SSIM_R as i64)..=SSIM_R as i64).map(|x| (-0.5 * (x * x) as f64 / (sigma * sigma)).exp()).collect();
+    let w: Vec<f64> =
+        (-(SSIM_R as i64)..=SSIM_R as i64).map(|x| (-0.5 * (x * x) as f64 / (sigma * sigma)).exp()).collect();
     let s: f64 = w.iter().sum();
     let mut out = [0f32; 11];
     for (o, v) in out.iter_mut().zip(&w) {
@@ -207,7 +217,9 @@ pub fn ssim(ctx: &Context, a: &Image, b: &Image) -> Result<f64> {
     })?;
     let map = out.to_vec_f32()?;
     let per = wc * hc;
-    let mean: f64 = (0..c).map(|ch| map[ch * per..(ch + 1) * per].iter().map(|&v| v as f64).sum::<f64>() / per as f64).sum::<f64>() / c as f64;
+    let mean: f64 =
+        (0..c).map(|ch| map[ch * per..(ch + 1) * per].iter().map(|&v| v as f64).sum::<f64>() / per as f64).sum::<f64>()
+            / c as f64;
     Ok(mean)
 }
 
@@ -215,7 +227,10 @@ pub fn ssim(ctx: &Context, a: &Image, b: &Image) -> Result<f64> {
 /// returned. PSNR of identical views is +∞ and makes the mean +∞ — reported as such.
 pub fn image_metrics(ctx: &Context, preds: &[Image], gts: &[Image]) -> Result<Vec<(f64, f64)>> {
     if preds.len() != gts.len() {
-        return Err(Error::invalid("eval::image_metrics", format!("{} predicted views for {} GT views", preds.len(), gts.len())));
+        return Err(Error::invalid(
+            "eval::image_metrics",
+            format!("{} predicted views for {} GT views", preds.len(), gts.len()),
+        ));
     }
     preds.iter().zip(gts).map(|(p, g)| Ok((psnr(p, g)?, ssim(ctx, p, g)?))).collect()
 }

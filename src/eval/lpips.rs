@@ -44,18 +44,42 @@ impl Backbone {
         use Step::*;
         match self {
             Backbone::Alex => vec![
-                Conv(11, 4, 2), Tap, Pool(3, 2),
-                Conv(5, 1, 2), Tap, Pool(3, 2),
-                Conv(3, 1, 1), Tap,
-                Conv(3, 1, 1), Tap,
-                Conv(3, 1, 1), Tap,
+                Conv(11, 4, 2),
+                Tap,
+                Pool(3, 2),
+                Conv(5, 1, 2),
+                Tap,
+                Pool(3, 2),
+                Conv(3, 1, 1),
+                Tap,
+                Conv(3, 1, 1),
+                Tap,
+                Conv(3, 1, 1),
+                Tap,
             ],
             Backbone::Vgg => vec![
-                Conv(3, 1, 1), Conv(3, 1, 1), Tap, Pool(2, 2),
-                Conv(3, 1, 1), Conv(3, 1, 1), Tap, Pool(2, 2),
-                Conv(3, 1, 1), Conv(3, 1, 1), Conv(3, 1, 1), Tap, Pool(2, 2),
-                Conv(3, 1, 1), Conv(3, 1, 1), Conv(3, 1, 1), Tap, Pool(2, 2),
-                Conv(3, 1, 1), Conv(3, 1, 1), Conv(3, 1, 1), Tap,
+                Conv(3, 1, 1),
+                Conv(3, 1, 1),
+                Tap,
+                Pool(2, 2),
+                Conv(3, 1, 1),
+                Conv(3, 1, 1),
+                Tap,
+                Pool(2, 2),
+                Conv(3, 1, 1),
+                Conv(3, 1, 1),
+                Conv(3, 1, 1),
+                Tap,
+                Pool(2, 2),
+                Conv(3, 1, 1),
+                Conv(3, 1, 1),
+                Conv(3, 1, 1),
+                Tap,
+                Pool(2, 2),
+                Conv(3, 1, 1),
+                Conv(3, 1, 1),
+                Conv(3, 1, 1),
+                Tap,
             ],
         }
     }
@@ -118,7 +142,10 @@ pub fn read_safetensors(path: &Path) -> Result<HashMap<String, (Vec<usize>, Vec<
         };
         let numel: usize = shape.iter().product();
         if e < s || e > data.len() || e - s != 4 * numel {
-            return Err(fmt(format!("tensor `{name}`: data_offsets [{s}, {e}) do not hold {numel} f32 in {} bytes", data.len())));
+            return Err(fmt(format!(
+                "tensor `{name}`: data_offsets [{s}, {e}) do not hold {numel} f32 in {} bytes",
+                data.len()
+            )));
         }
         let vals = data[s..e].chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
         out.insert(name.clone(), (shape, vals));
@@ -200,8 +227,12 @@ impl Lpips {
         for s in &plan {
             if let Step::Conv(k, stride, pad) = *s {
                 let i = convs.len();
-                let (ws, wv) = tensors.remove(&format!("conv{i}.weight")).ok_or_else(|| fmt(format!("missing tensor conv{i}.weight")))?;
-                let (bs, bv) = tensors.remove(&format!("conv{i}.bias")).ok_or_else(|| fmt(format!("missing tensor conv{i}.bias")))?;
+                let (ws, wv) = tensors
+                    .remove(&format!("conv{i}.weight"))
+                    .ok_or_else(|| fmt(format!("missing tensor conv{i}.weight")))?;
+                let (bs, bv) = tensors
+                    .remove(&format!("conv{i}.bias"))
+                    .ok_or_else(|| fmt(format!("missing tensor conv{i}.bias")))?;
                 if ws.len() != 4 || ws[1] != ic || ws[2] != k || ws[3] != k || bs != [ws[0]] {
                     return Err(fmt(format!("conv{i}: weight {ws:?} / bias {bs:?} do not fit [OC][{ic}][{k}][{k}]")));
                 }
@@ -222,7 +253,9 @@ impl Lpips {
                 }
                 Step::Tap => {
                     let i = lins.len();
-                    let (ls, lv) = tensors.remove(&format!("lin{i}.weight")).ok_or_else(|| fmt(format!("missing tensor lin{i}.weight")))?;
+                    let (ls, lv) = tensors
+                        .remove(&format!("lin{i}.weight"))
+                        .ok_or_else(|| fmt(format!("missing tensor lin{i}.weight")))?;
                     if ls != [chans] {
                         return Err(fmt(format!("lin{i}.weight has shape {ls:?}, expected [{chans}]")));
                     }
@@ -272,7 +305,10 @@ impl Lpips {
         let oh = (x.h + 2 * l.pad).checked_sub(l.k).map(|v| v / l.stride + 1);
         let ow = (x.w + 2 * l.pad).checked_sub(l.k).map(|v| v / l.stride + 1);
         let (Some(oh), Some(ow)) = (oh, ow) else {
-            return Err(Error::invalid("lpips::conv2d", format!("{}x{} input is too small for a {}x{} kernel", x.w, x.h, l.k, l.k)));
+            return Err(Error::invalid(
+                "lpips::conv2d",
+                format!("{}x{} input is too small for a {}x{} kernel", x.w, x.h, l.k, l.k),
+            ));
         };
         let y = Tensor::empty(&self.ctx, l.oc * oh * ow, DType::F32)?;
         let push = ConvPush {
@@ -306,7 +342,10 @@ impl Lpips {
 
     fn pool(&self, x: &Feature, k: usize, s: usize) -> Result<Feature> {
         if x.h < k || x.w < k {
-            return Err(Error::invalid("lpips::maxpool", format!("{}x{} input is smaller than the {k}x{k} window", x.w, x.h)));
+            return Err(Error::invalid(
+                "lpips::maxpool",
+                format!("{}x{} input is smaller than the {k}x{k} window", x.w, x.h),
+            ));
         }
         let (oh, ow) = ((x.h - k) / s + 1, (x.w - k) / s + 1);
         let y = Tensor::empty(&self.ctx, x.c * oh * ow, DType::F32)?;
@@ -338,7 +377,10 @@ impl Lpips {
     /// per-layer terms.
     pub fn distance_layers(&self, a: &Image, b: &Image) -> Result<(f64, Vec<f64>)> {
         if (a.width, a.height, a.channels) != (b.width, b.height, b.channels) {
-            return Err(Error::invalid("lpips", format!("image sizes differ: {}x{} vs {}x{}", a.width, a.height, b.width, b.height)));
+            return Err(Error::invalid(
+                "lpips",
+                format!("image sizes differ: {}x{} vs {}x{}", a.width, a.height, b.width, b.height),
+            ));
         }
         let fa = self.features(a)?;
         let fb = self.features(b)?;

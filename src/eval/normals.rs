@@ -43,14 +43,20 @@ fn decode(img: &Image, x: usize, y: usize) -> [f64; 3] {
 pub fn angular_errors(pred: &Image, gt: &Image, mask: Option<&Image>) -> Result<Vec<f64>> {
     let op = "eval::normals";
     if (pred.width, pred.height) != (gt.width, gt.height) {
-        return Err(Error::invalid(op, format!("prediction is {}x{}, GT is {}x{}", pred.width, pred.height, gt.width, gt.height)));
+        return Err(Error::invalid(
+            op,
+            format!("prediction is {}x{}, GT is {}x{}", pred.width, pred.height, gt.width, gt.height),
+        ));
     }
     if pred.channels < 3 || gt.channels < 3 {
         return Err(Error::invalid(op, "normal maps need 3 channels".to_string()));
     }
     if let Some(m) = mask {
         if (m.width, m.height) != (gt.width, gt.height) {
-            return Err(Error::invalid(op, format!("mask is {}x{}, GT is {}x{}", m.width, m.height, gt.width, gt.height)));
+            return Err(Error::invalid(
+                op,
+                format!("mask is {}x{}, GT is {}x{}", m.width, m.height, gt.width, gt.height),
+            ));
         }
     }
     let mut errs = Vec::new();
@@ -84,7 +90,15 @@ pub fn angular_errors(pred: &Image, gt: &Image, mask: Option<&Image>) -> Result<
 pub fn stats(errs: &[f64]) -> NormalStats {
     let n = errs.len();
     if n == 0 {
-        return NormalStats { mean: f64::NAN, median: f64::NAN, rmse: f64::NAN, within_11_25: f64::NAN, within_22_5: f64::NAN, within_30: f64::NAN, pixels: 0 };
+        return NormalStats {
+            mean: f64::NAN,
+            median: f64::NAN,
+            rmse: f64::NAN,
+            within_11_25: f64::NAN,
+            within_22_5: f64::NAN,
+            within_30: f64::NAN,
+            pixels: 0,
+        };
     }
     let mut s = errs.to_vec();
     s.sort_by(f64::total_cmp);
@@ -113,7 +127,13 @@ pub fn evaluate(pairs: &[(Image, Image, Option<Image>)]) -> Result<NormalReport>
     }
     let valid: Vec<&NormalStats> = each.iter().filter(|s| s.pixels > 0).collect();
     let k = valid.len() as f64;
-    let avg = |f: fn(&NormalStats) -> f64| if valid.is_empty() { f64::NAN } else { valid.iter().map(|s| f(s)).sum::<f64>() / k };
+    let avg = |f: fn(&NormalStats) -> f64| {
+        if valid.is_empty() {
+            f64::NAN
+        } else {
+            valid.iter().map(|s| f(s)).sum::<f64>() / k
+        }
+    };
     let per_image = NormalStats {
         mean: avg(|s| s.mean),
         median: avg(|s| s.median),

@@ -8,10 +8,10 @@
 //! when its weights are missing.
 
 use super::chamfer::{score_points_aligned, Align, GeometryScores};
-use super::sheet::{write_sheet, SheetInfo, SHEET_VIEWS};
 use super::image::{load_png, psnr, ssim};
 use super::lpips::{Backbone, Lpips};
 use super::sample::sample_surface;
+use super::sheet::{write_sheet, SheetInfo, SHEET_VIEWS};
 use crate::mesh::Mesh;
 use crate::{Context, Error, Result};
 use serde_json::{json, Value};
@@ -35,7 +35,13 @@ pub struct SheetSpec {
 
 impl Default for EvalOptions {
     fn default() -> Self {
-        EvalOptions { align: Align::Rescale, points: super::sample::DEFAULT_POINTS, seed: 0, tau: super::fscore::DEFAULT_TAU, sheet: None }
+        EvalOptions {
+            align: Align::Rescale,
+            points: super::sample::DEFAULT_POINTS,
+            seed: 0,
+            tau: super::fscore::DEFAULT_TAU,
+            sheet: None,
+        }
     }
 }
 
@@ -72,7 +78,9 @@ pub fn evaluate_pair_with_sheet(
     let sheet = o.sheet.as_ref().map(|sp| {
         std::fs::create_dir_all(&sp.dir)
             .map_err(|source| Error::Io { path: sp.dir.clone(), source })
-            .and_then(|_| write_sheet(ctx, &sp.dir.join(format!("{name}_sheet.png")), &pm, &gm, &scored, o.align, o.tau, sp.res))
+            .and_then(|_| {
+                write_sheet(ctx, &sp.dir.join(format!("{name}_sheet.png")), &pm, &gm, &scored, o.align, o.tau, sp.res)
+            })
             .map_err(|e| e.to_string())
     });
     Ok((scored.scores, sheet))
@@ -84,7 +92,12 @@ fn mesh_files(dir: &Path) -> Result<Vec<PathBuf>> {
     let rd = std::fs::read_dir(dir).map_err(|source| Error::Io { path: dir.into(), source })?;
     let mut v: Vec<PathBuf> = rd
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.is_file() && p.extension().map(|e| MESH_EXT.contains(&e.to_string_lossy().to_lowercase().as_str())).unwrap_or(false))
+        .filter(|p| {
+            p.is_file()
+                && p.extension()
+                    .map(|e| MESH_EXT.contains(&e.to_string_lossy().to_lowercase().as_str()))
+                    .unwrap_or(false)
+        })
         .collect();
     v.sort();
     Ok(v)
@@ -98,7 +111,10 @@ fn stem(p: &Path) -> String {
 /// failed rows.
 pub fn collect_pairs(pred: &Path, gt: &Path) -> Result<Vec<(String, PathBuf, PathBuf, Option<String>)>> {
     if pred.is_dir() != gt.is_dir() {
-        return Err(Error::invalid("eval", format!("{} and {} must both be files or both be folders", pred.display(), gt.display())));
+        return Err(Error::invalid(
+            "eval",
+            format!("{} and {} must both be files or both be folders", pred.display(), gt.display()),
+        ));
     }
     if !pred.is_dir() {
         return Ok(vec![(stem(pred), pred.into(), gt.into(), None)]);
@@ -109,16 +125,29 @@ pub fn collect_pairs(pred: &Path, gt: &Path) -> Result<Vec<(String, PathBuf, Pat
     for p in &pf {
         match gf.iter().find(|g| stem(g) == stem(p)) {
             Some(g) => out.push((stem(p), p.clone(), g.clone(), None)),
-            None => out.push((stem(p), p.clone(), PathBuf::new(), Some(format!("no GT mesh named `{}` in {}", stem(p), gt.display())))),
+            None => out.push((
+                stem(p),
+                p.clone(),
+                PathBuf::new(),
+                Some(format!("no GT mesh named `{}` in {}", stem(p), gt.display())),
+            )),
         }
     }
     for g in &gf {
         if !pf.iter().any(|p| stem(p) == stem(g)) {
-            out.push((stem(g), PathBuf::new(), g.clone(), Some(format!("no predicted mesh named `{}` in {}", stem(g), pred.display()))));
+            out.push((
+                stem(g),
+                PathBuf::new(),
+                g.clone(),
+                Some(format!("no predicted mesh named `{}` in {}", stem(g), pred.display())),
+            ));
         }
     }
     if out.is_empty() {
-        return Err(Error::invalid("eval", format!("no meshes (.obj/.glb/.gltf/.ply) in {} or {}", pred.display(), gt.display())));
+        return Err(Error::invalid(
+            "eval",
+            format!("no meshes (.obj/.glb/.gltf/.ply) in {} or {}", pred.display(), gt.display()),
+        ));
     }
     Ok(out)
 }
@@ -220,19 +249,29 @@ pub fn write_report(out: &Path, o: &EvalOptions, pairs: &[PairResult], images: O
         o.seed.wrapping_add(1),
         o.tau
     );
-    table += "CD-L2 = (mean |p-g| + mean |g-p|)/2 (non-squared); CD-sq = mean |p-g|^2 + mean |g-p|^2 (kaolin/pytorch3d)\n";
+    table +=
+        "CD-L2 = (mean |p-g| + mean |g-p|)/2 (non-squared); CD-sq = mean |p-g|^2 + mean |g-p|^2 (kaolin/pytorch3d)\n";
     table += &format!(
         "{:<24} {:>10} {:>10} {:>10} {:>10} {:>8} {:>8} {:>8}\n",
         "name", "CD-L2", "CD-sq", "pred->gt", "gt->pred", "F1", "prec", "recall"
     );
-    let mut csv = String::from("name,pred,gt,align,points,tau,cd_l2_mean,cd_sq_sum,pred_to_gt,gt_to_pred,f1,precision,recall,icp_rms,error\n");
+    let mut csv = String::from(
+        "name,pred,gt,align,points,tau,cd_l2_mean,cd_sq_sum,pred_to_gt,gt_to_pred,f1,precision,recall,icp_rms,error\n",
+    );
     let mut rows = Vec::new();
     for p in pairs {
         match &p.scores {
             Ok(s) => {
                 table += &format!(
                     "{:<24} {:>10.6} {:>10.6} {:>10.6} {:>10.6} {:>8.4} {:>8.4} {:>8.4}\n",
-                    p.name, s.cd_l2_mean, s.cd_sq_sum, s.pred_to_gt, s.gt_to_pred, s.fscore.f1, s.fscore.precision, s.fscore.recall
+                    p.name,
+                    s.cd_l2_mean,
+                    s.cd_sq_sum,
+                    s.pred_to_gt,
+                    s.gt_to_pred,
+                    s.fscore.f1,
+                    s.fscore.precision,
+                    s.fscore.recall
                 );
                 csv += &format!(
                     "{},{},{},{},{},{},{},{},{},{},{},{},{},{},\n",
@@ -259,7 +298,16 @@ pub fn write_report(out: &Path, o: &EvalOptions, pairs: &[PairResult], images: O
             }
             Err(e) => {
                 table += &format!("{:<24} FAILED: {e}\n", p.name);
-                csv += &format!("{},{},{},{},{},{},,,,,,,,,\"{}\"\n", p.name, p.pred.display(), p.gt.display(), o.align.name(), o.points, o.tau, e.replace('"', "'"));
+                csv += &format!(
+                    "{},{},{},{},{},{},,,,,,,,,\"{}\"\n",
+                    p.name,
+                    p.pred.display(),
+                    p.gt.display(),
+                    o.align.name(),
+                    o.points,
+                    o.tau,
+                    e.replace('"', "'")
+                );
                 rows.push(json!({ "name": p.name, "pred": p.pred.display().to_string(), "gt": p.gt.display().to_string(), "error": e }));
             }
         }
@@ -321,7 +369,11 @@ pub fn write_report(out: &Path, o: &EvalOptions, pairs: &[PairResult], images: O
     }
     let mut img_json = Value::Null;
     if let Some(ir) = images {
-        table += &format!("\nimage metrics ({} views; PSNR on [0,1], SSIM 11x11 Gaussian as scikit-image, LPIPS v0.1 {}):\n", ir.views.len(), ir.lpips_backbone.name());
+        table += &format!(
+            "\nimage metrics ({} views; PSNR on [0,1], SSIM 11x11 Gaussian as scikit-image, LPIPS v0.1 {}):\n",
+            ir.views.len(),
+            ir.lpips_backbone.name()
+        );
         for v in &ir.views {
             let l = v.lpips.map(|l| format!("{l:.5}")).unwrap_or_else(|| "n/a".into());
             table += &format!("  {:<20} PSNR {:>8.3}  SSIM {:.5}  LPIPS {}\n", v.name, v.psnr, v.ssim, l);
@@ -332,8 +384,15 @@ pub fn write_report(out: &Path, o: &EvalOptions, pairs: &[PairResult], images: O
         let k = ir.views.len().max(1) as f64;
         let mp = ir.views.iter().map(|v| v.psnr).sum::<f64>() / k;
         let ms = ir.views.iter().map(|v| v.ssim).sum::<f64>() / k;
-        let ml = if ir.lpips_unavailable.is_none() { Some(ir.views.iter().filter_map(|v| v.lpips).sum::<f64>() / k) } else { None };
-        table += &format!("  mean: PSNR {mp:.3}  SSIM {ms:.5}  LPIPS {}\n", ml.map(|l| format!("{l:.5}")).unwrap_or_else(|| "unavailable".into()));
+        let ml = if ir.lpips_unavailable.is_none() {
+            Some(ir.views.iter().filter_map(|v| v.lpips).sum::<f64>() / k)
+        } else {
+            None
+        };
+        table += &format!(
+            "  mean: PSNR {mp:.3}  SSIM {ms:.5}  LPIPS {}\n",
+            ml.map(|l| format!("{l:.5}")).unwrap_or_else(|| "unavailable".into())
+        );
         if let Some(why) = &ir.lpips_unavailable {
             table += &format!("  LPIPS unavailable: {why}\n");
         }
@@ -361,7 +420,8 @@ pub fn write_report(out: &Path, o: &EvalOptions, pairs: &[PairResult], images: O
     });
     std::fs::create_dir_all(out).map_err(|source| Error::Io { path: out.into(), source })?;
     let jp = out.join("eval.json");
-    std::fs::write(&jp, serde_json::to_string_pretty(&doc).unwrap()).map_err(|source| Error::Io { path: jp.clone(), source })?;
+    std::fs::write(&jp, serde_json::to_string_pretty(&doc).unwrap())
+        .map_err(|source| Error::Io { path: jp.clone(), source })?;
     let cp = out.join("eval.csv");
     std::fs::write(&cp, csv).map_err(|source| Error::Io { path: cp.clone(), source })?;
     Ok(table)

@@ -39,7 +39,10 @@ pub fn sample_surface(mesh: &Mesh, n: usize, seed: u64, with_normals: bool, what
     let mut total = 0.0f64;
     for t in &mesh.triangles {
         if t.iter().any(|&v| v as usize >= mesh.positions.len()) {
-            return Err(Error::invalid("eval::sample_surface", format!("{what}: triangle {t:?} indexes past the vertices")));
+            return Err(Error::invalid(
+                "eval::sample_surface",
+                format!("{what}: triangle {t:?} indexes past the vertices"),
+            ));
         }
         let c = cross(sub(pos(t[1]), pos(t[0])), sub(pos(t[2]), pos(t[0])));
         total += 0.5 * (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt();
@@ -48,7 +51,10 @@ pub fn sample_surface(mesh: &Mesh, n: usize, seed: u64, with_normals: bool, what
     if !(total > 0.0 && total.is_finite()) {
         return Err(Error::invalid(
             "eval::sample_surface",
-            format!("{what}: the mesh has no surface to sample ({} triangles, total area {total})", mesh.triangles.len()),
+            format!(
+                "{what}: the mesh has no surface to sample ({} triangles, total area {total})",
+                mesh.triangles.len()
+            ),
         ));
     }
     let mut rng = SplitMix64::new(seed);

@@ -80,7 +80,16 @@ fn apply(m: &mut Mesh, f: impl Fn([f32; 3]) -> [f32; 3]) {
 
 /// Renders and writes the sheet of one pair. `pred` and `gt` are the meshes as loaded (file
 /// coordinates); `scored` is what `score_points_aligned` returned for their samples.
-pub fn write_sheet(ctx: &Context, path: &Path, pred: &Mesh, gt: &Mesh, scored: &Scored, align: Align, tau: f64, res: u32) -> Result<SheetInfo> {
+pub fn write_sheet(
+    ctx: &Context,
+    path: &Path,
+    pred: &Mesh,
+    gt: &Mesh,
+    scored: &Scored,
+    align: Align,
+    tau: f64,
+    res: u32,
+) -> Result<SheetInfo> {
     let what = path.display().to_string();
     if res == 0 || res > 2048 {
         return Err(Error::invalid("eval::sheet", format!("{what}: sheet resolution {res} is outside 1..=2048")));

@@ -78,7 +78,10 @@ impl Bvh {
             return Err(Error::invalid(op, "the mesh has no triangles"));
         }
         if let Some(t) = mesh.triangles.iter().find(|t| t.iter().any(|&v| v as usize >= mesh.positions.len())) {
-            return Err(Error::invalid(op, format!("triangle {t:?} indexes past the {} vertices", mesh.positions.len())));
+            return Err(Error::invalid(
+                op,
+                format!("triangle {t:?} indexes past the {} vertices", mesh.positions.len()),
+            ));
         }
         let prims = mesh
             .triangles
@@ -172,7 +175,11 @@ impl Builder<'_> {
         let centre = if asum > 0.0 {
             [csum[0] / asum, csum[1] / asum, csum[2] / asum]
         } else {
-            [(lo[0] as f64 + hi[0] as f64) * 0.5, (lo[1] as f64 + hi[1] as f64) * 0.5, (lo[2] as f64 + hi[2] as f64) * 0.5]
+            [
+                (lo[0] as f64 + hi[0] as f64) * 0.5,
+                (lo[1] as f64 + hi[1] as f64) * 0.5,
+                (lo[2] as f64 + hi[2] as f64) * 0.5,
+            ]
         };
         let mut r2 = 0f64;
         for &t in &self.order[start..end] {
@@ -292,4 +299,3 @@ mod tests {
         assert!(bvh.depth < MAX_DEPTH);
     }
 }
-

@@ -139,7 +139,14 @@ const SCAN_BLOCK: u64 = WG as u64 * 16;
 
 /// In-place exclusive prefix sum of `n` u32 in `data`; the total goes to `total[slot]`. With
 /// `len_slot = Some(k)` only the first min(n, total[k]) elements take part (k ≠ slot).
-pub(crate) fn scan(ctx: &Context, data: &Buffer, n: u64, total: &Buffer, slot: u32, len_slot: Option<u32>) -> Result<()> {
+pub(crate) fn scan(
+    ctx: &Context,
+    data: &Buffer,
+    n: u64,
+    total: &Buffer,
+    slot: u32,
+    len_slot: Option<u32>,
+) -> Result<()> {
     let blocks = n.div_ceil(SCAN_BLOCK).max(1);
     let sums = ctx.alloc(blocks * 4, "scan sums")?;
     let push = ScanPush {
@@ -265,7 +272,11 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
     }
     let r = res + 1;
     if sdf.numel() != r * r * r {
-        return Err(Error::Shape { op: OP, expected: format!("[{}] ({r}³ values)", r * r * r), got: sdf.dims().to_vec() });
+        return Err(Error::Shape {
+            op: OP,
+            expected: format!("[{}] ({r}³ values)", r * r * r),
+            got: sdf.dims().to_vec(),
+        });
     }
     let ctx = sdf.ctx().clone();
     let tab = table_tensor(&ctx)?;
@@ -320,7 +331,10 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
     let mut m0 = [0u32; 8];
     ctx.download(&counts, bytemuck::cast_slice_mut(&mut m0))?;
     if m0[7] != 0 {
-        return Err(Error::invalid(OP, format!("the SDF grid holds {} NaN or infinite value(s); extraction needs finite values", m0[7])));
+        return Err(Error::invalid(
+            OP,
+            format!("the SDF grid holds {} NaN or infinite value(s); extraction needs finite values", m0[7]),
+        ));
     }
     let (cap_m, cap_v, cap_f) = capacities(method, (m0[0] as u64).min(n3));
     let list = ctx.alloc(cap_m * 4, "extract list")?;
@@ -360,7 +374,16 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
     // Only the M surface cubes take part (M stays on the GPU in counts[0]).
     scan(&ctx, &voff, cap_m, &counts, 1, Some(0))?;
     scan(&ctx, &qoff, cap_m, &counts, 2, Some(0))?;
-    indirect(&ctx, Shader::FcVertices, mode, pb, &counts, CUBE_ARGS, &[sdf.buffer(), &occ, tab.buffer(), &list, &cfg, &voff], &[&verts])?;
+    indirect(
+        &ctx,
+        Shader::FcVertices,
+        mode,
+        pb,
+        &counts,
+        CUBE_ARGS,
+        &[sdf.buffer(), &occ, tab.buffer(), &list, &cfg, &voff],
+        &[&verts],
+    )?;
     let face_args = if let Some(q) = &quads {
         indirect(&ctx, Shader::FcQuads, mode, pb, &counts, CUBE_ARGS, &[&cfg, &qoff], &[q])?;
         write_args(&ctx, &p, &counts, 1)?
@@ -375,7 +398,10 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
     let (m, nv, nq) = (c[0] as u64, c[1] as u64, c[2] as u64);
     let (tv, tf) = totals(method, nv, nq);
     if m > cap_m || tv > cap_v || tf > cap_f {
-        return Err(Error::invalid(OP, format!("internal: {m} cubes, {tv} vertices, {tf} faces exceed the bounds {cap_m}, {cap_v}, {cap_f}")));
+        return Err(Error::invalid(
+            OP,
+            format!("internal: {m} cubes, {tv} vertices, {tf} faces exceed the bounds {cap_m}, {cap_v}, {cap_f}"),
+        ));
     }
     let vertices = Tensor::empty(&ctx, [tv as usize, 3], DType::F32)?;
     let faces_t = Tensor::empty(&ctx, [tf as usize, 3], DType::U32)?;
@@ -434,8 +460,21 @@ fn write_args(ctx: &Context, p: &Push, counts: &Buffer, which: u32) -> Result<u6
 /// A pass of glsl/flexicubes.comp sized by the arguments at byte `args` of `counts` (tracked as
 /// a read by `dispatch_indirect`, which covers the kernels' own reads of the counts).
 #[allow(clippy::too_many_arguments)]
-fn indirect(ctx: &Context, shader: Shader, mode: u32, push: &[u8], counts: &Buffer, args: u64, reads: &[&Buffer], writes: &[&Buffer]) -> Result<()> {
-    ctx.dispatch_indirect(&Kernel { shader, spec: &[WG, mode], push, groups: [0; 3], reads, writes, flops: 0 }, counts, args)?;
+fn indirect(
+    ctx: &Context,
+    shader: Shader,
+    mode: u32,
+    push: &[u8],
+    counts: &Buffer,
+    args: u64,
+    reads: &[&Buffer],
+    writes: &[&Buffer],
+) -> Result<()> {
+    ctx.dispatch_indirect(
+        &Kernel { shader, spec: &[WG, mode], push, groups: [0; 3], reads, writes, flops: 0 },
+        counts,
+        args,
+    )?;
     Ok(())
 }
 
@@ -456,7 +495,18 @@ fn extract_bwd(st: &State, gy: &Tensor) -> Result<Tensor> {
             spec: &[WG, st.method.mode()],
             push: bytemuck::bytes_of(&p),
             groups: sg,
-            reads: &[&st.occ, &st.smask, &st.cnt, st.tab.buffer(), &st.counts, &st.list, &st.cfg, &st.voff, &st.qoff, gy.buffer()],
+            reads: &[
+                &st.occ,
+                &st.smask,
+                &st.cnt,
+                st.tab.buffer(),
+                &st.counts,
+                &st.list,
+                &st.cfg,
+                &st.voff,
+                &st.qoff,
+                gy.buffer(),
+            ],
             writes: &[geff.buffer()],
             flops: 0,
         })?;
@@ -472,12 +522,29 @@ fn extract_bwd(st: &State, gy: &Tensor) -> Result<Tensor> {
     let p = Push { verts: geff.addr(), aux: out.addr(), faces: scratch.address(), ..st.push() };
     let pb = bytemuck::bytes_of(&p);
     let mode = st.method.mode();
-    ctx.dispatch(&Kernel { shader: Shader::FcBwdMark, spec: &[WG, mode], push: pb, groups: grid_1d(occ_words, WG), reads: &[&st.occ], writes: &[&scratch], flops: 0 })?;
+    ctx.dispatch(&Kernel {
+        shader: Shader::FcBwdMark,
+        spec: &[WG, mode],
+        push: pb,
+        groups: grid_1d(occ_words, WG),
+        reads: &[&st.occ],
+        writes: &[&scratch],
+        flops: 0,
+    })?;
     scan(ctx, &scratch, occ_words, &st.counts, 3, None)?;
-    ctx.dispatch(&Kernel { shader: Shader::FcBwdList, spec: &[WG, mode], push: pb, groups: grid_1d(occ_words, WG), reads: &[&st.occ, &scratch], writes: &[&scratch], flops: 0 })?;
+    ctx.dispatch(&Kernel {
+        shader: Shader::FcBwdList,
+        spec: &[WG, mode],
+        push: pb,
+        groups: grid_1d(occ_words, WG),
+        reads: &[&st.occ, &scratch],
+        writes: &[&scratch],
+        flops: 0,
+    })?;
     let args = write_args(ctx, &p, &st.counts, 2)?;
     ctx.fill(out.buffer(), 0)?;
-    let reads = [st.sdf.buffer(), &st.occ, &st.smask, &st.cnt, st.tab.buffer(), &st.cfg, &st.voff, geff.buffer(), &scratch];
+    let reads =
+        [st.sdf.buffer(), &st.occ, &st.smask, &st.cnt, st.tab.buffer(), &st.cfg, &st.voff, geff.buffer(), &scratch];
     indirect(ctx, Shader::FcBwdSdf, mode, pb, &st.counts, args, &reads, &[out.buffer()])?;
     Ok(out)
 }

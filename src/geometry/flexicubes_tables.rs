@@ -92,7 +92,8 @@ pub fn resolve(case: usize, join_mask: u8) -> Config {
         match crossing.len() {
             0 => {}
             2 => {
-                let (a, b) = if inside(v[crossing[0]]) { (crossing[0], crossing[1]) } else { (crossing[1], crossing[0]) };
+                let (a, b) =
+                    if inside(v[crossing[0]]) { (crossing[0], crossing[1]) } else { (crossing[1], crossing[0]) };
                 next[e[a]] = e[b];
             }
             4 => {
@@ -239,7 +240,10 @@ mod tests {
                 }
             }
         }
-        eprintln!("flagged cases {flagged}, with >1 flagged face {multi}, switch leaves double {still}, variants {}", t.variants);
+        eprintln!(
+            "flagged cases {flagged}, with >1 flagged face {multi}, switch leaves double {still}, variants {}",
+            t.variants
+        );
         assert_eq!(flagged, 36, "FlexiCubes' check_table flags 36 cases");
         assert_eq!(multi, 0);
         assert_eq!(still, 0);
@@ -255,9 +259,15 @@ mod tests {
     fn official() -> Official {
         let text = include_str!("../../tests/data/flexicubes/tables.json");
         let v: serde_json::Value = serde_json::from_str(text).expect("tables.json parses");
-        let ints = |x: &serde_json::Value| -> Vec<i64> { x.as_array().unwrap().iter().map(|n| n.as_i64().unwrap()).collect() };
+        let ints =
+            |x: &serde_json::Value| -> Vec<i64> { x.as_array().unwrap().iter().map(|n| n.as_i64().unwrap()).collect() };
         Official {
-            dmc: v["dmc_table"].as_array().unwrap().iter().map(|c| c.as_array().unwrap().iter().map(&ints).collect()).collect(),
+            dmc: v["dmc_table"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|c| c.as_array().unwrap().iter().map(&ints).collect())
+                .collect(),
             check: v["check_table"].as_array().unwrap().iter().map(&ints).collect(),
             num_vd: ints(&v["num_vd_table"]),
         }
@@ -265,17 +275,22 @@ mod tests {
 
     /// A configuration's edge groups as a sorted set of sorted edge lists.
     fn groups_of(cfg: &Config) -> Vec<Vec<i64>> {
-        let mut g: Vec<Vec<i64>> = cfg.loops.iter().map(|l| {
-            let mut e: Vec<i64> = l.iter().map(|&x| x as i64).collect();
-            e.sort();
-            e
-        }).collect();
+        let mut g: Vec<Vec<i64>> = cfg
+            .loops
+            .iter()
+            .map(|l| {
+                let mut e: Vec<i64> = l.iter().map(|&x| x as i64).collect();
+                e.sort();
+                e
+            })
+            .collect();
         g.sort();
         g
     }
 
     fn official_groups(rows: &[Vec<i64>]) -> Vec<Vec<i64>> {
-        let mut g: Vec<Vec<i64>> = rows.iter().filter(|r| r[0] >= 0).map(|r| r.iter().copied().filter(|&e| e >= 0).collect()).collect();
+        let mut g: Vec<Vec<i64>> =
+            rows.iter().filter(|r| r[0] >= 0).map(|r| r.iter().copied().filter(|&e| e >= 0).collect()).collect();
         g.sort();
         g
     }
@@ -302,7 +317,11 @@ mod tests {
                 let f = ours.double_faces.trailing_zeros() as usize;
                 assert_eq!(face_dir(f).to_vec(), o.check[case][1..4].to_vec(), "case {case}: check direction");
                 let inv = o.check[case][4] as usize;
-                assert_eq!(groups_of(&resolve(case, 1 << f)), official_groups(&o.dmc[inv]), "case {case}: inverted case {inv}");
+                assert_eq!(
+                    groups_of(&resolve(case, 1 << f)),
+                    official_groups(&o.dmc[inv]),
+                    "case {case}: inverted case {inv}"
+                );
             } else {
                 assert_eq!(ours.double_faces, 0, "case {case}: not flagged in check_table");
             }
@@ -320,7 +339,8 @@ mod tests {
         let corners = |case: usize, f: usize| -> Vec<usize> {
             // Occupancy of the 4 corners of face f, keyed by their position within the face.
             let a = f / 2;
-            let mut v: Vec<(usize, usize)> = (0..8).filter(|c| (c >> a) & 1 == f % 2).map(|c| (c & !(1 << a), (case >> c) & 1)).collect();
+            let mut v: Vec<(usize, usize)> =
+                (0..8).filter(|c| (c >> a) & 1 == f % 2).map(|c| (c & !(1 << a), (case >> c) & 1)).collect();
             v.sort();
             v.into_iter().map(|x| x.1).collect()
         };
@@ -330,7 +350,11 @@ mod tests {
             for b in (0..256).filter(|&c| o.check[c][0] == 1) {
                 if corners(a, f) == corners(b, f ^ 1) {
                     pairs += 1;
-                    assert_eq!(tables().base[b].double_faces, 1 << (f ^ 1), "case {a} flagged toward face {f}; neighbour case {b} is flagged elsewhere");
+                    assert_eq!(
+                        tables().base[b].double_faces,
+                        1 << (f ^ 1),
+                        "case {a} flagged toward face {f}; neighbour case {b} is flagged elsewhere"
+                    );
                 }
             }
         }

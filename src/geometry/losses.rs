@@ -63,10 +63,34 @@ fn reduce(a: &Tensor, b: Option<&Tensor>, n: usize, factor: f32) -> Result<Tenso
     if let Some(b) = b {
         reads.push(b.buffer());
     }
-    let p1 = Push { a: a.addr(), b: b.map_or(0, |b| b.addr()), out: partial.addr(), n: n as u32, mode: b.is_some() as u32, factor: 1.0, ..Default::default() };
-    ctx.dispatch(&Kernel { shader: Shader::GeoReduce, spec: &[WG], push: bytemuck::bytes_of(&p1), groups: [groups, 1, 1], reads: &reads, writes: &[partial.buffer()], flops: 0 })?;
+    let p1 = Push {
+        a: a.addr(),
+        b: b.map_or(0, |b| b.addr()),
+        out: partial.addr(),
+        n: n as u32,
+        mode: b.is_some() as u32,
+        factor: 1.0,
+        ..Default::default()
+    };
+    ctx.dispatch(&Kernel {
+        shader: Shader::GeoReduce,
+        spec: &[WG],
+        push: bytemuck::bytes_of(&p1),
+        groups: [groups, 1, 1],
+        reads: &reads,
+        writes: &[partial.buffer()],
+        flops: 0,
+    })?;
     let p2 = Push { a: partial.addr(), out: out.addr(), n: groups, mode: 0, factor, ..Default::default() };
-    ctx.dispatch(&Kernel { shader: Shader::GeoReduce, spec: &[WG], push: bytemuck::bytes_of(&p2), groups: [1, 1, 1], reads: &[partial.buffer()], writes: &[out.buffer()], flops: 0 })?;
+    ctx.dispatch(&Kernel {
+        shader: Shader::GeoReduce,
+        spec: &[WG],
+        push: bytemuck::bytes_of(&p2),
+        groups: [1, 1, 1],
+        reads: &[partial.buffer()],
+        writes: &[out.buffer()],
+        flops: 0,
+    })?;
     Ok(out)
 }
 
@@ -80,7 +104,9 @@ fn check_grid(op: &'static str, grid: &Tensor, res: usize, scale: f32) -> Result
     }
     let r = res + 1;
     if grid.numel() != r * r * r {
-        return Err(Error::Shape { op, expected: format!("[{}] ({r}³ values)", r * r * r), got: grid.dims().to_vec() });
+        return Err(Error::Shape {
+            op, expected: format!("[{}] ({r}³ values)", r * r * r), got: grid.dims().to_vec()
+        });
     }
     Ok(())
 }
@@ -100,7 +126,16 @@ pub fn eikonal_loss(grid: &Tensor, res: usize, scale: f32, opts: Eikonal) -> Res
     }
     let ctx = grid.ctx();
     let terms = Tensor::empty(ctx, [opts.points], DType::F32)?;
-    let p = Push { a: grid.addr(), out: terms.addr(), n: opts.points as u32, res: res as u32, scale, h, seed: opts.seed, ..Default::default() };
+    let p = Push {
+        a: grid.addr(),
+        out: terms.addr(),
+        n: opts.points as u32,
+        res: res as u32,
+        scale,
+        h,
+        seed: opts.seed,
+        ..Default::default()
+    };
     ctx.dispatch(&Kernel {
         shader: Shader::GeoEikFwd,
         spec: &[WG],
@@ -164,7 +199,8 @@ impl L2Bwd {
     fn grad(&self, a: &Tensor, b: &Tensor, gy: &Tensor) -> Result<Tensor> {
         let ctx = a.ctx();
         let g = Tensor::empty(ctx, a.shape().clone(), DType::F32)?;
-        let p = Push { a: a.addr(), b: b.addr(), out: g.addr(), gy: gy.addr(), n: a.numel() as u32, ..Default::default() };
+        let p =
+            Push { a: a.addr(), b: b.addr(), out: g.addr(), gy: gy.addr(), n: a.numel() as u32, ..Default::default() };
         ctx.dispatch(&Kernel {
             shader: Shader::GeoL2Bwd,
             spec: &[WG],

@@ -9,4 +9,6 @@ pub mod losses;
 pub mod marching_cubes;
 pub mod sdf_grid;
 
-pub use sdf_grid::{mesh_hash, sdf_grid, sdf_grid_cached, sdf_points, winding_points, Grid, Precision, SdfCache, SdfMesh};
+pub use sdf_grid::{
+    mesh_hash, sdf_grid, sdf_grid_cached, sdf_points, winding_points, Grid, Precision, SdfCache, SdfMesh,
+};

@@ -150,7 +150,12 @@ impl SdfMesh {
     }
 
     /// [`SdfMesh::grid`], calling `progress(done, total)` (work items) after each dispatch.
-    pub fn grid_with_progress(&self, grid: &Grid, with_winding: bool, progress: &mut dyn FnMut(u64, u64)) -> Result<(Tensor, Option<Tensor>)> {
+    pub fn grid_with_progress(
+        &self,
+        grid: &Grid,
+        with_winding: bool,
+        progress: &mut dyn FnMut(u64, u64),
+    ) -> Result<(Tensor, Option<Tensor>)> {
         grid.check("sdf_grid")?;
         let bricks = grid.side().div_ceil(4).pow(3);
         self.run(Shader::SdfGrid, grid.num_vertices(), bricks * 64, None, *grid, with_winding, progress)
@@ -348,11 +353,17 @@ impl SdfCache {
         if self.values.len() != self.grid.num_vertices() {
             return Err(Error::Format {
                 path: path.into(),
-                msg: format!("{} values for a {}³-cube grid ({} vertices)", self.values.len(), self.grid.res, self.grid.num_vertices()),
+                msg: format!(
+                    "{} values for a {}³-cube grid ({} vertices)",
+                    self.values.len(),
+                    self.grid.res,
+                    self.grid.num_vertices()
+                ),
             });
         }
         let io = |source| Error::Io { path: path.into(), source };
-        let name = path.file_name().ok_or_else(|| Error::Format { path: path.into(), msg: "not a file path".into() })?;
+        let name =
+            path.file_name().ok_or_else(|| Error::Format { path: path.into(), msg: "not a file path".into() })?;
         let mut tmp_name = std::ffi::OsString::from(".");
         tmp_name.push(name);
         tmp_name.push(format!(".tmp{}", std::process::id()));
@@ -378,10 +389,17 @@ impl SdfCache {
         let bytes = std::fs::read(path).map_err(|source| Error::Io { path: path.into(), source })?;
         let bad = |msg: String| Error::Format { path: path.into(), msg };
         if bytes.len() < HEADER_BYTES {
-            return Err(bad(format!("truncated: {} bytes, shorter than the {HEADER_BYTES}-byte SDF header", bytes.len())));
+            return Err(bad(format!(
+                "truncated: {} bytes, shorter than the {HEADER_BYTES}-byte SDF header",
+                bytes.len()
+            )));
         }
         if &bytes[0..8] != MAGIC {
-            return Err(bad(format!("not a dimer SDF file (magic {:?}, expected {:?})", String::from_utf8_lossy(&bytes[0..8]), "DIMERSDF")));
+            return Err(bad(format!(
+                "not a dimer SDF file (magic {:?}, expected {:?})",
+                String::from_utf8_lossy(&bytes[0..8]),
+                "DIMERSDF"
+            )));
         }
         let u32_at = |o: usize| u32::from_le_bytes(bytes[o..o + 4].try_into().unwrap());
         let u64_at = |o: usize| u64::from_le_bytes(bytes[o..o + 8].try_into().unwrap());
@@ -413,11 +431,16 @@ impl SdfCache {
         let mut h = Fnv1a::default();
         h.update(data);
         if h.finish() != data_hash {
-            return Err(bad(format!("data checksum mismatch (stored {data_hash:016x}, computed {:016x}): the file is corrupt", h.finish())));
+            return Err(bad(format!(
+                "data checksum mismatch (stored {data_hash:016x}, computed {:016x}): the file is corrupt",
+                h.finish()
+            )));
         }
         let values: Vec<f32> = match precision {
             Precision::F32 => data.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect(),
-            Precision::F16 => data.chunks_exact(2).map(|c| half::f16::from_le_bytes(c.try_into().unwrap()).to_f32()).collect(),
+            Precision::F16 => {
+                data.chunks_exact(2).map(|c| half::f16::from_le_bytes(c.try_into().unwrap()).to_f32()).collect()
+            }
         };
         if let Some(i) = values.iter().position(|v| !v.is_finite()) {
             let n_bad = values.iter().filter(|v| !v.is_finite()).count();
@@ -447,7 +470,10 @@ impl SdfCache {
         if c.grid != *grid {
             return Err(Error::Format {
                 path: path.into(),
-                msg: format!("cache is for grid N = {} scale {}, wanted N = {} scale {}", c.grid.res, c.grid.scale, grid.res, grid.scale),
+                msg: format!(
+                    "cache is for grid N = {} scale {}, wanted N = {} scale {}",
+                    c.grid.res, c.grid.scale, grid.res, grid.scale
+                ),
             });
         }
         Ok(c)
@@ -458,7 +484,13 @@ impl SdfCache {
 /// otherwise (missing, stale, or failing validation: corrupt, truncated) computed on the GPU and
 /// saved there, replacing the bad file. Returns the values and whether the cache hit. Use
 /// `SdfCache::load_for` to get the validation error instead.
-pub fn sdf_grid_cached(ctx: &Context, mesh: &Mesh, grid: &Grid, path: impl AsRef<Path>, precision: Precision) -> Result<(Tensor, bool)> {
+pub fn sdf_grid_cached(
+    ctx: &Context,
+    mesh: &Mesh,
+    grid: &Grid,
+    path: impl AsRef<Path>,
+    precision: Precision,
+) -> Result<(Tensor, bool)> {
     let path = path.as_ref();
     if path.exists() {
         if let Ok(c) = SdfCache::load_for(path, mesh, grid) {

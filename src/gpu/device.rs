@@ -151,7 +151,8 @@ impl Context {
         let types = &mem_props.memory_types[..mem_props.memory_type_count as usize];
         let unified_memory = types.iter().all(|t| {
             !t.property_flags.contains(vk::MemoryPropertyFlags::DEVICE_LOCAL)
-                || t.property_flags.contains(vk::MemoryPropertyFlags::HOST_VISIBLE | vk::MemoryPropertyFlags::HOST_COHERENT)
+                || t.property_flags
+                    .contains(vk::MemoryPropertyFlags::HOST_VISIBLE | vk::MemoryPropertyFlags::HOST_COHERENT)
         });
         let mut driver_props = vk::PhysicalDeviceDriverProperties::default();
         let mut p2b = vk::PhysicalDeviceProperties2::default().push_next(&mut driver_props);
@@ -193,7 +194,8 @@ impl Context {
         if f12.scalar_block_layout == vk::FALSE {
             return Err(GpuError::MissingFeature { device: info.name.clone(), feature: "scalarBlockLayout" });
         }
-        let mut eatomic = vk::PhysicalDeviceShaderAtomicFloatFeaturesEXT::default().shader_buffer_float32_atomic_add(true);
+        let mut eatomic =
+            vk::PhysicalDeviceShaderAtomicFloatFeaturesEXT::default().shader_buffer_float32_atomic_add(true);
         let base_enable = vk::PhysicalDeviceFeatures::default().shader_int64(true);
         let mut dev_exts = vec![];
         if atomic_float_add {
@@ -209,8 +211,8 @@ impl Context {
             dinfo = dinfo.push_next(&mut eatomic);
         }
         // SAFETY: every pointer in `dinfo` lives until the call returns.
-        let device = unsafe { inst.create_device(physical, &dinfo, None) }
-            .map_err(|r| GpuError::vk("vkCreateDevice", r))?;
+        let device =
+            unsafe { inst.create_device(physical, &dinfo, None) }.map_err(|r| GpuError::vk("vkCreateDevice", r))?;
         // SAFETY: family and index were requested above.
         let queue = unsafe { device.get_device_queue(queue_family, 0) };
 

@@ -140,8 +140,8 @@ pub(crate) fn choose(
     query: Option<&str>,
 ) -> Result<(vk::PhysicalDevice, DeviceInfo), GpuError> {
     // SAFETY: plain enumeration on a live instance.
-    let pds = unsafe { instance.enumerate_physical_devices() }
-        .map_err(|r| GpuError::vk("vkEnumeratePhysicalDevices", r))?;
+    let pds =
+        unsafe { instance.enumerate_physical_devices() }.map_err(|r| GpuError::vk("vkEnumeratePhysicalDevices", r))?;
     if pds.is_empty() {
         return Err(GpuError::NoDevice { hint: LOADER_HINT });
     }

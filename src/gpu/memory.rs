@@ -75,7 +75,12 @@ impl MemoryState {
     }
 
     /// A buffer of at least `size` bytes usable as storage, device address and transfer target.
-    pub(crate) fn create_buffer(self: &Arc<Self>, size: u64, location: MemoryLocation, name: &str) -> Result<Buffer, GpuError> {
+    pub(crate) fn create_buffer(
+        self: &Arc<Self>,
+        size: u64,
+        location: MemoryLocation,
+        name: &str,
+    ) -> Result<Buffer, GpuError> {
         let size = size.max(16).next_multiple_of(16);
         if size > self.max_alloc {
             return Err(GpuError::TooLarge { requested: size, max: self.max_alloc });
@@ -126,7 +131,8 @@ impl MemoryState {
         unsafe { self.device.bind_buffer_memory(raw, allocation.memory(), allocation.offset()) }
             .map_err(|r| GpuError::vk("vkBindBufferMemory", r))?;
         // SAFETY: the buffer has SHADER_DEVICE_ADDRESS usage and bound memory.
-        let address = unsafe { self.device.get_buffer_device_address(&vk::BufferDeviceAddressInfo::default().buffer(raw)) };
+        let address =
+            unsafe { self.device.get_buffer_device_address(&vk::BufferDeviceAddressInfo::default().buffer(raw)) };
         let mapped = allocation.mapped_ptr().map(|p| p.as_ptr() as usize);
         let now = self.live.fetch_add(size, Ordering::Relaxed) + size;
         self.peak.fetch_max(now, Ordering::Relaxed);

@@ -34,10 +34,8 @@ fn cache_path(info: &DeviceInfo) -> Option<PathBuf> {
 
 impl PipelineCache {
     pub(crate) fn new(device: &ash::Device, info: &DeviceInfo) -> Result<Self, GpuError> {
-        let ranges = [vk::PushConstantRange::default()
-            .stage_flags(vk::ShaderStageFlags::COMPUTE)
-            .offset(0)
-            .size(PUSH_BYTES)];
+        let ranges =
+            [vk::PushConstantRange::default().stage_flags(vk::ShaderStageFlags::COMPUTE).offset(0).size(PUSH_BYTES)];
         let linfo = vk::PipelineLayoutCreateInfo::default().push_constant_ranges(&ranges);
         // SAFETY: valid create info; destroyed in `destroy`.
         let layout = unsafe { device.create_pipeline_layout(&linfo, None) }
@@ -67,8 +65,9 @@ impl PipelineCache {
                 let words = ash::util::read_spv(&mut std::io::Cursor::new(shader.spirv()))
                     .expect("build.rs embeds valid SPIR-V");
                 // SAFETY: `words` is SPIR-V produced by shaderc at build time.
-                let m = unsafe { device.create_shader_module(&vk::ShaderModuleCreateInfo::default().code(&words), None) }
-                    .map_err(|r| GpuError::vk("vkCreateShaderModule", r))?;
+                let m =
+                    unsafe { device.create_shader_module(&vk::ShaderModuleCreateInfo::default().code(&words), None) }
+                        .map_err(|r| GpuError::vk("vkCreateShaderModule", r))?;
                 self.modules.insert(shader, m);
                 m
             }

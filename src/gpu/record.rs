@@ -63,8 +63,9 @@ impl Recorder {
                         .command_buffer_count(1),
                 )
                 .map_err(|r| GpuError::vk("vkAllocateCommandBuffers", r))?[0];
-            let fence =
-                device.create_fence(&vk::FenceCreateInfo::default(), None).map_err(|r| GpuError::vk("vkCreateFence", r))?;
+            let fence = device
+                .create_fence(&vk::FenceCreateInfo::default(), None)
+                .map_err(|r| GpuError::vk("vkCreateFence", r))?;
             let query = if profile {
                 Some(
                     device
@@ -136,9 +137,7 @@ impl Recorder {
             // Indirect dispatch arguments are read in DRAW_INDIRECT.
             let dst = stages | vk::PipelineStageFlags::DRAW_INDIRECT;
             // SAFETY: recording is active.
-            unsafe {
-                device.cmd_pipeline_barrier(self.cmd, stages, dst, vk::DependencyFlags::empty(), &mb, &[], &[])
-            };
+            unsafe { device.cmd_pipeline_barrier(self.cmd, stages, dst, vk::DependencyFlags::empty(), &mb, &[], &[]) };
             self.written.clear();
             self.read.clear();
             self.barriers += 1;
@@ -161,7 +160,12 @@ impl Recorder {
             self.labels.push(l);
             // SAFETY: recording; index < MAX_PER_SUBMIT + 1.
             unsafe {
-                shared.device.cmd_write_timestamp(self.cmd, vk::PipelineStageFlags::BOTTOM_OF_PIPE, q, self.labels.len() as u32)
+                shared.device.cmd_write_timestamp(
+                    self.cmd,
+                    vk::PipelineStageFlags::BOTTOM_OF_PIPE,
+                    q,
+                    self.labels.len() as u32,
+                )
             };
         }
         self.count += 1;
@@ -193,7 +197,9 @@ impl Recorder {
                 let cmds = [self.cmd];
                 let submit = [vk::SubmitInfo::default().command_buffers(&cmds)];
                 device.queue_submit(queue, &submit, self.fence).map_err(|r| GpuError::vk("vkQueueSubmit", r))?;
-                device.wait_for_fences(&[self.fence], true, u64::MAX).map_err(|r| GpuError::vk("vkWaitForFences", r))?;
+                device
+                    .wait_for_fences(&[self.fence], true, u64::MAX)
+                    .map_err(|r| GpuError::vk("vkWaitForFences", r))?;
                 device.reset_fences(&[self.fence]).map_err(|r| GpuError::vk("vkResetFences", r))?;
                 device
                     .reset_command_buffer(self.cmd, vk::CommandBufferResetFlags::empty())
@@ -206,7 +212,12 @@ impl Recorder {
                     // SAFETY: the queries 0..=n were written by the completed submit.
                     unsafe {
                         device
-                            .get_query_pool_results(q, 0, &mut ts, vk::QueryResultFlags::TYPE_64 | vk::QueryResultFlags::WAIT)
+                            .get_query_pool_results(
+                                q,
+                                0,
+                                &mut ts,
+                                vk::QueryResultFlags::TYPE_64 | vk::QueryResultFlags::WAIT,
+                            )
                             .map_err(|r| GpuError::vk("vkGetQueryPoolResults", r))?
                     };
                     let mut prof = p.lock().unwrap();
@@ -242,7 +253,12 @@ impl Recorder {
 impl Context {
     /// Records one kernel dispatch. Nothing runs until `sync` or a read-back.
     pub fn dispatch(&self, k: &Kernel<'_>) -> Result<(), GpuError> {
-        assert!(k.push.len() as u32 <= PUSH_BYTES, "{}: push block of {} bytes exceeds {PUSH_BYTES}", k.shader.name(), k.push.len());
+        assert!(
+            k.push.len() as u32 <= PUSH_BYTES,
+            "{}: push block of {} bytes exceeds {PUSH_BYTES}",
+            k.shader.name(),
+            k.push.len()
+        );
         assert!(k.push.len() % 4 == 0, "{}: push block must be a multiple of 4 bytes", k.shader.name());
         if k.groups.contains(&0) {
             return Ok(());
@@ -268,7 +284,12 @@ impl Context {
     /// written by an earlier kernel (so a count that lives on the GPU sizes the grid without a
     /// read-back). `k.groups` is ignored; `args` is tracked as a read.
     pub fn dispatch_indirect(&self, k: &Kernel<'_>, args: &Buffer, offset: u64) -> Result<(), GpuError> {
-        assert!(k.push.len() as u32 <= PUSH_BYTES, "{}: push block of {} bytes exceeds {PUSH_BYTES}", k.shader.name(), k.push.len());
+        assert!(
+            k.push.len() as u32 <= PUSH_BYTES,
+            "{}: push block of {} bytes exceeds {PUSH_BYTES}",
+            k.shader.name(),
+            k.push.len()
+        );
         assert!(k.push.len() % 4 == 0, "{}: push block must be a multiple of 4 bytes", k.shader.name());
         assert!(offset % 4 == 0 && offset + 12 <= args.size(), "{}: indirect arguments out of bounds", k.shader.name());
         let sh = &*self.shared;
@@ -308,7 +329,14 @@ impl Context {
     }
 
     /// Records a copy of `bytes` bytes between two buffers.
-    pub fn copy(&self, src: &Buffer, src_offset: u64, dst: &Buffer, dst_offset: u64, bytes: u64) -> Result<(), GpuError> {
+    pub fn copy(
+        &self,
+        src: &Buffer,
+        src_offset: u64,
+        dst: &Buffer,
+        dst_offset: u64,
+        bytes: u64,
+    ) -> Result<(), GpuError> {
         if bytes == 0 {
             return Ok(());
         }
@@ -338,7 +366,10 @@ impl Context {
         }
         let staging = sh.memory.create_buffer(bytes.len() as u64, MemoryLocation::CpuToGpu, "staging-up")?;
         if !staging.write_mapped(0, bytes) {
-            return Err(GpuError::MissingFeature { device: sh.info.name.clone(), feature: "host-visible staging memory" });
+            return Err(GpuError::MissingFeature {
+                device: sh.info.name.clone(),
+                feature: "host-visible staging memory",
+            });
         }
         self.copy(&staging, 0, buf, 0, bytes.len() as u64)
     }
@@ -355,7 +386,10 @@ impl Context {
         self.copy(buf, 0, &staging, 0, out.len() as u64)?;
         self.sync()?;
         if !staging.read_mapped(0, out) {
-            return Err(GpuError::MissingFeature { device: sh.info.name.clone(), feature: "host-visible staging memory" });
+            return Err(GpuError::MissingFeature {
+                device: sh.info.name.clone(),
+                feature: "host-visible staging memory",
+            });
         }
         Ok(())
     }

@@ -27,7 +27,13 @@ pub fn load(path: &Path, opts: &LoadOptions, warnings: &mut Vec<String>) -> Resu
 
 /// Parses .gltf or .glb bytes (GLB recognised by its magic). External files are resolved
 /// against `base` (`None`: any external reference is an error); `path` names the file in errors.
-pub fn parse(bytes: &[u8], base: Option<&Path>, path: &Path, opts: &LoadOptions, warnings: &mut Vec<String>) -> Result<Mesh> {
+pub fn parse(
+    bytes: &[u8],
+    base: Option<&Path>,
+    path: &Path,
+    opts: &LoadOptions,
+    warnings: &mut Vec<String>,
+) -> Result<Mesh> {
     let fail = |msg: String| Error::Format { path: path.into(), msg };
     let (json, bin) = if bytes.len() >= 4 && bytes[..4] == *b"glTF" {
         split_glb(bytes).map_err(fail)?
@@ -195,13 +201,18 @@ impl Loader<'_> {
         for b in self.doc.buffers() {
             let what = format!("buffer {}", b.index());
             let data = match b.source() {
-                ::gltf::buffer::Source::Bin => {
-                    self.bin.ok_or_else(|| self.fail(format!("{what} refers to the GLB BIN chunk, which is absent")))?.to_vec()
-                }
+                ::gltf::buffer::Source::Bin => self
+                    .bin
+                    .ok_or_else(|| self.fail(format!("{what} refers to the GLB BIN chunk, which is absent")))?
+                    .to_vec(),
                 ::gltf::buffer::Source::Uri(uri) => self.uri_bytes(uri, &what)?,
             };
             if data.len() < b.length() {
-                return Err(self.fail(format!("{what} declares {} bytes but has {} (truncated?)", b.length(), data.len())));
+                return Err(self.fail(format!(
+                    "{what} declares {} bytes but has {} (truncated?)",
+                    b.length(),
+                    data.len()
+                )));
             }
             self.buffers.push(data);
         }
@@ -211,9 +222,8 @@ impl Loader<'_> {
     fn view_bytes(&self, view: &::gltf::buffer::View) -> Result<&[u8]> {
         let buf = &self.buffers[view.buffer().index()];
         let end = view.offset().checked_add(view.length());
-        end.filter(|&e| e <= buf.len() && e <= view.buffer().length())
-            .map(|e| &buf[view.offset()..e])
-            .ok_or_else(|| {
+        end.filter(|&e| e <= buf.len() && e <= view.buffer().length()).map(|e| &buf[view.offset()..e]).ok_or_else(
+            || {
                 self.fail(format!(
                     "buffer view {} (offset {}, length {}) runs past buffer {} ({} bytes)",
                     view.index(),
@@ -222,11 +232,21 @@ impl Loader<'_> {
                     view.buffer().index(),
                     view.buffer().length()
                 ))
-            })
+            },
+        )
     }
 
     /// Reads `count` elements of `comps` components of type `ty` from a view at `offset`.
-    fn read_raw(&self, view: &::gltf::buffer::View, offset: usize, count: usize, comps: usize, ty: DataType, norm: bool, what: &str) -> Result<Vec<f64>> {
+    fn read_raw(
+        &self,
+        view: &::gltf::buffer::View,
+        offset: usize,
+        count: usize,
+        comps: usize,
+        ty: DataType,
+        norm: bool,
+        what: &str,
+    ) -> Result<Vec<f64>> {
         let bytes = self.view_bytes(view)?;
         let csize = ty.size();
         let elem = csize * comps;
@@ -236,7 +256,11 @@ impl Loader<'_> {
         }
         let need = if count == 0 { 0 } else { offset as u128 + stride as u128 * (count as u128 - 1) + elem as u128 };
         if need > bytes.len() as u128 {
-            return Err(self.fail(format!("{what}: {count} elements at offset {offset} need {need} bytes, buffer view {} has {}", view.index(), bytes.len())));
+            return Err(self.fail(format!(
+                "{what}: {count} elements at offset {offset} need {need} bytes, buffer view {} has {}",
+                view.index(),
+                bytes.len()
+            )));
         }
         let mut out = Vec::with_capacity(count * comps);
         for i in 0..count {
@@ -247,19 +271,35 @@ impl Loader<'_> {
                 let v = match ty {
                     DataType::I8 => {
                         let x = s[0] as i8 as f64;
-                        if norm { (x / 127.0).max(-1.0) } else { x }
+                        if norm {
+                            (x / 127.0).max(-1.0)
+                        } else {
+                            x
+                        }
                     }
                     DataType::U8 => {
                         let x = s[0] as f64;
-                        if norm { x / 255.0 } else { x }
+                        if norm {
+                            x / 255.0
+                        } else {
+                            x
+                        }
                     }
                     DataType::I16 => {
                         let x = i16::from_le_bytes([s[0], s[1]]) as f64;
-                        if norm { (x / 32767.0).max(-1.0) } else { x }
+                        if norm {
+                            (x / 32767.0).max(-1.0)
+                        } else {
+                            x
+                        }
                     }
                     DataType::U16 => {
                         let x = u16::from_le_bytes([s[0], s[1]]) as f64;
-                        if norm { x / 65535.0 } else { x }
+                        if norm {
+                            x / 65535.0
+                        } else {
+                            x
+                        }
                     }
                     DataType::U32 => u32::from_le_bytes([s[0], s[1], s[2], s[3]]) as f64,
                     DataType::F32 => f32::from_le_bytes([s[0], s[1], s[2], s[3]]) as f64,
@@ -296,7 +336,15 @@ impl Loader<'_> {
                 ::gltf::accessor::sparse::IndexType::U32 => DataType::U32,
             };
             let idx = self.read_raw(&sp.indices().view(), sp.indices().offset(), n, 1, it, false, &what)?;
-            let vals = self.read_raw(&sp.values().view(), sp.values().offset(), n, comps, acc.data_type(), acc.normalized(), &what)?;
+            let vals = self.read_raw(
+                &sp.values().view(),
+                sp.values().offset(),
+                n,
+                comps,
+                acc.data_type(),
+                acc.normalized(),
+                &what,
+            )?;
             for (k, &i) in idx.iter().enumerate() {
                 let i = i as usize;
                 if i >= count {
@@ -344,7 +392,8 @@ impl Loader<'_> {
             Some(s) => s.nodes().collect(),
             None => {
                 // No scene: every node that is nobody's child is a root.
-                let children: std::collections::HashSet<usize> = doc.nodes().flat_map(|n| n.children().map(|c| c.index())).collect();
+                let children: std::collections::HashSet<usize> =
+                    doc.nodes().flat_map(|n| n.children().map(|c| c.index())).collect();
                 doc.nodes().filter(|n| !children.contains(&n.index())).collect()
             }
         };
@@ -371,19 +420,34 @@ impl Loader<'_> {
             // Normal matrix = inverse transpose of the upper 3×3 (via the cofactor matrix).
             let a = |r: usize, c: usize| m[c][r];
             let cof = [
-                [a(1, 1) * a(2, 2) - a(1, 2) * a(2, 1), a(1, 2) * a(2, 0) - a(1, 0) * a(2, 2), a(1, 0) * a(2, 1) - a(1, 1) * a(2, 0)],
-                [a(0, 2) * a(2, 1) - a(0, 1) * a(2, 2), a(0, 0) * a(2, 2) - a(0, 2) * a(2, 0), a(0, 1) * a(2, 0) - a(0, 0) * a(2, 1)],
-                [a(0, 1) * a(1, 2) - a(0, 2) * a(1, 1), a(0, 2) * a(1, 0) - a(0, 0) * a(1, 2), a(0, 0) * a(1, 1) - a(0, 1) * a(1, 0)],
+                [
+                    a(1, 1) * a(2, 2) - a(1, 2) * a(2, 1),
+                    a(1, 2) * a(2, 0) - a(1, 0) * a(2, 2),
+                    a(1, 0) * a(2, 1) - a(1, 1) * a(2, 0),
+                ],
+                [
+                    a(0, 2) * a(2, 1) - a(0, 1) * a(2, 2),
+                    a(0, 0) * a(2, 2) - a(0, 2) * a(2, 0),
+                    a(0, 1) * a(2, 0) - a(0, 0) * a(2, 1),
+                ],
+                [
+                    a(0, 1) * a(1, 2) - a(0, 2) * a(1, 1),
+                    a(0, 2) * a(1, 0) - a(0, 0) * a(1, 2),
+                    a(0, 0) * a(1, 1) - a(0, 1) * a(1, 0),
+                ],
             ];
             let det = a(0, 0) * cof[0][0] + a(0, 1) * cof[0][1] + a(0, 2) * cof[0][2];
             for prim in gmesh.primitives() {
                 let what = format!("mesh {} primitive {}", gmesh.index(), prim.index());
                 let mode = prim.mode();
                 if !matches!(mode, Mode::Triangles | Mode::TriangleStrip | Mode::TriangleFan) {
-                    self.warnings.push(format!("{}: {what}: mode {mode:?} skipped (not triangles)", self.path.display()));
+                    self.warnings
+                        .push(format!("{}: {what}: mode {mode:?} skipped (not triangles)", self.path.display()));
                     continue;
                 }
-                let pos_acc = prim.get(&::gltf::Semantic::Positions).ok_or_else(|| self.fail(format!("{what} has no POSITION")))?;
+                let pos_acc = prim
+                    .get(&::gltf::Semantic::Positions)
+                    .ok_or_else(|| self.fail(format!("{what} has no POSITION")))?;
                 let (p, _) = self.read_accessor(&pos_acc, &[Dimensions::Vec3], &format!("{what} POSITION"))?;
                 let nv = p.len() / 3;
                 let first = mesh.positions.len();
@@ -406,7 +470,13 @@ impl Loader<'_> {
                 let mut tris: Vec<[u32; 3]> = match mode {
                     Mode::Triangles => idx.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
                     Mode::TriangleStrip => (2..idx.len())
-                        .map(|i| if i % 2 == 0 { [idx[i - 2], idx[i - 1], idx[i]] } else { [idx[i - 1], idx[i - 2], idx[i]] })
+                        .map(|i| {
+                            if i % 2 == 0 {
+                                [idx[i - 2], idx[i - 1], idx[i]]
+                            } else {
+                                [idx[i - 1], idx[i - 2], idx[i]]
+                            }
+                        })
                         .collect(),
                     _ => (2..idx.len()).map(|i| [idx[0], idx[i - 1], idx[i]]).collect(),
                 };
@@ -446,7 +516,9 @@ impl Loader<'_> {
                 // Attributes.
                 let world_p: Vec<[f32; 3]> = p
                     .chunks_exact(3)
-                    .map(|v| std::array::from_fn(|r| (m[0][r] * v[0] + m[1][r] * v[1] + m[2][r] * v[2] + m[3][r]) as f32))
+                    .map(|v| {
+                        std::array::from_fn(|r| (m[0][r] * v[0] + m[1][r] * v[1] + m[2][r] * v[2] + m[3][r]) as f32)
+                    })
                     .collect();
                 let prim_n: Vec<[f32; 3]> = match prim.get(&::gltf::Semantic::Normals) {
                     Some(acc) => {
@@ -459,9 +531,15 @@ impl Loader<'_> {
                             .map(|v| {
                                 // cof = det · (M⁻¹)ᵀ: the sign of det matters, its magnitude does not.
                                 let sg = if det < 0.0 { -1.0 } else { 1.0 };
-                                let w: [f64; 3] = std::array::from_fn(|r| sg * (cof[r][0] * v[0] + cof[r][1] * v[1] + cof[r][2] * v[2]));
+                                let w: [f64; 3] = std::array::from_fn(|r| {
+                                    sg * (cof[r][0] * v[0] + cof[r][1] * v[1] + cof[r][2] * v[2])
+                                });
                                 let l = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
-                                if l > 0.0 && l.is_finite() { w.map(|x| (x / l) as f32) } else { [0.0, 0.0, 1.0] }
+                                if l > 0.0 && l.is_finite() {
+                                    w.map(|x| (x / l) as f32)
+                                } else {
+                                    [0.0, 0.0, 1.0]
+                                }
                             })
                             .collect()
                     }
@@ -473,7 +551,8 @@ impl Loader<'_> {
                 match prim.get(&::gltf::Semantic::TexCoords(tc_set)) {
                     Some(acc) => {
                         any_uv = true;
-                        let (t, _) = self.read_accessor(&acc, &[Dimensions::Vec2], &format!("{what} TEXCOORD_{tc_set}"))?;
+                        let (t, _) =
+                            self.read_accessor(&acc, &[Dimensions::Vec2], &format!("{what} TEXCOORD_{tc_set}"))?;
                         if t.len() / 2 != nv {
                             return Err(self.fail(format!("{what}: {} uvs for {nv} positions", t.len() / 2)));
                         }
@@ -484,11 +563,19 @@ impl Loader<'_> {
                 match prim.get(&::gltf::Semantic::Colors(0)) {
                     Some(acc) => {
                         any_c = true;
-                        let (c, k) = self.read_accessor(&acc, &[Dimensions::Vec3, Dimensions::Vec4], &format!("{what} COLOR_0"))?;
+                        let (c, k) = self.read_accessor(
+                            &acc,
+                            &[Dimensions::Vec3, Dimensions::Vec4],
+                            &format!("{what} COLOR_0"),
+                        )?;
                         if c.len() / k != nv {
                             return Err(self.fail(format!("{what}: {} colours for {nv} positions", c.len() / k)));
                         }
-                        colors.extend(c.chunks_exact(k).map(|c| [c[0] as f32, c[1] as f32, c[2] as f32, if k == 4 { c[3] as f32 } else { 1.0 }]));
+                        colors.extend(
+                            c.chunks_exact(k).map(|c| {
+                                [c[0] as f32, c[1] as f32, c[2] as f32, if k == 4 { c[3] as f32 } else { 1.0 }]
+                            }),
+                        );
                     }
                     None => colors.extend(std::iter::repeat_n([1.0f32; 4], nv)),
                 }
@@ -566,7 +653,8 @@ pub fn to_glb(mesh: &Mesh, path: &Path) -> Result<Vec<u8>> {
 
     let pv = push_view(&mut bin, &f32_bytes(&mut mesh.positions.iter().flatten().copied()), Some(ARRAY));
     let (lo, hi) = minmax(&mut mesh.positions.iter().map(|p| p.to_vec()));
-    accessors.push(json!({ "bufferView": pv, "componentType": 5126, "count": n, "type": "VEC3", "min": lo, "max": hi }));
+    accessors
+        .push(json!({ "bufferView": pv, "componentType": 5126, "count": n, "type": "VEC3", "min": lo, "max": hi }));
     attrs.insert("POSITION".into(), json!(accessors.len() - 1));
 
     let normals: Vec<[f32; 3]> = match &mesh.normals {
@@ -665,7 +753,8 @@ pub fn to_glb(mesh: &Mesh, path: &Path) -> Result<Vec<u8>> {
         root["images"] = json!(images);
         root["samplers"] = json!([{ "magFilter": 9729, "minFilter": 9987, "wrapS": 10497, "wrapT": 10497 }]);
     }
-    let mut js = serde_json::to_vec(&root).map_err(|e| Error::Format { path: path.into(), msg: format!("JSON: {e}") })?;
+    let mut js =
+        serde_json::to_vec(&root).map_err(|e| Error::Format { path: path.into(), msg: format!("JSON: {e}") })?;
     while js.len() % 4 != 0 {
         js.push(b' ');
     }

@@ -63,7 +63,13 @@ pub struct Material {
 
 impl Default for Material {
     fn default() -> Self {
-        Material { name: "default".into(), base_color: [1.0; 4], base_color_texture: None, metallic: 0.0, roughness: 1.0 }
+        Material {
+            name: "default".into(),
+            base_color: [1.0; 4],
+            base_color_texture: None,
+            metallic: 0.0,
+            roughness: 1.0,
+        }
     }
 }
 
@@ -120,7 +126,10 @@ impl Mesh {
             "glb" => gltf::save_glb(self, path),
             "obj" => obj::save(self, path),
             "ply" => ply::save(self, path),
-            ext => Err(Error::Format { path: path.into(), msg: format!("cannot write mesh format `.{ext}` (use .glb, .obj or .ply)") }),
+            ext => Err(Error::Format {
+                path: path.into(),
+                msg: format!("cannot write mesh format `.{ext}` (use .glb, .obj or .ply)"),
+            }),
         }
     }
 
@@ -189,7 +198,11 @@ impl Mesh {
         }
         if !self.triangle_material.is_empty() {
             if self.triangle_material.len() != self.triangles.len() {
-                return bad(format!("{} material ids for {} triangles", self.triangle_material.len(), self.triangles.len()));
+                return bad(format!(
+                    "{} material ids for {} triangles",
+                    self.triangle_material.len(),
+                    self.triangles.len()
+                ));
             }
             if let Some(&m) = self.triangle_material.iter().find(|&&m| m as usize >= self.materials.len().max(1)) {
                 return bad(format!("material index {m} past the {} materials", self.materials.len()));
@@ -233,13 +246,40 @@ impl Mesh {
     pub fn icosphere(levels: u32, r: f32, centre: [f32; 3]) -> Mesh {
         let t = (1.0 + 5f32.sqrt()) / 2.0;
         let mut pos: Vec<[f32; 3]> = vec![
-            [-1., t, 0.], [1., t, 0.], [-1., -t, 0.], [1., -t, 0.], [0., -1., t], [0., 1., t],
-            [0., -1., -t], [0., 1., -t], [t, 0., -1.], [t, 0., 1.], [-t, 0., -1.], [-t, 0., 1.],
+            [-1., t, 0.],
+            [1., t, 0.],
+            [-1., -t, 0.],
+            [1., -t, 0.],
+            [0., -1., t],
+            [0., 1., t],
+            [0., -1., -t],
+            [0., 1., -t],
+            [t, 0., -1.],
+            [t, 0., 1.],
+            [-t, 0., -1.],
+            [-t, 0., 1.],
         ];
         let mut tris: Vec<[u32; 3]> = vec![
-            [0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6],
-            [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10],
-            [8, 6, 7], [9, 8, 1],
+            [0, 11, 5],
+            [0, 5, 1],
+            [0, 1, 7],
+            [0, 7, 10],
+            [0, 10, 11],
+            [1, 5, 9],
+            [5, 11, 4],
+            [11, 10, 2],
+            [10, 7, 6],
+            [7, 1, 8],
+            [3, 9, 4],
+            [3, 4, 2],
+            [3, 2, 6],
+            [3, 6, 8],
+            [3, 8, 9],
+            [4, 9, 5],
+            [2, 4, 11],
+            [6, 2, 10],
+            [8, 6, 7],
+            [9, 8, 1],
         ];
         let unit = |p: [f32; 3]| {
             let l = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
@@ -295,7 +335,8 @@ impl Mesh {
             .iter()
             .map(|t| {
                 let [a, b, c] = t.map(|i| self.positions[i as usize].map(|x| x as f64));
-                (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) + a[2] * (b[0] * c[1] - b[1] * c[0]))
+                (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
+                    + a[2] * (b[0] * c[1] - b[1] * c[0]))
                     / 6.0
             })
             .sum()

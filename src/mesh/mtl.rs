@@ -28,7 +28,10 @@ pub fn parse(text: &str, path: &Path) -> Result<Vec<MtlMaterial>> {
         let Some(key) = it.next() else { continue };
         let rest: Vec<&str> = it.collect();
         let num = |s: &str| -> Result<f32> {
-            s.parse::<f32>().ok().filter(|x| x.is_finite()).ok_or_else(|| err(line, format!("bad number `{s}` in `{l}`")))
+            s.parse::<f32>()
+                .ok()
+                .filter(|x| x.is_finite())
+                .ok_or_else(|| err(line, format!("bad number `{s}` in `{l}`")))
         };
         if key == "newmtl" {
             out.push(MtlMaterial { name: rest.join(" "), ..Default::default() });

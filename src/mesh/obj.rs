@@ -27,12 +27,16 @@ pub fn load_with(path: &Path, opts: &LoadOptions, warnings: &mut Vec<String>) ->
         let text = match std::fs::read(&mtl_path) {
             Ok(b) => String::from_utf8_lossy(&b).into_owned(),
             Err(e) => {
-                let msg = format!("{}: material library `{lib}` referenced by {}: {e}", mtl_path.display(), path.display());
+                let msg =
+                    format!("{}: material library `{lib}` referenced by {}: {e}", mtl_path.display(), path.display());
                 if opts.lenient {
                     warnings.push(msg);
                     continue;
                 }
-                return Err(Error::Format { path: path.into(), msg: format!("material library {} cannot be read: {e}", mtl_path.display()) });
+                return Err(Error::Format {
+                    path: path.into(),
+                    msg: format!("material library {} cannot be read: {e}", mtl_path.display()),
+                });
             }
         };
         for m in mtl::parse(&text, &mtl_path)? {
@@ -43,7 +47,11 @@ pub fn load_with(path: &Path, opts: &LoadOptions, warnings: &mut Vec<String>) ->
     for mat in &mut mesh.materials {
         let Some((def, mtl_path)) = defs.get(&mat.name) else {
             if !mtllibs.is_empty() || mat.name != "default" {
-                warnings.push(format!("{}: material `{}` is not defined in any MTL file; using defaults", path.display(), mat.name));
+                warnings.push(format!(
+                    "{}: material `{}` is not defined in any MTL file; using defaults",
+                    path.display(),
+                    mat.name
+                ));
             }
             continue;
         };
@@ -67,7 +75,12 @@ pub fn load_with(path: &Path, opts: &LoadOptions, warnings: &mut Vec<String>) ->
                     let t = match texture::load(&tex_path) {
                         Ok(t) => Some(t),
                         Err(e) => {
-                            let msg = format!("texture {} (map_Kd of material `{}` in {}): {e}", tex_path.display(), mat.name, mtl_path.display());
+                            let msg = format!(
+                                "texture {} (map_Kd of material `{}` in {}): {e}",
+                                tex_path.display(),
+                                mat.name,
+                                mtl_path.display()
+                            );
                             if !opts.lenient {
                                 return Err(Error::Format { path: path.into(), msg });
                             }
@@ -137,7 +150,9 @@ fn parse_impl(text: &str, path: &Path) -> Result<(Mesh, Vec<String>)> {
                 v.push(p);
                 vc.push(c);
             }
-            Some("vt") => vt.push(floats::<2>(&mut it, 1).ok_or_else(|| err(line, format!("bad texture coordinate `{l}`")))?),
+            Some("vt") => {
+                vt.push(floats::<2>(&mut it, 1).ok_or_else(|| err(line, format!("bad texture coordinate `{l}`")))?)
+            }
             Some("vn") => vn.push(floats::<3>(&mut it, 3).ok_or_else(|| err(line, format!("bad normal `{l}`")))?),
             Some("mtllib") => {
                 let rest: Vec<&str> = it.collect();
@@ -184,7 +199,12 @@ fn parse_impl(text: &str, path: &Path) -> Result<(Mesh, Vec<String>)> {
                         uvs.push(if ti == u32::MAX { [0.0; 2] } else { vt[ti as usize] });
                         normals.push(if ni == u32::MAX { [0.0; 3] } else { vn[ni as usize] });
                         let c = vc[pi as usize].map_or([1.0; 4], |c| {
-                            [texture::srgb_to_linear(c[0]), texture::srgb_to_linear(c[1]), texture::srgb_to_linear(c[2]), 1.0]
+                            [
+                                texture::srgb_to_linear(c[0]),
+                                texture::srgb_to_linear(c[1]),
+                                texture::srgb_to_linear(c[2]),
+                                1.0,
+                            ]
                         });
                         colors.push(c);
                         (mesh.positions.len() - 1) as u32
@@ -267,7 +287,11 @@ pub fn save(mesh: &Mesh, path: &Path) -> Result<()> {
     for (i, name) in names.iter().enumerate() {
         let mat = mesh.materials.get(i).cloned().unwrap_or_default();
         let c = mat.base_color;
-        let _ = write!(mtl, "\nnewmtl {name}\nKd {} {} {}\nd {}\nPm {}\nPr {}\nillum 1\n", c[0], c[1], c[2], c[3], mat.metallic, mat.roughness);
+        let _ = write!(
+            mtl,
+            "\nnewmtl {name}\nKd {} {} {}\nd {}\nPm {}\nPr {}\nillum 1\n",
+            c[0], c[1], c[2], c[3], mat.metallic, mat.roughness
+        );
         if let Some(tex) = &mat.base_color_texture {
             let png_name = format!("{stem}_{name}.png");
             let png = texture::encode_png(tex, &dir.join(&png_name))?;
@@ -278,7 +302,12 @@ pub fn save(mesh: &Mesh, path: &Path) -> Result<()> {
     write_atomic(&dir.join(&mtl_name), mtl.as_bytes())?;
 
     let mut s = String::with_capacity(mesh.positions.len() * 80 + mesh.triangles.len() * 40);
-    let _ = writeln!(s, "# written by dimer: {} vertices, {} triangles\nmtllib {mtl_name}", mesh.positions.len(), mesh.triangles.len());
+    let _ = writeln!(
+        s,
+        "# written by dimer: {} vertices, {} triangles\nmtllib {mtl_name}",
+        mesh.positions.len(),
+        mesh.triangles.len()
+    );
     for (i, p) in mesh.positions.iter().enumerate() {
         let _ = write!(s, "v {} {} {}", p[0], p[1], p[2]);
         if let Some(c) = &mesh.colors {

@@ -165,22 +165,33 @@ pub fn parse(bytes: &[u8], path: &Path) -> Result<Mesh> {
             Some("comment") | Some("obj_info") | None => {}
             Some("element") => {
                 let name = it.next().ok_or_else(|| herr("element without a name".into()))?.to_string();
-                let count = it.next().and_then(|c| c.parse::<usize>().ok()).ok_or_else(|| herr(format!("bad element count in `{line}`")))?;
+                let count = it
+                    .next()
+                    .and_then(|c| c.parse::<usize>().ok())
+                    .ok_or_else(|| herr(format!("bad element count in `{line}`")))?;
                 elements.push(Element { name, count, props: Vec::new() });
             }
             Some("property") => {
                 let el = elements.last_mut().ok_or_else(|| herr("property before any element".into()))?;
                 let t = it.next().ok_or_else(|| herr("property without a type".into()))?;
                 let prop = if t == "list" {
-                    let ct = it.next().and_then(Ty::parse).ok_or_else(|| herr(format!("bad list count type in `{line}`")))?;
-                    let it_ty = it.next().and_then(Ty::parse).ok_or_else(|| herr(format!("bad list item type in `{line}`")))?;
+                    let ct = it
+                        .next()
+                        .and_then(Ty::parse)
+                        .ok_or_else(|| herr(format!("bad list count type in `{line}`")))?;
+                    let it_ty =
+                        it.next().and_then(Ty::parse).ok_or_else(|| herr(format!("bad list item type in `{line}`")))?;
                     if matches!(ct, Ty::F32 | Ty::F64) {
                         return Err(herr(format!("list count type must be an integer in `{line}`")));
                     }
                     Prop { name: it.next().unwrap_or("").to_string(), list: Some(ct), ty: it_ty }
                 } else {
                     let ty = Ty::parse(t).ok_or_else(|| herr(format!("unknown property type `{t}`")))?;
-                    Prop { name: it.next().ok_or_else(|| herr("property without a name".into()))?.to_string(), list: None, ty }
+                    Prop {
+                        name: it.next().ok_or_else(|| herr("property without a name".into()))?.to_string(),
+                        list: None,
+                        ty,
+                    }
                 };
                 el.props.push(prop);
             }
@@ -224,7 +235,9 @@ pub fn parse(bytes: &[u8], path: &Path) -> Result<Mesh> {
         let rerr = |row: usize, e: String| fail(format!("element `{}` row {row}: {e}", el.name));
         if el.name == "vertex" {
             have_vertex = true;
-            let find = |names: &[&str]| names.iter().find_map(|n| el.props.iter().position(|p| p.name == *n && p.list.is_none()));
+            let find = |names: &[&str]| {
+                names.iter().find_map(|n| el.props.iter().position(|p| p.name == *n && p.list.is_none()))
+            };
             let xyz = [find(&["x"]), find(&["y"]), find(&["z"])];
             let [Some(xi), Some(yi), Some(zi)] = xyz else {
                 return Err(fail("vertex element lacks x, y or z".into()));
@@ -263,7 +276,12 @@ pub fn parse(bytes: &[u8], path: &Path) -> Result<Mesh> {
                     };
                     let (r, g, b) = (ch(col[0].unwrap_or(0)), ch(col[1].unwrap_or(0)), ch(col[2].unwrap_or(0)));
                     let a = col[3].map_or(1.0, ch);
-                    colors.push([texture::srgb_to_linear(r), texture::srgb_to_linear(g), texture::srgb_to_linear(b), a]);
+                    colors.push([
+                        texture::srgb_to_linear(r),
+                        texture::srgb_to_linear(g),
+                        texture::srgb_to_linear(b),
+                        a,
+                    ]);
                 }
                 if has_uv {
                     uvs.push([vals[uv[0].unwrap_or(0)] as f32, vals[uv[1].unwrap_or(0)] as f32]);
@@ -342,7 +360,9 @@ pub fn parse(bytes: &[u8], path: &Path) -> Result<Mesh> {
     if mesh.triangles.is_empty() {
         return Err(fail("no faces (a point cloud is not a mesh)".into()));
     }
-    if let Some((i, t)) = mesh.triangles.iter().enumerate().find(|(_, t)| t.iter().any(|&v| v as usize >= mesh.positions.len())) {
+    if let Some((i, t)) =
+        mesh.triangles.iter().enumerate().find(|(_, t)| t.iter().any(|&v| v as usize >= mesh.positions.len()))
+    {
         return Err(fail(format!("face {i} {t:?} indexes past the {} vertices", mesh.positions.len())));
     }
     Ok(mesh)

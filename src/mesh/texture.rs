@@ -97,7 +97,8 @@ impl Texture {
         let (x0, y0) = (x.floor(), y.floor());
         let (fx, fy) = ((x - x0) as f32, (y - y0) as f32);
         let (x0, y0) = (x0 as i64, y0 as i64);
-        let lin = |t: [u8; 4]| [srgb8_to_linear(t[0]), srgb8_to_linear(t[1]), srgb8_to_linear(t[2]), t[3] as f32 / 255.0];
+        let lin =
+            |t: [u8; 4]| [srgb8_to_linear(t[0]), srgb8_to_linear(t[1]), srgb8_to_linear(t[2]), t[3] as f32 / 255.0];
         let c00 = lin(self.texel(x0, y0));
         let c10 = lin(self.texel(x0 + 1, y0));
         let c01 = lin(self.texel(x0, y0 + 1));

@@ -137,7 +137,8 @@ pub fn check_header(path: impl AsRef<Path>, config: Option<&Config>) -> Result<H
     }
     let mut hbuf = vec![0u8; n as usize];
     f.read_exact(&mut hbuf).map_err(io_err(path))?;
-    let text = std::str::from_utf8(&hbuf).map_err(|e| fmt_err(path, format!("corrupt safetensors header (not UTF-8: {e})")))?;
+    let text = std::str::from_utf8(&hbuf)
+        .map_err(|e| fmt_err(path, format!("corrupt safetensors header (not UTF-8: {e})")))?;
     let meta: Metadata =
         serde_json::from_str(text).map_err(|e| fmt_err(path, format!("corrupt safetensors header: {e}")))?;
     let data_start = 8 + n;
@@ -276,13 +277,17 @@ enum Values {
 fn decode(bytes: &[u8], dtype: FileDtype, target: LoadDtype) -> Values {
     let halves = || bytes.chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]]));
     match (dtype, target) {
-        (FileDtype::F32, LoadDtype::F16) => {
-            Values::F16(bytes.chunks_exact(4).map(|b| f16::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]]))).collect())
+        (FileDtype::F32, LoadDtype::F16) => Values::F16(
+            bytes.chunks_exact(4).map(|b| f16::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]]))).collect(),
+        ),
+        (FileDtype::F32, _) => {
+            Values::F32(bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
         }
-        (FileDtype::F32, _) => Values::F32(bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()),
         (FileDtype::F16, LoadDtype::F32) => Values::F32(halves().map(|h| f16::from_bits(h).to_f32()).collect()),
         (FileDtype::F16, _) => Values::F16(halves().map(f16::from_bits).collect()),
-        (FileDtype::BF16, LoadDtype::F16) => Values::F16(halves().map(|h| f16::from_f32(bf16::from_bits(h).to_f32())).collect()),
+        (FileDtype::BF16, LoadDtype::F16) => {
+            Values::F16(halves().map(|h| f16::from_f32(bf16::from_bits(h).to_f32())).collect())
+        }
         (FileDtype::BF16, _) => Values::F32(halves().map(|h| bf16::from_bits(h).to_f32()).collect()),
     }
 }
@@ -332,7 +337,11 @@ pub fn load(ctx: &Context, path: impl AsRef<Path>, opts: &LoadOptions) -> Result
             Values::F32(v) => non_finite(&e.name, v.iter().copied(), ""),
             Values::F16(v) => {
                 let converted = e.dtype == FileDtype::F16 || opts.dtype != LoadDtype::F16;
-                non_finite(&e.name, v.iter().map(|h| h.to_f32()), if converted { "" } else { " after conversion to F16" })
+                non_finite(
+                    &e.name,
+                    v.iter().map(|h| h.to_f32()),
+                    if converted { "" } else { " after conversion to F16" },
+                )
             }
         };
         if let Some(p) = bad {
@@ -377,15 +386,15 @@ pub fn write_tensors(
     let path = path.as_ref();
     let mut header = serde_json::Map::new();
     let config_json = serde_json::to_string(config).map_err(|e| Error::invalid("write_tensors", e.to_string()))?;
-    header.insert(
-        "__metadata__".into(),
-        serde_json::json!({ CONFIG_KEY: config_json, "format": "pt" }),
-    );
+    header.insert("__metadata__".into(), serde_json::json!({ CONFIG_KEY: config_json, "format": "pt" }));
     let mut offset = 0usize;
     let mut names = HashSet::new();
     for e in entries {
         if !names.insert(e.name.as_str()) {
-            return Err(Error::invalid("write_tensors", format!("{}: tensor `{}` given twice", path.display(), e.name)));
+            return Err(Error::invalid(
+                "write_tensors",
+                format!("{}: tensor `{}` given twice", path.display(), e.name),
+            ));
         }
         let len = e.shape.iter().product::<usize>() * e.dtype.size();
         header.insert(
@@ -434,8 +443,13 @@ pub fn encode_f32(name: &str, values: &[f32], dtype: FileDtype, buf: &mut Vec<u8
         FileDtype::F32 => values.iter().for_each(|v| buf.extend_from_slice(&v.to_le_bytes())),
         FileDtype::F16 | FileDtype::BF16 => {
             for (i, &v) in values.iter().enumerate() {
-                let bits = if dtype == FileDtype::F16 { f16::from_f32(v).to_bits() } else { bf16::from_f32(v).to_bits() };
-                let back = if dtype == FileDtype::F16 { f16::from_bits(bits).to_f32() } else { bf16::from_bits(bits).to_f32() };
+                let bits =
+                    if dtype == FileDtype::F16 { f16::from_f32(v).to_bits() } else { bf16::from_f32(v).to_bits() };
+                let back = if dtype == FileDtype::F16 {
+                    f16::from_bits(bits).to_f32()
+                } else {
+                    bf16::from_bits(bits).to_f32()
+                };
                 if v.is_finite() && !back.is_finite() {
                     return Err(Error::invalid(
                         "encode",

@@ -61,7 +61,10 @@ impl PackedHead {
         let c = &w.config;
         let (ch, h) = (c.triplane_dim, c.mlp_hidden);
         if h == 0 || h > MAX_HIDDEN || ch == 0 || ch > MAX_CHANNELS {
-            return Err(Error::invalid(OP, format!("hidden {h} and channels {ch} must be in 1..={MAX_HIDDEN} and 1..={MAX_CHANNELS}")));
+            return Err(Error::invalid(
+                OP,
+                format!("hidden {h} and channels {ch} must be in 1..={MAX_HIDDEN} and 1..={MAX_CHANNELS}"),
+            ));
         }
         let p = format!("synthesizer.decoder.{}", head.key());
         let mut flat = Vec::new();
@@ -79,7 +82,11 @@ impl PackedHead {
         planes.expect_dtype(OP, DType::F32)?;
         let (three, c, r, r2) = planes.shape().dims4(OP)?;
         if three != 3 || c != self.channels || r != r2 || r == 0 {
-            return Err(Error::Shape { op: OP, expected: format!("planes [3, {}, R, R]", self.channels), got: planes.dims().to_vec() });
+            return Err(Error::Shape {
+                op: OP,
+                expected: format!("planes [3, {}, R, R]", self.channels),
+                got: planes.dims().to_vec(),
+            });
         }
         Ok(r)
     }

@@ -54,7 +54,8 @@ pub fn rule(config: &Config, name: &str, shape: &[usize], weight_shape: Option<&
     if name == "transformer.pos_embed" {
         return Ok(Init::Normal(1.0 / (config.tf_dim as f64).sqrt()));
     }
-    let is_norm = matches!(module, "layernorm" | "layernorm_before" | "layernorm_after" | "norm" | "norm1" | "norm2" | "norm3");
+    let is_norm =
+        matches!(module, "layernorm" | "layernorm_before" | "layernorm_after" | "norm" | "norm1" | "norm2" | "norm3");
     if is_norm {
         return match last {
             "weight" => Ok(Init::Const(1.0)),

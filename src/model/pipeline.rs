@@ -103,7 +103,10 @@ pub fn demo_rotation(cam: &Camera) -> Mat3 {
 pub fn demo_preprocess(local: &Image, mask: &[f32], cam: &Camera, res: usize) -> Result<Image> {
     let (w, h) = (local.width, local.height);
     if mask.len() != w * h {
-        return Err(Error::invalid("demo normal preprocessing", format!("mask has {} values for a {w}×{h} map", mask.len())));
+        return Err(Error::invalid(
+            "demo normal preprocessing",
+            format!("mask has {} values for a {w}×{h} map", mask.len()),
+        ));
     }
     let m = demo_rotation(cam);
     let pad = ((50.0 * h as f64 / 512.0).round() as usize).max(if h >= 11 { 1 } else { 0 });
@@ -214,7 +217,13 @@ fn check_inputs(images: &[Image], cameras: &[CameraInput]) -> Result<()> {
 }
 
 /// Encoder + triplane decoder for prepared inputs (each image already `input_res`², [0, 1]).
-pub fn forward_planes(ctx: &Context, w: &Weights, images: &[Image], cameras: &[CameraInput], stages: &mut Vec<StageTime>) -> Result<Tensor> {
+pub fn forward_planes(
+    ctx: &Context,
+    w: &Weights,
+    images: &[Image],
+    cameras: &[CameraInput],
+    stages: &mut Vec<StageTime>,
+) -> Result<Tensor> {
     let c = &w.config;
     let res = c.input_res;
     let data: Vec<Vec<f32>> = images.iter().map(|im| resize_bilinear(im, res, res).data).collect();
@@ -223,23 +232,40 @@ pub fn forward_planes(ctx: &Context, w: &Weights, images: &[Image], cameras: &[C
     let (imgs, cams) = vit::upload_inputs(ctx, &data, res, &embs)?;
     let context = vit::encode(w, &imgs, &cams)?;
     ctx.sync()?;
-    stages.push(StageTime { stage: "encoder", seconds: t0.elapsed().as_secs_f64(), flops: vit::flops(c, images.len()) });
+    stages.push(StageTime {
+        stage: "encoder",
+        seconds: t0.elapsed().as_secs_f64(),
+        flops: vit::flops(c, images.len()),
+    });
     let t1 = Instant::now();
     let planes = triplane::planes(w, &context)?;
     ctx.sync()?;
-    stages.push(StageTime { stage: "triplane", seconds: t1.elapsed().as_secs_f64(), flops: triplane::flops(c, context.dims()[1]) });
+    stages.push(StageTime {
+        stage: "triplane",
+        seconds: t1.elapsed().as_secs_f64(),
+        flops: triplane::flops(c, context.dims()[1]),
+    });
     Ok(planes)
 }
 
 /// Geometry branch: K normal maps (any size, resized bilinearly to `input_res`) and K cameras
 /// → mesh in the triplane frame. Empty (no surface cube) is a valid result.
-pub fn reconstruct_geometry(ctx: &Context, w: &Weights, normals: &[Image], cameras: &[CameraInput], opts: &ReconstructOptions) -> Result<Geometry> {
+pub fn reconstruct_geometry(
+    ctx: &Context,
+    w: &Weights,
+    normals: &[Image],
+    cameras: &[CameraInput],
+    opts: &ReconstructOptions,
+) -> Result<Geometry> {
     check_inputs(normals, cameras)?;
     let c = &w.config;
     let prepared: Vec<Image> = match opts.encoding {
         NormalEncoding::Clean => normals.to_vec(),
         NormalEncoding::DemoExact => {
-            let masks = opts.masks.as_ref().ok_or_else(|| Error::invalid(OP, "the demo normal encoding needs a foreground mask per view"))?;
+            let masks = opts
+                .masks
+                .as_ref()
+                .ok_or_else(|| Error::invalid(OP, "the demo normal encoding needs a foreground mask per view"))?;
             if masks.len() != normals.len() {
                 return Err(Error::invalid(OP, format!("{} masks for {} views", masks.len(), normals.len())));
             }
@@ -270,7 +296,14 @@ pub fn reconstruct_geometry(ctx: &Context, w: &Weights, normals: &[Image], camer
 
 /// Texture branch: K RGB images ([0, 1], white background) with the same cameras → `net_rgb`
 /// of the texture model at the vertices of `mesh` (triplane frame), clamped to [0, 1].
-pub fn vertex_colors(ctx: &Context, w: &Weights, rgb: &[Image], cameras: &[CameraInput], mesh: &Mesh, stages: &mut Vec<StageTime>) -> Result<Vec<[f32; 3]>> {
+pub fn vertex_colors(
+    ctx: &Context,
+    w: &Weights,
+    rgb: &[Image],
+    cameras: &[CameraInput],
+    mesh: &Mesh,
+    stages: &mut Vec<StageTime>,
+) -> Result<Vec<[f32; 3]>> {
     check_inputs(rgb, cameras)?;
     let planes = forward_planes(ctx, w, rgb, cameras, stages)?;
     if mesh.positions.is_empty() {

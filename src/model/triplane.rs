@@ -24,7 +24,9 @@ pub fn block(w: &Weights, j: usize, x: &Tensor, context: &Tensor) -> Result<Tens
     let (t, nh) = (c.tf_dim, c.tf_heads);
     let l = format!("transformer.layers.{j}");
     let g = |n: &str| w.get(&format!("{l}.{n}"));
-    let norm = |x: &Tensor, n: &str| layer_norm(x, Some(g(&format!("{n}.weight"))?), Some(g(&format!("{n}.bias"))?), BLOCK_EPS);
+    let norm = |x: &Tensor, n: &str| {
+        layer_norm(x, Some(g(&format!("{n}.weight"))?), Some(g(&format!("{n}.bias"))?), BLOCK_EPS)
+    };
     let (_, n, _) = x.shape().dims3(OP)?;
     // Cross-attention (q t→t, k/v d→t, out t→t; no biases).
     let h = norm(x, "norm1")?;
@@ -54,12 +56,16 @@ pub fn deconv(w: &Weights, tokens: &Tensor) -> Result<Tensor> {
     let c = &w.config;
     let (r, t, ch) = (c.triplane_low_res, c.tf_dim, c.triplane_dim);
     if tokens.numel() != 3 * r * r * t {
-        return Err(Error::Shape { op: "deconv", expected: format!("[3·{r}², {t}] tokens"), got: tokens.dims().to_vec() });
+        return Err(Error::Shape {
+            op: "deconv",
+            expected: format!("[3·{r}², {t}] tokens"),
+            got: tokens.dims().to_vec(),
+        });
     }
     let x = reshape(tokens, [3 * r * r, t])?;
     let wt = reshape(w.get("transformer.deconv.weight")?, [t, ch * 4])?; // columns (o, a, b)
     let y = matmul(&x, &wt)?; // [3R², 4C]
-    // [p, i, j, o, a, b] → [p, o, i, a, j, b].
+                              // [p, i, j, o, a, b] → [p, o, i, a, j, b].
     let y = permute(&reshape(&y, [3, r, r, ch, 2, 2])?, &[0, 3, 1, 4, 2, 5])?;
     let y = reshape(&y, [3, ch, 2 * r, 2 * r])?;
     let b = reshape(w.get("transformer.deconv.bias")?, [1, ch, 1, 1])?;
@@ -71,7 +77,11 @@ pub fn tokens(w: &Weights, context: &Tensor) -> Result<Tensor> {
     let c = &w.config;
     let (_, _, d) = context.shape().dims3(OP)?;
     if d != c.enc_dim {
-        return Err(Error::Shape { op: OP, expected: format!("context [1, L, {}]", c.enc_dim), got: context.dims().to_vec() });
+        return Err(Error::Shape {
+            op: OP,
+            expected: format!("context [1, L, {}]", c.enc_dim),
+            got: context.dims().to_vec(),
+        });
     }
     let mut x = copy(w.get("transformer.pos_embed")?)?;
     for j in 0..c.tf_layers {
@@ -87,7 +97,8 @@ pub fn planes(w: &Weights, context: &Tensor) -> Result<Tensor> {
 
 /// FLOPs of the transformer + deconv for `context_len` context tokens.
 pub fn flops(c: &Config, context_len: usize) -> u64 {
-    let (n, l, t, d, m) = (c.triplane_tokens() as u64, context_len as u64, c.tf_dim as u64, c.enc_dim as u64, c.tf_mlp as u64);
+    let (n, l, t, d, m) =
+        (c.triplane_tokens() as u64, context_len as u64, c.tf_dim as u64, c.enc_dim as u64, c.tf_mlp as u64);
     let cross = 2 * n * t * t * 2 + 2 * l * d * t * 2 + 4 * n * l * t;
     let selfa = 2 * n * t * 3 * t + 2 * n * t * t + 4 * n * n * t;
     let mlp = 4 * n * t * m;

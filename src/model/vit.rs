@@ -36,7 +36,10 @@ pub fn resize_pos_embed(grid: &[f64], g: usize, d: usize, p: usize) -> Result<Ve
 /// `resize_pos_embed` with the cubic coefficient `a` as a parameter (PyTorch: −0.75).
 pub fn resize_pos_embed_with(grid: &[f64], g: usize, d: usize, p: usize, a: f64) -> Result<Vec<f64>> {
     if grid.len() != g * g * d || g == 0 || p == 0 {
-        return Err(Error::invalid("resize_pos_embed", format!("{} values for a {g}×{g}×{d} grid resized to {p}×{p}", grid.len())));
+        return Err(Error::invalid(
+            "resize_pos_embed",
+            format!("{} values for a {g}×{g}×{d} grid resized to {p}×{p}", grid.len()),
+        ));
     }
     if p == g {
         return Ok(grid.to_vec());
@@ -82,7 +85,11 @@ pub fn position_embeddings(w: &Weights) -> Result<Tensor> {
     let t = w.get("encoder.model.embeddings.position_embeddings")?;
     let host: Vec<f64> = t.to_vec_f32()?.iter().map(|&x| x as f64).collect();
     if host.len() != (g * g + 1) * d {
-        return Err(Error::Shape { op: OP, expected: format!("position embeddings [1, {}, {d}]", g * g + 1), got: t.dims().to_vec() });
+        return Err(Error::Shape {
+            op: OP,
+            expected: format!("position embeddings [1, {}, {d}]", g * g + 1),
+            got: t.dims().to_vec(),
+        });
     }
     let resized = resize_pos_embed(&host[d..], g, d, p)?;
     let mut all: Vec<f32> = host[..d].iter().map(|&x| x as f32).collect();
@@ -94,7 +101,11 @@ pub fn position_embeddings(w: &Weights) -> Result<Tensor> {
 pub fn patchify(images: &Tensor, patch: usize) -> Result<Tensor> {
     let (k, s, s2, ch) = images.shape().dims4(OP)?;
     if s != s2 || ch != 3 || s % patch != 0 {
-        return Err(Error::Shape { op: OP, expected: format!("images [K, S, S, 3] with S a multiple of {patch}"), got: images.dims().to_vec() });
+        return Err(Error::Shape {
+            op: OP,
+            expected: format!("images [K, S, S, 3] with S a multiple of {patch}"),
+            got: images.dims().to_vec(),
+        });
     }
     let p = s / patch;
     // [K·P, p, P, p, 3] → [K·P, P, 3, p, p] (ky, kx inner).
@@ -108,13 +119,18 @@ pub fn embed(w: &Weights, images: &Tensor, pos: &Tensor) -> Result<Tensor> {
     let c = &w.config;
     let (k, s, _, _) = images.shape().dims4(OP)?;
     if s != c.input_res {
-        return Err(Error::Shape { op: OP, expected: format!("images [K, {0}, {0}, 3] (config `{1}`)", c.input_res, c.name), got: images.dims().to_vec() });
+        return Err(Error::Shape {
+            op: OP,
+            expected: format!("images [K, {0}, {0}, 3] (config `{1}`)", c.input_res, c.name),
+            got: images.dims().to_vec(),
+        });
     }
     let d = c.enc_dim;
     let p = c.patches_per_side();
     let x = unary(Unary::Affine(2.0, -1.0), images)?;
     let rows = patchify(&x, c.patch)?;
-    let pw = reshape(w.get("encoder.model.embeddings.patch_embeddings.projection.weight")?, [d, 3 * c.patch * c.patch])?;
+    let pw =
+        reshape(w.get("encoder.model.embeddings.patch_embeddings.projection.weight")?, [d, 3 * c.patch * c.patch])?;
     let pb = w.get("encoder.model.embeddings.patch_embeddings.projection.bias")?;
     let tok = reshape(&linear(&rows, &pw, Some(pb))?, [k, p * p, d])?;
     let cls = crate::ops::layout::broadcast_to(w.get("encoder.model.embeddings.cls_token")?, [k, 1, d])?;
@@ -124,7 +140,12 @@ pub fn embed(w: &Weights, images: &Tensor, pos: &Tensor) -> Result<Tensor> {
 
 /// Camera conditioning c = Linear(SiLU(Linear(cam))): cameras [K, 16] → [K, d].
 pub fn camera_embedding(w: &Weights, cameras: &Tensor) -> Result<Tensor> {
-    let h = linear_act(cameras, w.get("encoder.camera_embedder.0.weight")?, Some(w.get("encoder.camera_embedder.0.bias")?), Act::Silu)?;
+    let h = linear_act(
+        cameras,
+        w.get("encoder.camera_embedder.0.weight")?,
+        Some(w.get("encoder.camera_embedder.0.bias")?),
+        Act::Silu,
+    )?;
     linear(&h, w.get("encoder.camera_embedder.2.weight")?, Some(w.get("encoder.camera_embedder.2.bias")?))
 }
 
@@ -152,7 +173,14 @@ pub fn encoder_layer(w: &Weights, i: usize, x: &Tensor, cond: &Tensor) -> Result
     let h = layer_norm(x, Some(g("layernorm_before.weight")?), Some(g("layernorm_before.bias")?), c.enc_eps)?;
     let h = modulate(&h, &scale_msa, &shift_msa)?;
     let proj = |n: &str| -> Result<Tensor> {
-        heads(&linear(&h, g(&format!("attention.attention.{n}.weight"))?, Some(g(&format!("attention.attention.{n}.bias"))?))?, c.enc_heads)
+        heads(
+            &linear(
+                &h,
+                g(&format!("attention.attention.{n}.weight"))?,
+                Some(g(&format!("attention.attention.{n}.bias"))?),
+            )?,
+            c.enc_heads,
+        )
     };
     let (q, k, v) = (proj("query")?, proj("key")?, proj("value")?);
     let o = merge_heads(&attention(&q, &k, &v, None)?)?;
@@ -176,14 +204,27 @@ pub fn encode(w: &Weights, images: &Tensor, cameras: &Tensor) -> Result<Tensor> 
     for i in 0..c.enc_layers {
         x = encoder_layer(w, i, &x, &cond)?;
     }
-    let x = layer_norm(&x, Some(w.get("encoder.model.layernorm.weight")?), Some(w.get("encoder.model.layernorm.bias")?), c.enc_eps)?;
+    let x = layer_norm(
+        &x,
+        Some(w.get("encoder.model.layernorm.weight")?),
+        Some(w.get("encoder.model.layernorm.bias")?),
+        c.enc_eps,
+    )?;
     reshape(&x, [1, k * c.tokens_per_view(), c.enc_dim])
 }
 
 /// Uploads host images (each [S, S, 3] row-major, values in [0, 1]) and cameras as tensors.
-pub fn upload_inputs(ctx: &Context, images: &[Vec<f32>], res: usize, cameras: &[[f32; 16]]) -> Result<(Tensor, Tensor)> {
+pub fn upload_inputs(
+    ctx: &Context,
+    images: &[Vec<f32>],
+    res: usize,
+    cameras: &[[f32; 16]],
+) -> Result<(Tensor, Tensor)> {
     if images.is_empty() || images.len() != cameras.len() {
-        return Err(Error::invalid(OP, format!("{} images and {} cameras: need the same number, at least one", images.len(), cameras.len())));
+        return Err(Error::invalid(
+            OP,
+            format!("{} images and {} cameras: need the same number, at least one", images.len(), cameras.len()),
+        ));
     }
     let mut all = Vec::with_capacity(images.len() * res * res * 3);
     for (i, im) in images.iter().enumerate() {

@@ -174,7 +174,8 @@ impl Weights {
     pub fn with_f16_projections(&self) -> Result<Weights> {
         let mut tensors = BTreeMap::new();
         for (name, t) in &self.tensors {
-            let projection = t.dims().len() == 2 && !name.starts_with("synthesizer.") && t.dtype() == crate::tensor::DType::F32;
+            let projection =
+                t.dims().len() == 2 && !name.starts_with("synthesizer.") && t.dtype() == crate::tensor::DType::F32;
             let t = if projection { crate::ops::cast::to_f16(&t.detach())? } else { t.clone() };
             tensors.insert(name.clone(), t);
         }

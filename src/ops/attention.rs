@@ -272,7 +272,17 @@ struct AttentionBwd {
 
 impl Backward for AttentionBwd {
     fn backward(&self, gy: &Tensor, needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
-        let g = attention_bwd(&self.q, &self.k, &self.v, &self.o, &self.lse, gy, self.scale, needs[0], needs[1] || needs[2])?;
+        let g = attention_bwd(
+            &self.q,
+            &self.k,
+            &self.v,
+            &self.o,
+            &self.lse,
+            gy,
+            self.scale,
+            needs[0],
+            needs[1] || needs[2],
+        )?;
         let dk = if needs[1] { g.dk } else { None };
         let dv = if needs[2] { g.dv } else { None };
         Ok(vec![g.dq, dk, dv])

@@ -96,9 +96,7 @@ pub fn broadcast_shapes(op: &'static str, a: &[usize], b: &[usize]) -> Result<Ve
 pub(crate) fn broadcast_strides(dims: &[usize], out: &[usize]) -> Vec<usize> {
     let own = contiguous(dims);
     let lead = out.len() - dims.len();
-    (0..out.len())
-        .map(|d| if d < lead || (dims[d - lead] == 1 && out[d] != 1) { 0 } else { own[d - lead] })
-        .collect()
+    (0..out.len()).map(|d| if d < lead || (dims[d - lead] == 1 && out[d] != 1) { 0 } else { own[d - lead] }).collect()
 }
 
 fn launch(op: &'static str, code: u32, a: &Tensor, b: &Tensor, s: f32, out_dims: &[usize]) -> Result<Tensor> {

@@ -195,7 +195,10 @@ fn shader_for(op: &'static str, a: &Tensor, b: &Tensor) -> Result<Shader> {
 
 fn fits_u32(op: &'static str, t: &Tensor) -> Result<()> {
     if t.numel() > u32::MAX as usize {
-        return Err(Error::invalid(op, format!("tensor of {} elements exceeds the 2^32-element index range", t.numel())));
+        return Err(Error::invalid(
+            op,
+            format!("tensor of {} elements exceeds the 2^32-element index range", t.numel()),
+        ));
     }
     Ok(())
 }
@@ -326,7 +329,11 @@ fn view_of(op: &'static str, t: &Tensor, trans: bool, what: &str) -> Result<View
     match *t.dims() {
         [r, c] => Ok(View { batch: 1, rows: r, cols: c, trans }),
         [b, r, c] => Ok(View { batch: b, rows: r, cols: c, trans }),
-        _ => Err(Error::Shape { op, expected: format!("{what} as a 2-D or 3-D (batched) matrix"), got: t.dims().to_vec() }),
+        _ => Err(Error::Shape {
+            op,
+            expected: format!("{what} as a 2-D or 3-D (batched) matrix"),
+            got: t.dims().to_vec(),
+        }),
     }
 }
 
@@ -355,12 +362,20 @@ pub fn gemm(a: &Tensor, b: &Tensor, bias: Option<&Tensor>, opts: &GemmOpts) -> R
     if va.op_cols() != vb.op_rows() {
         return Err(Error::Shape {
             op: OP,
-            expected: format!("b with {} rows after op() to match a's inner dimension (a {:?})", va.op_cols(), a.dims()),
+            expected: format!(
+                "b with {} rows after op() to match a's inner dimension (a {:?})",
+                va.op_cols(),
+                a.dims()
+            ),
             got: b.dims().to_vec(),
         });
     }
     if va.batch != vb.batch && va.batch != 1 && vb.batch != 1 {
-        return Err(Error::Shape { op: OP, expected: format!("b with batch {} or 1 (a {:?})", va.batch, a.dims()), got: b.dims().to_vec() });
+        return Err(Error::Shape {
+            op: OP,
+            expected: format!("b with batch {} or 1 (a {:?})", va.batch, a.dims()),
+            got: b.dims().to_vec(),
+        });
     }
     let (m, n) = (va.op_rows(), vb.op_cols());
     check_bias(OP, bias, n)?;
@@ -389,7 +404,10 @@ fn product(
 ) -> Result<Tensor> {
     let tracked = a.is_tracked() || b.is_tracked() || bias.is_some_and(|t| t.is_tracked());
     if tracked && a.dtype() != DType::F32 {
-        return Err(Error::invalid(op, "the f16 GEMM path is forward-only; cast to f32 (ops::cast::to_f32) to differentiate"));
+        return Err(Error::invalid(
+            op,
+            "the f16 GEMM path is forward-only; cast to f32 (ops::cast::to_f32) to differentiate",
+        ));
     }
     if tracked {
         if let Some(u) = act.unary() {
@@ -494,7 +512,11 @@ pub fn linear_act(x: &Tensor, w: &Tensor, b: Option<&Tensor>, act: Act) -> Resul
         return Err(Error::Shape { op: OP, expected: format!("w as [N, {kx}]"), got: w.dims().to_vec() });
     };
     if k != kx {
-        return Err(Error::Shape { op: OP, expected: format!("w as [N, {kx}] to match x {xd:?}"), got: w.dims().to_vec() });
+        return Err(Error::Shape {
+            op: OP,
+            expected: format!("w as [N, {kx}] to match x {xd:?}"),
+            got: w.dims().to_vec(),
+        });
     }
     check_bias(OP, b, n)?;
     if w.dtype() == DType::F16 && x.dtype() == DType::F32 {

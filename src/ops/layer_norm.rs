@@ -34,7 +34,11 @@ fn check(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>) -> Result<(
     x.expect_dtype(OP, DType::F32)?;
     check_u32(OP, x)?;
     if x.shape().rank() == 0 || x.shape().last() == 0 {
-        return Err(Error::Shape { op: OP, expected: "rank >= 1 with a non-empty last dimension".into(), got: x.dims().to_vec() });
+        return Err(Error::Shape {
+            op: OP,
+            expected: "rank >= 1 with a non-empty last dimension".into(),
+            got: x.dims().to_vec(),
+        });
     }
     let (rows, cols) = x.shape().rows_cols();
     for t in [weight, bias].into_iter().flatten() {
@@ -49,7 +53,12 @@ fn flags(w: bool, b: bool) -> u32 {
 }
 
 /// The layer norm forward and the saved statistics: (y, mean [rows], rstd [rows]).
-pub fn layer_norm_fwd(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, eps: f32) -> Result<(Tensor, Tensor, Tensor)> {
+pub fn layer_norm_fwd(
+    x: &Tensor,
+    weight: Option<&Tensor>,
+    bias: Option<&Tensor>,
+    eps: f32,
+) -> Result<(Tensor, Tensor, Tensor)> {
     let (rows, cols) = check(x, weight, bias)?;
     if !(eps >= 0.0 && eps.is_finite()) {
         return Err(Error::invalid(OP, format!("eps must be finite and >= 0, got {eps}")));
@@ -94,12 +103,24 @@ pub fn layer_norm(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, ep
     inputs.extend(weight);
     inputs.extend(bias);
     Ok(record(&inputs, y, || {
-        Box::new(LayerNormBwd { x: x.detach(), weight: weight.map(|t| t.detach()), has_bias: bias.is_some(), mean, rstd })
+        Box::new(LayerNormBwd {
+            x: x.detach(),
+            weight: weight.map(|t| t.detach()),
+            has_bias: bias.is_some(),
+            mean,
+            rstd,
+        })
     }))
 }
 
 /// dx for upstream gradient dy, from the saved mean and rstd (tests call it directly).
-pub fn layer_norm_bwd_dx(x: &Tensor, weight: Option<&Tensor>, mean: &Tensor, rstd: &Tensor, dy: &Tensor) -> Result<Tensor> {
+pub fn layer_norm_bwd_dx(
+    x: &Tensor,
+    weight: Option<&Tensor>,
+    mean: &Tensor,
+    rstd: &Tensor,
+    dy: &Tensor,
+) -> Result<Tensor> {
     let (rows, cols) = check(x, weight, None)?;
     check_grad_inputs(x, rows, mean, rstd, dy)?;
     let ctx = x.ctx();
@@ -189,7 +210,11 @@ struct LayerNormBwd {
 impl Backward for LayerNormBwd {
     fn backward(&self, gy: &Tensor, needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
         let mut out = Vec::with_capacity(needs.len());
-        out.push(if needs[0] { Some(layer_norm_bwd_dx(&self.x, self.weight.as_ref(), &self.mean, &self.rstd, gy)?) } else { None });
+        out.push(if needs[0] {
+            Some(layer_norm_bwd_dx(&self.x, self.weight.as_ref(), &self.mean, &self.rstd, gy)?)
+        } else {
+            None
+        });
         if needs[1..].iter().any(|&n| n) {
             let (dw, db) = layer_norm_bwd_wb(&self.x, &self.mean, &self.rstd, gy)?;
             if self.weight.is_some() {

@@ -95,7 +95,14 @@ fn launch(
 /// `src_view` into `dst` seen through `dst_view`, in place. Not recorded on the tape, so `dst`
 /// must be untracked. Both views must stay inside their tensors, `dst_view` must not map two
 /// indices to one element, and src and dst must be different buffers. `accumulate` needs f32.
-pub fn copy_strided(src: &Tensor, src_view: View, dst: &Tensor, dst_view: View, shape: &[usize], accumulate: bool) -> Result<()> {
+pub fn copy_strided(
+    src: &Tensor,
+    src_view: View,
+    dst: &Tensor,
+    dst_view: View,
+    shape: &[usize],
+    accumulate: bool,
+) -> Result<()> {
     const OP: &str = "copy_strided";
     expect_words(OP, src)?;
     dst.expect_dtype(OP, src.dtype())?;
@@ -119,7 +126,12 @@ pub fn copy_strided(src: &Tensor, src_view: View, dst: &Tensor, dst_view: View, 
         if last >= t.numel() {
             return Err(Error::invalid(
                 OP,
-                format!("{what} view (offset {}, strides {:?}) over {shape:?} reaches element {last} of {}", v.offset, v.strides, t.numel()),
+                format!(
+                    "{what} view (offset {}, strides {:?}) over {shape:?} reaches element {last} of {}",
+                    v.offset,
+                    v.strides,
+                    t.numel()
+                ),
             ));
         }
     }
@@ -290,7 +302,11 @@ impl Backward for ConcatBwd {
 pub fn reshape(x: &Tensor, shape: impl Into<Shape>) -> Result<Tensor> {
     let shape = shape.into();
     if shape.numel() != x.numel() {
-        return Err(Error::Shape { op: "reshape", expected: format!("{} elements", x.numel()), got: shape.dims().to_vec() });
+        return Err(Error::Shape {
+            op: "reshape",
+            expected: format!("{} elements", x.numel()),
+            got: shape.dims().to_vec(),
+        });
     }
     let out = x.with_shape(shape);
     Ok(record(&[x], out, || Box::new(ReshapeBwd { shape: x.shape().clone() })))

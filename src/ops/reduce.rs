@@ -57,7 +57,14 @@ pub(crate) fn check_u32(op: &'static str, t: &Tensor) -> Result<()> {
 
 /// Reduces x viewed as [rows, cols] to one value per row (a flat [rows] tensor), with the argmax
 /// for `SegOp::Max`. `x2` is the second operand of `SqDiff`. The last pass multiplies by `scale`.
-fn reduce_rows(x: &Tensor, x2: Option<&Tensor>, rows: usize, cols: usize, op: SegOp, scale: f32) -> Result<(Tensor, Option<Tensor>)> {
+fn reduce_rows(
+    x: &Tensor,
+    x2: Option<&Tensor>,
+    rows: usize,
+    cols: usize,
+    op: SegOp,
+    scale: f32,
+) -> Result<(Tensor, Option<Tensor>)> {
     let ctx = x.ctx();
     let mut cur = x.detach();
     let mut cur_idx: Option<Tensor> = None;
@@ -121,7 +128,14 @@ fn reduce_rows(x: &Tensor, x2: Option<&Tensor>, rows: usize, cols: usize, op: Se
 
 /// Column sums: a (and b) viewed as [batches, rows, cols] → a flat [batches·cols] tensor with
 /// out[bt, col] = Σ_r a[bt, r, col] (· b[bt, r, col] when `b` is given), summed in a fixed order.
-pub(crate) fn sum_cols(op: &'static str, a: &Tensor, b: Option<&Tensor>, batches: usize, rows: usize, cols: usize) -> Result<Tensor> {
+pub(crate) fn sum_cols(
+    op: &'static str,
+    a: &Tensor,
+    b: Option<&Tensor>,
+    batches: usize,
+    rows: usize,
+    cols: usize,
+) -> Result<Tensor> {
     if batches > MAX_GRID {
         return Err(Error::invalid(op, format!("{batches} batches exceed the grid limit of {MAX_GRID}")));
     }

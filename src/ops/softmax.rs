@@ -32,7 +32,8 @@ fn launch(shader: Shader, x: &Tensor, dy: Option<&Tensor>) -> Result<Tensor> {
     }
     let (rows, cols) = x.shape().rows_cols();
     let out = Tensor::empty(x.ctx(), x.shape().clone(), DType::F32)?;
-    let push = Push { x: x.addr(), dy: dy.map_or(0, |t| t.addr()), y: out.addr(), rows: rows as u32, cols: cols as u32 };
+    let push =
+        Push { x: x.addr(), dy: dy.map_or(0, |t| t.addr()), y: out.addr(), rows: rows as u32, cols: cols as u32 };
     x.ctx().dispatch(&Kernel {
         shader,
         spec: &[wg_for(cols)],

@@ -16,8 +16,8 @@ pub(crate) fn coalesce(shape: &[usize], strides: &[&[usize]]) -> (Vec<usize>, Ve
         if n == 1 {
             continue;
         }
-        let mergeable = !out_shape.is_empty()
-            && strides.iter().zip(&out_strides).all(|(s, o)| *o.last().unwrap() == s[d] * n);
+        let mergeable =
+            !out_shape.is_empty() && strides.iter().zip(&out_strides).all(|(s, o)| *o.last().unwrap() == s[d] * n);
         if mergeable {
             *out_shape.last_mut().unwrap() *= n;
             for (s, o) in strides.iter().zip(out_strides.iter_mut()) {
@@ -48,7 +48,10 @@ pub(crate) fn check_rank(op: &'static str, coalesced: &[usize], original: &[usiz
     if coalesced.len() > MAX_RANK {
         return Err(Error::invalid(
             op,
-            format!("shape {original:?} needs {} strided dimensions; at most {MAX_RANK} are supported", coalesced.len()),
+            format!(
+                "shape {original:?} needs {} strided dimensions; at most {MAX_RANK} are supported",
+                coalesced.len()
+            ),
         ));
     }
     Ok(())

@@ -68,7 +68,8 @@ pub enum Pass {
 }
 
 impl Pass {
-    pub const ALL: [Pass; 7] = [Pass::Lit, Pass::Albedo, Pass::NormalWorld, Pass::NormalLocal, Pass::Mask, Pass::Depth, Pass::ZDepth];
+    pub const ALL: [Pass; 7] =
+        [Pass::Lit, Pass::Albedo, Pass::NormalWorld, Pass::NormalLocal, Pass::Mask, Pass::Depth, Pass::ZDepth];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -165,7 +166,9 @@ impl GtView {
         let get = |i: usize| if pass == Pass::ZDepth { self.zdepth(i) } else { self.distance(i) };
         let max = (0..n).filter(|&i| self.mask(i) > 0.0).map(get).fold(0.0f32, f32::max);
         let scale = if max <= 6.5535 { 1e-4 } else { max / 65535.0 };
-        let px = (0..n).map(|i| if self.mask(i) > 0.0 { (get(i) / scale).round().clamp(1.0, 65535.0) as u16 } else { 0 }).collect();
+        let px = (0..n)
+            .map(|i| if self.mask(i) > 0.0 { (get(i) / scale).round().clamp(1.0, 65535.0) as u16 } else { 0 })
+            .collect();
         (px, scale)
     }
 }
@@ -318,7 +321,9 @@ pub fn write_png_gray16(path: &Path, w: u32, h: u32, g: &[u16]) -> Result<()> {
 /// and `rgb.{R,G,B}` (linear, not composited), `depth` (Euclidean) and `zdepth`; 0 on the
 /// background.
 pub fn write_exr(path: &Path, v: &GtView) -> crate::Result<()> {
-    use exr::prelude::{AnyChannel, AnyChannels, Encoding, FlatSamples, Image, Layer, LayerAttributes, SmallVec, WritableImage};
+    use exr::prelude::{
+        AnyChannel, AnyChannels, Encoding, FlatSamples, Image, Layer, LayerAttributes, SmallVec, WritableImage,
+    };
     let n = (v.res * v.res) as usize;
     let ch = |name: &str, f: &dyn Fn(usize) -> f32| AnyChannel::new(name, FlatSamples::F32((0..n).map(f).collect()));
     let chans = vec![
@@ -393,9 +398,8 @@ pub fn contact_sheet(views: &[GtView], tile: u32) -> (u32, u32, Vec<u8>) {
 }
 
 fn mat_json(m: glam::Mat4) -> String {
-    let rows: Vec<String> = (0..4)
-        .map(|r| format!("[{}]", (0..4).map(|c| fmt_f(m.col(c)[r])).collect::<Vec<_>>().join(", ")))
-        .collect();
+    let rows: Vec<String> =
+        (0..4).map(|r| format!("[{}]", (0..4).map(|c| fmt_f(m.col(c)[r])).collect::<Vec<_>>().join(", "))).collect();
     format!("[{}]", rows.join(", "))
 }
 

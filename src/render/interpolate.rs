@@ -25,7 +25,11 @@ pub fn interpolate(mesh: &GpuMesh, raster: &Raster, attr: &Tensor) -> Result<Ten
     attr.expect_dtype("interpolate", DType::F32)?;
     let d = attr.dims();
     if d.len() != 2 || d[0] != mesh.num_vertices || d[1] == 0 {
-        return Err(Error::Shape { op: "interpolate", expected: format!("[{}, C]", mesh.num_vertices), got: d.to_vec() });
+        return Err(Error::Shape {
+            op: "interpolate",
+            expected: format!("[{}, C]", mesh.num_vertices),
+            got: d.to_vec(),
+        });
     }
     let c = d[1];
     let r = raster.res as usize;

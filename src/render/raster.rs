@@ -238,7 +238,16 @@ pub fn rasterize(mesh: &GpuMesh, cam: &Camera, res: u32) -> Result<Raster> {
             flops: 0,
         })?;
         for pass in 0..2u32 {
-            let tp = TriPush { setup: setup.addr(), depth: depth.addr(), ids: ids.addr(), bary: bary.addr(), ntri: nt, s: res, focal, pass };
+            let tp = TriPush {
+                setup: setup.addr(),
+                depth: depth.addr(),
+                ids: ids.addr(),
+                bary: bary.addr(),
+                ntri: nt,
+                s: res,
+                focal,
+                pass,
+            };
             let (reads, writes): (Vec<_>, Vec<_>) = if pass == 0 {
                 (vec![setup.buffer()], vec![depth.buffer()])
             } else {
@@ -255,7 +264,16 @@ pub fn rasterize(mesh: &GpuMesh, cam: &Camera, res: u32) -> Result<Raster> {
             })?;
         }
     }
-    let tp = TriPush { setup: setup.addr(), depth: depth.addr(), ids: ids.addr(), bary: bary.addr(), ntri: nt, s: res, focal, pass: 2 };
+    let tp = TriPush {
+        setup: setup.addr(),
+        depth: depth.addr(),
+        ids: ids.addr(),
+        bary: bary.addr(),
+        ntri: nt,
+        s: res,
+        focal,
+        pass: 2,
+    };
     ctx.dispatch(&Kernel {
         shader: Shader::RasterResolve,
         spec: &[256],

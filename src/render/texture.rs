@@ -34,10 +34,22 @@ pub fn pack_materials(mesh: &Mesh) -> MaterialTable {
         match &m.base_color_texture {
             Some(t) if t.width > 0 && t.height > 0 && t.rgba8.len() >= (t.width * t.height * 4) as usize => {
                 let off = texels.len() as u32;
-                texels.extend(t.rgba8.chunks_exact(4).take((t.width * t.height) as usize).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])));
-                records.extend_from_slice(&[f32::from_bits(off), f32::from_bits(t.width), f32::from_bits(t.height), f32::from_bits(1)]);
+                texels.extend(
+                    t.rgba8
+                        .chunks_exact(4)
+                        .take((t.width * t.height) as usize)
+                        .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])),
+                );
+                records.extend_from_slice(&[
+                    f32::from_bits(off),
+                    f32::from_bits(t.width),
+                    f32::from_bits(t.height),
+                    f32::from_bits(1),
+                ]);
             }
-            _ => records.extend_from_slice(&[f32::from_bits(0), f32::from_bits(0), f32::from_bits(0), f32::from_bits(0)]),
+            _ => {
+                records.extend_from_slice(&[f32::from_bits(0), f32::from_bits(0), f32::from_bits(0), f32::from_bits(0)])
+            }
         }
     }
     if texels.is_empty() {

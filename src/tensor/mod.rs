@@ -44,7 +44,14 @@ pub struct Tensor {
 
 impl std::fmt::Debug for Tensor {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "Tensor#{}({:?}, {:?}{})", self.id, self.shape.dims(), self.dtype, if self.tape.is_some() { ", tracked" } else { "" })
+        write!(
+            f,
+            "Tensor#{}({:?}, {:?}{})",
+            self.id,
+            self.shape.dims(),
+            self.dtype,
+            if self.tape.is_some() { ", tracked" } else { "" }
+        )
     }
 }
 

@@ -153,10 +153,8 @@ pub fn gradcheck(
 ) {
     let c = ctx();
     let tape = Tape::new();
-    let ts: Vec<Tensor> = inputs
-        .iter()
-        .map(|(d, s)| tape.watch(&Tensor::from_f32(&c, d, Shape::new(s.clone())).unwrap()))
-        .collect();
+    let ts: Vec<Tensor> =
+        inputs.iter().map(|(d, s)| tape.watch(&Tensor::from_f32(&c, d, Shape::new(s.clone())).unwrap())).collect();
     let out = f(&ts).unwrap();
     let n_out = out.numel();
     let mut rng = Rng::new(0xC0FFEE ^ n_out as u64);

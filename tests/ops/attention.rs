@@ -256,7 +256,12 @@ fn attention_memory_is_linear_in_sequence_length() {
         let (n, d) = (4096usize, 64usize);
         let mut rng = Rng::new(27);
         let c = case(1, 1, n, n, d);
-        let x = Inputs { q: rng.vec_normal(n * d, 1.0), k: rng.vec_normal(n * d, 1.0), v: rng.vec_normal(n * d, 1.0), dout: vec![] };
+        let x = Inputs {
+            q: rng.vec_normal(n * d, 1.0),
+            k: rng.vec_normal(n * d, 1.0),
+            v: rng.vec_normal(n * d, 1.0),
+            dout: vec![],
+        };
         let q = upload(ctx, &x.q, [1, 1, n, d]);
         let k = upload(ctx, &x.k, [1, 1, n, d]);
         let v = upload(ctx, &x.v, [1, 1, n, d]);
@@ -268,7 +273,10 @@ fn attention_memory_is_linear_in_sequence_length() {
         let grown = ctx.memory_stats().peak - before;
         let outputs = ((n * d + n) * 4) as u64;
         let scores = (n * n * 4) as u64;
-        assert!(grown <= outputs + (1 << 20), "peak grew by {grown} bytes; o + lse are {outputs}, scores would be {scores}");
+        assert!(
+            grown <= outputs + (1 << 20),
+            "peak grew by {grown} bytes; o + lse are {outputs}, scores would be {scores}"
+        );
         assert!(grown < scores / 16);
         // And the result is right: check a few rows against the reference.
         let lse = lse.to_vec_f32().unwrap();

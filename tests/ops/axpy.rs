@@ -38,7 +38,8 @@ fn tape_accumulates_a_tensor_used_twice() {
             let cdf = |z: f64| 0.5 * (1.0 + erf64(z / 2f64.sqrt()));
             v * cdf(v)
         };
-        let want: Vec<f64> = x.iter().map(|&v| (gelu64(v as f64 + h) - gelu64(v as f64 - h)) / (2.0 * h) + 3.0).collect();
+        let want: Vec<f64> =
+            x.iter().map(|&v| (gelu64(v as f64 + h) - gelu64(v as f64 - h)) / (2.0 * h) + 3.0).collect();
         assert_close("d/dx (gelu(x) + 3x)", &gx, &want, 1e-4, 1e-4);
         assert!(tape.is_empty(), "backward consumes the records");
     });
@@ -59,4 +60,3 @@ fn untracked_ops_record_nothing() {
         assert_eq!(g.get(&w).unwrap().to_vec_f32().unwrap(), vec![1.0, 1.0]);
     });
 }
-

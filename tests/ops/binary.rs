@@ -5,7 +5,6 @@ use dimer::ops::binary::{add, add_scalar, div, mul, mul_scalar, sub, sum_to_shap
 use dimer::ops::layout::broadcast_to;
 use dimer::{DType, Error, Shape, Tape, Tensor};
 
-
 /// The element of a tensor of shape `dims` that broadcast index `out_idx` reads.
 fn source_index(out_idx: &[usize], dims: &[usize]) -> usize {
     let lead = out_idx.len() - dims.len();
@@ -68,7 +67,8 @@ fn binary_broadcast_matches_reference() {
             let nb: usize = bd.iter().product();
             let a = rng.vec_uniform(na, -4.0, 4.0);
             // Keep b away from zero so division is well conditioned.
-            let b: Vec<f32> = rng.vec_uniform(nb, 0.5, 3.0).into_iter().map(|v| if rng.uniform() < 0.5 { -v } else { v }).collect();
+            let b: Vec<f32> =
+                rng.vec_uniform(nb, 0.5, 3.0).into_iter().map(|v| if rng.uniform() < 0.5 { -v } else { v }).collect();
             let at = Tensor::from_f32(c, &a, ad).unwrap();
             let bt = Tensor::from_f32(c, &b, bd).unwrap();
             let od = cpu_broadcast_shape(ad, bd);
@@ -121,11 +121,11 @@ fn sum_to_shape_matches_reference_and_is_deterministic() {
         (&[2, 3, 4, 5, 6, 7], &[2, 1, 4, 1, 6, 1]),
         (&[2, 3, 4, 5, 6, 7], &[1, 1, 1, 1, 1, 1]),
         (&[2, 3, 2, 3, 2, 3, 2], &[3, 1, 3, 1, 3, 1]), // rank 7: four separate reduced dims
-        (&[200_003], &[1]),       // chunked twice
-        (&[3, 100_001], &[3, 1]), // chunked, contiguous rows
-        (&[100_001, 3], &[1, 3]), // chunked, strided columns
-        (&[0, 4], &[1, 4]),       // empty reduction: zeros
-        (&[1, 3], &[3]),          // only a size-1 leading dim goes
+        (&[200_003], &[1]),                            // chunked twice
+        (&[3, 100_001], &[3, 1]),                      // chunked, contiguous rows
+        (&[100_001, 3], &[1, 3]),                      // chunked, strided columns
+        (&[0, 4], &[1, 4]),                            // empty reduction: zeros
+        (&[1, 3], &[3]),                               // only a size-1 leading dim goes
         (&[1, 1], &[]),
     ];
     gpu_test(|c| {
@@ -142,10 +142,16 @@ fn sum_to_shape_matches_reference_and_is_deterministic() {
             let abs: Vec<f32> = x.iter().map(|v| v.abs()).collect();
             let mag = cpu_sum_to(&abs, xd, sd);
             for (i, ((&g, &w), &m)) in got.iter().zip(&want).zip(&mag).enumerate() {
-                assert!((g as f64 - w).abs() <= 1e-6 * m + 1e-7, "sum_to_shape {xd:?} -> {sd:?}[{i}]: got {g}, want {w}");
+                assert!(
+                    (g as f64 - w).abs() <= 1e-6 * m + 1e-7,
+                    "sum_to_shape {xd:?} -> {sd:?}[{i}]: got {g}, want {w}"
+                );
             }
             let again = sum_to_shape(&xt, &Shape::new(sd.to_vec())).unwrap().to_vec_f32().unwrap();
-            assert!(got.iter().zip(&again).all(|(a, b)| a.to_bits() == b.to_bits()), "sum_to_shape {xd:?} -> {sd:?} differs between runs");
+            assert!(
+                got.iter().zip(&again).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "sum_to_shape {xd:?} -> {sd:?} differs between runs"
+            );
         }
     });
 }
@@ -176,7 +182,10 @@ fn binary_invalid_inputs_are_errors_naming_the_op() {
         assert!(matches!(add(&a, &b), Err(Error::Shape { op: "add", .. })));
         assert!(matches!(sub(&a, &b), Err(Error::Shape { op: "sub", .. })));
         assert!(matches!(mul(&b, &a), Err(Error::Shape { op: "mul", .. })));
-        assert!(matches!(div(&a, &Tensor::zeros(c, [2, 1, 3], DType::F32).unwrap()), Err(Error::Shape { op: "div", .. })));
+        assert!(matches!(
+            div(&a, &Tensor::zeros(c, [2, 1, 3], DType::F32).unwrap()),
+            Err(Error::Shape { op: "div", .. })
+        ));
         let u = Tensor::from_u32(c, &[1, 2, 3, 4], [1, 4]).unwrap();
         assert!(matches!(add(&a, &u), Err(Error::DType { op: "add", .. })));
         assert!(matches!(mul_scalar(&u, 2.0), Err(Error::DType { op: "mul_scalar", .. })));
@@ -197,7 +206,8 @@ fn binary_invalid_inputs_are_errors_naming_the_op() {
 fn binary_tape_matches_finite_differences() {
     gpu_test(|_| {
         let mut rng = Rng::new(24);
-        let shapes: &[(&[usize], &[usize])] = &[(&[3, 1, 4], &[1, 5, 1]), (&[2, 3], &[3]), (&[1], &[2, 2]), (&[4, 5], &[4, 5])];
+        let shapes: &[(&[usize], &[usize])] =
+            &[(&[3, 1, 4], &[1, 5, 1]), (&[2, 3], &[3]), (&[1], &[2, 2]), (&[4, 5], &[4, 5])];
         for &(ad, bd) in shapes {
             let na: usize = ad.iter().product();
             let nb: usize = bd.iter().product();
@@ -211,10 +221,24 @@ fn binary_tape_matches_finite_differences() {
         }
         let x = rng.vec_uniform(11, -2.0, 2.0);
         gradcheck("mul(x, x)", &[(x.clone(), vec![11])], |t| mul(&t[0], &t[0]), 1e-2, 2e-3, 11);
-        gradcheck("div(x, x*x+1)", &[(x.clone(), vec![11])], |t| div(&t[0], &add_scalar(&mul(&t[0], &t[0])?, 1.0)?), 1e-2, 3e-3, 11);
+        gradcheck(
+            "div(x, x*x+1)",
+            &[(x.clone(), vec![11])],
+            |t| div(&t[0], &add_scalar(&mul(&t[0], &t[0])?, 1.0)?),
+            1e-2,
+            3e-3,
+            11,
+        );
         gradcheck("mul_scalar", &[(x.clone(), vec![11])], |t| mul_scalar(&t[0], -2.5), 1e-2, 2e-3, 11);
         let y = rng.vec_normal(3 * 4 * 5, 1.0);
-        gradcheck("sum_to_shape", &[(y.clone(), vec![3, 4, 5])], |t| sum_to_shape(&t[0], &Shape::new([4, 1])), 1e-2, 2e-3, 60);
+        gradcheck(
+            "sum_to_shape",
+            &[(y.clone(), vec![3, 4, 5])],
+            |t| sum_to_shape(&t[0], &Shape::new([4, 1])),
+            1e-2,
+            2e-3,
+            60,
+        );
         gradcheck("broadcast_to", &[(x.clone(), vec![11, 1])], |t| broadcast_to(&t[0], [3, 11, 4]), 1e-2, 2e-3, 11);
     });
 }

@@ -14,11 +14,21 @@ fn act64(act: Act, x: f64) -> f64 {
     }
 }
 
-
 /// f64 reference of gemm on host data. a stored [ba, M, K] (or [ba, K, M] when ta), b stored
 /// [bb, K, N] (or [bb, N, K]); ba/bb is 1 (broadcast) or the batch.
 #[allow(clippy::too_many_arguments)]
-fn reference(a: &[f32], b: &[f32], bias: Option<&[f32]>, batch: usize, ba: usize, bb: usize, m: usize, n: usize, k: usize, o: &GemmOpts) -> Vec<f64> {
+fn reference(
+    a: &[f32],
+    b: &[f32],
+    bias: Option<&[f32]>,
+    batch: usize,
+    ba: usize,
+    bb: usize,
+    m: usize,
+    n: usize,
+    k: usize,
+    o: &GemmOpts,
+) -> Vec<f64> {
     let mut c = vec![0.0f64; batch * m * n];
     for z in 0..batch {
         let ao = if ba == 1 { 0 } else { z * m * k };
@@ -48,7 +58,16 @@ fn dims(batch: Option<usize>, r: usize, c: usize) -> Vec<usize> {
 
 /// Runs one gemm case on the device and checks it against the reference.
 #[allow(clippy::too_many_arguments)]
-fn check(rng: &mut Rng, ba: Option<usize>, bb: Option<usize>, m: usize, n: usize, k: usize, with_bias: bool, o: GemmOpts) {
+fn check(
+    rng: &mut Rng,
+    ba: Option<usize>,
+    bb: Option<usize>,
+    m: usize,
+    n: usize,
+    k: usize,
+    with_bias: bool,
+    o: GemmOpts,
+) {
     let c = ctx();
     let batch = ba.unwrap_or(1).max(bb.unwrap_or(1));
     let a = rng.vec_uniform(ba.unwrap_or(1) * m * k, -1.0, 1.0);
@@ -64,7 +83,13 @@ fn check(rng: &mut Rng, ba: Option<usize>, bb: Option<usize>, m: usize, n: usize
     assert_eq!(y.dims(), &want_dims[..]);
     let want = reference(&a, &b, with_bias.then_some(&bias[..]), batch, ba.unwrap_or(1), bb.unwrap_or(1), m, n, k, &o);
     let tol = 2e-6 * (k as f64).sqrt() + 1e-6 * k as f64 / 16.0;
-    assert_close(&format!("gemm ba={ba:?} bb={bb:?} m={m} n={n} k={k} bias={with_bias} {o:?}"), &y.to_vec_f32().unwrap(), &want, tol, tol);
+    assert_close(
+        &format!("gemm ba={ba:?} bb={bb:?} m={m} n={n} k={k} bias={with_bias} {o:?}"),
+        &y.to_vec_f32().unwrap(),
+        &want,
+        tol,
+        tol,
+    );
 }
 
 #[test]
@@ -82,7 +107,16 @@ fn gemm_awkward_sizes_match_f64_reference() {
         }
         // Larger tiles with partial edges on every side, all transpose combinations.
         for (ta, tb) in [(false, false), (false, true), (true, false), (true, true)] {
-            check(&mut rng, None, None, 257, 100, 257, true, GemmOpts { trans_a: ta, trans_b: tb, ..Default::default() });
+            check(
+                &mut rng,
+                None,
+                None,
+                257,
+                100,
+                257,
+                true,
+                GemmOpts { trans_a: ta, trans_b: tb, ..Default::default() },
+            );
         }
         check(&mut rng, None, None, 130, 257, 64, false, GemmOpts::default());
         // The large tile (32 x 8 per lane) with 64-bit B loads, for matmul and linear layouts.
@@ -164,7 +198,15 @@ fn gemm_f16_storage_matches_reference_of_rounded_inputs() {
             return;
         }
         let mut rng = Rng::new(4);
-        for &(m, n, k, ta, tb) in &[(1usize, 7usize, 33usize, false, false), (100, 33, 64, false, true), (70, 130, 36, true, false), (33, 65, 100, false, false), (96, 64, 40, false, false), (40, 132, 36, false, true), (64, 200, 20, false, false)] {
+        for &(m, n, k, ta, tb) in &[
+            (1usize, 7usize, 33usize, false, false),
+            (100, 33, 64, false, true),
+            (70, 130, 36, true, false),
+            (33, 65, 100, false, false),
+            (96, 64, 40, false, false),
+            (40, 132, 36, false, true),
+            (64, 200, 20, false, false),
+        ] {
             let a = f16_round(&rng.vec_uniform(m * k, -1.0, 1.0));
             let b = f16_round(&rng.vec_uniform(k * n, -1.0, 1.0));
             let bias = rng.vec_uniform(n, -1.0, 1.0);
@@ -185,7 +227,18 @@ fn gemm_f16_storage_matches_reference_of_rounded_inputs() {
         let xt = Tensor::from_f32(c, &x, [5, 12]).unwrap();
         let wt = Tensor::from_f32(c, &w, [9, 12]).unwrap();
         let y = linear(&to_f16(&xt).unwrap(), &to_f16(&wt).unwrap(), None).unwrap();
-        let want = reference(&f16_round(&x), &f16_round(&w), None, 1, 1, 1, 5, 9, 12, &GemmOpts { trans_b: true, ..Default::default() });
+        let want = reference(
+            &f16_round(&x),
+            &f16_round(&w),
+            None,
+            1,
+            1,
+            1,
+            5,
+            9,
+            12,
+            &GemmOpts { trans_b: true, ..Default::default() },
+        );
         assert_close("linear f16", &y.to_vec_f32().unwrap(), &want, 1e-5, 1e-5);
         assert!(matches!(linear(&to_f16(&xt).unwrap(), &wt, None), Err(Error::DType { op: "linear", .. })));
         let tape = Tape::new();
@@ -232,17 +285,45 @@ fn gemm_tape_matches_finite_differences() {
             let ad = if ta { vec![2, k, m] } else { vec![2, m, k] };
             let bd = if tb { vec![2, n, k] } else { vec![2, k, n] };
             let o = GemmOpts { trans_a: ta, trans_b: tb, alpha: 0.5, act: Act::None };
-            gradcheck(&format!("gemm ta={ta} tb={tb}"), &[(a, ad), (b, bd), (bias, vec![n])], |t| gemm(&t[0], &t[1], Some(&t[2]), &o), 1e-2, 2e-3, 40);
+            gradcheck(
+                &format!("gemm ta={ta} tb={tb}"),
+                &[(a, ad), (b, bd), (bias, vec![n])],
+                |t| gemm(&t[0], &t[1], Some(&t[2]), &o),
+                1e-2,
+                2e-3,
+                40,
+            );
         }
         // Broadcast operands: b 2-D under a batched a (flattened and strided), a 2-D under b.
         let a = rng.vec_normal(3 * 4 * 6, 1.0);
         let b = rng.vec_normal(6 * 5, 1.0);
-        gradcheck("matmul b broadcast", &[(a.clone(), vec![3, 4, 6]), (b.clone(), vec![6, 5])], |t| matmul(&t[0], &t[1]), 1e-2, 2e-3, 40);
+        gradcheck(
+            "matmul b broadcast",
+            &[(a.clone(), vec![3, 4, 6]), (b.clone(), vec![6, 5])],
+            |t| matmul(&t[0], &t[1]),
+            1e-2,
+            2e-3,
+            40,
+        );
         let o = GemmOpts { trans_a: true, ..Default::default() };
-        gradcheck("gemm ta, b broadcast", &[(a.clone(), vec![3, 6, 4]), (b.clone(), vec![6, 5])], |t| gemm(&t[0], &t[1], None, &o), 1e-2, 2e-3, 40);
+        gradcheck(
+            "gemm ta, b broadcast",
+            &[(a.clone(), vec![3, 6, 4]), (b.clone(), vec![6, 5])],
+            |t| gemm(&t[0], &t[1], None, &o),
+            1e-2,
+            2e-3,
+            40,
+        );
         let a2 = rng.vec_normal(4 * 6, 1.0);
         let b3 = rng.vec_normal(3 * 6 * 5, 1.0);
-        gradcheck("matmul a broadcast", &[(a2, vec![4, 6]), (b3, vec![3, 6, 5])], |t| matmul(&t[0], &t[1]), 1e-2, 2e-3, 40);
+        gradcheck(
+            "matmul a broadcast",
+            &[(a2, vec![4, 6]), (b3, vec![3, 6, 5])],
+            |t| matmul(&t[0], &t[1]),
+            1e-2,
+            2e-3,
+            40,
+        );
         // linear with bias and each activation, 3-D x.
         let x = rng.vec_normal(2 * 3 * 8, 1.0);
         let w = rng.vec_normal(5 * 8, 0.5);
@@ -264,8 +345,22 @@ fn gemm_tape_matches_finite_differences() {
         }
         // A tensor used twice: x·xᵀ and linear(x, x).
         let s = rng.vec_normal(6 * 6, 1.0);
-        gradcheck("x·xᵀ", &[(s.clone(), vec![6, 6])], |t| gemm(&t[0], &t[0], None, &GemmOpts { trans_b: true, ..Default::default() }), 1e-2, 2e-3, 36);
-        gradcheck("linear(x, x)·x", &[(s, vec![6, 6])], |t| matmul(&linear(&t[0], &t[0], None)?, &t[0]), 1e-2, 3e-3, 36);
+        gradcheck(
+            "x·xᵀ",
+            &[(s.clone(), vec![6, 6])],
+            |t| gemm(&t[0], &t[0], None, &GemmOpts { trans_b: true, ..Default::default() }),
+            1e-2,
+            2e-3,
+            36,
+        );
+        gradcheck(
+            "linear(x, x)·x",
+            &[(s, vec![6, 6])],
+            |t| matmul(&linear(&t[0], &t[0], None)?, &t[0]),
+            1e-2,
+            3e-3,
+            36,
+        );
     });
 }
 
@@ -279,9 +374,14 @@ fn linear_untracked_fused_activation_equals_split() {
         let xt = Tensor::from_f32(c, &x, [40, 33]).unwrap();
         let wt = Tensor::from_f32(c, &w, [70, 33]).unwrap();
         let bt = Tensor::from_f32(c, &b, 70).unwrap();
-        for (act, u) in [(Act::Relu, dimer::ops::unary::Unary::Relu), (Act::Gelu, dimer::ops::unary::Unary::Gelu), (Act::Silu, dimer::ops::unary::Unary::Silu)] {
+        for (act, u) in [
+            (Act::Relu, dimer::ops::unary::Unary::Relu),
+            (Act::Gelu, dimer::ops::unary::Unary::Gelu),
+            (Act::Silu, dimer::ops::unary::Unary::Silu),
+        ] {
             let fused = linear_act(&xt, &wt, Some(&bt), act).unwrap().to_vec_f32().unwrap();
-            let split = dimer::ops::unary::unary(u, &linear(&xt, &wt, Some(&bt)).unwrap()).unwrap().to_vec_f32().unwrap();
+            let split =
+                dimer::ops::unary::unary(u, &linear(&xt, &wt, Some(&bt)).unwrap()).unwrap().to_vec_f32().unwrap();
             assert_close(&format!("{act:?} fused vs split"), &fused, &to_f64(&split), 1e-6, 1e-6);
         }
     });

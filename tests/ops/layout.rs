@@ -5,7 +5,6 @@ use dimer::ops::binary::mul;
 use dimer::ops::layout::{broadcast_to, concat, copy, copy_strided, permute, reshape, slice, transpose, View};
 use dimer::{DType, Error, Tape, Tensor};
 
-
 /// Distinct, exactly representable values (bit-exact comparisons).
 fn iota(n: usize, salt: u32) -> Vec<u32> {
     (0..n as u32).map(|i| i.wrapping_mul(2654435761).wrapping_add(salt)).collect()
@@ -58,7 +57,9 @@ fn permute_rank4_all_and_rank6_some_match_reference() {
         let x6: Vec<f32> = Rng::new(31).vec_normal(dims6.iter().product(), 1.0);
         let t6 = Tensor::from_f32(c, &x6, dims6).unwrap();
         let perms6 = permutations(6);
-        for p in perms6.iter().step_by(37).chain([&vec![5, 4, 3, 2, 1, 0], &vec![0, 1, 2, 3, 4, 5], &vec![1, 0, 2, 3, 5, 4]]) {
+        for p in
+            perms6.iter().step_by(37).chain([&vec![5, 4, 3, 2, 1, 0], &vec![0, 1, 2, 3, 4, 5], &vec![1, 0, 2, 3, 5, 4]])
+        {
             let y = permute(&t6, p).unwrap().to_vec_f32().unwrap();
             let want = cpu_permute(&x6, &dims6, p);
             assert!(y.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()), "permute {dims6:?} by {p:?}");
@@ -69,7 +70,9 @@ fn permute_rank4_all_and_rank6_some_match_reference() {
 #[test]
 fn transpose_matches_reference() {
     gpu_test(|c| {
-        for (dims, d0, d1) in [(vec![7usize, 33], 0, 1), (vec![4, 9, 11], 0, 2), (vec![5, 6, 7, 8], 1, 3), (vec![13], 0, 0)] {
+        for (dims, d0, d1) in
+            [(vec![7usize, 33], 0, 1), (vec![4, 9, 11], 0, 2), (vec![5, 6, 7, 8], 1, 3), (vec![13], 0, 0)]
+        {
             let x = iota(dims.iter().product(), 7);
             let xt = Tensor::from_u32(c, &x, dims.clone()).unwrap();
             let mut p: Vec<usize> = (0..dims.len()).collect();
@@ -106,7 +109,11 @@ fn slice_at_edges_matches_reference() {
                     let mut od = dims.clone();
                     od[dim] = len;
                     assert_eq!(y.dims(), &od[..]);
-                    assert_eq!(y.to_vec_u32().unwrap(), cpu_slice(&x, &dims, dim, start, len), "slice {dims:?} dim {dim} [{start}+{len}]");
+                    assert_eq!(
+                        y.to_vec_u32().unwrap(),
+                        cpu_slice(&x, &dims, dim, start, len),
+                        "slice {dims:?} dim {dim} [{start}+{len}]"
+                    );
                 }
             }
         }
@@ -164,7 +171,12 @@ fn reshape_shares_the_buffer_and_broadcast_to_repeats() {
         let cp = copy(&xt).unwrap();
         assert_ne!(cp.addr(), xt.addr());
         assert_eq!(cp.to_vec_f32().unwrap(), x);
-        for (src, dst) in [(vec![3usize, 1, 5], vec![2usize, 3, 4, 5]), (vec![1], vec![7, 3]), (vec![4, 1], vec![4, 6]), (vec![2, 3], vec![2, 3])] {
+        for (src, dst) in [
+            (vec![3usize, 1, 5], vec![2usize, 3, 4, 5]),
+            (vec![1], vec![7, 3]),
+            (vec![4, 1], vec![4, 6]),
+            (vec![2, 3], vec![2, 3]),
+        ] {
             let n: usize = src.iter().product();
             let v = iota(n, 9);
             let t = Tensor::from_u32(c, &v, src.clone()).unwrap();
@@ -175,7 +187,8 @@ fn reshape_shares_the_buffer_and_broadcast_to_repeats() {
             let want: Vec<u32> = (0..m)
                 .map(|i| {
                     let oi = unravel(i, &dst);
-                    let si: Vec<usize> = src.iter().enumerate().map(|(d, &s)| if s == 1 { 0 } else { oi[lead + d] }).collect();
+                    let si: Vec<usize> =
+                        src.iter().enumerate().map(|(d, &s)| if s == 1 { 0 } else { oi[lead + d] }).collect();
                     v[ravel(&si, &src)]
                 })
                 .collect();
@@ -193,7 +206,15 @@ fn copy_strided_accumulates_into_a_block() {
         let d = rng.vec_normal(48, 1.0);
         let st = Tensor::from_f32(c, &s, [3, 4]).unwrap();
         let dt = Tensor::from_f32(c, &d, [6, 8]).unwrap();
-        copy_strided(&st, View { offset: 0, strides: &[1, 4] }, &dt, View { offset: 2 * 8 + 1, strides: &[8, 1] }, &[4, 3], true).unwrap();
+        copy_strided(
+            &st,
+            View { offset: 0, strides: &[1, 4] },
+            &dt,
+            View { offset: 2 * 8 + 1, strides: &[8, 1] },
+            &[4, 3],
+            true,
+        )
+        .unwrap();
         let mut want: Vec<f64> = to_f64(&d);
         for i in 0..4 {
             for j in 0..3 {
@@ -202,20 +223,70 @@ fn copy_strided_accumulates_into_a_block() {
         }
         assert_close("copy_strided accumulate", &dt.to_vec_f32().unwrap(), &want, 1e-6, 1e-7);
         // Plain copy overwrites.
-        copy_strided(&st, View { offset: 0, strides: &[4, 1] }, &dt, View { offset: 0, strides: &[8, 1] }, &[3, 4], false).unwrap();
+        copy_strided(
+            &st,
+            View { offset: 0, strides: &[4, 1] },
+            &dt,
+            View { offset: 0, strides: &[8, 1] },
+            &[3, 4],
+            false,
+        )
+        .unwrap();
         let got = dt.to_vec_f32().unwrap();
         for i in 0..3 {
             assert_eq!(&got[i * 8..i * 8 + 4], &s[i * 4..i * 4 + 4]);
         }
         // Invalid views.
         let bad = |r: dimer::Result<()>| matches!(r, Err(Error::Invalid { op: "copy_strided", .. }));
-        assert!(bad(copy_strided(&st, View { offset: 1, strides: &[4, 1] }, &dt, View { offset: 0, strides: &[8, 1] }, &[3, 4], false)));
-        assert!(bad(copy_strided(&st, View { offset: 0, strides: &[4, 1] }, &dt, View { offset: 0, strides: &[1, 1] }, &[3, 4], false)));
-        assert!(bad(copy_strided(&st, View { offset: 0, strides: &[4, 1] }, &dt, View { offset: 0, strides: &[8, 0] }, &[3, 4], true)));
-        assert!(bad(copy_strided(&st, View { offset: 0, strides: &[4] }, &dt, View { offset: 0, strides: &[8, 1] }, &[3, 4], false)));
-        assert!(bad(copy_strided(&st, View { offset: 0, strides: &[4, 1] }, &st, View { offset: 0, strides: &[4, 1] }, &[3, 4], false)));
+        assert!(bad(copy_strided(
+            &st,
+            View { offset: 1, strides: &[4, 1] },
+            &dt,
+            View { offset: 0, strides: &[8, 1] },
+            &[3, 4],
+            false
+        )));
+        assert!(bad(copy_strided(
+            &st,
+            View { offset: 0, strides: &[4, 1] },
+            &dt,
+            View { offset: 0, strides: &[1, 1] },
+            &[3, 4],
+            false
+        )));
+        assert!(bad(copy_strided(
+            &st,
+            View { offset: 0, strides: &[4, 1] },
+            &dt,
+            View { offset: 0, strides: &[8, 0] },
+            &[3, 4],
+            true
+        )));
+        assert!(bad(copy_strided(
+            &st,
+            View { offset: 0, strides: &[4] },
+            &dt,
+            View { offset: 0, strides: &[8, 1] },
+            &[3, 4],
+            false
+        )));
+        assert!(bad(copy_strided(
+            &st,
+            View { offset: 0, strides: &[4, 1] },
+            &st,
+            View { offset: 0, strides: &[4, 1] },
+            &[3, 4],
+            false
+        )));
         let tracked = Tape::new().watch(&dt);
-        assert!(bad(copy_strided(&st, View { offset: 0, strides: &[4, 1] }, &tracked, View { offset: 0, strides: &[8, 1] }, &[3, 4], false)));
+        assert!(bad(copy_strided(
+            &st,
+            View { offset: 0, strides: &[4, 1] },
+            &tracked,
+            View { offset: 0, strides: &[8, 1] },
+            &[3, 4],
+            false
+        )));
     });
 }
 
@@ -280,7 +351,14 @@ fn layout_tape_matches_finite_differences() {
         gradcheck("permute", &[(x.clone(), d4.clone())], |t| permute(&t[0], &[2, 0, 3, 1]), 1e-2, 2e-3, 48);
         gradcheck("transpose", &[(x.clone(), d4.clone())], |t| transpose(&t[0], 1, 3), 1e-2, 2e-3, 48);
         gradcheck("slice", &[(x.clone(), d4.clone())], |t| slice(&t[0], 2, 1, 2), 1e-2, 2e-3, 48);
-        gradcheck("reshape", &[(x.clone(), d4.clone())], |t| mul(&reshape(&t[0], [6, 8])?, &reshape(&t[0], [6, 8])?), 1e-2, 2e-3, 48);
+        gradcheck(
+            "reshape",
+            &[(x.clone(), d4.clone())],
+            |t| mul(&reshape(&t[0], [6, 8])?, &reshape(&t[0], [6, 8])?),
+            1e-2,
+            2e-3,
+            48,
+        );
         gradcheck("copy", &[(x.clone(), d4.clone())], |t| copy(&t[0]), 1e-2, 2e-3, 48);
         gradcheck("concat([x, x])", &[(x.clone(), d4.clone())], |t| concat(&[&t[0], &t[0]], 1), 1e-2, 2e-3, 48);
         let a = rng.vec_normal(6, 1.0);

@@ -5,8 +5,15 @@ use dimer::{DType, Error, Tape, Tensor};
 /// f64 reference: y[b,n,c] = x·(1 + scale[b,c]) + shift[b,c]; dx = dy·(1 + scale);
 /// dscale[b,c] = Σ_n dy·x; dshift[b,c] = Σ_n dy.
 #[allow(clippy::type_complexity)]
-fn reference(x: &[f32], s: &[f32], sh: &[f32], dy: &[f32], (b, n, c): (usize, usize, usize)) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
-    let (mut y, mut dx, mut ds, mut dsh) = (vec![0.0; b * n * c], vec![0.0; b * n * c], vec![0.0; b * c], vec![0.0; b * c]);
+fn reference(
+    x: &[f32],
+    s: &[f32],
+    sh: &[f32],
+    dy: &[f32],
+    (b, n, c): (usize, usize, usize),
+) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
+    let (mut y, mut dx, mut ds, mut dsh) =
+        (vec![0.0; b * n * c], vec![0.0; b * n * c], vec![0.0; b * c], vec![0.0; b * c]);
     for bi in 0..b {
         for ni in 0..n {
             for ci in 0..c {
@@ -26,9 +33,15 @@ fn reference(x: &[f32], s: &[f32], sh: &[f32], dy: &[f32], (b, n, c): (usize, us
 fn modulate_fwd_bwd_match_f64_reference() {
     gpu_test(|c| {
         let mut rng = Rng::new(51);
-        for &(b, n, cdim) in
-            &[(1usize, 1usize, 1usize), (2, 7, 33), (3, 33, 7), (2, 1000, 33), (1, 300, 1000), (2, 70_000, 3), (1, 7, 3072)]
-        {
+        for &(b, n, cdim) in &[
+            (1usize, 1usize, 1usize),
+            (2, 7, 33),
+            (3, 33, 7),
+            (2, 1000, 33),
+            (1, 300, 1000),
+            (2, 70_000, 3),
+            (1, 7, 3072),
+        ] {
             let x = rng.vec_normal(b * n * cdim, 1.0);
             let s = rng.vec_normal(b * cdim, 0.5);
             let sh = rng.vec_normal(b * cdim, 0.5);
@@ -50,7 +63,11 @@ fn modulate_fwd_bwd_match_f64_reference() {
             assert_close(&format!("{what} dshift"), &dsh.to_vec_f32().unwrap(), &wdsh, 1e-5, tol);
             if n > 10_000 {
                 let (_, ds2, _) = modulate_bwd(&xt, &st, &dyt).unwrap();
-                assert_eq!(ds.to_vec_u32().unwrap(), ds2.to_vec_u32().unwrap(), "dscale must be bit-identical across runs");
+                assert_eq!(
+                    ds.to_vec_u32().unwrap(),
+                    ds2.to_vec_u32().unwrap(),
+                    "dscale must be bit-identical across runs"
+                );
             }
         }
     });
@@ -95,7 +112,14 @@ fn modulate_tape_matches_finite_differences() {
             (rng.vec_normal(b * cdim, 0.5), vec![b, cdim]),
         ];
         // The same scale tensor used as scale and, through a second modulate, again: accumulation.
-        gradcheck("modulate(modulate(x, s, h), s, h)", &ins, |t| modulate(&modulate(&t[0], &t[1], &t[2])?, &t[1], &t[2]), 1e-2, 2e-3, 60);
+        gradcheck(
+            "modulate(modulate(x, s, h), s, h)",
+            &ins,
+            |t| modulate(&modulate(&t[0], &t[1], &t[2])?, &t[1], &t[2]),
+            1e-2,
+            2e-3,
+            60,
+        );
     });
 }
 

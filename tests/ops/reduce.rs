@@ -11,7 +11,8 @@ fn sum_tol(x: &[f32]) -> f64 {
     4e-7 * x.iter().map(|&v| v.abs() as f64).sum::<f64>() + 1e-7
 }
 
-const SHAPES: [(usize, usize); 9] = [(1, 1), (7, 7), (33, 33), (1000, 1), (1, 3072), (7, 1000), (1000, 7), (33, 3072), (1000, 33)];
+const SHAPES: [(usize, usize); 9] =
+    [(1, 1), (7, 7), (33, 33), (1000, 1), (1, 3072), (7, 1000), (1000, 7), (33, 3072), (1000, 33)];
 
 #[test]
 fn sum_mean_max_last_dim_match_reference() {
@@ -33,7 +34,8 @@ fn sum_mean_max_last_dim_match_reference() {
             assert_eq!(idx.dtype(), DType::U32);
             let (mut want_mx, mut want_i) = (vec![0.0; rows], vec![0u32; rows]);
             for (r, row) in x.chunks(cols).enumerate() {
-                let (i, v) = row.iter().enumerate().fold((0, f32::NEG_INFINITY), |a, (i, &v)| if v > a.1 { (i, v) } else { a });
+                let (i, v) =
+                    row.iter().enumerate().fold((0, f32::NEG_INFINITY), |a, (i, &v)| if v > a.1 { (i, v) } else { a });
                 want_mx[r] = v as f64;
                 want_i[r] = i as u32;
             }

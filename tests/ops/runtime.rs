@@ -105,7 +105,9 @@ fn shape_mismatch_is_an_error_not_a_panic() {
 
 #[test]
 fn profiler_reports_each_kernel() {
-    let own = dimer::Context::with_options(dimer::ContextOptions { validate: true, profile: true, ..Default::default() }).unwrap();
+    let own =
+        dimer::Context::with_options(dimer::ContextOptions { validate: true, profile: true, ..Default::default() })
+            .unwrap();
     let x = Tensor::from_f32(&own, &vec![1.0; 5000], 5000).unwrap();
     let y = relu(&scale(&x, 2.0).unwrap()).unwrap();
     let _ = y.to_vec_f32().unwrap();
@@ -142,10 +144,33 @@ fn indirect_dispatch_reads_counts_written_on_the_gpu() {
         let args = c.alloc(16, "args").unwrap();
         c.fill(&args, 1).unwrap();
         let ones = Tensor::from_f32(c, &[1.0f32; 4], 4).unwrap();
-        let push = Axpy { x: ones.addr(), y_in: ones.addr(), y: args.address(), n: 1, a: f32::from_bits(3), b: 0.0, pad: 0 };
-        c.dispatch(&Kernel { shader: Shader::Axpy, spec: &[256], push: bytemuck::bytes_of(&push), groups: [1, 1, 1], reads: &[ones.buffer()], writes: &[&args], flops: 0 }).unwrap();
+        let push =
+            Axpy { x: ones.addr(), y_in: ones.addr(), y: args.address(), n: 1, a: f32::from_bits(3), b: 0.0, pad: 0 };
+        c.dispatch(&Kernel {
+            shader: Shader::Axpy,
+            spec: &[256],
+            push: bytemuck::bytes_of(&push),
+            groups: [1, 1, 1],
+            reads: &[ones.buffer()],
+            writes: &[&args],
+            flops: 0,
+        })
+        .unwrap();
         let push = Axpy { x: x.addr(), y_in: y.addr(), y: y.addr(), n: n as u32, a: 2.0, b: 1.0, pad: 0 };
-        c.dispatch_indirect(&Kernel { shader: Shader::Axpy, spec: &[256], push: bytemuck::bytes_of(&push), groups: [0; 3], reads: &[x.buffer(), y.buffer()], writes: &[y.buffer()], flops: 0 }, &args, 0).unwrap();
+        c.dispatch_indirect(
+            &Kernel {
+                shader: Shader::Axpy,
+                spec: &[256],
+                push: bytemuck::bytes_of(&push),
+                groups: [0; 3],
+                reads: &[x.buffer(), y.buffer()],
+                writes: &[y.buffer()],
+                flops: 0,
+            },
+            &args,
+            0,
+        )
+        .unwrap();
         let out = y.to_vec_f32().unwrap();
         let done = out.iter().take_while(|&&v| v == 2.0).count();
         assert_eq!(done, 3 * 256, "3 groups of 256 must have run");

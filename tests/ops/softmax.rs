@@ -29,7 +29,8 @@ fn softmax_bwd_ref(y: &[f64], dy: &[f32], cols: usize) -> Vec<f64> {
     dx
 }
 
-const SHAPES: [(usize, usize); 9] = [(1, 1), (7, 7), (33, 33), (1000, 1), (1, 3072), (7, 1000), (1000, 7), (33, 3072), (1000, 33)];
+const SHAPES: [(usize, usize); 9] =
+    [(1, 1), (7, 7), (33, 33), (1000, 1), (1, 3072), (7, 1000), (1000, 7), (33, 3072), (1000, 33)];
 
 #[test]
 fn softmax_fwd_bwd_match_f64_reference() {
@@ -81,7 +82,13 @@ fn softmax_many_rows_and_tape() {
         let want = softmax_ref(&x, cols);
         assert_close("fwd", &y.to_vec_f32().unwrap(), &want, 1e-5, 1e-7);
         let g = tape.backward_with(&y, &Tensor::from_f32(c, &dy, [2, rows / 2, cols]).unwrap()).unwrap();
-        assert_close("tape dx", &g.get(&xt).unwrap().to_vec_f32().unwrap(), &softmax_bwd_ref(&want, &dy, cols), 1e-4, 1e-6);
+        assert_close(
+            "tape dx",
+            &g.get(&xt).unwrap().to_vec_f32().unwrap(),
+            &softmax_bwd_ref(&want, &dy, cols),
+            1e-4,
+            1e-6,
+        );
     });
 }
 

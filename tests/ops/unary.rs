@@ -2,7 +2,6 @@ use crate::common::*;
 use dimer::ops::unary::{unary, unary_bwd, Unary};
 use dimer::Tensor;
 
-
 fn reference(f: Unary, x: f64) -> (f64, f64) {
     let s = 1.0 / (1.0 + (-x).exp());
     match f {
@@ -21,8 +20,16 @@ fn reference(f: Unary, x: f64) -> (f64, f64) {
     }
 }
 
-const ALL: [Unary; 8] =
-    [Unary::Relu, Unary::Gelu, Unary::Silu, Unary::Sigmoid, Unary::Tanh, Unary::Affine(-1.5, 0.25), Unary::Square, Unary::Sqrt];
+const ALL: [Unary; 8] = [
+    Unary::Relu,
+    Unary::Gelu,
+    Unary::Silu,
+    Unary::Sigmoid,
+    Unary::Tanh,
+    Unary::Affine(-1.5, 0.25),
+    Unary::Square,
+    Unary::Sqrt,
+];
 
 #[test]
 fn unary_fwd_bwd_match_f64_reference() {

@@ -15,8 +15,16 @@ fn main() {
     }
     println!("cargo:rustc-link-search=native={dir}");
     for l in [
-        "glslang", "MachineIndependent", "GenericCodeGen", "OSDependent", "OGLCompiler", "SPIRV", "HLSL",
-        "SPIRV-Tools-opt", "SPIRV-Tools", "glslang-default-resource-limits",
+        "glslang",
+        "MachineIndependent",
+        "GenericCodeGen",
+        "OSDependent",
+        "OGLCompiler",
+        "SPIRV",
+        "HLSL",
+        "SPIRV-Tools-opt",
+        "SPIRV-Tools",
+        "glslang-default-resource-limits",
     ] {
         println!("cargo:rustc-link-lib=static={l}");
     }
