@@ -17,7 +17,7 @@ const MAX_PER_SUBMIT: u32 = 512;
 /// One dispatch: which shader, its specialization constants (ids 0..), the push-constant block
 /// (≤ 128 bytes, tensors as device addresses), the grid, and which buffers it reads and writes
 /// (used for barriers and for keeping them alive). `flops` feeds the profiler's GFLOP/s.
-pub struct Kernel<'a> {
+pub(crate) struct Kernel<'a> {
     pub shader: Shader,
     pub spec: &'a [u32],
     pub push: &'a [u8],
@@ -252,7 +252,7 @@ impl Recorder {
 
 impl Context {
     /// Records one kernel dispatch. Nothing runs until `sync` or a read-back.
-    pub fn dispatch(&self, k: &Kernel<'_>) -> Result<(), GpuError> {
+    pub(crate) fn dispatch(&self, k: &Kernel<'_>) -> Result<(), GpuError> {
         assert!(
             k.push.len() as u32 <= PUSH_BYTES,
             "{}: push block of {} bytes exceeds {PUSH_BYTES}",
@@ -283,7 +283,7 @@ impl Context {
     /// Records a dispatch whose work-group counts are three u32 at byte `offset` of `args`,
     /// written by an earlier kernel (so a count that lives on the GPU sizes the grid without a
     /// read-back). `k.groups` is ignored; `args` is tracked as a read.
-    pub fn dispatch_indirect(&self, k: &Kernel<'_>, args: &Buffer, offset: u64) -> Result<(), GpuError> {
+    pub(crate) fn dispatch_indirect(&self, k: &Kernel<'_>, args: &Buffer, offset: u64) -> Result<(), GpuError> {
         assert!(
             k.push.len() as u32 <= PUSH_BYTES,
             "{}: push block of {} bytes exceeds {PUSH_BYTES}",

@@ -1,21 +1,13 @@
 //! `glsl/axpy.comp`: out = a·x + b·y, elementwise over equal shapes.
 
 use crate::autodiff::{record, Backward};
-use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::tensor::{DType, Tensor};
 use crate::Result;
 
-/// Mirrors `Push` in glsl/axpy.comp.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    x: u64,
-    y_in: u64,
-    y: u64,
-    n: u32,
-    a: f32,
-    b: f32,
-    _pad: u32,
+push_block! {
+    /// Mirrors `Push` in glsl/axpy.comp (checked at launch).
+    struct Push { x: u64, y_in: u64, y: u64, n: u32, a: f32, b: f32, _pad: u32 }
 }
 
 const WG: u32 = 256;
@@ -27,16 +19,9 @@ pub fn axpby(a: f32, x: &Tensor, b: f32, y: &Tensor) -> Result<Tensor> {
     y.expect_shape("axpby", x.dims())?;
     let out = Tensor::empty(x.ctx(), x.shape().clone(), DType::F32)?;
     let n = x.numel() as u32;
-    let push = Push { x: x.addr(), y_in: y.addr(), y: out.addr(), n, a, b, _pad: 0 };
-    x.ctx().dispatch(&Kernel {
-        shader: Shader::Axpy,
-        spec: &[WG],
-        push: super::push_bytes(&push),
-        groups: grid_1d(n as u64, WG),
-        reads: &[x.buffer(), y.buffer()],
-        writes: &[out.buffer()],
-        flops: 3 * n as u64,
-    })?;
+    let mut g = Args::new();
+    let push = Push { x: g.read(x), y_in: g.read(y), y: g.write(&out), n, a, b, ..Default::default() };
+    x.ctx().launch(Shader::Axpy, &push, g.spec(&[WG]).flops(3 * n as u64), grid_1d(n as u64, WG))?;
     Ok(record(&[x, y], out, || Box::new(AxpbyBwd { a, b })))
 }
 

@@ -42,6 +42,12 @@ pub struct Tensor {
     pub(crate) tape: Option<Tape>,
 }
 
+impl crate::gpu::Bind for Tensor {
+    fn bound_buffer(&self) -> &Buffer {
+        &self.buf
+    }
+}
+
 impl std::fmt::Debug for Tensor {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
