@@ -599,6 +599,17 @@ fn fused_triplane_sampler_and_mlp_match_the_reference_at_awkward_sizes() {
         assert!(ph.query(&Tensor::zeros(ctx, [3, 4, r, r], dimer::DType::F32).unwrap(), &ptens).is_err());
         assert!(ph.query(&pt, &Tensor::zeros(ctx, [4, 2], dimer::DType::F32).unwrap()).is_err());
         assert_eq!(ph.query(&pt, &Tensor::zeros(ctx, [0, 3], dimer::DType::F32).unwrap()).unwrap().dims(), &[0, 1]);
+        // The fused head has no backward: tracked planes or points are refused, never given
+        // silent zero gradients.
+        let tape = dimer::autodiff::Tape::new();
+        for (what, r) in [
+            ("planes", ph.query(&tape.watch(&pt), &ptens)),
+            ("points", ph.query(&pt, &tape.watch(&ptens))),
+            ("grid planes", ph.query_grid(&tape.watch(&pt), n, 2.1)),
+        ] {
+            let e = r.expect_err(what).to_string();
+            assert!(e.contains("triplane_mlp") && e.contains("no backward"), "{what}: {e}");
+        }
     });
 }
 

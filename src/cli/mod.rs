@@ -46,7 +46,7 @@ enum Cmd {
 /// Entry point of the binary; returns the process exit code.
 pub fn run() -> i32 {
     let cli = Cli::parse();
-    let opts = crate::ContextOptions { device: cli.device, validate: cli.validate, profile: false };
+    let opts = crate::ContextOptions { device: cli.device, validate: cli.validate, ..Default::default() };
     let r = match cli.cmd {
         Cmd::Info => info::run(opts),
         Cmd::Render(a) => render::run(opts, a),

@@ -39,8 +39,8 @@ impl Bind for Buffer {
 }
 
 /// A Rust mirror of a GLSL push-constant block: its fields as (name, byte offset, byte size).
-/// Implemented by [`push_block!`](crate::gpu::push_block); fields whose names start with `_` are
-/// padding that the GLSL block need not declare.
+/// Implemented by [`push_block!`](crate::gpu::push_block). Padding: Rust fields whose names start
+/// with `_` need no GLSL member, and GLSL members named `pad…` or `_…` need no Rust field.
 pub trait PushBlock: bytemuck::Pod {
     const FIELDS: &'static [(&'static str, usize, usize)];
 }
@@ -118,6 +118,9 @@ pub(crate) fn check_push<P: PushBlock>(shader: Shader) -> Result<(), GpuError> {
     let rust = P::FIELDS;
     let mismatch = |detail: String| GpuError::PushMismatch { shader: shader.name(), file: shader.source(), detail };
     for &(name, offset, size) in glsl {
+        if name.starts_with("pad") || name.starts_with('_') {
+            continue; // padding; the members after it are checked at their offsets
+        }
         match rust.iter().find(|f| f.0 == name) {
             None => return Err(mismatch(format!("GLSL member `{name}` (offset {offset}) has no Rust field"))),
             Some(&(_, o, s)) if o != offset as usize || s != size as usize => {

@@ -41,6 +41,10 @@ pub struct Caps {
     /// (size in bytes, device-local) per memory heap.
     pub heaps: Vec<(u64, bool)>,
     pub driver: String,
+    /// Driver quirk: the total loop iterations one invocation may run before the driver stops
+    /// every loop without an error (llvmpipe: 65,535, Mesa `LP_MAX_TGSI_LOOP_ITERATIONS`);
+    /// `None` where there is no such cap. Kernels with long per-invocation loops check it.
+    pub max_loop_iterations: Option<u32>,
 }
 
 /// How to create a `Context`.
@@ -52,6 +56,15 @@ pub struct ContextOptions {
     pub validate: bool,
     /// Per-kernel timestamps; also turned on by `DIMER_PROFILE=1`.
     pub profile: bool,
+    /// Large-matrix GEMM tile `[sg_rows, sg_cols, tm, tn]` (for tuning with benches/gemm.rs);
+    /// falls back to `DIMER_GEMM_TILE=sg_rows,sg_cols,tm,tn`, read once here.
+    pub gemm_tile: Option<[u32; 4]>,
+}
+
+/// Environment knobs and tuning overrides, resolved once at context creation.
+#[derive(Clone, Debug, Default)]
+pub struct Tuning {
+    pub gemm_tile: Option<[u32; 4]>,
 }
 
 pub(crate) struct Shared {
@@ -69,12 +82,20 @@ pub(crate) struct Shared {
     pub recorder: Mutex<Recorder>,
     pub profiler: Option<Mutex<Profiler>>,
     pub messages: Box<MessageSink>,
+    pub tuning: Tuning,
 }
 
 /// A Vulkan device ready for dimer's kernels. Cheap to clone (an `Arc`); `Send + Sync`.
 #[derive(Clone)]
 pub struct Context {
     pub(crate) shared: Arc<Shared>,
+}
+
+/// `sg_rows,sg_cols,tm,tn`, four positive integers.
+fn parse_tile(s: Option<String>) -> Option<[u32; 4]> {
+    let v: Vec<u32> = s?.split(',').map(|x| x.trim().parse().ok()).collect::<Option<_>>()?;
+    let t: [u32; 4] = v.try_into().ok()?;
+    t.iter().all(|&x| x > 0).then_some(t)
 }
 
 fn env_flag(name: &str) -> bool {
@@ -178,6 +199,7 @@ impl Context {
             timestamp_period_ns: limits.timestamp_period,
             timestamps,
             heaps,
+            max_loop_iterations: (driver_props.driver_id == vk::DriverId::MESA_LLVMPIPE).then_some(65535),
             driver: driver.trim().to_string(),
         };
         if caps.max_push_constants < 128 {
@@ -216,8 +238,11 @@ impl Context {
         // SAFETY: family and index were requested above.
         let queue = unsafe { device.get_device_queue(queue_family, 0) };
 
-        let memory = MemoryState::new(inst, &device, physical, &caps)?;
-        let pipelines = PipelineCache::new(&device, &info)?;
+        let names = b.debug.as_ref().map(|_| ash::ext::debug_utils::Device::new(inst, &device));
+        let mut memory = MemoryState::new(inst, &device, physical, &caps)?;
+        Arc::get_mut(&mut memory).expect("fresh").names = names.clone();
+        let mut pipelines = PipelineCache::new(&device, &info)?;
+        pipelines.names = names;
         let recorder = Recorder::new(&device, queue_family, profile && timestamps)?;
         let profiler = (profile && timestamps).then(|| Mutex::new(Profiler::default()));
         let shared = Shared {
@@ -235,6 +260,7 @@ impl Context {
             recorder: Mutex::new(recorder),
             profiler,
             messages,
+            tuning: Tuning { gemm_tile: opts.gemm_tile.or_else(|| parse_tile(std::env::var("DIMER_GEMM_TILE").ok())) },
         };
         Ok(Context { shared: Arc::new(shared) })
     }
@@ -245,6 +271,11 @@ impl Context {
 
     pub fn caps(&self) -> &Caps {
         &self.shared.caps
+    }
+
+    /// Tuning overrides resolved at creation (options, then environment).
+    pub fn tuning(&self) -> &Tuning {
+        &self.shared.tuning
     }
 
     /// Validation messages (warnings and errors) received so far; empty without validation.

@@ -17,6 +17,8 @@ pub(crate) struct MemoryState {
     budget: u64,
     max_alloc: u64,
     next_id: AtomicU64,
+    /// Debug names for buffers (with validation).
+    pub(crate) names: Option<ash::ext::debug_utils::Device>,
 }
 
 /// Bytes in use on the device: now, the most since start (or the last `reset_peak`), the budget.
@@ -52,6 +54,7 @@ impl MemoryState {
             budget,
             max_alloc: caps.max_allocation_size,
             next_id: AtomicU64::new(1),
+            names: None,
         }))
     }
 
@@ -136,6 +139,10 @@ impl MemoryState {
         let mapped = allocation.mapped_ptr().map(|p| p.as_ptr() as usize);
         let now = self.live.fetch_add(size, Ordering::Relaxed) + size;
         self.peak.fetch_max(now, Ordering::Relaxed);
+        let id = self.next_id.fetch_add(1, Ordering::Relaxed);
+        if self.names.is_some() {
+            super::set_name(self.names.as_ref(), raw, &format!("{name} #{id} ({size} B)"));
+        }
         Ok(Buffer(Arc::new(BufferInner {
             raw,
             allocation: Mutex::new(Some(allocation)),
@@ -143,7 +150,7 @@ impl MemoryState {
             address,
             mapped,
             mem: self.clone(),
-            id: self.next_id.fetch_add(1, Ordering::Relaxed),
+            id,
         })))
     }
 }

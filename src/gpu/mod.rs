@@ -13,7 +13,7 @@ mod profile;
 mod record;
 
 pub(crate) use args::push_block;
-pub use device::{Caps, Context, ContextOptions, DeviceInfo};
+pub use device::{Caps, Context, ContextOptions, DeviceInfo, Tuning};
 pub use instance::list_devices;
 pub use memory::{Buffer, MemoryStats};
 // Transitional: sites not yet ported to `Context::launch` (removed when the last one is).
@@ -43,6 +43,8 @@ pub enum GpuError {
     NoValidationLayer,
     #[error("out of GPU memory: requested {requested} bytes with {live} live of a {budget}-byte budget")]
     OutOfMemory { requested: u64, live: u64, budget: u64 },
+    #[error("{call} ran out of {which} memory")]
+    OutOfMemoryIn { call: &'static str, which: &'static str },
     #[error("a single buffer of {requested} bytes exceeds the device's maximum allocation of {max} bytes")]
     TooLarge { requested: u64, max: u64 },
     #[error("{shader} ({file}): the Rust push struct does not match the shader's push block: {detail}")]
@@ -58,12 +60,20 @@ impl GpuError {
     pub(crate) fn vk(call: &'static str, result: vk::Result) -> Self {
         match result {
             vk::Result::ERROR_DEVICE_LOST => GpuError::DeviceLost,
-            vk::Result::ERROR_OUT_OF_DEVICE_MEMORY | vk::Result::ERROR_OUT_OF_HOST_MEMORY => {
-                GpuError::OutOfMemory { requested: 0, live: 0, budget: 0 }
-            }
+            vk::Result::ERROR_OUT_OF_DEVICE_MEMORY => GpuError::OutOfMemoryIn { call, which: "device" },
+            vk::Result::ERROR_OUT_OF_HOST_MEMORY => GpuError::OutOfMemoryIn { call, which: "host" },
             r => GpuError::Vk { call, result: r },
         }
     }
+}
+
+/// Gives a Vulkan object a debug name (shown in validation messages), where debug utils are on.
+pub(crate) fn set_name<H: vk::Handle>(names: Option<&ash::ext::debug_utils::Device>, handle: H, name: &str) {
+    let (Some(du), Ok(name)) = (names, std::ffi::CString::new(name)) else { return };
+    let info = vk::DebugUtilsObjectNameInfoEXT::default().object_handle(handle).object_name(&name);
+    // SAFETY: `handle` is a live object of the device `du` was made for; naming is advisory, so a
+    // failure is ignored.
+    let _ = unsafe { du.set_debug_utils_object_name(&info) };
 }
 
 /// Work-group grid for `n` invocations of `wg` threads each, spilling over 65535 groups into y.

@@ -16,6 +16,8 @@ pub(crate) struct PipelineCache {
     modules: HashMap<Shader, vk::ShaderModule>,
     pipelines: HashMap<(Shader, Vec<u32>), vk::Pipeline>,
     path: Option<PathBuf>,
+    /// Debug names for pipelines (with validation): the variant and its specialization.
+    pub(crate) names: Option<ash::ext::debug_utils::Device>,
 }
 
 fn cache_path(info: &DeviceInfo) -> Option<PathBuf> {
@@ -52,7 +54,7 @@ impl PipelineCache {
             Ok(c) => c,
             Err(_) => mk(&[]).map_err(|r| GpuError::vk("vkCreatePipelineCache", r))?,
         };
-        Ok(PipelineCache { layout, cache, modules: HashMap::new(), pipelines: HashMap::new(), path })
+        Ok(PipelineCache { layout, cache, modules: HashMap::new(), pipelines: HashMap::new(), path, names: None })
     }
 
     pub(crate) fn get(&mut self, device: &ash::Device, shader: Shader, spec: &[u32]) -> Result<vk::Pipeline, GpuError> {
@@ -86,6 +88,7 @@ impl PipelineCache {
         // SAFETY: all referenced objects are alive; the pipeline is destroyed in `destroy`.
         let p = unsafe { device.create_compute_pipelines(self.cache, &cinfo, None) }
             .map_err(|(_, r)| GpuError::vk("vkCreateComputePipelines", r))?[0];
+        super::set_name(self.names.as_ref(), p, &format!("{} {spec:?} ({})", shader.name(), shader.source()));
         self.pipelines.insert((shader, spec.to_vec()), p);
         Ok(p)
     }

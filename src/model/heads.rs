@@ -6,7 +6,7 @@
 //! * `net_material`: sigmoid → (metallic, roughness·(1 − 0.0016) + 0.0016).
 
 use super::Weights;
-use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::ops::layout::{concat, reshape};
 use crate::tensor::{DType, Tensor};
 use crate::{Error, Result};
@@ -102,34 +102,30 @@ impl PackedHead {
         if m > u32::MAX as usize / 4 {
             return Err(Error::invalid(OP, format!("{m} points exceed the 32-bit index range")));
         }
+        if planes.is_tracked() || self.params.is_tracked() || points.is_some_and(|p| p.is_tracked()) {
+            return Err(Error::invalid(
+                OP,
+                "the fused triplane MLP head has no backward: its planes, points and weights must not be watched by a tape",
+            ));
+        }
+        let mut a = Args::new();
         let push = Push {
-            planes: planes.addr(),
-            points: points.map_or(0, |t| t.addr()),
-            params: self.params.addr(),
-            dst: out.addr(),
+            planes: a.read(planes),
+            points: a.read_opt(points),
+            params: a.read(&self.params),
+            dst: a.write(&out),
             m: m as u32,
             res: r as u32,
             grid_n: grid.0,
             grid_scale: grid.1,
             transform: self.head.transform(),
-            _pad: 0,
+            ..Default::default()
         };
-        let mut reads = vec![planes.buffer(), self.params.buffer()];
-        if let Some(p) = points {
-            reads.push(p.buffer());
-        }
         let f = 3 * self.channels;
         let h = self.hidden;
         let flops = m as u64 * (2 * (f * h + 2 * h * h + h * k) + 8 * f) as u64;
-        ctx.dispatch(&Kernel {
-            shader: Shader::TriplaneMlp,
-            spec: &[WG, self.channels as u32, h as u32, k as u32],
-            push: crate::ops::push_bytes(&push),
-            groups: grid_1d(m as u64, WG),
-            reads: &reads,
-            writes: &[out.buffer()],
-            flops,
-        })?;
+        let a = a.spec(&[WG, self.channels as u32, h as u32, k as u32]).flops(flops);
+        ctx.launch(Shader::TriplaneMlp, &push, a, grid_1d(m as u64, WG))?;
         Ok(out)
     }
 
@@ -154,18 +150,18 @@ impl PackedHead {
     }
 }
 
-/// Mirrors `Push` in glsl/triplane_mlp.comp.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    planes: u64,
-    points: u64,
-    params: u64,
-    dst: u64,
-    m: u32,
-    res: u32,
-    grid_n: u32,
-    grid_scale: f32,
-    transform: u32,
-    _pad: u32,
+push_block! {
+    /// Mirrors `Push` in glsl/triplane_mlp.comp.
+    struct Push {
+        planes: u64,
+        points: u64,
+        params: u64,
+        dst: u64,
+        m: u32,
+        res: u32,
+        grid_n: u32,
+        grid_scale: f32,
+        transform: u32,
+        _pad: u32,
+    }
 }

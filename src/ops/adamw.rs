@@ -1,26 +1,26 @@
 //! `glsl/adamw.comp`: the AdamW optimizer, updating parameters in place on the device.
 
-use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::tensor::{DType, Tensor};
 use crate::{Error, Result};
 use std::collections::HashMap;
 
-/// Mirrors `Push` in glsl/adamw.comp.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    param: u64,
-    grad: u64,
-    m: u64,
-    v: u64,
-    n: u32,
-    lr: f32,
-    beta1: f32,
-    beta2: f32,
-    eps: f32,
-    weight_decay: f32,
-    c1: f32,
-    c2: f32,
+push_block! {
+    /// Mirrors `Push` in glsl/adamw.comp.
+    struct Push {
+        param: u64,
+        grad: u64,
+        m: u64,
+        v: u64,
+        n: u32,
+        lr: f32,
+        beta1: f32,
+        beta2: f32,
+        eps: f32,
+        weight_decay: f32,
+        c1: f32,
+        c2: f32,
+    }
 }
 
 const WG: u32 = 256;
@@ -70,11 +70,12 @@ impl AdamW {
                 }
             };
             let n = p.numel() as u32;
+            let mut a = Args::new();
             let push = Push {
-                param: p.addr(),
-                grad: g.addr(),
-                m: m.addr(),
-                v: v.addr(),
+                param: a.write(*p),
+                grad: a.read(*g),
+                m: a.write(&m),
+                v: a.write(&v),
                 n,
                 lr: self.lr,
                 beta1: self.beta1,
@@ -84,15 +85,7 @@ impl AdamW {
                 c1: c1 as f32,
                 c2: c2 as f32,
             };
-            p.ctx().dispatch(&Kernel {
-                shader: Shader::Adamw,
-                spec: &[WG],
-                push: super::push_bytes(&push),
-                groups: grid_1d(n as u64, WG),
-                reads: &[p.buffer(), g.buffer(), m.buffer(), v.buffer()],
-                writes: &[p.buffer(), m.buffer(), v.buffer()],
-                flops: 16 * n as u64,
-            })?;
+            p.ctx().launch(Shader::Adamw, &push, a.spec(&[WG]).flops(16 * n as u64), grid_1d(n as u64, WG))?;
         }
         Ok(())
     }

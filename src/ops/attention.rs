@@ -4,27 +4,27 @@
 //! never stored; the forward saves the per-row logsumexp for the backward.
 
 use crate::autodiff::{record, Backward};
-use crate::gpu::{grid_1d, Buffer, Kernel, Shader};
+use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::tensor::{DType, Tensor};
 use crate::{Error, Result};
 
-/// Mirrors `Push` in glsl/attention.comp.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    q: u64,
-    k: u64,
-    v: u64,
-    o: u64,
-    lse: u64,
-    dout: u64,
-    delta: u64,
-    g0: u64,
-    g1: u64,
-    nq: u32,
-    nk: u32,
-    bh: u32,
-    scale: f32,
+push_block! {
+    /// Mirrors `Push` in glsl/attention.comp.
+    struct Push {
+        q: u64,
+        k: u64,
+        v: u64,
+        o: u64,
+        lse: u64,
+        dout: u64,
+        delta: u64,
+        g0: u64,
+        g1: u64,
+        nq: u32,
+        nk: u32,
+        bh: u32,
+        scale: f32,
+    }
 }
 
 /// Largest supported head dimension.
@@ -51,6 +51,10 @@ struct Dims {
 impl Dims {
     fn bh(&self) -> usize {
         self.b * self.h
+    }
+    /// The push block's sizes and scale, addresses 0 (filled in through `Args`).
+    fn push(&self, scale: f32) -> Push {
+        Push { nq: self.nq as u32, nk: self.nk as u32, bh: self.bh() as u32, scale, ..Default::default() }
     }
     fn spec(&self) -> [u32; 3] {
         [self.wg, self.d as u32, self.sg]
@@ -101,17 +105,21 @@ fn check(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Dims> {
     Ok(dims)
 }
 
-/// Lavapipe stops every loop of an invocation once they have run 65535 iterations together
-/// (LP_MAX_TGSI_LOOP_ITERATIONS); the kernels loop once per streamed row (plus a few), so the
-/// streamed length is capped there rather than returning silently wrong results.
-const LLVMPIPE_MAX_STREAM: usize = 65000;
+/// Loop iterations the kernels spend besides one per streamed row.
+const LOOP_OVERHEAD: usize = 535;
 
+/// On drivers that stop every loop of an invocation after a fixed total of iterations
+/// (`Caps::max_loop_iterations`, lavapipe's 65,535), the kernels, which loop once per streamed
+/// row plus a few, cap the streamed length there rather than return silently wrong results.
 fn check_stream(q: &Tensor, what: &str, n: usize) -> Result<()> {
-    if n > LLVMPIPE_MAX_STREAM && q.ctx().caps().driver.contains("llvmpipe") {
-        return Err(Error::invalid(
-            "attention",
-            format!("{what} = {n} exceeds {LLVMPIPE_MAX_STREAM}, lavapipe's loop-iteration cap for one invocation"),
-        ));
+    if let Some(cap) = q.ctx().caps().max_loop_iterations {
+        let max = (cap as usize).saturating_sub(LOOP_OVERHEAD);
+        if n > max {
+            return Err(Error::invalid(
+                "attention",
+                format!("{what} = {n} exceeds {max}, this driver's loop-iteration cap for one invocation ({cap})"),
+            ));
+        }
     }
     Ok(())
 }
@@ -129,27 +137,10 @@ pub fn attention_fwd(q: &Tensor, k: &Tensor, v: &Tensor, scale: Option<f32>) -> 
     let ctx = q.ctx();
     let o = Tensor::empty(ctx, q.shape().clone(), DType::F32)?;
     let lse = Tensor::empty(ctx, [dm.b, dm.h, dm.nq], DType::F32)?;
-    let push = Push {
-        q: q.addr(),
-        k: k.addr(),
-        v: v.addr(),
-        o: o.addr(),
-        lse: lse.addr(),
-        nq: dm.nq as u32,
-        nk: dm.nk as u32,
-        bh: dm.bh() as u32,
-        scale,
-        ..bytemuck::Zeroable::zeroed()
-    };
-    ctx.dispatch(&Kernel {
-        shader: Shader::AttentionFwd,
-        spec: &dm.spec(),
-        push: super::push_bytes(&push),
-        groups: dm.groups(dm.nq),
-        reads: &[q.buffer(), k.buffer(), v.buffer()],
-        writes: &[o.buffer(), lse.buffer()],
-        flops: (4 * dm.bh() * dm.nq * dm.nk * dm.d) as u64,
-    })?;
+    let mut a = Args::new();
+    let push = Push { q: a.read(q), k: a.read(k), v: a.read(v), o: a.write(&o), lse: a.write(&lse), ..dm.push(scale) };
+    let a = a.spec(&dm.spec()).flops((4 * dm.bh() * dm.nq * dm.nk * dm.d) as u64);
+    ctx.launch(Shader::AttentionFwd, &push, a, dm.groups(dm.nq))?;
     Ok((o, lse))
 }
 
@@ -201,61 +192,39 @@ pub fn attention_bwd(
         return Ok(grads);
     }
     let delta = Tensor::empty(ctx, [dm.b, dm.h, dm.nq], DType::F32)?;
-    let base = Push {
-        q: q.addr(),
-        k: k.addr(),
-        v: v.addr(),
-        o: o.addr(),
-        lse: lse.addr(),
-        dout: dout.addr(),
-        delta: delta.addr(),
-        g0: 0,
-        g1: 0,
-        nq: dm.nq as u32,
-        nk: dm.nk as u32,
-        bh: dm.bh() as u32,
-        scale,
-    };
     let rows = (dm.bh() * dm.nq) as u64;
-    ctx.dispatch(&Kernel {
-        shader: Shader::AttentionBwdDelta,
-        spec: &[WG_DELTA, dm.d as u32, dm.sg],
-        push: super::push_bytes(&base),
-        groups: grid_1d(rows, WG_DELTA),
-        reads: &[o.buffer(), dout.buffer()],
-        writes: &[delta.buffer()],
-        flops: 2 * rows * dm.d as u64,
-    })?;
-    let inputs: [&Buffer; 6] = [q.buffer(), k.buffer(), v.buffer(), lse.buffer(), dout.buffer(), delta.buffer()];
+    let mut a = Args::new();
+    let push = Push { o: a.read(o), dout: a.read(dout), delta: a.write(&delta), ..dm.push(scale) };
+    let a = a.spec(&[WG_DELTA, dm.d as u32, dm.sg]).flops(2 * rows * dm.d as u64);
+    ctx.launch(Shader::AttentionBwdDelta, &push, a, grid_1d(rows, WG_DELTA))?;
+    // The dK/dV and dQ passes read the same inputs (not o).
+    fn inputs<'a>(a: &mut Args<'a>, [q, k, v, lse, dout, delta]: [&'a Tensor; 6], base: Push) -> Push {
+        Push {
+            q: a.read(q),
+            k: a.read(k),
+            v: a.read(v),
+            lse: a.read(lse),
+            dout: a.read(dout),
+            delta: a.read(delta),
+            ..base
+        }
+    }
+    let saved = [q, k, v, lse, dout, &delta];
     let pairs = (dm.bh() * dm.nq * dm.nk * dm.d) as u64;
     if need_kv {
         let dk = Tensor::empty(ctx, k.shape().clone(), DType::F32)?;
         let dv = Tensor::empty(ctx, k.shape().clone(), DType::F32)?;
-        let push = Push { g0: dk.addr(), g1: dv.addr(), ..base };
-        ctx.dispatch(&Kernel {
-            shader: Shader::AttentionBwdDkdv,
-            spec: &dm.spec(),
-            push: super::push_bytes(&push),
-            groups: dm.groups(dm.nk),
-            reads: &inputs,
-            writes: &[dk.buffer(), dv.buffer()],
-            flops: 8 * pairs,
-        })?;
+        let mut a = Args::new();
+        let push = Push { g0: a.write(&dk), g1: a.write(&dv), ..inputs(&mut a, saved, dm.push(scale)) };
+        ctx.launch(Shader::AttentionBwdDkdv, &push, a.spec(&dm.spec()).flops(8 * pairs), dm.groups(dm.nk))?;
         grads.dk = Some(dk);
         grads.dv = Some(dv);
     }
     if need_q {
         let dq = Tensor::empty(ctx, q.shape().clone(), DType::F32)?;
-        let push = Push { g0: dq.addr(), ..base };
-        ctx.dispatch(&Kernel {
-            shader: Shader::AttentionBwdDq,
-            spec: &dm.spec(),
-            push: super::push_bytes(&push),
-            groups: dm.groups(dm.nq),
-            reads: &inputs,
-            writes: &[dq.buffer()],
-            flops: 6 * pairs,
-        })?;
+        let mut a = Args::new();
+        let push = Push { g0: a.write(&dq), ..inputs(&mut a, saved, dm.push(scale)) };
+        ctx.launch(Shader::AttentionBwdDq, &push, a.spec(&dm.spec()).flops(6 * pairs), dm.groups(dm.nq))?;
         grads.dq = Some(dq);
     }
     Ok(grads)

@@ -4,7 +4,7 @@
 
 use super::strided::{check_rank, check_u32, coalesce, contiguous, pack, MAX_RANK};
 use crate::autodiff::{record, Backward, PassThrough};
-use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::tensor::{DType, Shape, Tensor};
 use crate::{Error, Result};
 
@@ -39,36 +39,36 @@ impl BinaryOp {
 const OP_ADD_SCALAR: u32 = 4;
 const OP_MUL_SCALAR: u32 = 5;
 
-/// Mirrors `Push` of `PASS_BINARY` in glsl/binary.comp.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    a: u64,
-    b: u64,
-    y: u64,
-    n: u32,
-    op: u32,
-    s: f32,
-    rank: u32,
-    shape: [u32; MAX_RANK],
-    astr: [u32; MAX_RANK],
-    bstr: [u32; MAX_RANK],
+push_block! {
+    /// Mirrors `Push` of `PASS_BINARY` in glsl/binary.comp.
+    struct Push {
+        a: u64,
+        b: u64,
+        y: u64,
+        n: u32,
+        op: u32,
+        s: f32,
+        rank: u32,
+        shape: [u32; MAX_RANK],
+        astr: [u32; MAX_RANK],
+        bstr: [u32; MAX_RANK],
+    }
 }
 
-/// Mirrors `Push` of `PASS_SUM` in glsl/binary.comp.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct SumPush {
-    x: u64,
-    y: u64,
-    n: u32,
-    chunks: u32,
-    chunk_len: u32,
-    ranks: u32,
-    kshape: [u32; MAX_RANK],
-    kstr: [u32; MAX_RANK],
-    rshape: [u32; MAX_RANK],
-    rstr: [u32; MAX_RANK],
+push_block! {
+    /// Mirrors `Push` of `PASS_SUM` in glsl/binary.comp.
+    struct SumPush {
+        x: u64,
+        y: u64,
+        n: u32,
+        chunks: u32,
+        chunk_len: u32,
+        ranks: u32,
+        kshape: [u32; MAX_RANK],
+        kstr: [u32; MAX_RANK],
+        rshape: [u32; MAX_RANK],
+        rstr: [u32; MAX_RANK],
+    }
 }
 
 const WG: u32 = 256;
@@ -110,10 +110,11 @@ fn launch(op: &'static str, code: u32, a: &Tensor, b: &Tensor, s: f32, out_dims:
     let sb = broadcast_strides(b.dims(), out_dims);
     let (shape, st) = coalesce(out_dims, &[&sa, &sb]);
     check_rank(op, &shape, out_dims)?;
+    let mut g = Args::new();
     let push = Push {
-        a: a.addr(),
-        b: b.addr(),
-        y: out.addr(),
+        a: g.read(a),
+        b: g.read(b),
+        y: g.write(&out),
         n: n as u32,
         op: code,
         s,
@@ -122,15 +123,7 @@ fn launch(op: &'static str, code: u32, a: &Tensor, b: &Tensor, s: f32, out_dims:
         astr: pack(&st[0], 0),
         bstr: pack(&st[1], 0),
     };
-    a.ctx().dispatch(&Kernel {
-        shader: Shader::BinaryF32,
-        spec: &[WG],
-        push: super::push_bytes(&push),
-        groups: grid_1d(n as u64, WG),
-        reads: &[a.buffer(), b.buffer()],
-        writes: &[out.buffer()],
-        flops: n as u64,
-    })?;
+    a.ctx().launch(Shader::BinaryF32, &push, g.spec(&[WG]).flops(n as u64), grid_1d(n as u64, WG))?;
     Ok(out)
 }
 
@@ -326,9 +319,10 @@ fn reduce(x: &Tensor, shape: &Shape) -> Result<Tensor> {
     };
     let n = m * chunks;
     check_u32(OP, n)?;
+    let mut a = Args::new();
     let push = SumPush {
-        x: x.addr(),
-        y: partial.addr(),
+        x: a.read(x),
+        y: a.write(&partial),
         n: n as u32,
         chunks: chunks as u32,
         chunk_len: chunk_len as u32,
@@ -338,15 +332,7 @@ fn reduce(x: &Tensor, shape: &Shape) -> Result<Tensor> {
         rshape: pack(&rshape, 1),
         rstr: pack(&rst[0], 0),
     };
-    x.ctx().dispatch(&Kernel {
-        shader: Shader::SumToShapeF32,
-        spec: &[WG],
-        push: super::push_bytes(&push),
-        groups: grid_1d(n as u64, WG),
-        reads: &[x.buffer()],
-        writes: &[partial.buffer()],
-        flops: x.numel() as u64,
-    })?;
+    x.ctx().launch(Shader::SumToShapeF32, &push, a.spec(&[WG]).flops(x.numel() as u64), grid_1d(n as u64, WG))?;
     if chunks == 1 {
         Ok(partial)
     } else {

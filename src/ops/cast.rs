@@ -2,18 +2,18 @@
 //! gradient of a cast is the cast back of the incoming gradient.
 
 use crate::autodiff::{record, Backward};
-use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::tensor::{DType, Tensor};
 use crate::{Error, Result};
 
-/// Mirrors `Push` in glsl/cast.comp.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    x: u64,
-    y: u64,
-    n: u32,
-    _pad: u32,
+push_block! {
+    /// Mirrors `Push` in glsl/cast.comp.
+    struct Push {
+        x: u64,
+        y: u64,
+        n: u32,
+        _pad: u32,
+    }
 }
 
 const WG: u32 = 256;
@@ -28,16 +28,9 @@ fn launch(op: &'static str, x: &Tensor, from: DType, to: DType, shader: Shader) 
     }
     let out = Tensor::empty(x.ctx(), x.shape().clone(), to)?;
     let n = x.numel() as u32;
-    let push = Push { x: x.addr(), y: out.addr(), n, _pad: 0 };
-    x.ctx().dispatch(&Kernel {
-        shader,
-        spec: &[WG],
-        push: super::push_bytes(&push),
-        groups: grid_1d(n as u64, WG),
-        reads: &[x.buffer()],
-        writes: &[out.buffer()],
-        flops: 0,
-    })?;
+    let mut g = Args::new();
+    let push = Push { x: g.read(x), y: g.write(&out), n, ..Default::default() };
+    x.ctx().launch(shader, &push, g.spec(&[WG]), grid_1d(n as u64, WG))?;
     Ok(out)
 }
 

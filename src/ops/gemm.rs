@@ -16,7 +16,7 @@
 
 use super::unary::{unary, Unary};
 use crate::autodiff::{record, Backward};
-use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::tensor::{DType, Shape, Tensor};
 use crate::{Error, Result};
 
@@ -68,24 +68,24 @@ impl Default for GemmOpts {
     }
 }
 
-/// Mirrors `Push` in glsl/gemm.comp (72 bytes).
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    a: u64,
-    b: u64,
-    bias: u64,
-    c: u64,
-    m: u32,
-    n: u32,
-    k: u32,
-    flags: u32,
-    batch: u32,
-    sa: u32,
-    sb: u32,
-    sc: u32,
-    act: u32,
-    alpha: f32,
+push_block! {
+    /// Mirrors `Push` in glsl/gemm.comp (72 bytes).
+    struct Push {
+        a: u64,
+        b: u64,
+        bias: u64,
+        c: u64,
+        m: u32,
+        n: u32,
+        k: u32,
+        flags: u32,
+        batch: u32,
+        sa: u32,
+        sb: u32,
+        sc: u32,
+        act: u32,
+        alpha: f32,
+    }
 }
 
 const TRANS_A: u32 = 1;
@@ -142,19 +142,16 @@ impl Tile {
     }
 }
 
-/// Picks the tile for an M x N output. `DIMER_GEMM_TILE=sg_rows,sg_cols,tm,tn` overrides the
-/// large-matrix choice (for tuning with benches/gemm.rs).
-fn pick_tile(subgroup: u32, m: usize, n: usize) -> Tile {
+/// Picks the tile for an M x N output. `over` (the context's `Tuning::gemm_tile`, from
+/// `DIMER_GEMM_TILE=sg_rows,sg_cols,tm,tn`) overrides the large-matrix choice.
+fn pick_tile(subgroup: u32, over: Option<[u32; 4]>, m: usize, n: usize) -> Tile {
     // Lanes follow the subgroup so that A loads are subgroup-uniform (see the shader).
     let lanes = if subgroup.is_power_of_two() && (1..=128).contains(&subgroup) { subgroup } else { 32 };
     let lanes_n = lanes as usize;
     if m >= 16 && n >= 2 * lanes_n {
-        if let Ok(s) = std::env::var("DIMER_GEMM_TILE") {
-            let v: Vec<u32> = s.split(',').filter_map(|x| x.trim().parse().ok()).collect();
-            if let [r, c, tm, tn] = v[..] {
-                if r * c * lanes <= 1024 && r * c > 0 && tm > 0 && tn > 0 {
-                    return Tile::new(lanes, r, c, tm, tn);
-                }
+        if let Some([r, c, tm, tn]) = over {
+            if r * c * lanes <= 1024 {
+                return Tile::new(lanes, r, c, tm, tn);
             }
         }
     }
@@ -243,7 +240,7 @@ fn raw(
             flags |= VEC_B;
         }
     }
-    let tile = pick_tile(ctx.caps().subgroup_size, m, n);
+    let tile = pick_tile(ctx.caps().subgroup_size, ctx.tuning().gemm_tile, m, n);
     // 64-bit loads of B rows: 2 (f32) or 4 (f16) adjacent columns per load.
     let vw = 8 / esz as usize;
     if !vb.trans && n % vw == 0 && b.addr() % 8 == 0 && tile.tn as usize % vw == 0 {
@@ -259,11 +256,12 @@ fn raw(
         (true, false, true, _) => 1,
         (true, false, false, _) => 2,
     };
+    let mut g = Args::new();
     let push = Push {
-        a: a.addr(),
-        b: b.addr(),
-        bias: bias.map_or(0, |t| t.addr()),
-        c: out.addr(),
+        a: g.read(a),
+        b: g.read(b),
+        bias: g.read_opt(bias),
+        c: g.write(&out),
         m: m as u32,
         n: n as u32,
         k: k as u32,
@@ -281,47 +279,15 @@ fn raw(
         return Err(Error::invalid(op, format!("batch {batch} exceeds 65535")));
     }
     groups[2] = batch as u32;
-    let mut reads = vec![a.buffer(), b.buffer()];
-    if let Some(t) = bias {
-        reads.push(t.buffer());
-    }
-    ctx.dispatch(&Kernel {
-        shader,
-        spec: &[tile.wg, tile.bm, tile.bn, tile.tm, tile.tn, tile.lanes, path],
-        push: super::push_bytes(&push),
-        groups,
-        reads: &reads,
-        writes: &[out.buffer()],
-        flops: 2 * (batch * m * n * k) as u64,
-    })?;
+    let g = g.spec(&[tile.wg, tile.bm, tile.bn, tile.tm, tile.tn, tile.lanes, path]);
+    ctx.launch(shader, &push, g.flops(2 * (batch * m * n * k) as u64), groups)?;
     Ok(out)
 }
 
-/// Mirrors `Push` in glsl/gemm_bias_bwd.comp.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct SumPush {
-    x: u64,
-    y: u64,
-    rows: u32,
-    cols: u32,
-}
-
-/// Column sums of `x` read as a row-major [rows, cols] f32 matrix, as a tensor of `out_dims`.
+/// Column sums of `x` read as a row-major [rows, cols] f32 matrix, as a tensor of `out_dims`
+/// (reduce's fixed-order column sum).
 fn col_sums(x: &Tensor, rows: usize, cols: usize, out_dims: &[usize]) -> Result<Tensor> {
-    let out = Tensor::empty(x.ctx(), Shape::new(out_dims.to_vec()), DType::F32)?;
-    const WG: u32 = 64;
-    let push = SumPush { x: x.addr(), y: out.addr(), rows: rows as u32, cols: cols as u32 };
-    x.ctx().dispatch(&Kernel {
-        shader: Shader::GemmBiasBwd,
-        spec: &[WG],
-        push: super::push_bytes(&push),
-        groups: grid_1d(cols as u64, WG),
-        reads: &[x.buffer()],
-        writes: &[out.buffer()],
-        flops: (rows * cols) as u64,
-    })?;
-    Ok(out)
+    Ok(super::reduce::sum_cols("gemm bias gradient", x, None, 1, rows, cols)?.with_shape(Shape::new(out_dims.to_vec())))
 }
 
 /// Reads a 2-D or 3-D tensor as a stack of matrices.

@@ -3,26 +3,26 @@
 //! over rows done in a fixed order (chunk partials, then `reduce_cols`), never with atomics.
 
 use crate::autodiff::{record, Backward};
-use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::ops::reduce::{check_u32, sum_cols, wg_for};
 use crate::tensor::{DType, Shape, Tensor};
 use crate::{Error, Result};
 
-/// Mirrors `Push` in glsl/layer_norm.comp.
-#[repr(C)]
-#[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    x: u64,
-    w: u64,
-    b: u64,
-    y: u64,
-    mean: u64,
-    rstd: u64,
-    db: u64,
-    rows: u32,
-    cols: u32,
-    eps: f32,
-    flags: u32,
+push_block! {
+    /// Mirrors `Push` in glsl/layer_norm.comp.
+    struct Push {
+        x: u64,
+        w: u64,
+        b: u64,
+        y: u64,
+        mean: u64,
+        rstd: u64,
+        db: u64,
+        rows: u32,
+        cols: u32,
+        eps: f32,
+        flags: u32,
+    }
 }
 
 const OP: &str = "layer_norm";
@@ -67,31 +67,22 @@ pub fn layer_norm_fwd(
     let y = Tensor::empty(ctx, x.shape().clone(), DType::F32)?;
     let mean = Tensor::empty(ctx, rows, DType::F32)?;
     let rstd = Tensor::empty(ctx, rows, DType::F32)?;
-    let mut reads = vec![x.buffer()];
-    reads.extend(weight.map(|t| t.buffer()));
-    reads.extend(bias.map(|t| t.buffer()));
+    let mut a = Args::new();
     let push = Push {
-        x: x.addr(),
-        w: weight.map_or(0, |t| t.addr()),
-        b: bias.map_or(0, |t| t.addr()),
-        y: y.addr(),
-        mean: mean.addr(),
-        rstd: rstd.addr(),
+        x: a.read(x),
+        w: a.read_opt(weight),
+        b: a.read_opt(bias),
+        y: a.write(&y),
+        mean: a.write(&mean),
+        rstd: a.write(&rstd),
         rows: rows as u32,
         cols: cols as u32,
         eps,
         flags: flags(weight.is_some(), bias.is_some()),
         ..Default::default()
     };
-    ctx.dispatch(&Kernel {
-        shader: Shader::LayerNormFwd,
-        spec: &[wg_for(cols)],
-        push: super::push_bytes(&push),
-        groups: if rows == 0 { [0, 1, 1] } else { grid_1d(rows as u64, 1) },
-        reads: &reads,
-        writes: &[y.buffer(), mean.buffer(), rstd.buffer()],
-        flops: 8 * x.numel() as u64,
-    })?;
+    let groups = if rows == 0 { [0, 1, 1] } else { grid_1d(rows as u64, 1) };
+    ctx.launch(Shader::LayerNormFwd, &push, a.spec(&[wg_for(cols)]).flops(8 * x.numel() as u64), groups)?;
     Ok((y, mean, rstd))
 }
 
@@ -125,29 +116,21 @@ pub fn layer_norm_bwd_dx(
     check_grad_inputs(x, rows, mean, rstd, dy)?;
     let ctx = x.ctx();
     let dx = Tensor::empty(ctx, x.shape().clone(), DType::F32)?;
-    let mut reads = vec![x.buffer(), dy.buffer(), mean.buffer(), rstd.buffer()];
-    reads.extend(weight.map(|t| t.buffer()));
+    let mut a = Args::new();
     let push = Push {
-        x: x.addr(),
-        w: weight.map_or(0, |t| t.addr()),
-        b: dy.addr(),
-        y: dx.addr(),
-        mean: mean.addr(),
-        rstd: rstd.addr(),
+        x: a.read(x),
+        w: a.read_opt(weight),
+        b: a.read(dy),
+        y: a.write(&dx),
+        mean: a.read(mean),
+        rstd: a.read(rstd),
         rows: rows as u32,
         cols: cols as u32,
         flags: flags(weight.is_some(), false),
         ..Default::default()
     };
-    ctx.dispatch(&Kernel {
-        shader: Shader::LayerNormBwdDx,
-        spec: &[wg_for(cols)],
-        push: super::push_bytes(&push),
-        groups: if rows == 0 { [0, 1, 1] } else { grid_1d(rows as u64, 1) },
-        reads: &reads,
-        writes: &[dx.buffer()],
-        flops: 10 * x.numel() as u64,
-    })?;
+    let groups = if rows == 0 { [0, 1, 1] } else { grid_1d(rows as u64, 1) };
+    ctx.launch(Shader::LayerNormBwdDx, &push, a.spec(&[wg_for(cols)]).flops(10 * x.numel() as u64), groups)?;
     Ok(dx)
 }
 
@@ -163,27 +146,21 @@ pub fn layer_norm_bwd_wb(x: &Tensor, mean: &Tensor, rstd: &Tensor, dy: &Tensor) 
     let chunks = rows.div_ceil(chunk);
     let dw_part = Tensor::empty(ctx, chunks * cols, DType::F32)?;
     let db_part = Tensor::empty(ctx, chunks * cols, DType::F32)?;
+    let mut a = Args::new();
     let push = Push {
-        x: x.addr(),
-        b: dy.addr(),
-        y: dw_part.addr(),
-        mean: mean.addr(),
-        rstd: rstd.addr(),
-        db: db_part.addr(),
+        x: a.read(x),
+        b: a.read(dy),
+        y: a.write(&dw_part),
+        mean: a.read(mean),
+        rstd: a.read(rstd),
+        db: a.write(&db_part),
         rows: rows as u32,
         cols: cols as u32,
         flags: chunk as u32,
         ..Default::default()
     };
-    ctx.dispatch(&Kernel {
-        shader: Shader::LayerNormBwdWb,
-        spec: &[WB_WG],
-        push: super::push_bytes(&push),
-        groups: [cols.div_ceil(WB_WG as usize) as u32, chunks as u32, 1],
-        reads: &[x.buffer(), dy.buffer(), mean.buffer(), rstd.buffer()],
-        writes: &[dw_part.buffer(), db_part.buffer()],
-        flops: 4 * x.numel() as u64,
-    })?;
+    let groups = [cols.div_ceil(WB_WG as usize) as u32, chunks as u32, 1];
+    ctx.launch(Shader::LayerNormBwdWb, &push, a.spec(&[WB_WG]).flops(4 * x.numel() as u64), groups)?;
     let shape = Shape::new([cols]);
     let dw = sum_cols(OP, &dw_part, None, 1, chunks, cols)?.with_shape(shape.clone());
     let db = sum_cols(OP, &db_part, None, 1, chunks, cols)?.with_shape(shape);

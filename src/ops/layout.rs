@@ -5,25 +5,25 @@
 use super::binary::{broadcast_strides, check_reducible, sum_to_shape};
 use super::strided::{check_rank, check_u32, coalesce, contiguous, pack, MAX_RANK};
 use crate::autodiff::{record, Backward, PassThrough};
-use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::tensor::{DType, Shape, Tensor};
 use crate::{Error, Result};
 
-/// Mirrors `Push` in glsl/layout.comp.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    src: u64,
-    dst: u64,
-    n: u32,
-    src_off: u32,
-    dst_off: u32,
-    acc: u32,
-    rank: u32,
-    _pad: u32,
-    shape: [u32; MAX_RANK],
-    sstr: [u32; MAX_RANK],
-    dstr: [u32; MAX_RANK],
+push_block! {
+    /// Mirrors `Push` in glsl/layout.comp.
+    struct Push {
+        src: u64,
+        dst: u64,
+        n: u32,
+        src_off: u32,
+        dst_off: u32,
+        acc: u32,
+        rank: u32,
+        _pad: u32,
+        shape: [u32; MAX_RANK],
+        sstr: [u32; MAX_RANK],
+        dstr: [u32; MAX_RANK],
+    }
 }
 
 const WG: u32 = 256;
@@ -65,29 +65,23 @@ fn launch(
     check_u32(op, dst.numel())?;
     let (cs, st) = coalesce(shape, &[sstr, dstr]);
     check_rank(op, &cs, shape)?;
+    let mut a = Args::new();
     let push = Push {
-        src: src.addr(),
-        dst: dst.addr(),
+        src: a.read(src),
+        // With `acc` the kernel reads dst too; a write covers both.
+        dst: a.write(dst),
         n: n as u32,
         src_off: src_off as u32,
         dst_off: dst_off as u32,
         acc: acc as u32,
         rank: cs.len() as u32,
-        _pad: 0,
         shape: pack(&cs, 1),
         sstr: pack(&st[0], 0),
         dstr: pack(&st[1], 0),
+        ..Default::default()
     };
-    let reads = if acc { vec![src.buffer(), dst.buffer()] } else { vec![src.buffer()] };
-    src.ctx().dispatch(&Kernel {
-        shader: Shader::Layout,
-        spec: &[WG],
-        push: super::push_bytes(&push),
-        groups: grid_1d(n as u64, WG),
-        reads: &reads,
-        writes: &[dst.buffer()],
-        flops: if acc { n as u64 } else { 0 },
-    })?;
+    let flops = if acc { n as u64 } else { 0 };
+    src.ctx().launch(Shader::Layout, &push, a.spec(&[WG]).flops(flops), grid_1d(n as u64, WG))?;
     Ok(())
 }
 

@@ -3,23 +3,23 @@
 //! (`reduce_cols` in glsl/reduce.comp).
 
 use crate::autodiff::{record, Backward};
-use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::ops::reduce::{check_u32, sum_cols};
 use crate::tensor::{DType, Shape, Tensor};
 use crate::Result;
 
-/// Mirrors `Push` in glsl/modulate.comp.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    x: u64,
-    scale: u64,
-    shift: u64,
-    y: u64,
-    n: u32,
-    nc: u32,
-    cols: u32,
-    _pad: u32,
+push_block! {
+    /// Mirrors `Push` in glsl/modulate.comp.
+    struct Push {
+        x: u64,
+        scale: u64,
+        shift: u64,
+        y: u64,
+        n: u32,
+        nc: u32,
+        cols: u32,
+        _pad: u32,
+    }
 }
 
 const WG: u32 = 256;
@@ -29,29 +29,19 @@ fn launch(shader: Shader, x: &Tensor, scale: &Tensor, shift: Option<&Tensor>) ->
     let (_, n, c) = x.shape().dims3(OP)?;
     let n_all = x.numel();
     let out = Tensor::empty(x.ctx(), x.shape().clone(), DType::F32)?;
-    let mut reads = vec![x.buffer(), scale.buffer()];
-    if let Some(s) = shift {
-        reads.push(s.buffer());
-    }
+    let mut a = Args::new();
     let push = Push {
-        x: x.addr(),
-        scale: scale.addr(),
-        shift: shift.map_or(0, |t| t.addr()),
-        y: out.addr(),
+        x: a.read(x),
+        scale: a.read(scale),
+        shift: a.read_opt(shift),
+        y: a.write(&out),
         n: n_all as u32,
         nc: (n * c).max(1) as u32,
         cols: c.max(1) as u32,
-        _pad: 0,
+        ..Default::default()
     };
-    x.ctx().dispatch(&Kernel {
-        shader,
-        spec: &[WG],
-        push: super::push_bytes(&push),
-        groups: if n_all == 0 { [0, 1, 1] } else { grid_1d(n_all as u64, WG) },
-        reads: &reads,
-        writes: &[out.buffer()],
-        flops: 2 * n_all as u64,
-    })?;
+    let groups = if n_all == 0 { [0, 1, 1] } else { grid_1d(n_all as u64, WG) };
+    x.ctx().launch(shader, &push, a.spec(&[WG]).flops(2 * n_all as u64), groups)?;
     Ok(out)
 }
 

@@ -6,26 +6,26 @@
 //! per row is left. No atomics, so results are bit-identical from run to run.
 
 use crate::autodiff::{record, Backward};
-use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::tensor::{DType, Shape, Tensor};
 use crate::{Error, Result};
 
-/// Mirrors `Push` in glsl/reduce.comp (the fields are reused per variant, see the shader).
-#[repr(C)]
-#[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    a: u64,
-    b: u64,
-    c: u64,
-    d: u64,
-    e: u64,
-    f: u64,
-    n0: u32,
-    n1: u32,
-    n2: u32,
-    n3: u32,
-    op: u32,
-    scale: f32,
+push_block! {
+    /// Mirrors `Push` in glsl/reduce.comp (the fields are reused per variant, see the shader).
+    struct Push {
+        a: u64,
+        b: u64,
+        c: u64,
+        d: u64,
+        e: u64,
+        f: u64,
+        n0: u32,
+        n1: u32,
+        n2: u32,
+        n3: u32,
+        op: u32,
+        scale: f32,
+    }
 }
 
 /// Elements one work group reduces per pass.
@@ -78,27 +78,13 @@ fn reduce_rows(
         let out = Tensor::empty(ctx, nseg, DType::F32)?;
         let idx_out = if op == SegOp::Max { Some(Tensor::empty(ctx, nseg, DType::U32)?) } else { None };
         let pass_op = if op == SegOp::SqDiff && !first { SegOp::Sum } else { op };
-        let mut reads = vec![cur.buffer()];
-        let x2_addr = match (pass_op, x2) {
-            (SegOp::SqDiff, Some(b)) => {
-                reads.push(b.buffer());
-                b.addr()
-            }
-            _ => 0,
-        };
-        if let Some(i) = &cur_idx {
-            reads.push(i.buffer());
-        }
-        let mut writes = vec![out.buffer()];
-        if let Some(i) = &idx_out {
-            writes.push(i.buffer());
-        }
+        let mut g = Args::new();
         let push = Push {
-            a: cur.addr(),
-            b: x2_addr,
-            c: cur_idx.as_ref().map_or(0, |t| t.addr()),
-            d: out.addr(),
-            e: idx_out.as_ref().map_or(0, |t| t.addr()),
+            a: g.read(&cur),
+            b: g.read_opt(if pass_op == SegOp::SqDiff { x2 } else { None }),
+            c: g.read_opt(cur_idx.as_ref()),
+            d: g.write(&out),
+            e: g.write_opt(idx_out.as_ref()),
             f: 0,
             n0: nseg as u32,
             n1: c as u32,
@@ -107,15 +93,8 @@ fn reduce_rows(
             op: pass_op as u32,
             scale: if last { scale } else { 1.0 },
         };
-        ctx.dispatch(&Kernel {
-            shader: Shader::ReduceSeg,
-            spec: &[wg_for(seg)],
-            push: super::push_bytes(&push),
-            groups: grid_1d(nseg as u64, 1),
-            reads: &reads,
-            writes: &writes,
-            flops: (rows * c) as u64,
-        })?;
+        let g = g.spec(&[wg_for(seg)]).flops((rows * c) as u64);
+        ctx.launch(Shader::ReduceSeg, &push, g, grid_1d(nseg as u64, 1))?;
         if last {
             return Ok((out, idx_out));
         }
@@ -150,14 +129,11 @@ pub(crate) fn sum_cols(
         let chunk = CHUNK.max(r.div_ceil(MAX_GRID));
         let chunks = r.div_ceil(chunk);
         let out = Tensor::empty(ctx, batches * chunks * cols, DType::F32)?;
-        let mut reads = vec![cur.buffer()];
-        if let Some(m) = &mul {
-            reads.push(m.buffer());
-        }
+        let mut g = Args::new();
         let push = Push {
-            a: cur.addr(),
-            b: mul.as_ref().map_or(0, |t| t.addr()),
-            d: out.addr(),
+            a: g.read(&cur),
+            b: g.read_opt(mul.as_ref()),
+            d: g.write(&out),
             n0: batches as u32,
             n1: r as u32,
             n2: cols as u32,
@@ -166,15 +142,8 @@ pub(crate) fn sum_cols(
             scale: 1.0,
             ..Default::default()
         };
-        ctx.dispatch(&Kernel {
-            shader: Shader::ReduceCols,
-            spec: &[COLS_WG],
-            push: super::push_bytes(&push),
-            groups: [cols.div_ceil(COLS_WG as usize) as u32, chunks as u32, batches as u32],
-            reads: &reads,
-            writes: &[out.buffer()],
-            flops: (batches * r * cols) as u64,
-        })?;
+        let groups = [cols.div_ceil(COLS_WG as usize) as u32, chunks as u32, batches as u32];
+        ctx.launch(Shader::ReduceCols, &push, g.spec(&[COLS_WG]).flops((batches * r * cols) as u64), groups)?;
         cur = out;
         mul = None;
         r = chunks;
@@ -197,40 +166,21 @@ fn bwd(
     let cols = shape.last().max(1);
     let out = Tensor::empty(ctx, shape.clone(), DType::F32)?;
     let out2 = if want_out2 { Some(Tensor::empty(ctx, shape.clone(), DType::F32)?) } else { None };
-    let mut reads = vec![gy.buffer()];
-    if let Some(i) = idx {
-        reads.push(i.buffer());
-    }
-    if let Some((a, b)) = ab {
-        reads.push(a.buffer());
-        reads.push(b.buffer());
-    }
-    let mut writes = vec![out.buffer()];
-    if let Some(o) = &out2 {
-        writes.push(o.buffer());
-    }
+    let mut g = Args::new();
     let push = Push {
-        a: gy.addr(),
-        b: idx.map_or(0, |t| t.addr()),
-        c: ab.map_or(0, |(a, _)| a.addr()),
-        d: ab.map_or(0, |(_, b)| b.addr()),
-        e: out.addr(),
-        f: out2.as_ref().map_or(0, |t| t.addr()),
+        a: g.read(gy),
+        b: g.read_opt(idx),
+        c: g.read_opt(ab.map(|(a, _)| a)),
+        d: g.read_opt(ab.map(|(_, b)| b)),
+        e: g.write(&out),
+        f: g.write_opt(out2.as_ref()),
         n0: n as u32,
         n1: if op == 2 { n.max(1) as u32 } else { cols as u32 },
         op,
         scale,
         ..Default::default()
     };
-    ctx.dispatch(&Kernel {
-        shader: Shader::ReduceBwd,
-        spec: &[BWD_WG],
-        push: super::push_bytes(&push),
-        groups: grid_1d(n as u64, BWD_WG),
-        reads: &reads,
-        writes: &writes,
-        flops: n as u64,
-    })?;
+    ctx.launch(Shader::ReduceBwd, &push, g.spec(&[BWD_WG]).flops(n as u64), grid_1d(n as u64, BWD_WG))?;
     Ok((out, out2))
 }
 

@@ -1,20 +1,20 @@
 //! `glsl/softmax.comp`: numerically stable softmax over the last dimension.
 
 use crate::autodiff::{record, Backward};
-use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::ops::reduce::{check_u32, wg_for};
 use crate::tensor::{DType, Tensor};
 use crate::{Error, Result};
 
-/// Mirrors `Push` in glsl/softmax.comp.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    x: u64,
-    dy: u64,
-    y: u64,
-    rows: u32,
-    cols: u32,
+push_block! {
+    /// Mirrors `Push` in glsl/softmax.comp.
+    struct Push {
+        x: u64,
+        dy: u64,
+        y: u64,
+        rows: u32,
+        cols: u32,
+    }
 }
 
 fn launch(shader: Shader, x: &Tensor, dy: Option<&Tensor>) -> Result<Tensor> {
@@ -24,25 +24,16 @@ fn launch(shader: Shader, x: &Tensor, dy: Option<&Tensor>) -> Result<Tensor> {
     if x.shape().rank() == 0 {
         return Err(Error::Shape { op, expected: "rank >= 1".into(), got: x.dims().to_vec() });
     }
-    let mut reads = vec![x.buffer()];
     if let Some(dy) = dy {
         dy.expect_dtype(op, DType::F32)?;
         dy.expect_shape(op, x.dims())?;
-        reads.push(dy.buffer());
     }
     let (rows, cols) = x.shape().rows_cols();
     let out = Tensor::empty(x.ctx(), x.shape().clone(), DType::F32)?;
-    let push =
-        Push { x: x.addr(), dy: dy.map_or(0, |t| t.addr()), y: out.addr(), rows: rows as u32, cols: cols as u32 };
-    x.ctx().dispatch(&Kernel {
-        shader,
-        spec: &[wg_for(cols)],
-        push: super::push_bytes(&push),
-        groups: if x.numel() == 0 { [0, 1, 1] } else { grid_1d(rows as u64, 1) },
-        reads: &reads,
-        writes: &[out.buffer()],
-        flops: 5 * x.numel() as u64,
-    })?;
+    let mut g = Args::new();
+    let push = Push { x: g.read(x), dy: g.read_opt(dy), y: g.write(&out), rows: rows as u32, cols: cols as u32 };
+    let groups = if x.numel() == 0 { [0, 1, 1] } else { grid_1d(rows as u64, 1) };
+    x.ctx().launch(shader, &push, g.spec(&[wg_for(cols)]).flops(5 * x.numel() as u64), groups)?;
     Ok(out)
 }
 

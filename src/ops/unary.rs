@@ -1,7 +1,7 @@
 //! `glsl/unary.comp`: elementwise activations, forward and backward.
 
 use crate::autodiff::{record, Backward};
-use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::tensor::{DType, Tensor};
 use crate::Result;
 
@@ -35,17 +35,17 @@ impl Unary {
     }
 }
 
-/// Mirrors `Push` in glsl/unary.comp.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    x: u64,
-    dy: u64,
-    y: u64,
-    n: u32,
-    op: u32,
-    a: f32,
-    b: f32,
+push_block! {
+    /// Mirrors `Push` in glsl/unary.comp.
+    struct Push {
+        x: u64,
+        dy: u64,
+        y: u64,
+        n: u32,
+        op: u32,
+        a: f32,
+        b: f32,
+    }
 }
 
 const WG: u32 = 256;
@@ -55,21 +55,12 @@ fn launch(shader: Shader, f: Unary, x: &Tensor, dy: Option<&Tensor>) -> Result<T
     let out = Tensor::empty(x.ctx(), x.shape().clone(), DType::F32)?;
     let (op, a, b) = f.code();
     let n = x.numel() as u32;
-    let push = Push { x: x.addr(), dy: dy.map_or(0, |t| t.addr()), y: out.addr(), n, op, a, b };
-    let mut reads = vec![x.buffer()];
     if let Some(dy) = dy {
         dy.expect_shape(shader.name(), x.dims())?;
-        reads.push(dy.buffer());
     }
-    x.ctx().dispatch(&Kernel {
-        shader,
-        spec: &[WG],
-        push: super::push_bytes(&push),
-        groups: grid_1d(n as u64, WG),
-        reads: &reads,
-        writes: &[out.buffer()],
-        flops: 0,
-    })?;
+    let mut g = Args::new();
+    let push = Push { x: g.read(x), dy: g.read_opt(dy), y: g.write(&out), n, op, a, b };
+    x.ctx().launch(shader, &push, g.spec(&[WG]), grid_1d(n as u64, WG))?;
     Ok(out)
 }
 
