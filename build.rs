@@ -226,6 +226,27 @@ fn push_block(words: &[u32]) -> Result<Option<Vec<Member>>, String> {
         .map(Some)
 }
 
+/// `pub mod codes` with a `u32` constant for every `#define NAME VALUEu` of the shared code table.
+fn codes(path: &Path) -> String {
+    let src = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut out = String::from(
+        "\n/// Operation codes shared with the shaders, read by build.rs from glsl/include/codes.glsl.\npub mod codes {\n",
+    );
+    for (i, line) in src.lines().enumerate() {
+        let Some(rest) = line.trim().strip_prefix("#define ") else { continue };
+        let mut parts = rest.split_whitespace();
+        let (Some(name), value) = (parts.next(), parts.next()) else { continue };
+        let Some(value) = value else { continue }; // include guard
+        let v: u32 = value
+            .strip_suffix('u')
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("{}:{}: `{value}` is not an unsigned literal like 3u", path.display(), i + 1));
+        writeln!(out, "    pub const {name}: u32 = {v};").unwrap();
+    }
+    out.push_str("}\n");
+    out
+}
+
 fn main() {
     let root = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap());
     let out_dir = PathBuf::from(std::env::var("OUT_DIR").unwrap());
@@ -309,5 +330,6 @@ fn main() {
         writeln!(code, "            Shader::{} => &[{}],", camel(&v.name), list.join(", ")).unwrap();
     }
     code.push_str("        }\n    }\n}\n");
+    code.push_str(&codes(&root.join("glsl/include/codes.glsl")));
     std::fs::write(out_dir.join("shaders.rs"), code).unwrap();
 }

@@ -9,6 +9,7 @@
 // kept dims (kshape/kstr) and k walks the reduced dims (rshape/rstr), strides into x.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
+#include "codes.glsl"
 
 layout(constant_id = 0) const uint WG = 256;
 layout(local_size_x_id = 0) in;
@@ -42,11 +43,11 @@ void main() {
     float x = p.a.v[ai];
     float r;
     switch (p.op) {
-        case 0u: r = x + p.b.v[bi]; break;
-        case 1u: r = x - p.b.v[bi]; break;
-        case 2u: r = x * p.b.v[bi]; break;
-        case 3u: r = x / p.b.v[bi]; break;
-        case 4u: r = x + p.s; break;
+        case BIN_ADD: r = x + p.b.v[bi]; break;
+        case BIN_SUB: r = x - p.b.v[bi]; break;
+        case BIN_MUL: r = x * p.b.v[bi]; break;
+        case BIN_DIV: r = x / p.b.v[bi]; break;
+        case BIN_ADD_SCALAR: r = x + p.s; break;
         default: r = x * p.s; break;
     }
     p.y.v[i] = r;

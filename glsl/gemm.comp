@@ -25,6 +25,7 @@
 #extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_EXT_control_flow_attributes : require
 #include "common.glsl"
+#include "act.glsl"
 
 layout(constant_id = 0) const uint WG = 64;
 layout(constant_id = 1) const uint BM = 32;
@@ -68,28 +69,9 @@ layout(push_constant, scalar) uniform Push {
     uint flags;
     uint batch;
     uint sa, sb, sc; // batch strides in elements
-    uint act;        // 0 none, 1 relu, 2 gelu (erf), 3 silu
+    uint act;        // ACT_* code (include/codes.glsl): identity, relu, gelu (erf), silu
     float alpha;
 } p;
-
-float erf_approx(float x) {
-    // Same rational fit as glsl/unary.comp (Numerical Recipes erfc, ~1.2e-7 relative).
-    float z = abs(x);
-    float t = 1.0 / (1.0 + 0.5 * z);
-    float r = t * exp(-z * z - 1.26551223 + t * (1.00002368 + t * (0.37409196 + t * (0.09678418 +
-              t * (-0.18628806 + t * (0.27886807 + t * (-1.13520398 + t * (1.48851587 +
-              t * (-0.82215223 + t * 0.17087277)))))))));
-    return x >= 0.0 ? 1.0 - r : r - 1.0;
-}
-
-float activate(float x) {
-    switch (p.act) {
-        case 1: return max(x, 0.0);
-        case 2: return 0.5 * x * (1.0 + erf_approx(x * 0.70710678118654752));
-        case 3: return x / (1.0 + exp(-x));
-        default: return x;
-    }
-}
 
 // The output column of a lane's j-th accumulator.
 uint col_of(uint j, uint cbase, uint lane, bool pair) {
@@ -262,7 +244,7 @@ void main() {
         [[unroll]] for (uint i = 0; i < TM; i++) {
             uint r = row0 + i;
             if (r >= M) break;
-            C.v[r * N + c] = activate(p.alpha * acc[i * TN + j] + bj);
+            C.v[r * N + c] = act_fwd(p.act, p.alpha * acc[i * TN + j] + bj, 1.0, 0.0);
         }
     }
 }

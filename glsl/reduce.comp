@@ -18,6 +18,7 @@
 //   op 2 (mse): d = 2·(a - b)·scale·gy[0]; out = d and, when out2 is set, out2 = -d.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
+#include "codes.glsl"
 
 layout(constant_id = 0) const uint WG = 256;
 layout(local_size_x_id = 0) in;
@@ -56,7 +57,7 @@ void main() {
     uint hi = min(lo + p.n2, p.n1);
     uint base = row * p.n1;
     F32Buf x = F32Buf(p.a);
-    if (p.op == 1) {
+    if (p.op == SEG_MAX) {
         float v = -1.0 / 0.0;
         uint vi = 0xffffffffu;
         bool chained = p.c != 0;
@@ -86,7 +87,7 @@ void main() {
         }
     } else {
         float acc = 0.0;
-        if (p.op == 2) {
+        if (p.op == SEG_SQDIFF) {
             F32Buf x2 = F32Buf(p.b);
             for (uint j = lo + t; j < hi; j += WG) {
                 float dd = x.v[base + j] - x2.v[base + j];
@@ -117,7 +118,7 @@ void main() {
     F32Buf b = F32Buf(p.b);
     float acc = 0.0;
     uint i = (bt * rows + r0) * cols + col;
-    if (p.op == 1) {
+    if (p.op == COLS_SUM_PRODUCT) {
         for (uint r = r0; r < r1; r++, i += cols) acc += a.v[i] * b.v[i];
     } else {
         for (uint r = r0; r < r1; r++, i += cols) acc += a.v[i];
@@ -133,9 +134,9 @@ void main() {
     uint col = i % p.n1;
     F32Buf gy = F32Buf(p.a);
     F32Buf o = F32Buf(p.e);
-    if (p.op == 0) {
+    if (p.op == RBWD_BROADCAST) {
         o.v[i] = gy.v[r] * p.scale;
-    } else if (p.op == 1) {
+    } else if (p.op == RBWD_ARGMAX) {
         o.v[i] = col == U32Buf(p.b).v[r] ? gy.v[r] : 0.0;
     } else {
         float dd = 2.0 * (F32Buf(p.c).v[i] - F32Buf(p.d).v[i]) * p.scale * gy.v[0];

@@ -12,6 +12,7 @@
 // the loops have constant trip counts (≤ 3·C·H + 2·H² + K·H iterations: under lavapipe's 65535).
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
+#include "codes.glsl"
 
 layout(constant_id = 0) const uint WG = 64;
 layout(constant_id = 1) const uint C = 8;
@@ -108,9 +109,9 @@ void main() {
     for (uint o = 0; o < K; ++o) {
         float s = p.params.v[OFF_B3 + o];
         for (uint k = 0; k < H; ++k) s += p.params.v[OFF_W3 + o * H + k] * max(h0[k], 0.0);
-        if (p.transform == 1) {
+        if (p.transform == HEAD_RGB) {
             s = sigmoid(s) * 1.002 - 0.001;
-        } else if (p.transform == 2) {
+        } else if (p.transform == HEAD_MATERIAL) {
             s = sigmoid(s);
             if (o == 1) s = s * (1.0 - 0.0016) + 0.0016;
         }

@@ -15,7 +15,15 @@ pub trait Backward: Send + Sync {
     /// Given d(loss)/d(output), returns d(loss)/d(input) for each recorded input, in order.
     /// `needs[i]` is false for inputs outside the tape; those entries may be `None`.
     fn backward(&self, gy: &Tensor, needs: &[bool]) -> Result<Vec<Option<Tensor>>>;
-    fn name(&self) -> &'static str;
+    /// The op's name in error messages (default: the rule's type name).
+    fn name(&self) -> &'static str {
+        std::any::type_name::<Self>()
+    }
+}
+
+/// `Some(f()?)` when the input's gradient is needed, else `None` (skipping the work).
+pub fn grad_if(need: bool, f: impl FnOnce() -> Result<Tensor>) -> Result<Option<Tensor>> {
+    need.then(f).transpose()
 }
 
 /// The gradient of an op whose output changes like its one input (dy/dx = 1): gy passes
@@ -111,7 +119,12 @@ impl Tape {
                 let Some(gy) = grads.get(&e.out).cloned() else { continue };
                 let needs: Vec<bool> = e.inputs.iter().map(|i| i.is_some()).collect();
                 let gx = e.op.backward(&gy, &needs)?;
-                debug_assert_eq!(gx.len(), e.inputs.len(), "{}: wrong number of input gradients", e.op.name());
+                if gx.len() != e.inputs.len() {
+                    return Err(crate::Error::invalid(
+                        "Tape::backward",
+                        format!("{} returned {} gradients for {} inputs", e.op.name(), gx.len(), e.inputs.len()),
+                    ));
+                }
                 for (id, g) in e.inputs.iter().zip(gx) {
                     let (Some(id), Some(g)) = (id, g) else { continue };
                     match grads.remove(id) {

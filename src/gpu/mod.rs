@@ -24,7 +24,7 @@ pub(crate) use record::Kernel;
 mod shaders {
     include!(concat!(env!("OUT_DIR"), "/shaders.rs"));
 }
-pub use shaders::Shader;
+pub use shaders::{codes, Shader};
 
 use ash::vk;
 

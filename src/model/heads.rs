@@ -6,7 +6,7 @@
 //! * `net_material`: sigmoid → (metallic, roughness·(1 − 0.0016) + 0.0016).
 
 use super::Weights;
-use crate::gpu::{grid_1d, push_block, Args, Shader};
+use crate::gpu::{codes, grid_1d, push_block, Args, Shader};
 use crate::ops::layout::{concat, reshape};
 use crate::tensor::{DType, Tensor};
 use crate::{Error, Result};
@@ -41,9 +41,9 @@ impl Head {
     }
     fn transform(self) -> u32 {
         match self {
-            Head::Sdf => 0,
-            Head::Rgb => 1,
-            Head::Material => 2,
+            Head::Sdf => codes::HEAD_RAW,
+            Head::Rgb => codes::HEAD_RGB,
+            Head::Material => codes::HEAD_MATERIAL,
         }
     }
 }

@@ -1,6 +1,6 @@
 //! `glsl/axpy.comp`: out = a·x + b·y, elementwise over equal shapes.
 
-use crate::autodiff::{record, Backward};
+use crate::autodiff::{grad_if, record, Backward};
 use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::tensor::{DType, Tensor};
 use crate::Result;
@@ -32,9 +32,7 @@ struct AxpbyBwd {
 
 impl Backward for AxpbyBwd {
     fn backward(&self, gy: &Tensor, needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
-        let gx = if needs[0] { Some(scale(gy, self.a)?) } else { None };
-        let gyy = if needs[1] { Some(scale(gy, self.b)?) } else { None };
-        Ok(vec![gx, gyy])
+        Ok(vec![grad_if(needs[0], || scale(gy, self.a))?, grad_if(needs[1], || scale(gy, self.b))?])
     }
     fn name(&self) -> &'static str {
         "axpby"

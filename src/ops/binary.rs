@@ -4,11 +4,11 @@
 
 use super::strided::{check_rank, check_u32, coalesce, contiguous, pack, MAX_RANK};
 use crate::autodiff::{record, Backward, PassThrough};
-use crate::gpu::{grid_1d, push_block, Args, Shader};
+use crate::gpu::{codes, grid_1d, push_block, Args, Shader};
 use crate::tensor::{DType, Shape, Tensor};
 use crate::{Error, Result};
 
-/// Which operation; the values mirror `op` in glsl/binary.comp.
+/// Which operation (`op` in glsl/binary.comp: BIN_* of include/codes.glsl).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum BinaryOp {
     Add,
@@ -20,10 +20,10 @@ pub enum BinaryOp {
 impl BinaryOp {
     fn code(self) -> u32 {
         match self {
-            BinaryOp::Add => 0,
-            BinaryOp::Sub => 1,
-            BinaryOp::Mul => 2,
-            BinaryOp::Div => 3,
+            BinaryOp::Add => codes::BIN_ADD,
+            BinaryOp::Sub => codes::BIN_SUB,
+            BinaryOp::Mul => codes::BIN_MUL,
+            BinaryOp::Div => codes::BIN_DIV,
         }
     }
     fn name(self) -> &'static str {
@@ -35,9 +35,6 @@ impl BinaryOp {
         }
     }
 }
-
-const OP_ADD_SCALAR: u32 = 4;
-const OP_MUL_SCALAR: u32 = 5;
 
 push_block! {
     /// Mirrors `Push` of `PASS_BINARY` in glsl/binary.comp.
@@ -215,13 +212,13 @@ fn scalar_op(op: &'static str, code: u32, x: &Tensor, s: f32) -> Result<Tensor> 
 
 /// x + s.
 pub fn add_scalar(x: &Tensor, s: f32) -> Result<Tensor> {
-    let y = scalar_op("add_scalar", OP_ADD_SCALAR, x, s)?;
+    let y = scalar_op("add_scalar", codes::BIN_ADD_SCALAR, x, s)?;
     Ok(record(&[x], y, || Box::new(PassThrough("add_scalar"))))
 }
 
 /// x · s.
 pub fn mul_scalar(x: &Tensor, s: f32) -> Result<Tensor> {
-    let y = scalar_op("mul_scalar", OP_MUL_SCALAR, x, s)?;
+    let y = scalar_op("mul_scalar", codes::BIN_MUL_SCALAR, x, s)?;
     Ok(record(&[x], y, || Box::new(MulScalarBwd { s })))
 }
 

@@ -15,8 +15,8 @@
 //! tracked: the pre-activation comes from the kernel, the activation from `ops::unary`.
 
 use super::unary::{unary, Unary};
-use crate::autodiff::{record, Backward};
-use crate::gpu::{grid_1d, push_block, Args, Shader};
+use crate::autodiff::{grad_if, record, Backward};
+use crate::gpu::{codes, grid_1d, push_block, Args, Shader};
 use crate::tensor::{DType, Shape, Tensor};
 use crate::{Error, Result};
 
@@ -32,13 +32,13 @@ pub enum Act {
 }
 
 impl Act {
-    /// Mirrors `act` in glsl/gemm.comp.
+    /// `act` in glsl/gemm.comp (include/codes.glsl).
     fn code(self) -> u32 {
         match self {
-            Act::None => 0,
-            Act::Relu => 1,
-            Act::Gelu => 2,
-            Act::Silu => 3,
+            Act::None => codes::ACT_IDENTITY,
+            Act::Relu => codes::ACT_RELU,
+            Act::Gelu => codes::ACT_GELU,
+            Act::Silu => codes::ACT_SILU,
         }
     }
     fn unary(self) -> Option<Unary> {
@@ -445,7 +445,7 @@ impl Backward for GemmBwd {
         };
         let mut out = vec![da, db];
         if self.has_bias {
-            out.push(if needs[2] { Some(col_sums(g, batch * m, n, &[n])?) } else { None });
+            out.push(grad_if(needs[2], || col_sums(g, batch * m, n, &[n]))?);
         }
         Ok(out)
     }

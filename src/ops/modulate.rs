@@ -2,7 +2,7 @@
 //! scale, shift [B, C] broadcast over N. dscale and dshift are deterministic column sums over N
 //! (`reduce_cols` in glsl/reduce.comp).
 
-use crate::autodiff::{record, Backward};
+use crate::autodiff::{grad_if, record, Backward};
 use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::ops::reduce::{check_u32, sum_cols};
 use crate::tensor::{DType, Shape, Tensor};
@@ -103,7 +103,7 @@ struct ModulateBwd {
 impl Backward for ModulateBwd {
     fn backward(&self, gy: &Tensor, needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
         let dims = self.x.shape().dims3(OP)?;
-        let dx = if needs[0] { Some(launch(Shader::ModulateBwd, gy, &self.scale, None)?) } else { None };
+        let dx = grad_if(needs[0], || launch(Shader::ModulateBwd, gy, &self.scale, None))?;
         let (ds, dsh) = param_grads(&self.x, gy, dims, needs[1], needs[2])?;
         Ok(vec![dx, ds, dsh])
     }

@@ -6,7 +6,7 @@
 //! per row is left. No atomics, so results are bit-identical from run to run.
 
 use crate::autodiff::{record, Backward};
-use crate::gpu::{grid_1d, push_block, Args, Shader};
+use crate::gpu::{codes, grid_1d, push_block, Args, Shader};
 use crate::tensor::{DType, Shape, Tensor};
 use crate::{Error, Result};
 
@@ -38,9 +38,9 @@ const MAX_GRID: usize = 65535;
 
 #[derive(Clone, Copy, PartialEq)]
 enum SegOp {
-    Sum = 0,
-    Max = 1,
-    SqDiff = 2,
+    Sum = codes::SEG_SUM as isize,
+    Max = codes::SEG_MAX as isize,
+    SqDiff = codes::SEG_SQDIFF as isize,
 }
 
 /// Power-of-two work-group size for reducing `len` elements in one group.
@@ -138,7 +138,7 @@ pub(crate) fn sum_cols(
             n1: r as u32,
             n2: cols as u32,
             n3: chunk as u32,
-            op: mul.is_some() as u32,
+            op: if mul.is_some() { codes::COLS_SUM_PRODUCT } else { codes::COLS_SUM },
             scale: 1.0,
             ..Default::default()
         };
@@ -175,7 +175,7 @@ fn bwd(
         e: g.write(&out),
         f: g.write_opt(out2.as_ref()),
         n0: n as u32,
-        n1: if op == 2 { n.max(1) as u32 } else { cols as u32 },
+        n1: if op == codes::RBWD_SQDIFF { n.max(1) as u32 } else { cols as u32 },
         op,
         scale,
         ..Default::default()
@@ -283,7 +283,7 @@ struct SumBwd {
 impl Backward for SumBwd {
     fn backward(&self, gy: &Tensor, _needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
         let shape = if self.all { Shape::new([self.shape.numel()]) } else { self.shape.clone() };
-        let (dx, _) = bwd(gy.ctx(), 0, gy, None, None, &shape, false, self.scale)?;
+        let (dx, _) = bwd(gy.ctx(), codes::RBWD_BROADCAST, gy, None, None, &shape, false, self.scale)?;
         Ok(vec![Some(dx.with_shape(self.shape.clone()))])
     }
     fn name(&self) -> &'static str {
@@ -299,7 +299,7 @@ struct MaxBwd {
 
 impl Backward for MaxBwd {
     fn backward(&self, gy: &Tensor, _needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
-        let (dx, _) = bwd(gy.ctx(), 1, gy, Some(&self.idx), None, &self.shape, false, 1.0)?;
+        let (dx, _) = bwd(gy.ctx(), codes::RBWD_ARGMAX, gy, Some(&self.idx), None, &self.shape, false, 1.0)?;
         Ok(vec![Some(dx)])
     }
     fn name(&self) -> &'static str {
@@ -316,8 +316,17 @@ struct MseBwd {
 
 impl Backward for MseBwd {
     fn backward(&self, gy: &Tensor, needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
-        let (da, db) = bwd(gy.ctx(), 2, gy, None, Some((&self.a, &self.b)), self.a.shape(), needs[1], self.scale)?;
-        Ok(vec![if needs[0] { Some(da) } else { None }, db])
+        let (da, db) = bwd(
+            gy.ctx(),
+            codes::RBWD_SQDIFF,
+            gy,
+            None,
+            Some((&self.a, &self.b)),
+            self.a.shape(),
+            needs[1],
+            self.scale,
+        )?;
+        Ok(vec![needs[0].then_some(da), db])
     }
     fn name(&self) -> &'static str {
         "mse"

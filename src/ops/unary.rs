@@ -1,11 +1,11 @@
 //! `glsl/unary.comp`: elementwise activations, forward and backward.
 
 use crate::autodiff::{record, Backward};
-use crate::gpu::{grid_1d, push_block, Args, Shader};
+use crate::gpu::{codes, grid_1d, push_block, Args, Shader};
 use crate::tensor::{DType, Tensor};
 use crate::Result;
 
-/// Which function; the values mirror `op` in glsl/unary.comp.
+/// Which function (`op` in glsl/unary.comp: an ACT_* code of include/codes.glsl).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Unary {
     Relu,
@@ -23,14 +23,14 @@ pub enum Unary {
 impl Unary {
     fn code(self) -> (u32, f32, f32) {
         match self {
-            Unary::Relu => (0, 0.0, 0.0),
-            Unary::Gelu => (1, 0.0, 0.0),
-            Unary::Silu => (2, 0.0, 0.0),
-            Unary::Sigmoid => (3, 0.0, 0.0),
-            Unary::Tanh => (4, 0.0, 0.0),
-            Unary::Affine(a, b) => (5, a, b),
-            Unary::Square => (6, 0.0, 0.0),
-            Unary::Sqrt => (7, 0.0, 0.0),
+            Unary::Relu => (codes::ACT_RELU, 0.0, 0.0),
+            Unary::Gelu => (codes::ACT_GELU, 0.0, 0.0),
+            Unary::Silu => (codes::ACT_SILU, 0.0, 0.0),
+            Unary::Sigmoid => (codes::ACT_SIGMOID, 0.0, 0.0),
+            Unary::Tanh => (codes::ACT_TANH, 0.0, 0.0),
+            Unary::Affine(a, b) => (codes::ACT_AFFINE, a, b),
+            Unary::Square => (codes::ACT_SQUARE, 0.0, 0.0),
+            Unary::Sqrt => (codes::ACT_SQRT, 0.0, 0.0),
         }
     }
 }

@@ -1,0 +1,41 @@
+// Operation codes shared by the shaders and the Rust side: build.rs reads every
+// `#define NAME VALUEu` line below into `dimer::gpu::codes::NAME` (u32), so the host and the
+// kernels take their codes from this one table. One value per line, unsigned, nothing else.
+#ifndef DIMER_CODES_GLSL
+#define DIMER_CODES_GLSL
+
+// Elementwise functions (include/act.glsl): unary.comp's `op`, gemm.comp's fused `act`.
+#define ACT_IDENTITY 0u
+#define ACT_RELU 1u
+#define ACT_GELU 2u
+#define ACT_SILU 3u
+#define ACT_SIGMOID 4u
+#define ACT_TANH 5u
+#define ACT_AFFINE 6u
+#define ACT_SQUARE 7u
+#define ACT_SQRT 8u
+
+// binary.comp's `op` (the scalar forms take `s` for the second operand).
+#define BIN_ADD 0u
+#define BIN_SUB 1u
+#define BIN_MUL 2u
+#define BIN_DIV 3u
+#define BIN_ADD_SCALAR 4u
+#define BIN_MUL_SCALAR 5u
+
+// reduce.comp's `op` in the segment pass; the column pass and the backward have their own.
+#define SEG_SUM 0u
+#define SEG_MAX 1u
+#define SEG_SQDIFF 2u
+#define COLS_SUM 0u
+#define COLS_SUM_PRODUCT 1u
+#define RBWD_BROADCAST 0u
+#define RBWD_ARGMAX 1u
+#define RBWD_SQDIFF 2u
+
+// triplane_mlp.comp's output `transform`.
+#define HEAD_RAW 0u
+#define HEAD_RGB 1u
+#define HEAD_MATERIAL 2u
+
+#endif
