@@ -50,7 +50,7 @@ layout(push_constant, scalar) uniform Push {
     uint cap_m;
     uint cap_v;
     uint cap_f;
-    uint pad;       // fc_args: which count
+    uint which;     // fc_args: which count (0 surface cubes, 1 quads, 2 touched vertices)
 } p;
 
 // Small tables as packed nibbles (lavapipe spills dynamically indexed constant arrays to memory
@@ -512,14 +512,14 @@ void main() {
         if (((qm >> a) & 1u) != 0u) quads().v[q++] = (i << 2) | a;
     }
 #elif defined(PASS_ARGS)
-    // Indirect dispatch arguments for a count on the GPU: pad = 0 surface cubes (counts[0]) into
-    // counts[4..6], pad = 1 quads (counts[2]) or pad = 2 touched vertices (counts[3], backward)
-    // into counts[8..10], in grid_1d's layout.
+    // Indirect dispatch arguments for a count on the GPU: which = 0 surface cubes (counts[0])
+    // into counts[4..6], which = 1 quads (counts[2]) or which = 2 touched vertices (counts[3],
+    // backward) into counts[8..10], in grid_1d's layout.
     if (linear_id(WG) != 0u) return;
-    uint v = p.pad == 0u ? surface_cubes() : (p.pad == 1u ? min(p.counts.v[2], 3u * p.cap_m) : p.counts.v[3]);
+    uint v = p.which == 0u ? surface_cubes() : (p.which == 1u ? min(p.counts.v[2], 3u * p.cap_m) : p.counts.v[3]);
     uint groups = (v + WG - 1u) / WG;
     uint gx = min(groups, 65535u), gy = (groups + 65534u) / 65535u;
-    uint at = p.pad == 0u ? 4u : 8u;
+    uint at = p.which == 0u ? 4u : 8u;
     p.counts.v[at] = gx;
     p.counts.v[at + 1u] = gx == 0u ? 0u : gy;
     p.counts.v[at + 2u] = 1u;

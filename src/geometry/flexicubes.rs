@@ -27,7 +27,7 @@
 //! from it by their per-cube bounds (`capacities`), and the final counts are read at the end.
 
 use crate::autodiff::{record, Backward};
-use crate::gpu::{grid_1d, Buffer, Kernel, Shader};
+use crate::gpu::{grid_1d, push_block, Args, Buffer, Shader};
 use crate::mesh::Mesh;
 use crate::tensor::{DType, Tensor};
 use crate::{Context, Error, Result};
@@ -96,42 +96,35 @@ impl Extracted {
     }
 }
 
-/// Mirrors `Push` in glsl/flexicubes.comp.
-#[repr(C)]
-#[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    sdf: u64,
-    tab: u64,
-    occ: u64,
-    smask: u64,
-    cnt: u64,
-    counts: u64,
-    list: u64,
-    cfg: u64,
-    voff: u64,
-    qoff: u64,
-    verts: u64,
-    faces: u64,
-    aux: u64,
-    n: u32,
-    scale: f32,
-    cap_m: u32,
-    cap_v: u32,
-    cap_f: u32,
-    pad: u32,
+push_block! {
+    /// Mirrors `Push` in glsl/flexicubes.comp (checked at launch). Every pass shares the block
+    /// and binds only the buffers it touches; the other addresses stay 0.
+    struct Push {
+        sdf: u64,
+        tab: u64,
+        occ: u64,
+        smask: u64,
+        cnt: u64,
+        counts: u64,
+        list: u64,
+        cfg: u64,
+        voff: u64,
+        qoff: u64,
+        verts: u64,
+        faces: u64,
+        aux: u64,
+        n: u32,
+        scale: f32,
+        cap_m: u32,
+        cap_v: u32,
+        cap_f: u32,
+        which: u32,
+    }
 }
 
-/// Mirrors `Push` in glsl/geo_scan.comp.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct ScanPush {
-    data: u64,
-    sums: u64,
-    total: u64,
-    n: u32,
-    slot: u32,
-    write_total: u32,
-    len_slot: u32,
+push_block! {
+    /// Mirrors `Push` in glsl/geo_scan.comp (checked at launch).
+    struct ScanPush { data: u64, sums: u64, total: u64, n: u32, slot: u32, write_total: u32, len_slot: u32 }
 }
 
 const WG: u32 = 256;
@@ -149,35 +142,22 @@ pub(crate) fn scan(
 ) -> Result<()> {
     let blocks = n.div_ceil(SCAN_BLOCK).max(1);
     let sums = ctx.alloc(blocks * 4, "scan sums")?;
-    let push = ScanPush {
-        data: data.address(),
-        sums: sums.address(),
-        total: total.address(),
+    let sizes = ScanPush {
         n: n as u32,
         slot,
         write_total: (blocks == 1) as u32,
         len_slot: len_slot.map_or(0, |k| k + 1),
+        ..Default::default()
     };
-    ctx.dispatch(&Kernel {
-        shader: Shader::GeoScanBlock,
-        spec: &[WG],
-        push: bytemuck::bytes_of(&push),
-        groups: grid_1d(blocks * WG as u64, WG),
-        reads: &[data, total],
-        writes: &[data, &sums, total],
-        flops: 0,
-    })?;
+    let groups = grid_1d(blocks * WG as u64, WG);
+    let mut a = Args::new();
+    let p = ScanPush { data: a.write(data), sums: a.write(&sums), total: a.write(total), ..sizes };
+    ctx.launch(Shader::GeoScanBlock, &p, a.spec(&[WG]), groups)?;
     if blocks > 1 {
         scan(ctx, &sums, blocks, total, slot, None)?;
-        ctx.dispatch(&Kernel {
-            shader: Shader::GeoScanAdd,
-            spec: &[WG],
-            push: bytemuck::bytes_of(&push),
-            groups: grid_1d(blocks * WG as u64, WG),
-            reads: &[data, &sums, total],
-            writes: &[data],
-            flops: 0,
-        })?;
+        let mut a = Args::new();
+        let p = ScanPush { data: a.write(data), sums: a.read(&sums), total: a.read(total), ..sizes };
+        ctx.launch(Shader::GeoScanAdd, &p, a.spec(&[WG]), groups)?;
     }
     Ok(())
 }
@@ -206,22 +186,13 @@ struct State {
 }
 
 impl State {
-    fn push(&self) -> Push {
-        Push {
-            sdf: self.sdf.addr(),
-            tab: self.tab.addr(),
-            occ: self.occ.address(),
-            smask: self.smask.address(),
-            cnt: self.cnt.address(),
-            counts: self.counts.address(),
-            list: self.list.address(),
-            cfg: self.cfg.address(),
-            voff: self.voff.address(),
-            qoff: self.qoff.address(),
-            n: self.res,
-            scale: self.scale,
-            cap_m: self.cap_m,
-            ..Default::default()
+    /// The backward's passes (the capacities of vertices and faces play no part there).
+    fn passes(&self) -> Passes<'_> {
+        Passes {
+            ctx: &self.ctx,
+            counts: &self.counts,
+            mode: self.method.mode(),
+            sizes: Push { n: self.res, scale: self.scale, cap_m: self.cap_m, ..Default::default() },
         }
     }
 }
@@ -294,35 +265,14 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
     // (fc_args); [7] non-finite SDF values (fc_occ).
     let counts = ctx.alloc(48, "extract counts")?;
     ctx.fill(&counts, 0)?;
-    let base = Push {
-        sdf: sdf.addr(),
-        tab: tab.addr(),
-        occ: occ.address(),
-        smask: smask.address(),
-        cnt: cnt.address(),
-        counts: counts.address(),
-        n: res as u32,
-        scale,
-        ..Default::default()
-    };
-    ctx.dispatch(&Kernel {
-        shader: Shader::FcOcc,
-        spec: &[WG],
-        push: bytemuck::bytes_of(&base),
-        groups: grid_1d(occ_words, WG),
-        reads: &[sdf.buffer()],
-        writes: &[&occ],
-        flops: 0,
-    })?;
-    ctx.dispatch(&Kernel {
-        shader: Shader::FcClassify,
-        spec: &[WG],
-        push: bytemuck::bytes_of(&base),
-        groups: grid_1d(cube_words / 2, WG),
-        reads: &[&occ],
-        writes: &[&smask, &cnt],
-        flops: 0,
-    })?;
+    let sizes = Push { n: res as u32, scale, ..Default::default() };
+    // fc_occ also counts non-finite SDF values into counts[7] (an atomic add).
+    let mut a = Args::new();
+    let p = Push { sdf: a.read(sdf), occ: a.write(&occ), counts: a.write(&counts), ..sizes };
+    ctx.launch(Shader::FcOcc, &p, a.spec(&[WG]), grid_1d(occ_words, WG))?;
+    let mut a = Args::new();
+    let p = Push { occ: a.read(&occ), smask: a.write(&smask), cnt: a.write(&cnt), ..sizes };
+    ctx.launch(Shader::FcClassify, &p, a.spec(&[WG]), grid_1d(cube_words / 2, WG))?;
     scan(&ctx, &cnt, cube_words, &counts, 0, None)?;
 
     // One read-back: the number M of surface cubes sizes every later buffer by its per-cube
@@ -344,55 +294,70 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
     let verts = ctx.alloc(cap_v * 12, "extract vertices")?;
     let faces = ctx.alloc(cap_f * 12, "extract faces")?;
     let quads = if method == Method::Mc { None } else { Some(ctx.alloc(3 * cap_m * 4, "extract quad list")?) };
-    let p = Push {
-        aux: quads.as_ref().map_or(0, |q| q.address()),
-        list: list.address(),
-        cfg: cfg.address(),
-        voff: voff.address(),
-        qoff: qoff.address(),
-        verts: verts.address(),
-        faces: faces.address(),
-        cap_m: cap_m as u32,
-        cap_v: cap_v as u32,
-        cap_f: cap_f as u32,
-        ..base
+    let passes = Passes {
+        ctx: &ctx,
+        counts: &counts,
+        mode: method.mode(),
+        sizes: Push { cap_m: cap_m as u32, cap_v: cap_v as u32, cap_f: cap_f as u32, ..sizes },
     };
-    let pb = bytemuck::bytes_of(&p);
-    let mode = method.mode();
+    let sizes = passes.sizes;
     // The passes over surface cubes (or quads) are sized on the GPU from the counts.
-    write_args(&ctx, &p, &counts, 0)?;
-    ctx.dispatch(&Kernel {
-        shader: Shader::FcCompact,
-        spec: &[WG, 0],
-        push: pb,
-        groups: grid_1d(cube_words, WG),
-        reads: &[&smask, &cnt],
-        writes: &[&list],
-        flops: 0,
-    })?;
-    indirect(&ctx, Shader::FcCount, mode, pb, &counts, CUBE_ARGS, &[&occ, tab.buffer(), &list], &[&cfg, &voff, &qoff])?;
+    let cube_args = passes.write_args(Count::SurfaceCubes)?;
+    let mut a = Args::new();
+    let p = Push { smask: a.read(&smask), cnt: a.read(&cnt), list: a.write(&list), ..sizes };
+    ctx.launch(Shader::FcCompact, &p, a.spec(&[WG, 0]), grid_1d(cube_words, WG))?;
+    let mut a = Args::new();
+    let p = Push {
+        counts: a.read(&counts),
+        occ: a.read(&occ),
+        tab: a.read(&tab),
+        list: a.read(&list),
+        cfg: a.write(&cfg),
+        voff: a.write(&voff),
+        qoff: a.write(&qoff),
+        ..sizes
+    };
+    passes.indirect(Shader::FcCount, &p, a, cube_args)?;
     // Only the M surface cubes take part (M stays on the GPU in counts[0]).
     scan(&ctx, &voff, cap_m, &counts, 1, Some(0))?;
     scan(&ctx, &qoff, cap_m, &counts, 2, Some(0))?;
-    indirect(
-        &ctx,
-        Shader::FcVertices,
-        mode,
-        pb,
-        &counts,
-        CUBE_ARGS,
-        &[sdf.buffer(), &occ, tab.buffer(), &list, &cfg, &voff],
-        &[&verts],
-    )?;
-    let face_args = if let Some(q) = &quads {
-        indirect(&ctx, Shader::FcQuads, mode, pb, &counts, CUBE_ARGS, &[&cfg, &qoff], &[q])?;
-        write_args(&ctx, &p, &counts, 1)?
-    } else {
-        CUBE_ARGS
+    let mut a = Args::new();
+    let p = Push {
+        counts: a.read(&counts),
+        sdf: a.read(sdf),
+        tab: a.read(&tab),
+        list: a.read(&list),
+        cfg: a.read(&cfg),
+        voff: a.read(&voff),
+        verts: a.write(&verts),
+        ..sizes
     };
-    let mut face_reads: Vec<&Buffer> = vec![&occ, &smask, &cnt, tab.buffer(), &list, &cfg, &voff, &qoff, &verts];
-    face_reads.extend(quads.as_ref());
-    indirect(&ctx, Shader::FcFaces, mode, pb, &counts, face_args, &face_reads, &[&faces, &verts])?;
+    passes.indirect(Shader::FcVertices, &p, a, cube_args)?;
+    let face_args = if let Some(q) = &quads {
+        let mut a = Args::new();
+        let p = Push { counts: a.read(&counts), cfg: a.read(&cfg), qoff: a.read(&qoff), aux: a.write(q), ..sizes };
+        passes.indirect(Shader::FcQuads, &p, a, cube_args)?;
+        passes.write_args(Count::Quads)?
+    } else {
+        cube_args
+    };
+    // DMC faces read the quad list; the training split also writes the quad centres to `verts`.
+    let mut a = Args::new();
+    let p = Push {
+        counts: a.read(&counts),
+        smask: a.read(&smask),
+        cnt: a.read(&cnt),
+        tab: a.read(&tab),
+        list: a.read(&list),
+        cfg: a.read(&cfg),
+        voff: a.read(&voff),
+        qoff: a.read(&qoff),
+        aux: a.read_opt(quads.as_ref()),
+        verts: a.write(&verts),
+        faces: a.write(&faces),
+        ..sizes
+    };
+    passes.indirect(Shader::FcFaces, &p, a, face_args)?;
     let mut c = [0u32; 3];
     ctx.download(&counts, bytemuck::cast_slice_mut(&mut c))?;
     let (m, nv, nq) = (c[0] as u64, c[1] as u64, c[2] as u64);
@@ -441,41 +406,47 @@ pub fn extract(sdf: &Tensor, res: usize, scale: f32, method: Method) -> Result<E
 const CUBE_ARGS: u64 = 16;
 const QUAD_ARGS: u64 = 32;
 
-/// `fc_args`: dispatch arguments in `counts` for count `which` (0 surface cubes → CUBE_ARGS,
-/// 1 quads or 2 touched vertices → QUAD_ARGS). Returns the arguments' offset.
-fn write_args(ctx: &Context, p: &Push, counts: &Buffer, which: u32) -> Result<u64> {
-    let pa = Push { pad: which, ..*p };
-    ctx.dispatch(&Kernel {
-        shader: Shader::FcArgs,
-        spec: &[WG, 0],
-        push: bytemuck::bytes_of(&pa),
-        groups: [1, 1, 1],
-        reads: &[counts],
-        writes: &[counts],
-        flops: 0,
-    })?;
-    Ok(if which == 0 { CUBE_ARGS } else { QUAD_ARGS })
+/// The count that `fc_args` turns into dispatch arguments (`which` in glsl/flexicubes.comp).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Count {
+    /// counts[0], into CUBE_ARGS.
+    SurfaceCubes = 0,
+    /// counts[2] (DMC quads), into QUAD_ARGS.
+    Quads = 1,
+    /// counts[3] (backward), into QUAD_ARGS.
+    TouchedVertices = 2,
 }
 
-/// A pass of glsl/flexicubes.comp sized by the arguments at byte `args` of `counts` (tracked as
-/// a read by `dispatch_indirect`, which covers the kernels' own reads of the counts).
-#[allow(clippy::too_many_arguments)]
-fn indirect(
-    ctx: &Context,
-    shader: Shader,
+/// The passes of one extraction or its backward: what every pass shares.
+struct Passes<'a> {
+    ctx: &'a Context,
+    /// The global counters, and the indirect dispatch arguments at CUBE_ARGS and QUAD_ARGS.
+    counts: &'a Buffer,
+    /// `Method::mode`, specialisation constant 1 of the mode-dependent passes.
     mode: u32,
-    push: &[u8],
-    counts: &Buffer,
-    args: u64,
-    reads: &[&Buffer],
-    writes: &[&Buffer],
-) -> Result<()> {
-    ctx.dispatch_indirect(
-        &Kernel { shader, spec: &[WG, mode], push, groups: [0; 3], reads, writes, flops: 0 },
-        counts,
-        args,
-    )?;
-    Ok(())
+    /// The push block's sizes (n, scale, capacities), without addresses.
+    sizes: Push,
+}
+
+impl Passes<'_> {
+    /// A mode-specialised pass over `groups` work groups.
+    fn launch(&self, shader: Shader, push: &Push, args: Args<'_>, groups: [u32; 3]) -> Result<()> {
+        Ok(self.ctx.launch(shader, push, args.spec(&[WG, self.mode]), groups)?)
+    }
+
+    /// A mode-specialised pass sized by the arguments at byte `at` of `counts` (tracked as a
+    /// read by `launch_indirect`).
+    fn indirect(&self, shader: Shader, push: &Push, args: Args<'_>, at: u64) -> Result<()> {
+        Ok(self.ctx.launch_indirect(shader, push, args.spec(&[WG, self.mode]), self.counts, at)?)
+    }
+
+    /// `fc_args`: dispatch arguments in `counts` for count `which`. Returns their offset.
+    fn write_args(&self, which: Count) -> Result<u64> {
+        let mut a = Args::new();
+        let p = Push { counts: a.write(self.counts), which: which as u32, ..self.sizes };
+        self.ctx.launch(Shader::FcArgs, &p, a.spec(&[WG, 0]), [1, 1, 1])?;
+        Ok(if which == Count::SurfaceCubes { CUBE_ARGS } else { QUAD_ARGS })
+    }
 }
 
 fn extract_bwd(st: &State, gy: &Tensor) -> Result<Tensor> {
@@ -484,68 +455,62 @@ fn extract_bwd(st: &State, gy: &Tensor) -> Result<Tensor> {
     let (tv, _) = totals(st.method, st.nv as u64, st.nq as u64);
     gy.expect_shape(OP, &[tv as usize, 3])?;
     let ctx = &st.ctx;
+    let passes = st.passes();
+    let sizes = passes.sizes;
     let r = st.res as u64 + 1;
     let out = Tensor::empty(ctx, st.sdf.shape().clone(), DType::F32)?;
-    let sg = grid_1d(st.m as u64, WG);
     let geff = if st.method == Method::DmcTraining {
+        // Each dual vertex gathers a quarter of the gradient of every quad centre around it.
         let geff = Tensor::empty(ctx, [st.nv as usize, 3], DType::F32)?;
-        let p = Push { verts: gy.addr(), aux: geff.addr(), ..st.push() };
-        ctx.dispatch(&Kernel {
-            shader: Shader::FcBwdCentre,
-            spec: &[WG, st.method.mode()],
-            push: bytemuck::bytes_of(&p),
-            groups: sg,
-            reads: &[
-                &st.occ,
-                &st.smask,
-                &st.cnt,
-                st.tab.buffer(),
-                &st.counts,
-                &st.list,
-                &st.cfg,
-                &st.voff,
-                &st.qoff,
-                gy.buffer(),
-            ],
-            writes: &[geff.buffer()],
-            flops: 0,
-        })?;
+        let mut a = Args::new();
+        let p = Push {
+            counts: a.read(&st.counts),
+            tab: a.read(&st.tab),
+            smask: a.read(&st.smask),
+            cnt: a.read(&st.cnt),
+            list: a.read(&st.list),
+            cfg: a.read(&st.cfg),
+            voff: a.read(&st.voff),
+            qoff: a.read(&st.qoff),
+            verts: a.read(gy),
+            aux: a.write(&geff),
+            ..sizes
+        };
+        passes.launch(Shader::FcBwdCentre, &p, a, grid_1d(st.m as u64, WG))?;
         geff
     } else {
         gy.clone()
     };
     // The grid vertices that end a surface edge (at most 8 per surface cube) are listed on the
-    // GPU; only they get a gradient, the rest of `out` is zero-filled.
+    // GPU; only they get a gradient, the rest of `out` is zero-filled. The list and its per-word
+    // counts live in `scratch`, bound in the `faces` slot (unused by the backward).
     let occ_words = r * r * even_words(r);
     let cap_t = (8 * st.m as u64).min(r * r * r);
     let scratch = ctx.alloc((occ_words + cap_t + 1) * 4, "extract_bwd touched vertices")?;
-    let p = Push { verts: geff.addr(), aux: out.addr(), faces: scratch.address(), ..st.push() };
-    let pb = bytemuck::bytes_of(&p);
-    let mode = st.method.mode();
-    ctx.dispatch(&Kernel {
-        shader: Shader::FcBwdMark,
-        spec: &[WG, mode],
-        push: pb,
-        groups: grid_1d(occ_words, WG),
-        reads: &[&st.occ],
-        writes: &[&scratch],
-        flops: 0,
-    })?;
+    let mut a = Args::new();
+    let p = Push { occ: a.read(&st.occ), faces: a.write(&scratch), ..sizes };
+    passes.launch(Shader::FcBwdMark, &p, a, grid_1d(occ_words, WG))?;
     scan(ctx, &scratch, occ_words, &st.counts, 3, None)?;
-    ctx.dispatch(&Kernel {
-        shader: Shader::FcBwdList,
-        spec: &[WG, mode],
-        push: pb,
-        groups: grid_1d(occ_words, WG),
-        reads: &[&st.occ, &scratch],
-        writes: &[&scratch],
-        flops: 0,
-    })?;
-    let args = write_args(ctx, &p, &st.counts, 2)?;
+    let mut a = Args::new();
+    let p = Push { occ: a.read(&st.occ), faces: a.write(&scratch), ..sizes };
+    passes.launch(Shader::FcBwdList, &p, a, grid_1d(occ_words, WG))?;
+    let at = passes.write_args(Count::TouchedVertices)?;
     ctx.fill(out.buffer(), 0)?;
-    let reads =
-        [st.sdf.buffer(), &st.occ, &st.smask, &st.cnt, st.tab.buffer(), &st.cfg, &st.voff, geff.buffer(), &scratch];
-    indirect(ctx, Shader::FcBwdSdf, mode, pb, &st.counts, args, &reads, &[out.buffer()])?;
+    let mut a = Args::new();
+    let p = Push {
+        counts: a.read(&st.counts),
+        sdf: a.read(&st.sdf),
+        tab: a.read(&st.tab),
+        smask: a.read(&st.smask),
+        cnt: a.read(&st.cnt),
+        cfg: a.read(&st.cfg),
+        voff: a.read(&st.voff),
+        verts: a.read(&geff),
+        faces: a.read(&scratch),
+        aux: a.write(&out),
+        ..sizes
+    };
+    passes.indirect(Shader::FcBwdSdf, &p, a, at)?;
     Ok(out)
 }
 
