@@ -27,7 +27,6 @@ layout(push_constant, scalar) uniform Push {
     uint seed;
     uint mode;
     float factor;
-    uint pad;
 } p;
 
 shared float sh[WG];

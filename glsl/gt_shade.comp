@@ -25,8 +25,8 @@ layout(push_constant, scalar) uniform Push {
     F32Buf mats;    // [M, 8]: base rgba (linear), texel offset, width, height, has texture (uint bits)
     U32Buf texels;  // packed RGBA8, sRGB-encoded
     F32Buf cam;     // w2c rows (12), camera position (3), focal, sRGB->linear table (256), c2w rotation rows (9)
-    F32Buf out_;    // [R*R, 16]
-    uint R;
+    F32Buf out_;    // [res*res, 16]
+    uint res;       // output side (the raster is res·ss)
     uint ss;
     uint flags;
     float ambient;
@@ -55,9 +55,9 @@ vec3 sample_tex(uint off, int w, int h, vec2 uv) {
 
 void main() {
     uint i = linear_id(WG);
-    if (i >= p.R * p.R) return;
-    uint px = i % p.R, py = i / p.R;
-    uint S = p.R * p.ss;
+    if (i >= p.res * p.res) return;
+    uint px = i % p.res, py = i / p.res;
+    uint S = p.res * p.ss;
     float focal = p.cam.v[15];
     vec3 c2w0 = vec3(p.cam.v[272], p.cam.v[273], p.cam.v[274]);
     vec3 c2w1 = vec3(p.cam.v[275], p.cam.v[276], p.cam.v[277]);

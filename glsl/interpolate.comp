@@ -14,7 +14,7 @@ layout(push_constant, scalar) uniform Push {
     Vec4Buf bary;   // [P] (u, v, z, dist)
     F32Buf out_;    // [P, C]
     uint npix;
-    uint C;
+    uint channels;  // C
 } p;
 
 void main() {
@@ -22,14 +22,14 @@ void main() {
     if (i >= p.npix) return;
     uint id = p.ids.v[i];
     if (id == 0u) {
-        for (uint c = 0u; c < p.C; ++c) p.out_.v[i * p.C + c] = 0.0;
+        for (uint c = 0u; c < p.channels; ++c) p.out_.v[i * p.channels + c] = 0.0;
         return;
     }
     uint t = id - 1u;
     vec4 b = p.bary.v[i];
     float w = 1.0 - b.x - b.y;
     uint v0 = p.tris.v[3 * t], v1 = p.tris.v[3 * t + 1], v2 = p.tris.v[3 * t + 2];
-    for (uint c = 0u; c < p.C; ++c) {
-        p.out_.v[i * p.C + c] = b.x * p.attr.v[v0 * p.C + c] + b.y * p.attr.v[v1 * p.C + c] + w * p.attr.v[v2 * p.C + c];
+    for (uint c = 0u; c < p.channels; ++c) {
+        p.out_.v[i * p.channels + c] = b.x * p.attr.v[v0 * p.channels + c] + b.y * p.attr.v[v1 * p.channels + c] + w * p.attr.v[v2 * p.channels + c];
     }
 }

@@ -33,7 +33,7 @@ layout(push_constant, scalar) uniform Push {
     U32Buf tris;
     Vec4Buf setup;
     uint ntri;
-    uint S;
+    uint res;       // raster side in pixels
     float focal;
     float near;
     float w2c[12];   // rows of [R | t]
@@ -45,7 +45,7 @@ layout(push_constant, scalar) uniform Push {
     U32Buf ids;
     Vec4Buf bary;
     uint ntri;
-    uint S;
+    uint res;       // raster side in pixels
     float focal;
     uint pass;
 } p;
@@ -93,7 +93,7 @@ void main() {
     precise vec3 nc = xcross(a, b);
     precise float det = xdot(a, na);
     // Bounding box in continuous pixel coordinates (pixel i's centre at i).
-    int S = int(p.S);
+    int S = int(p.res);
     ivec4 box = ivec4(1, 1, 0, 0);   // empty
     float za = -a.z, zb = -b.z, zc = -c.z;
     if (za >= p.near && zb >= p.near && zc >= p.near) {
@@ -125,7 +125,7 @@ void main() {
 // The sample test shared by pass 0, pass 1 and resolve: inside and in front of the near plane?
 // Returns t (z-depth) and the normalised barycentrics.
 bool sample_tri(vec3 na, vec3 nb, vec3 nc, float det, uint x, uint y, out float depth, out vec3 lambda) {
-    precise vec3 d = pixel_dir(x, y, p.S, p.focal);
+    precise vec3 d = pixel_dir(x, y, p.res, p.focal);
     precise float wa = xdot(na, d);
     precise float wb = xdot(nb, d);
     precise float wc = xdot(nc, d);
@@ -155,7 +155,7 @@ void main() {
             float z;
             vec3 l;
             if (!sample_tri(na, nb, nc, det, uint(x), uint(y), z, l)) continue;
-            uint pix = uint(y) * p.S + uint(x);
+            uint pix = uint(y) * p.res + uint(x);
             uint bits = floatBitsToUint(z);
             if (p.pass == 0u) {
                 if (bits < p.depth.v[pix]) atomicMin(p.depth.v[pix], bits);   // early out: fewer atomics
@@ -168,17 +168,17 @@ void main() {
 #else
 void main() {
     uint i = linear_id(WG);
-    if (i >= p.S * p.S) return;
+    if (i >= p.res * p.res) return;
     uint t = p.ids.v[i];
     vec4 outv = vec4(0.0);
     uint id = 0u;
     if (t != 0xFFFFFFFFu) {
-        uint x = i % p.S, y = i / p.S;
+        uint x = i % p.res, y = i / p.res;
         float z;
         vec3 l;
         vec4 s0 = p.setup.v[4 * t];
         sample_tri(s0.xyz, p.setup.v[4 * t + 1].xyz, p.setup.v[4 * t + 2].xyz, s0.w, x, y, z, l);
-        vec3 d = pixel_dir(x, y, p.S, p.focal);
+        vec3 d = pixel_dir(x, y, p.res, p.focal);
         outv = vec4(l.x, l.y, z, z * length(d));
         id = t + 1u;
     }

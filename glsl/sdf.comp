@@ -30,7 +30,6 @@ layout(push_constant, scalar) uniform Push {
     uint res;       // SDF_GRID: cubes per side
     float scale;    // SDF_GRID: grid scale
     float beta;     // far-field acceptance: |p - c| > beta * r
-    uint pad;
 } p;
 
 // Traversal stacks live in shared memory, one column per invocation (entry k of invocation l at

@@ -7,7 +7,7 @@
 //! (truncate 3.5), K1 = 0.01, K2 = 0.03, the SSIM map cropped by 5 pixels on every side and
 //! averaged, per channel, then the channel means averaged.
 
-use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::tensor::{DType, Tensor};
 use crate::{Context, Error, Result};
 use std::path::Path;
@@ -138,20 +138,9 @@ pub fn psnr(a: &Image, b: &Image) -> Result<f64> {
     Ok(if mse == 0.0 { f64::INFINITY } else { 10.0 * (1.0 / mse).log10() })
 }
 
-/// Mirrors `Push` in glsl/ssim.comp.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct SsimPush {
-    a: u64,
-    b: u64,
-    tmp: u64,
-    out: u64,
-    w: u32,
-    h: u32,
-    c: u32,
-    c1: f32,
-    c2: f32,
-    g: [f32; 11],
+push_block! {
+    /// Mirrors `Push` in glsl/ssim.comp (checked at launch).
+    struct SsimPush { a: u64, b: u64, tmp: u64, outp: u64, w: u32, h: u32, c: u32, c1: f32, c2: f32, g: [f32; 11] }
 }
 
 const SSIM_R: usize = 5;
@@ -185,36 +174,23 @@ pub fn ssim(ctx: &Context, a: &Image, b: &Image) -> Result<f64> {
     let (wc, hc) = (w - 2 * SSIM_R, h - 2 * SSIM_R);
     let nc = wc * hc * c;
     let out = Tensor::empty(ctx, nc, DType::F32)?;
-    let push = SsimPush {
-        a: ta.addr(),
-        b: tb.addr(),
-        tmp: tmp.addr(),
-        out: out.addr(),
+    let base = SsimPush {
         w: w as u32,
         h: h as u32,
         c: c as u32,
         c1: (0.01f32).powi(2),
         c2: (0.03f32).powi(2),
         g: gaussian_taps(),
+        ..Default::default()
     };
-    ctx.dispatch(&Kernel {
-        shader: Shader::SsimH,
-        spec: &[WG],
-        push: bytemuck::bytes_of(&push),
-        groups: grid_1d(n as u64, WG),
-        reads: &[ta.buffer(), tb.buffer()],
-        writes: &[tmp.buffer()],
-        flops: 0,
-    })?;
-    ctx.dispatch(&Kernel {
-        shader: Shader::SsimV,
-        spec: &[WG],
-        push: bytemuck::bytes_of(&push),
-        groups: grid_1d(nc as u64, WG),
-        reads: &[tmp.buffer()],
-        writes: &[out.buffer()],
-        flops: 0,
-    })?;
+    // Horizontal pass: the five windowed moments of a and b into tmp.
+    let mut args = Args::new();
+    let push = SsimPush { a: args.read(&ta), b: args.read(&tb), tmp: args.write(&tmp), ..base };
+    ctx.launch(Shader::SsimH, &push, args.spec(&[WG]), grid_1d(n as u64, WG))?;
+    // Vertical pass: the SSIM map over the valid window centres.
+    let mut args = Args::new();
+    let push = SsimPush { tmp: args.read(&tmp), outp: args.write(&out), ..base };
+    ctx.launch(Shader::SsimV, &push, args.spec(&[WG]), grid_1d(nc as u64, WG))?;
     let map = out.to_vec_f32()?;
     let per = wc * hc;
     let mean: f64 =

@@ -6,7 +6,7 @@
 //! and stops once the best distance is provably below anything in the next ring, so the result
 //! is the exact nearest neighbour (up to f32 rounding of the squared distances).
 
-use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::tensor::{DType, Tensor};
 use crate::{Context, Error, Result};
 
@@ -16,19 +16,19 @@ const WG: u32 = 64;
 /// slower; at most NN_CELL_FACTOR³·n cells in all).
 const NN_CELL_FACTOR: f64 = 2.0;
 
-/// Mirrors `Push` in glsl/nn.comp.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    pts: u64,
-    cells: u64,
-    queries: u64,
-    out_d: u64,
-    out_i: u64,
-    lo: [f32; 3],
-    h: f32,
-    dims: [i32; 3],
-    nq: u32,
+push_block! {
+    /// Mirrors `Push` in glsl/nn.comp (checked at launch).
+    struct Push {
+        pts: u64,
+        cells: u64,
+        queries: u64,
+        out_d: u64,
+        out_i: u64,
+        lo: [f32; 3],
+        h: f32,
+        dims: [i32; 3],
+        nq: u32,
+    }
 }
 
 /// Host-side binning: cell geometry, per-cell offsets and the points in cell order.
@@ -206,12 +206,13 @@ impl PointGrid {
         let q = Tensor::from_f32(&self.ctx, packed, packed.len())?;
         let out_d = Tensor::empty(&self.ctx, nq, DType::F32)?;
         let out_i = Tensor::empty(&self.ctx, nq, DType::U32)?;
+        let mut a = Args::new();
         let push = Push {
-            pts: self.pts.addr(),
-            cells: self.cells.addr(),
-            queries: q.addr(),
-            out_d: out_d.addr(),
-            out_i: out_i.addr(),
+            pts: a.read(&self.pts),
+            cells: a.read(&self.cells),
+            queries: a.read(&q),
+            out_d: a.write(&out_d),
+            out_i: a.write(&out_i),
             lo: self.lo,
             h: self.h,
             dims: self.dims,
@@ -220,15 +221,7 @@ impl PointGrid {
         // Whole subgroups: the shader shares candidates across a subgroup (WG a multiple of SG).
         let sg = self.ctx.caps().subgroup_size.max(1);
         let wg = WG.max(sg);
-        self.ctx.dispatch(&Kernel {
-            shader: Shader::Nn,
-            spec: &[wg, sg],
-            push: bytemuck::bytes_of(&push),
-            groups: grid_1d(nq as u64, wg),
-            reads: &[self.pts.buffer(), self.cells.buffer(), q.buffer()],
-            writes: &[out_d.buffer(), out_i.buffer()],
-            flops: 0,
-        })?;
+        self.ctx.launch(Shader::Nn, &push, a.spec(&[wg, sg]), grid_1d(nq as u64, wg))?;
         Ok(Nearest { dist2: out_d.to_vec_f32()?, index: out_i.to_vec_u32()? })
     }
 }

@@ -15,26 +15,26 @@
 //! Both return a one-element tensor, recorded on the tape of the tracked grid.
 
 use crate::autodiff::{record, Backward};
-use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::tensor::{DType, Tensor};
 use crate::{Error, Result};
 
-/// Mirrors `Push` in glsl/geo_losses.comp.
-#[repr(C)]
-#[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    a: u64,
-    b: u64,
-    out: u64,
-    gy: u64,
-    n: u32,
-    res: u32,
-    scale: f32,
-    h: f32,
-    seed: u32,
-    mode: u32,
-    factor: f32,
-    pad: u32,
+push_block! {
+    /// Mirrors `Push` in glsl/geo_losses.comp (checked at launch).
+    struct Push {
+        a: u64,
+        b: u64,
+        res_out: u64,
+        gy: u64,
+        n: u32,
+        res: u32,
+        scale: f32,
+        h: f32,
+        seed: u32,
+        mode: u32,
+        factor: f32,
+        _pad: u32,
+    }
 }
 
 const WG: u32 = 256;
@@ -59,38 +59,21 @@ fn reduce(a: &Tensor, b: Option<&Tensor>, n: usize, factor: f32) -> Result<Tenso
     let groups = (n as u64).div_ceil(WG as u64).clamp(1, 256) as u32;
     let partial = Tensor::empty(ctx, [groups as usize], DType::F32)?;
     let out = Tensor::empty(ctx, [1], DType::F32)?;
-    let mut reads = vec![a.buffer()];
-    if let Some(b) = b {
-        reads.push(b.buffer());
-    }
+    let mut args = Args::new();
     let p1 = Push {
-        a: a.addr(),
-        b: b.map_or(0, |b| b.addr()),
-        out: partial.addr(),
+        a: args.read(a),
+        b: args.read_opt(b),
+        res_out: args.write(&partial),
         n: n as u32,
         mode: b.is_some() as u32,
         factor: 1.0,
         ..Default::default()
     };
-    ctx.dispatch(&Kernel {
-        shader: Shader::GeoReduce,
-        spec: &[WG],
-        push: bytemuck::bytes_of(&p1),
-        groups: [groups, 1, 1],
-        reads: &reads,
-        writes: &[partial.buffer()],
-        flops: 0,
-    })?;
-    let p2 = Push { a: partial.addr(), out: out.addr(), n: groups, mode: 0, factor, ..Default::default() };
-    ctx.dispatch(&Kernel {
-        shader: Shader::GeoReduce,
-        spec: &[WG],
-        push: bytemuck::bytes_of(&p2),
-        groups: [1, 1, 1],
-        reads: &[partial.buffer()],
-        writes: &[out.buffer()],
-        flops: 0,
-    })?;
+    ctx.launch(Shader::GeoReduce, &p1, args.spec(&[WG]), [groups, 1, 1])?;
+    let mut args = Args::new();
+    let p2 =
+        Push { a: args.read(&partial), res_out: args.write(&out), n: groups, mode: 0, factor, ..Default::default() };
+    ctx.launch(Shader::GeoReduce, &p2, args.spec(&[WG]), [1, 1, 1])?;
     Ok(out)
 }
 
@@ -126,48 +109,28 @@ pub fn eikonal_loss(grid: &Tensor, res: usize, scale: f32, opts: Eikonal) -> Res
     }
     let ctx = grid.ctx();
     let terms = Tensor::empty(ctx, [opts.points], DType::F32)?;
-    let p = Push {
-        a: grid.addr(),
-        out: terms.addr(),
-        n: opts.points as u32,
-        res: res as u32,
-        scale,
-        h,
-        seed: opts.seed,
-        ..Default::default()
-    };
-    ctx.dispatch(&Kernel {
-        shader: Shader::GeoEikFwd,
-        spec: &[WG],
-        push: bytemuck::bytes_of(&p),
-        groups: grid_1d(opts.points as u64, WG),
-        reads: &[grid.buffer()],
-        writes: &[terms.buffer()],
-        flops: 0,
-    })?;
+    // The sampling settings, shared with the backward (which binds its own buffers).
+    let settings = Push { n: opts.points as u32, res: res as u32, scale, h, seed: opts.seed, ..Default::default() };
+    let mut args = Args::new();
+    let p = Push { a: args.read(grid), res_out: args.write(&terms), ..settings };
+    ctx.launch(Shader::GeoEikFwd, &p, args.spec(&[WG]), grid_1d(opts.points as u64, WG))?;
     let loss = reduce(&terms, None, opts.points, 1.0 / opts.points as f32)?;
-    Ok(record(&[grid], loss, || Box::new(EikonalBwd { grid: grid.detach(), push: p })))
+    Ok(record(&[grid], loss, || Box::new(EikonalBwd { grid: grid.detach(), settings })))
 }
 
 struct EikonalBwd {
     grid: Tensor,
-    push: Push,
+    /// The forward's push block without its addresses.
+    settings: Push,
 }
 
 impl Backward for EikonalBwd {
     fn backward(&self, gy: &Tensor, _needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
         let ctx = self.grid.ctx();
         let g = Tensor::zeros(ctx, self.grid.shape().clone(), DType::F32)?;
-        let p = Push { out: g.addr(), gy: gy.addr(), ..self.push };
-        ctx.dispatch(&Kernel {
-            shader: Shader::GeoEikBwd,
-            spec: &[WG],
-            push: bytemuck::bytes_of(&p),
-            groups: grid_1d(p.n as u64, WG),
-            reads: &[self.grid.buffer(), gy.buffer()],
-            writes: &[g.buffer()],
-            flops: 0,
-        })?;
+        let mut args = Args::new();
+        let p = Push { a: args.read(&self.grid), res_out: args.write(&g), gy: args.read(gy), ..self.settings };
+        ctx.launch(Shader::GeoEikBwd, &p, args.spec(&[WG]), grid_1d(p.n as u64, WG))?;
         Ok(vec![Some(g)])
     }
     fn name(&self) -> &'static str {
@@ -199,17 +162,16 @@ impl L2Bwd {
     fn grad(&self, a: &Tensor, b: &Tensor, gy: &Tensor) -> Result<Tensor> {
         let ctx = a.ctx();
         let g = Tensor::empty(ctx, a.shape().clone(), DType::F32)?;
-        let p =
-            Push { a: a.addr(), b: b.addr(), out: g.addr(), gy: gy.addr(), n: a.numel() as u32, ..Default::default() };
-        ctx.dispatch(&Kernel {
-            shader: Shader::GeoL2Bwd,
-            spec: &[WG],
-            push: bytemuck::bytes_of(&p),
-            groups: grid_1d(a.numel() as u64, WG),
-            reads: &[a.buffer(), b.buffer(), gy.buffer()],
-            writes: &[g.buffer()],
-            flops: 0,
-        })?;
+        let mut args = Args::new();
+        let p = Push {
+            a: args.read(a),
+            b: args.read(b),
+            res_out: args.write(&g),
+            gy: args.read(gy),
+            n: a.numel() as u32,
+            ..Default::default()
+        };
+        ctx.launch(Shader::GeoL2Bwd, &p, args.spec(&[WG]), grid_1d(a.numel() as u64, WG))?;
         Ok(g)
     }
 }

@@ -27,7 +27,7 @@
 //! index i·(N+1)² + j·(N+1) + k (../shared/design/dimer-architecture.md §2.5).
 
 use super::bvh::Bvh;
-use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::mesh::Mesh;
 use crate::tensor::{DType, Tensor};
 use crate::{Context, Error, Result};
@@ -92,21 +92,33 @@ const MAX_CHUNK: u32 = 1 << 22;
 const TARGET_SECS: f64 = 0.25;
 const WG: u32 = 64;
 
-/// Mirrors `Push` in glsl/sdf.comp.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    nodes: u64,
-    tris: u64,
-    points: u64,
-    out_sdf: u64,
-    out_w: u64,
-    offset: u32,
-    n: u32,
-    count: u32,
-    res: u32,
-    scale: f32,
-    beta: f32,
+push_block! {
+    /// Mirrors `Push` in glsl/sdf.comp (checked at launch).
+    struct Push {
+        nodes: u64,
+        tris: u64,
+        points: u64,
+        out_sdf: u64,
+        out_w: u64,
+        offset: u32,
+        n: u32,
+        count: u32,
+        res: u32,
+        scale: f32,
+        beta: f32,
+    }
+}
+
+/// One query of [`SdfMesh::run`]: `outputs` values from `items` work items (equal for points;
+/// bricks × 64 for the grid).
+struct Query<'a> {
+    shader: Shader,
+    outputs: usize,
+    items: usize,
+    /// [M, 3] f32 (`Shader::SdfPoints`), or `None` for the grid.
+    points: Option<&'a Tensor>,
+    grid: Grid,
+    with_winding: bool,
 }
 
 /// The mesh's BVH on the device: build once, query many times.
@@ -141,7 +153,15 @@ impl SdfMesh {
         if three != 3 {
             return Err(Error::Shape { op: OP, expected: "[M, 3]".into(), got: points.dims().to_vec() });
         }
-        self.run(Shader::SdfPoints, m, m, Some(points), Grid::default(), with_winding, &mut |_, _| {})
+        let q = Query {
+            shader: Shader::SdfPoints,
+            outputs: m,
+            items: m,
+            points: Some(points),
+            grid: Grid::default(),
+            with_winding,
+        };
+        self.run(q, &mut |_, _| {})
     }
 
     /// Signed distances at the (N+1)³ grid vertices, flat index i·(N+1)² + j·(N+1) + k.
@@ -158,46 +178,38 @@ impl SdfMesh {
     ) -> Result<(Tensor, Option<Tensor>)> {
         grid.check("sdf_grid")?;
         let bricks = grid.side().div_ceil(4).pow(3);
-        self.run(Shader::SdfGrid, grid.num_vertices(), bricks * 64, None, *grid, with_winding, progress)
+        let q = Query {
+            shader: Shader::SdfGrid,
+            outputs: grid.num_vertices(),
+            items: bricks * 64,
+            points: None,
+            grid: *grid,
+            with_winding,
+        };
+        self.run(q, progress)
     }
 
-    /// `m` outputs from `items` work items (equal for points; bricks × 64 for the grid).
-    #[allow(clippy::too_many_arguments)]
-    fn run(
-        &self,
-        shader: Shader,
-        m: usize,
-        items: usize,
-        points: Option<&Tensor>,
-        grid: Grid,
-        with_w: bool,
-        progress: &mut dyn FnMut(u64, u64),
-    ) -> Result<(Tensor, Option<Tensor>)> {
+    /// Runs `q` in chunks sized from the measured time of the previous one.
+    fn run(&self, q: Query<'_>, progress: &mut dyn FnMut(u64, u64)) -> Result<(Tensor, Option<Tensor>)> {
+        let Query { shader, outputs: m, items, points, grid, with_winding } = q;
         let ctx = self.nodes.ctx();
         if m > u32::MAX as usize / 3 || items > u32::MAX as usize {
             return Err(Error::invalid(shader.name(), format!("{m} points exceed the kernel's u32 indexing")));
         }
         let out = Tensor::empty(ctx, [m], DType::F32)?;
-        let w = if with_w { Some(Tensor::empty(ctx, [m], DType::F32)?) } else { None };
-        let mut reads = vec![self.nodes.buffer(), self.tris.buffer()];
-        if let Some(p) = points {
-            reads.push(p.buffer());
-        }
-        let mut writes = vec![out.buffer()];
-        if let Some(w) = &w {
-            writes.push(w.buffer());
-        }
+        let w = if with_winding { Some(Tensor::empty(ctx, [m], DType::F32)?) } else { None };
         let mut offset = 0u32;
         let mut chunk = FIRST_CHUNK;
         while (offset as usize) < items {
             let count = chunk.min(items as u32 - offset);
             let t0 = std::time::Instant::now();
+            let mut a = Args::new();
             let push = Push {
-                nodes: self.nodes.addr(),
-                tris: self.tris.addr(),
-                points: points.map_or(0, |p| p.addr()),
-                out_sdf: out.addr(),
-                out_w: w.as_ref().map_or(0, |w| w.addr()),
+                nodes: a.read(&self.nodes),
+                tris: a.read(&self.tris),
+                points: a.read_opt(points),
+                out_sdf: a.write(&out),
+                out_w: a.write_opt(w.as_ref()),
                 offset,
                 n: items as u32,
                 count,
@@ -205,15 +217,7 @@ impl SdfMesh {
                 scale: grid.scale,
                 beta: BETA,
             };
-            ctx.dispatch(&Kernel {
-                shader,
-                spec: &[WG],
-                push: crate::ops::push_bytes(&push),
-                groups: grid_1d(count as u64, WG),
-                reads: &reads,
-                writes: &writes,
-                flops: 0,
-            })?;
+            ctx.launch(shader, &push, a.spec(&[WG]), grid_1d(count as u64, WG))?;
             // One submit per chunk: no single submission runs long enough to trip a watchdog.
             ctx.sync()?;
             offset += count;

@@ -19,7 +19,7 @@
 use super::camera::{triplane_to_render, Camera};
 use super::raster::{rasterize, w2c_rows, GpuMesh};
 use super::texture::{linear_to_srgb, to_u8};
-use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::tensor::{DType, Tensor};
 use crate::{Error, Result};
 use glam::Vec3;
@@ -173,25 +173,26 @@ impl GtView {
     }
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct ShadePush {
-    ids: u64,
-    bary: u64,
-    fnrm: u64,
-    tris: u64,
-    nrm: u64,
-    uv: u64,
-    col: u64,
-    tmat: u64,
-    mats: u64,
-    texels: u64,
-    cam: u64,
-    out: u64,
-    r: u32,
-    ss: u32,
-    flags: u32,
-    ambient: f32,
+push_block! {
+    /// Mirrors `Push` in glsl/gt_shade.comp (checked at launch).
+    struct ShadePush {
+        ids: u64,
+        bary: u64,
+        fnrm: u64,
+        tris: u64,
+        nrm: u64,
+        uv: u64,
+        col: u64,
+        tmat: u64,
+        mats: u64,
+        texels: u64,
+        cam: u64,
+        out_: u64,
+        res: u32,
+        ss: u32,
+        flags: u32,
+        ambient: f32,
+    }
 }
 
 /// Renders one view of `mesh` (triplane frame) from `cam`.
@@ -217,59 +218,32 @@ pub fn render_view(mesh: &GpuMesh, cam: &Camera, opts: &GtOptions) -> Result<GtV
     let camt = Tensor::from_f32(ctx, &camv, camv.len())?;
     let npix = opts.res as usize * opts.res as usize;
     let out = Tensor::empty(ctx, vec![npix, CHANNELS], DType::F32)?;
-    let mut flags = 16u32;
-    let mut reads = vec![
-        raster.ids.buffer(),
-        raster.bary.buffer(),
-        mesh.face_normals.buffer(),
-        mesh.triangles.buffer(),
-        mesh.materials.buffer(),
-        mesh.texels.buffer(),
-        camt.buffer(),
-    ];
-    let mut addr = |t: &Option<Tensor>, bit: u32, reads: &mut Vec<_>| -> u64 {
-        match t {
-            Some(t) => {
-                flags |= bit;
-                reads.push(t.buffer().clone());
-                t.addr()
-            }
-            None => 0,
-        }
-    };
-    let mut extra = Vec::new();
-    let nrm = addr(&mesh.normals, 1, &mut extra);
-    let uv = addr(&mesh.uvs, 2, &mut extra);
-    let col = addr(&mesh.colors, 4, &mut extra);
-    let tmat = addr(&mesh.triangle_material, 8, &mut extra);
-    reads.extend(extra.iter());
+    // Optional attributes: bit 1 normals, 2 uvs, 4 colours, 8 per-triangle materials.
+    let flags = 16
+        | mesh.normals.is_some() as u32
+        | (mesh.uvs.is_some() as u32) << 1
+        | (mesh.colors.is_some() as u32) << 2
+        | (mesh.triangle_material.is_some() as u32) << 3;
+    let mut a = Args::new();
     let p = ShadePush {
-        ids: raster.ids.addr(),
-        bary: raster.bary.addr(),
-        fnrm: mesh.face_normals.addr(),
-        tris: mesh.triangles.addr(),
-        nrm,
-        uv,
-        col,
-        tmat,
-        mats: mesh.materials.addr(),
-        texels: mesh.texels.addr(),
-        cam: camt.addr(),
-        out: out.addr(),
-        r: opts.res,
+        ids: a.read(&raster.ids),
+        bary: a.read(&raster.bary),
+        fnrm: a.read(&mesh.face_normals),
+        tris: a.read(&mesh.triangles),
+        nrm: a.read_opt(mesh.normals.as_ref()),
+        uv: a.read_opt(mesh.uvs.as_ref()),
+        col: a.read_opt(mesh.colors.as_ref()),
+        tmat: a.read_opt(mesh.triangle_material.as_ref()),
+        mats: a.read(&mesh.materials),
+        texels: a.read(&mesh.texels),
+        cam: a.read(&camt),
+        out_: a.write(&out),
+        res: opts.res,
         ss: opts.ss,
         flags,
         ambient: opts.ambient,
     };
-    ctx.dispatch(&Kernel {
-        shader: Shader::GtShade,
-        spec: &[64],
-        push: bytemuck::bytes_of(&p),
-        groups: grid_1d(npix as u64, 64),
-        reads: &reads,
-        writes: &[out.buffer()],
-        flops: 0,
-    })?;
+    ctx.launch(Shader::GtShade, &p, a.spec(&[64]), grid_1d(npix as u64, 64))?;
     let data = out.to_vec_f32()?;
     Ok(GtView { camera: *cam, res: opts.res, data })
 }

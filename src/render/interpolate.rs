@@ -4,20 +4,13 @@
 //! positions gives the exact ray–triangle hit point.
 
 use super::raster::{GpuMesh, Raster};
-use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::tensor::{DType, Tensor};
 use crate::{Error, Result};
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    attr: u64,
-    tris: u64,
-    ids: u64,
-    bary: u64,
-    out: u64,
-    npix: u32,
-    c: u32,
+push_block! {
+    /// Mirrors `Push` in glsl/interpolate.comp (checked at launch).
+    struct Push { attr: u64, tris: u64, ids: u64, bary: u64, out_: u64, npix: u32, channels: u32 }
 }
 
 /// attr: [V, C] f32 per vertex of `mesh` → [res, res, C].
@@ -34,23 +27,16 @@ pub fn interpolate(mesh: &GpuMesh, raster: &Raster, attr: &Tensor) -> Result<Ten
     let c = d[1];
     let r = raster.res as usize;
     let out = Tensor::empty(&mesh.ctx, vec![r, r, c], DType::F32)?;
+    let mut a = Args::new();
     let p = Push {
-        attr: attr.addr(),
-        tris: mesh.triangles.addr(),
-        ids: raster.ids.addr(),
-        bary: raster.bary.addr(),
-        out: out.addr(),
+        attr: a.read(attr),
+        tris: a.read(&mesh.triangles),
+        ids: a.read(&raster.ids),
+        bary: a.read(&raster.bary),
+        out_: a.write(&out),
         npix: (r * r) as u32,
-        c: c as u32,
+        channels: c as u32,
     };
-    mesh.ctx.dispatch(&Kernel {
-        shader: Shader::Interpolate,
-        spec: &[256],
-        push: bytemuck::bytes_of(&p),
-        groups: grid_1d((r * r) as u64, 256),
-        reads: &[attr.buffer(), mesh.triangles.buffer(), raster.ids.buffer(), raster.bary.buffer()],
-        writes: &[out.buffer()],
-        flops: 0,
-    })?;
+    mesh.ctx.launch(Shader::Interpolate, &p, a.spec(&[256]), grid_1d((r * r) as u64, 256))?;
     Ok(out)
 }

@@ -20,7 +20,7 @@
 
 use super::camera::Camera;
 use super::texture::pack_materials;
-use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::mesh::Mesh;
 use crate::tensor::{DType, Tensor};
 use crate::{Context, Error, Result};
@@ -158,30 +158,14 @@ pub struct Raster {
     pub bary: Tensor,
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct SetupPush {
-    pos: u64,
-    tris: u64,
-    setup: u64,
-    ntri: u32,
-    s: u32,
-    focal: f32,
-    near: f32,
-    w2c: [f32; 12],
+push_block! {
+    /// `Push` of glsl/raster.comp under PASS_SETUP (checked at launch).
+    struct SetupPush { pos: u64, tris: u64, setup: u64, ntri: u32, res: u32, focal: f32, near: f32, w2c: [f32; 12] }
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct TriPush {
-    setup: u64,
-    depth: u64,
-    ids: u64,
-    bary: u64,
-    ntri: u32,
-    s: u32,
-    focal: f32,
-    pass: u32,
+push_block! {
+    /// `Push` of glsl/raster.comp for the per-triangle passes and the resolve (checked at launch).
+    struct TriPush { setup: u64, depth: u64, ids: u64, bary: u64, ntri: u32, res: u32, focal: f32, pass: u32 }
 }
 
 /// Camera-space near plane, as `Camera::projection`.
@@ -217,71 +201,31 @@ pub fn rasterize(mesh: &GpuMesh, cam: &Camera, res: u32) -> Result<Raster> {
     ctx.fill(depth.buffer(), f32::INFINITY.to_bits())?;
     ctx.fill(ids.buffer(), u32::MAX)?;
     let focal = cam.focal();
+    let tri = TriPush { ntri: nt, res, focal, ..Default::default() };
     if nt > 0 {
+        let mut a = Args::new();
         let sp = SetupPush {
-            pos: mesh.positions.addr(),
-            tris: mesh.triangles.addr(),
-            setup: setup.addr(),
+            pos: a.read(&mesh.positions),
+            tris: a.read(&mesh.triangles),
+            setup: a.write(&setup),
             ntri: nt,
-            s: res,
+            res,
             focal,
             near: NEAR,
             w2c: w2c_rows(cam),
         };
-        ctx.dispatch(&Kernel {
-            shader: Shader::RasterSetup,
-            spec: &[64],
-            push: bytemuck::bytes_of(&sp),
-            groups: grid_1d(nt as u64, 64),
-            reads: &[mesh.positions.buffer(), mesh.triangles.buffer()],
-            writes: &[setup.buffer()],
-            flops: 0,
-        })?;
-        for pass in 0..2u32 {
-            let tp = TriPush {
-                setup: setup.addr(),
-                depth: depth.addr(),
-                ids: ids.addr(),
-                bary: bary.addr(),
-                ntri: nt,
-                s: res,
-                focal,
-                pass,
-            };
-            let (reads, writes): (Vec<_>, Vec<_>) = if pass == 0 {
-                (vec![setup.buffer()], vec![depth.buffer()])
-            } else {
-                (vec![setup.buffer(), depth.buffer()], vec![ids.buffer()])
-            };
-            ctx.dispatch(&Kernel {
-                shader: Shader::RasterTri,
-                spec: &[64],
-                push: bytemuck::bytes_of(&tp),
-                groups: grid_1d(nt as u64, 64),
-                reads: &reads,
-                writes: &writes,
-                flops: 0,
-            })?;
-        }
+        ctx.launch(Shader::RasterSetup, &sp, a.spec(&[64]), grid_1d(nt as u64, 64))?;
+        // Pass 0: atomicMin of the depth bits.
+        let mut a = Args::new();
+        let tp = TriPush { setup: a.read(&setup), depth: a.write(&depth), pass: 0, ..tri };
+        ctx.launch(Shader::RasterTri, &tp, a.spec(&[64]), grid_1d(nt as u64, 64))?;
+        // Pass 1: the triangle index where its depth equals the stored one.
+        let mut a = Args::new();
+        let tp = TriPush { setup: a.read(&setup), depth: a.read(&depth), ids: a.write(&ids), pass: 1, ..tri };
+        ctx.launch(Shader::RasterTri, &tp, a.spec(&[64]), grid_1d(nt as u64, 64))?;
     }
-    let tp = TriPush {
-        setup: setup.addr(),
-        depth: depth.addr(),
-        ids: ids.addr(),
-        bary: bary.addr(),
-        ntri: nt,
-        s: res,
-        focal,
-        pass: 2,
-    };
-    ctx.dispatch(&Kernel {
-        shader: Shader::RasterResolve,
-        spec: &[256],
-        push: bytemuck::bytes_of(&tp),
-        groups: grid_1d(npix as u64, 256),
-        reads: &[setup.buffer()],
-        writes: &[ids.buffer(), bary.buffer()],
-        flops: 0,
-    })?;
+    let mut a = Args::new();
+    let tp = TriPush { setup: a.read(&setup), ids: a.write(&ids), bary: a.write(&bary), pass: 2, ..tri };
+    ctx.launch(Shader::RasterResolve, &tp, a.spec(&[256]), grid_1d(npix as u64, 256))?;
     Ok(Raster { res, ids, bary })
 }
