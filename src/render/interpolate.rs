@@ -4,6 +4,7 @@
 //! positions gives the exact ray–triangle hit point.
 
 use super::raster::{GpuMesh, Raster};
+use crate::autodiff::refuse_tracked;
 use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::tensor::{DType, Tensor};
 use crate::{Error, Result};
@@ -13,8 +14,10 @@ push_block! {
     struct Push { attr: u64, tris: u64, ids: u64, bary: u64, out_: u64, npix: u32, channels: u32 }
 }
 
-/// attr: [V, C] f32 per vertex of `mesh` → [res, res, C].
+/// attr: [V, C] f32 per vertex of `mesh` → [res, res, C]. Forward-only: a tracked `attr` is
+/// refused (there is no `interpolate_bwd` yet).
 pub fn interpolate(mesh: &GpuMesh, raster: &Raster, attr: &Tensor) -> Result<Tensor> {
+    refuse_tracked("interpolate", &[attr, &raster.bary])?;
     attr.expect_dtype("interpolate", DType::F32)?;
     let d = attr.dims();
     if d.len() != 2 || d[0] != mesh.num_vertices || d[1] == 0 {

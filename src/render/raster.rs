@@ -20,6 +20,7 @@
 
 use super::camera::Camera;
 use super::texture::pack_materials;
+use crate::autodiff::refuse_tracked;
 use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::mesh::Mesh;
 use crate::tensor::{DType, Tensor};
@@ -183,8 +184,10 @@ pub(crate) fn w2c_rows(cam: &Camera) -> [f32; 12] {
     r
 }
 
-/// Rasterizes `mesh` (world = the camera's frame) from `cam` at `res`² pixels.
+/// Rasterizes `mesh` (world = the camera's frame) from `cam` at `res`² pixels. Forward-only:
+/// tracked positions are refused (there is no `raster_bwd` yet).
 pub fn rasterize(mesh: &GpuMesh, cam: &Camera, res: u32) -> Result<Raster> {
+    refuse_tracked("rasterize", &[&mesh.positions])?;
     if res == 0 || res > MAX_RES {
         return Err(Error::invalid("rasterize", format!("resolution {res} is outside 1..={MAX_RES}")));
     }
