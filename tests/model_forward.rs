@@ -608,7 +608,7 @@ fn fused_triplane_sampler_and_mlp_match_the_reference_at_awkward_sizes() {
             ("grid planes", ph.query_grid(&tape.watch(&pt), n, 2.1)),
         ] {
             let e = r.expect_err(what).to_string();
-            assert!(e.contains("triplane_mlp") && e.contains("no backward"), "{what}: {e}");
+            assert!(e.contains("triplane_mlp") && e.contains("forward-only"), "{what}: {e}");
         }
     });
 }

@@ -102,12 +102,9 @@ impl PackedHead {
         if m > u32::MAX as usize / 4 {
             return Err(Error::invalid(OP, format!("{m} points exceed the 32-bit index range")));
         }
-        if planes.is_tracked() || self.params.is_tracked() || points.is_some_and(|p| p.is_tracked()) {
-            return Err(Error::invalid(
-                OP,
-                "the fused triplane MLP head has no backward: its planes, points and weights must not be watched by a tape",
-            ));
-        }
+        let mut inputs = vec![planes, &self.params];
+        inputs.extend(points);
+        crate::autodiff::refuse_tracked(OP, &inputs)?;
         let mut a = Args::new();
         let push = Push {
             planes: a.read(planes),

@@ -14,8 +14,3 @@ pub mod reduce;
 pub mod softmax;
 mod strided;
 pub mod unary;
-
-/// Views any `Pod` push struct as the bytes `Kernel::push` wants.
-pub(crate) fn push_bytes<T: bytemuck::Pod>(p: &T) -> &[u8] {
-    bytemuck::bytes_of(p)
-}
