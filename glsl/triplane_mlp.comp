@@ -1,18 +1,39 @@
 #version 460
-// Fused triplane sampling + MLP head (§2.3, §2.4), one invocation per query point.
-// planes [3, C, R, R] (xy, xz, zy; bilinear, align_corners=False, zero padding) → 3C features
-// (never stored: layer 0 is accumulated channel by channel) → Lin(3C,H) ReLU Lin(H,H) ReLU
-// Lin(H,H) ReLU Lin(H,K) → output transform.
+//! variant triplane_mlp PASS_FWD
+//! variant triplane_mlp_save PASS_SAVE
+//! variant triplane_mlp_bwd PASS_BWD
+//! variant triplane_mlp_bwd_cas PASS_BWD CAS_ATOMICS
+// Fused triplane sampling + MLP head (§2.3, §2.4; src/model/heads.rs), one invocation per query
+// point. planes [3, C, R, R] (xy, xz, zy; bilinear, align_corners=False, zero padding) → 3C
+// features → Lin(3C,H) ReLU Lin(H,H) ReLU Lin(H,H) ReLU Lin(H,K) → output transform.
 // Points: mode grid_n == 0 reads points [M, 3]; grid_n = N > 0 generates the (N+1)³ grid vertex
 // (i/N − 0.5)·scale for flat index ix·(N+1)² + iy·(N+1) + iz.
 // params: W0 [H, 3C], b0 [H], W1 [H, H], b1, W2 [H, H], b2, W3 [K, H], b3 [K], back to back.
-// transform: 0 raw (net_sdf), 1 sigmoid·1.002 − 0.001 (net_rgb), 2 sigmoid, channel 1 then
-// r·(1 − 0.0016) + 0.0016 (net_material: metallic, roughness).
+// transform (include/codes.glsl HEAD_*): raw (net_sdf), sigmoid·1.002 − 0.001 (net_rgb), sigmoid
+// with channel 1 then r·(1 − 0.0016) + 0.0016 (net_material: metallic, roughness).
+//
+// Passes:
+// * fwd: dst [M, K]; the 3C features are never stored (layer 0 is accumulated channel by channel).
+// * save (backward, step 1): for the `m` points from `first`, writes the features and the
+//   activations into `acts` (planar: F [m, 3C], A0, A1, A2 [m, H]) and d(loss)/d(pre-transform
+//   output) D3 = gy·transform' into `grads` at 3·m·H ([m, K]).
+// * bwd (step 2): from `acts` and D3, writes D2, D1, D0 (d loss / d pre-activation of layers 2,
+//   1, 0) into `grads` (planar [m, H] each, D0 first), scatters d(loss)/d(features) into
+//   `dplanes` (float atomics, include/atomics.glsl; skipped when 0) and writes d(loss)/d(point)
+//   into `dpoints` [M, 3] (skipped when 0). The weight gradients are GEMMs of these on the host.
+// Splitting the backward in two keeps each invocation's loop iterations near the forward's
+// (≤ 3·C·H + 2·H² + K·H), under lavapipe's 65535 (Caps::max_loop_iterations).
 // C, H and K are specialization constants so the per-invocation arrays stay in registers and
-// the loops have constant trip counts (≤ 3·C·H + 2·H² + K·H iterations: under lavapipe's 65535).
+// the loops have constant trip counts.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
+#if defined(PASS_BWD) && !defined(CAS_ATOMICS)
+#extension GL_EXT_shader_atomic_float : require
+#endif
 #include "codes.glsl"
+#if defined(PASS_BWD)
+#include "atomics.glsl"
+#endif
 
 layout(constant_id = 0) const uint WG = 64;
 layout(constant_id = 1) const uint C = 8;
@@ -24,97 +45,218 @@ layout(push_constant, scalar) uniform Push {
     F32Buf planes;
     F32Buf points;
     F32Buf params;
-    F32Buf dst;
-    uint m;
+    F32Buf dst;      // fwd
+    F32Buf acts;     // save: written; bwd: read
+    F32Buf grads;    // save: D3 written; bwd: D3 read, D0..D2 written
+    F32Buf gy;       // save: d(loss)/d(output) [M, K]
+    F32Buf dplanes;  // bwd: accumulated, or 0
+    F32Buf dpoints;  // bwd: [M, 3], or 0
+    uint m;          // points in this dispatch
+    uint first;      // global index of its first point (fwd: 0)
     uint res;
     uint grid_n;
     float grid_scale;
     uint transform;
 } p;
 
+const uint F = 3 * C;
+const uint OFF_B0 = H * F;
+const uint OFF_W1 = OFF_B0 + H;
+const uint OFF_B1 = OFF_W1 + H * H;
+const uint OFF_W2 = OFF_B1 + H;
+const uint OFF_B2 = OFF_W2 + H * H;
+const uint OFF_W3 = OFF_B2 + H;
+const uint OFF_B3 = OFF_W3 + K * H;
+
 float sigmoid(float x) {
     return 1.0 / (1.0 + exp(-x));
 }
 
+vec3 point_of(uint gi) {
+    if (p.grid_n == 0) return vec3(p.points.v[3 * gi], p.points.v[3 * gi + 1], p.points.v[3 * gi + 2]);
+    uint n1 = p.grid_n + 1;
+    uint ix = gi / (n1 * n1);
+    uint iy = (gi / n1) % n1;
+    uint iz = gi % n1;
+    float fn = float(p.grid_n);
+    return (vec3(float(ix) / fn, float(iy) / fn, float(iz) / fn) - 0.5) * p.grid_scale;
+}
+
+vec2 plane_coords(vec3 pt, uint pl) {
+    return pl == 0 ? pt.xy : (pl == 1 ? pt.xz : pt.zy);
+}
+
+// The four bilinear taps of plane coordinates g: texel offsets (00, 10, 01, 11), their weights
+// (0 outside the plane) and the weights' derivatives with respect to g.x and g.y.
+void taps(vec2 g, out uvec4 o, out vec4 w, out vec4 wdx, out vec4 wdy) {
+    int r = int(p.res);
+    float fr = float(p.res);
+    float ixf = ((g.x + 1.0) * fr - 1.0) * 0.5;
+    float iyf = ((g.y + 1.0) * fr - 1.0) * 0.5;
+    float x0f = floor(ixf);
+    float y0f = floor(iyf);
+    int x0 = int(x0f);
+    int y0 = int(y0f);
+    int x1 = x0 + 1;
+    int y1 = y0 + 1;
+    float wx1 = ixf - x0f, wx0 = 1.0 - wx1;
+    float wy1 = iyf - y0f, wy0 = 1.0 - wy1;
+    bool vx0 = x0 >= 0 && x0 < r, vx1 = x1 >= 0 && x1 < r;
+    bool vy0 = y0 >= 0 && y0 < r, vy1 = y1 >= 0 && y1 < r;
+    vec4 v = vec4((vx0 && vy0) ? 1.0 : 0.0, (vx1 && vy0) ? 1.0 : 0.0, (vx0 && vy1) ? 1.0 : 0.0,
+                  (vx1 && vy1) ? 1.0 : 0.0);
+    w = v * vec4(wx0 * wy0, wx1 * wy0, wx0 * wy1, wx1 * wy1);
+    float h = 0.5 * fr; // d(ixf)/d(g.x) = d(iyf)/d(g.y)
+    wdx = v * vec4(-wy0, wy0, -wy1, wy1) * h;
+    wdy = v * vec4(-wx0, -wx1, wx0, wx1) * h;
+    uint cx0 = uint(clamp(x0, 0, r - 1)), cx1 = uint(clamp(x1, 0, r - 1));
+    uint cy0 = uint(clamp(y0, 0, r - 1)), cy1 = uint(clamp(y1, 0, r - 1));
+    o = uvec4(cy0 * p.res + cx0, cy0 * p.res + cx1, cy1 * p.res + cx0, cy1 * p.res + cx1);
+}
+
+float tap_sum(uint base, uvec4 o, vec4 w) {
+    return w.x * p.planes.v[base + o.x] + w.y * p.planes.v[base + o.y] + w.z * p.planes.v[base + o.z]
+         + w.w * p.planes.v[base + o.w];
+}
+
+#if defined(PASS_FWD) || defined(PASS_SAVE)
 void main() {
     uint i = linear_id(WG);
     if (i >= p.m) return;
-    vec3 pt;
-    if (p.grid_n == 0) {
-        pt = vec3(p.points.v[3 * i], p.points.v[3 * i + 1], p.points.v[3 * i + 2]);
-    } else {
-        uint n1 = p.grid_n + 1;
-        uint ix = i / (n1 * n1);
-        uint iy = (i / n1) % n1;
-        uint iz = i % n1;
-        float fn = float(p.grid_n);
-        pt = (vec3(float(ix) / fn, float(iy) / fn, float(iz) / fn) - 0.5) * p.grid_scale;
-    }
-    const uint F = 3 * C;
-    const uint OFF_B0 = H * F;
-    const uint OFF_W1 = OFF_B0 + H;
-    const uint OFF_B1 = OFF_W1 + H * H;
-    const uint OFF_W2 = OFF_B1 + H;
-    const uint OFF_B2 = OFF_W2 + H * H;
-    const uint OFF_W3 = OFF_B2 + H;
-    const uint OFF_B3 = OFF_W3 + K * H;
+    uint gi = p.first + i;
+    vec3 pt = point_of(gi);
+    uint plane_size = p.res * p.res;
+#if defined(PASS_SAVE)
+    uint off_a0 = p.m * F;
+#endif
 
     float h0[H];
     for (uint j = 0; j < H; ++j) h0[j] = p.params.v[OFF_B0 + j];
-
-    int r = int(p.res);
-    float fr = float(p.res);
-    uint plane_size = p.res * p.res;
     for (uint pl = 0; pl < 3; ++pl) {
-        vec2 g = pl == 0 ? pt.xy : (pl == 1 ? pt.xz : pt.zy);
-        float ixf = ((g.x + 1.0) * fr - 1.0) * 0.5;
-        float iyf = ((g.y + 1.0) * fr - 1.0) * 0.5;
-        float x0f = floor(ixf);
-        float y0f = floor(iyf);
-        int x0 = int(x0f);
-        int y0 = int(y0f);
-        int x1 = x0 + 1;
-        int y1 = y0 + 1;
-        float wx1 = ixf - x0f, wx0 = 1.0 - wx1;
-        float wy1 = iyf - y0f, wy0 = 1.0 - wy1;
-        bool vx0 = x0 >= 0 && x0 < r, vx1 = x1 >= 0 && x1 < r;
-        bool vy0 = y0 >= 0 && y0 < r, vy1 = y1 >= 0 && y1 < r;
-        float w00 = (vx0 && vy0) ? wx0 * wy0 : 0.0;
-        float w10 = (vx1 && vy0) ? wx1 * wy0 : 0.0;
-        float w01 = (vx0 && vy1) ? wx0 * wy1 : 0.0;
-        float w11 = (vx1 && vy1) ? wx1 * wy1 : 0.0;
-        uint cx0 = uint(clamp(x0, 0, r - 1)), cx1 = uint(clamp(x1, 0, r - 1));
-        uint cy0 = uint(clamp(y0, 0, r - 1)), cy1 = uint(clamp(y1, 0, r - 1));
-        uint o00 = cy0 * p.res + cx0, o10 = cy0 * p.res + cx1;
-        uint o01 = cy1 * p.res + cx0, o11 = cy1 * p.res + cx1;
+        uvec4 o;
+        vec4 w, wdx, wdy;
+        taps(plane_coords(pt, pl), o, w, wdx, wdy);
         for (uint c = 0; c < C; ++c) {
-            uint base = (pl * C + c) * plane_size;
-            float f = w00 * p.planes.v[base + o00] + w10 * p.planes.v[base + o10]
-                    + w01 * p.planes.v[base + o01] + w11 * p.planes.v[base + o11];
             uint col = pl * C + c;
+            float f = tap_sum(col * plane_size, o, w);
+#if defined(PASS_SAVE)
+            p.acts.v[i * F + col] = f;
+#endif
             for (uint j = 0; j < H; ++j) h0[j] += p.params.v[j * F + col] * f;
         }
     }
+    for (uint j = 0; j < H; ++j) h0[j] = max(h0[j], 0.0);
     float h1[H];
     for (uint j = 0; j < H; ++j) {
         float s = p.params.v[OFF_B1 + j];
-        for (uint k = 0; k < H; ++k) s += p.params.v[OFF_W1 + j * H + k] * max(h0[k], 0.0);
-        h1[j] = s;
+        for (uint k = 0; k < H; ++k) s += p.params.v[OFF_W1 + j * H + k] * h0[k];
+        h1[j] = max(s, 0.0);
     }
+#if defined(PASS_SAVE)
+    for (uint j = 0; j < H; ++j) {
+        p.acts.v[off_a0 + i * H + j] = h0[j];
+        p.acts.v[off_a0 + (p.m + i) * H + j] = h1[j];
+    }
+#endif
     for (uint j = 0; j < H; ++j) {
         float s = p.params.v[OFF_B2 + j];
-        for (uint k = 0; k < H; ++k) s += p.params.v[OFF_W2 + j * H + k] * max(h1[k], 0.0);
-        h0[j] = s;
+        for (uint k = 0; k < H; ++k) s += p.params.v[OFF_W2 + j * H + k] * h1[k];
+        h0[j] = max(s, 0.0);
     }
+#if defined(PASS_SAVE)
+    for (uint j = 0; j < H; ++j) p.acts.v[off_a0 + (2 * p.m + i) * H + j] = h0[j];
+#endif
     for (uint o = 0; o < K; ++o) {
         float s = p.params.v[OFF_B3 + o];
-        for (uint k = 0; k < H; ++k) s += p.params.v[OFF_W3 + o * H + k] * max(h0[k], 0.0);
+        for (uint k = 0; k < H; ++k) s += p.params.v[OFF_W3 + o * H + k] * h0[k];
+        float y = s, dy = 1.0;
         if (p.transform == HEAD_RGB) {
-            s = sigmoid(s) * 1.002 - 0.001;
+            float g = sigmoid(s);
+            y = g * 1.002 - 0.001;
+            dy = 1.002 * g * (1.0 - g);
         } else if (p.transform == HEAD_MATERIAL) {
-            s = sigmoid(s);
-            if (o == 1) s = s * (1.0 - 0.0016) + 0.0016;
+            float g = sigmoid(s);
+            float a = o == 1 ? 1.0 - 0.0016 : 1.0;
+            y = o == 1 ? g * a + 0.0016 : g;
+            dy = a * g * (1.0 - g);
         }
-        p.dst.v[i * K + o] = s;
+#if defined(PASS_FWD)
+        p.dst.v[i * K + o] = y;
+#else
+        p.grads.v[3 * p.m * H + i * K + o] = p.gy.v[gi * K + o] * dy;
+#endif
     }
 }
+#else
+void main() {
+    uint i = linear_id(WG);
+    if (i >= p.m) return;
+    uint gi = p.first + i;
+    uint off_a0 = p.m * F;
+    // D2 = (W3ᵀ D3) ∘ [A2 > 0]
+    float d[H];
+    for (uint k = 0; k < H; ++k) d[k] = 0.0;
+    for (uint o = 0; o < K; ++o) {
+        float g = p.grads.v[3 * p.m * H + i * K + o];
+        for (uint k = 0; k < H; ++k) d[k] += p.params.v[OFF_W3 + o * H + k] * g;
+    }
+    for (uint k = 0; k < H; ++k) {
+        if (p.acts.v[off_a0 + (2 * p.m + i) * H + k] <= 0.0) d[k] = 0.0;
+        p.grads.v[(2 * p.m + i) * H + k] = d[k];
+    }
+    // D1 = (W2ᵀ D2) ∘ [A1 > 0]
+    float e[H];
+    for (uint k = 0; k < H; ++k) e[k] = 0.0;
+    for (uint j = 0; j < H; ++j) {
+        for (uint k = 0; k < H; ++k) e[k] += p.params.v[OFF_W2 + j * H + k] * d[j];
+    }
+    for (uint k = 0; k < H; ++k) {
+        if (p.acts.v[off_a0 + (p.m + i) * H + k] <= 0.0) e[k] = 0.0;
+        p.grads.v[(p.m + i) * H + k] = e[k];
+    }
+    // D0 = (W1ᵀ D1) ∘ [A0 > 0]
+    for (uint k = 0; k < H; ++k) d[k] = 0.0;
+    for (uint j = 0; j < H; ++j) {
+        for (uint k = 0; k < H; ++k) d[k] += p.params.v[OFF_W1 + j * H + k] * e[j];
+    }
+    for (uint k = 0; k < H; ++k) {
+        if (p.acts.v[off_a0 + i * H + k] <= 0.0) d[k] = 0.0;
+        p.grads.v[i * H + k] = d[k];
+    }
+    // d(features) = W0ᵀ D0, scattered to the planes through the taps; d(point) through the
+    // taps' derivatives.
+    bool want_planes = uint64_t(p.dplanes) != 0;
+    bool want_points = uint64_t(p.dpoints) != 0 && p.grid_n == 0;
+    if (!want_planes && !want_points) return;
+    vec3 pt = point_of(gi);
+    vec3 dpt = vec3(0.0);
+    uint plane_size = p.res * p.res;
+    for (uint pl = 0; pl < 3; ++pl) {
+        uvec4 o;
+        vec4 w, wdx, wdy;
+        taps(plane_coords(pt, pl), o, w, wdx, wdy);
+        vec2 dg = vec2(0.0);
+        for (uint c = 0; c < C; ++c) {
+            uint col = pl * C + c;
+            float df = 0.0;
+            for (uint j = 0; j < H; ++j) df += p.params.v[j * F + col] * d[j];
+            uint base = col * plane_size;
+            if (want_planes) {
+                if (w.x != 0.0) atomic_add_f32(p.dplanes, base + o.x, w.x * df);
+                if (w.y != 0.0) atomic_add_f32(p.dplanes, base + o.y, w.y * df);
+                if (w.z != 0.0) atomic_add_f32(p.dplanes, base + o.z, w.z * df);
+                if (w.w != 0.0) atomic_add_f32(p.dplanes, base + o.w, w.w * df);
+            }
+            if (want_points) dg += df * vec2(tap_sum(base, o, wdx), tap_sum(base, o, wdy));
+        }
+        if (pl == 0) dpt.xy += dg;
+        else if (pl == 1) dpt.xz += dg;
+        else dpt.zy += dg;
+    }
+    if (want_points) {
+        p.dpoints.v[3 * gi] = dpt.x;
+        p.dpoints.v[3 * gi + 1] = dpt.y;
+        p.dpoints.v[3 * gi + 2] = dpt.z;
+    }
+}
+#endif

@@ -599,18 +599,129 @@ fn fused_triplane_sampler_and_mlp_match_the_reference_at_awkward_sizes() {
         assert!(ph.query(&Tensor::zeros(ctx, [3, 4, r, r], dimer::DType::F32).unwrap(), &ptens).is_err());
         assert!(ph.query(&pt, &Tensor::zeros(ctx, [4, 2], dimer::DType::F32).unwrap()).is_err());
         assert_eq!(ph.query(&pt, &Tensor::zeros(ctx, [0, 3], dimer::DType::F32).unwrap()).unwrap().dims(), &[0, 1]);
-        // The fused head has no backward: tracked planes or points are refused, never given
-        // silent zero gradients.
-        let tape = dimer::autodiff::Tape::new();
-        for (what, r) in [
-            ("planes", ph.query(&tape.watch(&pt), &ptens)),
-            ("points", ph.query(&pt, &tape.watch(&ptens))),
-            ("grid planes", ph.query_grid(&tape.watch(&pt), n, 2.1)),
-        ] {
-            let e = r.expect_err(what).to_string();
-            assert!(e.contains("triplane_mlp") && e.contains("forward-only"), "{what}: {e}");
-        }
     });
+}
+
+/// Central differences of the f64 reference head, one input entry at a time.
+fn fd(f: &mut dyn FnMut(f64) -> f64, x: f64) -> f64 {
+    let e = 1e-6 * x.abs().max(1.0);
+    (f(x + e) - f(x - e)) / (2.0 * e)
+}
+
+/// The fused head's backward, d(Σ R∘out) for a random R, against central differences of the f64
+/// reference, entry by entry: every plane texel, every weight and bias of the head, every point
+/// coordinate; all three heads, arbitrary points and the grid mode, with the native float atomics
+/// and with the compare-and-swap fallback (there in chunks of 10 points, through a 4 KiB scratch
+/// budget).
+#[test]
+fn fused_head_backward_matches_finite_differences_of_the_reference() {
+    for cas in [false, true] {
+        let scratch_bytes = cas.then_some(4096);
+        let opts = dimer::ContextOptions { validate: true, cas_atomics: cas, scratch_bytes, ..Default::default() };
+        let own = Context::with_options(opts).unwrap();
+        let ctx = &own;
+        let mut c = Config::tiny();
+        c.triplane_dim = 5;
+        c.mlp_hidden = 13;
+        c.triplane_low_res = 3;
+        let (w, h) = random_weights(ctx, c.clone(), 21);
+        let mut rng = Rng::new(9);
+        let r = c.plane_res();
+        let planes = rand_f64(&mut rng, 3 * c.triplane_dim * r * r, -2.0, 2.0);
+        let m = 23;
+        let pts: Vec<[f64; 3]> = (0..m).map(|_| [0; 3].map(|_: i32| rng.range(-1.15, 1.15) as f32 as f64)).collect();
+        let flat: Vec<f64> = pts.iter().flatten().copied().collect();
+        for (head, grid) in [(Head::Sdf, None), (Head::Rgb, None), (Head::Material, None), (Head::Sdf, Some(3))] {
+            let k = head.outputs();
+            let qpts = match grid {
+                Some(n) => grid_points(n, 2.3),
+                None => pts.clone(),
+            };
+            let nq = qpts.len();
+            let wr = rand_f64(&mut rng, nq * k, -1.0, 1.0);
+            // GPU: watched planes, points and head weights.
+            let tape = dimer::autodiff::Tape::new();
+            let pt = tape.watch(&upload(ctx, &planes, &[3, c.triplane_dim, r, r]));
+            let pp = tape.watch(&upload(ctx, &flat, &[m, 3]));
+            let watched: BTreeMap<String, Tensor> = w.iter().map(|(n, t)| (n.to_string(), tape.watch(t))).collect();
+            let ww = Weights::new(c.clone(), watched, "<watched>").unwrap();
+            let ph = PackedHead::new(&ww, head).unwrap();
+            let out = match grid {
+                Some(n) => ph.query_grid(&pt, n, 2.3).unwrap(),
+                None => ph.query(&pt, &pp).unwrap(),
+            };
+            let rt = upload(ctx, &wr, &[nq, k]);
+            let loss = dimer::ops::reduce::sum_all(&dimer::ops::binary::mul(&out, &rt).unwrap()).unwrap();
+            let grads = tape.backward(&loss).unwrap();
+            let what = format!("{head:?} {} (cas {cas})", if grid.is_some() { "grid" } else { "points" });
+            let loss_of = |hh: &Host, pl: &[f64], q: &[[f64; 3]]| -> f64 {
+                ref_head(&c, hh, head, pl, q).iter().zip(&wr).map(|(a, b)| a * b).sum()
+            };
+            // Planes.
+            let mut want = Vec::with_capacity(planes.len());
+            let mut pl = planes.clone();
+            for i in 0..planes.len() {
+                let x = pl[i];
+                want.push(fd(
+                    &mut |v| {
+                        pl[i] = v;
+                        let l = loss_of(&h, &pl, &qpts);
+                        pl[i] = x;
+                        l
+                    },
+                    x,
+                ));
+            }
+            check(&format!("{what}: d planes"), &host(grads.get(&pt).expect("planes gradient")), &want);
+            // Every weight and bias of the head.
+            let pre = format!("synthesizer.decoder.{}", head.key());
+            for l in [0, 2, 4, 6] {
+                for kind in ["weight", "bias"] {
+                    let name = format!("{pre}.{l}.{kind}");
+                    let mut hh = Host(h.0.clone());
+                    let n = hh.get(&name).len();
+                    let mut want = Vec::with_capacity(n);
+                    for i in 0..n {
+                        let x = hh.0[&name][i];
+                        want.push(fd(
+                            &mut |v| {
+                                hh.0.get_mut(&name).unwrap()[i] = v;
+                                let l = loss_of(&hh, &planes, &qpts);
+                                hh.0.get_mut(&name).unwrap()[i] = x;
+                                l
+                            },
+                            x,
+                        ));
+                    }
+                    let got =
+                        grads.get(ww.get(&name).unwrap()).unwrap_or_else(|| panic!("{what}: no gradient for {name}"));
+                    check(&format!("{what}: d {name}"), &host(got), &want);
+                }
+            }
+            // Points (arbitrary-point mode only).
+            if grid.is_none() {
+                let mut want = Vec::with_capacity(3 * m);
+                let mut q = pts.clone();
+                for i in 0..3 * m {
+                    let x = q[i / 3][i % 3];
+                    want.push(fd(
+                        &mut |v| {
+                            q[i / 3][i % 3] = v;
+                            let l = loss_of(&h, &planes, &q);
+                            q[i / 3][i % 3] = x;
+                            l
+                        },
+                        x,
+                    ));
+                }
+                check(&format!("{what}: d points"), &host(grads.get(&pp).expect("points gradient")), &want);
+            } else {
+                assert!(grads.get(&pp).is_none(), "grid mode does not read the points");
+            }
+        }
+        own.sync().unwrap();
+        assert!(own.validation_messages().is_empty(), "{:?}", own.validation_messages());
+    }
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -59,12 +59,20 @@ pub struct ContextOptions {
     /// Large-matrix GEMM tile `[sg_rows, sg_cols, tm, tn]` (for tuning with benches/gemm.rs);
     /// falls back to `DIMER_GEMM_TILE=sg_rows,sg_cols,tm,tn`, read once here.
     pub gemm_tile: Option<[u32; 4]>,
+    /// Use the compare-and-swap float atomics even where the device has native ones (to test
+    /// that path); also turned on by `DIMER_CAS_ATOMICS=1`.
+    pub cas_atomics: bool,
+    /// Scratch budget in bytes of one chunk of a chunked backward pass (the fused heads');
+    /// default 128 MiB.
+    pub scratch_bytes: Option<usize>,
 }
 
 /// Environment knobs and tuning overrides, resolved once at context creation.
 #[derive(Clone, Debug, Default)]
 pub struct Tuning {
     pub gemm_tile: Option<[u32; 4]>,
+    pub cas_atomics: bool,
+    pub scratch_bytes: usize,
 }
 
 pub(crate) struct Shared {
@@ -260,7 +268,11 @@ impl Context {
             recorder: Mutex::new(recorder),
             profiler,
             messages,
-            tuning: Tuning { gemm_tile: opts.gemm_tile.or_else(|| parse_tile(std::env::var("DIMER_GEMM_TILE").ok())) },
+            tuning: Tuning {
+                gemm_tile: opts.gemm_tile.or_else(|| parse_tile(std::env::var("DIMER_GEMM_TILE").ok())),
+                cas_atomics: opts.cas_atomics || env_flag("DIMER_CAS_ATOMICS"),
+                scratch_bytes: opts.scratch_bytes.unwrap_or(128 << 20),
+            },
         };
         Ok(Context { shared: Arc::new(shared) })
     }
@@ -276,6 +288,12 @@ impl Context {
     /// Tuning overrides resolved at creation (options, then environment).
     pub fn tuning(&self) -> &Tuning {
         &self.shared.tuning
+    }
+
+    /// Whether kernels with float atomics take the native variant (`atomicAdd(float)`) rather
+    /// than the compare-and-swap one (include/atomics.glsl).
+    pub fn native_float_atomics(&self) -> bool {
+        self.shared.caps.atomic_float_add && !self.shared.tuning.cas_atomics
     }
 
     /// Validation messages (warnings and errors) received so far; empty without validation.

@@ -4,10 +4,18 @@
 //! * `net_sdf`: raw SDF (negative inside);
 //! * `net_rgb`: sigmoid(x)·1.002 − 0.001;
 //! * `net_material`: sigmoid → (metallic, roughness·(1 − 0.0016) + 0.0016).
+//!
+//! Differentiable in the planes, the packed parameters (and through `concat`, each weight of
+//! [`Weights`]) and the query points: the backward recomputes the forward per chunk of points
+//! (see `PackedHead::grads`), so the forward stores nothing extra.
 
 use super::Weights;
+use crate::autodiff::{record, Backward};
 use crate::gpu::{codes, grid_1d, push_block, Args, Shader};
-use crate::ops::layout::{concat, reshape};
+use crate::ops::axpy::add;
+use crate::ops::gemm::{gemm, GemmOpts};
+use crate::ops::layout::{concat, reshape, slice};
+use crate::ops::reduce::sum_cols;
 use crate::tensor::{DType, Tensor};
 use crate::{Error, Result};
 
@@ -102,28 +110,137 @@ impl PackedHead {
         if m > u32::MAX as usize / 4 {
             return Err(Error::invalid(OP, format!("{m} points exceed the 32-bit index range")));
         }
-        let mut inputs = vec![planes, &self.params];
-        inputs.extend(points);
-        crate::autodiff::refuse_tracked(OP, &inputs)?;
         let mut a = Args::new();
         let push = Push {
             planes: a.read(planes),
             points: a.read_opt(points),
             params: a.read(&self.params),
             dst: a.write(&out),
-            m: m as u32,
-            res: r as u32,
-            grid_n: grid.0,
-            grid_scale: grid.1,
-            transform: self.head.transform(),
-            ..Default::default()
+            ..self.push(m, 0, r, grid)
         };
         let f = 3 * self.channels;
         let h = self.hidden;
         let flops = m as u64 * (2 * (f * h + 2 * h * h + h * k) + 8 * f) as u64;
-        let a = a.spec(&[WG, self.channels as u32, h as u32, k as u32]).flops(flops);
-        ctx.launch(Shader::TriplaneMlp, &push, a, grid_1d(m as u64, WG))?;
-        Ok(out)
+        ctx.launch(Shader::TriplaneMlp, &push, a.spec(&self.spec()).flops(flops), grid_1d(m as u64, WG))?;
+        let mut inputs = vec![planes, &self.params];
+        inputs.extend(points);
+        Ok(record(&inputs, out, || {
+            Box::new(HeadBwd {
+                head: self.detached(),
+                planes: planes.detach(),
+                points: points.map(|t| t.detach()),
+                m,
+                grid,
+            })
+        }))
+    }
+
+    fn detached(&self) -> PackedHead {
+        PackedHead { params: self.params.detach(), ..*self }
+    }
+
+    fn spec(&self) -> [u32; 4] {
+        [WG, self.channels as u32, self.hidden as u32, self.head.outputs() as u32]
+    }
+
+    /// The push block's sizes for `m` points from `first` (addresses 0, filled through `Args`).
+    fn push(&self, m: usize, first: usize, res: usize, grid: (u32, f32)) -> Push {
+        Push {
+            m: m as u32,
+            first: first as u32,
+            res: res as u32,
+            grid_n: grid.0,
+            grid_scale: grid.1,
+            transform: self.head.transform(),
+            ..Default::default()
+        }
+    }
+
+    /// Gradients of the head's output with respect to the planes, the packed parameters and the
+    /// points, for upstream gradient `gy` [M, K]; each only where `needs` says so.
+    ///
+    /// Per chunk of points: the `save` pass stores features, activations and
+    /// D3 = gy·transform', the `bwd` pass back-propagates to D2, D1, D0, scatters d(features)
+    /// into d(planes) (float atomics: the order of additions, and so the last bits, vary from run
+    /// to run) and writes d(points); the weight gradients are then GEMMs (dWₗ = Dₗᵀ·Aₗ₋₁,
+    /// fixed order) and the bias gradients column sums.
+    fn grads(
+        &self,
+        planes: &Tensor,
+        points: Option<&Tensor>,
+        m: usize,
+        grid: (u32, f32),
+        gy: &Tensor,
+        needs: Needs,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let r = self.check_planes(planes)?;
+        let (f, h, k) = (3 * self.channels, self.hidden, self.head.outputs());
+        gy.expect_dtype(OP, DType::F32)?;
+        gy.expect_shape(OP, &[m, k])?;
+        let ctx = planes.ctx();
+        let dplanes = if needs.planes { Some(Tensor::zeros(ctx, planes.shape().clone(), DType::F32)?) } else { None };
+        let dpoints = match (needs.points, points) {
+            (true, Some(p)) => Some(Tensor::empty(ctx, p.shape().clone(), DType::F32)?),
+            _ => None,
+        };
+        let mut dparams: Option<Tensor> = None;
+        let per_point = 4 * (f + 6 * h + k);
+        let chunk = (ctx.tuning().scratch_bytes / per_point).clamp(1, m.max(1));
+        let bwd = if ctx.native_float_atomics() { Shader::TriplaneMlpBwd } else { Shader::TriplaneMlpBwdCas };
+        let mut first = 0;
+        while first < m {
+            let mc = chunk.min(m - first);
+            let acts = Tensor::empty(ctx, mc * (f + 3 * h), DType::F32)?;
+            let grads = Tensor::empty(ctx, mc * (3 * h + k), DType::F32)?;
+            let groups = grid_1d(mc as u64, WG);
+            let mut a = Args::new();
+            let push = Push {
+                planes: a.read(planes),
+                points: a.read_opt(points),
+                params: a.read(&self.params),
+                acts: a.write(&acts),
+                grads: a.write(&grads),
+                gy: a.read(gy),
+                ..self.push(mc, first, r, grid)
+            };
+            ctx.launch(Shader::TriplaneMlpSave, &push, a.spec(&self.spec()), groups)?;
+            let mut a = Args::new();
+            let push = Push {
+                planes: a.read(planes),
+                points: a.read_opt(points),
+                params: a.read(&self.params),
+                acts: a.read(&acts),
+                grads: a.write(&grads),
+                dplanes: a.write_opt(dplanes.as_ref()),
+                dpoints: a.write_opt(dpoints.as_ref()),
+                ..self.push(mc, first, r, grid)
+            };
+            ctx.launch(bwd, &push, a.spec(&self.spec()), groups)?;
+            if needs.params {
+                let block = |t: &Tensor, off: usize, cols: usize| -> Result<Tensor> {
+                    reshape(&slice(t, 0, off * mc, cols * mc)?, [mc, cols])
+                };
+                let (feat, a0, a1, a2) =
+                    (block(&acts, 0, f)?, block(&acts, f, h)?, block(&acts, f + h, h)?, block(&acts, f + 2 * h, h)?);
+                let (d0, d1, d2, d3) =
+                    (block(&grads, 0, h)?, block(&grads, h, h)?, block(&grads, 2 * h, h)?, block(&grads, 3 * h, k)?);
+                let tn = GemmOpts { trans_a: true, ..Default::default() };
+                let mut parts = Vec::with_capacity(8);
+                for (d, x, cols) in [(&d0, &feat, h), (&d1, &a0, h), (&d2, &a1, h), (&d3, &a2, k)] {
+                    let dw = gemm(d, x, None, &tn)?;
+                    parts.push(reshape(&dw, [dw.numel()])?);
+                    parts.push(sum_cols(OP, d, None, 1, mc, cols)?);
+                }
+                let refs: Vec<&Tensor> = parts.iter().collect();
+                let packed = concat(&refs, 0)?;
+                dparams = Some(match dparams {
+                    None => packed,
+                    Some(acc) => add(&acc, &packed)?,
+                });
+            }
+            first += mc;
+        }
+        Ok((dplanes, dparams, dpoints))
     }
 
     /// The head at arbitrary points [M, 3] (triplane frame): → [M, k].
@@ -148,17 +265,55 @@ impl PackedHead {
 }
 
 push_block! {
-    /// Mirrors `Push` in glsl/triplane_mlp.comp.
+    /// Mirrors `Push` in glsl/triplane_mlp.comp (one block for the fwd, save and bwd passes).
     struct Push {
         planes: u64,
         points: u64,
         params: u64,
         dst: u64,
+        acts: u64,
+        grads: u64,
+        gy: u64,
+        dplanes: u64,
+        dpoints: u64,
         m: u32,
+        first: u32,
         res: u32,
         grid_n: u32,
         grid_scale: f32,
         transform: u32,
-        _pad: u32,
+    }
+}
+
+/// Which input gradients a backward computes.
+#[derive(Clone, Copy)]
+struct Needs {
+    planes: bool,
+    params: bool,
+    points: bool,
+}
+
+/// The tape's record of one head query: inputs (planes, packed params[, points]).
+struct HeadBwd {
+    head: PackedHead,
+    planes: Tensor,
+    points: Option<Tensor>,
+    m: usize,
+    grid: (u32, f32),
+}
+
+impl Backward for HeadBwd {
+    fn backward(&self, gy: &Tensor, needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        let want = Needs { planes: needs[0], params: needs[1], points: needs.get(2).copied().unwrap_or(false) };
+        let (dplanes, dparams, dpoints) =
+            self.head.grads(&self.planes, self.points.as_ref(), self.m, self.grid, gy, want)?;
+        let mut out = vec![dplanes, dparams];
+        if self.points.is_some() {
+            out.push(dpoints);
+        }
+        Ok(out)
+    }
+    fn name(&self) -> &'static str {
+        OP
     }
 }
