@@ -72,8 +72,8 @@ impl Image {
 
 /// Reads an 8- or 16-bit PNG (grey, grey+alpha, RGB, RGBA or palette) as [0, 1] floats.
 pub fn load_png(path: &Path) -> Result<Image> {
-    let fmt = |msg: String| Error::Format { path: path.into(), msg };
-    let file = std::fs::File::open(path).map_err(|source| Error::Io { path: path.into(), source })?;
+    let fmt = |msg: String| Error::format(path, msg);
+    let file = std::fs::File::open(path).map_err(|source| Error::io(path, source))?;
     let mut dec = png::Decoder::new(std::io::BufReader::new(file));
     dec.set_transformations(png::Transformations::EXPAND);
     let mut reader = dec.read_info().map_err(|e| fmt(format!("not a readable PNG: {e}")))?;
@@ -101,7 +101,7 @@ pub fn load_png(path: &Path) -> Result<Image> {
 
 /// Writes an 8-bit PNG (values clamped to [0, 1]).
 pub fn save_png(path: &Path, img: &Image) -> Result<()> {
-    let io = |source| Error::Io { path: path.into(), source };
+    let io = |source| Error::io(path, source);
     let file = std::fs::File::create(path).map_err(io)?;
     let mut enc = png::Encoder::new(std::io::BufWriter::new(file), img.width as u32, img.height as u32);
     enc.set_color(match img.channels {
@@ -112,7 +112,7 @@ pub fn save_png(path: &Path, img: &Image) -> Result<()> {
     });
     enc.set_depth(png::BitDepth::Eight);
     let bytes: Vec<u8> = img.data.iter().map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
-    let fmt = |e: png::EncodingError| Error::Format { path: path.into(), msg: format!("PNG encode failed: {e}") };
+    let fmt = |e: png::EncodingError| Error::format(path, format!("PNG encode failed: {e}"));
     let mut w = enc.write_header().map_err(fmt)?;
     w.write_image_data(&bytes).map_err(fmt)
 }

@@ -106,8 +106,8 @@ pub fn weights_dir() -> PathBuf {
 
 /// A parsed safetensors file of f32 tensors: name → (shape, data).
 pub fn read_safetensors(path: &Path) -> Result<HashMap<String, (Vec<usize>, Vec<f32>)>> {
-    let fmt = |msg: String| Error::Format { path: path.into(), msg };
-    let bytes = std::fs::read(path).map_err(|source| Error::Io { path: path.into(), source })?;
+    let fmt = |msg: String| Error::format(path, msg);
+    let bytes = std::fs::read(path).map_err(|source| Error::io(path, source))?;
     if bytes.len() < 8 {
         return Err(fmt("truncated safetensors file (no header length)".into()));
     }
@@ -211,16 +211,13 @@ impl Lpips {
 
     pub fn load_from(ctx: &Context, backbone: Backbone, path: &Path) -> Result<Lpips> {
         if !path.exists() {
-            return Err(Error::Format {
-                path: path.into(),
-                msg: format!(
+            return Err(Error::format(path, format!(
                     "LPIPS {} weights not found; create them with `python3 tools/convert_lpips.py` (or set DIMER_LPIPS_DIR)",
                     backbone.name()
-                ),
-            });
+                )));
         }
         let mut tensors = read_safetensors(path)?;
-        let fmt = |msg: String| Error::Format { path: path.into(), msg };
+        let fmt = |msg: String| Error::format(path, msg);
         let plan = backbone.plan();
         let mut convs = Vec::new();
         let mut ic = 3;

@@ -77,7 +77,7 @@ pub fn evaluate_pair_with_sheet(
     let scored = score_points_aligned(ctx, &ps.points, &gs.points, o.align, o.tau)?;
     let sheet = o.sheet.as_ref().map(|sp| {
         std::fs::create_dir_all(&sp.dir)
-            .map_err(|source| Error::Io { path: sp.dir.clone(), source })
+            .map_err(|source| Error::io(&sp.dir, source))
             .and_then(|_| {
                 write_sheet(ctx, &sp.dir.join(format!("{name}_sheet.png")), &pm, &gm, &scored, o.align, o.tau, sp.res)
             })
@@ -89,7 +89,7 @@ pub fn evaluate_pair_with_sheet(
 const MESH_EXT: &[&str] = &["obj", "glb", "gltf", "ply"];
 
 fn mesh_files(dir: &Path) -> Result<Vec<PathBuf>> {
-    let rd = std::fs::read_dir(dir).map_err(|source| Error::Io { path: dir.into(), source })?;
+    let rd = std::fs::read_dir(dir).map_err(|source| Error::io(dir, source))?;
     let mut v: Vec<PathBuf> = rd
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
@@ -190,7 +190,7 @@ pub struct ImageReport {
 
 pub fn evaluate_images(ctx: &Context, pred_dir: &Path, gt_dir: &Path, backbone: Backbone) -> Result<ImageReport> {
     let list = |d: &Path| -> Result<Vec<PathBuf>> {
-        let rd = std::fs::read_dir(d).map_err(|source| Error::Io { path: d.into(), source })?;
+        let rd = std::fs::read_dir(d).map_err(|source| Error::io(d, source))?;
         let mut v: Vec<PathBuf> = rd
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| p.extension().map(|e| e.eq_ignore_ascii_case("png")).unwrap_or(false))
@@ -418,11 +418,10 @@ pub fn write_report(out: &Path, o: &EvalOptions, pairs: &[PairResult], images: O
         "sheet": sheet_json,
         "images": img_json,
     });
-    std::fs::create_dir_all(out).map_err(|source| Error::Io { path: out.into(), source })?;
+    std::fs::create_dir_all(out).map_err(|source| Error::io(out, source))?;
     let jp = out.join("eval.json");
-    std::fs::write(&jp, serde_json::to_string_pretty(&doc).unwrap())
-        .map_err(|source| Error::Io { path: jp.clone(), source })?;
+    std::fs::write(&jp, serde_json::to_string_pretty(&doc).unwrap()).map_err(|source| Error::io(&jp, source))?;
     let cp = out.join("eval.csv");
-    std::fs::write(&cp, csv).map_err(|source| Error::Io { path: cp.clone(), source })?;
+    std::fs::write(&cp, csv).map_err(|source| Error::io(&cp, source))?;
     Ok(table)
 }

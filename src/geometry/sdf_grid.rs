@@ -351,19 +351,18 @@ impl SdfCache {
     pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
         let path = path.as_ref();
         if self.values.len() != self.grid.num_vertices() {
-            return Err(Error::Format {
-                path: path.into(),
-                msg: format!(
+            return Err(Error::format(
+                path,
+                format!(
                     "{} values for a {}³-cube grid ({} vertices)",
                     self.values.len(),
                     self.grid.res,
                     self.grid.num_vertices()
                 ),
-            });
+            ));
         }
-        let io = |source| Error::Io { path: path.into(), source };
-        let name =
-            path.file_name().ok_or_else(|| Error::Format { path: path.into(), msg: "not a file path".into() })?;
+        let io = |source| Error::io(path, source);
+        let name = path.file_name().ok_or_else(|| Error::format(path, "not a file path"))?;
         let mut tmp_name = std::ffi::OsString::from(".");
         tmp_name.push(name);
         tmp_name.push(format!(".tmp{}", std::process::id()));
@@ -386,8 +385,8 @@ impl SdfCache {
     /// Reads and validates a file: magic, version, dtype, size against the header, data hash.
     pub fn load(path: impl AsRef<Path>) -> Result<SdfCache> {
         let path = path.as_ref();
-        let bytes = std::fs::read(path).map_err(|source| Error::Io { path: path.into(), source })?;
-        let bad = |msg: String| Error::Format { path: path.into(), msg };
+        let bytes = std::fs::read(path).map_err(|source| Error::io(path, source))?;
+        let bad = |msg: String| Error::format(path, msg);
         if bytes.len() < HEADER_BYTES {
             return Err(bad(format!(
                 "truncated: {} bytes, shorter than the {HEADER_BYTES}-byte SDF header",
@@ -462,19 +461,19 @@ impl SdfCache {
         let c = SdfCache::load(path)?;
         let h = mesh_hash(mesh);
         if c.mesh_hash != h {
-            return Err(Error::Format {
-                path: path.into(),
-                msg: format!("stale cache: made for mesh hash {:016x}, this mesh hashes to {h:016x}", c.mesh_hash),
-            });
+            return Err(Error::format(
+                path,
+                format!("stale cache: made for mesh hash {:016x}, this mesh hashes to {h:016x}", c.mesh_hash),
+            ));
         }
         if c.grid != *grid {
-            return Err(Error::Format {
-                path: path.into(),
-                msg: format!(
+            return Err(Error::format(
+                path,
+                format!(
                     "cache is for grid N = {} scale {}, wanted N = {} scale {}",
                     c.grid.res, c.grid.scale, grid.res, grid.scale
                 ),
-            });
+            ));
         }
         Ok(c)
     }

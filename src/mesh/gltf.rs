@@ -21,7 +21,7 @@ const CHUNK_JSON: u32 = 0x4E4F_534A;
 const CHUNK_BIN: u32 = 0x004E_4942;
 
 pub fn load(path: &Path, opts: &LoadOptions, warnings: &mut Vec<String>) -> Result<Mesh> {
-    let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.into(), source: e })?;
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     parse(&bytes, path.parent(), path, opts, warnings)
 }
 
@@ -34,7 +34,7 @@ pub fn parse(
     opts: &LoadOptions,
     warnings: &mut Vec<String>,
 ) -> Result<Mesh> {
-    let fail = |msg: String| Error::Format { path: path.into(), msg };
+    let fail = |msg: String| Error::format(path, msg);
     let (json, bin) = if bytes.len() >= 4 && bytes[..4] == *b"glTF" {
         split_glb(bytes).map_err(fail)?
     } else if path.extension().is_some_and(|e| e.eq_ignore_ascii_case("glb")) {
@@ -178,7 +178,7 @@ struct Loader<'a> {
 
 impl Loader<'_> {
     fn fail(&self, msg: String) -> Error {
-        Error::Format { path: self.path.into(), msg }
+        Error::format(self.path, msg)
     }
 
     /// Bytes of a URI: `data:` decoded, otherwise a file relative to `base`.
@@ -612,7 +612,7 @@ pub fn to_glb(mesh: &Mesh, path: &Path) -> Result<Vec<u8>> {
     use serde_json::{json, Value};
     mesh.validate(path)?;
     if mesh.triangles.is_empty() {
-        return Err(Error::Format { path: path.into(), msg: "cannot write a mesh without triangles".into() });
+        return Err(Error::format(path, "cannot write a mesh without triangles"));
     }
     let mut bin: Vec<u8> = Vec::new();
     let mut views: Vec<Value> = Vec::new();
@@ -753,8 +753,7 @@ pub fn to_glb(mesh: &Mesh, path: &Path) -> Result<Vec<u8>> {
         root["images"] = json!(images);
         root["samplers"] = json!([{ "magFilter": 9729, "minFilter": 9987, "wrapS": 10497, "wrapT": 10497 }]);
     }
-    let mut js =
-        serde_json::to_vec(&root).map_err(|e| Error::Format { path: path.into(), msg: format!("JSON: {e}") })?;
+    let mut js = serde_json::to_vec(&root).map_err(|e| Error::format(path, format!("JSON: {e}")))?;
     while js.len() % 4 != 0 {
         js.push(b' ');
     }

@@ -108,10 +108,10 @@ impl Mesh {
             "obj" => obj::load_with(path, opts, &mut warnings)?,
             "gltf" | "glb" => gltf::load(path, opts, &mut warnings)?,
             "ply" => ply::load(path)?,
-            ext => return Err(Error::Format { path: path.into(), msg: format!("unsupported mesh format `.{ext}`") }),
+            ext => return Err(Error::format(path, format!("unsupported mesh format `.{ext}`"))),
         };
         if mesh.triangles.is_empty() {
-            return Err(Error::Format { path: path.into(), msg: "no triangles".into() });
+            return Err(Error::format(path, "no triangles"));
         }
         mesh.validate(path)?;
         Ok((mesh, warnings))
@@ -126,10 +126,7 @@ impl Mesh {
             "glb" => gltf::save_glb(self, path),
             "obj" => obj::save(self, path),
             "ply" => ply::save(self, path),
-            ext => Err(Error::Format {
-                path: path.into(),
-                msg: format!("cannot write mesh format `.{ext}` (use .glb, .obj or .ply)"),
-            }),
+            ext => Err(Error::format(path, format!("cannot write mesh format `.{ext}` (use .glb, .obj or .ply)"))),
         }
     }
 
@@ -177,7 +174,7 @@ impl Mesh {
     /// Checks indices, attribute lengths and finiteness; the error names `path`.
     pub fn validate(&self, path: &Path) -> Result<()> {
         let n = self.positions.len();
-        let bad = |msg: String| Err(Error::Format { path: path.into(), msg });
+        let bad = |msg: String| Err(Error::format(path, msg));
 
         if let Some((i, p)) = self.positions.iter().enumerate().find(|(_, p)| p.iter().any(|c| !c.is_finite())) {
             return bad(format!("vertex {i} is not finite: {p:?}"));
@@ -415,7 +412,7 @@ pub(crate) fn smooth_normals(pos: &[[f32; 3]], tris: &[[u32; 3]]) -> Vec<[f32; 3
 /// Writes `bytes` to `path` atomically: a temporary file in the same folder, then a rename.
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write;
-    let io = |e| Error::Io { path: path.into(), source: e };
+    let io = |e| Error::io(path, e);
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "mesh".into());
     let tmp = path.with_file_name(format!(".{name}.{}.tmp", std::process::id()));
     let res = (|| {

@@ -19,7 +19,7 @@ pub struct MtlMaterial {
 
 /// Parses MTL text; `path` names the file in errors.
 pub fn parse(text: &str, path: &Path) -> Result<Vec<MtlMaterial>> {
-    let err = |line: usize, msg: String| Error::Format { path: path.into(), msg: format!("line {line}: {msg}") };
+    let err = |line: usize, msg: String| Error::format(path, format!("line {line}: {msg}"));
     let mut out: Vec<MtlMaterial> = Vec::new();
     for (ln, raw) in text.lines().enumerate() {
         let line = ln + 1;

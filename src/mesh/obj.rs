@@ -17,7 +17,7 @@ pub fn load(path: &Path) -> Result<Mesh> {
 
 /// Loads an OBJ with its MTL files and textures.
 pub fn load_with(path: &Path, opts: &LoadOptions, warnings: &mut Vec<String>) -> Result<Mesh> {
-    let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.into(), source: e })?;
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let text = String::from_utf8_lossy(&bytes);
     let (mut mesh, mtllibs) = parse_impl(&text, path)?;
     let dir = path.parent().unwrap_or(Path::new(".")).to_path_buf();
@@ -33,10 +33,10 @@ pub fn load_with(path: &Path, opts: &LoadOptions, warnings: &mut Vec<String>) ->
                     warnings.push(msg);
                     continue;
                 }
-                return Err(Error::Format {
-                    path: path.into(),
-                    msg: format!("material library {} cannot be read: {e}", mtl_path.display()),
-                });
+                return Err(Error::format(
+                    path,
+                    format!("material library {} cannot be read: {e}", mtl_path.display()),
+                ));
             }
         };
         for m in mtl::parse(&text, &mtl_path)? {
@@ -82,7 +82,7 @@ pub fn load_with(path: &Path, opts: &LoadOptions, warnings: &mut Vec<String>) ->
                                 mtl_path.display()
                             );
                             if !opts.lenient {
-                                return Err(Error::Format { path: path.into(), msg });
+                                return Err(Error::format(path, msg));
                             }
                             warnings.push(format!("{}: {msg}; material left untextured", path.display()));
                             None
@@ -104,7 +104,7 @@ pub fn parse(text: &str, path: &Path) -> Result<Mesh> {
 }
 
 fn parse_impl(text: &str, path: &Path) -> Result<(Mesh, Vec<String>)> {
-    let err = |line: usize, msg: String| Error::Format { path: path.into(), msg: format!("line {line}: {msg}") };
+    let err = |line: usize, msg: String| Error::format(path, format!("line {line}: {msg}"));
     let mut v: Vec<[f32; 3]> = Vec::new();
     let mut vc: Vec<Option<[f32; 3]>> = Vec::new();
     let mut vt: Vec<[f32; 2]> = Vec::new();
@@ -223,7 +223,7 @@ fn parse_impl(text: &str, path: &Path) -> Result<(Mesh, Vec<String>)> {
         }
     }
     if mesh.triangles.is_empty() {
-        return Err(Error::Format { path: path.into(), msg: "no faces".into() });
+        return Err(Error::format(path, "no faces"));
     }
     if any_uv {
         mesh.uvs = Some(uvs);

@@ -80,7 +80,7 @@ enum Format {
 }
 
 pub fn load(path: &Path) -> Result<Mesh> {
-    let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.into(), source: e })?;
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     parse(&bytes, path)
 }
 
@@ -135,7 +135,7 @@ impl Body<'_> {
 
 /// Parses PLY bytes; `path` names the file in errors.
 pub fn parse(bytes: &[u8], path: &Path) -> Result<Mesh> {
-    let fail = |msg: String| Error::Format { path: path.into(), msg };
+    let fail = |msg: String| Error::format(path, msg);
     if !bytes.starts_with(b"ply") {
         return Err(fail("not a PLY file (no `ply` magic line)".into()));
     }

@@ -44,34 +44,33 @@ pub fn linear_to_srgb8(c: f32) -> u8 {
 /// Decodes PNG or JPEG bytes (format sniffed from the content) into RGBA8. `path` names the
 /// source (the texture's file, or the container holding it) in errors.
 pub fn decode(bytes: &[u8], path: &Path) -> Result<Texture> {
-    let img = image::load_from_memory(bytes)
-        .map_err(|e| Error::Format { path: path.into(), msg: format!("cannot decode texture: {e}") })?;
+    let img = image::load_from_memory(bytes).map_err(|e| Error::format(path, format!("cannot decode texture: {e}")))?;
     let rgba = img.to_rgba8();
     let (width, height) = rgba.dimensions();
     if width == 0 || height == 0 {
-        return Err(Error::Format { path: path.into(), msg: "texture has no pixels".into() });
+        return Err(Error::format(path, "texture has no pixels"));
     }
     Ok(Texture { width, height, rgba8: rgba.into_raw() })
 }
 
 /// Reads and decodes a texture file; a missing file is an `Error::Io` naming it.
 pub fn load(path: &Path) -> Result<Texture> {
-    let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.into(), source: e })?;
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     decode(&bytes, path)
 }
 
 /// Encodes a texture as PNG (RGBA8).
 pub fn encode_png(tex: &Texture, path: &Path) -> Result<Vec<u8>> {
     if tex.rgba8.len() != tex.width as usize * tex.height as usize * 4 {
-        return Err(Error::Format {
-            path: path.into(),
-            msg: format!("texture has {} bytes for {}x{} RGBA", tex.rgba8.len(), tex.width, tex.height),
-        });
+        return Err(Error::format(
+            path,
+            format!("texture has {} bytes for {}x{} RGBA", tex.rgba8.len(), tex.width, tex.height),
+        ));
     }
     let mut out = Vec::new();
     image::codecs::png::PngEncoder::new(&mut out)
         .write_image(&tex.rgba8, tex.width, tex.height, image::ExtendedColorType::Rgba8)
-        .map_err(|e| Error::Format { path: path.into(), msg: format!("cannot encode PNG: {e}") })?;
+        .map_err(|e| Error::format(path, format!("cannot encode PNG: {e}")))?;
     Ok(out)
 }
 

@@ -108,43 +108,38 @@ pub struct Header {
     pub ignored: Vec<String>,
 }
 
-fn fmt_err(path: &Path, msg: impl Into<String>) -> Error {
-    Error::Format { path: path.to_path_buf(), msg: msg.into() }
-}
-
-fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
-    move |source| Error::Io { path: path.to_path_buf(), source }
-}
-
 /// Reads and checks a safetensors header against the model's key list, without reading any
 /// tensor data: the file's size against the header, the config (`dimer_config` or `config`),
 /// and every name, shape and dtype. All problems are listed in one error naming the file.
 pub fn check_header(path: impl AsRef<Path>, config: Option<&Config>) -> Result<Header> {
     let path = path.as_ref();
-    let mut f = File::open(path).map_err(io_err(path))?;
-    let file_len = f.metadata().map_err(io_err(path))?.len();
+    let mut f = File::open(path).map_err(|e| Error::io(path, e))?;
+    let file_len = f.metadata().map_err(|e| Error::io(path, e))?.len();
     if file_len < 8 {
-        return Err(fmt_err(path, format!("truncated or not a safetensors file: {file_len} bytes, no header length")));
+        return Err(Error::format(
+            path,
+            format!("truncated or not a safetensors file: {file_len} bytes, no header length"),
+        ));
     }
     let mut nbuf = [0u8; 8];
-    f.read_exact(&mut nbuf).map_err(io_err(path))?;
+    f.read_exact(&mut nbuf).map_err(|e| Error::io(path, e))?;
     let n = u64::from_le_bytes(nbuf);
     if n > MAX_HEADER || 8 + n > file_len {
-        return Err(fmt_err(
+        return Err(Error::format(
             path,
             format!("truncated or not a safetensors file: header length {n} but the file has {file_len} bytes"),
         ));
     }
     let mut hbuf = vec![0u8; n as usize];
-    f.read_exact(&mut hbuf).map_err(io_err(path))?;
+    f.read_exact(&mut hbuf).map_err(|e| Error::io(path, e))?;
     let text = std::str::from_utf8(&hbuf)
-        .map_err(|e| fmt_err(path, format!("corrupt safetensors header (not UTF-8: {e})")))?;
+        .map_err(|e| Error::format(path, format!("corrupt safetensors header (not UTF-8: {e})")))?;
     let meta: Metadata =
-        serde_json::from_str(text).map_err(|e| fmt_err(path, format!("corrupt safetensors header: {e}")))?;
+        serde_json::from_str(text).map_err(|e| Error::format(path, format!("corrupt safetensors header: {e}")))?;
     let data_start = 8 + n;
     let data_len = meta.data_len() as u64;
     if file_len < data_start + data_len {
-        return Err(fmt_err(
+        return Err(Error::format(
             path,
             format!(
                 "truncated: the header describes {data_len} bytes of tensor data, the file holds {}",
@@ -153,7 +148,7 @@ pub fn check_header(path: impl AsRef<Path>, config: Option<&Config>) -> Result<H
         ));
     }
     if file_len > data_start + data_len {
-        return Err(fmt_err(
+        return Err(Error::format(
             path,
             format!("corrupt: {} bytes after the last tensor the header describes", file_len - data_start - data_len),
         ));
@@ -163,13 +158,13 @@ pub fn check_header(path: impl AsRef<Path>, config: Option<&Config>) -> Result<H
     let file_config = match meta.metadata().as_ref().and_then(|m| m.get(CONFIG_KEY)) {
         Some(json) => Some(
             serde_json::from_str::<Config>(json)
-                .map_err(|e| fmt_err(path, format!("bad `{CONFIG_KEY}` metadata: {e}")))?,
+                .map_err(|e| Error::format(path, format!("bad `{CONFIG_KEY}` metadata: {e}")))?,
         ),
         None => None,
     };
     let (config, config_from_file) = match (file_config, config) {
         (Some(fc), Some(c)) if fc != *c => {
-            return Err(fmt_err(
+            return Err(Error::format(
                 path,
                 format!("the file's `{CONFIG_KEY}` is the `{}` config, which differs from the requested `{}` config", fc.name, c.name),
             ))
@@ -177,7 +172,7 @@ pub fn check_header(path: impl AsRef<Path>, config: Option<&Config>) -> Result<H
         (Some(fc), _) => (fc, true),
         (None, Some(c)) => (c.clone(), false),
         (None, None) => {
-            return Err(fmt_err(
+            return Err(Error::format(
                 path,
                 format!(
                     "no `{CONFIG_KEY}` metadata (the official checkpoint carries none): name the config explicitly, e.g. --config official"
@@ -233,7 +228,7 @@ pub fn check_header(path: impl AsRef<Path>, config: Option<&Config>) -> Result<H
     }
     problems.extend(key_problems(&config, present.iter().map(|(n, s)| (n.as_str(), s.as_slice()))));
     if !problems.is_empty() {
-        return Err(fmt_err(
+        return Err(Error::format(
             path,
             format!(
                 "weights do not match the `{}` config ({} problems):\n  {}",
@@ -324,14 +319,14 @@ pub fn load(ctx: &Context, path: impl AsRef<Path>, opts: &LoadOptions) -> Result
             if header.ignored.len() > 5 { ", ..." } else { "" }
         );
     }
-    let mut reader = BufReader::with_capacity(1 << 20, File::open(path).map_err(io_err(path))?);
+    let mut reader = BufReader::with_capacity(1 << 20, File::open(path).map_err(|e| Error::io(path, e))?);
     let mut bytes = Vec::new();
     let mut tensors = BTreeMap::new();
     let mut problems = Vec::new();
     for e in &header.entries {
         bytes.resize((e.end - e.start) as usize, 0);
-        reader.seek(SeekFrom::Start(e.start)).map_err(io_err(path))?;
-        reader.read_exact(&mut bytes).map_err(io_err(path))?;
+        reader.seek(SeekFrom::Start(e.start)).map_err(|e| Error::io(path, e))?;
+        reader.read_exact(&mut bytes).map_err(|e| Error::io(path, e))?;
         let values = decode(&bytes, e.dtype, opts.dtype);
         let bad = match &values {
             Values::F32(v) => non_finite(&e.name, v.iter().copied(), ""),
@@ -357,7 +352,7 @@ pub fn load(ctx: &Context, path: impl AsRef<Path>, opts: &LoadOptions) -> Result
         tensors.insert(e.name.clone(), t);
     }
     if !problems.is_empty() {
-        return Err(fmt_err(
+        return Err(Error::format(
             path,
             format!("non-finite values in {} tensors:\n  {}", problems.len(), problems.join("\n  ")),
         ));
@@ -410,10 +405,10 @@ pub fn write_tensors(
     let file_name = path.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "weights".into());
     let tmp = path.with_file_name(format!(".{file_name}.tmp{}", std::process::id()));
     let result = (|| -> Result<()> {
-        let file = File::create(&tmp).map_err(io_err(&tmp))?;
+        let file = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
         let mut w = BufWriter::with_capacity(1 << 20, file);
-        w.write_all(&(hbytes.len() as u64).to_le_bytes()).map_err(io_err(&tmp))?;
-        w.write_all(&hbytes).map_err(io_err(&tmp))?;
+        w.write_all(&(hbytes.len() as u64).to_le_bytes()).map_err(|e| Error::io(&tmp, e))?;
+        w.write_all(&hbytes).map_err(|e| Error::io(&tmp, e))?;
         let mut buf = Vec::new();
         for (i, e) in entries.iter().enumerate() {
             buf.clear();
@@ -425,11 +420,11 @@ pub fn write_tensors(
                     format!("{}: `{}` produced {} bytes, expected {len}", path.display(), e.name, buf.len()),
                 ));
             }
-            w.write_all(&buf).map_err(io_err(&tmp))?;
+            w.write_all(&buf).map_err(|e| Error::io(&tmp, e))?;
         }
         let file = w.into_inner().map_err(|e| Error::Io { path: tmp.clone(), source: e.into_error() })?;
-        file.sync_all().map_err(io_err(&tmp))?;
-        std::fs::rename(&tmp, path).map_err(io_err(path))
+        file.sync_all().map_err(|e| Error::io(&tmp, e))?;
+        std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
     })();
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);

@@ -108,15 +108,15 @@ impl Weights {
             }
         }
         if !problems.is_empty() {
-            return Err(Error::Format {
-                path: source.into(),
-                msg: format!(
+            return Err(Error::format(
+                source,
+                format!(
                     "weights do not match the `{}` config ({} problems):\n  {}",
                     config.name,
                     problems.len(),
                     problems.join("\n  ")
                 ),
-            });
+            ));
         }
         Ok(Weights { config, tensors })
     }

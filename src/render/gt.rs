@@ -277,10 +277,10 @@ pub fn render_view(mesh: &GpuMesh, cam: &Camera, opts: &GtOptions) -> Result<GtV
 /// Writes `bytes` to `path` atomically: a temporary file in the same folder, then a rename.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = tmp_path(path);
-    std::fs::write(&tmp, bytes).map_err(|e| Error::Io { path: tmp.clone(), source: e })?;
+    std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
     std::fs::rename(&tmp, path).map_err(|e| {
         let _ = std::fs::remove_file(&tmp);
-        Error::Io { path: path.into(), source: e }
+        Error::io(path, e)
     })
 }
 
@@ -294,7 +294,7 @@ fn png_bytes(path: &Path, w: u32, h: u32, data: &[u8], color: image::ExtendedCol
     let mut buf = Vec::new();
     image::codecs::png::PngEncoder::new(&mut buf)
         .write_image(data, w, h, color)
-        .map_err(|e| Error::Format { path: path.into(), msg: format!("PNG encoding: {e}") })?;
+        .map_err(|e| Error::format(path, format!("PNG encoding: {e}")))?;
     Ok(buf)
 }
 
@@ -350,13 +350,10 @@ pub fn write_exr(path: &Path, v: &GtView) -> crate::Result<()> {
         AnyChannels::sort(SmallVec::from_vec(chans)),
     );
     let tmp = tmp_path(path);
-    Image::from_layer(layer)
-        .write()
-        .to_file(&tmp)
-        .map_err(|e| Error::Format { path: path.into(), msg: format!("EXR writing: {e}") })?;
+    Image::from_layer(layer).write().to_file(&tmp).map_err(|e| Error::format(path, format!("EXR writing: {e}")))?;
     std::fs::rename(&tmp, path).map_err(|e| {
         let _ = std::fs::remove_file(&tmp);
-        Error::Io { path: path.into(), source: e }
+        Error::io(path, e)
     })
 }
 
@@ -425,7 +422,7 @@ pub struct Provenance {
 /// (8-bit RGB, white background), `view_{i:02}_mask.png` (8-bit grey), `view_{i:02}_{depth,
 /// zdepth}.png` (16-bit grey, see `GtView::depth16`) and `view_{i:02}.exr`. Returns the paths.
 pub fn write_views(dir: &Path, views: &[GtView], opts: &GtOptions, prov: &Provenance) -> Result<Vec<PathBuf>> {
-    std::fs::create_dir_all(dir).map_err(|e| Error::Io { path: dir.into(), source: e })?;
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let mut written = Vec::new();
     let mut cams = Vec::new();
     for (i, v) in views.iter().enumerate() {
