@@ -10,6 +10,7 @@ pub mod eval;
 pub mod geometry;
 #[allow(unsafe_code)]
 pub mod gpu;
+pub mod io;
 pub mod mesh;
 pub mod model;
 pub mod ops;

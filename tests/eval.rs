@@ -5,12 +5,13 @@ mod common;
 
 use common::{gpu_test, Rng};
 use dimer::eval::chamfer::{icp, rigid_fit, transform};
-use dimer::eval::image::{psnr, ssim, Image};
+use dimer::eval::image::{psnr, ssim};
 use dimer::eval::lpips::{weights_dir, Backbone, Lpips};
 use dimer::eval::nn::{brute_force, PointGrid};
 use dimer::eval::normals;
 use dimer::eval::sample::sample_surface;
 use dimer::eval::{score_points, Align};
+use dimer::io::image::Image;
 use dimer::mesh::Mesh;
 use std::path::{Path, PathBuf};
 use std::process::Command;

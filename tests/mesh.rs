@@ -73,7 +73,8 @@ fn frame_conversions_invert_and_keep_outward_orientation() {
 // ---------------------------------------------------------------------------------------------
 // Helpers
 
-use dimer::mesh::{gltf as mgltf, ply, texture, LoadOptions, Material, Texture};
+use dimer::io::image::{linear_to_srgb8, srgb8_to_linear};
+use dimer::mesh::{gltf as mgltf, ply, LoadOptions, Material, Texture};
 use std::path::PathBuf;
 use std::process::Command;
 
@@ -115,7 +116,7 @@ fn generated_mesh(textured: bool, colored: bool) -> Mesh {
             let (th, ph) = (u * std::f32::consts::TAU, v * std::f32::consts::PI);
             m.positions.push([ph.sin() * th.cos() * 1.5, ph.cos() * 0.75 + 0.25, ph.sin() * th.sin()]);
             uvs.push([u, 1.0 - v]);
-            let q = |x: u32| texture::srgb8_to_linear((x % 256) as u8);
+            let q = |x: u32| srgb8_to_linear((x % 256) as u8);
             cols.push([q(i * 15), q(j * 27), q(i * j * 7 + 3), 1.0]);
         }
     }
@@ -677,7 +678,7 @@ fn ply_encodings_agree_and_polygons_are_fanned() {
     let c = reference.colors.as_ref().unwrap();
     assert_eq!(c[0], [1.0, 0.0, 0.0, 1.0]);
     assert!(
-        (c[5][0] - texture::srgb8_to_linear(128)).abs() < 1e-7 && (c[5][0] - 0.2158605).abs() < 1e-6,
+        (c[5][0] - srgb8_to_linear(128)).abs() < 1e-7 && (c[5][0] - 0.2158605).abs() < 1e-6,
         "sRGB decoded: {:?}",
         c[5]
     );
@@ -808,7 +809,7 @@ fn base_color_at_samples_bilinearly_in_linear_light() {
     assert!(close(m.base_color_at(0, [1.0, 0.0, 0.0]), [0.5, 0.0, 0.0, 1.0]));
     assert!(close(m.base_color_at(0, [0.0, 1.0, 0.0]), [0.0, 1.0, 0.0, 1.0]));
     for b in 0..=255u8 {
-        assert_eq!(texture::linear_to_srgb8(texture::srgb8_to_linear(b)), b);
+        assert_eq!(linear_to_srgb8(srgb8_to_linear(b)), b);
     }
 }
 

@@ -7,8 +7,9 @@
 mod common;
 
 use common::{gpu_test, Rng};
+use dimer::io::image::Image;
 use dimer::model::heads::{Head, PackedHead};
-use dimer::model::pipeline::{self, CameraInput, Image, NormalEncoding, ReconstructOptions};
+use dimer::model::pipeline::{self, CameraInput, NormalEncoding, ReconstructOptions};
 use dimer::model::{expected_keys, triplane, vit, Config, Weights};
 use dimer::render::camera::{triplane_to_render, world_to_local_normal, Camera, ViewSet};
 use dimer::{Context, Tensor};
@@ -654,7 +655,7 @@ fn official_widths_one_encoder_layer_one_triplane_block_and_the_heads() {
 // Pipeline
 
 fn random_images(rng: &mut Rng, k: usize, s: usize) -> Vec<Image> {
-    (0..k).map(|_| Image::new(s, s, rng.vec_uniform(s * s * 3, 0.0, 1.0)).unwrap()).collect()
+    (0..k).map(|_| Image::new(s, s, 3, rng.vec_uniform(s * s * 3, 0.0, 1.0)).unwrap()).collect()
 }
 
 #[test]
@@ -753,7 +754,7 @@ fn pipeline_input_errors_are_reported() {
         let mut bad = cams[..2].to_vec();
         bad[1] = CameraInput::Embedding([f32::NAN; 16]);
         assert!(pipeline::reconstruct_geometry(ctx, &w, &imgs, &bad, &Default::default()).is_err());
-        assert!(Image::new(4, 4, vec![0.0; 47]).is_err());
+        assert!(Image::new(4, 4, 3, vec![0.0; 47]).is_err());
     });
 }
 
@@ -801,7 +802,7 @@ fn demo_preprocessing_pads_composites_and_resizes() {
             mask[y * s + x] = 1.0;
         }
     }
-    let img = Image::new(s, s, data).unwrap();
+    let img = Image::new(s, s, 3, data).unwrap();
     let out = pipeline::demo_preprocess(&img, &mask, &cam, 512).unwrap();
     assert_eq!((out.width, out.height, out.data.len()), (512, 512, 512 * 512 * 3));
     // Background and padding are white.
@@ -820,7 +821,7 @@ fn demo_preprocessing_pads_composites_and_resizes() {
 #[test]
 fn bilinear_resize_matches_pytorch_align_corners_false() {
     // 4×4 → 3×3 and 2×2 → 5×5 against values worked out from src = (dst+0.5)·in/out − 0.5.
-    let img = Image::new(4, 4, (0..48).map(|i| (i / 3) as f32).collect()).unwrap(); // value = y·4 + x
+    let img = Image::new(4, 4, 3, (0..48).map(|i| (i / 3) as f32).collect()).unwrap(); // value = y·4 + x
     let r = pipeline::resize_bilinear(&img, 3, 3);
     for oy in 0..3 {
         for ox in 0..3 {
@@ -829,7 +830,7 @@ fn bilinear_resize_matches_pytorch_align_corners_false() {
             assert!((r.data[(oy * 3 + ox) * 3] as f64 - want).abs() < 1e-5);
         }
     }
-    let small = Image::new(2, 2, vec![0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 3.0, 3.0, 3.0]).unwrap();
+    let small = Image::new(2, 2, 3, vec![0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 3.0, 3.0, 3.0]).unwrap();
     let up = pipeline::resize_bilinear(&small, 5, 5);
     // Row 0 (src y < 0 → clamped): x coords 0, 0.1, 0.5, 0.9, 1(clamped) → values 0, .1, .5, .9, 1.
     let row0: Vec<f32> = (0..5).map(|x| up.data[x * 3]).collect();

@@ -6,12 +6,12 @@
 mod common;
 
 use common::{gpu_test, Rng};
+use dimer::io::image::{linear_to_srgb, srgb_to_linear, to_u8};
 use dimer::mesh::{Material, Mesh, Texture};
 use dimer::render::camera::*;
 use dimer::render::gt::{render_view, GtOptions, GtView, Pass};
 use dimer::render::interpolate::interpolate;
 use dimer::render::raster::{rasterize, GpuMesh, NormalMode};
-use dimer::render::texture::{linear_to_srgb, srgb_to_linear, to_u8};
 use dimer::Tensor;
 use glam::Vec3;
 use std::process::Command;

@@ -1,10 +1,10 @@
 //! `dimer eval` (meshes, and optionally rendered views) and `dimer eval-normals`.
 
 use crate::eval::chamfer::Align;
-use crate::eval::image::load_png;
 use crate::eval::lpips::Backbone;
 use crate::eval::normals::{evaluate, NormalStats};
 use crate::eval::report::{evaluate_all, evaluate_images, write_report, EvalOptions, SheetSpec};
+use crate::io::image::load as load_png;
 use crate::{Context, ContextOptions};
 use anyhow::{bail, Context as _};
 use clap::Args;
@@ -165,7 +165,7 @@ pub fn run_normals(a: EvalNormalsArgs) -> anyhow::Result<()> {
             "per_image_mean": st(&r.per_image),
             "images": used.iter().zip(&r.each).map(|(n, s)| serde_json::json!({"name": n, "stats": st(s)})).collect::<Vec<_>>(),
         });
-        std::fs::write(j, serde_json::to_string_pretty(&doc)?).with_context(|| format!("{}", j.display()))?;
+        crate::io::write_file(j, serde_json::to_string_pretty(&doc)?.as_bytes())?;
     }
     Ok(())
 }

@@ -8,11 +8,13 @@
 //! `Weights::random`), or a safetensors file (through `load_weights_file`).
 
 use crate::gpu::{Context, ContextOptions};
+use crate::io::image::srgb_to_linear;
+use crate::io::views::{read_images, read_masks, ViewsFile};
 use crate::model::pipeline::{
-    reconstruct_geometry, stage_report, vertex_colors, CameraInput, Image, NormalEncoding, ReconstructOptions,
+    reconstruct_geometry, stage_report, vertex_colors, CameraInput, NormalEncoding, ReconstructOptions,
 };
 use crate::model::{Config, Weights};
-use anyhow::{anyhow, bail, Context as _};
+use anyhow::{anyhow, bail};
 use std::path::{Path, PathBuf};
 
 #[derive(clap::Args)]
@@ -85,143 +87,30 @@ pub fn load_weights(ctx: &Context, spec: &str, config: Option<&str>) -> anyhow::
     load_weights_file(ctx, Path::new(spec), config)
 }
 
-/// One view of cameras.json: its file stem and its camera.
-pub struct ViewEntry {
-    pub name: String,
-    pub camera: CameraInput,
-}
-
-/// Reads the `views` of cameras.json (each with `embedding`: 16 finite numbers; `name`
-/// defaults to `view_NN` from `index` or the position).
-pub fn read_cameras(path: &Path) -> anyhow::Result<Vec<ViewEntry>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the cameras file", path.display()))?;
-    let v: serde_json::Value =
-        serde_json::from_str(&text).with_context(|| format!("{}: not valid JSON", path.display()))?;
-    let views =
-        v.get("views").and_then(|x| x.as_array()).ok_or_else(|| anyhow!("{}: no `views` array", path.display()))?;
-    if views.is_empty() {
-        bail!("{}: `views` is empty", path.display());
-    }
-    let mut out = Vec::new();
-    for (i, view) in views.iter().enumerate() {
-        let emb = view
-            .get("embedding")
-            .and_then(|e| e.as_array())
-            .ok_or_else(|| anyhow!("{}: view {i} has no `embedding` array", path.display()))?;
-        if emb.len() != 16 {
-            bail!("{}: view {i}: `embedding` has {} values, expected 16", path.display(), emb.len());
-        }
-        let mut e = [0f32; 16];
-        for (k, x) in emb.iter().enumerate() {
-            let f =
-                x.as_f64().ok_or_else(|| anyhow!("{}: view {i}: embedding[{k}] is not a number", path.display()))?;
-            if !f.is_finite() {
-                bail!("{}: view {i}: embedding[{k}] is not finite", path.display());
-            }
-            e[k] = f as f32;
-        }
-        let index = view.get("index").and_then(|x| x.as_u64()).map(|x| x as usize).unwrap_or(i);
-        let name = match view.get("name") {
-            Some(n) => {
-                n.as_str().ok_or_else(|| anyhow!("{}: view {i}: `name` is not a string", path.display()))?.to_string()
-            }
-            None => format!("view_{index:02}"),
-        };
-        out.push(ViewEntry { name, camera: CameraInput::Embedding(e) });
-    }
-    Ok(out)
-}
-
-fn read_rgb(path: &Path) -> anyhow::Result<Image> {
-    if !path.is_file() {
-        bail!("{}: missing view image", path.display());
-    }
-    let img = image::open(path).with_context(|| format!("{}: cannot decode the image", path.display()))?.to_rgb8();
-    let (w, h) = (img.width() as usize, img.height() as usize);
-    let data = img.into_raw().iter().map(|&b| b as f32 / 255.0).collect();
-    Ok(Image::new(w, h, data)?)
-}
-
-fn read_mask(path: &Path) -> anyhow::Result<(usize, usize, Vec<f32>)> {
-    if !path.is_file() {
-        bail!("{}: missing mask (needed by --encoding demo)", path.display());
-    }
-    let img = image::open(path).with_context(|| format!("{}: cannot decode the mask", path.display()))?.to_luma8();
-    let (w, h) = (img.width() as usize, img.height() as usize);
-    Ok((w, h, img.into_raw().iter().map(|&b| b as f32 / 255.0).collect()))
-}
-
-/// Reads one image per view from `dir` (`NAME_SUFFIX.png`); all must have the same size.
-fn read_views(dir: &Path, views: &[ViewEntry], suffix: &str) -> anyhow::Result<Vec<Image>> {
-    if !dir.is_dir() {
-        bail!("{}: not a folder", dir.display());
-    }
-    let mut out: Vec<Image> = Vec::new();
-    for v in views {
-        let p = dir.join(format!("{}_{suffix}.png", v.name));
-        let img = read_rgb(&p)?;
-        if let Some(first) = out.first() {
-            if (img.width, img.height) != (first.width, first.height) {
-                bail!(
-                    "{}: {}×{} but {} is {}×{}: all views must have the same size",
-                    p.display(),
-                    img.width,
-                    img.height,
-                    views[0].name,
-                    first.width,
-                    first.height
-                );
-            }
-        }
-        if img.width != img.height {
-            bail!("{}: {}×{} is not square", p.display(), img.width, img.height);
-        }
-        out.push(img);
-    }
-    Ok(out)
-}
-
-fn srgb_to_linear(c: f32) -> f32 {
-    if c <= 0.04045 {
-        c / 12.92
-    } else {
-        ((c + 0.055) / 1.055).powf(2.4)
-    }
-}
-
 pub fn run(opts: ContextOptions, a: ReconstructArgs) -> anyhow::Result<()> {
     let encoding = NormalEncoding::parse(&a.encoding)
         .ok_or_else(|| anyhow!("--encoding `{}`: expected clean or demo", a.encoding))?;
     if a.rgb.is_some() != a.texture_weights.is_some() {
         bail!("--rgb and --texture-weights go together (the texture model colours the mesh from the RGB views)");
     }
-    let views = read_cameras(&a.cameras)?;
+    let views = ViewsFile::read(&a.cameras)?.entries(&a.cameras)?;
     let (normals, masks) = match encoding {
-        NormalEncoding::Clean => (read_views(&a.normals, &views, "normal_world")?, None),
+        NormalEncoding::Clean => (read_images(&a.normals, &views, "normal_world")?, None),
         NormalEncoding::DemoExact => {
-            let n = read_views(&a.normals, &views, "normal_local")?;
-            let mut masks = Vec::new();
-            for (v, img) in views.iter().zip(&n) {
-                let p = a.normals.join(format!("{}_mask.png", v.name));
-                let (w, h, m) = read_mask(&p)?;
-                if (w, h) != (img.width, img.height) {
-                    bail!("{}: mask is {w}×{h}, the normal map {}×{}", p.display(), img.width, img.height);
-                }
-                masks.push(m);
-            }
+            let n = read_images(&a.normals, &views, "normal_local")?;
+            let masks = read_masks(&a.normals, &views, &n)?;
             (n, Some(masks))
         }
     };
     let rgb = match &a.rgb {
-        Some(dir) => Some(read_views(dir, &views, "rgb")?),
+        Some(dir) => Some(read_images(dir, &views, "rgb")?),
         None => None,
     };
     let ctx = Context::with_options(opts)?;
     let t0 = std::time::Instant::now();
     let geo_w = load_weights(&ctx, &a.weights, a.config.as_deref())?;
     let geo_w = if a.f16 { half_precision(&ctx, &geo_w)? } else { geo_w };
-    let cams: Vec<CameraInput> = views.iter().map(|v| v.camera).collect();
+    let cams: Vec<CameraInput> = views.iter().map(|v| CameraInput::Embedding(v.embedding)).collect();
     let ropts = ReconstructOptions { encoding, grid_res: a.grid_res, masks };
     let geo = reconstruct_geometry(&ctx, &geo_w, &normals, &cams, &ropts)?;
     let mut stages = geo.stages.clone();

@@ -8,11 +8,11 @@
 //!    (x, y, z)_file ↦ (−z, x, y)_triplane. The cameras of the view set live in that frame.
 
 use crate::gpu::{Context, ContextOptions};
-use crate::mesh::{Mesh, Texture};
+use crate::mesh::Mesh;
 use crate::render::camera::ViewSet;
 use crate::render::gt::{render_view, write_views, GtOptions, Provenance};
 use crate::render::raster::{GpuMesh, NormalMode};
-use anyhow::{anyhow, Context as _};
+use anyhow::anyhow;
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
@@ -42,11 +42,6 @@ pub struct RenderArgs {
     pub texture: Option<PathBuf>,
 }
 
-pub fn load_texture(path: &std::path::Path) -> anyhow::Result<Texture> {
-    let img = image::open(path).with_context(|| format!("{}: cannot read the texture", path.display()))?.to_rgba8();
-    Ok(Texture { width: img.width(), height: img.height(), rgba8: img.into_raw() })
-}
-
 pub fn run(opts: ContextOptions, a: RenderArgs) -> anyhow::Result<()> {
     let set = ViewSet::parse(&a.views).ok_or_else(|| {
         anyhow!("--views `{}`: expected demo4, zero123pp, eval8 or random:N[:SEED] with N > 0", a.views)
@@ -72,7 +67,7 @@ pub fn run(opts: ContextOptions, a: RenderArgs) -> anyhow::Result<()> {
         return Err(anyhow!("{}: the mesh has no triangles", a.mesh.display()));
     }
     if let Some(t) = &a.texture {
-        let tex = load_texture(t)?;
+        let tex = crate::mesh::texture::load(t)?;
         if mesh.materials.is_empty() {
             mesh.materials.push(Default::default());
         }

@@ -18,6 +18,6 @@ pub mod sheet;
 
 pub use chamfer::{score_points, Align, GeometryScores};
 pub use fscore::FScore;
-pub use image::{psnr, ssim, Image};
+pub use image::{psnr, ssim};
 pub use nn::PointGrid;
 pub use sample::{sample_surface, Samples};

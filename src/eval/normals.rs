@@ -11,7 +11,7 @@
 //! (DSINE); `per_image` computes each metric per image and averages over images (Marigold).
 //! The median of an even count is the mean of the two middle values (numpy).
 
-use super::image::Image;
+use crate::io::image::Image;
 use crate::{Error, Result};
 
 #[derive(Clone, Copy, Debug, Default, PartialEq)]

@@ -8,10 +8,11 @@
 //! when its weights are missing.
 
 use super::chamfer::{score_points_aligned, Align, GeometryScores};
-use super::image::{load_png, psnr, ssim};
+use super::image::{psnr, ssim};
 use super::lpips::{Backbone, Lpips};
 use super::sample::sample_surface;
 use super::sheet::{write_sheet, SheetInfo, SHEET_VIEWS};
+use crate::io::image::load as load_png;
 use crate::mesh::Mesh;
 use crate::{Context, Error, Result};
 use serde_json::{json, Value};
@@ -420,8 +421,8 @@ pub fn write_report(out: &Path, o: &EvalOptions, pairs: &[PairResult], images: O
     });
     std::fs::create_dir_all(out).map_err(|source| Error::io(out, source))?;
     let jp = out.join("eval.json");
-    std::fs::write(&jp, serde_json::to_string_pretty(&doc).unwrap()).map_err(|source| Error::io(&jp, source))?;
-    let cp = out.join("eval.csv");
-    std::fs::write(&cp, csv).map_err(|source| Error::io(&cp, source))?;
+    let json = serde_json::to_string_pretty(&doc).map_err(|e| Error::format(&jp, format!("JSON: {e}")))?;
+    crate::io::write_file(&jp, json.as_bytes())?;
+    crate::io::write_file(out.join("eval.csv"), csv.as_bytes())?;
     Ok(table)
 }

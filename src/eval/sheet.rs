@@ -17,14 +17,14 @@
 //!   headlight at ambient 0.6 so the shape stays readable without hiding the colour.
 //! * A legend strip at the bottom: the colour bar, labelled `0` and τ.
 //!
-//! Composited over white; written atomically (temporary file + rename).
+//! Composited over white; written atomically (`io::write_atomic`).
 
 use super::chamfer::{Align, Alignment, Scored};
+use crate::io::image::{save_png, srgb_to_linear, Image, PngDepth};
 use crate::mesh::{Material, Mesh};
 use crate::render::camera::ViewSet;
-use crate::render::gt::{render_view, write_png_rgb8, GtOptions, Pass};
+use crate::render::gt::{render_view, GtOptions, Pass};
 use crate::render::raster::{GpuMesh, NormalMode};
-use crate::render::texture::srgb_to_linear;
 use crate::{Context, Error, Result};
 use std::path::{Path, PathBuf};
 
@@ -173,7 +173,7 @@ pub fn write_sheet(
         blit(&mut img, &render_view(&pgpu, cam, &popt)?.rgb8(Pass::Lit), k as u32, 1);
     }
     draw_legend(&mut img, w, 2 * res, legend, tau);
-    write_png_rgb8(path, w, h, &img)?;
+    save_png(path, &Image::from_u8(w as usize, h as usize, 3, &img)?, PngDepth::Eight)?;
     Ok(SheetInfo { path: path.into(), width: w, height: h, max_vertex_distance, over_tau })
 }
 

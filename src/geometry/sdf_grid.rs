@@ -31,8 +31,7 @@ use crate::gpu::{grid_1d, Kernel, Shader};
 use crate::mesh::Mesh;
 use crate::tensor::{DType, Tensor};
 use crate::{Context, Error, Result};
-use std::io::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// DiMeR's SDF grid: `res` cubes per side, `(res+1)³` vertices spanning [−scale/2, scale/2]³.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -347,7 +346,7 @@ impl SdfCache {
         out
     }
 
-    /// Writes the file atomically: a temporary file in the same folder, flushed, then renamed.
+    /// Writes the file atomically (`io::write_atomic`).
     pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
         let path = path.as_ref();
         if self.values.len() != self.grid.num_vertices() {
@@ -361,25 +360,8 @@ impl SdfCache {
                 ),
             ));
         }
-        let io = |source| Error::io(path, source);
-        let name = path.file_name().ok_or_else(|| Error::format(path, "not a file path"))?;
-        let mut tmp_name = std::ffi::OsString::from(".");
-        tmp_name.push(name);
-        tmp_name.push(format!(".tmp{}", std::process::id()));
-        let tmp: PathBuf = path.with_file_name(tmp_name);
-        let write = || -> std::io::Result<()> {
-            let mut f = std::fs::File::create(&tmp)?;
-            f.write_all(&self.encode())?;
-            f.sync_all()
-        };
-        if let Err(e) = write() {
-            let _ = std::fs::remove_file(&tmp);
-            return Err(io(e));
-        }
-        std::fs::rename(&tmp, path).map_err(|e| {
-            let _ = std::fs::remove_file(&tmp);
-            io(e)
-        })
+        let bytes = self.encode();
+        crate::io::write_file(path, &bytes)
     }
 
     /// Reads and validates a file: magic, version, dtype, size against the header, data hash.

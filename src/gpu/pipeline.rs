@@ -19,11 +19,7 @@ pub(crate) struct PipelineCache {
 }
 
 fn cache_path(info: &DeviceInfo) -> Option<PathBuf> {
-    let base = std::env::var_os("DIMER_CACHE_DIR")
-        .map(PathBuf::from)
-        .or_else(|| std::env::var_os("XDG_CACHE_HOME").map(|d| PathBuf::from(d).join("dimer")))
-        .or_else(|| std::env::var_os("HOME").map(|d| PathBuf::from(d).join(".cache/dimer")))?;
-    Some(base.join(format!(
+    Some(crate::io::cache_dir()?.join(format!(
         "pipelines-{:04x}-{:04x}-{:08x}-{}.bin",
         info.vendor_id,
         info.device_id,
@@ -90,7 +86,7 @@ impl PipelineCache {
         Ok(p)
     }
 
-    /// Writes the VkPipelineCache atomically (temp file + rename); failures are not fatal.
+    /// Writes the VkPipelineCache atomically (`io::write_atomic`); failures are not fatal.
     pub(crate) fn save(&self, device: &ash::Device) {
         let Some(path) = &self.path else { return };
         // SAFETY: the cache is alive.
@@ -101,10 +97,7 @@ impl PipelineCache {
         if let Some(dir) = path.parent() {
             let _ = std::fs::create_dir_all(dir);
         }
-        let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-        if std::fs::write(&tmp, &data).is_ok() {
-            let _ = std::fs::rename(&tmp, path);
-        }
+        let _ = crate::io::write_file(path, &data);
     }
 
     pub(crate) fn destroy(&mut self, device: &ash::Device) {

@@ -9,7 +9,7 @@
 //! strips and fans are converted; points and lines are skipped with a warning.
 //! glTF's texture v (0 at the top) is flipped into the OBJ convention used by `Mesh`.
 
-use super::{smooth_normals, texture, write_atomic, LoadOptions, Material, Mesh, Texture};
+use super::{smooth_normals, texture, LoadOptions, Material, Mesh, Texture};
 use crate::{Error, Result};
 use ::gltf::accessor::{DataType, Dimensions};
 use ::gltf::mesh::Mode;
@@ -774,5 +774,5 @@ pub fn to_glb(mesh: &Mesh, path: &Path) -> Result<Vec<u8>> {
 /// Writes `mesh` as GLB, atomically.
 pub fn save_glb(mesh: &Mesh, path: &Path) -> Result<()> {
     let bytes = to_glb(mesh, path)?;
-    write_atomic(path, &bytes)
+    crate::io::write_file(path, &bytes)
 }

@@ -13,8 +13,8 @@
 //!   uvs (`s t`, `u v` or `texture_u texture_v`); faces as lists, polygons fanned.
 //!
 //! Writers: GLB (metallic-roughness material, base-colour texture embedded as PNG or `COLOR_0`
-//! vertex colours), OBJ + MTL + PNG, binary little-endian PLY. Every file is written to a
-//! temporary file in the same folder and renamed into place.
+//! vertex colours), OBJ + MTL + PNG, binary little-endian PLY. Every file is written atomically
+//! (`io::write_atomic`).
 //!
 //! # Conventions
 //! * **Axes.** A `Mesh` keeps the coordinates of its file: loaders and writers never rotate.
@@ -407,22 +407,4 @@ pub(crate) fn smooth_normals(pos: &[[f32; 3]], tris: &[[u32; 3]]) -> Vec<[f32; 3
             }
         })
         .collect()
-}
-
-/// Writes `bytes` to `path` atomically: a temporary file in the same folder, then a rename.
-pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    use std::io::Write;
-    let io = |e| Error::io(path, e);
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "mesh".into());
-    let tmp = path.with_file_name(format!(".{name}.{}.tmp", std::process::id()));
-    let res = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if res.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    res.map_err(io)
 }

@@ -4,7 +4,9 @@
 //! `parse` reads OBJ text only (materials named, default-valued); `load_with` also reads the MTL
 //! files (see `mtl`) and their `map_Kd` textures, relative to the OBJ and MTL folders.
 
-use super::{mtl, texture, write_atomic, LoadOptions, Material, Mesh};
+use super::{mtl, texture, LoadOptions, Material, Mesh};
+use crate::io::image::{linear_to_srgb, srgb_to_linear};
+use crate::io::write_file;
 use crate::{Error, Result};
 use std::collections::HashMap;
 use std::fmt::Write as _;
@@ -199,12 +201,7 @@ fn parse_impl(text: &str, path: &Path) -> Result<(Mesh, Vec<String>)> {
                         uvs.push(if ti == u32::MAX { [0.0; 2] } else { vt[ti as usize] });
                         normals.push(if ni == u32::MAX { [0.0; 3] } else { vn[ni as usize] });
                         let c = vc[pi as usize].map_or([1.0; 4], |c| {
-                            [
-                                texture::srgb_to_linear(c[0]),
-                                texture::srgb_to_linear(c[1]),
-                                texture::srgb_to_linear(c[2]),
-                                1.0,
-                            ]
+                            [srgb_to_linear(c[0]), srgb_to_linear(c[1]), srgb_to_linear(c[2]), 1.0]
                         });
                         colors.push(c);
                         (mesh.positions.len() - 1) as u32
@@ -295,11 +292,11 @@ pub fn save(mesh: &Mesh, path: &Path) -> Result<()> {
         if let Some(tex) = &mat.base_color_texture {
             let png_name = format!("{stem}_{name}.png");
             let png = texture::encode_png(tex, &dir.join(&png_name))?;
-            write_atomic(&dir.join(&png_name), &png)?;
+            write_file(&dir.join(&png_name), &png)?;
             let _ = writeln!(mtl, "map_Kd {png_name}");
         }
     }
-    write_atomic(&dir.join(&mtl_name), mtl.as_bytes())?;
+    write_file(&dir.join(&mtl_name), mtl.as_bytes())?;
 
     let mut s = String::with_capacity(mesh.positions.len() * 80 + mesh.triangles.len() * 40);
     let _ = writeln!(
@@ -312,7 +309,7 @@ pub fn save(mesh: &Mesh, path: &Path) -> Result<()> {
         let _ = write!(s, "v {} {} {}", p[0], p[1], p[2]);
         if let Some(c) = &mesh.colors {
             let c = c[i];
-            let e = |x: f32| texture::linear_to_srgb(x);
+            let e = |x: f32| linear_to_srgb(x);
             let _ = write!(s, " {} {} {}", e(c[0]), e(c[1]), e(c[2]));
         }
         s.push('\n');
@@ -347,5 +344,5 @@ pub fn save(mesh: &Mesh, path: &Path) -> Result<()> {
         }
         s.push('\n');
     }
-    write_atomic(path, s.as_bytes())
+    write_file(path, s.as_bytes())
 }

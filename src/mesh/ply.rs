@@ -8,7 +8,8 @@
 //! properties are skipped. Header counts are checked against the data before anything is
 //! allocated, so a corrupt header cannot exhaust memory.
 
-use super::{texture, write_atomic, Mesh};
+use super::Mesh;
+use crate::io::image::{linear_to_srgb8, srgb_to_linear};
 use crate::{Error, Result};
 use std::path::Path;
 
@@ -276,12 +277,7 @@ pub fn parse(bytes: &[u8], path: &Path) -> Result<Mesh> {
                     };
                     let (r, g, b) = (ch(col[0].unwrap_or(0)), ch(col[1].unwrap_or(0)), ch(col[2].unwrap_or(0)));
                     let a = col[3].map_or(1.0, ch);
-                    colors.push([
-                        texture::srgb_to_linear(r),
-                        texture::srgb_to_linear(g),
-                        texture::srgb_to_linear(b),
-                        a,
-                    ]);
+                    colors.push([srgb_to_linear(r), srgb_to_linear(g), srgb_to_linear(b), a]);
                 }
                 if has_uv {
                     uvs.push([vals[uv[0].unwrap_or(0)] as f32, vals[uv[1].unwrap_or(0)] as f32]);
@@ -394,9 +390,9 @@ pub fn save(mesh: &Mesh, path: &Path) -> Result<()> {
         if let Some(c) = &mesh.colors {
             let c = c[i];
             b.extend_from_slice(&[
-                texture::linear_to_srgb8(c[0]),
-                texture::linear_to_srgb8(c[1]),
-                texture::linear_to_srgb8(c[2]),
+                linear_to_srgb8(c[0]),
+                linear_to_srgb8(c[1]),
+                linear_to_srgb8(c[2]),
                 (c[3].clamp(0.0, 1.0) * 255.0).round() as u8,
             ]);
         }
@@ -410,5 +406,5 @@ pub fn save(mesh: &Mesh, path: &Path) -> Result<()> {
             b.extend_from_slice(&(i as i32).to_le_bytes());
         }
     }
-    write_atomic(path, &b)
+    crate::io::write_file(path, &b)
 }

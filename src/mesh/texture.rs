@@ -1,56 +1,20 @@
-//! Texture decoding (PNG, JPEG through the `image` crate), PNG encoding, sRGB transfer functions
-//! and bilinear sampling.
+//! Textures: decoding (PNG, JPEG) and PNG encoding through `io::image`, and bilinear sampling.
 //!
 //! Colour textures are stored as their file encodes them (sRGB, 8 bits). Sampling decodes each of
-//! the four texels to linear with the exact sRGB EOTF (IEC 61966-2-1:
-//! `c ≤ 0.04045 ? c/12.92 : ((c+0.055)/1.055)^2.4`) *before* blending, so filtering happens in
-//! linear light; alpha is linear and is blended as stored.
+//! the four texels to linear with the exact sRGB EOTF (`io::image::srgb8_to_linear`) *before*
+//! blending, so filtering happens in linear light; alpha is linear and is blended as stored.
 
 use super::Texture;
+use crate::io::image::{self, srgb8_to_linear, Image, PngDepth};
 use crate::{Error, Result};
 use std::path::Path;
-use std::sync::OnceLock;
 
-/// sRGB-encoded value in [0,1] → linear.
-pub fn srgb_to_linear(c: f32) -> f32 {
-    if c <= 0.04045 {
-        c / 12.92
-    } else {
-        ((c + 0.055) / 1.055).powf(2.4)
-    }
-}
-
-/// Linear value → sRGB-encoded in [0,1] (clamped).
-pub fn linear_to_srgb(c: f32) -> f32 {
-    let c = c.clamp(0.0, 1.0);
-    if c <= 0.0031308 {
-        c * 12.92
-    } else {
-        1.055 * c.powf(1.0 / 2.4) - 0.055
-    }
-}
-
-/// 8-bit sRGB → linear, through a table.
-pub fn srgb8_to_linear(b: u8) -> f32 {
-    static LUT: OnceLock<[f32; 256]> = OnceLock::new();
-    LUT.get_or_init(|| std::array::from_fn(|i| srgb_to_linear(i as f32 / 255.0)))[b as usize]
-}
-
-/// Linear → 8-bit sRGB, rounded to nearest (exact inverse of `srgb8_to_linear`).
-pub fn linear_to_srgb8(c: f32) -> u8 {
-    (linear_to_srgb(c) * 255.0).round() as u8
-}
-
-/// Decodes PNG or JPEG bytes (format sniffed from the content) into RGBA8. `path` names the
-/// source (the texture's file, or the container holding it) in errors.
+/// Decodes PNG or JPEG bytes (format sniffed from the content) into RGBA8 (grey is replicated,
+/// alpha is 255 when absent, 16-bit samples are rounded to 8). `path` names the source (the
+/// texture's file, or the container holding it) in errors.
 pub fn decode(bytes: &[u8], path: &Path) -> Result<Texture> {
-    let img = image::load_from_memory(bytes).map_err(|e| Error::format(path, format!("cannot decode texture: {e}")))?;
-    let rgba = img.to_rgba8();
-    let (width, height) = rgba.dimensions();
-    if width == 0 || height == 0 {
-        return Err(Error::format(path, "texture has no pixels"));
-    }
-    Ok(Texture { width, height, rgba8: rgba.into_raw() })
+    let img = image::decode(bytes, path)?;
+    Ok(Texture { width: img.width as u32, height: img.height as u32, rgba8: img.to_rgba8() })
 }
 
 /// Reads and decodes a texture file; a missing file is an `Error::Io` naming it.
@@ -61,20 +25,12 @@ pub fn load(path: &Path) -> Result<Texture> {
 
 /// Encodes a texture as PNG (RGBA8).
 pub fn encode_png(tex: &Texture, path: &Path) -> Result<Vec<u8>> {
-    if tex.rgba8.len() != tex.width as usize * tex.height as usize * 4 {
-        return Err(Error::format(
-            path,
-            format!("texture has {} bytes for {}x{} RGBA", tex.rgba8.len(), tex.width, tex.height),
-        ));
-    }
-    let mut out = Vec::new();
-    image::codecs::png::PngEncoder::new(&mut out)
-        .write_image(&tex.rgba8, tex.width, tex.height, image::ExtendedColorType::Rgba8)
-        .map_err(|e| Error::format(path, format!("cannot encode PNG: {e}")))?;
-    Ok(out)
+    let (w, h) = (tex.width as usize, tex.height as usize);
+    let img = Image::from_u8(w, h, 4, &tex.rgba8).map_err(|_| {
+        Error::format(path, format!("texture has {} bytes for {}x{} RGBA", tex.rgba8.len(), tex.width, tex.height))
+    })?;
+    image::encode_png(&img, PngDepth::Eight, path)
 }
-
-use image::ImageEncoder;
 
 impl Texture {
     /// The stored RGBA8 texel at (x, y), row 0 at the top; coordinates wrap (repeat).

@@ -8,7 +8,7 @@
 //! * `check_header` validates every name, shape and dtype from the header alone, without reading
 //!   tensor data; `load` then streams the data tensor by tensor to the device (one host copy of
 //!   one tensor at a time), rejecting NaN/Inf, and `Weights::new` checks the set again.
-//! * `save` / `write_tensors` write atomically (a temporary file in the same folder, then rename).
+//! * `save` / `write_tensors` write atomically (`io::write_atomic`).
 
 use super::{expected_keys, Config, Weights};
 use crate::gpu::Context;
@@ -18,7 +18,7 @@ use half::{bf16, f16};
 use safetensors::tensor::{Dtype as StDtype, Metadata};
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::fs::File;
-use std::io::{BufReader, BufWriter, Read, Seek, SeekFrom, Write};
+use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
 /// Metadata key holding the model config as JSON.
@@ -370,8 +370,8 @@ pub struct WriteEntry {
 
 /// Writes a safetensors file with `dimer_config` metadata, streaming: `fill(i, buf)` must append
 /// the little-endian bytes of entry `i` to `buf` (called in entry order, one tensor in memory at
-/// a time). The file appears atomically (temporary sibling, then rename); on error the temporary
-/// file is removed and `path` is untouched.
+/// a time). The file appears atomically (`io::write_atomic`): on error `path` is untouched and no
+/// temporary file is left.
 pub fn write_tensors(
     path: impl AsRef<Path>,
     config: &Config,
@@ -402,13 +402,9 @@ pub fn write_tensors(
     while hbytes.len() % 8 != 0 {
         hbytes.push(b' ');
     }
-    let file_name = path.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "weights".into());
-    let tmp = path.with_file_name(format!(".{file_name}.tmp{}", std::process::id()));
-    let result = (|| -> Result<()> {
-        let file = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-        let mut w = BufWriter::with_capacity(1 << 20, file);
-        w.write_all(&(hbytes.len() as u64).to_le_bytes()).map_err(|e| Error::io(&tmp, e))?;
-        w.write_all(&hbytes).map_err(|e| Error::io(&tmp, e))?;
+    crate::io::write_atomic(path, |w| {
+        w.write_all(&(hbytes.len() as u64).to_le_bytes()).map_err(|e| Error::io(path, e))?;
+        w.write_all(&hbytes).map_err(|e| Error::io(path, e))?;
         let mut buf = Vec::new();
         for (i, e) in entries.iter().enumerate() {
             buf.clear();
@@ -420,16 +416,10 @@ pub fn write_tensors(
                     format!("{}: `{}` produced {} bytes, expected {len}", path.display(), e.name, buf.len()),
                 ));
             }
-            w.write_all(&buf).map_err(|e| Error::io(&tmp, e))?;
+            w.write_all(&buf).map_err(|e| Error::io(path, e))?;
         }
-        let file = w.into_inner().map_err(|e| Error::Io { path: tmp.clone(), source: e.into_error() })?;
-        file.sync_all().map_err(|e| Error::io(&tmp, e))?;
-        std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result
+        Ok(())
+    })
 }
 
 /// Appends `values` to `buf` in `dtype`; an error names the tensor if F16 overflows.

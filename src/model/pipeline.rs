@@ -6,6 +6,7 @@
 use super::heads::{Head, PackedHead};
 use super::{triplane, vit, Weights};
 use crate::geometry::flexicubes::{extract, Method};
+use crate::io::image::Image;
 use crate::mesh::Mesh;
 use crate::render::camera::Camera;
 use crate::tensor::Tensor;
@@ -15,28 +16,7 @@ use std::time::Instant;
 
 const OP: &str = "reconstruct";
 
-/// A host image, row-major [height, width, 3], values nominally in [0, 1].
-#[derive(Clone, Debug, PartialEq)]
-pub struct Image {
-    pub width: usize,
-    pub height: usize,
-    pub data: Vec<f32>,
-}
-
-impl Image {
-    pub fn new(width: usize, height: usize, data: Vec<f32>) -> Result<Image> {
-        if data.len() != width * height * 3 || width == 0 || height == 0 {
-            return Err(Error::invalid("image", format!("{} values for a {width}×{height}×3 image", data.len())));
-        }
-        Ok(Image { width, height, data })
-    }
-    fn px(&self, x: usize, y: usize) -> [f32; 3] {
-        let i = (y * self.width + x) * 3;
-        [self.data[i], self.data[i + 1], self.data[i + 2]]
-    }
-}
-
-/// PyTorch `F.interpolate(mode='bilinear', align_corners=False, antialias=False)`:
+/// PyTorch `F.interpolate(mode='bilinear', align_corners=False, antialias=False)` of every channel:
 /// src = (dst + 0.5)·in/out − 0.5, negative src clamped to 0, upper tap clamped to the border.
 pub fn resize_bilinear(img: &Image, w: usize, h: usize) -> Image {
     if img.width == w && img.height == h {
@@ -48,20 +28,21 @@ pub fn resize_bilinear(img: &Image, w: usize, h: usize) -> Image {
         let i1 = (i0 + 1).min(n_in - 1);
         (i0, i1, s - i0 as f32)
     };
-    let mut data = Vec::with_capacity(w * h * 3);
+    let c = img.channels;
+    let mut data = Vec::with_capacity(w * h * c);
     for oy in 0..h {
         let (y0, y1, ly) = coord(oy, img.height, h);
         for ox in 0..w {
             let (x0, x1, lx) = coord(ox, img.width, w);
-            let (a, b, c, d) = (img.px(x0, y0), img.px(x1, y0), img.px(x0, y1), img.px(x1, y1));
-            for ch in 0..3 {
+            let (a, b, cc, d) = (img.pixel(x0, y0), img.pixel(x1, y0), img.pixel(x0, y1), img.pixel(x1, y1));
+            for ch in 0..c {
                 let top = (1.0 - lx) * a[ch] + lx * b[ch];
-                let bot = (1.0 - lx) * c[ch] + lx * d[ch];
+                let bot = (1.0 - lx) * cc[ch] + lx * d[ch];
                 data.push((1.0 - ly) * top + ly * bot);
             }
         }
     }
-    Image { width: w, height: h, data }
+    Image { width: w, height: h, channels: c, data }
 }
 
 /// How the normal maps given to `reconstruct_geometry` are encoded (§4.3).
@@ -102,6 +83,12 @@ pub fn demo_rotation(cam: &Camera) -> Mat3 {
 /// (same size, [0, 1]) → the encoder input at `res`².
 pub fn demo_preprocess(local: &Image, mask: &[f32], cam: &Camera, res: usize) -> Result<Image> {
     let (w, h) = (local.width, local.height);
+    if local.channels != 3 {
+        return Err(Error::invalid(
+            "demo normal preprocessing",
+            format!("the normal map has {} channels, expected 3", local.channels),
+        ));
+    }
     if mask.len() != w * h {
         return Err(Error::invalid(
             "demo normal preprocessing",
@@ -114,7 +101,8 @@ pub fn demo_preprocess(local: &Image, mask: &[f32], cam: &Camera, res: usize) ->
     let mut padded = vec![1.0f32; pw * ph * 3];
     for y in 0..h {
         for x in 0..w {
-            let l = Vec3::from(local.px(x, y));
+            let p = local.pixel(x, y);
+            let l = Vec3::new(p[0], p[1], p[2]);
             let g = m * l;
             let len = g.length();
             let g = if len > 0.0 { g / len } else { g };
@@ -125,7 +113,7 @@ pub fn demo_preprocess(local: &Image, mask: &[f32], cam: &Camera, res: usize) ->
             }
         }
     }
-    let mut out = resize_bilinear(&Image { width: pw, height: ph, data: padded }, res, res);
+    let mut out = resize_bilinear(&Image { width: pw, height: ph, channels: 3, data: padded }, res, res);
     for v in &mut out.data {
         *v = v.clamp(0.0, 1.0);
     }
@@ -207,6 +195,14 @@ fn check_inputs(images: &[Image], cameras: &[CameraInput]) -> Result<()> {
     }
     if images.len() != cameras.len() {
         return Err(Error::invalid(OP, format!("{} images but {} cameras", images.len(), cameras.len())));
+    }
+    for (i, im) in images.iter().enumerate() {
+        if im.channels != 3 || im.width == 0 || im.height == 0 {
+            return Err(Error::invalid(
+                OP,
+                format!("image {i} is {}×{}×{}, expected RGB (3 channels)", im.width, im.height, im.channels),
+            ));
+        }
     }
     for (i, e) in cameras.iter().enumerate() {
         if e.embedding().iter().any(|v| !v.is_finite()) {

@@ -18,8 +18,9 @@
 
 use super::camera::{triplane_to_render, Camera};
 use super::raster::{rasterize, w2c_rows, GpuMesh};
-use super::texture::{linear_to_srgb, to_u8};
 use crate::gpu::{grid_1d, Kernel, Shader};
+use crate::io::image::{linear_to_srgb, save_exr, save_png, srgb_to_linear, to_u8, Image, PngDepth};
+use crate::io::views::{View, ViewsFile};
 use crate::tensor::{DType, Tensor};
 use crate::{Error, Result};
 use glam::Vec3;
@@ -208,7 +209,7 @@ pub fn render_view(mesh: &GpuMesh, cam: &Camera, opts: &GtOptions) -> Result<GtV
     let mut camv = w2c_rows(cam).to_vec();
     camv.extend_from_slice(&cam.position().to_array());
     camv.push(cam.focal());
-    camv.extend((0..256).map(|b| super::texture::srgb_to_linear(b as f32 / 255.0)));
+    camv.extend((0..256).map(|b| srgb_to_linear(b as f32 / 255.0)));
     for row in 0..3 {
         for col in 0..3 {
             camv.push(cam.c2w.col(col)[row]);
@@ -274,87 +275,33 @@ pub fn render_view(mesh: &GpuMesh, cam: &Camera, opts: &GtOptions) -> Result<GtV
     Ok(GtView { camera: *cam, res: opts.res, data })
 }
 
-/// Writes `bytes` to `path` atomically: a temporary file in the same folder, then a rename.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = tmp_path(path);
-    std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        Error::io(path, e)
-    })
-}
-
-fn tmp_path(path: &Path) -> PathBuf {
-    let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
-    path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
-}
-
-fn png_bytes(path: &Path, w: u32, h: u32, data: &[u8], color: image::ExtendedColorType) -> Result<Vec<u8>> {
-    use image::ImageEncoder;
-    let mut buf = Vec::new();
-    image::codecs::png::PngEncoder::new(&mut buf)
-        .write_image(data, w, h, color)
-        .map_err(|e| Error::format(path, format!("PNG encoding: {e}")))?;
-    Ok(buf)
-}
-
-/// Writes an 8-bit RGB PNG atomically.
-pub fn write_png_rgb8(path: &Path, w: u32, h: u32, rgb: &[u8]) -> Result<()> {
-    let b = png_bytes(path, w, h, rgb, image::ExtendedColorType::Rgb8)?;
-    write_atomic(path, &b)
-}
-
-/// Writes an 8-bit grey PNG atomically.
-pub fn write_png_gray8(path: &Path, w: u32, h: u32, g: &[u8]) -> Result<()> {
-    let b = png_bytes(path, w, h, g, image::ExtendedColorType::L8)?;
-    write_atomic(path, &b)
-}
-
-/// Writes a 16-bit grey PNG atomically (PNG stores big-endian samples; the encoder takes native).
-pub fn write_png_gray16(path: &Path, w: u32, h: u32, g: &[u16]) -> Result<()> {
-    let b = png_bytes(path, w, h, bytemuck::cast_slice(g), image::ExtendedColorType::L16)?;
-    write_atomic(path, &b)
-}
-
 /// Writes one float32 EXR with every map of the view as a named channel: `mask`,
 /// `normal_world.{X,Y,Z}` (render frame, raw [−1,1]), `normal_local.{X,Y,Z}`, `albedo.{R,G,B}`
 /// and `rgb.{R,G,B}` (linear, not composited), `depth` (Euclidean) and `zdepth`; 0 on the
 /// background.
-pub fn write_exr(path: &Path, v: &GtView) -> crate::Result<()> {
-    use exr::prelude::{
-        AnyChannel, AnyChannels, Encoding, FlatSamples, Image, Layer, LayerAttributes, SmallVec, WritableImage,
-    };
+pub fn write_exr(path: &Path, v: &GtView) -> Result<()> {
     let n = (v.res * v.res) as usize;
-    let ch = |name: &str, f: &dyn Fn(usize) -> f32| AnyChannel::new(name, FlatSamples::F32((0..n).map(f).collect()));
-    let chans = vec![
-        ch("mask", &|i| v.mask(i)),
-        ch("normal_world.X", &|i| v.normal_render(i).x),
-        ch("normal_world.Y", &|i| v.normal_render(i).y),
-        ch("normal_world.Z", &|i| v.normal_render(i).z),
-        ch("normal_local.X", &|i| v.normal_local(i).x),
-        ch("normal_local.Y", &|i| v.normal_local(i).y),
-        ch("normal_local.Z", &|i| v.normal_local(i).z),
-        ch("albedo.R", &|i| v.albedo(i).x),
-        ch("albedo.G", &|i| v.albedo(i).y),
-        ch("albedo.B", &|i| v.albedo(i).z),
-        ch("rgb.R", &|i| v.lit(i).x),
-        ch("rgb.G", &|i| v.lit(i).y),
-        ch("rgb.B", &|i| v.lit(i).z),
-        ch("depth", &|i| v.distance(i)),
-        ch("zdepth", &|i| v.zdepth(i)),
+    let maps: [(&str, &dyn Fn(usize) -> f32); 15] = [
+        ("mask", &|i| v.mask(i)),
+        ("normal_world.X", &|i| v.normal_render(i).x),
+        ("normal_world.Y", &|i| v.normal_render(i).y),
+        ("normal_world.Z", &|i| v.normal_render(i).z),
+        ("normal_local.X", &|i| v.normal_local(i).x),
+        ("normal_local.Y", &|i| v.normal_local(i).y),
+        ("normal_local.Z", &|i| v.normal_local(i).z),
+        ("albedo.R", &|i| v.albedo(i).x),
+        ("albedo.G", &|i| v.albedo(i).y),
+        ("albedo.B", &|i| v.albedo(i).z),
+        ("rgb.R", &|i| v.lit(i).x),
+        ("rgb.G", &|i| v.lit(i).y),
+        ("rgb.B", &|i| v.lit(i).z),
+        ("depth", &|i| v.distance(i)),
+        ("zdepth", &|i| v.zdepth(i)),
     ];
-    let layer = Layer::new(
-        (v.res as usize, v.res as usize),
-        LayerAttributes::named("dimer-gt"),
-        Encoding::FAST_LOSSLESS,
-        AnyChannels::sort(SmallVec::from_vec(chans)),
-    );
-    let tmp = tmp_path(path);
-    Image::from_layer(layer).write().to_file(&tmp).map_err(|e| Error::format(path, format!("EXR writing: {e}")))?;
-    std::fs::rename(&tmp, path).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        Error::io(path, e)
-    })
+    let data = (0..n).flat_map(|i| maps.iter().map(move |(_, f)| f(i))).collect();
+    let img = Image::new(v.res as usize, v.res as usize, maps.len(), data)?;
+    let names: Vec<&str> = maps.iter().map(|(name, _)| *name).collect();
+    save_exr(path, &img, &names)
 }
 
 /// The contact sheet: one row per view, one column per pass (rgb, albedo, normal_world,
@@ -394,18 +341,9 @@ pub fn contact_sheet(views: &[GtView], tile: u32) -> (u32, u32, Vec<u8>) {
     (w, h, img)
 }
 
-fn mat_json(m: glam::Mat4) -> String {
-    let rows: Vec<String> =
-        (0..4).map(|r| format!("[{}]", (0..4).map(|c| fmt_f(m.col(c)[r])).collect::<Vec<_>>().join(", "))).collect();
-    format!("[{}]", rows.join(", "))
-}
-
-fn fmt_f(x: f32) -> String {
-    if x == 0.0 {
-        "0.0".into()
-    } else {
-        format!("{x:?}")
-    }
+/// A matrix as row-major rows, the views file's layout.
+fn rows(m: glam::Mat4) -> [[f32; 4]; 4] {
+    m.transpose().to_cols_array_2d()
 }
 
 /// What `write_views` records about how the mesh was prepared (goes into cameras.json).
@@ -424,24 +362,28 @@ pub struct Provenance {
 pub fn write_views(dir: &Path, views: &[GtView], opts: &GtOptions, prov: &Provenance) -> Result<Vec<PathBuf>> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let mut written = Vec::new();
-    let mut cams = Vec::new();
+    let mut file = ViewsFile::new(prov.mesh.clone(), prov.transform.clone());
+    file.normalize_center = prov.normalize_center;
+    file.normalize_scale = prov.normalize_scale;
+    file.resolution = Some(opts.res);
+    file.supersampling = Some(opts.ss);
     for (i, v) in views.iter().enumerate() {
-        let r = v.res;
+        let n = v.res as usize;
         let stem = format!("view_{i:02}");
         for pass in [Pass::Lit, Pass::Albedo, Pass::NormalWorld, Pass::NormalLocal] {
             let p = dir.join(format!("{stem}_{}.png", pass.name()));
-            write_png_rgb8(&p, r, r, &v.rgb8(pass))?;
+            save_png(&p, &Image::from_u8(n, n, 3, &v.rgb8(pass))?, PngDepth::Eight)?;
             written.push(p);
         }
-        let mask: Vec<u8> = (0..(r * r) as usize).map(|k| to_u8(v.mask(k))).collect();
+        let mask = Image::new(n, n, 1, (0..n * n).map(|k| v.mask(k)).collect())?;
         let p = dir.join(format!("{stem}_mask.png"));
-        write_png_gray8(&p, r, r, &mask)?;
+        save_png(&p, &mask, PngDepth::Eight)?;
         written.push(p);
         let mut scales = Vec::new();
         for pass in [Pass::Depth, Pass::ZDepth] {
             let (d, scale) = v.depth16(pass);
             let p = dir.join(format!("{stem}_{}.png", pass.name()));
-            write_png_gray16(&p, r, r, &d)?;
+            save_png(&p, &Image::from_u16(n, n, 1, &d)?, PngDepth::Sixteen)?;
             written.push(p);
             scales.push(scale);
         }
@@ -449,38 +391,27 @@ pub fn write_views(dir: &Path, views: &[GtView], opts: &GtOptions, prov: &Proven
         write_exr(&p, v)?;
         written.push(p);
         let c = &v.camera;
-        let emb: Vec<String> = c.embedding().iter().map(|&x| fmt_f(x)).collect();
-        cams.push(format!(
-            "    {{\"index\": {i}, \"name\": \"{stem}\", \"azimuth_deg\": {}, \"elevation_deg\": {}, \"radius\": {}, \"fov_deg\": {},\n     \"embedding\": [{}],\n     \"c2w\": {},\n     \"w2c\": {},\n     \"projection\": {},\n     \"depth_png_scale\": {}, \"zdepth_png_scale\": {}}}",
-            fmt_f(c.azimuth_deg),
-            fmt_f(c.elevation_deg),
-            fmt_f(c.radius),
-            fmt_f(c.fov_deg),
-            emb.join(", "),
-            mat_json(c.c2w),
-            mat_json(c.w2c()),
-            mat_json(c.projection()),
-            fmt_f(scales[0]),
-            fmt_f(scales[1]),
-        ));
+        file.views.push(View {
+            index: Some(i),
+            name: Some(stem),
+            azimuth_deg: Some(c.azimuth_deg),
+            elevation_deg: Some(c.elevation_deg),
+            radius: Some(c.radius),
+            fov_deg: Some(c.fov_deg),
+            embedding: c.embedding().to_vec(),
+            c2w: Some(rows(c.c2w)),
+            w2c: Some(rows(c.w2c())),
+            projection: Some(rows(c.projection())),
+            depth_png_scale: Some(scales[0]),
+            zdepth_png_scale: Some(scales[1]),
+        });
     }
-    let js = |s: &str| serde_json::to_string(s).unwrap_or_else(|_| "\"\"".into());
-    let json = format!(
-        "{{\n  \"mesh\": {},\n  \"transform\": {},\n  \"normalize_center\": {},\n  \"normalize_scale\": {},\n  \"resolution\": {},\n  \"supersampling\": {},\n  \"world_frame\": \"triplane (Z-up); cameras are OpenGL (x right, y up, z backward)\",\n  \"normal_world_frame\": \"render frame (y_t, z_t, x_t), encoded (n+1)/2, white background\",\n  \"normal_local\": \"n_l = diag(-1,1,1) R_w2c n, encoded (n_l+1)/2\",\n  \"depth\": \"depth = Euclidean distance to the camera centre, zdepth = camera-space depth; PNG value * scale, 0 = background\",\n  \"matrices\": \"row-major 4x4; projection is OpenGL (near 0.1, far 1000)\",\n  \"views\": [\n{}\n  ]\n}}\n",
-        js(&prov.mesh),
-        js(&prov.transform),
-        prov.normalize_center.map_or("null".into(), |c| format!("[{}, {}, {}]", fmt_f(c[0]), fmt_f(c[1]), fmt_f(c[2]))),
-        prov.normalize_scale.map_or("null".into(), fmt_f),
-        opts.res,
-        opts.ss,
-        cams.join(",\n")
-    );
     let p = dir.join("cameras.json");
-    write_atomic(&p, json.as_bytes())?;
+    file.write(&p)?;
     written.push(p);
     let (w, h, sheet) = contact_sheet(views, 256);
     let p = dir.join("contact_sheet.png");
-    write_png_rgb8(&p, w, h, &sheet)?;
+    save_png(&p, &Image::from_u8(w as usize, h as usize, 3, &sheet)?, PngDepth::Eight)?;
     written.push(p);
     Ok(written)
 }

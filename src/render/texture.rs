@@ -1,5 +1,5 @@
-//! Colour and texture helpers: the sRGB transfer functions and the material/texel tables the
-//! shading kernel reads (`glsl/gt_shade.comp`).
+//! The material/texel tables the shading kernel reads (`glsl/gt_shade.comp`); the sRGB transfer
+//! functions are in `io::image`.
 //!
 //! Textures are sRGB-encoded RGBA8 (`mesh::Texture`). The kernel decodes each of the four
 //! bilinear taps to linear before filtering, multiplies by the material's linear base-colour
@@ -8,13 +8,6 @@
 //! v = 0 is the bottom row of the image (row 0 of `Texture` is the top).
 
 use crate::mesh::{Material, Mesh};
-
-pub use crate::mesh::texture::{linear_to_srgb, srgb_to_linear};
-
-/// [0,1] → u8 with rounding.
-pub fn to_u8(c: f32) -> u8 {
-    (c.clamp(0.0, 1.0) * 255.0 + 0.5) as u8
-}
 
 /// The packed tables: 8 floats per material (linear base rgba, texel offset, width, height,
 /// has-texture — the last four as u32 bits) and every texture's texels, RGBA8 in one u32 each.
