@@ -9,7 +9,8 @@ mod common;
 use common::{gpu_test, Rng};
 use dimer::io::image::Image;
 use dimer::model::heads::{Head, PackedHead};
-use dimer::model::pipeline::{self, CameraInput, NormalEncoding, ReconstructOptions};
+use dimer::model::pipeline::{self, CameraInput, ReconstructOptions};
+use dimer::model::preprocess::{self, NormalEncoding};
 use dimer::model::{expected_keys, triplane, vit, Config, Weights};
 use dimer::render::camera::{triplane_to_render, world_to_local_normal, Camera, ViewSet};
 use dimer::{Context, Tensor};
@@ -767,9 +768,9 @@ fn demo_rotation_maps_decoded_local_normals_to_render_frame_world_normals() {
     let mut cams = ViewSet::Demo4.cameras();
     cams.extend(ViewSet::Random { n: 5, seed: 3 }.cameras());
     for cam in &cams {
-        let m = pipeline::demo_rotation(cam);
+        let m = preprocess::demo_rotation(cam);
         // The same matrix from an embedding round trip.
-        let m2 = pipeline::demo_rotation(&CameraInput::Embedding(cam.embedding()).camera());
+        let m2 = preprocess::demo_rotation(&CameraInput::Embedding(cam.embedding()).camera());
         assert!(m.abs_diff_eq(m2, 1e-5), "{m} vs {m2}");
         for _ in 0..20 {
             let n = glam::Vec3::new(rng.normal() as f32, rng.normal() as f32, rng.normal() as f32).normalize();
@@ -786,7 +787,7 @@ fn demo_rotation_maps_decoded_local_normals_to_render_frame_world_normals() {
     // §4.3: at azimuth 0 the composite is ≈ diag(−1, 1, 1): a camera-facing surface's [0,1]
     // local encoding (0.5, 0.5, 1) → normalised (−0.5, 0.5, 1)/‖·‖, R clamped to 0.
     let az0 = Camera::orbit(0.0, 0.0, 3.5, 30.0);
-    let d = pipeline::demo_rotation(&az0);
+    let d = preprocess::demo_rotation(&az0);
     assert!(d.abs_diff_eq(glam::Mat3::from_diagonal(glam::Vec3::new(-1.0, 1.0, 1.0)), 1e-6), "{d}");
 }
 
@@ -803,26 +804,26 @@ fn demo_preprocessing_pads_composites_and_resizes() {
         }
     }
     let img = Image::new(s, s, 3, data).unwrap();
-    let out = pipeline::demo_preprocess(&img, &mask, &cam, 512).unwrap();
+    let out = preprocess::demo_preprocess(&img, &mask, &cam, 512).unwrap();
     assert_eq!((out.width, out.height, out.data.len()), (512, 512, 512 * 512 * 3));
     // Background and padding are white.
     assert_eq!(&out.data[..3], &[1.0, 1.0, 1.0]);
     // Source pixel (250, 250) lands at ((250 + 50 + 0.5)·512/612 − 0.5) ≈ 250.9.
     let px = &out.data[(251 * 512 + 251) * 3..][..3];
-    let m = pipeline::demo_rotation(&cam);
+    let m = preprocess::demo_rotation(&cam);
     let g = (m * glam::Vec3::new(0.5, 0.5, 1.0)).normalize();
     for ch in 0..3 {
         assert!((px[ch] - g[ch].clamp(0.0, 1.0)).abs() < 1e-5, "channel {ch}: {} vs {}", px[ch], g[ch]);
     }
     assert!(px[0] == 0.0, "the az-0 R channel clamps to 0 (§4.3)");
-    assert!(pipeline::demo_preprocess(&img, &mask[1..], &cam, 512).is_err());
+    assert!(preprocess::demo_preprocess(&img, &mask[1..], &cam, 512).is_err());
 }
 
 #[test]
 fn bilinear_resize_matches_pytorch_align_corners_false() {
     // 4×4 → 3×3 and 2×2 → 5×5 against values worked out from src = (dst+0.5)·in/out − 0.5.
     let img = Image::new(4, 4, 3, (0..48).map(|i| (i / 3) as f32).collect()).unwrap(); // value = y·4 + x
-    let r = pipeline::resize_bilinear(&img, 3, 3);
+    let r = preprocess::resize_bilinear(&img, 3, 3);
     for oy in 0..3 {
         for ox in 0..3 {
             let s = |o: usize| ((o as f64 + 0.5) * 4.0 / 3.0 - 0.5).max(0.0);
@@ -831,7 +832,7 @@ fn bilinear_resize_matches_pytorch_align_corners_false() {
         }
     }
     let small = Image::new(2, 2, 3, vec![0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 3.0, 3.0, 3.0]).unwrap();
-    let up = pipeline::resize_bilinear(&small, 5, 5);
+    let up = preprocess::resize_bilinear(&small, 5, 5);
     // Row 0 (src y < 0 → clamped): x coords 0, 0.1, 0.5, 0.9, 1(clamped) → values 0, .1, .5, .9, 1.
     let row0: Vec<f32> = (0..5).map(|x| up.data[x * 3]).collect();
     for (a, b) in row0.iter().zip([0.0, 0.1, 0.5, 0.9, 1.0]) {

@@ -20,21 +20,8 @@ pub struct InitWeightsArgs {
     f16: bool,
 }
 
-/// A config by name (tiny, small, official) or from a JSON file.
-pub fn resolve_config(spec: &str) -> anyhow::Result<Config> {
-    if let Some(c) = Config::by_name(spec) {
-        return Ok(c);
-    }
-    let path = std::path::Path::new(spec);
-    if path.is_file() {
-        let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{spec}: {e}"))?;
-        return serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{spec}: not a model config: {e}"));
-    }
-    anyhow::bail!("unknown config `{spec}`: use tiny, small, official or a JSON config file")
-}
-
 pub fn run(a: InitWeightsArgs) -> anyhow::Result<()> {
-    let config = resolve_config(&a.config)?;
+    let config = Config::resolve(&a.config)?;
     let dtype = if a.f16 { FileDtype::F16 } else { FileDtype::F32 };
     let params = init::write_init(&a.out, &config, a.seed, dtype)?;
     println!(

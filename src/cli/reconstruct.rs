@@ -5,17 +5,16 @@
 //! with a `views` array whose entries carry `name` and the 16-d `embedding`.
 //!
 //! Weights: `random:tiny[:SEED]`, `random:small[:SEED]`, `random:official[:SEED]` (seeded
-//! `Weights::random`), or a safetensors file (through `load_weights_file`).
+//! `Weights::random`), or a safetensors file (`model::load_weights`).
 
 use crate::gpu::{Context, ContextOptions};
 use crate::io::image::srgb_to_linear;
 use crate::io::views::{read_images, read_masks, ViewsFile};
-use crate::model::pipeline::{
-    reconstruct_geometry, stage_report, vertex_colors, CameraInput, NormalEncoding, ReconstructOptions,
-};
-use crate::model::{Config, Weights};
+use crate::model::pipeline::{reconstruct_geometry, stage_report, vertex_colors, CameraInput, ReconstructOptions};
+use crate::model::preprocess::NormalEncoding;
+use crate::model::{load_weights, Weights};
 use anyhow::{anyhow, bail};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 #[derive(clap::Args)]
 pub struct ReconstructArgs {
@@ -53,38 +52,12 @@ pub struct ReconstructArgs {
     pub f16: bool,
 }
 
-/// A safetensors checkpoint, checked name by name against the config and loaded as f32.
-fn load_weights_file(ctx: &Context, path: &Path, config: Option<&str>) -> anyhow::Result<Weights> {
-    let config = config.map(super::init_weights::resolve_config).transpose()?;
-    let opts = crate::model::LoadOptions { dtype: crate::model::LoadDtype::F32, config };
-    Ok(crate::model::load(ctx, path, &opts)?)
-}
-
 /// The f16 fast path of `w`, or an error naming the missing device feature.
 fn half_precision(ctx: &Context, w: &Weights) -> anyhow::Result<Weights> {
     if !ctx.caps().storage_16bit {
         bail!("--f16: device `{}` lacks shaderFloat16 / 16-bit storage (or DIMER_DISABLE_F16 is set)", ctx.info().name);
     }
     Ok(w.with_f16_projections()?)
-}
-
-/// Parses `random:CONFIG[:SEED]` or loads a file.
-pub fn load_weights(ctx: &Context, spec: &str, config: Option<&str>) -> anyhow::Result<Weights> {
-    if let Some(rest) = spec.strip_prefix("random:") {
-        let mut it = rest.split(':');
-        let name = it.next().unwrap_or("");
-        let config = Config::by_name(name)
-            .ok_or_else(|| anyhow!("weights `{spec}`: unknown config `{name}` (tiny, small or official)"))?;
-        let seed = match it.next() {
-            None => 0,
-            Some(s) => s.parse().map_err(|_| anyhow!("weights `{spec}`: seed `{s}` is not an integer"))?,
-        };
-        if it.next().is_some() {
-            bail!("weights `{spec}`: expected random:CONFIG[:SEED]");
-        }
-        return Ok(Weights::random(ctx, config, seed)?);
-    }
-    load_weights_file(ctx, Path::new(spec), config)
 }
 
 pub fn run(opts: ContextOptions, a: ReconstructArgs) -> anyhow::Result<()> {

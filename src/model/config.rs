@@ -107,6 +107,23 @@ impl Config {
         }
     }
 
+    /// A config by name (tiny, small, official) or from a JSON file holding one.
+    pub fn resolve(spec: &str) -> crate::Result<Config> {
+        if let Some(c) = Config::by_name(spec) {
+            return Ok(c);
+        }
+        let path = std::path::Path::new(spec);
+        if path.is_file() {
+            let text = std::fs::read_to_string(path).map_err(|e| crate::Error::io(path, e))?;
+            return serde_json::from_str(&text)
+                .map_err(|e| crate::Error::format(path, format!("not a model config: {e}")));
+        }
+        Err(crate::Error::invalid(
+            "config",
+            format!("unknown config `{spec}`: use tiny, small, official or a JSON config file"),
+        ))
+    }
+
     pub fn by_name(name: &str) -> Option<Config> {
         match name {
             "official" => Some(Self::official()),

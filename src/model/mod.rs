@@ -6,10 +6,11 @@ pub mod config;
 pub mod heads;
 pub mod init;
 pub mod pipeline;
+pub mod preprocess;
 pub mod triplane;
 pub mod vit;
 pub mod weights;
 
 pub use checkpoint::{check_header, load, save, FileDtype, LoadDtype, LoadOptions, SaveDtype};
 pub use config::Config;
-pub use weights::{expected_keys, Weights};
+pub use weights::{expected_keys, load_weights, Weights};

@@ -187,3 +187,31 @@ impl Weights {
         self.tensors.values().map(|t| t.numel()).sum()
     }
 }
+
+/// Weights from a spec: `random:CONFIG[:SEED]` (seeded `Weights::random` of the config named
+/// tiny, small or official; seed 0 by default) or a safetensors file, checked name by name
+/// against its config and loaded as f32. `config` (a name or a JSON file, `Config::resolve`)
+/// is needed for files without `dimer_config` metadata and must agree with it otherwise.
+pub fn load_weights(ctx: &Context, spec: &str, config: Option<&str>) -> Result<Weights> {
+    const OP: &str = "load_weights";
+    if let Some(rest) = spec.strip_prefix("random:") {
+        let mut it = rest.split(':');
+        let name = it.next().unwrap_or("");
+        let config = Config::by_name(name).ok_or_else(|| {
+            Error::invalid(OP, format!("weights `{spec}`: unknown config `{name}` (tiny, small or official)"))
+        })?;
+        let seed = match it.next() {
+            None => 0,
+            Some(s) => {
+                s.parse().map_err(|_| Error::invalid(OP, format!("weights `{spec}`: seed `{s}` is not an integer")))?
+            }
+        };
+        if it.next().is_some() {
+            return Err(Error::invalid(OP, format!("weights `{spec}`: expected random:CONFIG[:SEED]")));
+        }
+        return Weights::random(ctx, config, seed);
+    }
+    let config = config.map(Config::resolve).transpose()?;
+    let opts = super::LoadOptions { dtype: super::LoadDtype::F32, config };
+    super::load(ctx, spec, &opts)
+}

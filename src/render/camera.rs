@@ -36,6 +36,19 @@ impl Camera {
         Camera { c2w, fov_deg, azimuth_deg, elevation_deg, radius }
     }
 
+    /// The camera an `embedding` describes: c2w rows 0-2 as given, fov from fx = 0.5/tan(fov/2),
+    /// and azimuth, elevation and radius recomputed from the position (Z-up).
+    pub fn from_embedding(e: &[f32; 16]) -> Camera {
+        let col = |j: usize| Vec4::new(e[j], e[4 + j], e[8 + j], if j == 3 { 1.0 } else { 0.0 });
+        let c2w = Mat4::from_cols(col(0), col(1), col(2), col(3));
+        let pos = c2w.w_axis.truncate();
+        let fov = (2.0 * (0.5 / e[12] as f64).atan()).to_degrees() as f32;
+        let r = pos.length();
+        let el = (pos.z / r.max(1e-12)).clamp(-1.0, 1.0).asin().to_degrees();
+        let az = pos.y.atan2(pos.x).to_degrees();
+        Camera { c2w, fov_deg: fov, azimuth_deg: az, elevation_deg: el, radius: r }
+    }
+
     pub fn position(&self) -> Vec3 {
         self.c2w.w_axis.truncate()
     }
