@@ -45,7 +45,7 @@ fn small_configs_keep_the_structure() {
 mod common;
 
 use common::gpu_test;
-use dimer::model::checkpoint::FileDtype;
+use dimer::model::safetensors::FileDtype;
 use dimer::model::{check_header, init, load, save, LoadDtype, LoadOptions, SaveDtype, Weights};
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -350,7 +350,7 @@ fn loader_strips_the_official_prefix_and_reads_bf16() {
                 .map(|x| f32::from_bits(x.to_bits() & 0xFFFF_0000))
                 .collect();
             let bytes = v.iter().flat_map(|x| ((x.to_bits() >> 16) as u16).to_le_bytes()).collect();
-            entries.push((format!("{}{n}", dimer::model::checkpoint::OFFICIAL_PREFIX), "BF16", s, bytes));
+            entries.push((format!("{}{n}", dimer::model::safetensors::OFFICIAL_PREFIX), "BF16", s, bytes));
             want.insert(n, v);
         }
         entries.push(("lpips.net.slice1.0.weight".into(), "F32", vec![2], f32_bytes(&[1.0, 2.0])));

@@ -9,7 +9,7 @@ mod common;
 use common::{gpu_test, Rng};
 use dimer::io::image::Image;
 use dimer::model::heads::{Head, PackedHead};
-use dimer::model::pipeline::{self, CameraInput, ReconstructOptions};
+use dimer::model::infer::{self, CameraInput, ReconstructOptions};
 use dimer::model::preprocess::{self, NormalEncoding};
 use dimer::model::{expected_keys, triplane, vit, Config, Weights};
 use dimer::render::camera::{triplane_to_render, world_to_local_normal, Camera, ViewSet};
@@ -668,7 +668,7 @@ fn tiny_end_to_end_sdf_grid_matches_the_reference_and_extraction_runs() {
         let imgs = random_images(&mut rng, 4, c.input_res);
         let cams: Vec<CameraInput> = ViewSet::Demo4.cameras().into_iter().map(CameraInput::Camera).collect();
         let n = 20;
-        let geo = pipeline::reconstruct_geometry(
+        let geo = infer::reconstruct_geometry(
             ctx,
             &w,
             &imgs,
@@ -704,7 +704,7 @@ fn tiny_end_to_end_sdf_grid_matches_the_reference_and_extraction_runs() {
         assert_eq!(names, ["encoder", "triplane", "sdf grid", "extraction"]);
         // Vertex colours from the same weights used as a texture model.
         let mut stages = Vec::new();
-        let col = pipeline::vertex_colors(ctx, &w, &imgs, &cams, &geo.mesh, &mut stages).unwrap();
+        let col = infer::vertex_colors(ctx, &w, &imgs, &cams, &geo.mesh, &mut stages).unwrap();
         assert_eq!(col.len(), geo.mesh.positions.len());
         if !geo.mesh.positions.is_empty() {
             let pts: Vec<[f64; 3]> = geo.mesh.positions.iter().map(|p| p.map(|x| x as f64)).collect();
@@ -725,7 +725,7 @@ fn random_tiny_weights_reconstruct_from_resized_views_and_embedding_cameras() {
         let imgs = random_images(&mut rng, 4, 80); // not input_res: resized bilinearly
         let cams: Vec<CameraInput> =
             demo_cams().chunks(16).map(|e| CameraInput::Embedding(std::array::from_fn(|i| e[i] as f32))).collect();
-        let geo = pipeline::reconstruct_geometry(ctx, &w, &imgs, &cams, &Default::default()).unwrap();
+        let geo = infer::reconstruct_geometry(ctx, &w, &imgs, &cams, &Default::default()).unwrap();
         assert_eq!(geo.sdf.dims(), &[33 * 33 * 33, 1]);
         assert!(host(&geo.sdf).iter().all(|v| v.is_finite()));
         eprintln!("random:tiny: {} triangles", geo.mesh.triangles.len());
@@ -744,17 +744,16 @@ fn pipeline_input_errors_are_reported() {
         let mut rng = Rng::new(10);
         let imgs = random_images(&mut rng, 2, c.input_res);
         let cams: Vec<CameraInput> = ViewSet::Demo4.cameras().into_iter().map(CameraInput::Camera).collect();
-        let e = pipeline::reconstruct_geometry(ctx, &w, &imgs, &cams, &Default::default())
-            .err()
-            .expect("2 images, 4 cameras");
+        let e =
+            infer::reconstruct_geometry(ctx, &w, &imgs, &cams, &Default::default()).err().expect("2 images, 4 cameras");
         assert!(e.to_string().contains("2 images but 4 cameras"), "{e}");
-        assert!(pipeline::reconstruct_geometry(ctx, &w, &[], &[], &Default::default()).is_err());
+        assert!(infer::reconstruct_geometry(ctx, &w, &[], &[], &Default::default()).is_err());
         let opts = ReconstructOptions { encoding: NormalEncoding::DemoExact, ..Default::default() };
-        let e = pipeline::reconstruct_geometry(ctx, &w, &imgs, &cams[..2], &opts).err().expect("demo without masks");
+        let e = infer::reconstruct_geometry(ctx, &w, &imgs, &cams[..2], &opts).err().expect("demo without masks");
         assert!(e.to_string().contains("mask"), "{e}");
         let mut bad = cams[..2].to_vec();
         bad[1] = CameraInput::Embedding([f32::NAN; 16]);
-        assert!(pipeline::reconstruct_geometry(ctx, &w, &imgs, &bad, &Default::default()).is_err());
+        assert!(infer::reconstruct_geometry(ctx, &w, &imgs, &bad, &Default::default()).is_err());
         assert!(Image::new(4, 4, 3, vec![0.0; 47]).is_err());
     });
 }
@@ -852,10 +851,10 @@ fn profile_tiny_and_small() {
             let mut rng = Rng::new(12);
             let imgs = random_images(&mut rng, 4, c.input_res);
             let cams: Vec<CameraInput> = ViewSet::Demo4.cameras().into_iter().map(CameraInput::Camera).collect();
-            let _ = pipeline::reconstruct_geometry(ctx, &w, &imgs, &cams, &Default::default()).unwrap(); // warm-up
-            let geo = pipeline::reconstruct_geometry(ctx, &w, &imgs, &cams, &Default::default()).unwrap();
+            let _ = infer::reconstruct_geometry(ctx, &w, &imgs, &cams, &Default::default()).unwrap(); // warm-up
+            let geo = infer::reconstruct_geometry(ctx, &w, &imgs, &cams, &Default::default()).unwrap();
             let mut stages = geo.stages.clone();
-            let _ = pipeline::vertex_colors(ctx, &w, &imgs, &cams, &geo.mesh, &mut stages).unwrap();
+            let _ = infer::vertex_colors(ctx, &w, &imgs, &cams, &geo.mesh, &mut stages).unwrap();
             println!(
                 "== {} ({} params, grid {}³, {} triangles) on {}",
                 c.name,
@@ -864,7 +863,7 @@ fn profile_tiny_and_small() {
                 geo.mesh.triangles.len(),
                 ctx.info().name
             );
-            print!("{}", pipeline::stage_report(&stages));
+            print!("{}", infer::stage_report(&stages));
         }
         if let Some(r) = ctx.profile_report() {
             println!("{r}");

@@ -1,6 +1,6 @@
 //! `dimer init-weights`: seeded PyTorch-default weights for tests, benchmarks and training.
 
-use crate::model::checkpoint::FileDtype;
+use crate::model::safetensors::FileDtype;
 use crate::model::{init, Config};
 use std::path::PathBuf;
 

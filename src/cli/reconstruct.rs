@@ -10,7 +10,7 @@
 use crate::gpu::{Context, ContextOptions};
 use crate::io::image::srgb_to_linear;
 use crate::io::views::{read_images, read_masks, ViewsFile};
-use crate::model::pipeline::{reconstruct_geometry, stage_report, vertex_colors, CameraInput, ReconstructOptions};
+use crate::model::infer::{reconstruct_geometry, stage_report, vertex_colors, CameraInput, ReconstructOptions};
 use crate::model::preprocess::NormalEncoding;
 use crate::model::{load_weights, Weights};
 use anyhow::{anyhow, bail};

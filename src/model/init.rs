@@ -18,7 +18,7 @@
 //! values do not depend on which other tensors exist (a `tiny` and an `official` file share no
 //! structure, but two runs with one seed are identical bit for bit).
 
-use super::checkpoint::{encode_f32, write_tensors, FileDtype, WriteEntry};
+use super::safetensors::{encode_f32, write_tensors, FileDtype, WriteEntry};
 use super::{expected_keys, Config, Weights};
 use crate::gpu::Context;
 use crate::seeded::{Fnv1a, SplitMix64};

@@ -1,16 +1,16 @@
 //! The DiMeR networks: configuration, the weight set and its official key list
 //! (../shared/design/dimer-architecture.md §2, §7).
 
-pub mod checkpoint;
 pub mod config;
 pub mod heads;
+pub mod infer;
 pub mod init;
-pub mod pipeline;
 pub mod preprocess;
+pub mod safetensors;
 pub mod triplane;
 pub mod vit;
 pub mod weights;
 
-pub use checkpoint::{check_header, load, save, FileDtype, LoadDtype, LoadOptions, SaveDtype};
+pub use self::safetensors::{check_header, load, save, FileDtype, LoadDtype, LoadOptions, SaveDtype};
 pub use config::Config;
 pub use weights::{expected_keys, load_weights, Weights};
