@@ -936,7 +936,7 @@ fn cli_reconstructs_a_glb_from_dimer_render_output_and_reports_bad_inputs() {
 
     // Errors: unknown encoding, bad weights spec, missing file loader, --rgb alone.
     for (args, want) in [
-        (vec!["--weights", "random:tiny", "--encoding", "fancy"], "--encoding `fancy`"),
+        (vec!["--weights", "random:tiny", "--encoding", "fancy"], "'fancy' for '--encoding"),
         (vec!["--weights", "random:huge"], "unknown config `huge`"),
         (vec!["--weights", "random:tiny:x"], "seed `x`"),
         (vec!["--weights", "/nonexistent/w.safetensors"], "w.safetensors"),

@@ -7,11 +7,11 @@ use crate::eval::report::{evaluate_all, evaluate_images, write_report, EvalOptio
 use crate::io::image::load as load_png;
 use crate::{Context, ContextOptions};
 use anyhow::{bail, Context as _};
-use clap::Args;
+
 use std::path::PathBuf;
 
-#[derive(Args)]
-pub struct EvalArgs {
+#[derive(clap::Args)]
+pub struct Args {
     /// Predicted mesh, or a folder of meshes matched to --gt by file name.
     #[arg(long)]
     pred: PathBuf,
@@ -19,8 +19,8 @@ pub struct EvalArgs {
     #[arg(long)]
     gt: PathBuf,
     /// Alignment before scoring: none, rescale (both into the DiMeR box) or icp (rescale + ICP).
-    #[arg(long, default_value = "rescale")]
-    align: String,
+    #[arg(long, value_enum, default_value = "rescale")]
+    align: Align,
     /// Surface points sampled per mesh.
     #[arg(long, default_value_t = 32000)]
     points: usize,
@@ -37,8 +37,8 @@ pub struct EvalArgs {
     #[arg(long, requires = "pred_views")]
     gt_views: Option<PathBuf>,
     /// LPIPS backbone: alex or vgg.
-    #[arg(long, default_value = "alex")]
-    lpips: String,
+    #[arg(long, value_enum, default_value = "alex")]
+    lpips: Backbone,
     /// Where eval.json, eval.csv and the sheets go.
     #[arg(long, default_value = "eval-out")]
     out: PathBuf,
@@ -50,16 +50,12 @@ pub struct EvalArgs {
     no_sheet: bool,
 }
 
-pub fn run(opts: ContextOptions, a: EvalArgs) -> anyhow::Result<()> {
-    let align = Align::parse(&a.align)?;
+pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
+    let align = a.align;
     if a.points == 0 {
         bail!("--points must be at least 1");
     }
-    let backbone = match a.lpips.as_str() {
-        "alex" => Backbone::Alex,
-        "vgg" => Backbone::Vgg,
-        s => bail!("unknown LPIPS backbone `{s}` (alex or vgg)"),
-    };
+    let backbone = a.lpips;
     if !a.no_sheet && (a.sheet_res == 0 || a.sheet_res > 2048) {
         bail!("--sheet-res {}: expected 1..=2048", a.sheet_res);
     }
@@ -87,8 +83,8 @@ pub fn run(opts: ContextOptions, a: EvalArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-#[derive(Args)]
-pub struct EvalNormalsArgs {
+#[derive(clap::Args)]
+pub struct NormalsArgs {
     /// Folder of predicted normal maps (PNG, n encoded as (n+1)/2).
     #[arg(long)]
     pred: PathBuf,
@@ -110,7 +106,7 @@ fn row(name: &str, s: &NormalStats) -> String {
     )
 }
 
-pub fn run_normals(a: EvalNormalsArgs) -> anyhow::Result<()> {
+pub fn run_normals(a: NormalsArgs) -> anyhow::Result<()> {
     let mut names: Vec<String> = std::fs::read_dir(&a.gt)
         .with_context(|| format!("{}", a.gt.display()))?
         .filter_map(|e| e.ok())

@@ -5,7 +5,7 @@ use crate::model::{init, Config};
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
-pub struct InitWeightsArgs {
+pub struct Args {
     /// Model size: tiny, small, official, or a JSON file holding a config.
     #[arg(long, default_value = "tiny")]
     config: String,
@@ -20,7 +20,7 @@ pub struct InitWeightsArgs {
     f16: bool,
 }
 
-pub fn run(a: InitWeightsArgs) -> anyhow::Result<()> {
+pub fn run(a: Args) -> anyhow::Result<()> {
     let config = Config::resolve(&a.config)?;
     let dtype = if a.f16 { FileDtype::F16 } else { FileDtype::F32 };
     let params = init::write_init(&a.out, &config, a.seed, dtype)?;

@@ -28,19 +28,19 @@ enum Cmd {
     /// List Vulkan devices, the chosen one, and the limits and features dimer uses.
     Info,
     /// Ground-truth renders (normals, depth, mask, RGB) of a mesh from a view set.
-    Render(render::RenderArgs),
+    Render(render::Args),
     /// Score predicted meshes (and optionally renders) against ground truth: CD, F1, PSNR, SSIM, LPIPS.
-    Eval(eval::EvalArgs),
+    Eval(eval::Args),
     /// Normal-map metrics (mean/median angular error, % within 11.25/22.5/30 degrees).
-    EvalNormals(eval::EvalNormalsArgs),
+    EvalNormals(eval::NormalsArgs),
     /// Ground-truth SDF of a mesh at the (N+1)³ DiMeR grid vertices, saved as a .sdf cache file.
     Sdf(sdf::Args),
     /// Extract a mesh (dual or classic marching cubes) from an .sdf grid.
     Extract(extract::Args),
     /// Seeded PyTorch-default random weights (safetensors, config in the metadata).
-    InitWeights(init_weights::InitWeightsArgs),
+    InitWeights(init_weights::Args),
     /// Mesh from normal maps (+ vertex colours from RGB views) with DiMeR: what `dimer render` writes in, a mesh out.
-    Reconstruct(reconstruct::ReconstructArgs),
+    Reconstruct(reconstruct::Args),
 }
 
 /// Entry point of the binary; returns the process exit code.

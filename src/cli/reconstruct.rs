@@ -13,11 +13,11 @@ use crate::io::views::{read_images, read_masks, ViewsFile};
 use crate::model::infer::{reconstruct_geometry, stage_report, vertex_colors, CameraInput, ReconstructOptions};
 use crate::model::preprocess::NormalEncoding;
 use crate::model::{load_weights, Weights};
-use anyhow::{anyhow, bail};
+use anyhow::bail;
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
-pub struct ReconstructArgs {
+pub struct Args {
     /// Folder with the normal maps (`view_NN_normal_world.png`, or `_normal_local.png` + `_mask.png` for --encoding demo).
     #[arg(long)]
     pub normals: PathBuf,
@@ -37,8 +37,8 @@ pub struct ReconstructArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Normal-map encoding: clean ((n+1)/2 world normals) or demo (the official demo's preprocessing of local maps).
-    #[arg(long, default_value = "clean")]
-    pub encoding: String,
+    #[arg(long, value_enum, default_value = "clean")]
+    pub encoding: NormalEncoding,
     /// Extraction grid cubes per side (default: the config's grid_res).
     #[arg(long)]
     pub grid_res: Option<usize>,
@@ -60,9 +60,8 @@ fn half_precision(ctx: &Context, w: &Weights) -> anyhow::Result<Weights> {
     Ok(w.with_f16_projections()?)
 }
 
-pub fn run(opts: ContextOptions, a: ReconstructArgs) -> anyhow::Result<()> {
-    let encoding = NormalEncoding::parse(&a.encoding)
-        .ok_or_else(|| anyhow!("--encoding `{}`: expected clean or demo", a.encoding))?;
+pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
+    let encoding = a.encoding;
     if a.rgb.is_some() != a.texture_weights.is_some() {
         bail!("--rgb and --texture-weights go together (the texture model colours the mesh from the RGB views)");
     }

@@ -16,7 +16,7 @@ use anyhow::anyhow;
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
-pub struct RenderArgs {
+pub struct Args {
     /// Mesh file (.obj; more formats as the mesh loaders grow).
     pub mesh: PathBuf,
     /// View set: demo4, zero123pp, eval8 or random:N[:SEED].
@@ -35,22 +35,18 @@ pub struct RenderArgs {
     #[arg(long, default_value_t = 2)]
     pub ss: u32,
     /// Shading normals: vertex (interpolated; the file's or area-weighted) or face (flat).
-    #[arg(long, default_value = "vertex")]
-    pub normals: String,
+    #[arg(long, value_enum, default_value = "vertex")]
+    pub normals: NormalMode,
     /// Base-colour texture (PNG/JPEG, sRGB) applied to every material, replacing the mesh's.
     #[arg(long)]
     pub texture: Option<PathBuf>,
 }
 
-pub fn run(opts: ContextOptions, a: RenderArgs) -> anyhow::Result<()> {
+pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     let set = ViewSet::parse(&a.views).ok_or_else(|| {
         anyhow!("--views `{}`: expected demo4, zero123pp, eval8 or random:N[:SEED] with N > 0", a.views)
     })?;
-    let normals = match a.normals.as_str() {
-        "vertex" => NormalMode::Vertex,
-        "face" => NormalMode::Face,
-        s => return Err(anyhow!("--normals `{s}`: expected vertex or face")),
-    };
+    let normals = a.normals;
     if a.res == 0 || a.res.saturating_mul(a.ss) > crate::render::raster::MAX_RES {
         return Err(anyhow!(
             "--res {} with --ss {}: res·ss must be in 1..={}",

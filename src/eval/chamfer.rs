@@ -11,8 +11,8 @@ use super::fscore::{fscore_from, FScore};
 use super::nn::{Nearest, PointGrid};
 use crate::{Context, Error, Result};
 
-/// How the prediction is brought to the ground truth before scoring.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// How the prediction is brought to the ground truth before scoring (`--align none|rescale|icp`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Align {
     /// Score the coordinates as given.
     None,
@@ -28,14 +28,6 @@ pub enum Align {
 pub const ICP_ITERS: usize = 10;
 
 impl Align {
-    pub fn parse(s: &str) -> Result<Align> {
-        match s {
-            "none" => Ok(Align::None),
-            "rescale" => Ok(Align::Rescale),
-            "icp" => Ok(Align::Icp),
-            _ => Err(Error::invalid("eval", format!("unknown alignment `{s}` (none, rescale or icp)"))),
-        }
-    }
     pub fn name(self) -> &'static str {
         match self {
             Align::None => "none",

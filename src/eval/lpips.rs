@@ -23,9 +23,12 @@ use std::path::{Path, PathBuf};
 
 use crate::io::image::Image;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// The LPIPS feature network (`--lpips alex|vgg`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Backbone {
+    /// AlexNet (LPIPS's default).
     Alex,
+    /// VGG-16.
     Vgg,
 }
 

@@ -35,8 +35,9 @@ pub fn resize_bilinear(img: &Image, w: usize, h: usize) -> Image {
     Image { width: w, height: h, channels: c, data }
 }
 
-/// How the normal maps given to `reconstruct_geometry` are encoded (§4.3).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// How the normal maps given to `reconstruct_geometry` are encoded (§4.3). On the command line
+/// (`--encoding`): `clean`, `demo` (or `demo-exact`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum NormalEncoding {
     /// World normals in the render frame, (n + 1)/2, white background: what `dimer render`
     /// writes as `view_NN_normal_world.png`. Only resized to `input_res`.
@@ -45,17 +46,8 @@ pub enum NormalEncoding {
     /// `view_NN_normal_local.png`), exactly as `DiMeR_reconstruct` does it, [0,1] values
     /// rotated without decoding: G = F·R_id·R_i⁻¹·L, G /= ‖G‖, G = G·fg + (1 − fg), pad 50 px
     /// (scaled by H/512 for other sizes) with 1.0, bilinear resize to `input_res`, clamp [0, 1].
+    #[value(name = "demo", alias = "demo-exact")]
     DemoExact,
-}
-
-impl NormalEncoding {
-    pub fn parse(s: &str) -> Option<NormalEncoding> {
-        match s {
-            "clean" => Some(NormalEncoding::Clean),
-            "demo" | "demo-exact" => Some(NormalEncoding::DemoExact),
-            _ => None,
-        }
-    }
 }
 
 /// The per-view matrix of the demo's local→global rotation, F·R_id·R_i⁻¹ with F = diag(−1,1,1),

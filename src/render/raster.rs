@@ -28,8 +28,8 @@ use crate::{Context, Error, Result};
 /// Largest raster side (the depth, id and barycentric buffers are 24 bytes a pixel).
 pub const MAX_RES: u32 = 8192;
 
-/// Which normal the shading uses.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// Which normal the shading uses (`--normals vertex|face`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum NormalMode {
     /// Geometric face normals (flat).
     Face,
