@@ -1,6 +1,9 @@
 //! dimer: a Vulkan-native implementation of DiMeR, the disentangled feed-forward mesh
 //! reconstruction model. `gpu` is the only module with `unsafe` and `ash`; kernels live in
 //! `glsl/` and are called through `ops`; `autodiff` records ops for reverse mode.
+//!
+//! Section numbers (`§4.3`) in the docs refer to `docs/architecture.md` (the model as the official
+//! code implements it), and `§2.N` in `eval` to `docs/metrics.md` (the metric definitions).
 #![deny(unsafe_code)]
 
 pub mod autodiff;

@@ -1,7 +1,7 @@
 //! F-score at a distance threshold τ with the standard precision and recall:
 //! precision = #{p : min_g ‖p−g‖ < τ} / |P|, recall = #{g : min_p ‖g−p‖ < τ} / |G|,
 //! F1 = 2PR/(P+R) (0 when both are 0). Not kaolin's `f_score`, whose recall is tp/(tp+fn) with
-//! tp counted on the prediction side (see ../shared/design/data-and-references.md §2.2).
+//! tp counted on the prediction side (see docs/metrics.md §2.2).
 
 use super::nn::Nearest;
 

@@ -1,4 +1,4 @@
-//! Evaluation metrics (../shared/design/data-and-references.md §2, dimer-architecture.md §8):
+//! Evaluation metrics (docs/metrics.md §2, docs/architecture.md §8):
 //! seeded area-weighted surface sampling, exact GPU nearest neighbours, Chamfer distance in both
 //! published forms, F1@τ, alignment (none / rescale / ICP), PSNR, SSIM, LPIPS and normal-map
 //! metrics, and the report `dimer eval` writes.

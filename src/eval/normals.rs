@@ -1,5 +1,5 @@
 //! Normal-prediction metrics on foreground pixels (DSINE / Marigold definitions,
-//! ../shared/design/data-and-references.md §2.4).
+//! docs/metrics.md §2.4).
 //!
 //! Inputs are normal maps stored as images, n encoded as (n + 1)/2 per channel. Per pixel the
 //! angular error is acos(clamp(n̂_pred · n̂_gt, −1, 1)) in degrees (both unit-normalised; a zero

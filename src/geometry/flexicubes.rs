@@ -3,7 +3,7 @@
 //! marching cubes (`Method::Mc`, see `marching_cubes.rs`). Kernels: glsl/flexicubes.comp,
 //! glsl/geo_scan.comp; tables: `flexicubes_tables.rs`.
 //!
-//! Grid (../shared/design/dimer-architecture.md §2.5): `res` cubes per side, `(res+1)³` SDF
+//! Grid (docs/architecture.md §2.5): `res` cubes per side, `(res+1)³` SDF
 //! values, vertex `(i/res − 0.5)·scale`, flat index `ix·(res+1)² + iy·(res+1) + iz`; a corner is
 //! occupied when its SDF is < 0, and faces point toward positive SDF.
 //!

@@ -24,7 +24,7 @@
 //! * nested or overlapping shells add up (w = 2): still inside.
 //!
 //! Grid vertex (i, j, k) is at ((i/N − 0.5)·scale, (j/N − 0.5)·scale, (k/N − 0.5)·scale), flat
-//! index i·(N+1)² + j·(N+1) + k (../shared/design/dimer-architecture.md §2.5).
+//! index i·(N+1)² + j·(N+1) + k (docs/architecture.md §2.5).
 
 use super::bvh::Bvh;
 use crate::gpu::{grid_1d, Kernel, Shader};

@@ -20,7 +20,7 @@
 //! * **Axes.** A `Mesh` keeps the coordinates of its file: loaders and writers never rotate.
 //!   glTF is Y-up by specification and OBJ/PLY files are usually Y-up as well (DiMeR's own OBJ
 //!   export is Y-up with the azimuth-0 camera on −Z). DiMeR's triplane and camera-embedding
-//!   frame is **Z-up** (../shared/design/dimer-architecture.md §2.6); convert explicitly with
+//!   frame is **Z-up** (docs/architecture.md §2.6); convert explicitly with
 //!   `to_triplane_frame` (file/OBJ frame → triplane: (x, y, z) ↦ (−z, x, y)) and
 //!   `from_triplane_frame` (its inverse). Both are reflections, so they also reverse the winding.
 //! * **UVs** follow OBJ: v = 0 is the *bottom* row of the texture. glTF's v (0 at the top) is

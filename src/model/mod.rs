@@ -1,5 +1,5 @@
 //! The DiMeR networks: configuration, the weight set and its official key list
-//! (../shared/design/dimer-architecture.md §2, §7).
+//! (docs/architecture.md §2, §7).
 
 pub mod config;
 pub mod heads;

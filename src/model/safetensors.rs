@@ -1,4 +1,4 @@
-//! Weights in safetensors (../shared/design/dimer-architecture.md §7).
+//! Weights in safetensors (docs/architecture.md §7).
 //!
 //! * The model config travels as JSON in the metadata key `dimer_config`. The official
 //!   checkpoint (converted by `tools/convert_checkpoint.py`, or any file without that key) needs

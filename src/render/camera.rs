@@ -1,4 +1,4 @@
-//! DiMeR's camera model (../shared/design/dimer-architecture.md §4).
+//! DiMeR's camera model (docs/architecture.md §4).
 //!
 //! World = the triplane frame: **Z-up**. A camera is an OpenGL camera (x right, y up, z pointing
 //! *backward*, i.e. from the target to the camera) placed on a sphere around the origin and looking

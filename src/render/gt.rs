@@ -1,4 +1,4 @@
-//! Ground-truth renders, as DiMeR's training/visualisation renders (dimer-architecture.md §4.3,
+//! Ground-truth renders, as DiMeR's training/visualisation renders (docs/architecture.md §4.3,
 //! §5.1): world-space and local (Lotus) normal maps, depth (Euclidean distance and z-depth), an
 //! antialiased mask, unlit albedo and a simple lit image, composited over a white background.
 //!
