@@ -5,6 +5,9 @@
 //! and noisy).
 //! Run: `cargo bench --bench extract` (DIMER_BENCH_RES=128,192 to choose sizes).
 
+mod common;
+
+use common::best_of;
 use dimer::geometry::flexicubes::{extract, Method};
 use dimer::{Context, Tensor};
 use std::time::Instant;
@@ -26,16 +29,6 @@ fn field(res: usize) -> Vec<f32> {
         }
     }
     v
-}
-
-fn best_of(k: usize, mut f: impl FnMut()) -> f64 {
-    (0..k)
-        .map(|_| {
-            let t = Instant::now();
-            f();
-            t.elapsed().as_secs_f64()
-        })
-        .fold(f64::INFINITY, f64::min)
 }
 
 fn main() -> anyhow::Result<()> {

@@ -5,35 +5,15 @@
 //! `cargo bench --bench gemm [-- SIZE ...]`. `DIMER_GEMM_TILE=sg_rows,sg_cols,tm,tn` overrides
 //! the large-matrix tile (see src/ops/gemm.rs) for tuning.
 
+mod common;
+
+use common::{cpu_seconds, random};
 use dimer::ops::cast::to_f16;
 use dimer::ops::gemm::{linear, matmul};
 use dimer::{Context, Tensor};
 use std::collections::HashMap;
 use std::process::Command;
 use std::time::Instant;
-
-fn random(n: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(0x9E3779B97F4A7C15) | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        })
-        .collect()
-}
-
-/// This process's CPU time (user + system) in seconds, from /proc/self/stat (Linux; 0 elsewhere).
-fn cpu_seconds() -> f64 {
-    let Ok(s) = std::fs::read_to_string("/proc/self/stat") else { return 0.0 };
-    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
-    let rest = s.rsplit_once(')').map_or("", |r| r.1);
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks: f64 =
-        f.get(11).and_then(|x| x.parse().ok()).unwrap_or(0.0) + f.get(12).and_then(|x| x.parse().ok()).unwrap_or(0.0);
-    ticks / 100.0
-}
 
 /// Best wall-clock GFLOP/s of `reps` timed runs of `f` (after one warm-up run), and GFLOP per
 /// CPU-second of those runs (lavapipe runs on this process's threads; that figure does not

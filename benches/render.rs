@@ -5,23 +5,15 @@
 //!
 //! `cargo bench --bench render` (env: DIMER_BENCH_MESH=path, DIMER_BENCH_SS=n, DIMER_BENCH_RES=n).
 
+mod common;
+
+use common::cpu_seconds;
 use dimer::mesh::Mesh;
 use dimer::render::camera::ViewSet;
 use dimer::render::gt::{render_view, GtOptions};
 use dimer::render::raster::{rasterize, GpuMesh, NormalMode};
 use dimer::{Context, ContextOptions};
 use std::time::Instant;
-
-/// CPU seconds (user + system, all threads) this process has used: on lavapipe the GPU is the
-/// CPU, so this is the cost independent of how busy the machine is.
-fn cpu_seconds() -> f64 {
-    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
-    let rest = stat.rsplit(')').next().unwrap_or("");
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let tick = 100.0; // USER_HZ
-    let get = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0);
-    (get(11) + get(12)) / tick
-}
 
 fn main() -> dimer::Result<()> {
     let env_u32 = |k: &str, d: u32| std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d);

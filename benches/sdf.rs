@@ -6,6 +6,8 @@
 //!   DIMER_BENCH_RES=128 cargo bench --bench sdf  (another grid resolution)
 //!   DIMER_BENCH_MESH=path.obj cargo bench --bench sdf
 
+mod common;
+
 use dimer::geometry::{Grid, SdfMesh};
 use dimer::mesh::Mesh;
 use dimer::{Context, Tensor};
@@ -115,14 +117,7 @@ fn main() {
 
     // Random points.
     let m = 1usize << 20;
-    let mut s = 0x1234_5678u64;
-    let mut rnd = || {
-        s ^= s << 13;
-        s ^= s >> 7;
-        s ^= s << 17;
-        ((s >> 11) as f64 / (1u64 << 53) as f64 * 2.1 - 1.05) as f32
-    };
-    let pts: Vec<f32> = (0..3 * m).map(|_| rnd()).collect();
+    let pts: Vec<f32> = common::random(3 * m, 0x1234_5678).iter().map(|v| v * 1.05).collect();
     let pt = Tensor::from_f32(&ctx, &pts, [m, 3]).unwrap();
     let t = Instant::now();
     let (ps, _) = bvh.points(&pt, false).unwrap();

@@ -1,17 +1,13 @@
 //! The `dimer` binary: device report, device choice, and errors without a usable Vulkan.
 
-use std::process::Command;
+mod common;
 
-fn dimer() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_dimer"));
-    c.env_remove("DIMER_DEVICE");
-    c
-}
+use common::dimer;
+use std::process::Command;
 
 #[test]
 fn info_reports_the_device_and_runs_a_kernel_with_validation() {
-    let cache = std::env::temp_dir().join(format!("dimer-cli-cache-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&cache);
+    let cache = common::tmp_dir("cli-cache");
     let o = dimer().args(["--validate", "info"]).env("DIMER_CACHE_DIR", &cache).output().unwrap();
     let out = String::from_utf8_lossy(&o.stdout);
     let err = String::from_utf8_lossy(&o.stderr);
@@ -34,8 +30,7 @@ fn info_reports_the_device_and_runs_a_kernel_with_validation() {
 
 #[test]
 fn corrupt_pipeline_cache_is_ignored() {
-    let cache = std::env::temp_dir().join(format!("dimer-cli-badcache-{}", std::process::id()));
-    std::fs::create_dir_all(&cache).unwrap();
+    let cache = common::tmp_dir("cli-badcache");
     let o = dimer().arg("info").env("DIMER_CACHE_DIR", &cache).output().unwrap();
     assert!(o.status.success());
     for e in std::fs::read_dir(&cache).unwrap().flatten() {
@@ -76,7 +71,7 @@ fn no_vulkan_driver_is_a_clear_error() {
 /// (CSV row, eval.json, sheet), the bad one is a named failure, and the exit code says so.
 #[test]
 fn roundtrip_script_survives_a_bad_mesh() {
-    let root = std::env::temp_dir().join(format!("dimer-rt-script-{}", std::process::id()));
+    let root = common::tmp_dir("rt-script");
     let meshes = root.join("meshes");
     let out = root.join("out");
     std::fs::create_dir_all(meshes.join("spot")).unwrap();

@@ -3,7 +3,7 @@
 #[path = "common/mod.rs"]
 mod common;
 
-use common::{gpu_test, Rng};
+use common::{dimer, gpu_test, python_with, shared_meshes, tmp_dir, Rng};
 use dimer::eval::chamfer::{icp, rigid_fit, transform};
 use dimer::eval::image::{psnr, ssim};
 use dimer::eval::lpips::{weights_dir, Backbone, Lpips};
@@ -16,16 +16,6 @@ use dimer::mesh::Mesh;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-fn meshes_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/meshes")
-}
-
-fn tmpdir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dimer-eval-test-{tag}-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
 fn write_f32(path: &Path, v: impl IntoIterator<Item = f32>) {
     let b: Vec<u8> = v.into_iter().flat_map(|x| x.to_le_bytes()).collect();
     std::fs::write(path, b).unwrap();
@@ -34,13 +24,9 @@ fn write_f32(path: &Path, v: impl IntoIterator<Item = f32>) {
 /// Runs a tools/ script; None (with the reason printed) when python or its packages are missing.
 fn python(script: &str, args: &[String]) -> Option<serde_json::Value> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let probe = Command::new("python3").args(["-c", "import numpy, scipy, skimage"]).output();
-    match probe {
-        Ok(o) if o.status.success() => {}
-        _ => {
-            eprintln!("SKIP: python3 with numpy/scipy/scikit-image is not available (run tools/setup.sh)");
-            return None;
-        }
+    if let Err(why) = python_with("numpy, scipy, skimage") {
+        eprintln!("SKIP: python3 with numpy/scipy/scikit-image is not available ({why}; run tools/setup.sh)");
+        return None;
     }
     let o = Command::new("python3").arg(root.join("tools").join(script)).args(args).output().expect("python3");
     assert!(o.status.success(), "{script} failed: {}", String::from_utf8_lossy(&o.stderr));
@@ -91,7 +77,7 @@ fn nn_matches_brute_force_awkward_sizes() {
 }
 
 fn load_normalized(rel_path: &str) -> Option<Mesh> {
-    let p = meshes_dir().join(rel_path);
+    let p = shared_meshes()?.join(rel_path);
     if !p.exists() {
         eprintln!("SKIP: {} not found (../shared absent)", p.display());
         return None;
@@ -104,7 +90,7 @@ fn load_normalized(rel_path: &str) -> Option<Mesh> {
 #[test]
 fn chamfer_and_fscore_match_scipy_on_real_meshes() {
     gpu_test(|ctx| {
-        let dir = tmpdir("cd");
+        let dir = tmp_dir("cd");
         for (k, name) in ["shape_bunny/bunny.obj", "shape_torus/torus.obj", "spot/spot.obj"].iter().enumerate() {
             let Some(m) = load_normalized(name) else { return };
             let gt = sample_surface(&m, 32000, 11 + k as u64, false, name).unwrap().points;
@@ -259,7 +245,7 @@ fn psnr_ssim_match_scikit_image_and_known_cases() {
         let shifted = Image::new(w, h, 3, a.data.iter().map(|v| v - 0.05).collect()).unwrap();
         let p = psnr(&a, &shifted).unwrap();
         assert!((p - 20.0 * (1.0f64 / 0.05).log10()).abs() < 1e-3, "PSNR of a 0.05 offset: {p}");
-        let dir = tmpdir("img");
+        let dir = tmp_dir("img");
         let noisy = Image::new(
             w,
             h,
@@ -303,7 +289,7 @@ fn psnr_ssim_match_scikit_image_and_known_cases() {
 fn normal_metrics_match_reference_both_poolings() {
     let mut rng = Rng::new(5);
     let (w, h) = (40, 30);
-    let dir = tmpdir("nrm");
+    let dir = tmp_dir("nrm");
     let mut pairs = Vec::new();
     let (mut pa, mut ga, mut ma) = (vec![], vec![], vec![]);
     for img in 0..3 {
@@ -386,7 +372,7 @@ fn lpips_matches_numpy_reference() {
                 }
             };
             any = true;
-            let dir = tmpdir(&format!("lpips-{}", bb.name()));
+            let dir = tmp_dir(&format!("lpips-{}", bb.name()));
             let mut rng = Rng::new(21);
             let mut vals = Vec::new();
             // VGG is ~10x AlexNet's work and the numpy reference convolves naively: one smaller
@@ -463,12 +449,6 @@ fn lpips_missing_weights_error_names_the_file() {
     });
 }
 
-fn dimer_cmd() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_dimer"));
-    c.env_remove("DIMER_DEVICE");
-    c
-}
-
 fn run_ok(c: &mut Command, what: &str) -> String {
     let o = c.output().unwrap();
     let (so, se) = (String::from_utf8_lossy(&o.stdout).to_string(), String::from_utf8_lossy(&o.stderr).to_string());
@@ -485,7 +465,7 @@ fn blue_share(p: &[u8]) -> f64 {
 
 #[test]
 fn eval_sheet_colours_prediction_by_distance() {
-    let dir = tmpdir("sheet");
+    let dir = tmp_dir("sheet");
     let (gd, pd, out) = (dir.join("gt"), dir.join("pred"), dir.join("out"));
     for d in [&gd, &pd] {
         std::fs::create_dir_all(d).unwrap();
@@ -512,7 +492,7 @@ fn eval_sheet_colours_prediction_by_distance() {
     pred.save(pd.join("spot.obj")).unwrap();
     let res = 128u32;
     let so = run_ok(
-        dimer_cmd()
+        dimer()
             .args([
                 "--validate",
                 "eval",
@@ -571,7 +551,7 @@ fn eval_sheet_colours_prediction_by_distance() {
     // --no-sheet writes none.
     let out2 = dir.join("out2");
     run_ok(
-        dimer_cmd()
+        dimer()
             .args(["eval", "--no-sheet", "--points", "2000", "--pred"])
             .arg(pd.join("spot.obj"))
             .arg("--gt")
@@ -587,16 +567,12 @@ fn eval_sheet_colours_prediction_by_distance() {
 /// and scores perfectly against itself (independent samplings, so CD is small, not 0).
 #[test]
 fn every_shared_mesh_renders_and_evaluates() {
-    let root = meshes_dir();
-    if !root.is_dir() {
-        eprintln!("SKIP: {} not found (../shared absent)", root.display());
-        return;
-    }
+    let Some(root) = shared_meshes() else { return };
     let t0 = std::time::Instant::now();
     let mut folders: Vec<PathBuf> =
         std::fs::read_dir(&root).unwrap().filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
     folders.sort();
-    let dir = tmpdir("shared");
+    let dir = tmp_dir("shared");
     let mut done = 0;
     for f in &folders {
         let mut files: Vec<PathBuf> = std::fs::read_dir(f)
@@ -614,7 +590,7 @@ fn every_shared_mesh_renders_and_evaluates() {
         let (r_out, e_out) = (dir.join(format!("{name}-render")), dir.join(format!("{name}-eval")));
         let t = std::time::Instant::now();
         run_ok(
-            dimer_cmd()
+            dimer()
                 .args(["--validate", "render"])
                 .arg(mesh)
                 .args(["--views", "demo4", "--res", "64", "--out"])
@@ -632,7 +608,7 @@ fn every_shared_mesh_renders_and_evaluates() {
             "{name}: render outputs missing"
         );
         run_ok(
-            dimer_cmd()
+            dimer()
                 .args(["--validate", "eval", "--pred"])
                 .arg(mesh)
                 .arg("--gt")

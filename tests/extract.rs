@@ -4,7 +4,7 @@
 #[path = "common/mod.rs"]
 mod common;
 
-use common::{gpu_test, gradcheck, Rng};
+use common::{gpu_test, gradcheck, python_with, Rng};
 use dimer::geometry::flexicubes::{extract, Method};
 use dimer::geometry::losses::{eikonal_loss, sdf_l2_loss, Eikonal};
 use dimer::mesh::Mesh;
@@ -222,18 +222,6 @@ fn all_positive_field_is_empty_and_bad_inputs_are_errors() {
     });
 }
 
-fn python_skimage() -> Result<(), String> {
-    let out = std::process::Command::new("python3")
-        .args(["-c", "import skimage.measure"])
-        .output()
-        .map_err(|e| format!("python3: {e}"))?;
-    if out.status.success() {
-        Ok(())
-    } else {
-        Err(String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or("").to_string())
-    }
-}
-
 /// Largest distance from a point of `a` to its nearest point of `b` (grid hash, cell `cell`).
 fn directed_hausdorff(a: &[[f32; 3]], b: &[[f32; 3]], cell: f64) -> f64 {
     let key = |p: &[f32; 3]| p.map(|x| (x as f64 / cell).floor() as i64);
@@ -287,15 +275,14 @@ fn skimage_marching_cubes(dir: &std::path::Path, sdf: &[f32], res: usize) -> (f6
 
 #[test]
 fn matches_scikit_image_marching_cubes() {
-    if let Err(why) = python_skimage() {
+    if let Err(why) = python_with("skimage.measure") {
         eprintln!("SKIPPED matches_scikit_image_marching_cubes: python3 with scikit-image is unavailable ({why}); run tools/setup.sh");
         return;
     }
     gpu_test(|ctx| {
         let res = 96;
         let h = SCALE as f64 / res as f64;
-        let dir = std::env::temp_dir().join(format!("dimer-extract-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = common::tmp_dir("extract");
         for s in [&shapes()[0], &shapes()[2]] {
             let sdf = field(res, s.sdf);
             let (ref_area, ref_v) = skimage_marching_cubes(&dir, &sdf, res);
@@ -330,13 +317,12 @@ fn matches_scikit_image_marching_cubes() {
 /// many ambiguous cubes.
 #[test]
 fn word_boundary_sizes_match_scikit_image() {
-    if let Err(why) = python_skimage() {
+    if let Err(why) = python_with("skimage.measure") {
         eprintln!("SKIPPED word_boundary_sizes_match_scikit_image: python3 with scikit-image is unavailable ({why}); run tools/setup.sh");
         return;
     }
     gpu_test(|ctx| {
-        let dir = std::env::temp_dir().join(format!("dimer-extract-wb-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = common::tmp_dir("extract-wb");
         for (i, res) in [1usize, 30, 31, 32, 33, 63, 64, 65].into_iter().enumerate() {
             let h = SCALE as f64 / res as f64;
             let sdf = if res == 1 {
@@ -433,15 +419,14 @@ fn canonical(t: [usize; 3]) -> [usize; 3] {
 /// triangles with the same orientation, in both splits, on fields full of ambiguous cubes.
 #[test]
 fn dmc_matches_flexicubes_reference() {
-    if let Err(why) = python_skimage() {
+    if let Err(why) = python_with("numpy") {
         eprintln!(
             "SKIPPED dmc_matches_flexicubes_reference: python3 with numpy is unavailable ({why}); run tools/setup.sh"
         );
         return;
     }
     gpu_test(|ctx| {
-        let dir = std::env::temp_dir().join(format!("dimer-extract-fc-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = common::tmp_dir("extract-fc");
         let mut rng = Rng::new(77);
         let fields: Vec<(&str, usize, Vec<f32>)> = vec![
             ("noisy sphere", 20, small_field(20, 11, 0.0)),

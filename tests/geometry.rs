@@ -334,10 +334,9 @@ fn bad_inputs_are_errors() {
     });
 }
 
+/// A fresh file path `name` in its own scratch folder (tests run in parallel).
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dimer-geometry-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d.join(name)
+    common::tmp_dir(&format!("geometry-{name}")).join(name)
 }
 
 #[test]
@@ -427,7 +426,7 @@ fn cache_round_trips_and_rejects_corrupt_files() {
 #[test]
 fn cli_writes_a_cache_matching_the_library() {
     let out = tmp("spot-cli.sdf");
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_dimer"))
+    let o = common::dimer()
         .args(["--validate", "sdf"])
         .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/spot/spot.obj"))
         .args(["--res", "12", "--f16", "--out"])
@@ -446,11 +445,7 @@ fn cli_writes_a_cache_matching_the_library() {
         let want: Vec<f64> = want.iter().map(|&v| v as f64).collect();
         common::assert_close("dimer sdf vs sdf_grid", &cache.values, &want, 1e-3, 1e-4);
     });
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_dimer"))
-        .args(["sdf", "/nonexistent/mesh.obj", "--out"])
-        .arg(&out)
-        .output()
-        .unwrap();
+    let o = common::dimer().args(["sdf", "/nonexistent/mesh.obj", "--out"]).arg(&out).output().unwrap();
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("/nonexistent/mesh.obj"));
 }

@@ -1,17 +1,10 @@
 //! Mesh loading and the DiMeR normalisation.
 
+mod common;
+
+use common::{shared_meshes, tmp_dir};
 use dimer::mesh::{obj, Mesh};
 use std::path::Path;
-
-fn shared() -> Option<std::path::PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/meshes");
-    if p.is_dir() {
-        Some(p)
-    } else {
-        eprintln!("skipping: ../shared/data/meshes is absent (a user's clone has no shared/)");
-        None
-    }
-}
 
 #[test]
 fn obj_quads_and_negative_indices_are_triangulated() {
@@ -43,7 +36,7 @@ fn bad_obj_files_name_the_file_and_line() {
 
 #[test]
 fn real_meshes_normalise_into_the_unit_box() {
-    let Some(dir) = shared() else { return };
+    let Some(dir) = shared_meshes() else { return };
     for name in ["spot/spot.obj", "shape_bunny/bunny.obj", "shape_torus/torus.obj"] {
         let p = dir.join(name);
         let mut m = Mesh::load(&p).unwrap();
@@ -80,14 +73,6 @@ use std::process::Command;
 
 fn spot_path() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/spot/spot.obj")
-}
-
-/// A fresh scratch folder under the system temp dir.
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dimer-mesh-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
 }
 
 struct Rng(u64);
@@ -235,7 +220,7 @@ fn shared_mesh_files(dir: &Path) -> Vec<PathBuf> {
 
 #[test]
 fn every_shared_mesh_loads_and_matches_trimesh() {
-    let Some(dir) = shared() else { return };
+    let Some(dir) = shared_meshes() else { return };
     let files = shared_mesh_files(&dir);
     assert!(files.len() >= 17, "expected the 17 shared meshes, found {}", files.len());
     let mut loaded = Vec::new();
@@ -336,7 +321,7 @@ fn every_shared_mesh_loads_and_matches_trimesh() {
 
 #[test]
 fn round_trips_keep_geometry_colours_and_texture_pixels() {
-    let dir = scratch("roundtrip");
+    let dir = tmp_dir("roundtrip");
     let spot = Mesh::load(spot_path()).unwrap();
     let spot_tex = spot.materials[0].base_color_texture.clone().expect("spot is textured");
     let gen_tex = generated_mesh(true, false);
@@ -388,7 +373,7 @@ fn round_trips_keep_geometry_colours_and_texture_pixels() {
 #[test]
 fn written_glbs_pass_the_khronos_validator() {
     let Some(script) = node_validator() else { return };
-    let dir = scratch("validator");
+    let dir = tmp_dir("validator");
     let mut files = Vec::new();
     let spot = Mesh::load(spot_path()).unwrap();
     let mut spot_col = spot.clone();
@@ -414,7 +399,7 @@ fn written_glbs_pass_the_khronos_validator() {
         m.save(&p).unwrap();
         files.push(p);
     }
-    if let Some(sh) = shared() {
+    if let Some(sh) = shared_meshes() {
         for f in ["duck/Duck.glb", "milk_truck/CesiumMilkTruck.glb", "pizza/pizza.obj", "armchair/armchair.gltf"] {
             let m = Mesh::load(sh.join(f)).unwrap();
             let p = dir.join(format!("{}.glb", f.split('/').next().unwrap()));
@@ -504,7 +489,7 @@ fn gltf_scene_graph_transforms_and_mirrors() {
         {"matrix":[-1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,5,1],"mesh":0},
         {"rotation":[0,0,0.7071067811865476,0.7071067811865476],"mesh":0}]"#;
     let (json, _) = tri_gltf("", [0, 1, 2], TRI, nodes, "[0,2,3]");
-    let dir = scratch("gltf-graph");
+    let dir = tmp_dir("gltf-graph");
     let p = dir.join("graph.gltf");
     std::fs::write(&p, &json).unwrap();
     let m = Mesh::load(&p).unwrap();
@@ -543,7 +528,7 @@ fn gltf_scene_graph_transforms_and_mirrors() {
 
 #[test]
 fn bad_gltf_and_glb_files_name_the_file_and_problem() {
-    let dir = scratch("gltf-bad");
+    let dir = tmp_dir("gltf-bad");
     let opts = LoadOptions::default();
     let parse = |bytes: &[u8], name: &str| {
         mgltf::parse(bytes, None, Path::new(name), &opts, &mut Vec::new()).map(|_| ()).unwrap_err().to_string()
@@ -582,7 +567,7 @@ fn bad_gltf_and_glb_files_name_the_file_and_problem() {
 
 #[test]
 fn missing_textures_and_mtl_are_errors_unless_lenient() {
-    let dir = scratch("missing-tex");
+    let dir = tmp_dir("missing-tex");
     let src = spot_path();
     std::fs::copy(&src, dir.join("spot.obj")).unwrap();
     std::fs::copy(src.with_extension("mtl"), dir.join("spot.mtl")).unwrap();
@@ -602,7 +587,7 @@ fn missing_textures_and_mtl_are_errors_unless_lenient() {
     let e = Mesh::load(dir.join("spot.obj")).unwrap_err().to_string();
     assert!(e.contains("spot_texture.png") && e.contains("decode"), "{e}");
     // glTF with an external image that is missing.
-    if let Some(sh) = shared() {
+    if let Some(sh) = shared_meshes() {
         let a = dir.join("avocado");
         std::fs::create_dir_all(&a).unwrap();
         for f in ["avocado.gltf", "avocado.bin"] {
@@ -733,7 +718,7 @@ fn bad_ply_files_name_the_file_and_problem() {
     let bin = ply_bytes("binary_little_endian", false);
     let e = ply::parse(&bin[..bin.len() - 12], Path::new("cut.ply")).unwrap_err().to_string();
     assert!(e.contains("cut.ply") && e.contains("truncated"), "{e}");
-    let dir = scratch("ply-nan");
+    let dir = tmp_dir("ply-nan");
     std::fs::write(dir.join("nan.ply"), good.replacen("0 0 0 255 0 0", "0 nan 0 255 0 0", 1)).unwrap();
     let e = Mesh::load(dir.join("nan.ply")).unwrap_err().to_string();
     assert!(e.contains("nan.ply") && e.contains("vertex 0 is not finite"), "{e}");
@@ -745,7 +730,7 @@ fn bad_ply_files_name_the_file_and_problem() {
 
 #[test]
 fn obj_mtl_materials_colours_and_ngons() {
-    let dir = scratch("obj-mtl");
+    let dir = tmp_dir("obj-mtl");
     std::fs::write(
         dir.join("two.mtl"),
         "newmtl red\nKd 1 0 0\nd 0.5\nnewmtl tex\nKd 0.5 0.5 0.5\nmap_Kd -s 1 1 1 -bm 1 sub dir/t x.png\n",
@@ -857,7 +842,7 @@ fn mutated_files_never_panic_the_loaders() {
     let mut corpus: Vec<(String, Vec<u8>, Option<PathBuf>)> = Vec::new();
     corpus.push(("spot.glb".into(), mgltf::to_glb(&spot, Path::new("spot.glb")).unwrap(), None));
     corpus.push(("gen.glb".into(), mgltf::to_glb(&generated_mesh(true, true), Path::new("gen.glb")).unwrap(), None));
-    let dir = scratch("fuzz");
+    let dir = tmp_dir("fuzz");
     spot.save(dir.join("spot.ply")).unwrap();
     corpus.push(("spot.ply".into(), std::fs::read(dir.join("spot.ply")).unwrap(), None));
     corpus.push(("ascii.ply".into(), ply_bytes("ascii", false), None));
@@ -866,7 +851,7 @@ fn mutated_files_never_panic_the_loaders() {
     corpus.push(("spot.mtl".into(), std::fs::read(spot_path().with_extension("mtl")).unwrap(), None));
     let (graph, _) = tri_gltf("", [0, 1, 2], TRI, r#"[{"translation":[1,0,0],"children":[1]},{"mesh":0}]"#, "[0]");
     corpus.push(("graph.gltf".into(), graph.into_bytes(), None));
-    if let Some(sh) = shared() {
+    if let Some(sh) = shared_meshes() {
         corpus.push(("Duck.glb".into(), std::fs::read(sh.join("duck/Duck.glb")).unwrap(), None));
         // Avocado's JSON against its buffer, without its (large) textures: lenient warnings.
         let a = dir.join("avocado");

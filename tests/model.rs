@@ -44,17 +44,11 @@ fn small_configs_keep_the_structure() {
 
 mod common;
 
-use common::gpu_test;
+use common::{dimer, gpu_test, python_with, tmp_dir};
 use dimer::model::safetensors::FileDtype;
 use dimer::model::{check_header, init, load, save, LoadDtype, LoadOptions, SaveDtype, Weights};
 use std::path::{Path, PathBuf};
 use std::process::Command;
-
-fn tmp(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dimer-model-test-{tag}-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
 
 /// A safetensors file written by hand (independent of the crate's writer): `tensors` are
 /// (name, dtype, shape, bytes). `sparse` leaves the data area as a hole of the right size.
@@ -121,7 +115,7 @@ fn values(w: &Weights) -> Vec<(String, Vec<f32>)> {
 #[test]
 fn safetensors_round_trip_f32_and_f16() {
     gpu_test(|ctx| {
-        let d = tmp("roundtrip");
+        let d = tmp_dir("roundtrip");
         let w = init::init_weights(ctx, &Config::tiny(), 11).unwrap();
         let p32 = d.join("w32.safetensors");
         save(&p32, &w, SaveDtype::Keep).unwrap();
@@ -161,7 +155,7 @@ fn safetensors_round_trip_f32_and_f16() {
 
 #[test]
 fn init_weights_is_seeded_and_follows_pytorch_defaults() {
-    let d = tmp("init");
+    let d = tmp_dir("init");
     let c = Config::tiny();
     let (p1, p2, p3) = (d.join("a.safetensors"), d.join("b.safetensors"), d.join("c.safetensors"));
     init::write_init(&p1, &c, 3, FileDtype::F32).unwrap();
@@ -232,14 +226,10 @@ fn init_weights_is_seeded_and_follows_pytorch_defaults() {
 
     // The CLI writes the same file.
     let p4 = d.join("cli.safetensors");
-    let out = Command::new(env!("CARGO_BIN_EXE_dimer"))
-        .args(["init-weights", "--config", "tiny", "--seed", "3", "--out"])
-        .arg(&p4)
-        .output()
-        .unwrap();
+    let out = dimer().args(["init-weights", "--config", "tiny", "--seed", "3", "--out"]).arg(&p4).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert_eq!(std::fs::read(&p4).unwrap(), b1);
-    let out = Command::new(env!("CARGO_BIN_EXE_dimer"))
+    let out = dimer()
         .args(["init-weights", "--config", "tiny", "--seed", "3", "--f16", "--out"])
         .arg(d.join("cli16.safetensors"))
         .output()
@@ -253,7 +243,7 @@ fn init_weights_is_seeded_and_follows_pytorch_defaults() {
 #[test]
 fn loader_lists_every_problem_and_names_the_file() {
     gpu_test(|ctx| {
-        let d = tmp("errors");
+        let d = tmp_dir("errors");
         let c = Config::tiny();
         let cj = serde_json::to_string(&c).unwrap();
         let good = tiny_entries(&c, 1);
@@ -339,7 +329,7 @@ fn loader_lists_every_problem_and_names_the_file() {
 #[test]
 fn loader_strips_the_official_prefix_and_reads_bf16() {
     gpu_test(|ctx| {
-        let d = tmp("prefix");
+        let d = tmp_dir("prefix");
         let c = Config::tiny();
         // BF16 values: the top 16 bits of f32 values (exactly representable).
         let mut entries: Vec<(String, &str, Vec<usize>, Vec<u8>)> = Vec::new();
@@ -377,7 +367,7 @@ fn loader_strips_the_official_prefix_and_reads_bf16() {
 fn header_check_against_the_official_key_list() {
     // An official-shaped F32 file (1.5 GB of declared data) as a sparse file: check_header reads
     // only the header, so this costs a few hundred kB of disk.
-    let d = tmp("official");
+    let d = tmp_dir("official");
     let o = Config::official();
     let keys = expected_keys(&o);
     let mk = |ks: &[(String, Vec<usize>)]| -> Vec<(String, &'static str, Vec<usize>, Vec<u8>)> {
@@ -425,9 +415,8 @@ fn header_check_against_the_official_key_list() {
 
 /// `python3 <script> args`, or None (with the reason printed) when numpy/safetensors are missing.
 fn python(script: &str, args: &[&std::ffi::OsStr]) -> Option<std::process::Output> {
-    let probe = Command::new("python3").args(["-c", "import numpy, safetensors"]).output();
-    if !matches!(&probe, Ok(o) if o.status.success()) {
-        eprintln!("SKIP: python3 with numpy and safetensors is not available (run tools/setup.sh)");
+    if let Err(why) = python_with("numpy, safetensors") {
+        eprintln!("SKIP: python3 with numpy and safetensors is not available ({why}; run tools/setup.sh)");
         return None;
     }
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
@@ -445,7 +434,7 @@ fn reference_script_self_checks() {
 #[test]
 fn python_tools_read_rust_weight_files() {
     gpu_test(|ctx| {
-        let d = tmp("python");
+        let d = tmp_dir("python");
         let c = Config::tiny();
         let w = d.join("w.safetensors");
         init::write_init(&w, &c, 21, FileDtype::F32).unwrap();

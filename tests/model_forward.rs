@@ -6,7 +6,7 @@
 #[path = "common/mod.rs"]
 mod common;
 
-use common::{gpu_test, Rng};
+use common::{dimer, gpu_test, Rng};
 use dimer::io::image::Image;
 use dimer::model::heads::{Head, PackedHead};
 use dimer::model::infer::{self, CameraInput, ReconstructOptions};
@@ -874,12 +874,6 @@ fn profile_tiny_and_small() {
 // ---------------------------------------------------------------------------------------------
 // CLI: `dimer render` → `dimer reconstruct`
 
-fn dimer() -> std::process::Command {
-    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_dimer"));
-    c.env_remove("DIMER_DEVICE");
-    c
-}
-
 fn run_ok(c: &mut std::process::Command) -> String {
     let o = c.output().unwrap();
     let (out, err) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
@@ -896,8 +890,7 @@ fn run_err(c: &mut std::process::Command) -> String {
 
 #[test]
 fn cli_reconstructs_a_glb_from_dimer_render_output_and_reports_bad_inputs() {
-    let dir = std::env::temp_dir().join(format!("dimer-reconstruct-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = common::tmp_dir("reconstruct");
     let views = dir.join("views");
     let spot = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/spot/spot.obj");
     run_ok(

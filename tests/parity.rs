@@ -24,16 +24,16 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 fn have_python() -> bool {
-    let ok = Command::new("python3")
-        .args(["-c", "import numpy, safetensors, scipy"])
-        .status()
-        .map(|s| s.success())
-        .unwrap_or(false);
-    if !ok {
-        // CI installs these (tools/setup.sh); a bare user machine may not have them.
-        eprintln!("skipping parity: python3 with numpy, scipy and safetensors is needed (bash tools/setup.sh)");
+    match python_with("numpy, safetensors, scipy") {
+        Ok(()) => true,
+        Err(why) => {
+            // CI installs these (tools/setup.sh); a bare user machine may not have them.
+            eprintln!(
+                "skipping parity: python3 with numpy, scipy and safetensors is needed ({why}; bash tools/setup.sh)"
+            );
+            false
+        }
     }
-    ok
 }
 
 fn write_npy(path: &Path, shape: &[usize], data: &[f32]) {
@@ -107,9 +107,7 @@ struct Case {
 }
 
 fn setup(tag: &str, config: &Config, k: usize, m: usize, seed: u64) -> Case {
-    let dir = std::env::temp_dir().join(format!("dimer-parity-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::tmp_dir(&format!("parity-{tag}"));
     let weights = dir.join("w.safetensors");
     write_init(&weights, config, seed, FileDtype::F32).unwrap();
     let mut rng = Rng::new(seed ^ 0xABCD);

@@ -5,7 +5,7 @@
 #[path = "common/mod.rs"]
 mod common;
 
-use common::{gpu_test, Rng};
+use common::{dimer, gpu_test, Rng};
 use dimer::io::image::{linear_to_srgb, srgb_to_linear, to_u8};
 use dimer::mesh::{Material, Mesh, Texture};
 use dimer::render::camera::*;
@@ -14,7 +14,6 @@ use dimer::render::interpolate::interpolate;
 use dimer::render::raster::{rasterize, GpuMesh, NormalMode};
 use dimer::Tensor;
 use glam::Vec3;
-use std::process::Command;
 
 /// Icosphere of radius `r`, `level` subdivisions (20·4^level triangles), outward winding.
 fn icosphere(r: f32, level: u32) -> Mesh {
@@ -570,16 +569,9 @@ fn local_and_world_normal_maps_agree_with_the_camera_conversions() {
     });
 }
 
-fn dimer() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_dimer"));
-    c.env_remove("DIMER_DEVICE");
-    c
-}
-
 #[test]
 fn cli_renders_spot_zero123pp_end_to_end() {
-    let out = std::env::temp_dir().join(format!("dimer-render-spot-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&out);
+    let out = common::tmp_dir("render-spot");
     let data = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/spot");
     let o = dimer()
         .args(["--validate", "render", &format!("{data}/spot.obj"), "--views", "zero123pp", "--res", "128", "--out"])
@@ -652,7 +644,7 @@ fn cli_renders_spot_zero123pp_end_to_end() {
 
 #[test]
 fn cli_errors_are_clear_and_exit_1() {
-    let out = std::env::temp_dir().join(format!("dimer-render-bad-{}", std::process::id()));
+    let out = common::tmp_dir("render-bad");
     let spot = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/spot/spot.obj");
     let cases: [(&[&str], &str); 4] = [
         (&["render", "/nonexistent/mesh.obj", "--out"], "/nonexistent/mesh.obj"),

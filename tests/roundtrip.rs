@@ -14,18 +14,8 @@ use dimer::eval::sample::sample_surface;
 use dimer::geometry::flexicubes::{extract, Method};
 use dimer::geometry::{sdf_grid, Grid};
 use dimer::mesh::Mesh;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
-
-fn shared() -> Option<PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/meshes");
-    if p.is_dir() {
-        Some(p)
-    } else {
-        eprintln!("skipping: ../shared/data/meshes is absent (a user's clone has no shared/)");
-        None
-    }
-}
 
 /// Total length of the edges used by a single triangle after welding equal positions, in the
 /// normalised frame: the perimeter of the mesh's holes (0 for a closed mesh; UV seams and
@@ -76,8 +66,7 @@ fn round_trip(ctx: &dimer::Context, path: &Path, res: u32) -> (f64, f64, usize, 
 
 #[test]
 fn spot_round_trips_through_the_cli() {
-    let dir = std::env::temp_dir().join(format!("dimer-roundtrip-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::tmp_dir("roundtrip");
     let bin = env!("CARGO_BIN_EXE_dimer");
     let spot = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/spot/spot.obj");
     let sdf = dir.join("spot.sdf");
@@ -128,7 +117,7 @@ fn find_number(v: &serde_json::Value, key: &str) -> Option<f64> {
 
 #[test]
 fn shared_shapes_round_trip_at_48() {
-    let Some(dir) = shared() else { return };
+    let Some(dir) = common::shared_meshes() else { return };
     common::gpu_test(|ctx| {
         for name in ["shape_torus/torus.obj", "shape_bunny/bunny.obj"] {
             let (cd, f1, tris, _) = round_trip(ctx, &dir.join(name), 48);
@@ -141,7 +130,7 @@ fn shared_shapes_round_trip_at_48() {
 #[test]
 #[ignore = "minutes per mesh on lavapipe: run with --ignored"]
 fn every_shared_mesh_round_trips_at_192() {
-    let Some(dir) = shared() else { return };
+    let Some(dir) = common::shared_meshes() else { return };
     let res: u32 = std::env::var("DIMER_ROUNDTRIP_RES").ok().and_then(|v| v.parse().ok()).unwrap_or(192);
     common::gpu_test(|ctx| {
         let mut rows: Vec<(String, f64, f64, f64)> = Vec::new();

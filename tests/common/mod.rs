@@ -1,9 +1,55 @@
-//! Shared by every test binary: one validated Context, a seeded RNG, closeness checks, and the
-//! finite-difference gradient check. CPU references live next to the tests that use them, in f64.
+//! Shared by every test binary: one validated Context, a seeded RNG, closeness checks, the
+//! finite-difference gradient check, and the file-system helpers (scratch folders, the `dimer`
+//! binary, Python availability probes, the shared test meshes). CPU references live next to the
+//! tests that use them, in f64.
 #![allow(dead_code)]
 
 use dimer::{Context, ContextOptions, Shape, Tape, Tensor};
+use std::path::{Path, PathBuf};
+use std::process::Command;
 use std::sync::OnceLock;
+
+/// A fresh, empty scratch folder under the system temp dir, named after the test binary's
+/// `tag` and this process (so parallel runs do not collide).
+pub fn tmp_dir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("dimer-test-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap_or_else(|e| panic!("{}: {e}", d.display()));
+    d
+}
+
+/// The `dimer` binary of this build, with `DIMER_DEVICE` cleared (tests choose the device).
+pub fn dimer() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_dimer"));
+    c.env_remove("DIMER_DEVICE");
+    c
+}
+
+/// `Ok` when `python3 -c 'import MODULES'` succeeds (`modules`: e.g. `"numpy, scipy"`), else
+/// the reason (the last line of Python's error, or why python3 could not run).
+pub fn python_with(modules: &str) -> Result<(), String> {
+    let out = Command::new("python3")
+        .args(["-c", &format!("import {modules}")])
+        .output()
+        .map_err(|e| format!("python3: {e}"))?;
+    if out.status.success() {
+        Ok(())
+    } else {
+        Err(String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or("").to_string())
+    }
+}
+
+/// `../shared/data/meshes` (the project's real test meshes) when present; `None`, with a note,
+/// in a user's clone, which has no `shared/`.
+pub fn shared_meshes() -> Option<PathBuf> {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/meshes");
+    if p.is_dir() {
+        Some(p)
+    } else {
+        eprintln!("skipping: ../shared/data/meshes is absent (a user's clone has no shared/)");
+        None
+    }
+}
 
 /// The test device, with VK_LAYER_KHRONOS_validation on (a missing layer fails the tests).
 /// `DIMER_TEST_VALIDATE=0` turns validation off, for GPU machines without the layer
@@ -29,7 +75,8 @@ pub fn gpu_test(f: impl FnOnce(&Context)) {
     assert!(msgs.is_empty(), "Vulkan validation messages:\n{}", msgs.join("\n"));
 }
 
-/// SplitMix64: small, seeded, and independent of the code under test.
+/// SplitMix64, written out again on purpose (src/seeded.rs has the crate's): the tests' inputs
+/// stay independent of the code under test.
 pub struct Rng(u64);
 
 impl Rng {
