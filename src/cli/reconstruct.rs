@@ -9,7 +9,7 @@
 
 use crate::gpu::{Context, ContextOptions};
 use crate::io::image::srgb_to_linear;
-use crate::io::views::{read_images, read_masks, ViewsFile};
+use crate::io::views::{read_cameras, read_images, read_masks};
 use crate::model::infer::{reconstruct_geometry, stage_report, vertex_colors, CameraInput, ReconstructOptions};
 use crate::model::preprocess::NormalEncoding;
 use crate::model::{load_weights, Weights};
@@ -65,7 +65,7 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     if a.rgb.is_some() != a.texture_weights.is_some() {
         bail!("--rgb and --texture-weights go together (the texture model colours the mesh from the RGB views)");
     }
-    let views = ViewsFile::read(&a.cameras)?.entries(&a.cameras)?;
+    let views = read_cameras(&a.cameras)?;
     let (normals, masks) = match encoding {
         NormalEncoding::Clean => (read_images(&a.normals, &views, "normal_world")?, None),
         NormalEncoding::DemoExact => {

@@ -143,6 +143,12 @@ impl ViewsFile {
     }
 }
 
+/// The views of a views file as consumers need them (`ViewsFile::read`, then `entries`).
+pub fn read_cameras(path: impl AsRef<Path>) -> Result<Vec<ViewEntry>> {
+    let path = path.as_ref();
+    ViewsFile::read(path)?.entries(path)
+}
+
 /// Reads one image per view from `dir` (`NAME_SUFFIX.png`) as RGB (alpha composited over
 /// white): all must exist, be square and have the same size. Errors name the file.
 pub fn read_images(dir: &Path, views: &[ViewEntry], suffix: &str) -> Result<Vec<Image>> {
