@@ -6,9 +6,11 @@
 #[path = "common/mod.rs"]
 mod common;
 
-use common::{gpu_test, Rng};
+use common::{dimer, gpu_test, Rng};
+use dimer::io::image::Image;
 use dimer::model::heads::{Head, PackedHead};
-use dimer::model::pipeline::{self, CameraInput, Image, NormalEncoding, ReconstructOptions};
+use dimer::model::infer::{self, CameraInput, ReconstructOptions};
+use dimer::model::preprocess::{self, NormalEncoding};
 use dimer::model::{expected_keys, triplane, vit, Config, Weights};
 use dimer::render::camera::{triplane_to_render, world_to_local_normal, Camera, ViewSet};
 use dimer::{Context, Tensor};
@@ -776,7 +778,7 @@ fn official_widths_one_encoder_layer_one_triplane_block_and_the_heads() {
 // Pipeline
 
 fn random_images(rng: &mut Rng, k: usize, s: usize) -> Vec<Image> {
-    (0..k).map(|_| Image::new(s, s, rng.vec_uniform(s * s * 3, 0.0, 1.0)).unwrap()).collect()
+    (0..k).map(|_| Image::new(s, s, 3, rng.vec_uniform(s * s * 3, 0.0, 1.0)).unwrap()).collect()
 }
 
 #[test]
@@ -788,7 +790,7 @@ fn tiny_end_to_end_sdf_grid_matches_the_reference_and_extraction_runs() {
         let imgs = random_images(&mut rng, 4, c.input_res);
         let cams: Vec<CameraInput> = ViewSet::Demo4.cameras().into_iter().map(CameraInput::Camera).collect();
         let n = 20;
-        let geo = pipeline::reconstruct_geometry(
+        let geo = infer::reconstruct_geometry(
             ctx,
             &w,
             &imgs,
@@ -824,7 +826,7 @@ fn tiny_end_to_end_sdf_grid_matches_the_reference_and_extraction_runs() {
         assert_eq!(names, ["encoder", "triplane", "sdf grid", "extraction"]);
         // Vertex colours from the same weights used as a texture model.
         let mut stages = Vec::new();
-        let col = pipeline::vertex_colors(ctx, &w, &imgs, &cams, &geo.mesh, &mut stages).unwrap();
+        let col = infer::vertex_colors(ctx, &w, &imgs, &cams, &geo.mesh, &mut stages).unwrap();
         assert_eq!(col.len(), geo.mesh.positions.len());
         if !geo.mesh.positions.is_empty() {
             let pts: Vec<[f64; 3]> = geo.mesh.positions.iter().map(|p| p.map(|x| x as f64)).collect();
@@ -845,7 +847,7 @@ fn random_tiny_weights_reconstruct_from_resized_views_and_embedding_cameras() {
         let imgs = random_images(&mut rng, 4, 80); // not input_res: resized bilinearly
         let cams: Vec<CameraInput> =
             demo_cams().chunks(16).map(|e| CameraInput::Embedding(std::array::from_fn(|i| e[i] as f32))).collect();
-        let geo = pipeline::reconstruct_geometry(ctx, &w, &imgs, &cams, &Default::default()).unwrap();
+        let geo = infer::reconstruct_geometry(ctx, &w, &imgs, &cams, &Default::default()).unwrap();
         assert_eq!(geo.sdf.dims(), &[33 * 33 * 33, 1]);
         assert!(host(&geo.sdf).iter().all(|v| v.is_finite()));
         eprintln!("random:tiny: {} triangles", geo.mesh.triangles.len());
@@ -864,18 +866,17 @@ fn pipeline_input_errors_are_reported() {
         let mut rng = Rng::new(10);
         let imgs = random_images(&mut rng, 2, c.input_res);
         let cams: Vec<CameraInput> = ViewSet::Demo4.cameras().into_iter().map(CameraInput::Camera).collect();
-        let e = pipeline::reconstruct_geometry(ctx, &w, &imgs, &cams, &Default::default())
-            .err()
-            .expect("2 images, 4 cameras");
+        let e =
+            infer::reconstruct_geometry(ctx, &w, &imgs, &cams, &Default::default()).err().expect("2 images, 4 cameras");
         assert!(e.to_string().contains("2 images but 4 cameras"), "{e}");
-        assert!(pipeline::reconstruct_geometry(ctx, &w, &[], &[], &Default::default()).is_err());
+        assert!(infer::reconstruct_geometry(ctx, &w, &[], &[], &Default::default()).is_err());
         let opts = ReconstructOptions { encoding: NormalEncoding::DemoExact, ..Default::default() };
-        let e = pipeline::reconstruct_geometry(ctx, &w, &imgs, &cams[..2], &opts).err().expect("demo without masks");
+        let e = infer::reconstruct_geometry(ctx, &w, &imgs, &cams[..2], &opts).err().expect("demo without masks");
         assert!(e.to_string().contains("mask"), "{e}");
         let mut bad = cams[..2].to_vec();
         bad[1] = CameraInput::Embedding([f32::NAN; 16]);
-        assert!(pipeline::reconstruct_geometry(ctx, &w, &imgs, &bad, &Default::default()).is_err());
-        assert!(Image::new(4, 4, vec![0.0; 47]).is_err());
+        assert!(infer::reconstruct_geometry(ctx, &w, &imgs, &bad, &Default::default()).is_err());
+        assert!(Image::new(4, 4, 3, vec![0.0; 47]).is_err());
     });
 }
 
@@ -888,9 +889,9 @@ fn demo_rotation_maps_decoded_local_normals_to_render_frame_world_normals() {
     let mut cams = ViewSet::Demo4.cameras();
     cams.extend(ViewSet::Random { n: 5, seed: 3 }.cameras());
     for cam in &cams {
-        let m = pipeline::demo_rotation(cam);
+        let m = preprocess::demo_rotation(cam);
         // The same matrix from an embedding round trip.
-        let m2 = pipeline::demo_rotation(&CameraInput::Embedding(cam.embedding()).camera());
+        let m2 = preprocess::demo_rotation(&CameraInput::Embedding(cam.embedding()).camera());
         assert!(m.abs_diff_eq(m2, 1e-5), "{m} vs {m2}");
         for _ in 0..20 {
             let n = glam::Vec3::new(rng.normal() as f32, rng.normal() as f32, rng.normal() as f32).normalize();
@@ -907,7 +908,7 @@ fn demo_rotation_maps_decoded_local_normals_to_render_frame_world_normals() {
     // §4.3: at azimuth 0 the composite is ≈ diag(−1, 1, 1): a camera-facing surface's [0,1]
     // local encoding (0.5, 0.5, 1) → normalised (−0.5, 0.5, 1)/‖·‖, R clamped to 0.
     let az0 = Camera::orbit(0.0, 0.0, 3.5, 30.0);
-    let d = pipeline::demo_rotation(&az0);
+    let d = preprocess::demo_rotation(&az0);
     assert!(d.abs_diff_eq(glam::Mat3::from_diagonal(glam::Vec3::new(-1.0, 1.0, 1.0)), 1e-6), "{d}");
 }
 
@@ -923,27 +924,27 @@ fn demo_preprocessing_pads_composites_and_resizes() {
             mask[y * s + x] = 1.0;
         }
     }
-    let img = Image::new(s, s, data).unwrap();
-    let out = pipeline::demo_preprocess(&img, &mask, &cam, 512).unwrap();
+    let img = Image::new(s, s, 3, data).unwrap();
+    let out = preprocess::demo_preprocess(&img, &mask, &cam, 512).unwrap();
     assert_eq!((out.width, out.height, out.data.len()), (512, 512, 512 * 512 * 3));
     // Background and padding are white.
     assert_eq!(&out.data[..3], &[1.0, 1.0, 1.0]);
     // Source pixel (250, 250) lands at ((250 + 50 + 0.5)·512/612 − 0.5) ≈ 250.9.
     let px = &out.data[(251 * 512 + 251) * 3..][..3];
-    let m = pipeline::demo_rotation(&cam);
+    let m = preprocess::demo_rotation(&cam);
     let g = (m * glam::Vec3::new(0.5, 0.5, 1.0)).normalize();
     for ch in 0..3 {
         assert!((px[ch] - g[ch].clamp(0.0, 1.0)).abs() < 1e-5, "channel {ch}: {} vs {}", px[ch], g[ch]);
     }
     assert!(px[0] == 0.0, "the az-0 R channel clamps to 0 (§4.3)");
-    assert!(pipeline::demo_preprocess(&img, &mask[1..], &cam, 512).is_err());
+    assert!(preprocess::demo_preprocess(&img, &mask[1..], &cam, 512).is_err());
 }
 
 #[test]
 fn bilinear_resize_matches_pytorch_align_corners_false() {
     // 4×4 → 3×3 and 2×2 → 5×5 against values worked out from src = (dst+0.5)·in/out − 0.5.
-    let img = Image::new(4, 4, (0..48).map(|i| (i / 3) as f32).collect()).unwrap(); // value = y·4 + x
-    let r = pipeline::resize_bilinear(&img, 3, 3);
+    let img = Image::new(4, 4, 3, (0..48).map(|i| (i / 3) as f32).collect()).unwrap(); // value = y·4 + x
+    let r = preprocess::resize_bilinear(&img, 3, 3);
     for oy in 0..3 {
         for ox in 0..3 {
             let s = |o: usize| ((o as f64 + 0.5) * 4.0 / 3.0 - 0.5).max(0.0);
@@ -951,8 +952,8 @@ fn bilinear_resize_matches_pytorch_align_corners_false() {
             assert!((r.data[(oy * 3 + ox) * 3] as f64 - want).abs() < 1e-5);
         }
     }
-    let small = Image::new(2, 2, vec![0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 3.0, 3.0, 3.0]).unwrap();
-    let up = pipeline::resize_bilinear(&small, 5, 5);
+    let small = Image::new(2, 2, 3, vec![0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 3.0, 3.0, 3.0]).unwrap();
+    let up = preprocess::resize_bilinear(&small, 5, 5);
     // Row 0 (src y < 0 → clamped): x coords 0, 0.1, 0.5, 0.9, 1(clamped) → values 0, .1, .5, .9, 1.
     let row0: Vec<f32> = (0..5).map(|x| up.data[x * 3]).collect();
     for (a, b) in row0.iter().zip([0.0, 0.1, 0.5, 0.9, 1.0]) {
@@ -972,10 +973,10 @@ fn profile_tiny_and_small() {
             let mut rng = Rng::new(12);
             let imgs = random_images(&mut rng, 4, c.input_res);
             let cams: Vec<CameraInput> = ViewSet::Demo4.cameras().into_iter().map(CameraInput::Camera).collect();
-            let _ = pipeline::reconstruct_geometry(ctx, &w, &imgs, &cams, &Default::default()).unwrap(); // warm-up
-            let geo = pipeline::reconstruct_geometry(ctx, &w, &imgs, &cams, &Default::default()).unwrap();
+            let _ = infer::reconstruct_geometry(ctx, &w, &imgs, &cams, &Default::default()).unwrap(); // warm-up
+            let geo = infer::reconstruct_geometry(ctx, &w, &imgs, &cams, &Default::default()).unwrap();
             let mut stages = geo.stages.clone();
-            let _ = pipeline::vertex_colors(ctx, &w, &imgs, &cams, &geo.mesh, &mut stages).unwrap();
+            let _ = infer::vertex_colors(ctx, &w, &imgs, &cams, &geo.mesh, &mut stages).unwrap();
             println!(
                 "== {} ({} params, grid {}³, {} triangles) on {}",
                 c.name,
@@ -984,7 +985,7 @@ fn profile_tiny_and_small() {
                 geo.mesh.triangles.len(),
                 ctx.info().name
             );
-            print!("{}", pipeline::stage_report(&stages));
+            print!("{}", infer::stage_report(&stages));
         }
         if let Some(r) = ctx.profile_report() {
             println!("{r}");
@@ -994,12 +995,6 @@ fn profile_tiny_and_small() {
 
 // ---------------------------------------------------------------------------------------------
 // CLI: `dimer render` → `dimer reconstruct`
-
-fn dimer() -> std::process::Command {
-    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_dimer"));
-    c.env_remove("DIMER_DEVICE");
-    c
-}
 
 fn run_ok(c: &mut std::process::Command) -> String {
     let o = c.output().unwrap();
@@ -1017,8 +1012,7 @@ fn run_err(c: &mut std::process::Command) -> String {
 
 #[test]
 fn cli_reconstructs_a_glb_from_dimer_render_output_and_reports_bad_inputs() {
-    let dir = std::env::temp_dir().join(format!("dimer-reconstruct-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = common::tmp_dir("reconstruct");
     let views = dir.join("views");
     let spot = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/spot/spot.obj");
     run_ok(
@@ -1057,7 +1051,7 @@ fn cli_reconstructs_a_glb_from_dimer_render_output_and_reports_bad_inputs() {
 
     // Errors: unknown encoding, bad weights spec, missing file loader, --rgb alone.
     for (args, want) in [
-        (vec!["--weights", "random:tiny", "--encoding", "fancy"], "--encoding `fancy`"),
+        (vec!["--weights", "random:tiny", "--encoding", "fancy"], "'fancy' for '--encoding"),
         (vec!["--weights", "random:huge"], "unknown config `huge`"),
         (vec!["--weights", "random:tiny:x"], "seed `x`"),
         (vec!["--weights", "/nonexistent/w.safetensors"], "w.safetensors"),

@@ -8,15 +8,15 @@
 //!    (x, y, z)_file ↦ (−z, x, y)_triplane. The cameras of the view set live in that frame.
 
 use crate::gpu::{Context, ContextOptions};
-use crate::mesh::{Mesh, Texture};
+use crate::mesh::Mesh;
 use crate::render::camera::ViewSet;
 use crate::render::gt::{render_view, write_views, GtOptions, Provenance};
 use crate::render::raster::{GpuMesh, NormalMode};
-use anyhow::{anyhow, Context as _};
+use anyhow::anyhow;
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
-pub struct RenderArgs {
+pub struct Args {
     /// Mesh file (.obj; more formats as the mesh loaders grow).
     pub mesh: PathBuf,
     /// View set: demo4, zero123pp, eval8 or random:N[:SEED].
@@ -35,27 +35,18 @@ pub struct RenderArgs {
     #[arg(long, default_value_t = 2)]
     pub ss: u32,
     /// Shading normals: vertex (interpolated; the file's or area-weighted) or face (flat).
-    #[arg(long, default_value = "vertex")]
-    pub normals: String,
+    #[arg(long, value_enum, default_value = "vertex")]
+    pub normals: NormalMode,
     /// Base-colour texture (PNG/JPEG, sRGB) applied to every material, replacing the mesh's.
     #[arg(long)]
     pub texture: Option<PathBuf>,
 }
 
-pub fn load_texture(path: &std::path::Path) -> anyhow::Result<Texture> {
-    let img = image::open(path).with_context(|| format!("{}: cannot read the texture", path.display()))?.to_rgba8();
-    Ok(Texture { width: img.width(), height: img.height(), rgba8: img.into_raw() })
-}
-
-pub fn run(opts: ContextOptions, a: RenderArgs) -> anyhow::Result<()> {
+pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     let set = ViewSet::parse(&a.views).ok_or_else(|| {
         anyhow!("--views `{}`: expected demo4, zero123pp, eval8 or random:N[:SEED] with N > 0", a.views)
     })?;
-    let normals = match a.normals.as_str() {
-        "vertex" => NormalMode::Vertex,
-        "face" => NormalMode::Face,
-        s => return Err(anyhow!("--normals `{s}`: expected vertex or face")),
-    };
+    let normals = a.normals;
     if a.res == 0 || a.res.saturating_mul(a.ss) > crate::render::raster::MAX_RES {
         return Err(anyhow!(
             "--res {} with --ss {}: res·ss must be in 1..={}",
@@ -72,7 +63,7 @@ pub fn run(opts: ContextOptions, a: RenderArgs) -> anyhow::Result<()> {
         return Err(anyhow!("{}: the mesh has no triangles", a.mesh.display()));
     }
     if let Some(t) = &a.texture {
-        let tex = load_texture(t)?;
+        let tex = crate::mesh::texture::load(t)?;
         if mesh.materials.is_empty() {
             mesh.materials.push(Default::default());
         }

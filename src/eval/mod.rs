@@ -1,4 +1,4 @@
-//! Evaluation metrics (../shared/design/data-and-references.md §2, dimer-architecture.md §8):
+//! Evaluation metrics (docs/metrics.md §2, docs/architecture.md §8):
 //! seeded area-weighted surface sampling, exact GPU nearest neighbours, Chamfer distance in both
 //! published forms, F1@τ, alignment (none / rescale / ICP), PSNR, SSIM, LPIPS and normal-map
 //! metrics, and the report `dimer eval` writes.
@@ -18,6 +18,6 @@ pub mod sheet;
 
 pub use chamfer::{score_points, Align, GeometryScores};
 pub use fscore::FScore;
-pub use image::{psnr, ssim, Image};
+pub use image::{psnr, ssim};
 pub use nn::PointGrid;
 pub use sample::{sample_surface, Samples};

@@ -1,5 +1,5 @@
 //! Normal-prediction metrics on foreground pixels (DSINE / Marigold definitions,
-//! ../shared/design/data-and-references.md §2.4).
+//! docs/metrics.md §2.4).
 //!
 //! Inputs are normal maps stored as images, n encoded as (n + 1)/2 per channel. Per pixel the
 //! angular error is acos(clamp(n̂_pred · n̂_gt, −1, 1)) in degrees (both unit-normalised; a zero
@@ -11,7 +11,7 @@
 //! (DSINE); `per_image` computes each metric per image and averages over images (Marigold).
 //! The median of an even count is the mean of the two middle values (numpy).
 
-use super::image::Image;
+use crate::io::image::Image;
 use crate::{Error, Result};
 
 #[derive(Clone, Copy, Debug, Default, PartialEq)]

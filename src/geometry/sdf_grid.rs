@@ -24,15 +24,14 @@
 //! * nested or overlapping shells add up (w = 2): still inside.
 //!
 //! Grid vertex (i, j, k) is at ((i/N − 0.5)·scale, (j/N − 0.5)·scale, (k/N − 0.5)·scale), flat
-//! index i·(N+1)² + j·(N+1) + k (../shared/design/dimer-architecture.md §2.5).
+//! index i·(N+1)² + j·(N+1) + k (docs/architecture.md §2.5).
 
 use super::bvh::Bvh;
 use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::mesh::Mesh;
 use crate::tensor::{DType, Tensor};
 use crate::{Context, Error, Result};
-use std::io::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// DiMeR's SDF grid: `res` cubes per side, `(res+1)³` vertices spanning [−scale/2, scale/2]³.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -351,47 +350,29 @@ impl SdfCache {
         out
     }
 
-    /// Writes the file atomically: a temporary file in the same folder, flushed, then renamed.
+    /// Writes the file atomically (`io::write_atomic`).
     pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
         let path = path.as_ref();
         if self.values.len() != self.grid.num_vertices() {
-            return Err(Error::Format {
-                path: path.into(),
-                msg: format!(
+            return Err(Error::format(
+                path,
+                format!(
                     "{} values for a {}³-cube grid ({} vertices)",
                     self.values.len(),
                     self.grid.res,
                     self.grid.num_vertices()
                 ),
-            });
+            ));
         }
-        let io = |source| Error::Io { path: path.into(), source };
-        let name =
-            path.file_name().ok_or_else(|| Error::Format { path: path.into(), msg: "not a file path".into() })?;
-        let mut tmp_name = std::ffi::OsString::from(".");
-        tmp_name.push(name);
-        tmp_name.push(format!(".tmp{}", std::process::id()));
-        let tmp: PathBuf = path.with_file_name(tmp_name);
-        let write = || -> std::io::Result<()> {
-            let mut f = std::fs::File::create(&tmp)?;
-            f.write_all(&self.encode())?;
-            f.sync_all()
-        };
-        if let Err(e) = write() {
-            let _ = std::fs::remove_file(&tmp);
-            return Err(io(e));
-        }
-        std::fs::rename(&tmp, path).map_err(|e| {
-            let _ = std::fs::remove_file(&tmp);
-            io(e)
-        })
+        let bytes = self.encode();
+        crate::io::write_file(path, &bytes)
     }
 
     /// Reads and validates a file: magic, version, dtype, size against the header, data hash.
     pub fn load(path: impl AsRef<Path>) -> Result<SdfCache> {
         let path = path.as_ref();
-        let bytes = std::fs::read(path).map_err(|source| Error::Io { path: path.into(), source })?;
-        let bad = |msg: String| Error::Format { path: path.into(), msg };
+        let bytes = std::fs::read(path).map_err(|source| Error::io(path, source))?;
+        let bad = |msg: String| Error::format(path, msg);
         if bytes.len() < HEADER_BYTES {
             return Err(bad(format!(
                 "truncated: {} bytes, shorter than the {HEADER_BYTES}-byte SDF header",
@@ -466,19 +447,19 @@ impl SdfCache {
         let c = SdfCache::load(path)?;
         let h = mesh_hash(mesh);
         if c.mesh_hash != h {
-            return Err(Error::Format {
-                path: path.into(),
-                msg: format!("stale cache: made for mesh hash {:016x}, this mesh hashes to {h:016x}", c.mesh_hash),
-            });
+            return Err(Error::format(
+                path,
+                format!("stale cache: made for mesh hash {:016x}, this mesh hashes to {h:016x}", c.mesh_hash),
+            ));
         }
         if c.grid != *grid {
-            return Err(Error::Format {
-                path: path.into(),
-                msg: format!(
+            return Err(Error::format(
+                path,
+                format!(
                     "cache is for grid N = {} scale {}, wanted N = {} scale {}",
                     c.grid.res, c.grid.scale, grid.res, grid.scale
                 ),
-            });
+            ));
         }
         Ok(c)
     }

@@ -13,14 +13,14 @@
 //!   uvs (`s t`, `u v` or `texture_u texture_v`); faces as lists, polygons fanned.
 //!
 //! Writers: GLB (metallic-roughness material, base-colour texture embedded as PNG or `COLOR_0`
-//! vertex colours), OBJ + MTL + PNG, binary little-endian PLY. Every file is written to a
-//! temporary file in the same folder and renamed into place.
+//! vertex colours), OBJ + MTL + PNG, binary little-endian PLY. Every file is written atomically
+//! (`io::write_atomic`).
 //!
 //! # Conventions
 //! * **Axes.** A `Mesh` keeps the coordinates of its file: loaders and writers never rotate.
 //!   glTF is Y-up by specification and OBJ/PLY files are usually Y-up as well (DiMeR's own OBJ
 //!   export is Y-up with the azimuth-0 camera on −Z). DiMeR's triplane and camera-embedding
-//!   frame is **Z-up** (../shared/design/dimer-architecture.md §2.6); convert explicitly with
+//!   frame is **Z-up** (docs/architecture.md §2.6); convert explicitly with
 //!   `to_triplane_frame` (file/OBJ frame → triplane: (x, y, z) ↦ (−z, x, y)) and
 //!   `from_triplane_frame` (its inverse). Both are reflections, so they also reverse the winding.
 //! * **UVs** follow OBJ: v = 0 is the *bottom* row of the texture. glTF's v (0 at the top) is
@@ -108,10 +108,10 @@ impl Mesh {
             "obj" => obj::load_with(path, opts, &mut warnings)?,
             "gltf" | "glb" => gltf::load(path, opts, &mut warnings)?,
             "ply" => ply::load(path)?,
-            ext => return Err(Error::Format { path: path.into(), msg: format!("unsupported mesh format `.{ext}`") }),
+            ext => return Err(Error::format(path, format!("unsupported mesh format `.{ext}`"))),
         };
         if mesh.triangles.is_empty() {
-            return Err(Error::Format { path: path.into(), msg: "no triangles".into() });
+            return Err(Error::format(path, "no triangles"));
         }
         mesh.validate(path)?;
         Ok((mesh, warnings))
@@ -126,10 +126,7 @@ impl Mesh {
             "glb" => gltf::save_glb(self, path),
             "obj" => obj::save(self, path),
             "ply" => ply::save(self, path),
-            ext => Err(Error::Format {
-                path: path.into(),
-                msg: format!("cannot write mesh format `.{ext}` (use .glb, .obj or .ply)"),
-            }),
+            ext => Err(Error::format(path, format!("cannot write mesh format `.{ext}` (use .glb, .obj or .ply)"))),
         }
     }
 
@@ -177,7 +174,7 @@ impl Mesh {
     /// Checks indices, attribute lengths and finiteness; the error names `path`.
     pub fn validate(&self, path: &Path) -> Result<()> {
         let n = self.positions.len();
-        let bad = |msg: String| Err(Error::Format { path: path.into(), msg });
+        let bad = |msg: String| Err(Error::format(path, msg));
 
         if let Some((i, p)) = self.positions.iter().enumerate().find(|(_, p)| p.iter().any(|c| !c.is_finite())) {
             return bad(format!("vertex {i} is not finite: {p:?}"));
@@ -410,22 +407,4 @@ pub(crate) fn smooth_normals(pos: &[[f32; 3]], tris: &[[u32; 3]]) -> Vec<[f32; 3
             }
         })
         .collect()
-}
-
-/// Writes `bytes` to `path` atomically: a temporary file in the same folder, then a rename.
-pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    use std::io::Write;
-    let io = |e| Error::Io { path: path.into(), source: e };
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "mesh".into());
-    let tmp = path.with_file_name(format!(".{name}.{}.tmp", std::process::id()));
-    let res = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if res.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    res.map_err(io)
 }
