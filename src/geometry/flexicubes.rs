@@ -1,7 +1,7 @@
 //! Mesh extraction from a dense SDF grid on the GPU: FlexiCubes with its weights fixed
 //! (β = α = 1, γ = 0.5, no deformation), i.e. dual marching cubes, as DiMeR runs it; and classic
 //! marching cubes (`Method::Mc`, see `marching_cubes.rs`). Kernels: glsl/flexicubes.comp,
-//! glsl/geo_scan.comp; tables: `flexicubes_tables.rs`.
+//! glsl/scan.comp (`ops::scan`); tables: `flexicubes_tables.rs`.
 //!
 //! Grid (docs/architecture.md §2.5): `res` cubes per side, `(res+1)³` SDF
 //! values, vertex `(i/res − 0.5)·scale`, flat index `ix·(res+1)² + iy·(res+1) + iz`; a corner is
@@ -12,7 +12,7 @@
 //!    every SDF value, once);
 //! 2. `fc_classify`: per word of 32 cubes along z, the bits of the surface cubes (1–7 occupied
 //!    corners) from four occupancy words, and their popcount;
-//! 3. in-place exclusive scan (`geo_scan`) of the popcounts, total M; a cube's compact index is
+//! 3. in-place exclusive scan (`ops::scan`) of the popcounts, total M; a cube's compact index is
 //!    its word's offset plus the popcount of the lower bits (no n³ array);
 //! 4. `fc_compact`: compact list of surface cubes;
 //! 5. `fc_count`: per surface cube, its table entry (C16/C19 check against the neighbours), its
@@ -29,6 +29,7 @@
 use crate::autodiff::{record, Backward};
 use crate::gpu::{grid_1d, push_block, Args, Buffer, Shader};
 use crate::mesh::Mesh;
+use crate::ops::scan::scan;
 use crate::tensor::{DType, Tensor};
 use crate::{Context, Error, Result};
 use std::sync::Arc;
@@ -122,45 +123,7 @@ push_block! {
     }
 }
 
-push_block! {
-    /// Mirrors `Push` in glsl/geo_scan.comp (checked at launch).
-    struct ScanPush { data: u64, sums: u64, total: u64, n: u32, slot: u32, write_total: u32, len_slot: u32 }
-}
-
 const WG: u32 = 256;
-const SCAN_BLOCK: u64 = WG as u64 * 16;
-
-/// In-place exclusive prefix sum of `n` u32 in `data`; the total goes to `total[slot]`. With
-/// `len_slot = Some(k)` only the first min(n, total[k]) elements take part (k ≠ slot).
-pub(crate) fn scan(
-    ctx: &Context,
-    data: &Buffer,
-    n: u64,
-    total: &Buffer,
-    slot: u32,
-    len_slot: Option<u32>,
-) -> Result<()> {
-    let blocks = n.div_ceil(SCAN_BLOCK).max(1);
-    let sums = ctx.alloc(blocks * 4, "scan sums")?;
-    let sizes = ScanPush {
-        n: n as u32,
-        slot,
-        write_total: (blocks == 1) as u32,
-        len_slot: len_slot.map_or(0, |k| k + 1),
-        ..Default::default()
-    };
-    let groups = grid_1d(blocks * WG as u64, WG);
-    let mut a = Args::new();
-    let p = ScanPush { data: a.write(data), sums: a.write(&sums), total: a.write(total), ..sizes };
-    ctx.launch(Shader::GeoScanBlock, &p, a.spec(&[WG]), groups)?;
-    if blocks > 1 {
-        scan(ctx, &sums, blocks, total, slot, None)?;
-        let mut a = Args::new();
-        let p = ScanPush { data: a.write(data), sums: a.read(&sums), total: a.read(total), ..sizes };
-        ctx.launch(Shader::GeoScanAdd, &p, a.spec(&[WG]), groups)?;
-    }
-    Ok(())
-}
 
 /// What the backward pass needs from the forward one.
 struct State {
@@ -524,40 +487,5 @@ impl Backward for ExtractBwd {
     }
     fn name(&self) -> &'static str {
         "extract"
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::ContextOptions;
-
-    /// The GPU exclusive scan against a CPU prefix sum, at sizes around its 4096-element blocks
-    /// and odd tails (the 64-bit pair path), with the length given on the host and on the GPU.
-    #[test]
-    fn scan_matches_cpu_prefix_sum() {
-        let ctx = Context::with_options(ContextOptions { validate: true, ..Default::default() }).unwrap();
-        let mut rng = crate::seeded::SplitMix64::new(7);
-        let mut next = || (rng.next_u64() % 7) as u32;
-        for &n in &[1usize, 2, 7, 4095, 4096, 4097, 8193, 70_001, 1_048_579] {
-            for gpu_len in [None, Some(n - n / 3), Some(0)] {
-                let data: Vec<u32> = (0..n).map(|_| next()).collect();
-                let buf = Tensor::from_u32(&ctx, &data, [n]).unwrap();
-                let len = gpu_len.unwrap_or(n);
-                let total = Tensor::from_u32(&ctx, &[len as u32, 0xDEAD, 0, 0], [4]).unwrap();
-                scan(&ctx, buf.buffer(), n as u64, total.buffer(), 1, gpu_len.map(|_| 0)).unwrap();
-                let got = buf.to_vec_u32().unwrap();
-                let mut acc = 0u32;
-                for i in 0..n {
-                    let want = if i < len { acc } else { data[i] };
-                    assert_eq!(got[i], want, "n {n}, length {len}: element {i}");
-                    if i < len {
-                        acc += data[i];
-                    }
-                }
-                assert_eq!(total.to_vec_u32().unwrap()[1], acc, "n {n}, length {len}: total");
-            }
-        }
-        assert!(ctx.validation_messages().is_empty(), "{:?}", ctx.validation_messages());
     }
 }

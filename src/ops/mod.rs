@@ -11,6 +11,7 @@ pub mod layer_norm;
 pub mod layout;
 pub mod modulate;
 pub mod reduce;
+pub mod scan;
 pub mod softmax;
 mod strided;
 pub mod unary;

@@ -1,7 +1,7 @@
 #version 460
-//! variant geo_scan_block PASS_BLOCK
-//! variant geo_scan_add PASS_ADD
-// In-place exclusive prefix sum of u32 (src/geometry/flexicubes.rs::scan). Each work group scans
+//! variant scan_block PASS_BLOCK
+//! variant scan_add PASS_ADD
+// In-place exclusive prefix sum of u32 (src/ops/scan.rs). Each work group scans
 // WG*16 elements and writes its total to sums[block]; the host recurses on `sums` and then adds
 // the scanned block offsets back (PASS_ADD). The single top-level block writes the grand total to
 // total[slot], so the count never leaves the GPU until the caller reads it.
