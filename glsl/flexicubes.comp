@@ -24,6 +24,7 @@
 // the lower bits, with no n³ array anywhere.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
+#include "grid.glsl"
 
 layout(constant_id = 0) const uint WG = 256;
 // 0 DMC inference split, 1 DMC training split, 2 MC: a specialisation constant, so each pipeline
@@ -68,7 +69,7 @@ uint nib(uint64_t t, uint i) { return uint(t >> (4u * i)) & 15u; }
 
 uint R() { return p.n + 1u; }
 uint nonfinite(float x) { return (isnan(x) || isinf(x)) ? 1u : 0u; }
-uint vid(uvec3 v) { return (v.x * R() + v.y) * R() + v.z; }
+uint vid(uvec3 v) { return grid_index(v, R()); }
 float S(uvec3 v) { return p.sdf.v[vid(v)]; }
 // Words per column, padded to an even count so that words (2j, 2j + 1) of a column form one
 // 8-byte-aligned 64-bit word (classification reads them in pairs).

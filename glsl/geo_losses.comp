@@ -2,15 +2,23 @@
 //! variant geo_reduce PASS_REDUCE
 //! variant geo_eik_fwd PASS_EIK_FWD
 //! variant geo_eik_bwd PASS_EIK_BWD
+//! variant geo_eik_bwd_cas PASS_EIK_BWD CAS_ATOMICS
 //! variant geo_l2_bwd PASS_L2_BWD
 // 3-D supervision losses on a dense SDF grid (src/geometry/losses.rs).
 // geo_reduce: out[group] = factor * sum over a grid-stride slice of (mode 0) a[i] or (mode 1)
 //   (a[i] - b[i])^2; run with many groups, then once with one group over the partial sums.
 // geo_eik_fwd: per random point, (|grad f| - 1)^2 with grad f by central differences of the
-//   trilinear interpolant. geo_eik_bwd: scatters d/d(grid) (atomic add through compare-swap,
-//   portable to devices without float atomics). geo_l2_bwd: d/ds of mean (s - gt)^2.
+//   trilinear interpolant. geo_eik_bwd: scatters d/d(grid) (float atomics, include/atomics.glsl:
+//   native, or compare-and-swap in the _cas variant). geo_l2_bwd: d/ds of mean (s - gt)^2.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
+#if defined(PASS_EIK_BWD) && !defined(CAS_ATOMICS)
+#extension GL_EXT_shader_atomic_float : require
+#endif
+#include "grid.glsl"
+#if defined(PASS_EIK_BWD)
+#include "atomics.glsl"
+#endif
 
 layout(constant_id = 0) const uint WG = 256;
 layout(local_size_x_id = 0) in;
@@ -48,7 +56,7 @@ vec3 point(uint i) {
 }
 
 uint R() { return p.res + 1u; }
-uint vid(uvec3 v) { return (v.x * R() + v.y) * R() + v.z; }
+uint vid(uvec3 v) { return grid_index(v, R()); }
 
 // Trilinear cell and weights of world point x.
 void cell(vec3 x, out uvec3 i0, out vec3 f) {
@@ -71,15 +79,7 @@ float sample_grid(vec3 x) {
     return acc;
 }
 
-void atomic_add_f(uint idx, float v) {
-    uint old = p.res_out.v[idx];
-    for (;;) {
-        uint prev = atomicCompSwap(p.res_out.v[idx], old, floatBitsToUint(uintBitsToFloat(old) + v));
-        if (prev == old) break;
-        old = prev;
-    }
-}
-
+#if defined(PASS_EIK_BWD)
 void scatter(vec3 x, float g) {
     uvec3 i0;
     vec3 f;
@@ -87,9 +87,10 @@ void scatter(vec3 x, float g) {
     for (uint k = 0u; k < 8u; k++) {
         uvec3 o = uvec3(k & 1u, (k >> 1) & 1u, (k >> 2) & 1u);
         vec3 w = mix(1.0 - f, f, vec3(o));
-        atomic_add_f(vid(i0 + o), w.x * w.y * w.z * g);
+        atomic_add_f32(F32Buf(uint64_t(p.res_out)), vid(i0 + o), w.x * w.y * w.z * g);
     }
 }
+#endif
 
 vec3 fd_grad(vec3 x) {
     vec3 g;

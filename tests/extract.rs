@@ -4,7 +4,7 @@
 #[path = "common/mod.rs"]
 mod common;
 
-use common::{gpu_test, gradcheck, python_with, Rng};
+use common::{gpu_test, gradcheck, gradcheck_in, python_with, Rng};
 use dimer::geometry::flexicubes::{extract, Method};
 use dimer::geometry::losses::{eikonal_loss, sdf_l2_loss, Eikonal};
 use dimer::mesh::Mesh;
@@ -597,11 +597,30 @@ fn losses_values_and_gradients() {
         let n = g.len();
         gradcheck(
             "eikonal_loss",
+            &[(g.clone(), vec![n])],
+            |x| eikonal_loss(&x[0], res, SCALE, Eikonal { points: 400, seed: 3, h: None }),
+            1e-2,
+            2e-3,
+            120,
+        );
+        // The compare-and-swap atomics of the scatter (devices without float atomic add).
+        let cas = dimer::Context::with_options(dimer::ContextOptions {
+            validate: true,
+            cas_atomics: true,
+            ..Default::default()
+        })
+        .unwrap();
+        assert!(!cas.native_float_atomics());
+        gradcheck_in(
+            &cas,
+            "eikonal_loss (cas atomics)",
             &[(g, vec![n])],
             |x| eikonal_loss(&x[0], res, SCALE, Eikonal { points: 400, seed: 3, h: None }),
             1e-2,
             2e-3,
             120,
         );
+        cas.sync().unwrap();
+        assert!(cas.validation_messages().is_empty(), "{:?}", cas.validation_messages());
     });
 }

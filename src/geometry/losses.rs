@@ -130,7 +130,8 @@ impl Backward for EikonalBwd {
         let g = Tensor::zeros(ctx, self.grid.shape().clone(), DType::F32)?;
         let mut args = Args::new();
         let p = Push { a: args.read(&self.grid), res_out: args.write(&g), gy: args.read(gy), ..self.settings };
-        ctx.launch(Shader::GeoEikBwd, &p, args.spec(&[WG]), grid_1d(p.n as u64, WG))?;
+        let shader = if ctx.native_float_atomics() { Shader::GeoEikBwd } else { Shader::GeoEikBwdCas };
+        ctx.launch(shader, &p, args.spec(&[WG]), grid_1d(p.n as u64, WG))?;
         Ok(vec![Some(g)])
     }
     fn name(&self) -> &'static str {

@@ -198,7 +198,21 @@ pub fn gradcheck(
     tol: f64,
     max_probe: usize,
 ) {
-    let c = ctx();
+    gradcheck_in(&ctx(), name, inputs, f, eps, tol, max_probe)
+}
+
+/// `gradcheck` on a given context (e.g. one with other `ContextOptions`).
+#[allow(dead_code, clippy::too_many_arguments)]
+pub fn gradcheck_in(
+    c: &Context,
+    name: &str,
+    inputs: &[(Vec<f32>, Vec<usize>)],
+    f: impl Fn(&[Tensor]) -> dimer::Result<Tensor>,
+    eps: f32,
+    tol: f64,
+    max_probe: usize,
+) {
+    let c = c.clone();
     let tape = Tape::new();
     let ts: Vec<Tensor> =
         inputs.iter().map(|(d, s)| tape.watch(&Tensor::from_f32(&c, d, Shape::new(s.clone())).unwrap())).collect();
