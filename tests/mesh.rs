@@ -344,8 +344,8 @@ fn round_trips_keep_geometry_colours_and_texture_pixels() {
                     assert_eq!(ma.base_color_texture, mb.base_color_texture, "{what}: tri {t} texture pixels");
                 }
             }
-            if m.normals.is_some() && ext != "obj" {
-                let (na, nb) = (m.normals.as_ref().unwrap(), back.normals.as_ref().unwrap());
+            if let (Some(na), true) = (m.normals.as_ref(), ext != "obj") {
+                let nb = back.normals.as_ref().unwrap();
                 for (ta, tb) in m.triangles.iter().zip(&back.triangles) {
                     for k in 0..3 {
                         let (x, y) = (na[ta[k] as usize], nb[tb[k] as usize]);

@@ -359,16 +359,18 @@ fn shared_edges_are_watertight_and_never_double_counted() {
         // (the quad's diagonal, the axes): every covered pixel has exactly one owner, and the
         // per-pixel sum over separately rasterized halves equals the whole.
         let cam = Camera::orbit(0.0, 0.0, 4.0, 30.0);
-        let mut m = Mesh::default();
-        m.positions = vec![
-            [0.0, 0.0, 0.0],
-            [0.0, 1.0, 0.0],
-            [0.0, 0.0, 1.0],
-            [0.0, -1.0, 0.0],
-            [0.0, 0.0, -1.0],
-            [0.0, 1.0, 1.0],
-        ];
-        m.triangles = vec![[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1], [1, 5, 2]];
+        let m = Mesh {
+            positions: vec![
+                [0.0, 0.0, 0.0],
+                [0.0, 1.0, 0.0],
+                [0.0, 0.0, 1.0],
+                [0.0, -1.0, 0.0],
+                [0.0, 0.0, -1.0],
+                [0.0, 1.0, 1.0],
+            ],
+            triangles: vec![[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1], [1, 5, 2]],
+            ..Default::default()
+        };
         // Odd resolution: the centre row and column rays have d.x = 0 / d.y = 0 exactly, so the
         // edges along the world axes give edge functions that are exactly zero there.
         let res = 65;
@@ -407,7 +409,7 @@ fn forward_only_render_ops_refuse_tracked_positions() {
         let rast = rasterize(&gpu, &cam, 16).unwrap();
         let tape = Tape::new();
         let pos = tape.watch(&gpu.positions);
-        let e = interpolate(&gpu, &rast, &pos).err().expect("interpolate accepted a tracked attribute").to_string();
+        let e = interpolate(&gpu, &rast, &pos).expect_err("interpolate accepted a tracked attribute").to_string();
         assert!(e.starts_with("interpolate:") && e.contains("forward-only") && e.contains("tracked"), "{e}");
         gpu.positions = pos;
         let e = rasterize(&gpu, &cam, 16).err().expect("rasterize accepted tracked positions").to_string();

@@ -124,10 +124,10 @@ pub fn run_normals(a: NormalsArgs) -> anyhow::Result<()> {
         }
         let load = || -> crate::Result<_> {
             let m = match &a.mask {
-                Some(d) => Some(load_png(&d.join(n))?),
+                Some(d) => Some(load_png(d.join(n))?),
                 None => None,
             };
-            Ok((load_png(&p)?, load_png(&a.gt.join(n))?, m))
+            Ok((load_png(&p)?, load_png(a.gt.join(n))?, m))
         };
         match load() {
             Ok(t) => {

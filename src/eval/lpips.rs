@@ -103,8 +103,11 @@ pub fn weights_dir() -> PathBuf {
     crate::io::cache_dir().unwrap_or_else(|| PathBuf::from(".cache/dimer")).join("lpips")
 }
 
+/// Host f32 tensors by name: (shape, data).
+pub type HostTensors = HashMap<String, (Vec<usize>, Vec<f32>)>;
+
 /// A parsed safetensors file of f32 tensors: name → (shape, data).
-pub fn read_safetensors(path: &Path) -> Result<HashMap<String, (Vec<usize>, Vec<f32>)>> {
+pub fn read_safetensors(path: &Path) -> Result<HostTensors> {
     let fmt = |msg: String| Error::format(path, msg);
     let bytes = std::fs::read(path).map_err(|source| Error::io(path, source))?;
     if bytes.len() < 8 {

@@ -11,7 +11,7 @@ use super::chamfer::{score_points_aligned, Align, GeometryScores};
 use super::image::{psnr, ssim};
 use super::lpips::{Backbone, Lpips};
 use super::sample::sample_surface;
-use super::sheet::{write_sheet, SheetInfo, SHEET_VIEWS};
+use super::sheet::{write_sheet, SheetInfo, SheetOpts, SHEET_VIEWS};
 use crate::io::image::load as load_png;
 use crate::mesh::Mesh;
 use crate::{Context, Error, Result};
@@ -80,7 +80,14 @@ pub fn evaluate_pair_with_sheet(
         std::fs::create_dir_all(&sp.dir)
             .map_err(|source| Error::io(&sp.dir, source))
             .and_then(|_| {
-                write_sheet(ctx, &sp.dir.join(format!("{name}_sheet.png")), &pm, &gm, &scored, o.align, o.tau, sp.res)
+                write_sheet(
+                    ctx,
+                    &sp.dir.join(format!("{name}_sheet.png")),
+                    &pm,
+                    &gm,
+                    &scored,
+                    SheetOpts { align: o.align, tau: o.tau, res: sp.res },
+                )
             })
             .map_err(|e| e.to_string())
     });
@@ -108,9 +115,12 @@ fn stem(p: &Path) -> String {
     p.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default()
 }
 
+/// One pair to score: (name, predicted file, ground-truth file, why it cannot be scored).
+pub type Pair = (String, PathBuf, PathBuf, Option<String>);
+
 /// The pairs to score: two files, or two folders matched by file stem. Unmatched files become
 /// failed rows.
-pub fn collect_pairs(pred: &Path, gt: &Path) -> Result<Vec<(String, PathBuf, PathBuf, Option<String>)>> {
+pub fn collect_pairs(pred: &Path, gt: &Path) -> Result<Vec<Pair>> {
     if pred.is_dir() != gt.is_dir() {
         return Err(Error::invalid(
             "eval",

@@ -78,6 +78,15 @@ fn apply(m: &mut Mesh, f: impl Fn([f32; 3]) -> [f32; 3]) {
     }
 }
 
+/// How a sheet is drawn: the alignment it was scored with, the F-score threshold that sets the
+/// colour scale, and the resolution of each view.
+#[derive(Clone, Copy, Debug)]
+pub struct SheetOpts {
+    pub align: Align,
+    pub tau: f64,
+    pub res: u32,
+}
+
 /// Renders and writes the sheet of one pair. `pred` and `gt` are the meshes as loaded (file
 /// coordinates); `scored` is what `score_points_aligned` returned for their samples.
 pub fn write_sheet(
@@ -86,10 +95,9 @@ pub fn write_sheet(
     pred: &Mesh,
     gt: &Mesh,
     scored: &Scored,
-    align: Align,
-    tau: f64,
-    res: u32,
+    opts: SheetOpts,
 ) -> Result<SheetInfo> {
+    let SheetOpts { align, tau, res } = opts;
     let what = path.display().to_string();
     if res == 0 || res > 2048 {
         return Err(Error::invalid("eval::sheet", format!("{what}: sheet resolution {res} is outside 1..=2048")));

@@ -202,7 +202,7 @@ impl Builder<'_> {
         let ext = [chi[0] - clo[0], chi[1] - clo[1], chi[2] - clo[2]];
         let axis = (0..3).max_by(|&a, &b| ext[a].total_cmp(&ext[b])).unwrap();
         let n = end - start;
-        if !(ext[axis] > 0.0) {
+        if ext[axis].partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
             // Coincident centroids: split in the middle of the list to keep leaves small.
             return Some(start + n / 2);
         }

@@ -26,7 +26,7 @@ impl Profiler {
 
     pub(crate) fn report(&self) -> String {
         let mut rows: Vec<_> = self.rows.iter().collect();
-        rows.sort_by(|a, b| b.1 .1.cmp(&a.1 .1));
+        rows.sort_by_key(|r| std::cmp::Reverse(r.1 .1));
         let total: u64 = rows.iter().map(|r| r.1 .1).sum();
         let mut s = format!("{:<28} {:>8} {:>12} {:>7} {:>10}\n", "kernel", "calls", "total ms", "%", "GFLOP/s");
         for (k, (calls, ns, flops)) in rows {

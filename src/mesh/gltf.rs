@@ -25,6 +25,16 @@ pub fn load(path: &Path, opts: &LoadOptions, warnings: &mut Vec<String>) -> Resu
     parse(&bytes, path.parent(), path, opts, warnings)
 }
 
+/// Where and how an accessor's elements lie in a buffer view.
+#[derive(Clone, Copy)]
+struct Elements {
+    offset: usize,
+    count: usize,
+    comps: usize,
+    ty: DataType,
+    norm: bool,
+}
+
 /// Parses .gltf or .glb bytes (GLB recognised by its magic). External files are resolved
 /// against `base` (`None`: any external reference is an error); `path` names the file in errors.
 pub fn parse(
@@ -237,16 +247,8 @@ impl Loader<'_> {
     }
 
     /// Reads `count` elements of `comps` components of type `ty` from a view at `offset`.
-    fn read_raw(
-        &self,
-        view: &::gltf::buffer::View,
-        offset: usize,
-        count: usize,
-        comps: usize,
-        ty: DataType,
-        norm: bool,
-        what: &str,
-    ) -> Result<Vec<f64>> {
+    fn read_raw(&self, view: &::gltf::buffer::View, l: Elements, what: &str) -> Result<Vec<f64>> {
+        let Elements { offset, count, comps, ty, norm } = l;
         let bytes = self.view_bytes(view)?;
         let csize = ty.size();
         let elem = csize * comps;
@@ -320,7 +322,10 @@ impl Loader<'_> {
         let comps = dims.multiplicity();
         let count = acc.count();
         let mut data = match acc.view() {
-            Some(view) => self.read_raw(&view, acc.offset(), count, comps, acc.data_type(), acc.normalized(), &what)?,
+            Some(view) => {
+                let l = Elements { offset: acc.offset(), count, comps, ty: acc.data_type(), norm: acc.normalized() };
+                self.read_raw(&view, l, &what)?
+            }
             None => {
                 if count > 1 << 28 {
                     return Err(self.fail(format!("{what}: implausible count {count}")));
@@ -335,16 +340,11 @@ impl Loader<'_> {
                 ::gltf::accessor::sparse::IndexType::U16 => DataType::U16,
                 ::gltf::accessor::sparse::IndexType::U32 => DataType::U32,
             };
-            let idx = self.read_raw(&sp.indices().view(), sp.indices().offset(), n, 1, it, false, &what)?;
-            let vals = self.read_raw(
-                &sp.values().view(),
-                sp.values().offset(),
-                n,
-                comps,
-                acc.data_type(),
-                acc.normalized(),
-                &what,
-            )?;
+            let l = Elements { offset: sp.indices().offset(), count: n, comps: 1, ty: it, norm: false };
+            let idx = self.read_raw(&sp.indices().view(), l, &what)?;
+            let l =
+                Elements { offset: sp.values().offset(), count: n, comps, ty: acc.data_type(), norm: acc.normalized() };
+            let vals = self.read_raw(&sp.values().view(), l, &what)?;
             for (k, &i) in idx.iter().enumerate() {
                 let i = i as usize;
                 if i >= count {

@@ -292,11 +292,11 @@ pub fn save(mesh: &Mesh, path: &Path) -> Result<()> {
         if let Some(tex) = &mat.base_color_texture {
             let png_name = format!("{stem}_{name}.png");
             let png = texture::encode_png(tex, &dir.join(&png_name))?;
-            write_file(&dir.join(&png_name), &png)?;
+            write_file(dir.join(&png_name), &png)?;
             let _ = writeln!(mtl, "map_Kd {png_name}");
         }
     }
-    write_file(&dir.join(&mtl_name), mtl.as_bytes())?;
+    write_file(dir.join(&mtl_name), mtl.as_bytes())?;
 
     let mut s = String::with_capacity(mesh.positions.len() * 80 + mesh.triangles.len() * 40);
     let _ = writeln!(

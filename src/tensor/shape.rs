@@ -61,7 +61,7 @@ impl Shape {
     /// (product of all but the last dimension, last dimension).
     pub fn rows_cols(&self) -> (usize, usize) {
         let c = self.last();
-        (if c == 0 { 0 } else { self.numel() / c }, c)
+        (self.numel().checked_div(c).unwrap_or(0), c)
     }
 }
 

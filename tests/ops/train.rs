@@ -12,8 +12,7 @@ fn mlp_learns_a_smooth_regression_with_adamw() {
         let mut rng = Rng::new(2024);
         let n = 256;
         let x = rng.vec_uniform(n * 3, -1.0, 1.0);
-        let y: Vec<f32> =
-            (0..n).map(|i| ((2.0 * x[3 * i]).sin() * x[3 * i + 1].cos() + 0.5 * x[3 * i + 2]) as f32).collect();
+        let y: Vec<f32> = (0..n).map(|i| (2.0 * x[3 * i]).sin() * x[3 * i + 1].cos() + 0.5 * x[3 * i + 2]).collect();
         let xt = Tensor::from_f32(c, &x, [n, 3]).unwrap();
         let yt = Tensor::from_f32(c, &y, [n, 1]).unwrap();
         let init = |rng: &mut Rng, fan_in: usize, len: usize| {
