@@ -149,6 +149,19 @@ struct State {
 }
 
 impl State {
+    /// `base` with the forward's tables that both gradient passes read bound read-only.
+    fn tables<'a>(&'a self, a: &mut Args<'a>, base: Push) -> Push {
+        Push {
+            counts: a.read(&self.counts),
+            tab: a.read(&self.tab),
+            smask: a.read(&self.smask),
+            cnt: a.read(&self.cnt),
+            cfg: a.read(&self.cfg),
+            voff: a.read(&self.voff),
+            ..base
+        }
+    }
+
     /// The backward's passes (the capacities of vertices and faces play no part there).
     fn passes(&self) -> Passes<'_> {
         Passes {
@@ -427,17 +440,11 @@ fn extract_bwd(st: &State, gy: &Tensor) -> Result<Tensor> {
         let geff = Tensor::empty(ctx, [st.nv as usize, 3], DType::F32)?;
         let mut a = Args::new();
         let p = Push {
-            counts: a.read(&st.counts),
-            tab: a.read(&st.tab),
-            smask: a.read(&st.smask),
-            cnt: a.read(&st.cnt),
             list: a.read(&st.list),
-            cfg: a.read(&st.cfg),
-            voff: a.read(&st.voff),
             qoff: a.read(&st.qoff),
             verts: a.read(gy),
             aux: a.write(&geff),
-            ..sizes
+            ..st.tables(&mut a, sizes)
         };
         passes.launch(Shader::FcBwdCentre, &p, a, grid_1d(st.m as u64, WG))?;
         geff
@@ -461,17 +468,11 @@ fn extract_bwd(st: &State, gy: &Tensor) -> Result<Tensor> {
     ctx.fill(out.buffer(), 0)?;
     let mut a = Args::new();
     let p = Push {
-        counts: a.read(&st.counts),
         sdf: a.read(&st.sdf),
-        tab: a.read(&st.tab),
-        smask: a.read(&st.smask),
-        cnt: a.read(&st.cnt),
-        cfg: a.read(&st.cfg),
-        voff: a.read(&st.voff),
         verts: a.read(&geff),
         faces: a.read(&scratch),
         aux: a.write(&out),
-        ..sizes
+        ..st.tables(&mut a, sizes)
     };
     passes.indirect(Shader::FcBwdSdf, &p, a, at)?;
     Ok(out)

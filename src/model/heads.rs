@@ -111,13 +111,7 @@ impl PackedHead {
             return Err(Error::invalid(OP, format!("{m} points exceed the 32-bit index range")));
         }
         let mut a = Args::new();
-        let push = Push {
-            planes: a.read(planes),
-            points: a.read_opt(points),
-            params: a.read(&self.params),
-            dst: a.write(&out),
-            ..self.push(m, 0, r, grid)
-        };
+        let push = Push { dst: a.write(&out), ..self.inputs(&mut a, planes, points, self.push(m, 0, r, grid)) };
         let f = 3 * self.channels;
         let h = self.hidden;
         let flops = m as u64 * (2 * (f * h + 2 * h * h + h * k) + 8 * f) as u64;
@@ -141,6 +135,11 @@ impl PackedHead {
 
     fn spec(&self) -> [u32; 4] {
         [WG, self.channels as u32, self.hidden as u32, self.head.outputs() as u32]
+    }
+
+    /// `base` with the planes, the points (if any) and the parameters bound read-only.
+    fn inputs<'a>(&'a self, a: &mut Args<'a>, planes: &'a Tensor, points: Option<&'a Tensor>, base: Push) -> Push {
+        Push { planes: a.read(planes), points: a.read_opt(points), params: a.read(&self.params), ..base }
     }
 
     /// The push block's sizes for `m` points from `first` (addresses 0, filled through `Args`).
@@ -195,25 +194,19 @@ impl PackedHead {
             let groups = grid_1d(mc as u64, WG);
             let mut a = Args::new();
             let push = Push {
-                planes: a.read(planes),
-                points: a.read_opt(points),
-                params: a.read(&self.params),
                 acts: a.write(&acts),
                 grads: a.write(&grads),
                 gy: a.read(gy),
-                ..self.push(mc, first, r, grid)
+                ..self.inputs(&mut a, planes, points, self.push(mc, first, r, grid))
             };
             ctx.launch(Shader::TriplaneMlpSave, &push, a.spec(&self.spec()), groups)?;
             let mut a = Args::new();
             let push = Push {
-                planes: a.read(planes),
-                points: a.read_opt(points),
-                params: a.read(&self.params),
                 acts: a.read(&acts),
                 grads: a.write(&grads),
                 dplanes: a.write_opt(dplanes.as_ref()),
                 dpoints: a.write_opt(dpoints.as_ref()),
-                ..self.push(mc, first, r, grid)
+                ..self.inputs(&mut a, planes, points, self.push(mc, first, r, grid))
             };
             ctx.launch(bwd, &push, a.spec(&self.spec()), groups)?;
             if needs.params {
