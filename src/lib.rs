@@ -20,6 +20,7 @@ pub mod ops;
 pub mod render;
 pub mod seeded;
 pub mod tensor;
+pub mod train;
 
 pub use autodiff::{Grads, Tape};
 pub use error::{Error, Result};

@@ -11,7 +11,7 @@ use dimer::io::image::Image;
 use dimer::model::heads::{Head, PackedHead};
 use dimer::model::infer::{self, CameraInput, ReconstructOptions};
 use dimer::model::preprocess::{self, NormalEncoding};
-use dimer::model::{expected_keys, triplane, vit, Config, Weights};
+use dimer::model::{triplane, vit, Config, Weights};
 use dimer::render::camera::{triplane_to_render, world_to_local_normal, Camera, ViewSet};
 use dimer::{Context, Tensor};
 use std::collections::{BTreeMap, HashMap};
@@ -28,26 +28,8 @@ impl Host {
 }
 
 fn random_weights(ctx: &Context, config: Config, seed: u64) -> (Weights, Host) {
-    let mut rng = Rng::new(seed);
-    let mut tensors = BTreeMap::new();
-    let mut host = HashMap::new();
-    for (name, shape) in expected_keys(&config) {
-        let n: usize = shape.iter().product();
-        let is_norm = (name.contains("norm") && !name.contains("proj")) || name.contains("layernorm");
-        let data: Vec<f32> = if is_norm && name.ends_with(".weight") {
-            (0..n).map(|_| (1.0 + 0.2 * rng.normal()) as f32).collect()
-        } else if name.ends_with(".bias") || is_norm {
-            rng.vec_normal(n, 0.1)
-        } else if shape.len() == 2 || name.ends_with("projection.weight") || name.ends_with("deconv.weight") {
-            let fan_in = if name.ends_with("deconv.weight") { shape[0] } else { n / shape[0] };
-            rng.vec_normal(n, 1.0 / (fan_in as f32).sqrt())
-        } else {
-            rng.vec_normal(n, 0.5)
-        };
-        host.insert(name.clone(), data.iter().map(|&x| x as f64).collect());
-        tensors.insert(name, Tensor::from_f32(ctx, &data, shape).unwrap());
-    }
-    (Weights::new(config, tensors, "<test>").unwrap(), Host(host))
+    let (w, host) = common::lively_weights(ctx, config, seed);
+    (w, Host(host))
 }
 
 // ---------------------------------------------------------------------------------------------

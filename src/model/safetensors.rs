@@ -471,3 +471,56 @@ pub fn save(path: impl AsRef<Path>, weights: &Weights, dtype: SaveDtype) -> Resu
         encode_f32(name, &values, entries[i].dtype, buf)
     })
 }
+
+/// Host f32 tensors by name: (shape, data).
+pub type HostTensors = HashMap<String, (Vec<usize>, Vec<f32>)>;
+
+/// Any safetensors file of f32 tensors, read to the host (no config check): name → (shape, data).
+/// LPIPS weights and the trainer's optimizer state use it.
+pub fn read_f32(path: &Path) -> Result<HostTensors> {
+    let fmt = |msg: String| Error::format(path, msg);
+    let bytes = std::fs::read(path).map_err(|source| Error::io(path, source))?;
+    if bytes.len() < 8 {
+        return Err(fmt("truncated safetensors file (no header length)".into()));
+    }
+    let hlen = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    if 8 + hlen > bytes.len() {
+        return Err(fmt(format!("header length {hlen} runs past the {}-byte file", bytes.len())));
+    }
+    let header: serde_json::Value =
+        serde_json::from_slice(&bytes[8..8 + hlen]).map_err(|e| fmt(format!("bad safetensors header: {e}")))?;
+    let obj = header.as_object().ok_or_else(|| fmt("safetensors header is not an object".into()))?;
+    let data = &bytes[8 + hlen..];
+    let mut out = HashMap::new();
+    for (name, v) in obj {
+        if name == "__metadata__" {
+            continue;
+        }
+        let dtype = v["dtype"].as_str().unwrap_or("");
+        if dtype != "F32" {
+            return Err(fmt(format!("tensor `{name}` has dtype `{dtype}`, expected F32")));
+        }
+        let shape: Vec<usize> = v["shape"]
+            .as_array()
+            .ok_or_else(|| fmt(format!("tensor `{name}` has no shape")))?
+            .iter()
+            .map(|d| d.as_u64().map(|d| d as usize))
+            .collect::<Option<_>>()
+            .ok_or_else(|| fmt(format!("tensor `{name}` has a bad shape")))?;
+        let offs = v["data_offsets"].as_array().ok_or_else(|| fmt(format!("tensor `{name}` has no data_offsets")))?;
+        let (s, e) = match (offs.first().and_then(|x| x.as_u64()), offs.get(1).and_then(|x| x.as_u64())) {
+            (Some(s), Some(e)) => (s as usize, e as usize),
+            _ => return Err(fmt(format!("tensor `{name}` has bad data_offsets"))),
+        };
+        let numel: usize = shape.iter().product();
+        if e < s || e > data.len() || e - s != 4 * numel {
+            return Err(fmt(format!(
+                "tensor `{name}`: data_offsets [{s}, {e}) do not hold {numel} f32 in {} bytes",
+                data.len()
+            )));
+        }
+        let vals = data[s..e].chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
+        out.insert(name.clone(), (shape, vals));
+    }
+    Ok(out)
+}

@@ -14,7 +14,7 @@
 //! * final LayerNorm over every token.
 
 use super::{Config, Weights};
-use crate::ops::gemm::{linear, linear_act, Act};
+use crate::ops::gemm::{linear, linear_act, matmul, Act};
 use crate::ops::layer_norm::layer_norm;
 use crate::ops::layout::{concat, permute, reshape, slice};
 use crate::ops::modulate::modulate;
@@ -79,22 +79,38 @@ pub fn resize_pos_embed_with(grid: &[f64], g: usize, d: usize, p: usize, a: f64)
 }
 
 /// The position embeddings for this config's input size, [1, P²+1, d] (CLS entry first, kept).
+/// The bicubic resize is linear in the grid, so it runs as one matrix product with the
+/// interpolation matrix (`resize_pos_embed` of the identity, in f64): differentiable, so the
+/// stored embeddings train.
 pub fn position_embeddings(w: &Weights) -> Result<Tensor> {
     let c = &w.config;
     let (g, d, p) = (c.pos_grid, c.enc_dim, c.patches_per_side());
     let t = w.get("encoder.model.embeddings.position_embeddings")?;
-    let host: Vec<f64> = t.to_vec_f32()?.iter().map(|&x| x as f64).collect();
-    if host.len() != (g * g + 1) * d {
+    if t.numel() != (g * g + 1) * d {
         return Err(Error::Shape {
             op: OP,
             expected: format!("position embeddings [1, {}, {d}]", g * g + 1),
             got: t.dims().to_vec(),
         });
     }
-    let resized = resize_pos_embed(&host[d..], g, d, p)?;
-    let mut all: Vec<f32> = host[..d].iter().map(|&x| x as f32).collect();
-    all.extend(resized.iter().map(|&x| x as f32));
-    Tensor::from_f32(t.ctx(), &all, [1, p * p + 1, d])
+    if p == g {
+        return reshape(t, [1, p * p + 1, d]);
+    }
+    let n = g * g;
+    let mut eye = vec![0.0f64; n * n];
+    for i in 0..n {
+        eye[i * n + i] = 1.0;
+    }
+    let r = resize_pos_embed(&eye, g, n, p)?; // [P², g²]
+    let mut m = vec![0.0f32; (p * p + 1) * (n + 1)];
+    m[0] = 1.0;
+    for o in 0..p * p {
+        for i in 0..n {
+            m[(o + 1) * (n + 1) + i + 1] = r[o * n + i] as f32;
+        }
+    }
+    let mt = Tensor::from_f32(t.ctx(), &m, [p * p + 1, n + 1])?;
+    reshape(&matmul(&mt, &reshape(t, [n + 1, d])?)?, [1, p * p + 1, d])
 }
 
 /// Unfolds images [K, S, S, 3] into patch rows [K·P², 3·p·p] (order c, ky, kx).

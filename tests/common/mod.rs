@@ -263,3 +263,32 @@ pub fn gradcheck_in(
         }
     }
 }
+
+/// Random weights whose signals propagate (fan-in scaled matrices, O(1) norms and embeddings),
+/// with their f64 host copies: for references and gradient checks through the whole network.
+pub fn lively_weights(
+    ctx: &Context,
+    config: dimer::model::Config,
+    seed: u64,
+) -> (dimer::model::Weights, std::collections::HashMap<String, Vec<f64>>) {
+    let mut rng = Rng::new(seed);
+    let mut tensors = std::collections::BTreeMap::new();
+    let mut host = std::collections::HashMap::new();
+    for (name, shape) in dimer::model::expected_keys(&config) {
+        let n: usize = shape.iter().product();
+        let is_norm = (name.contains("norm") && !name.contains("proj")) || name.contains("layernorm");
+        let data: Vec<f32> = if is_norm && name.ends_with(".weight") {
+            (0..n).map(|_| (1.0 + 0.2 * rng.normal()) as f32).collect()
+        } else if name.ends_with(".bias") || is_norm {
+            rng.vec_normal(n, 0.1)
+        } else if shape.len() == 2 || name.ends_with("projection.weight") || name.ends_with("deconv.weight") {
+            let fan_in = if name.ends_with("deconv.weight") { shape[0] } else { n / shape[0] };
+            rng.vec_normal(n, 1.0 / (fan_in as f32).sqrt())
+        } else {
+            rng.vec_normal(n, 0.5)
+        };
+        host.insert(name.clone(), data.iter().map(|&x| x as f64).collect());
+        tensors.insert(name, Tensor::from_f32(ctx, &data, shape).unwrap());
+    }
+    (dimer::model::Weights::new(config, tensors, "<test>").unwrap(), host)
+}

@@ -1,5 +1,6 @@
 use crate::common::*;
-use dimer::ops::adamw::AdamW;
+use dimer::ops::adamw::Hyper;
+use dimer::train::optim::AdamW;
 use dimer::Tensor;
 
 /// torch.optim.AdamW's update, written out in f64.
@@ -22,12 +23,12 @@ fn adamw_matches_reference_over_steps() {
         for n in [1usize, 7, 1000] {
             let p0 = rng.vec_normal(n, 1.0);
             let param = Tensor::from_f32(c, &p0, n).unwrap();
-            let mut opt = AdamW::new(1e-2);
+            let mut opt = AdamW::new(Hyper { lr: 1e-2, ..Default::default() });
             let (mut p, mut m, mut v) = (to_f64(&p0), vec![0.0; n], vec![0.0; n]);
             for t in 1..=5 {
                 let g = rng.vec_normal(n, 0.5);
                 let gt = Tensor::from_f32(c, &g, n).unwrap();
-                opt.step(&[(&param, &gt)]).unwrap();
+                opt.step(&[("w.weight", &param, &gt)], 1e-2).unwrap();
                 reference(&mut p, &mut m, &mut v, &to_f64(&g), t, 1e-2, 0.01);
             }
             assert_eq!(opt.steps(), 5);
@@ -41,6 +42,6 @@ fn adamw_rejects_mismatched_gradient() {
     gpu_test(|c| {
         let p = Tensor::from_f32(c, &[1.0, 2.0], 2).unwrap();
         let g = Tensor::from_f32(c, &[1.0, 2.0, 3.0], 3).unwrap();
-        assert!(AdamW::new(0.1).step(&[(&p, &g)]).is_err());
+        assert!(AdamW::new(Hyper::default()).step(&[("w.weight", &p, &g)], 0.1).is_err());
     });
 }

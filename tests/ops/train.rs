@@ -1,8 +1,9 @@
 //! End to end: a small MLP trained with AdamW through the tape reaches a low loss.
 use crate::common::*;
-use dimer::ops::adamw::AdamW;
+use dimer::ops::adamw::Hyper;
 use dimer::ops::gemm::{linear, linear_act, Act};
 use dimer::ops::reduce::mse;
+use dimer::train::optim::AdamW;
 use dimer::{Tape, Tensor};
 
 #[test]
@@ -29,8 +30,7 @@ fn mlp_learns_a_smooth_regression_with_adamw() {
                 )
             })
             .collect();
-        let mut opt = AdamW::new(1e-2);
-        opt.weight_decay = 0.0;
+        let mut opt = AdamW::new(Hyper { lr: 1e-2, weight_decay: 0.0, ..Default::default() });
         let mut first = None;
         let mut last = 0.0;
         for _step in 0..150 {
@@ -41,15 +41,14 @@ fn mlp_learns_a_smooth_regression_with_adamw() {
             let out = linear(&h, &w[2].0, Some(&w[2].1)).unwrap();
             let loss = mse(&out, &yt).unwrap();
             let grads = tape.backward(&loss).unwrap();
-            let pairs: Vec<(Tensor, Tensor)> = params
-                .iter()
-                .zip(&w)
-                .flat_map(|((p, q), (wp, wq))| {
-                    [(p.clone(), grads.get(wp).unwrap().clone()), (q.clone(), grads.get(wq).unwrap().clone())]
-                })
-                .collect();
-            let refs: Vec<(&Tensor, &Tensor)> = pairs.iter().map(|(a, b)| (a, b)).collect();
-            opt.step(&refs).unwrap();
+            let names: Vec<(String, String)> =
+                (0..params.len()).map(|i| (format!("l{i}.weight"), format!("l{i}.bias"))).collect();
+            let mut refs: Vec<(&str, &Tensor, &Tensor)> = Vec::new();
+            for (((p, q), (wp, wq)), (np, nq)) in params.iter().zip(&w).zip(&names) {
+                refs.push((np, p, grads.get(wp).unwrap()));
+                refs.push((nq, q, grads.get(wq).unwrap()));
+            }
+            opt.step(&refs, 1e-2).unwrap();
             last = loss.item().unwrap();
             first.get_or_insert(last);
         }

@@ -1,0 +1,58 @@
+//! The geometry branch's 3-D losses on the network's SDF (paper §3.2), composed from taped ops so
+//! that their gradients reach every weight: L_sdf on the grid vertices and L_eik at random points.
+//! (The rendered losses L_nor, L_dep, L_mask, L_spec, L_diff need the differentiable rasterizer.)
+
+use crate::model::heads::PackedHead;
+use crate::ops::binary::{add_scalar, mul};
+use crate::ops::gemm::matmul;
+use crate::ops::layout::reshape;
+use crate::ops::reduce::{mean_all, mse, sum};
+use crate::ops::unary::{unary, Unary};
+use crate::tensor::Tensor;
+use crate::{Error, Result};
+
+/// L_sdf = mean over the (N+1)³ grid vertices of (SDF(v) − SDF_gt(v))², the network's SDF
+/// queried on the extraction grid (vertex (i/N − 0.5)·scale) and `gt` [(N+1)³] in grid order.
+pub fn sdf_grid_loss(head: &PackedHead, planes: &Tensor, gt: &Tensor, n: usize, scale: f32) -> Result<Tensor> {
+    let m = (n + 1).pow(3);
+    gt.expect_shape("sdf_grid_loss", &[m])?;
+    let pred = reshape(&head.query_grid(planes, n, scale)?, [m])?;
+    mse(&pred, gt)
+}
+
+/// L_eik = mean over `points` [M, 3] of (‖∇SDF(x)‖ − 1)², with ∇ by central differences of step
+/// `h` (6 queries per point, one batched head query), so its gradient needs only the head's
+/// first-order backward.
+pub fn eikonal_loss(head: &PackedHead, planes: &Tensor, points: &[[f32; 3]], h: f32) -> Result<Tensor> {
+    if points.is_empty() {
+        return Err(Error::invalid("eikonal_loss", "no points"));
+    }
+    if !(h > 0.0 && h.is_finite()) {
+        return Err(Error::invalid("eikonal_loss", format!("step {h} must be positive")));
+    }
+    let ctx = planes.ctx();
+    let m = points.len();
+    let mut q = Vec::with_capacity(m * 18);
+    for p in points {
+        for k in 0..3 {
+            for s in [h, -h] {
+                let mut x = *p;
+                x[k] += s;
+                q.extend_from_slice(&x);
+            }
+        }
+    }
+    let qt = Tensor::from_f32(ctx, &q, [6 * m, 3])?;
+    let f = reshape(&head.query(planes, &qt)?, [m, 6])?;
+    // ∇ = f · D, D [6, 3]: column k takes (f(x + h e_k) − f(x − h e_k)) / 2h.
+    let mut d = vec![0.0f32; 18];
+    for k in 0..3 {
+        d[(2 * k) * 3 + k] = 0.5 / h;
+        d[(2 * k + 1) * 3 + k] = -0.5 / h;
+    }
+    let grad = matmul(&f, &Tensor::from_f32(ctx, &d, [6, 3])?)?;
+    let sq = sum(&mul(&grad, &grad)?)?; // [M]
+    let norm = unary(Unary::Sqrt, &add_scalar(&sq, 1e-12)?)?;
+    let dev = add_scalar(&norm, -1.0)?;
+    mean_all(&unary(Unary::Square, &dev)?)
+}
