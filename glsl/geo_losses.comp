@@ -1,7 +1,7 @@
 #version 460
 //! variant geo_reduce PASS_REDUCE
 //! variant geo_eik_fwd PASS_EIK_FWD
-//! variant geo_eik_bwd PASS_EIK_BWD
+//! variant geo_eik_bwd PASS_EIK_BWD NATIVE_FLOAT_ATOMICS
 //! variant geo_eik_bwd_cas PASS_EIK_BWD CAS_ATOMICS
 //! variant geo_l2_bwd PASS_L2_BWD
 // 3-D supervision losses on a dense SDF grid (src/geometry/losses.rs).
@@ -12,7 +12,7 @@
 //   native, or compare-and-swap in the _cas variant). geo_l2_bwd: d/ds of mean (s - gt)^2.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
-#if defined(PASS_EIK_BWD) && !defined(CAS_ATOMICS)
+#if defined(NATIVE_FLOAT_ATOMICS)
 #extension GL_EXT_shader_atomic_float : require
 #endif
 #include "grid.glsl"

@@ -1,8 +1,9 @@
 #version 460
 //! variant triplane_mlp PASS_FWD
 //! variant triplane_mlp_save PASS_SAVE
-//! variant triplane_mlp_bwd PASS_BWD
+//! variant triplane_mlp_bwd PASS_BWD FIXED_ATOMICS
 //! variant triplane_mlp_bwd_cas PASS_BWD CAS_ATOMICS
+//! variant triplane_mlp_fixed PASS_FIXED
 // Fused triplane sampling + MLP head (§2.3, §2.4; src/model/heads.rs), one invocation per query
 // point. planes [3, C, R, R] (xy, xz, zy; bilinear, align_corners=False, zero padding) → 3C
 // features → Lin(3C,H) ReLU Lin(H,H) ReLU Lin(H,H) ReLU Lin(H,K) → output transform.
@@ -19,21 +20,22 @@
 //   output) D3 = gy·transform' into `grads` at 3·m·H ([m, K]).
 // * bwd (step 2): from `acts` and D3, writes D2, D1, D0 (d loss / d pre-activation of layers 2,
 //   1, 0) into `grads` (planar [m, H] each, D0 first), scatters d(loss)/d(features) into
-//   `dplanes` (float atomics, include/atomics.glsl; skipped when 0) and writes d(loss)/d(point)
-//   into `dpoints` [M, 3] (skipped when 0). The weight gradients are GEMMs of these on the host.
+//   `dplanes` (skipped when 0) and writes d(loss)/d(point) into `dpoints` [M, 3] (skipped when
+//   0). The weight gradients are GEMMs of these on the host. The scatter (include/atomics.glsl)
+//   sums in 64-bit fixed point into a u64 accumulator (deterministic; then the `fixed` pass
+//   turns the m accumulated values at `dplanes` into floats at `dst`), or with float
+//   compare-and-swap in the _cas variant (devices without 64-bit atomics).
 // Splitting the backward in two keeps each invocation's loop iterations near the forward's
 // (≤ 3·C·H + 2·H² + K·H), under lavapipe's 65535 (Caps::max_loop_iterations).
 // C, H and K are specialization constants so the per-invocation arrays stay in registers and
 // the loops have constant trip counts.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
-#if defined(PASS_BWD) && !defined(CAS_ATOMICS)
-#extension GL_EXT_shader_atomic_float : require
+#if defined(FIXED_ATOMICS)
+#extension GL_EXT_shader_atomic_int64 : require
 #endif
 #include "codes.glsl"
-#if defined(PASS_BWD)
 #include "atomics.glsl"
-#endif
 
 layout(constant_id = 0) const uint WG = 64;
 layout(constant_id = 1) const uint C = 8;
@@ -119,7 +121,13 @@ float tap_sum(uint base, uvec4 o, vec4 w) {
          + w.w * p.planes.v[base + o.w];
 }
 
-#if defined(PASS_FWD) || defined(PASS_SAVE)
+#if defined(PASS_FIXED)
+void main() {
+    uint i = linear_id(WG);
+    if (i >= p.m) return;
+    p.dst.v[i] = fixed_to_f32(U64Buf(uint64_t(p.dplanes)).v[i]);
+}
+#elif defined(PASS_FWD) || defined(PASS_SAVE)
 void main() {
     uint i = linear_id(WG);
     if (i >= p.m) return;
@@ -242,10 +250,18 @@ void main() {
             for (uint j = 0; j < H; ++j) df += p.params.v[j * F + col] * d[j];
             uint base = col * plane_size;
             if (want_planes) {
+#if defined(FIXED_ATOMICS)
+                U64Buf acc = U64Buf(uint64_t(p.dplanes));
+                if (w.x != 0.0) atomic_add_fixed(acc, base + o.x, w.x * df);
+                if (w.y != 0.0) atomic_add_fixed(acc, base + o.y, w.y * df);
+                if (w.z != 0.0) atomic_add_fixed(acc, base + o.z, w.z * df);
+                if (w.w != 0.0) atomic_add_fixed(acc, base + o.w, w.w * df);
+#else
                 if (w.x != 0.0) atomic_add_f32(p.dplanes, base + o.x, w.x * df);
                 if (w.y != 0.0) atomic_add_f32(p.dplanes, base + o.y, w.y * df);
                 if (w.z != 0.0) atomic_add_f32(p.dplanes, base + o.z, w.z * df);
                 if (w.w != 0.0) atomic_add_f32(p.dplanes, base + o.w, w.w * df);
+#endif
             }
             if (want_points) dg += df * vec2(tap_sum(base, o, wdx), tap_sum(base, o, wdy));
         }

@@ -638,6 +638,24 @@ fn fused_head_backward_matches_finite_differences_of_the_reference() {
             let loss = dimer::ops::reduce::sum_all(&dimer::ops::binary::mul(&out, &rt).unwrap()).unwrap();
             let grads = tape.backward(&loss).unwrap();
             let what = format!("{head:?} {} (cas {cas})", if grid.is_some() { "grid" } else { "points" });
+            if !cas {
+                // The fixed-point scatter: a second backward gives the same bits.
+                assert!(ctx.deterministic_scatter(), "lavapipe has 64-bit atomics");
+                let again = dimer::autodiff::Tape::new();
+                let pt2 = again.watch(&pt.detach());
+                let ph2 = PackedHead::new(&w, head).unwrap();
+                let out2 = match grid {
+                    Some(n) => ph2.query_grid(&pt2, n, 2.3).unwrap(),
+                    None => ph2.query(&pt2, &pp.detach()).unwrap(),
+                };
+                let l2 = dimer::ops::reduce::sum_all(&dimer::ops::binary::mul(&out2, &rt).unwrap()).unwrap();
+                let g2 = again.backward(&l2).unwrap();
+                let (a, b) = (host(grads.get(&pt).unwrap()), host(g2.get(&pt2).unwrap()));
+                assert!(
+                    a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
+                    "{what}: d planes not bit-identical"
+                );
+            }
             let loss_of = |hh: &Host, pl: &[f64], q: &[[f64; 3]]| -> f64 {
                 ref_head(&c, hh, head, pl, q).iter().zip(&wr).map(|(a, b)| a * b).sum()
             };

@@ -214,9 +214,9 @@ fn trainer(ctx: &Context, seed: u64) -> Trainer {
 }
 
 /// A short run on one object lowers L_g; a run stopped after 3 steps, saved and loaded into a
-/// fresh trainer continues with the same losses as the uninterrupted run (to float-atomic
-/// rounding: the heads' plane gradients are summed in no fixed order); a checkpoint that was
-/// being written when the run died (no `latest` update) is ignored.
+/// fresh trainer continues with exactly the losses of the uninterrupted run (bit for bit where
+/// the device has 64-bit atomics, as lavapipe does); a checkpoint that was being written when
+/// the run died (no `latest` update) is ignored.
 #[test]
 fn training_lowers_the_loss_and_resumes_from_its_checkpoint() {
     let ctx = own_ctx();
@@ -239,8 +239,12 @@ fn training_lowers_the_loss_and_resumes_from_its_checkpoint() {
     assert_eq!(r.steps(), 3);
     let rest: Vec<f32> = (0..3).map(|_| r.step(&s).unwrap().loss).collect();
     let resumed: Vec<f32> = first.iter().chain(&rest).copied().collect();
+    // With 64-bit fixed-point scatters every gradient is bit-identical from run to run, and so
+    // is the loss sequence; with float atomics only up to their rounding.
+    let exact = ctx.deterministic_scatter();
     for (i, (x, y)) in straight.iter().zip(&resumed).enumerate() {
-        assert!((x - y).abs() <= 1e-4 * x.abs().max(1e-6), "step {}: straight {x} vs resumed {y}", i + 1);
+        let ok = if exact { x.to_bits() == y.to_bits() } else { (x - y).abs() <= 1e-4 * x.abs().max(1e-6) };
+        assert!(ok, "step {}: straight {x} vs resumed {y} (bit-exact expected: {exact})", i + 1);
     }
     // Missing pieces are errors naming the file.
     std::fs::write(dir.join("latest"), "ckpt-00000004").unwrap();

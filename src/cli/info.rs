@@ -24,6 +24,7 @@ pub fn run(opts: ContextOptions) -> anyhow::Result<()> {
     println!("  push constants:          {} bytes", c.max_push_constants);
     println!("  f16 arithmetic+storage:  {}", yes(c.shader_float16 && c.storage_16bit));
     println!("  f32 atomic add:          {}", yes(c.atomic_float_add));
+    println!("  i64 atomics:             {}", yes(c.int64_atomics));
     println!("  cooperative matrix:      {}", yes(c.cooperative_matrix));
     println!("  unified memory:          {}", yes(c.unified_memory));
     println!("  timestamps:              {} ({} ns/tick)", yes(c.timestamps), c.timestamp_period_ns);

@@ -34,6 +34,8 @@ pub struct Caps {
     pub shader_float16: bool,
     pub storage_16bit: bool,
     pub atomic_float_add: bool,
+    /// 64-bit integer atomics on storage buffers (the deterministic fixed-point scatter).
+    pub int64_atomics: bool,
     pub cooperative_matrix: bool,
     pub unified_memory: bool,
     pub timestamp_period_ns: f32,
@@ -166,6 +168,7 @@ impl Context {
         let shader_float16 = f12.shader_float16 == vk::TRUE && !env_flag("DIMER_DISABLE_F16");
         let storage_16bit = f11.storage_buffer16_bit_access == vk::TRUE && shader_float16;
         let atomic_float_add = has_atomic_ext && fatomic.shader_buffer_float32_atomic_add == vk::TRUE;
+        let int64_atomics = f12.shader_buffer_int64_atomics == vk::TRUE;
 
         let mut sub = vk::PhysicalDeviceSubgroupProperties::default();
         let mut p11 = vk::PhysicalDeviceVulkan11Properties::default();
@@ -202,6 +205,7 @@ impl Context {
             shader_float16,
             storage_16bit,
             atomic_float_add,
+            int64_atomics,
             cooperative_matrix: has_ext(ash::khr::cooperative_matrix::NAME),
             unified_memory,
             timestamp_period_ns: limits.timestamp_period,
@@ -220,6 +224,7 @@ impl Context {
         let mut e12 = vk::PhysicalDeviceVulkan12Features::default()
             .buffer_device_address(true)
             .shader_float16(shader_float16)
+            .shader_buffer_int64_atomics(int64_atomics)
             .scalar_block_layout(f12.scalar_block_layout == vk::TRUE);
         if f12.scalar_block_layout == vk::FALSE {
             return Err(GpuError::MissingFeature { device: info.name.clone(), feature: "scalarBlockLayout" });
@@ -288,6 +293,12 @@ impl Context {
     /// Tuning overrides resolved at creation (options, then environment).
     pub fn tuning(&self) -> &Tuning {
         &self.shared.tuning
+    }
+
+    /// Whether scatters that support it sum in 64-bit fixed point (integer atomics: the result
+    /// does not depend on the order of the additions) rather than with float atomics.
+    pub fn deterministic_scatter(&self) -> bool {
+        self.shared.caps.int64_atomics && !self.shared.tuning.cas_atomics
     }
 
     /// Whether kernels with float atomics take the native variant (`atomicAdd(float)`) rather

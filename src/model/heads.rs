@@ -160,9 +160,11 @@ impl PackedHead {
     ///
     /// Per chunk of points: the `save` pass stores features, activations and
     /// D3 = gy·transform', the `bwd` pass back-propagates to D2, D1, D0, scatters d(features)
-    /// into d(planes) (float atomics: the order of additions, and so the last bits, vary from run
-    /// to run) and writes d(points); the weight gradients are then GEMMs (dWₗ = Dₗᵀ·Aₗ₋₁,
-    /// fixed order) and the bias gradients column sums.
+    /// into d(planes) and writes d(points); the weight gradients are then GEMMs
+    /// (dWₗ = Dₗᵀ·Aₗ₋₁, fixed order) and the bias gradients column sums. The scatter sums in
+    /// 64-bit fixed point (`Context::deterministic_scatter`: bit-identical from run to run, each
+    /// contribution rounded to 2^-32) or, on devices without 64-bit atomics or with
+    /// `cas_atomics`, with float compare-and-swap (order-dependent last bits).
     fn grads(
         &self,
         planes: &Tensor,
@@ -177,7 +179,21 @@ impl PackedHead {
         gy.expect_dtype(OP, DType::F32)?;
         gy.expect_shape(OP, &[m, k])?;
         let ctx = planes.ctx();
-        let dplanes = if needs.planes { Some(Tensor::zeros(ctx, planes.shape().clone(), DType::F32)?) } else { None };
+        // d planes: summed in 64-bit fixed point where the device can (deterministic), else with
+        // float compare-and-swap straight into the f32 gradient.
+        let fixed = ctx.deterministic_scatter();
+        let acc = match needs.planes && fixed {
+            true => {
+                let b = ctx.alloc(8 * planes.numel() as u64, "triplane_mlp d planes (fixed point)")?;
+                ctx.fill(&b, 0)?;
+                Some(b)
+            }
+            false => None,
+        };
+        let mut dplanes = match needs.planes && !fixed {
+            true => Some(Tensor::zeros(ctx, planes.shape().clone(), DType::F32)?),
+            false => None,
+        };
         let dpoints = match (needs.points, points) {
             (true, Some(p)) => Some(Tensor::empty(ctx, p.shape().clone(), DType::F32)?),
             _ => None,
@@ -185,7 +201,7 @@ impl PackedHead {
         let mut dparams: Option<Tensor> = None;
         let per_point = 4 * (f + 6 * h + k);
         let chunk = (ctx.tuning().scratch_bytes / per_point).clamp(1, m.max(1));
-        let bwd = if ctx.native_float_atomics() { Shader::TriplaneMlpBwd } else { Shader::TriplaneMlpBwdCas };
+        let bwd = if fixed { Shader::TriplaneMlpBwd } else { Shader::TriplaneMlpBwdCas };
         let mut first = 0;
         while first < m {
             let mc = chunk.min(m - first);
@@ -204,7 +220,7 @@ impl PackedHead {
             let push = Push {
                 acts: a.read(&acts),
                 grads: a.write(&grads),
-                dplanes: a.write_opt(dplanes.as_ref()),
+                dplanes: if fixed { a.write_opt(acc.as_ref()) } else { a.write_opt(dplanes.as_ref()) },
                 dpoints: a.write_opt(dpoints.as_ref()),
                 ..self.inputs(&mut a, planes, points, self.push(mc, first, r, grid))
             };
@@ -232,6 +248,14 @@ impl PackedHead {
                 });
             }
             first += mc;
+        }
+        if let Some(acc) = &acc {
+            let out = Tensor::empty(ctx, planes.shape().clone(), DType::F32)?;
+            let n = planes.numel();
+            let mut a = Args::new();
+            let push = Push { dplanes: a.read(acc), dst: a.write(&out), m: n as u32, ..Default::default() };
+            ctx.launch(Shader::TriplaneMlpFixed, &push, a.spec(&self.spec()), grid_1d(n as u64, WG))?;
+            dplanes = Some(out);
         }
         Ok((dplanes, dparams, dpoints))
     }
