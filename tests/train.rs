@@ -253,3 +253,87 @@ fn training_lowers_the_loss_and_resumes_from_its_checkpoint() {
     ctx.sync().unwrap();
     assert!(ctx.validation_messages().is_empty(), "{:?}", ctx.validation_messages());
 }
+
+fn cube_obj(h: f32) -> String {
+    let mut s = String::new();
+    for i in 0..8 {
+        let p = [(i & 1) as f32, ((i >> 1) & 1) as f32, ((i >> 2) & 1) as f32].map(|v| (2.0 * v - 1.0) * h);
+        s += &format!("v {} {} {}\n", p[0], p[1], p[2]);
+    }
+    for f in [[1, 3, 4, 2], [5, 6, 8, 7], [1, 2, 6, 5], [3, 7, 8, 4], [1, 5, 7, 3], [2, 4, 8, 6]] {
+        s += &format!("f {} {} {}\nf {} {} {}\n", f[0], f[1], f[2], f[0], f[2], f[3]);
+    }
+    s
+}
+
+fn log_of(run: &std::path::Path) -> Vec<String> {
+    std::fs::read_to_string(run.join("log.jsonl")).unwrap().lines().map(|l| l.to_string()).collect()
+}
+
+/// `dimer dataset` builds objects from a folder (a corrupt mesh is reported and skipped, a rerun
+/// keeps finished objects), and `dimer train` killed with SIGKILL mid-run and resumed writes
+/// exactly the log of an uninterrupted run.
+#[test]
+fn cli_dataset_and_train_survive_kill_and_resume() {
+    let tmp = tmp_dir("train-cli");
+    let meshes = tmp.join("meshes");
+    std::fs::create_dir_all(&meshes).unwrap();
+    std::fs::write(meshes.join("cube.obj"), cube_obj(0.6)).unwrap();
+    std::fs::write(meshes.join("slab.obj"), cube_obj(0.3)).unwrap();
+    std::fs::write(meshes.join("broken.obj"), "v 0 0 0\nf 1 2 3\n").unwrap();
+    let data = tmp.join("data");
+    let ds = |extra: &[&str]| {
+        let out = common::dimer()
+            .args(["dataset", meshes.to_str().unwrap(), "--out", data.to_str().unwrap(), "--views", "4"])
+            .args(["--res", "64", "--grid", "12"])
+            .args(extra)
+            .output()
+            .unwrap();
+        (
+            out.status.success(),
+            String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr),
+        )
+    };
+    let (ok, text) = ds(&[]);
+    assert!(ok, "{text}");
+    assert!(text.contains("2 built") && text.contains("1 failed") && text.contains("broken.obj"), "{text}");
+    let (ok, text) = ds(&[]);
+    assert!(ok && text.contains("0 built, 2 already complete"), "{text}");
+    let train = |run: &std::path::Path, steps: u32, resume: bool| {
+        let mut c = common::dimer();
+        c.args(["train", "--data", data.to_str().unwrap(), "--out", run.to_str().unwrap()])
+            .args(["--steps", &steps.to_string(), "--checkpoint-every", "2", "--eik-points", "500", "--lr", "1e-3"])
+            .args(["--warmup", "2", "--views", "3"]);
+        if resume {
+            c.arg("--resume");
+        }
+        c
+    };
+    let straight = tmp.join("straight");
+    let out = train(&straight, 8, false).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let want = log_of(&straight);
+    assert_eq!(want.len(), 8);
+    assert!(straight.join("loss.png").is_file() && straight.join("model.safetensors").is_file());
+    // Killed once at least one checkpoint exists and some steps past it are logged.
+    let killed = tmp.join("killed");
+    let mut child = train(&killed, 8, false).stdout(std::process::Stdio::null()).spawn().unwrap();
+    let t0 = std::time::Instant::now();
+    loop {
+        let n = std::fs::read_to_string(killed.join("log.jsonl")).map(|t| t.lines().count()).unwrap_or(0);
+        if (n >= 3 && killed.join("latest").is_file()) || t0.elapsed().as_secs() > 120 {
+            break;
+        }
+        if child.try_wait().unwrap().is_some() {
+            break; // finished before the kill: the resume below must still agree
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let _ = child.kill(); // SIGKILL
+    let _ = child.wait();
+    let out = train(&killed, 8, true).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let got = log_of(&killed);
+    // Bit-exact where the device sums gradients in fixed point (lavapipe does).
+    assert_eq!(got, want, "resumed log differs from the uninterrupted run");
+}

@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod dataset;
 mod eval;
 mod extract;
 mod info;
@@ -9,6 +10,7 @@ mod init_weights;
 mod reconstruct;
 mod render;
 mod sdf;
+mod train;
 
 #[derive(Parser)]
 #[command(name = "dimer", version, about = "Vulkan-native DiMeR: feed-forward mesh reconstruction")]
@@ -39,6 +41,10 @@ enum Cmd {
     Extract(extract::Args),
     /// Seeded PyTorch-default random weights (safetensors, config in the metadata).
     InitWeights(init_weights::Args),
+    /// Training objects (views and GT SDF grids) from folders of meshes; resumable.
+    Dataset(dataset::Args),
+    /// Train the geometry branch on a `dimer dataset` folder; checkpoints, resume, loss curve.
+    Train(train::Args),
     /// Mesh from normal maps (+ vertex colours from RGB views) with DiMeR: what `dimer render` writes in, a mesh out.
     Reconstruct(reconstruct::Args),
 }
@@ -56,6 +62,8 @@ pub fn run() -> i32 {
         Cmd::Extract(a) => extract::run(opts, a),
         Cmd::InitWeights(a) => init_weights::run(a),
         Cmd::Reconstruct(a) => reconstruct::run(opts, a),
+        Cmd::Dataset(a) => dataset::run(opts, a),
+        Cmd::Train(a) => train::run(opts, a),
     };
     match r {
         Ok(()) => 0,

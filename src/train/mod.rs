@@ -5,9 +5,12 @@
 //! points, paper §3.2). The rendered losses, the texture branch, the dataset builder and the CLI
 //! follow (issue 11).
 
+pub mod data;
 pub mod geometry;
 pub mod losses;
 pub mod optim;
+pub mod plot;
+pub mod run;
 
 use crate::autodiff::{Grads, Tape};
 use crate::model::Weights;

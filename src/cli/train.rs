@@ -1,0 +1,99 @@
+//! `dimer train --data DATA --out RUN [--config tiny] [--steps N] [--resume]`: trains the
+//! geometry branch (L_sdf + L_eik so far) on a `dimer dataset` folder.
+
+use crate::gpu::{Context, ContextOptions};
+use crate::model::{load_weights, Config};
+use crate::ops::adamw::Hyper;
+use crate::train::data::Dataset;
+use crate::train::geometry::GeometryOpts;
+use crate::train::optim::Schedule;
+use crate::train::run::{train, RunConfig};
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Dataset folder (`dimer dataset`).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Run folder: train.json, log.jsonl, loss.png, checkpoints, model.safetensors.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Model config: tiny, small, official or a JSON file.
+    #[arg(long, default_value = "tiny")]
+    pub config: String,
+    /// Initial weights: `random:CONFIG[:SEED]` or a safetensors file (default: random, seeded).
+    #[arg(long)]
+    pub init: Option<String>,
+    /// Total steps (with --resume: the new total).
+    #[arg(long, default_value_t = 1000)]
+    pub steps: u32,
+    /// Input views per step.
+    #[arg(long, default_value_t = 4)]
+    pub views: usize,
+    /// Peak learning rate (warm-up, then cosine decay to 10%).
+    #[arg(long, default_value_t = 4e-4)]
+    pub lr: f32,
+    #[arg(long, default_value_t = 50)]
+    pub warmup: u32,
+    /// Eikonal points per step (the paper: 200000).
+    #[arg(long, default_value_t = 20000)]
+    pub eik_points: usize,
+    /// Weight of L_eik (L_sdf has weight 1).
+    #[arg(long, default_value_t = 0.1)]
+    pub w_eik: f32,
+    #[arg(long, default_value_t = 100)]
+    pub checkpoint_every: u32,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Continue from the run folder's latest checkpoint (its train.json wins, but --steps).
+    #[arg(long)]
+    pub resume: bool,
+}
+
+pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
+    let config = Config::resolve(&a.config)?;
+    let ctx = Context::with_options(opts)?;
+    let data = Dataset::load(&a.data, "train", config.input_res)?;
+    let init = match &a.init {
+        Some(spec) => load_weights(&ctx, spec, Some(&a.config))?,
+        None => crate::model::Weights::random(&ctx, config.clone(), a.seed)?,
+    };
+    let cfg = RunConfig {
+        config: a.config.clone(),
+        views: a.views,
+        steps: a.steps,
+        checkpoint_every: a.checkpoint_every,
+        seed: a.seed,
+        hyper: Hyper { lr: a.lr, beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.01 },
+        schedule: Schedule { lr: a.lr, warmup: a.warmup, total: a.steps, min_ratio: 0.1 },
+        geometry: GeometryOpts { eik_points: a.eik_points, w_eik: a.w_eik, ..Default::default() },
+    };
+    let bar = indicatif::ProgressBar::new(a.steps as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} steps ({per_sec}, eta {eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let t0 = std::time::Instant::now();
+    let log = train(&ctx, &data, init, &a.out, &cfg, a.resume, &mut |l| {
+        bar.set_position(l.step as u64);
+        bar.set_message(format!("loss {:.4e} (sdf {:.3e}, eik {:.3e})", l.loss, l.l_sdf, l.l_eik));
+    })?;
+    bar.finish_and_clear();
+    let msgs = ctx.validation_messages();
+    if !msgs.is_empty() {
+        anyhow::bail!("{} Vulkan validation message(s):\n{}", msgs.len(), msgs.join("\n"));
+    }
+    if let (Some(f), Some(l)) = (log.first(), log.last()) {
+        println!(
+            "{} objects, steps {}..{}: loss {:.4e} -> {:.4e} in {:.1} s; wrote {}",
+            data.objects.len(),
+            f.step,
+            l.step,
+            f.loss,
+            l.loss,
+            t0.elapsed().as_secs_f64(),
+            a.out.join("model.safetensors").display()
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,135 @@
+//! A geometry training run over a dataset folder (`dimer train`): the run folder holds
+//! `train.json` (the run's settings, written first), `log.jsonl` (one `StepLog` per line),
+//! `loss.png` (the curves, redrawn at each checkpoint), `model.safetensors` (the weights at the
+//! end, for `dimer reconstruct --weights`) and the checkpoints of
+//! [`Trainer::save`](super::geometry::Trainer::save). Which object and which views a step uses
+//! is a function of (seed, step) alone, and the trainer's own RNG travels in the checkpoint, so
+//! a resumed run repeats an uninterrupted one exactly.
+
+use super::data::{Dataset, Object};
+use super::geometry::{GeometryOpts, GeometrySample, StepLog, Trainer};
+use super::optim::Schedule;
+use crate::model::{vit, Weights};
+use crate::ops::adamw::Hyper;
+use crate::seeded::SplitMix64;
+use crate::tensor::Tensor;
+use crate::{Context, Error, Result};
+use std::io::Write;
+use std::path::Path;
+
+/// The settings of a run (`train.json`).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RunConfig {
+    /// Model config name or file (as `--config` takes it).
+    pub config: String,
+    /// Input views per step (drawn from the object's views).
+    pub views: usize,
+    pub steps: u32,
+    pub checkpoint_every: u32,
+    pub seed: u64,
+    pub hyper: Hyper,
+    pub schedule: Schedule,
+    pub geometry: GeometryOpts,
+}
+
+/// The object index and view indices of `step`, from (seed, step) only.
+pub fn pick(seed: u64, step: u32, objects: usize, views_of: &dyn Fn(usize) -> usize, k: usize) -> (usize, Vec<usize>) {
+    let mut rng = SplitMix64::new(seed ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    let o = (rng.next_u64() % objects as u64) as usize;
+    let n = views_of(o);
+    let mut idx: Vec<usize> = (0..n).collect();
+    for i in 0..k.min(n) {
+        let j = i + (rng.next_u64() % (n - i) as u64) as usize;
+        idx.swap(i, j);
+    }
+    idx.truncate(k.min(n));
+    (o, idx)
+}
+
+fn sample(ctx: &Context, w: &Weights, obj: &Object, sdf: &Tensor, views: &[usize]) -> Result<GeometrySample> {
+    let res = w.config.input_res;
+    let data: Vec<Vec<f32>> = views.iter().map(|&i| obj.normals[i].data.clone()).collect();
+    let embs: Vec<[f32; 16]> = views.iter().map(|&i| obj.embeddings[i]).collect();
+    let (normals, cameras) = vit::upload_inputs(ctx, &data, res, &embs)?;
+    Ok(GeometrySample {
+        normals,
+        cameras,
+        sdf: sdf.clone(),
+        grid_n: obj.info.grid as usize,
+        grid_scale: obj.info.grid_scale,
+    })
+}
+
+fn read_log(path: &Path, upto: u32) -> Vec<StepLog> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Vec::new() };
+    text.lines().filter_map(|l| serde_json::from_str::<StepLog>(l).ok()).filter(|s| s.step <= upto).collect()
+}
+
+fn draw(run: &Path, log: &[StepLog]) -> Result<()> {
+    let series = vec![
+        log.iter().map(|s| (s.step, s.loss)).collect(),
+        log.iter().map(|s| (s.step, s.l_sdf)).collect(),
+        log.iter().map(|s| (s.step, s.l_eik)).collect(),
+    ];
+    super::plot::loss_curve(&run.join("loss.png"), &series)
+}
+
+/// Trains from `init` (or, with `resume`, from the run folder's latest checkpoint, with its
+/// `train.json`; `cfg.steps` may extend the run) and returns the whole log. `progress(log)` after
+/// each step.
+pub fn train(
+    ctx: &Context,
+    data: &Dataset,
+    init: Weights,
+    run: &Path,
+    cfg: &RunConfig,
+    resume: bool,
+    progress: &mut dyn FnMut(&StepLog),
+) -> Result<Vec<StepLog>> {
+    std::fs::create_dir_all(run).map_err(|e| Error::io(run, e))?;
+    let cfg_path = run.join("train.json");
+    let (mut trainer, cfg) = if resume && run.join("latest").is_file() {
+        let bytes = std::fs::read(&cfg_path).map_err(|e| Error::io(&cfg_path, e))?;
+        let saved: RunConfig = serde_json::from_slice(&bytes).map_err(|e| Error::format(&cfg_path, e.to_string()))?;
+        let t = Trainer::load(ctx, run)?;
+        (t, RunConfig { steps: cfg.steps, ..saved })
+    } else {
+        let t = Trainer::new(init, cfg.hyper, cfg.schedule, cfg.geometry, cfg.seed);
+        (t, cfg.clone())
+    };
+    let json = serde_json::to_vec_pretty(&cfg).map_err(|e| Error::invalid("train", e.to_string()))?;
+    crate::io::write_file(&cfg_path, &json)?;
+    // The log up to the checkpoint (a killed run may have logged steps past it).
+    let log_path = run.join("log.jsonl");
+    let mut log = read_log(&log_path, trainer.steps());
+    let mut text = String::new();
+    for s in &log {
+        text.push_str(&serde_json::to_string(s).map_err(|e| Error::invalid("train", e.to_string()))?);
+        text.push('\n');
+    }
+    crate::io::write_file(&log_path, text.as_bytes())?;
+    let mut file = std::fs::OpenOptions::new().append(true).open(&log_path).map_err(|e| Error::io(&log_path, e))?;
+    let sdfs: Vec<Tensor> =
+        data.objects.iter().map(|o| Tensor::from_f32(ctx, &o.sdf, [o.sdf.len()])).collect::<Result<_>>()?;
+    while trainer.steps() < cfg.steps {
+        let step = trainer.steps() + 1;
+        let (oi, views) = pick(cfg.seed, step, data.objects.len(), &|o| data.objects[o].normals.len(), cfg.views);
+        let s = sample(ctx, &trainer.weights, &data.objects[oi], &sdfs[oi], &views)?;
+        let l = trainer.step(&s)?;
+        let line = serde_json::to_string(&l).map_err(|e| Error::invalid("train", e.to_string()))?;
+        writeln!(file, "{line}").map_err(|e| Error::io(&log_path, e))?;
+        log.push(l);
+        progress(&l);
+        if cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0 || step == cfg.steps {
+            file.sync_data().map_err(|e| Error::io(&log_path, e))?;
+            trainer.save(run)?;
+            draw(run, &log)?;
+        }
+    }
+    crate::model::safetensors::save(
+        run.join("model.safetensors"),
+        &trainer.weights,
+        crate::model::safetensors::SaveDtype::F32,
+    )?;
+    Ok(log)
+}
