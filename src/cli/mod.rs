@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod baseline;
 mod dataset;
 mod eval;
 mod extract;
@@ -41,6 +42,8 @@ enum Cmd {
     Extract(extract::Args),
     /// Seeded PyTorch-default random weights (safetensors, config in the metadata).
     InitWeights(init_weights::Args),
+    /// Baseline meshes from a views folder's masks: the fitted sphere or the visual hull.
+    Baseline(baseline::Args),
     /// Training objects (views and GT SDF grids) from folders of meshes; resumable.
     Dataset(dataset::Args),
     /// Train the geometry branch on a `dimer dataset` folder; checkpoints, resume, loss curve.
@@ -63,6 +66,7 @@ pub fn run() -> i32 {
         Cmd::InitWeights(a) => init_weights::run(a),
         Cmd::Reconstruct(a) => reconstruct::run(opts, a),
         Cmd::Dataset(a) => dataset::run(opts, a),
+        Cmd::Baseline(a) => baseline::run(opts, a),
         Cmd::Train(a) => train::run(opts, a),
     };
     match r {

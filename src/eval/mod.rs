@@ -6,6 +6,7 @@
 //! Cross-checked against tools/eval_ref.py (numpy / scipy cKDTree / scikit-image) and
 //! tools/lpips_ref.py (numpy LPIPS) in tests/eval.rs.
 
+pub mod baselines;
 pub mod chamfer;
 pub mod fscore;
 pub mod image;
