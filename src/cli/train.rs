@@ -53,7 +53,9 @@ pub struct Args {
 pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     let config = Config::resolve(&a.config)?;
     let ctx = Context::with_options(opts)?;
+    let t_load = std::time::Instant::now();
     let data = Dataset::load(&a.data, "train", config.input_res)?;
+    eprintln!("dimer train: {} objects loaded in {:.1} s", data.objects.len(), t_load.elapsed().as_secs_f64());
     let init = match &a.init {
         Some(spec) => load_weights(&ctx, spec, Some(&a.config))?,
         None => crate::model::Weights::random(&ctx, config.clone(), a.seed)?,
