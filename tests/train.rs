@@ -336,4 +336,30 @@ fn cli_dataset_and_train_survive_kill_and_resume() {
     let got = log_of(&killed);
     // Bit-exact where the device sums gradients in fixed point (lavapipe does).
     assert_eq!(got, want, "resumed log differs from the uninterrupted run");
+    // SIGTERM: the run finishes its step, checkpoints it and exits with a message; resuming
+    // completes the same log.
+    let termed = tmp.join("termed");
+    let child = train(&termed, 8, false)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while std::fs::read_to_string(termed.join("log.jsonl")).map(|t| t.lines().count()).unwrap_or(0) < 1
+        && t0.elapsed().as_secs() < 120
+    {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let _ = std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status();
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    let logged = log_of(&termed).len();
+    if logged < 8 {
+        assert!(!out.status.success() && err.contains("interrupted after step"), "{err}");
+        let latest = std::fs::read_to_string(termed.join("latest")).unwrap();
+        assert_eq!(latest.trim(), format!("ckpt-{logged:08}"), "the checkpoint is the last logged step");
+    }
+    let out = train(&termed, 8, true).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(log_of(&termed), want, "log after SIGTERM and resume differs");
 }

@@ -7,8 +7,9 @@ use crate::ops::adamw::Hyper;
 use crate::train::data::Dataset;
 use crate::train::geometry::GeometryOpts;
 use crate::train::optim::Schedule;
-use crate::train::run::{train, RunConfig};
+use crate::train::run::{train, Ended, RunConfig};
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -75,8 +76,15 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
         indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} steps ({per_sec}, eta {eta})")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
+    // SIGINT / SIGTERM: finish the step, checkpoint, stop (a second signal exits at once).
+    static STOP: AtomicBool = AtomicBool::new(false);
+    let _ = ctrlc::set_handler(|| {
+        if STOP.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+    });
     let t0 = std::time::Instant::now();
-    let log = train(&ctx, &data, init, &a.out, &cfg, a.resume, &mut |l| {
+    let (log, ended) = train(&ctx, &data, init, &a.out, &cfg, a.resume, &STOP, &mut |l| {
         bar.set_position(l.step as u64);
         bar.set_message(format!("loss {:.4e} (sdf {:.3e}, eik {:.3e})", l.loss, l.l_sdf, l.l_eik));
     })?;
@@ -84,6 +92,10 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     let msgs = ctx.validation_messages();
     if !msgs.is_empty() {
         anyhow::bail!("{} Vulkan validation message(s):\n{}", msgs.len(), msgs.join("\n"));
+    }
+    if ended == Ended::Stopped {
+        let step = log.last().map_or(0, |l| l.step);
+        anyhow::bail!("interrupted after step {step}: checkpoint written to {}; `--resume` continues", a.out.display());
     }
     if let (Some(f), Some(l)) = (log.first(), log.last()) {
         println!(

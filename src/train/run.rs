@@ -16,6 +16,7 @@ use crate::tensor::Tensor;
 use crate::{Context, Error, Result};
 use std::io::Write;
 use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// The settings of a run (`train.json`).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -74,9 +75,19 @@ fn draw(run: &Path, log: &[StepLog]) -> Result<()> {
     super::plot::loss_curve(&run.join("loss.png"), &series)
 }
 
+/// How a run ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Ended {
+    /// All `steps` done; `model.safetensors` written.
+    Done,
+    /// `stop` was raised (SIGINT / SIGTERM): a checkpoint of the last finished step was written.
+    Stopped,
+}
+
 /// Trains from `init` (or, with `resume`, from the run folder's latest checkpoint, with its
 /// `train.json`; `cfg.steps` may extend the run) and returns the whole log. `progress(log)` after
-/// each step.
+/// each step. When `stop` becomes true the run checkpoints after the current step and returns.
+#[allow(clippy::too_many_arguments)]
 pub fn train(
     ctx: &Context,
     data: &Dataset,
@@ -84,8 +95,9 @@ pub fn train(
     run: &Path,
     cfg: &RunConfig,
     resume: bool,
+    stop: &AtomicBool,
     progress: &mut dyn FnMut(&StepLog),
-) -> Result<Vec<StepLog>> {
+) -> Result<(Vec<StepLog>, Ended)> {
     std::fs::create_dir_all(run).map_err(|e| Error::io(run, e))?;
     let cfg_path = run.join("train.json");
     let (mut trainer, cfg) = if resume && run.join("latest").is_file() {
@@ -120,10 +132,14 @@ pub fn train(
         writeln!(file, "{line}").map_err(|e| Error::io(&log_path, e))?;
         log.push(l);
         progress(&l);
-        if cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0 || step == cfg.steps {
+        let stopping = stop.load(Ordering::SeqCst);
+        if cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0 || step == cfg.steps || stopping {
             file.sync_data().map_err(|e| Error::io(&log_path, e))?;
             trainer.save(run)?;
             draw(run, &log)?;
+        }
+        if stopping && step < cfg.steps {
+            return Ok((log, Ended::Stopped));
         }
     }
     crate::model::safetensors::save(
@@ -131,5 +147,5 @@ pub fn train(
         &trainer.weights,
         crate::model::safetensors::SaveDtype::F32,
     )?;
-    Ok(log)
+    Ok((log, Ended::Done))
 }
