@@ -363,3 +363,26 @@ fn cli_dataset_and_train_survive_kill_and_resume() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert_eq!(log_of(&termed), want, "log after SIGTERM and resume differs");
 }
+
+/// Gradient accumulation: a batch of two copies of a sample (no eikonal term, whose points each
+/// sample draws afresh) takes exactly the step that sample takes alone.
+#[test]
+fn a_batch_of_copies_takes_the_single_sample_step() {
+    let ctx = own_ctx();
+    let s = sample(&ctx, &Config::tiny(), 8, 4);
+    let mut one = trainer(&ctx, 5);
+    let mut two = trainer(&ctx, 5);
+    one.opts.w_eik = 0.0;
+    two.opts.w_eik = 0.0;
+    for _ in 0..2 {
+        let a = one.step(&s).unwrap();
+        let b = two.step_batch(&[sample(&ctx, &Config::tiny(), 8, 4), sample(&ctx, &Config::tiny(), 8, 4)]).unwrap();
+        assert_eq!(a.loss.to_bits(), b.loss.to_bits(), "{a:?} vs {b:?}");
+        assert_eq!(a.grad_norm.to_bits(), b.grad_norm.to_bits(), "{a:?} vs {b:?}");
+    }
+    for (n, t) in one.weights.iter() {
+        let (x, y) = (t.to_vec_f32().unwrap(), two.weights.get(n).unwrap().to_vec_f32().unwrap());
+        assert!(x.iter().zip(&y).all(|(a, b)| a.to_bits() == b.to_bits()), "{n} differs");
+    }
+    assert!(two.step_batch(&[]).is_err());
+}

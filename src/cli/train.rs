@@ -28,9 +28,12 @@ pub struct Args {
     /// Total steps (with --resume: the new total).
     #[arg(long, default_value_t = 1000)]
     pub steps: u32,
-    /// Input views per step.
+    /// Input views per sample.
     #[arg(long, default_value_t = 4)]
     pub views: usize,
+    /// Objects per step (gradient accumulation).
+    #[arg(long, default_value_t = 1)]
+    pub batch: usize,
     /// Peak learning rate (warm-up, then cosine decay to 10%).
     #[arg(long, default_value_t = 4e-4)]
     pub lr: f32,
@@ -64,6 +67,7 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     let cfg = RunConfig {
         config: a.config.clone(),
         views: a.views,
+        batch: a.batch,
         steps: a.steps,
         checkpoint_every: a.checkpoint_every,
         seed: a.seed,
@@ -84,7 +88,9 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
         }
     });
     let t0 = std::time::Instant::now();
-    let (log, ended) = train(&ctx, &data, init, &a.out, &cfg, a.resume, &STOP, &mut |l| {
+    // Held-out objects, when the dataset has any: validation losses at each checkpoint.
+    let val = Dataset::load(&a.data, "val", config.input_res).ok();
+    let (log, ended) = train(&ctx, &data, init, &a.out, &cfg, a.resume, val.as_ref(), &STOP, &mut |l| {
         bar.set_position(l.step as u64);
         bar.set_message(format!("loss {:.4e} (sdf {:.3e}, eik {:.3e})", l.loss, l.l_sdf, l.l_eik));
     })?;

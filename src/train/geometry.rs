@@ -132,22 +132,65 @@ impl Trainer {
 
     /// One optimisation step on `s`.
     pub fn step(&mut self, s: &GeometrySample) -> Result<StepLog> {
-        let points = self.eikonal_points();
-        let tape = Tape::new();
-        let watched = watch(&tape, &self.weights)?;
-        let (loss, l_sdf, l_eik) = geometry_loss(&watched, s, &points, &self.opts)?;
-        let value = loss.item()?;
-        if !value.is_finite() {
-            return Err(Error::invalid("train", format!("step {}: loss is {value}", self.steps() + 1)));
+        self.step_batch(std::slice::from_ref(s))
+    }
+
+    /// One optimisation step on the mean loss of `batch` (gradient accumulation: one forward
+    /// and backward per sample, gradients summed in sample order, then scaled by 1/B). Each
+    /// sample draws its own eikonal points.
+    pub fn step_batch(&mut self, batch: &[GeometrySample]) -> Result<StepLog> {
+        if batch.is_empty() {
+            return Err(Error::invalid("train", "empty batch"));
         }
-        let grads = tape.backward(&loss)?;
-        let mut g = named_grads(&grads, &watched);
+        let inv = 1.0 / batch.len() as f32;
+        let (mut value, mut l_sdf, mut l_eik) = (0.0f32, 0.0f32, 0.0f32);
+        let mut acc: Vec<(String, Tensor)> = Vec::new();
+        for s in batch {
+            let points = self.eikonal_points();
+            let tape = Tape::new();
+            let watched = watch(&tape, &self.weights)?;
+            let (loss, ls, le) = geometry_loss(&watched, s, &points, &self.opts)?;
+            let v = loss.item()?;
+            if !v.is_finite() {
+                return Err(Error::invalid("train", format!("step {}: loss is {v}", self.steps() + 1)));
+            }
+            let g = named_grads(&tape.backward(&loss)?, &watched);
+            acc = if acc.is_empty() {
+                g
+            } else {
+                acc.into_iter()
+                    .zip(g)
+                    .map(|((n, a), (m, b))| {
+                        debug_assert_eq!(n, m);
+                        Ok((n, crate::ops::axpy::add(&a, &b)?))
+                    })
+                    .collect::<Result<_>>()?
+            };
+            value += v * inv;
+            l_sdf += ls * inv;
+            l_eik += le * inv;
+        }
+        let mut g: Vec<(String, Tensor)> = if batch.len() == 1 {
+            acc
+        } else {
+            acc.into_iter().map(|(n, t)| Ok((n, crate::ops::axpy::scale(&t, inv)?))).collect::<Result<_>>()?
+        };
         let grad_norm = clip_grad_norm(&mut g, self.opts.clip)?;
         let lr = self.schedule.at(self.steps() + 1);
         let params: Vec<(&str, &Tensor, &Tensor)> =
             g.iter().map(|(n, gt)| Ok((n.as_str(), self.weights.get(n)?, gt))).collect::<Result<_>>()?;
         self.opt.step(&params, lr)?;
         Ok(StepLog { step: self.steps(), loss: value, l_sdf, l_eik, grad_norm, lr })
+    }
+
+    /// The losses of the current weights on `s` without a step (validation); draws eikonal points
+    /// from a stream of its own, so validating does not change the training trajectory.
+    pub fn evaluate(&self, s: &GeometrySample, seed: u64) -> Result<(f32, f32, f32)> {
+        let mut rng = SplitMix64::new(seed);
+        let n = if self.opts.w_eik != 0.0 { self.opts.eik_points } else { 0 };
+        let points: Vec<[f32; 3]> = (0..n).map(|_| [0; 3].map(|_| (2.0 * rng.uniform() - 1.0) as f32)).collect();
+        let (loss, ls, le) = geometry_loss(&self.weights, s, &points, &self.opts)?;
+        Ok((loss.item()?, ls, le))
     }
 
     /// Writes `dir/ckpt-STEP/` (weights f32, optimizer state, state.json) and then points

@@ -23,8 +23,11 @@ use std::sync::atomic::{AtomicBool, Ordering};
 pub struct RunConfig {
     /// Model config name or file (as `--config` takes it).
     pub config: String,
-    /// Input views per step (drawn from the object's views).
+    /// Input views per sample (drawn from the object's views).
     pub views: usize,
+    /// Objects per step (gradient accumulation).
+    #[serde(default = "one")]
+    pub batch: usize,
     pub steps: u32,
     pub checkpoint_every: u32,
     pub seed: u64,
@@ -33,7 +36,11 @@ pub struct RunConfig {
     pub geometry: GeometryOpts,
 }
 
-/// The object index and view indices of `step`, from (seed, step) only.
+fn one() -> usize {
+    1
+}
+
+/// The object index and view indices of draw `step`, from (seed, step) only.
 pub fn pick(seed: u64, step: u32, objects: usize, views_of: &dyn Fn(usize) -> usize, k: usize) -> (usize, Vec<usize>) {
     let mut rng = SplitMix64::new(seed ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
     let o = (rng.next_u64() % objects as u64) as usize;
@@ -66,11 +73,38 @@ fn read_log(path: &Path, upto: u32) -> Vec<StepLog> {
     text.lines().filter_map(|l| serde_json::from_str::<StepLog>(l).ok()).filter(|s| s.step <= upto).collect()
 }
 
-fn draw(run: &Path, log: &[StepLog]) -> Result<()> {
+/// One validation point: the mean losses over the validation objects after `step`.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ValLog {
+    pub step: u32,
+    pub objects: usize,
+    pub loss: f32,
+    pub l_sdf: f32,
+    pub l_eik: f32,
+}
+
+/// Mean losses of the trainer's weights over (up to `max`) objects of `val`, each with its first
+/// `k` views and fixed eikonal points.
+fn validate(ctx: &Context, t: &Trainer, val: &Dataset, k: usize, max: usize) -> Result<ValLog> {
+    let n = val.objects.len().min(max);
+    let (mut loss, mut l_sdf, mut l_eik) = (0.0, 0.0, 0.0);
+    for (i, o) in val.objects.iter().take(n).enumerate() {
+        let views: Vec<usize> = (0..k.min(o.normals.len())).collect();
+        let sdf = Tensor::from_f32(ctx, &o.sdf, [o.sdf.len()])?;
+        let (l, ls, le) = t.evaluate(&sample(ctx, &t.weights, o, &sdf, &views)?, 1000 + i as u64)?;
+        loss += l / n as f32;
+        l_sdf += ls / n as f32;
+        l_eik += le / n as f32;
+    }
+    Ok(ValLog { step: t.steps(), objects: n, loss, l_sdf, l_eik })
+}
+
+fn draw(run: &Path, log: &[StepLog], val: &[ValLog]) -> Result<()> {
     let series = vec![
         log.iter().map(|s| (s.step, s.loss)).collect(),
         log.iter().map(|s| (s.step, s.l_sdf)).collect(),
         log.iter().map(|s| (s.step, s.l_eik)).collect(),
+        val.iter().map(|s| (s.step, s.l_sdf)).collect(),
     ];
     super::plot::loss_curve(&run.join("loss.png"), &series)
 }
@@ -95,6 +129,7 @@ pub fn train(
     run: &Path,
     cfg: &RunConfig,
     resume: bool,
+    val: Option<&Dataset>,
     stop: &AtomicBool,
     progress: &mut dyn FnMut(&StepLog),
 ) -> Result<(Vec<StepLog>, Ended)> {
@@ -121,13 +156,27 @@ pub fn train(
     }
     crate::io::write_file(&log_path, text.as_bytes())?;
     let mut file = std::fs::OpenOptions::new().append(true).open(&log_path).map_err(|e| Error::io(&log_path, e))?;
+    let val_path = run.join("val.jsonl");
+    let mut vals: Vec<ValLog> = std::fs::read_to_string(&val_path)
+        .map(|t| {
+            t.lines()
+                .filter_map(|l| serde_json::from_str::<ValLog>(l).ok())
+                .filter(|v| v.step <= trainer.steps())
+                .collect()
+        })
+        .unwrap_or_default();
     let sdfs: Vec<Tensor> =
         data.objects.iter().map(|o| Tensor::from_f32(ctx, &o.sdf, [o.sdf.len()])).collect::<Result<_>>()?;
     while trainer.steps() < cfg.steps {
         let step = trainer.steps() + 1;
-        let (oi, views) = pick(cfg.seed, step, data.objects.len(), &|o| data.objects[o].normals.len(), cfg.views);
-        let s = sample(ctx, &trainer.weights, &data.objects[oi], &sdfs[oi], &views)?;
-        let l = trainer.step(&s)?;
+        let b = cfg.batch.max(1);
+        let mut batch = Vec::with_capacity(b);
+        for j in 0..b {
+            let draw = (step - 1) * b as u32 + j as u32 + 1;
+            let (oi, views) = pick(cfg.seed, draw, data.objects.len(), &|o| data.objects[o].normals.len(), cfg.views);
+            batch.push(sample(ctx, &trainer.weights, &data.objects[oi], &sdfs[oi], &views)?);
+        }
+        let l = trainer.step_batch(&batch)?;
         let line = serde_json::to_string(&l).map_err(|e| Error::invalid("train", e.to_string()))?;
         writeln!(file, "{line}").map_err(|e| Error::io(&log_path, e))?;
         log.push(l);
@@ -136,7 +185,16 @@ pub fn train(
         if cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0 || step == cfg.steps || stopping {
             file.sync_data().map_err(|e| Error::io(&log_path, e))?;
             trainer.save(run)?;
-            draw(run, &log)?;
+            if let Some(v) = val {
+                vals.push(validate(ctx, &trainer, v, cfg.views, 16)?);
+                let mut text = String::new();
+                for x in &vals {
+                    text.push_str(&serde_json::to_string(x).map_err(|e| Error::invalid("train", e.to_string()))?);
+                    text.push('\n');
+                }
+                crate::io::write_file(&val_path, text.as_bytes())?;
+            }
+            draw(run, &log, &vals)?;
         }
         if stopping && step < cfg.steps {
             return Ok((log, Ended::Stopped));
