@@ -1,4 +1,5 @@
-//! `dimer dataset MESH_DIR... --out DATA`: training objects (views + GT SDF) from mesh folders.
+//! `dimer dataset MESH_DIR... --out DATA [--procedural N]`: training objects (views + GT SDF)
+//! from mesh folders and from procedural shapes.
 
 use crate::gpu::{Context, ContextOptions};
 use crate::train::data::{build, mesh_files, BuildOptions, Outcome};
@@ -7,8 +8,14 @@ use std::path::PathBuf;
 #[derive(clap::Args)]
 pub struct Args {
     /// Folders of mesh files (OBJ, GLB/glTF, PLY), or single mesh files.
-    #[arg(required = true)]
     pub inputs: Vec<PathBuf>,
+    /// Also this many procedural shapes (seeded compositions of primitives with holes),
+    /// generated into OUT/_procedural first.
+    #[arg(long, default_value_t = 0)]
+    pub procedural: usize,
+    /// First seed of the procedural shapes (shape i uses seed + i).
+    #[arg(long, default_value_t = 0)]
+    pub procedural_seed: u64,
     /// Output folder (one sub-folder per object; rerunning resumes).
     #[arg(long)]
     pub out: PathBuf,
@@ -35,10 +42,28 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
             meshes.push(p.clone());
         }
     }
-    if meshes.is_empty() {
-        anyhow::bail!("no mesh files in {:?}", a.inputs);
-    }
     let ctx = Context::with_options(opts)?;
+    if a.procedural > 0 {
+        let dir = a.out.join("_procedural");
+        std::fs::create_dir_all(&dir)?;
+        for i in 0..a.procedural as u64 {
+            let seed = a.procedural_seed + i;
+            let p = dir.join(format!("shape_{seed:06}.obj"));
+            if !p.is_file() {
+                match crate::train::procedural::Shape::random(seed).mesh(&ctx, 96) {
+                    Ok(m) => m.save(&p)?,
+                    Err(e) => {
+                        eprintln!("dimer dataset: procedural shape {seed} skipped: {e}");
+                        continue;
+                    }
+                }
+            }
+            meshes.push(p);
+        }
+    }
+    if meshes.is_empty() {
+        anyhow::bail!("no mesh files in {:?} and no --procedural shapes", a.inputs);
+    }
     let o = BuildOptions { views: a.views, res: a.res, grid: a.grid, grid_scale: a.grid_scale };
     let bar = indicatif::ProgressBar::new(meshes.len() as u64);
     bar.set_style(

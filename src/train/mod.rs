@@ -10,6 +10,7 @@ pub mod geometry;
 pub mod losses;
 pub mod optim;
 pub mod plot;
+pub mod procedural;
 pub mod run;
 
 use crate::autodiff::{Grads, Tape};
