@@ -34,6 +34,9 @@ pub struct Args {
     /// Objects per step (gradient accumulation).
     #[arg(long, default_value_t = 1)]
     pub batch: usize,
+    /// Camera-embedding noise U(−a, a) at training time (DiMeR: 0.02).
+    #[arg(long, default_value_t = 0.02)]
+    pub camera_noise: f32,
     /// Peak learning rate (warm-up, then cosine decay to 10%).
     #[arg(long, default_value_t = 4e-4)]
     pub lr: f32,
@@ -68,6 +71,7 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
         config: a.config.clone(),
         views: a.views,
         batch: a.batch,
+        camera_noise: a.camera_noise,
         steps: a.steps,
         checkpoint_every: a.checkpoint_every,
         seed: a.seed,

@@ -28,6 +28,9 @@ pub struct RunConfig {
     /// Objects per step (gradient accumulation).
     #[serde(default = "one")]
     pub batch: usize,
+    /// Camera-embedding noise amplitude at training time (uniform; the paper's "slight noise").
+    #[serde(default)]
+    pub camera_noise: f32,
     pub steps: u32,
     pub checkpoint_every: u32,
     pub seed: u64,
@@ -54,10 +57,27 @@ pub fn pick(seed: u64, step: u32, objects: usize, views_of: &dyn Fn(usize) -> us
     (o, idx)
 }
 
-fn sample(ctx: &Context, w: &Weights, obj: &Object, sdf: &Tensor, views: &[usize]) -> Result<GeometrySample> {
+/// The model inputs for `views` of `obj`; with `noise = Some((amplitude, seed))` every camera
+/// embedding entry gets U(−amplitude, amplitude) added (DiMeR's camera noise; 0.02 in training).
+fn sample(
+    ctx: &Context,
+    w: &Weights,
+    obj: &Object,
+    sdf: &Tensor,
+    views: &[usize],
+    noise: Option<(f32, u64)>,
+) -> Result<GeometrySample> {
     let res = w.config.input_res;
     let data: Vec<Vec<f32>> = views.iter().map(|&i| obj.normals[i].data.clone()).collect();
-    let embs: Vec<[f32; 16]> = views.iter().map(|&i| obj.embeddings[i]).collect();
+    let mut embs: Vec<[f32; 16]> = views.iter().map(|&i| obj.embeddings[i]).collect();
+    if let Some((a, seed)) = noise.filter(|n| n.0 > 0.0) {
+        let mut rng = SplitMix64::new(seed);
+        for e in &mut embs {
+            for v in e.iter_mut() {
+                *v += a * (2.0 * rng.uniform() as f32 - 1.0);
+            }
+        }
+    }
     let (normals, cameras) = vit::upload_inputs(ctx, &data, res, &embs)?;
     Ok(GeometrySample {
         normals,
@@ -91,7 +111,7 @@ fn validate(ctx: &Context, t: &Trainer, val: &Dataset, k: usize, max: usize) -> 
     for (i, o) in val.objects.iter().take(n).enumerate() {
         let views: Vec<usize> = (0..k.min(o.normals.len())).collect();
         let sdf = Tensor::from_f32(ctx, &o.sdf, [o.sdf.len()])?;
-        let (l, ls, le) = t.evaluate(&sample(ctx, &t.weights, o, &sdf, &views)?, 1000 + i as u64)?;
+        let (l, ls, le) = t.evaluate(&sample(ctx, &t.weights, o, &sdf, &views, None)?, 1000 + i as u64)?;
         loss += l / n as f32;
         l_sdf += ls / n as f32;
         l_eik += le / n as f32;
@@ -174,7 +194,8 @@ pub fn train(
         for j in 0..b {
             let draw = (step - 1) * b as u32 + j as u32 + 1;
             let (oi, views) = pick(cfg.seed, draw, data.objects.len(), &|o| data.objects[o].normals.len(), cfg.views);
-            batch.push(sample(ctx, &trainer.weights, &data.objects[oi], &sdfs[oi], &views)?);
+            let noise = Some((cfg.camera_noise, cfg.seed ^ 0xCA3E_0000 ^ draw as u64));
+            batch.push(sample(ctx, &trainer.weights, &data.objects[oi], &sdfs[oi], &views, noise)?);
         }
         let l = trainer.step_batch(&batch)?;
         let line = serde_json::to_string(&l).map_err(|e| Error::invalid("train", e.to_string()))?;
