@@ -2,7 +2,8 @@
 # Scores trained geometry weights against the baselines, computed the same way from the same views:
 # per object, `dimer reconstruct` (the model), `dimer baseline --kind sphere` and
 # `dimer baseline --kind hull` (the visual hull carved from the masks), each scored by `dimer eval`
-# (CD-L2 mean and F1@0.1 on 32K points, `rescale` alignment) against the original mesh.
+# (CD-L2 mean and F1@0.1 on 32K points, `rescale` alignment) against the original mesh. Model and
+# hull both on a 64³ grid.
 #
 #   tools/eval_geometry.sh WEIGHTS OUT val DATA_DIR [K]      held-out objects of a `dimer dataset` folder
 #   tools/eval_geometry.sh WEIGHTS OUT meshes MESH_DIR [K]   one folder per mesh (../shared/data/meshes):
@@ -63,7 +64,7 @@ fi
 for v in "$out"/views/*/; do
   name=$(basename "$v")
   case "$name" in *-all) continue ;; esac
-  "$bin" reconstruct --weights "$weights" --normals "$v" --cameras "$v/cameras.json" --out "$out/model/$name.glb" \
+  "$bin" reconstruct --weights "$weights" --normals "$v" --cameras "$v/cameras.json" --grid-res 64 --out "$out/model/$name.glb" \
     >"$out/logs/$name.model.log" 2>&1 || { echo "$name: reconstruct failed: $(tail -1 "$out/logs/$name.model.log")" >&2; failed=$((failed + 1)); }
   "$bin" baseline "$v" --kind sphere --out "$out/sphere/$name.glb" >"$out/logs/$name.sphere.log" 2>&1 ||
     echo "$name: sphere failed: $(tail -1 "$out/logs/$name.sphere.log")" >&2
