@@ -2,8 +2,9 @@
 # The shipped example, end to end on the default Vulkan device (lavapipe without a GPU):
 # ground-truth views of the spot cow, its SDF grid, the mesh extracted from it (GLB), its score
 # against the original mesh, and the DiMeR network run on the rendered views with freshly
-# initialised (untrained) `tiny` weights saved to and loaded from safetensors: that mesh is noise,
-# the run proves the reconstruction pipeline; real weights come from tools/convert_checkpoint.py.
+# initialised (untrained) `tiny` weights saved to and loaded from safetensors (that mesh is noise:
+# the run proves the pipeline), then the shipped trained geometry model on the same object, scored
+# beside the visual-hull baseline.
 # Outputs land in ${1:-out/spot}.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -22,4 +23,15 @@ mesh=tests/data/spot/spot.obj
 "$bin" reconstruct --normals "$out/demo4" --rgb "$out/demo4" --cameras "$out/demo4/cameras.json" \
   --weights "$out/tiny-untrained.safetensors" --texture-weights "$out/tiny-untrained.safetensors" \
   --out "$out/reconstruct-untrained.glb"
-echo "demo: views and contact sheet in $out/views, mesh $out/spot.glb, scores and sheet in $out/eval, untrained-network mesh $out/reconstruct-untrained.glb"
+# The shipped geometry model (assets/models, trained by `dimer train`, see its README) on the six
+# zero123pp views, scored against the original next to the visual hull of the same views' masks.
+model=assets/models/dimer-mini-geometry-v0.safetensors
+mkdir -p "$out/trained" "$out/hull"
+"$bin" reconstruct --normals "$out/views" --cameras "$out/views/cameras.json" --weights "$model" --grid-res 64 \
+  --out "$out/trained/spot.glb"
+"$bin" baseline "$out/views" --kind hull --grid 64 --out "$out/hull/spot.glb"
+"$bin" eval --pred "$out/trained/spot.glb" --gt "$mesh" --out "$out/eval-trained"
+"$bin" eval --pred "$out/hull/spot.glb" --gt "$mesh" --out "$out/eval-hull"
+echo "demo: views and contact sheet in $out/views, mesh $out/spot.glb, scores and sheet in $out/eval,"
+echo "      untrained-network mesh $out/reconstruct-untrained.glb, trained-model mesh $out/trained/spot.glb"
+echo "      (scored in $out/eval-trained, beside the visual hull in $out/eval-hull)"

@@ -56,7 +56,10 @@ else
       echo "$name: render failed: $(tail -1 "$out/logs/$name.render.log")" >&2; failed=$((failed + 1)); continue
     fi
     ln -sf "$(readlink -f "$mesh")" "$out/gt/$name.${mesh##*.}"
-    for f in "$d"/*; do [ "$f" = "$mesh" ] || ln -sf "$(readlink -f "$f")" "$out/gt/" 2>/dev/null; done
+    for f in "$d"/*; do   # what the mesh file refers to (MTL, textures, .bin), not other meshes
+      case "$f" in *.obj|*.glb|*.gltf|*.ply|*.OBJ|*.GLB) continue ;; esac
+      ln -sf "$(readlink -f "$f")" "$out/gt/" 2>/dev/null
+    done
     subset "$out/views/$name-all" "$out/views/$name"
     n=$((n + 1))
   done
