@@ -92,8 +92,9 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
         }
     });
     let t0 = std::time::Instant::now();
-    // Held-out objects, when the dataset has any: validation losses at each checkpoint.
-    let val = Dataset::load(&a.data, "val", config.input_res).ok();
+    // Held-out objects, when the dataset has any: validation losses at each checkpoint (a bad
+    // held-out object is an error, not a silently skipped validation).
+    let val = Some(Dataset::load_any(&a.data, "val", config.input_res)?).filter(|v| !v.objects.is_empty());
     let (log, ended) = train(&ctx, &data, init, &a.out, &cfg, a.resume, val.as_ref(), &STOP, &mut |l| {
         bar.set_position(l.step as u64);
         bar.set_message(format!("loss {:.4e} (sdf {:.3e}, eik {:.3e})", l.loss, l.l_sdf, l.l_eik));

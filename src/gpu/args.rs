@@ -110,6 +110,11 @@ impl<'a> Args<'a> {
         self.flops = flops;
         self
     }
+
+    /// The recorder's view of this dispatch.
+    fn kernel<'s>(&'s self, shader: Shader, push: &'s [u8], groups: [u32; 3]) -> Kernel<'s> {
+        Kernel { shader, spec: &self.spec, push, groups, reads: &self.reads, writes: &self.writes, flops: self.flops }
+    }
 }
 
 /// Compares a Rust push mirror with the block the shader's SPIR-V declares.
@@ -154,15 +159,7 @@ impl Context {
         groups: [u32; 3],
     ) -> Result<(), GpuError> {
         check_push::<P>(shader)?;
-        self.dispatch(&Kernel {
-            shader,
-            spec: &args.spec,
-            push: bytemuck::bytes_of(push),
-            groups,
-            reads: &args.reads,
-            writes: &args.writes,
-            flops: args.flops,
-        })
+        self.dispatch(&args.kernel(shader, bytemuck::bytes_of(push), groups))
     }
 
     /// `launch` with the work-group counts read on the GPU from three u32 at byte `offset` of
@@ -176,16 +173,7 @@ impl Context {
         offset: u64,
     ) -> Result<(), GpuError> {
         check_push::<P>(shader)?;
-        let k = Kernel {
-            shader,
-            spec: &args.spec,
-            push: bytemuck::bytes_of(push),
-            groups: [0; 3],
-            reads: &args.reads,
-            writes: &args.writes,
-            flops: args.flops,
-        };
-        self.dispatch_indirect(&k, indirect, offset)
+        self.dispatch_indirect(&args.kernel(shader, bytemuck::bytes_of(push), [0; 3]), indirect, offset)
     }
 }
 

@@ -180,10 +180,19 @@ pub struct Dataset {
 }
 
 impl Dataset {
-    /// Reads every finished object of `split` under `dir`, normal maps resized to `input_res`.
-    /// Unfinished folders (no `object.json`) are skipped; an object whose files are bad is an
-    /// error naming the file.
+    /// `load_any`, and an error naming `dir` when it has no finished object of `split`.
     pub fn load(dir: &Path, split: &str, input_res: usize) -> Result<Dataset> {
+        let d = Dataset::load_any(dir, split, input_res)?;
+        if d.objects.is_empty() {
+            return Err(Error::format(dir, format!("no finished `{split}` objects (build them with `dimer dataset`)")));
+        }
+        Ok(d)
+    }
+
+    /// Reads every finished object of `split` under `dir` (possibly none), normal maps resized
+    /// to `input_res`. Unfinished folders (no `object.json`) are skipped; an object whose files
+    /// are bad is an error naming the file.
+    pub fn load_any(dir: &Path, split: &str, input_res: usize) -> Result<Dataset> {
         let rd = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
         let mut dirs: Vec<PathBuf> =
             rd.flatten().map(|e| e.path()).filter(|p| p.join("object.json").is_file()).collect();
@@ -215,9 +224,6 @@ impl Dataset {
                 embeddings: entries.iter().map(|e| e.embedding).collect(),
                 sdf: cache.values,
             });
-        }
-        if objects.is_empty() {
-            return Err(Error::format(dir, format!("no finished `{split}` objects (build them with `dimer dataset`)")));
         }
         Ok(Dataset { objects })
     }

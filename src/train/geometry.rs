@@ -96,6 +96,11 @@ pub fn geometry_loss_from_context(
     Ok((loss, l_sdf.item()?, 0.0))
 }
 
+/// `n` points uniform in [−1, 1]³ from `rng`.
+fn uniform_points(n: usize, rng: &mut SplitMix64) -> Vec<[f32; 3]> {
+    (0..n).map(|_| [0; 3].map(|_| (2.0 * rng.uniform() - 1.0) as f32)).collect()
+}
+
 /// Everything a checkpoint restores besides tensors.
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 struct State {
@@ -125,9 +130,13 @@ impl Trainer {
         self.opt.steps()
     }
 
-    fn eikonal_points(&mut self) -> Vec<[f32; 3]> {
-        let n = if self.opts.w_eik != 0.0 { self.opts.eik_points } else { 0 };
-        (0..n).map(|_| [0; 3].map(|_| (2.0 * self.rng.uniform() - 1.0) as f32)).collect()
+    /// Eikonal points per sample (none when L_eik is off).
+    fn eik_count(&self) -> usize {
+        if self.opts.w_eik != 0.0 {
+            self.opts.eik_points
+        } else {
+            0
+        }
     }
 
     /// One optimisation step on `s`.
@@ -146,7 +155,7 @@ impl Trainer {
         let (mut value, mut l_sdf, mut l_eik) = (0.0f32, 0.0f32, 0.0f32);
         let mut acc: Vec<(String, Tensor)> = Vec::new();
         for s in batch {
-            let points = self.eikonal_points();
+            let points = uniform_points(self.eik_count(), &mut self.rng);
             let tape = Tape::new();
             let watched = watch(&tape, &self.weights)?;
             let (loss, ls, le) = geometry_loss(&watched, s, &points, &self.opts)?;
@@ -186,9 +195,7 @@ impl Trainer {
     /// The losses of the current weights on `s` without a step (validation); draws eikonal points
     /// from a stream of its own, so validating does not change the training trajectory.
     pub fn evaluate(&self, s: &GeometrySample, seed: u64) -> Result<(f32, f32, f32)> {
-        let mut rng = SplitMix64::new(seed);
-        let n = if self.opts.w_eik != 0.0 { self.opts.eik_points } else { 0 };
-        let points: Vec<[f32; 3]> = (0..n).map(|_| [0; 3].map(|_| (2.0 * rng.uniform() - 1.0) as f32)).collect();
+        let points = uniform_points(self.eik_count(), &mut SplitMix64::new(seed));
         let (loss, ls, le) = geometry_loss(&self.weights, s, &points, &self.opts)?;
         Ok((loss.item()?, ls, le))
     }

@@ -119,13 +119,20 @@ impl AdamW {
 /// most `max_norm` (0: no clipping); returns the norm before clipping. A non-finite norm is an error
 /// naming the first non-finite gradient.
 pub fn clip_grad_norm(grads: &mut [(String, Tensor)], max_norm: f32) -> Result<f32> {
+    if grads.is_empty() {
+        return Ok(0.0);
+    }
+    // One read-back for all the squared norms (a read-back per tensor is a GPU round trip each).
+    let sums: Vec<Tensor> =
+        grads.iter().map(|(_, g)| sum_all(&crate::ops::binary::mul(g, g)?)).collect::<Result<_>>()?;
+    let refs: Vec<&Tensor> = sums.iter().collect();
+    let squares = crate::ops::layout::concat(&refs, 0)?.to_vec_f32()?;
     let mut total = 0.0f64;
-    for (name, g) in grads.iter() {
-        let sq = sum_all(&crate::ops::binary::mul(g, g)?)?.item()? as f64;
+    for ((name, _), &sq) in grads.iter().zip(&squares) {
         if !sq.is_finite() {
             return Err(Error::invalid("clip_grad_norm", format!("gradient of `{name}` is not finite")));
         }
-        total += sq;
+        total += sq as f64;
     }
     let norm = total.sqrt() as f32;
     if max_norm > 0.0 && norm > max_norm {

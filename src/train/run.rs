@@ -88,9 +88,21 @@ fn sample(
     })
 }
 
-fn read_log(path: &Path, upto: u32) -> Vec<StepLog> {
+/// The parsable lines of a JSON-lines log (a missing file is empty; a torn last line of a killed
+/// run is dropped).
+fn read_jsonl<T: serde::de::DeserializeOwned>(path: &Path) -> Vec<T> {
     let Ok(text) = std::fs::read_to_string(path) else { return Vec::new() };
-    text.lines().filter_map(|l| serde_json::from_str::<StepLog>(l).ok()).filter(|s| s.step <= upto).collect()
+    text.lines().filter_map(|l| serde_json::from_str::<T>(l).ok()).collect()
+}
+
+/// Writes `items` as a JSON-lines file, atomically.
+fn write_jsonl<T: serde::Serialize>(path: &Path, items: &[T]) -> Result<()> {
+    let mut text = String::new();
+    for x in items {
+        text.push_str(&serde_json::to_string(x).map_err(|e| Error::invalid("train", e.to_string()))?);
+        text.push('\n');
+    }
+    crate::io::write_file(path, text.as_bytes())
 }
 
 /// One validation point: the mean losses over the validation objects after `step`.
@@ -168,23 +180,12 @@ pub fn train(
     crate::io::write_file(&cfg_path, &json)?;
     // The log up to the checkpoint (a killed run may have logged steps past it).
     let log_path = run.join("log.jsonl");
-    let mut log = read_log(&log_path, trainer.steps());
-    let mut text = String::new();
-    for s in &log {
-        text.push_str(&serde_json::to_string(s).map_err(|e| Error::invalid("train", e.to_string()))?);
-        text.push('\n');
-    }
-    crate::io::write_file(&log_path, text.as_bytes())?;
+    let upto = trainer.steps();
+    let mut log: Vec<StepLog> = read_jsonl::<StepLog>(&log_path).into_iter().filter(|s| s.step <= upto).collect();
+    write_jsonl(&log_path, &log)?;
     let mut file = std::fs::OpenOptions::new().append(true).open(&log_path).map_err(|e| Error::io(&log_path, e))?;
     let val_path = run.join("val.jsonl");
-    let mut vals: Vec<ValLog> = std::fs::read_to_string(&val_path)
-        .map(|t| {
-            t.lines()
-                .filter_map(|l| serde_json::from_str::<ValLog>(l).ok())
-                .filter(|v| v.step <= trainer.steps())
-                .collect()
-        })
-        .unwrap_or_default();
+    let mut vals: Vec<ValLog> = read_jsonl::<ValLog>(&val_path).into_iter().filter(|v| v.step <= upto).collect();
     let sdfs: Vec<Tensor> =
         data.objects.iter().map(|o| Tensor::from_f32(ctx, &o.sdf, [o.sdf.len()])).collect::<Result<_>>()?;
     while trainer.steps() < cfg.steps {
@@ -208,12 +209,7 @@ pub fn train(
             trainer.save(run)?;
             if let Some(v) = val {
                 vals.push(validate(ctx, &trainer, v, cfg.views, 16)?);
-                let mut text = String::new();
-                for x in &vals {
-                    text.push_str(&serde_json::to_string(x).map_err(|e| Error::invalid("train", e.to_string()))?);
-                    text.push('\n');
-                }
-                crate::io::write_file(&val_path, text.as_bytes())?;
+                write_jsonl(&val_path, &vals)?;
             }
             draw(run, &log, &vals)?;
         }
