@@ -2,6 +2,9 @@
 //! variant raster_setup PASS_SETUP
 //! variant raster_tri PASS_TRI
 //! variant raster_resolve PASS_RESOLVE
+//! variant raster_bwd PASS_BWD FIXED_ATOMICS
+//! variant raster_bwd_native PASS_BWD NATIVE_FLOAT_ATOMICS
+//! variant raster_bwd_cas PASS_BWD CAS_ATOMICS
 // Compute rasterizer (nvdiffrast-like output), see src/render/raster.rs.
 //
 // Every pixel's ray d = ((x+0.5)/S - 0.5)/f, (0.5 - (y+0.5)/S)/f, -1) in camera space (pixel
@@ -21,13 +24,37 @@
 //          depth equals this triangle's, atomicMin(id, triangle) (ties -> lowest index).
 // resolve: per pixel -> id + 1 (0 = empty) in place, and (u, v, z-depth, distance) with
 //          u = lambda_0, v = lambda_1 (the hit is u*v0 + v*v1 + (1-u-v)*v2).
+// bwd:     per covered pixel, d(u, v, z, distance) -> d(world positions) of its triangle's three
+//          vertices, by differentiating exactly the resolve's formulas (src/render/raster.rs),
+//          scatter-added (include/atomics.glsl scatter_add).
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
+#if defined(NATIVE_FLOAT_ATOMICS)
+#extension GL_EXT_shader_atomic_float : require
+#endif
+#if defined(FIXED_ATOMICS)
+#extension GL_EXT_shader_atomic_int64 : require
+#endif
+#include "atomics.glsl"
 
 layout(constant_id = 0) const uint WG = 64;
 layout(local_size_x_id = 0) in;
 
-#if defined(PASS_SETUP)
+#if defined(PASS_SETUP) || defined(PASS_BWD)
+#define HAS_POS 1
+#endif
+#if defined(PASS_BWD)
+layout(push_constant, scalar) uniform Push {
+    F32Buf pos;
+    U32Buf tris;
+    U32Buf ids;     // [P] triangle + 1, 0 = empty
+    Vec4Buf gbary;  // [P] d(u, v, z, distance)
+    F32Buf acc;     // [V, 3] scatter target
+    uint res;
+    float focal;
+    float w2c[12];
+} p;
+#elif defined(PASS_SETUP)
 layout(push_constant, scalar) uniform Push {
     F32Buf pos;
     U32Buf tris;
@@ -72,7 +99,7 @@ bool edge_in(float w, vec3 n) {
     return w > 0.0 || (w == 0.0 && (n.x > 0.0 || (n.x == 0.0 && n.y > 0.0)));
 }
 
-#if defined(PASS_SETUP)
+#if defined(HAS_POS)
 vec3 to_cam(uint v) {
     precise vec3 q = vec3(p.pos.v[3 * v], p.pos.v[3 * v + 1], p.pos.v[3 * v + 2]);
     precise vec3 r;
@@ -81,7 +108,47 @@ vec3 to_cam(uint v) {
     r.z = p.w2c[8] * q.x + p.w2c[9] * q.y + p.w2c[10] * q.z + p.w2c[11];
     return r;
 }
+#endif
 
+#if defined(PASS_BWD)
+// d(loss)/d(camera-space a, b, c) for pixel ray d, weights w_a = d.(b x c), w_b = d.(c x a),
+// w_c = d.(a x b), S = w_a + w_b + w_c, lambda = w / S, z = det(a, b, c) / S, dist = z |d|.
+void main() {
+    uint i = linear_id(WG);
+    if (i >= p.res * p.res) return;
+    uint id = p.ids.v[i];
+    if (id == 0u) return;
+    vec4 g = p.gbary.v[i];
+    if (g == vec4(0.0)) return;
+    uint t = id - 1u;
+    uint i0 = p.tris.v[3 * t], i1 = p.tris.v[3 * t + 1], i2 = p.tris.v[3 * t + 2];
+    vec3 a = to_cam(i0), b = to_cam(i1), c = to_cam(i2);
+    vec3 d = pixel_dir(i % p.res, i / p.res, p.res, p.focal);
+    float wa = xdot(d, xcross(b, c)), wb = xdot(d, xcross(c, a)), wc = xdot(d, xcross(a, b));
+    float S = wa + wb + wc;
+    if (S == 0.0) return;
+    float det = xdot(a, xcross(b, c));
+    float la = wa / S, lb = wb / S, z = det / S;
+    float gz = g.z + g.w * length(d);
+    float gl = g.x * la + g.y * lb;
+    float gwa = (g.x - gl - gz * z) / S;
+    float gwb = (g.y - gl - gz * z) / S;
+    float gwc = (-gl - gz * z) / S;
+    float gdet = gz / S;
+    vec3 ga = gwb * cross(d, c) + gwc * cross(b, d) + gdet * cross(b, c);
+    vec3 gb = gwa * cross(c, d) + gwc * cross(d, a) + gdet * cross(c, a);
+    vec3 gc = gwa * cross(d, b) + gwb * cross(a, d) + gdet * cross(a, b);
+    // Camera = R world + t: d/d(world) = R^T d/d(camera).
+    mat3 rt = mat3(p.w2c[0], p.w2c[1], p.w2c[2], p.w2c[4], p.w2c[5], p.w2c[6], p.w2c[8], p.w2c[9], p.w2c[10]);
+    uint64_t acc = uint64_t(p.acc);
+    vec3 q0 = rt * ga, q1 = rt * gb, q2 = rt * gc;
+    for (int k = 0; k < 3; ++k) {
+        scatter_add(acc, 3 * i0 + k, q0[k]);
+        scatter_add(acc, 3 * i1 + k, q1[k]);
+        scatter_add(acc, 3 * i2 + k, q2[k]);
+    }
+}
+#elif defined(PASS_SETUP)
 void main() {
     uint t = linear_id(WG);
     if (t >= p.ntri) return;

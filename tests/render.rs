@@ -398,29 +398,6 @@ fn shared_edges_are_watertight_and_never_double_counted() {
     });
 }
 
-/// rasterize and interpolate are forward-only: a position tensor watched by a tape is refused
-/// with an error that names the op (instead of silently getting no gradient), and the same
-/// tensor detached goes through.
-#[test]
-fn forward_only_render_ops_refuse_tracked_positions() {
-    gpu_test(|ctx| {
-        let mut gpu = GpuMesh::upload(ctx, &cube(0.5), NormalMode::Face).unwrap();
-        let cam = Camera::orbit(30.0, 20.0, 3.0, 40.0);
-        let rast = rasterize(&gpu, &cam, 16).unwrap();
-        let tape = Tape::new();
-        let pos = tape.watch(&gpu.positions);
-        let e = interpolate(&gpu, &rast, &pos).expect_err("interpolate accepted a tracked attribute").to_string();
-        assert!(e.starts_with("interpolate:") && e.contains("forward-only") && e.contains("tracked"), "{e}");
-        gpu.positions = pos;
-        let e = rasterize(&gpu, &cam, 16).err().expect("rasterize accepted tracked positions").to_string();
-        assert!(e.starts_with("rasterize:") && e.contains("forward-only") && e.contains("tracked"), "{e}");
-        assert!(tape.is_empty(), "a refused op recorded {} entries", tape.len());
-        gpu.positions = gpu.positions.detach();
-        let rast = rasterize(&gpu, &cam, 16).unwrap();
-        interpolate(&gpu, &rast, &gpu.positions).unwrap();
-    });
-}
-
 #[test]
 fn two_sided_normals_face_the_camera() {
     gpu_test(|ctx| {

@@ -36,6 +36,18 @@ void atomic_add_fixed(U64Buf acc, uint i, float v) {
 }
 #endif
 
+// scatter_add(acc, i, v): whichever of the above the variant defines (FIXED_ATOMICS: acc is a
+// u64 fixed-point buffer; else an f32 buffer). The host side is `ops::scatter::ScatterAcc`.
+#if defined(FIXED_ATOMICS)
+void scatter_add(uint64_t acc, uint i, float v) {
+    if (v != 0.0) atomic_add_fixed(U64Buf(acc), i, v);
+}
+#elif defined(CAS_ATOMICS) || defined(NATIVE_FLOAT_ATOMICS)
+void scatter_add(uint64_t acc, uint i, float v) {
+    if (v != 0.0) atomic_add_f32(F32Buf(acc), i, v);
+}
+#endif
+
 float fixed_to_f32(uint64_t x) {
     return float(int64_t(x)) * (1.0 / 4294967296.0); // the scale is a power of two: exact
 }

@@ -6,7 +6,7 @@
 //! (see `ops/unary.rs`). Saved tensors are `detach`ed, so the tape never owns itself.
 
 use crate::tensor::Tensor;
-use crate::{Error, Result};
+use crate::Result;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
@@ -161,15 +161,3 @@ pub fn record(inputs: &[&Tensor], out: Tensor, make: impl FnOnce() -> Box<dyn Ba
     out
 }
 
-/// Refuses tracked inputs for a forward-only op: without a backward it would record nothing, and
-/// a trainer would get zero gradients without a message (candle's `BackwardNotSupported`).
-pub(crate) fn refuse_tracked(op: &'static str, inputs: &[&Tensor]) -> Result<()> {
-    if inputs.iter().any(|t| t.is_tracked()) {
-        return Err(Error::invalid(
-            op,
-            "this op is forward-only (it has no backward) but an input is tracked by a tape; \
-             detach it (Tensor::detach) to run the op outside the tape",
-        ));
-    }
-    Ok(())
-}

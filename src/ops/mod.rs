@@ -12,6 +12,7 @@ pub mod layout;
 pub mod modulate;
 pub mod reduce;
 pub mod scan;
+pub mod scatter;
 pub mod softmax;
 mod strided;
 pub mod unary;

@@ -20,7 +20,8 @@
 
 use super::camera::Camera;
 use super::texture::pack_materials;
-use crate::autodiff::refuse_tracked;
+use crate::autodiff::{grad_if, record, Backward};
+use crate::ops::scatter::ScatterAcc;
 use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::mesh::Mesh;
 use crate::tensor::{DType, Tensor};
@@ -155,8 +156,13 @@ pub struct Raster {
     pub res: u32,
     /// [res, res] u32: triangle index + 1, 0 where no triangle covers the pixel centre.
     pub ids: Tensor,
-    /// [res, res, 4] f32: (u, v, z-depth, Euclidean distance); zeros where empty.
+    /// [res, res, 4] f32: (u, v, z-depth, Euclidean distance); zeros where empty. Recorded on
+    /// the tape of tracked positions: its gradient flows to them (`raster_bwd`).
     pub bary: Tensor,
+    /// The rasterized geometry and view (positions detached), for the ops that follow.
+    pub positions: Tensor,
+    pub triangles: Tensor,
+    pub camera: Camera,
 }
 
 push_block! {
@@ -167,6 +173,11 @@ push_block! {
 push_block! {
     /// `Push` of glsl/raster.comp for the per-triangle passes and the resolve (checked at launch).
     struct TriPush { setup: u64, depth: u64, ids: u64, bary: u64, ntri: u32, res: u32, focal: f32, pass: u32 }
+}
+
+push_block! {
+    /// `Push` of glsl/raster.comp under PASS_BWD (checked at launch).
+    struct BwdPush { pos: u64, tris: u64, ids: u64, gbary: u64, acc: u64, res: u32, focal: f32, w2c: [f32; 12] }
 }
 
 /// Camera-space near plane, as `Camera::projection`.
@@ -184,19 +195,35 @@ pub(crate) fn w2c_rows(cam: &Camera) -> [f32; 12] {
     r
 }
 
-/// Rasterizes `mesh` (world = the camera's frame) from `cam` at `res`² pixels. Forward-only:
-/// tracked positions are refused (there is no `raster_bwd` yet).
+/// Rasterizes `mesh` (world = the camera's frame) from `cam` at `res`² pixels.
 pub fn rasterize(mesh: &GpuMesh, cam: &Camera, res: u32) -> Result<Raster> {
-    refuse_tracked("rasterize", &[&mesh.positions])?;
+    raster(&mesh.positions, &mesh.triangles, cam, res)
+}
+
+/// Rasterizes triangles [T, 3] u32 over positions [V, 3] f32 (world = the camera's frame) from
+/// `cam` at `res`² pixels. Tracked positions record the backward: d(bary) → d(positions),
+/// the exact derivative of the resolve's barycentrics, z-depth and distance for the fixed
+/// triangle of each pixel (coverage changes are antialiasing's business, `antialias`).
+pub fn raster(positions: &Tensor, triangles: &Tensor, cam: &Camera, res: u32) -> Result<Raster> {
+    const OP: &str = "rasterize";
+    positions.expect_dtype(OP, DType::F32)?;
+    triangles.expect_dtype(OP, DType::U32)?;
+    let nt = match triangles.shape().dims2(OP)? {
+        (t, 3) => t,
+        _ => return Err(Error::Shape { op: OP, expected: "[T, 3]".into(), got: triangles.dims().to_vec() }),
+    };
+    if positions.dims()[1] != 3 {
+        return Err(Error::Shape { op: OP, expected: "[V, 3]".into(), got: positions.dims().to_vec() });
+    }
     if res == 0 || res > MAX_RES {
         return Err(Error::invalid("rasterize", format!("resolution {res} is outside 1..={MAX_RES}")));
     }
     if !(cam.fov_deg > 0.0 && cam.fov_deg < 180.0) {
         return Err(Error::invalid("rasterize", format!("field of view {}° is outside (0, 180)", cam.fov_deg)));
     }
-    let ctx = &mesh.ctx;
+    let ctx = positions.ctx();
     let npix = res as usize * res as usize;
-    let nt = mesh.num_triangles as u32;
+    let nt = nt as u32;
     let setup = Tensor::empty(ctx, vec![(nt as usize).max(1), 16], DType::F32)?;
     let depth = Tensor::empty(ctx, npix, DType::U32)?;
     let ids = Tensor::empty(ctx, vec![res as usize, res as usize], DType::U32)?;
@@ -208,8 +235,8 @@ pub fn rasterize(mesh: &GpuMesh, cam: &Camera, res: u32) -> Result<Raster> {
     if nt > 0 {
         let mut a = Args::new();
         let sp = SetupPush {
-            pos: a.read(&mesh.positions),
-            tris: a.read(&mesh.triangles),
+            pos: a.read(positions),
+            tris: a.read(triangles),
             setup: a.write(&setup),
             ntri: nt,
             res,
@@ -230,5 +257,65 @@ pub fn rasterize(mesh: &GpuMesh, cam: &Camera, res: u32) -> Result<Raster> {
     let mut a = Args::new();
     let tp = TriPush { setup: a.read(&setup), ids: a.write(&ids), bary: a.write(&bary), pass: 2, ..tri };
     ctx.launch(Shader::RasterResolve, &tp, a.spec(&[256]), grid_1d(npix as u64, 256))?;
-    Ok(Raster { res, ids, bary })
+    let (pos, tris, camera) = (positions.detach(), triangles.clone(), *cam);
+    let saved = (pos.clone(), ids.clone());
+    let bary = record(&[positions], bary, || {
+        Box::new(RasterBwd { positions: saved.0, triangles: tris.clone(), ids: saved.1, camera, res })
+    });
+    Ok(Raster { res, ids, bary, positions: pos, triangles: tris, camera })
+}
+
+/// d(bary) [res, res, 4] → d(positions) [V, 3] (glsl/raster.comp PASS_BWD; scatter by
+/// `ops::scatter`, deterministic by default).
+pub fn raster_bwd(raster: &Raster, gbary: &Tensor) -> Result<Tensor> {
+    let b = RasterBwd {
+        positions: raster.positions.clone(),
+        triangles: raster.triangles.clone(),
+        ids: raster.ids.clone(),
+        camera: raster.camera,
+        res: raster.res,
+    };
+    b.grad(gbary)
+}
+
+struct RasterBwd {
+    positions: Tensor,
+    triangles: Tensor,
+    ids: Tensor,
+    camera: Camera,
+    res: u32,
+}
+
+impl RasterBwd {
+    fn grad(&self, gbary: &Tensor) -> Result<Tensor> {
+        let r = self.res as usize;
+        gbary.expect_dtype("raster_bwd", DType::F32)?;
+        gbary.expect_shape("raster_bwd", &[r, r, 4])?;
+        let ctx = self.positions.ctx();
+        let nv = self.positions.dims()[0];
+        let acc = ScatterAcc::new(ctx, 3 * nv, "raster_bwd d positions")?;
+        let mut a = Args::new();
+        let p = BwdPush {
+            pos: a.read(&self.positions),
+            tris: a.read(&self.triangles),
+            ids: a.read(&self.ids),
+            gbary: a.read(gbary),
+            acc: a.write(&acc),
+            res: self.res,
+            focal: self.camera.focal(),
+            w2c: w2c_rows(&self.camera),
+        };
+        let shader = acc.pick(Shader::RasterBwd, Shader::RasterBwdNative, Shader::RasterBwdCas);
+        ctx.launch(shader, &p, a.spec(&[256]), grid_1d((r * r) as u64, 256))?;
+        acc.finish([nv, 3])
+    }
+}
+
+impl Backward for RasterBwd {
+    fn backward(&self, gy: &Tensor, needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        Ok(vec![grad_if(needs[0], || self.grad(gy))?])
+    }
+    fn name(&self) -> &'static str {
+        "rasterize"
+    }
 }
