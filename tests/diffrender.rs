@@ -12,7 +12,8 @@ use dimer::render::camera::Camera;
 use dimer::render::interpolate::interpolate_raster;
 use dimer::render::raster::raster;
 use dimer::{Context, Tape, Tensor};
-use glam::{DMat4, DVec3, DVec4};
+use dimer::render::antialias::{antialias, coverage, EdgeTable};
+use glam::{DMat4, DVec2, DVec3, DVec4};
 
 /// A small scene: `n` random triangles in front of `cam`, inside the frame.
 fn scene(rng: &mut Rng, n: usize) -> (Vec<f32>, Vec<u32>) {
@@ -147,5 +148,212 @@ fn raster_and_interpolate_gradients_match_f64_finite_differences() {
         if ctx.deterministic_scatter() {
             assert!(gp == gp2 && ga == ga2, "fixed-point scatter is not bit-deterministic");
         }
+    });
+}
+
+/// Pixel coordinates (centre of pixel i at i, rows down) of a world point.
+fn to_pixel(cam: &Camera, res: u32, q: DVec3) -> (DVec2, f64) {
+    let c = (cam.w2c().as_dmat4() * q.extend(1.0)).truncate();
+    let (f, s, zc) = (cam.focal() as f64, res as f64, -c.z);
+    (DVec2::new((c.x / zc * f + 0.5) * s - 0.5, (0.5 - c.y / zc * f) * s - 0.5), zc)
+}
+
+/// The antialias forward in f64 (the module doc of src/render/antialias.rs, written again):
+/// ids and the front-triangle choice from the GPU raster (`ids`, `z`), everything else from
+/// `pos` and `color`.
+#[allow(clippy::too_many_arguments)]
+fn cpu_antialias(
+    pos: &[f64],
+    tris: &[u32],
+    ids: &[u32],
+    z: &[f32],
+    color: &[f64],
+    c: usize,
+    cam: &Camera,
+    res: u32,
+) -> Vec<f64> {
+    let s = res as usize;
+    let mut wings: std::collections::HashMap<(u32, u32), Vec<u32>> = Default::default();
+    for t in tris.chunks(3) {
+        for k in 0..3 {
+            let (a, b) = (t[k].min(t[(k + 1) % 3]), t[k].max(t[(k + 1) % 3]));
+            wings.entry((a, b)).or_default().push(t[(k + 2) % 3]);
+        }
+    }
+    let p3 = |i: u32| DVec3::new(pos[3 * i as usize], pos[3 * i as usize + 1], pos[3 * i as usize + 2]);
+    let mut out = color.to_vec();
+    for p0 in 0..s * s {
+        for axis in 0..2 {
+            let (x, y) = (p0 % s, p0 / s);
+            if (axis == 0 && x + 1 >= s) || (axis == 1 && y + 1 >= s) {
+                continue;
+            }
+            let p1 = if axis == 0 { p0 + 1 } else { p0 + s };
+            let (i0, i1) = (ids[p0], ids[p1]);
+            if i0 == i1 {
+                continue;
+            }
+            let first = i1 == 0 || (i0 != 0 && z[p0] <= z[p1]);
+            let (rf, q, t, sg) = if first { (p0, p1, i0 - 1, 1.0) } else { (p1, p0, i1 - 1, -1.0) };
+            let v: Vec<u32> = tris[3 * t as usize..3 * t as usize + 3].to_vec();
+            let centre = DVec2::new((rf % s) as f64, (rf / s) as f64);
+            let local = |q: DVec3| {
+                let d = to_pixel(cam, res, q).0 - centre;
+                if axis == 0 {
+                    d
+                } else {
+                    DVec2::new(d.y, d.x)
+                }
+            };
+            let xs: Vec<DVec2> = v.iter().map(|&i| local(p3(i))).collect();
+            let mut best = None;
+            for k in 0..3 {
+                let (a, b) = (xs[k], xs[(k + 1) % 3]);
+                if a.y * b.y < 0.0 {
+                    let tc = sg * (a.x * b.y - a.y * b.x) / (b.y - a.y);
+                    if best.is_none_or(|(_, tb)| tc > tb) {
+                        best = Some((k, tc));
+                    }
+                }
+            }
+            let Some((k, tb)) = best else { continue };
+            let (a, b) = (xs[k], xs[(k + 1) % 3]);
+            if !(0.0..=1.0).contains(&tb) || (b.y - a.y).abs() < (b.x - a.x).abs() {
+                continue;
+            }
+            let (va, vb, vo) = (v[k], v[(k + 1) % 3], v[(k + 2) % 3]);
+            let wing = wings[&(va.min(vb), va.max(vb))].iter().copied().find(|&w| w != vo);
+            if let Some(w) = wing {
+                let (e, po, pw) = (b - a, xs[(k + 2) % 3] - a, local(p3(w)) - a);
+                if (e.x * po.y - e.y * po.x) * (e.x * pw.y - e.y * pw.x) <= 0.0 {
+                    continue;
+                }
+            }
+            let (target, src, alpha) = if tb >= 0.5 { (q, rf, tb - 0.5) } else { (rf, q, 0.5 - tb) };
+            for ch in 0..c {
+                out[target * c + ch] += alpha * (color[src * c + ch] - color[target * c + ch]);
+            }
+        }
+    }
+    out
+}
+
+/// Antialiased interpolated colours of a closed mesh with silhouettes, Σ W·aa(interp(attr)):
+/// gradients to positions and attributes against f64 central differences of the CPU
+/// reference with the ids held fixed.
+#[test]
+fn antialias_gradients_match_f64_finite_differences() {
+    gpu_test(|ctx| {
+        let mut rng = Rng::new(5);
+        // A jittered octahedron: closed, shared vertices, silhouettes everywhere.
+        let mut pos: Vec<f32> = Vec::new();
+        for d in [[1., 0., 0.], [-1., 0., 0.], [0., 1., 0.], [0., -1., 0.], [0., 0., 1.], [0., 0., -1.]] {
+            for x in d {
+                pos.push(0.8 * x as f32 + rng.range(-0.1, 0.1) as f32);
+            }
+        }
+        let tris: Vec<u32> = vec![0, 2, 4, 2, 1, 4, 1, 3, 4, 3, 0, 4, 2, 0, 5, 1, 2, 5, 3, 1, 5, 0, 3, 5];
+        let (nv, c, res) = (6, 2, 29u32);
+        let attr = rng.vec_uniform(nv * c, 0.0, 1.0);
+        let cam = Camera::orbit(25.0, 30.0, 3.0, 40.0);
+        let npix = (res * res) as usize;
+        let w = rng.vec_uniform(npix * c, -1.0, 1.0);
+        let run = || {
+            let tape = Tape::new();
+            let p = tape.watch(&Tensor::from_f32(ctx, &pos, vec![nv, 3]).unwrap());
+            let a = tape.watch(&Tensor::from_f32(ctx, &attr, vec![nv, c]).unwrap());
+            let t = Tensor::from_u32(ctx, &tris, vec![8, 3]).unwrap();
+            let rast = raster(&p, &t, &cam, res).unwrap();
+            let col = interpolate_raster(&rast, &a).unwrap();
+            let edges = EdgeTable::build(ctx, &t).unwrap();
+            let aa = antialias(&col, &rast, &p, &edges).unwrap();
+            let wt = Tensor::from_f32(ctx, &w, vec![res as usize, res as usize, c]).unwrap();
+            let loss = sum_all(&mul(&aa, &wt).unwrap()).unwrap();
+            let g = tape.backward(&loss).unwrap();
+            let bary = rast.bary.to_vec_f32().unwrap();
+            (
+                rast.ids.to_vec_u32().unwrap(),
+                bary.chunks(4).map(|b| b[2]).collect::<Vec<f32>>(),
+                aa.to_vec_f32().unwrap(),
+                g.get(&p).unwrap().to_vec_f32().unwrap(),
+                g.get(&a).unwrap().to_vec_f32().unwrap(),
+            )
+        };
+        let (ids, z, aa, gp, ga) = run();
+        let p64: Vec<f64> = pos.iter().map(|&x| x as f64).collect();
+        let a64: Vec<f64> = attr.iter().map(|&x| x as f64).collect();
+        let forward = |p: &[f64], a: &[f64]| {
+            let mut col = vec![0.0; npix * c];
+            for (i, &id) in ids.iter().enumerate() {
+                if id == 0 {
+                    continue;
+                }
+                let t = id as usize - 1;
+                let b = resolve(p, &tris, t, &cam, res, i as u32 % res, i as u32 / res);
+                let lam = [b[0], b[1], 1.0 - b[0] - b[1]];
+                for ch in 0..c {
+                    col[i * c + ch] = (0..3).map(|k| lam[k] * a[tris[3 * t + k] as usize * c + ch]).sum();
+                }
+            }
+            cpu_antialias(p, &tris, &ids, &z, &col, c, &cam, res)
+        };
+        let want = forward(&p64, &a64);
+        common::assert_close("antialias forward", &aa, &want, 1e-4, 1e-4);
+        let loss = |p: &[f64], a: &[f64]| -> f64 { forward(p, a).iter().zip(&w).map(|(x, &y)| x * y as f64).sum() };
+        let h = 1e-6;
+        for (what, got, is_pos) in [("d positions", &gp, true), ("d attributes", &ga, false)] {
+            let base = if is_pos { &p64 } else { &a64 };
+            let scale = got.iter().map(|g| g.abs() as f64).fold(0.0, f64::max);
+            let mut worst: f64 = 0.0;
+            for i in 0..base.len() {
+                let mut q = base.clone();
+                q[i] += h;
+                let fp = if is_pos { loss(&q, &a64) } else { loss(&p64, &q) };
+                q[i] -= 2.0 * h;
+                let fm = if is_pos { loss(&q, &a64) } else { loss(&p64, &q) };
+                worst = worst.max((got[i] as f64 - (fp - fm) / (2.0 * h)).abs() / scale);
+            }
+            eprintln!("{what}: max error {worst:.2e} of {scale:.3e}");
+            assert!(worst < 1e-3, "{what}: max error {worst:.2e} relative to the largest gradient {scale:.3e}");
+        }
+    });
+}
+
+/// The analytic check: the antialiased mask of a square facing the camera sums to its area in
+/// pixels, and moving its right edge by δ px changes that sum by δ·(edge length in px): the
+/// silhouette gradient of Σ mask with respect to the edge's x equals its length in pixels, up
+/// to a row at each end (each pixel row the edge crosses contributes 1; at a corner the pair
+/// can fall in the other triangle, whose exit edge is the interior diagonal). The diagonal is an interior
+/// edge and must give nothing (else the left/right sums would be off by its rows).
+#[test]
+fn antialiased_mask_area_and_its_silhouette_gradient_are_exact_for_a_square() {
+    gpu_test(|ctx| {
+        let res = 64u32;
+        let cam = Camera::orbit(0.0, 0.0, 3.0, 40.0); // at +X looking at the origin; image x = world +Y
+        let (y0, y1, z0, z1) = (-0.413f32, 0.377f32, -0.291f32, 0.452f32);
+        let pos = vec![0.0, y0, z0, 0.0, y1, z0, 0.0, y1, z1, 0.0, y0, z1];
+        let tris = vec![0u32, 1, 2, 0, 2, 3];
+        let tape = Tape::new();
+        let p = tape.watch(&Tensor::from_f32(ctx, &pos, vec![4, 3]).unwrap());
+        let t = Tensor::from_u32(ctx, &tris, vec![2, 3]).unwrap();
+        let rast = raster(&p, &t, &cam, res).unwrap();
+        let edges = EdgeTable::build(ctx, &t).unwrap();
+        let m = antialias(&coverage(&rast).unwrap(), &rast, &p, &edges).unwrap();
+        let total = sum_all(&m).unwrap();
+        let g = tape.backward(&total).unwrap().get(&p).unwrap().to_vec_f32().unwrap();
+        let area = total.item().unwrap() as f64;
+        let corner = |y: f32, z: f32| to_pixel(&cam, res, DVec3::new(0.0, y as f64, z as f64)).0;
+        let (a, b) = (corner(y0, z0), corner(y1, z1));
+        let (w, h) = ((b.x - a.x).abs(), (b.y - a.y).abs());
+        assert!((area - w * h).abs() < 0.5, "Σ mask {area} vs the projected area {:.3}", w * h);
+        // px per world unit along y at this depth.
+        let k = corner(1e-3, 0.0).x - corner(0.0, 0.0).x;
+        let d_right = (g[3 + 1] + g[6 + 1]) as f64 / (k / 1e-3);
+        let d_left = (g[1] + g[9 + 1]) as f64 / (k / 1e-3);
+        assert!((d_right - h).abs() <= 2.0, "d Σ mask / d right edge {d_right:.3} px vs its length {h:.3} px");
+        assert!((d_left + h).abs() <= 2.0, "d Σ mask / d left edge {d_left:.3} px vs −{h:.3} px");
+        // Top and bottom edges are horizontal in the image: vertical pairs carry them.
+        let d_top = (g[2 + 6] + g[2 + 9]) as f64 / (k / 1e-3);
+        assert!((d_top - w).abs() <= 2.0, "d Σ mask / d top edge {d_top:.3} px vs its length {w:.3} px");
     });
 }

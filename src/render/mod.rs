@@ -1,5 +1,6 @@
 //! Cameras, the compute rasterizer and the ground-truth shading passes.
 
+pub mod antialias;
 pub mod camera;
 pub mod gt;
 pub mod interpolate;
