@@ -10,6 +10,8 @@ use dimer::ops::binary::mul;
 use dimer::ops::reduce::sum_all;
 use dimer::render::camera::Camera;
 use dimer::render::interpolate::interpolate_raster;
+use dimer::render::losses::{view_losses, ViewTargets};
+use dimer::render::normals::{shading_normals, vertex_normals};
 use dimer::render::raster::raster;
 use dimer::{Context, Tape, Tensor};
 use dimer::render::antialias::{antialias, coverage, EdgeTable};
@@ -355,5 +357,44 @@ fn antialiased_mask_area_and_its_silhouette_gradient_are_exact_for_a_square() {
         // Top and bottom edges are horizontal in the image: vertical pairs carry them.
         let d_top = (g[2 + 6] + g[2 + 9]) as f64 / (k / 1e-3);
         assert!((d_top - w).abs() <= 2.0, "d Σ mask / d top edge {d_top:.3} px vs its length {w:.3} px");
+    });
+}
+
+/// Vertex normals, pixel normalisation with the two-sided flip, and the view losses, each
+/// against central differences (smooth ops: the GPU forward is differenced directly).
+#[test]
+fn normals_and_view_losses_pass_gradient_checks() {
+    gpu_test(|ctx| {
+        let mut rng = Rng::new(3);
+        let (pos, tris) = scene(&mut rng, 7);
+        let t = Tensor::from_u32(ctx, &tris, vec![7, 3]).unwrap();
+        let nv = pos.len() / 3;
+        // Shared vertices too: glue vertex 3 onto vertex 0's faces.
+        let mut tris2 = tris.clone();
+        tris2[3] = 0;
+        let t2 = Tensor::from_u32(ctx, &tris2, vec![7, 3]).unwrap();
+        for (name, tt) in [("vertex_normals", &t), ("vertex_normals shared", &t2)] {
+            common::gradcheck(name, &[(pos.clone(), vec![nv, 3])], |x| vertex_normals(&x[0], tt), 1e-3, 2e-2, 30);
+        }
+        let res = 7usize;
+        let cam = Camera::orbit(10.0, 20.0, 3.0, 40.0);
+        let x = rng.vec_uniform(res * res * 3, -1.0, 1.0);
+        common::gradcheck("shading_normals", &[(x, vec![res, res, 3])], |x| shading_normals(&x[0], &cam), 1e-3, 2e-2, 60);
+        let n = res * res;
+        let gtn: Vec<[f32; 3]> = (0..n).map(|_| [rng.normal() as f32, rng.normal() as f32, rng.normal() as f32]).collect();
+        let gtd = rng.vec_uniform(n, 2.0, 3.0);
+        let gtm: Vec<f32> = (0..n).map(|i| (i % 3 != 0) as u32 as f32).collect();
+        let gt = ViewTargets::new(ctx, res as u32, &gtn, &gtd, &gtm, "test").unwrap();
+        let ins = [
+            (rng.vec_uniform(n * 3, -1.0, 1.0), vec![res, res, 3]),
+            (rng.vec_uniform(n, 1.9, 3.1), vec![res, res, 1]),
+            (rng.vec_uniform(n, 0.0, 1.0), vec![res, res, 1]),
+        ];
+        common::gradcheck("view_losses", &ins, |x| view_losses(&x[0], &x[1], &x[2], &gt), 1e-3, 2e-2, 40);
+        // Non-finite targets are refused with the view's name.
+        let mut bad = gtd.clone();
+        bad[5] = f32::NAN;
+        let e = ViewTargets::new(ctx, res as u32, &gtn, &bad, &gtm, "view 3").err().unwrap().to_string();
+        assert!(e.contains("view 3") && e.contains("non-finite"), "{e}");
     });
 }

@@ -2,7 +2,10 @@
 
 pub mod antialias;
 pub mod camera;
+pub mod diff;
 pub mod gt;
 pub mod interpolate;
+pub mod losses;
+pub mod normals;
 pub mod raster;
 pub mod texture;
