@@ -1,5 +1,6 @@
 #version 460
 //! variant aa_edges PASS_EDGES
+//! variant aa_pairs PASS_PAIRS
 //! variant aa_fwd PASS_FWD
 //! variant aa_bwd PASS_BWD FIXED_ATOMICS
 //! variant aa_bwd_native PASS_BWD NATIVE_FLOAT_ATOMICS
@@ -8,11 +9,14 @@
 // derivation).
 // edges: per triangle, its three edges into an open-addressing table keyed by the vertex pair
 //        (min+1) | (max+1) << 32, values the opposite vertices (+1) of the first two faces.
-// fwd:   per pixel p, over its four neighbour pairs: where the pair's analysis makes p the
-//        target, out[p] += alpha (c[src] - c[p]); elsewhere out = c.
-// bwd:   per pixel, d color[p] (gathered, no atomics) and, for the pairs (p, right) and
-//        (p, down), d(loss)/d(crossing) carried to the silhouette edge's two vertices
-//        (scatter_add).
+// pairs: per pixel p, the analysis of its pairs (p, right) and (p, down) as a signed blend
+//        weight: +alpha when p1 is the target (blended towards p0), -alpha when p0 is, 0 when
+//        the pair does not count -> pairs [P, 2].
+// fwd:   per pixel p, over its four neighbour pairs (read from `pairs`): where p is the target,
+//        out[p] += alpha (c[src] - c[p]); elsewhere out = c.
+// bwd:   per pixel, d color[p] (gathered, no atomics) and, for its own pairs with alpha != 0,
+//        the analysis again and d(loss)/d(crossing) carried to the silhouette edge's two
+//        vertices (scatter_add).
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 #if defined(NATIVE_FLOAT_ATOMICS)
@@ -35,6 +39,7 @@ layout(push_constant, scalar) uniform Push {
     F32Buf acc;      // [V, 3] (bwd) scatter target
     U64Buf keys;     // [cap] edge keys, then [cap, 2] u32 opposite vertices + 1
     F32Buf cam;      // [14]: rows of w2c [R | t] (12), focal, near
+    F32Buf pairs;    // [P, 2] signed blend weights of (p, right), (p, down)
     uint cap_mask;   // capacity - 1 (a power of two)
     uint ntri;
     uint res;
@@ -176,6 +181,19 @@ bool analyse(uint p0, uint p1, uint axis, out Pair r) {
     return r.alpha > 0.0;
 }
 
+// The signed weight of pair k of pixel i (0: (left, i), 1: (i, right), 2: (up, i), 3: (i, down)):
+// returns alpha >= 0 and whether i is the pair's target.
+float pair_weight(uint i, int k, bool has, out bool target) {
+    target = false;
+    if (!has) return 0.0;
+    uint S = p.res;
+    float w = k == 0 ? p.pairs.v[2 * (i - 1u)] : k == 1 ? p.pairs.v[2 * i] : k == 2 ? p.pairs.v[2 * (i - S) + 1] : p.pairs.v[2 * i + 1];
+    // +w: p1 is the target; i is p1 in pairs 0 and 2.
+    bool i_is_p1 = (k & 1) == 0;
+    target = (w > 0.0) == i_is_p1;
+    return abs(w);
+}
+
 void main() {
     uint i = linear_id(WG);
     if (i >= p.res * p.res) return;
@@ -185,30 +203,43 @@ void main() {
     uint p0s[4] = uint[4](i - 1u, i, i - S, i);
     uint p1s[4] = uint[4](i, i + 1u, i, i + S);
     bool has[4] = bool[4](x > 0u, x + 1u < S, y > 0u, y + 1u < S);
-#if defined(PASS_FWD)
+#if defined(PASS_PAIRS)
+    for (int k = 1; k < 4; k += 2) {
+        Pair r;
+        float w = 0.0;
+        if (has[k] && analyse(p0s[k], p1s[k], uint(k / 2), r)) w = r.target == p1s[k] ? r.alpha : -r.alpha;
+        p.pairs.v[2 * i + uint(k / 2)] = w;
+    }
+#elif defined(PASS_FWD)
     for (uint ch = 0u; ch < C; ++ch) p.dst.v[i * C + ch] = p.color.v[i * C + ch];
     for (int k = 0; k < 4; ++k) {
-        Pair r;
-        if (!has[k] || !analyse(p0s[k], p1s[k], uint(k / 2), r) || r.target != i) continue;
+        bool tg;
+        float a = pair_weight(i, k, has[k], tg);
+        if (a == 0.0 || !tg) continue;
+        uint src = (k & 1) == 0 ? p0s[k] : p1s[k];
         for (uint ch = 0u; ch < C; ++ch)
-            p.dst.v[i * C + ch] += r.alpha * (p.color.v[r.src * C + ch] - p.color.v[i * C + ch]);
+            p.dst.v[i * C + ch] += a * (p.color.v[src * C + ch] - p.color.v[i * C + ch]);
     }
 #else
     for (uint ch = 0u; ch < C; ++ch) p.dst.v[i * C + ch] = p.gy.v[i * C + ch];
     uint64_t acc = uint64_t(p.acc);
     for (int k = 0; k < 4; ++k) {
-        Pair r;
-        if (!has[k] || !analyse(p0s[k], p1s[k], uint(k / 2), r)) continue;
-        uint tg = r.target;
-        if (tg == i) {
-            for (uint ch = 0u; ch < C; ++ch) p.dst.v[i * C + ch] -= r.alpha * p.gy.v[i * C + ch];
-        } else if (r.src == i) {
-            for (uint ch = 0u; ch < C; ++ch) p.dst.v[i * C + ch] += r.alpha * p.gy.v[tg * C + ch];
+        bool tg;
+        float wk = pair_weight(i, k, has[k], tg);
+        if (wk == 0.0) continue;
+        uint other = (k & 1) == 0 ? p0s[k] : p1s[k];
+        if (tg) {
+            for (uint ch = 0u; ch < C; ++ch) p.dst.v[i * C + ch] -= wk * p.gy.v[i * C + ch];
+        } else {
+            for (uint ch = 0u; ch < C; ++ch) p.dst.v[i * C + ch] += wk * p.gy.v[other * C + ch];
         }
         if ((k & 1) == 0 || acc == 0ul) continue;   // positions: once per pair, from p0 = i
+        Pair r;
+        if (!analyse(p0s[k], p1s[k], uint(k / 2), r)) continue;
+        uint tg_px = r.target;
         float dd = 0.0;
         for (uint ch = 0u; ch < C; ++ch)
-            dd += p.gy.v[tg * C + ch] * (p.color.v[r.src * C + ch] - p.color.v[tg * C + ch]);
+            dd += p.gy.v[tg_px * C + ch] * (p.color.v[r.src * C + ch] - p.color.v[tg_px * C + ch]);
         float gt = r.dadt * dd;   // d loss / d t
         if (gt == 0.0) continue;
         uint axis = uint(k / 2);

@@ -398,3 +398,104 @@ fn normals_and_view_losses_pass_gradient_checks() {
         assert!(e.contains("view 3") && e.contains("non-finite"), "{e}");
     });
 }
+
+/// The whole chain, SDF grid → DMC (training split) → raster, normals, depth, antialiased mask
+/// → L_nor + L_dep + L_mask over two views: the tape's directional derivative against central
+/// differences of the GPU forward along random directions. The forward is only piecewise
+/// smooth (a pixel changing triangle, or a grid value changing sign, jumps), so a direction
+/// counts only where both evaluations keep the base's faces and every pixel's triangle; and
+/// the antialiasing has jumps of its own where an edge crosses 45° (it moves from the
+/// horizontal to the vertical pairs, as nvdiffrast's), so 7 of 8 directions must agree within
+/// 2%.
+#[test]
+fn sdf_to_rendered_losses_gradient_matches_finite_differences() {
+    use dimer::geometry::flexicubes::{extract, Method};
+    use dimer::render::diff::{render_geometry, Surface};
+    gpu_test(|ctx| {
+        let (n, scale, res) = (14usize, 2.2f32, 40u32);
+        let side = n + 1;
+        let mut rng = Rng::new(9);
+        // An ellipsoid-ish SDF with a random wobble.
+        let mut sdf = Vec::with_capacity(side * side * side);
+        for i in 0..side {
+            for j in 0..side {
+                for k in 0..side {
+                    let p = DVec3::new(i as f64, j as f64, k as f64) / n as f64 - DVec3::splat(0.5);
+                    let p = p * scale as f64;
+                    let q = DVec3::new(p.x / 0.8, p.y / 0.6, p.z / 0.7);
+                    sdf.push((q.length() - 1.0) as f32 * 0.6 + rng.range(-0.01, 0.01) as f32);
+                }
+            }
+        }
+        let cams = [Camera::orbit(30.0, 20.0, 3.0, 40.0), Camera::orbit(150.0, -10.0, 3.0, 40.0)];
+        let npix = (res * res) as usize;
+        // Targets: the base render's depth + 0.2 where it is covered (|D − D_gt| stays away from
+        // its kink), a fixed normal, and a mask of the top half.
+        let base_surface = {
+            let t = Tensor::from_f32(ctx, &sdf, sdf.len()).unwrap();
+            let ext = extract(&t, n, scale, Method::DmcTraining).unwrap();
+            Surface::new(&ext.vertices, &ext.faces).unwrap()
+        };
+        let targets: Vec<ViewTargets> = cams
+            .iter()
+            .map(|cam| {
+                let r = render_geometry(&base_surface, cam, res).unwrap();
+                let d: Vec<f32> = r.depth.to_vec_f32().unwrap().iter().map(|&d| if d > 0.0 { d + 0.2 } else { 1.0 }).collect();
+                let nrm: Vec<[f32; 3]> = (0..npix).map(|_| [0.6, 0.0, 0.8]).collect();
+                let m: Vec<f32> = (0..npix).map(|i| ((i / res as usize) < 20) as u32 as f32).collect();
+                ViewTargets::new(ctx, res, &nrm, &d, &m, "target").unwrap()
+            })
+            .collect();
+        let loss_of = |s: &Tensor| -> (Tensor, Vec<u32>) {
+            let ext = extract(s, n, scale, Method::DmcTraining).unwrap();
+            let surf = Surface::new(&ext.vertices, &ext.faces).unwrap();
+            let mut total: Option<Tensor> = None;
+            let mut sig = ext.faces.to_vec_u32().unwrap();
+            for (cam, gt) in cams.iter().zip(&targets) {
+                let r = render_geometry(&surf, cam, res).unwrap();
+                sig.extend(r.raster.ids.to_vec_u32().unwrap());
+                let l = sum_all(&view_losses(&r.normal, &r.depth, &r.mask, gt).unwrap()).unwrap();
+                total = Some(match total {
+                    None => l,
+                    Some(t) => dimer::ops::axpy::add(&t, &l).unwrap(),
+                });
+            }
+            (total.unwrap(), sig)
+        };
+        let tape = Tape::new();
+        let s = tape.watch(&Tensor::from_f32(ctx, &sdf, sdf.len()).unwrap());
+        let (loss, base) = loss_of(&s);
+        let g = tape.backward(&loss).unwrap().get(&s).unwrap().to_vec_f32().unwrap();
+        assert!(g.iter().any(|&x| x != 0.0), "no gradient reached the SDF");
+        let (mut checked, mut tried, mut agree) = (0, 0, 0);
+        while checked < 8 {
+            tried += 1;
+            assert!(tried <= 40, "only {checked} of {tried} directions kept every pixel's triangle");
+            // A few grid values next to the surface move: few pixels can change triangle.
+            let near: Vec<usize> = (0..sdf.len()).filter(|&i| sdf[i].abs() < 0.1).collect();
+            let mut dir = vec![0f32; sdf.len()];
+            for _ in 0..4 {
+                dir[near[rng.next_u64() as usize % near.len()]] = rng.normal() as f32;
+            }
+            let analytic: f64 = g.iter().zip(&dir).map(|(&a, &b)| a as f64 * b as f64).sum();
+            let eps = 2e-3f32;
+            let at = |sign: f32| {
+                let x: Vec<f32> = sdf.iter().zip(&dir).map(|(&a, &b)| a + sign * eps * b).collect();
+                let (l, sig) = loss_of(&Tensor::from_f32(ctx, &x, x.len()).unwrap());
+                (l.item().unwrap() as f64, sig == base)
+            };
+            let ((fp, same_p), (fm, same_m)) = (at(1.0), at(-1.0));
+            if !(same_p && same_m) {
+                continue;
+            }
+            let fd = (fp - fm) / (2.0 * eps as f64);
+            if fd.abs().max(analytic.abs()) < 1e-3 {
+                continue; // a direction no view sees
+            }
+            eprintln!("direction {tried}: tape {analytic:.5e}, central differences {fd:.5e}");
+            agree += ((analytic - fd).abs() <= 0.02 * fd.abs().max(analytic.abs())) as u32;
+            checked += 1;
+        }
+        assert!(agree >= 7, "only {agree} of 8 directions agree within 2%");
+    });
+}

@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 
 mod baseline;
+mod fit;
 mod dataset;
 mod eval;
 mod extract;
@@ -44,6 +45,9 @@ enum Cmd {
     InitWeights(init_weights::Args),
     /// Baseline meshes from a views folder's masks: the fitted sphere or the visual hull.
     Baseline(baseline::Args),
+    /// A mesh from a views folder (normals, masks, depth) by optimisation through DMC and the
+    /// differentiable renderer, without learned weights.
+    Fit(fit::Args),
     /// Training objects (views and GT SDF grids) from folders of meshes; resumable.
     Dataset(dataset::Args),
     /// Train the geometry branch on a `dimer dataset` folder; checkpoints, resume, loss curve.
@@ -67,6 +71,7 @@ pub fn run() -> i32 {
         Cmd::Reconstruct(a) => reconstruct::run(opts, a),
         Cmd::Dataset(a) => dataset::run(opts, a),
         Cmd::Baseline(a) => baseline::run(opts, a),
+        Cmd::Fit(a) => fit::run(opts, a),
         Cmd::Train(a) => train::run(opts, a),
     };
     match r {

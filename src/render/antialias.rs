@@ -19,6 +19,10 @@
 //!    `out[q] += α·(c[ref] − c[q])`; otherwise ref's box is uncovered by α = ½ − t and
 //!    `out[ref] += α·(c[q] − c[ref])`. α ∈ [0, ½], continuous at t = ½.
 //!
+//! Passes: `aa_pairs` analyses each pixel's (right, down) pairs once into signed blend weights,
+//! `aa_fwd` gathers them per pixel; the backward reuses them and analyses again only the pairs
+//! that blend (the silhouette's), for their edge.
+//!
 //! Backward: colours get the blend weights' transpose (gathered per pixel, no atomics); the
 //! positions get `dL/dt = ±Σ_c gy[target]·(c[src] − c[target])` carried through the crossing
 //! formula and the perspective projection to the two vertices of the silhouette edge
@@ -41,7 +45,7 @@ use crate::{Context, Error, Result};
 push_block! {
     /// Mirrors `Push` in glsl/antialias.comp (checked at launch).
     struct Push {
-        pos: u64, tris: u64, ids: u64, bary: u64, color: u64, dst: u64, gy: u64, acc: u64, keys: u64, cam: u64,
+        pos: u64, tris: u64, ids: u64, bary: u64, color: u64, dst: u64, gy: u64, acc: u64, keys: u64, cam: u64, pairs: u64,
         cap_mask: u32, ntri: u32, res: u32, channels: u32,
     }
 }
@@ -121,11 +125,16 @@ pub fn antialias(color: &Tensor, raster: &Raster, positions: &Tensor, edges: &Ed
         keys: edges.keys.clone(),
         cap: edges.cap,
         cam: Tensor::from_f32(ctx, &cam, cam.len())?,
+        pairs: Tensor::empty(ctx, vec![r * r, 2], DType::F32)?,
         res: raster.res,
     };
+    let groups = grid_1d((r * r) as u64, 256);
     let mut a = Args::new();
-    let p = Push { color: a.read(color), dst: a.write(&out), ..bwd.push(&mut a) };
-    ctx.launch(Shader::AaFwd, &p, a.spec(&[256]), grid_1d((r * r) as u64, 256))?;
+    let p = Push { pairs: a.write(&bwd.pairs), ..bwd.push(&mut a) };
+    ctx.launch(Shader::AaPairs, &p, a.spec(&[256]), groups)?;
+    let mut a = Args::new();
+    let p = Push { color: a.read(color), dst: a.write(&out), pairs: a.read(&bwd.pairs), ..bwd.push(&mut a) };
+    ctx.launch(Shader::AaFwd, &p, a.spec(&[256]), groups)?;
     Ok(record(&[color, positions], out, || Box::new(bwd)))
 }
 
@@ -138,6 +147,8 @@ struct AaBwd {
     keys: Buffer,
     cap: u32,
     cam: Tensor,
+    /// [P, 2] signed blend weights of each pixel's (right, down) pairs, from the forward.
+    pairs: Tensor,
     res: u32,
 }
 
@@ -173,7 +184,13 @@ impl Backward for AaBwd {
             None => Shader::AaBwd,
         };
         let mut a = Args::new();
-        let p = Push { gy: a.read(gy), dst: a.write(&gcolor), acc: a.write_opt(acc.as_ref()), ..self.push(&mut a) };
+        let p = Push {
+            gy: a.read(gy),
+            dst: a.write(&gcolor),
+            acc: a.write_opt(acc.as_ref()),
+            pairs: a.read(&self.pairs),
+            ..self.push(&mut a)
+        };
         ctx.launch(shader, &p, a.spec(&[256]), grid_1d((r * r) as u64, 256))?;
         let dpos = grad_if(needs[1], || acc.expect("allocated when needed").finish([nv, 3]))?;
         Ok(vec![needs[0].then_some(gcolor), dpos])

@@ -6,6 +6,8 @@
 //! follow (issue 11).
 
 pub mod data;
+pub mod fit;
+pub mod fit_views;
 pub mod geometry;
 pub mod losses;
 pub mod optim;
