@@ -2,6 +2,8 @@
 //! variant raster_setup PASS_SETUP
 //! variant raster_tri PASS_TRI
 //! variant raster_resolve PASS_RESOLVE
+//! variant raster_big PASS_TRI PASS_BIG
+//! variant raster_args PASS_ARGS
 //! variant raster_bwd PASS_BWD FIXED_ATOMICS
 //! variant raster_bwd_native PASS_BWD NATIVE_FLOAT_ATOMICS
 //! variant raster_bwd_cas PASS_BWD CAS_ATOMICS
@@ -22,6 +24,11 @@
 // setup:   per triangle -> 4 vec4: (n_a, det), (n_b, 0), (n_c, 0), bbox (x0, y0, x1, y1 as uint bits)
 // tri:     per triangle, loop over its bbox; pass 0: atomicMin(depth, t bits); pass 1: where the
 //          depth equals this triangle's, atomicMin(id, triangle) (ties -> lowest index).
+//          Triangles whose box holds more than BIG_PIXELS pixels are skipped here: setup
+//          counts their 16x16 tiles (tiles[t]), an exclusive scan makes the counts offsets, and
+//          `big` runs one work group per (triangle, tile), one invocation per pixel, with the
+//          same tests (so no lane loops over a large box; found by binary search over the
+//          offsets). `args` turns the tile total into indirect dispatch arguments.
 // resolve: per pixel -> id + 1 (0 = empty) in place, and (u, v, z-depth, distance) with
 //          u = lambda_0, v = lambda_1 (the hit is u*v0 + v*v1 + (1-u-v)*v2).
 // bwd:     per covered pixel, d(u, v, z, distance) -> d(world positions) of its triangle's three
@@ -59,6 +66,7 @@ layout(push_constant, scalar) uniform Push {
     F32Buf pos;
     U32Buf tris;
     Vec4Buf setup;
+    U32Buf tiles;   // [T] 16x16 tiles of a big triangle's box, 0 for the others
     uint ntri;
     uint res;       // raster side in pixels
     float focal;
@@ -71,6 +79,8 @@ layout(push_constant, scalar) uniform Push {
     U32Buf depth;
     U32Buf ids;
     Vec4Buf bary;
+    U32Buf tiles;   // [T] exclusive offsets of the big triangles' tiles (big pass)
+    U32Buf counts;  // [0] the tile total, [4..6] its dispatch arguments (args pass)
     uint ntri;
     uint res;       // raster side in pixels
     float focal;
@@ -93,6 +103,15 @@ vec3 pixel_dir(uint x, uint y, uint S, float focal) {
     precise float u = ((float(x) + 0.5) / fs - 0.5) / focal;
     precise float v = (0.5 - (float(y) + 0.5) / fs) / focal;
     return vec3(u, v, -1.0);
+}
+
+// Boxes with more pixels than this go to the tiled pass.
+const int BIG_PIXELS = 256;
+
+int tiles_of(ivec4 box) {
+    if (box.x > box.z || box.y > box.w) return 0;
+    int w = box.z - box.x + 1, h = box.w - box.y + 1;
+    return w * h > BIG_PIXELS ? ((w + 15) / 16) * ((h + 15) / 16) : 0;
 }
 
 bool edge_in(float w, vec3 n) {
@@ -186,6 +205,7 @@ void main() {
     p.setup.v[4 * t + 1] = vec4(nb, 0.0);
     p.setup.v[4 * t + 2] = vec4(nc, 0.0);
     p.setup.v[4 * t + 3] = intBitsToFloat(box);
+    p.tiles.v[t] = uint(tiles_of(box));
 }
 #else
 
@@ -209,28 +229,61 @@ bool sample_tri(vec3 na, vec3 nb, vec3 nc, float det, uint x, uint y, out float 
 }
 
 #if defined(PASS_TRI)
+void visit(uint t, vec3 na, vec3 nb, vec3 nc, float det, int x, int y) {
+    float z;
+    vec3 l;
+    if (!sample_tri(na, nb, nc, det, uint(x), uint(y), z, l)) return;
+    uint pix = uint(y) * p.res + uint(x);
+    uint bits = floatBitsToUint(z);
+    if (p.pass == 0u) {
+        if (bits < p.depth.v[pix]) atomicMin(p.depth.v[pix], bits);   // early out: fewer atomics
+    } else if (p.depth.v[pix] == bits) {
+        atomicMin(p.ids.v[pix], t);
+    }
+}
+
+#if defined(PASS_BIG)
+void main() {
+    uint item = gl_WorkGroupID.y * gl_NumWorkGroups.x + gl_WorkGroupID.x;
+    if (item >= p.counts.v[0]) return;
+    // The triangle whose tiles hold `item`: the last t with tiles[t] <= item.
+    uint lo = 0u, hi = p.ntri;   // upper bound search over [lo, hi)
+    while (lo < hi) {
+        uint mid = (lo + hi) / 2u;
+        if (p.tiles.v[mid] <= item) lo = mid + 1u; else hi = mid;
+    }
+    uint t = lo - 1u;
+    ivec4 box = floatBitsToInt(p.setup.v[4 * t + 3]);
+    int tw = (box.z - box.x + 16) / 16;
+    int k = int(item - p.tiles.v[t]);
+    int x = box.x + (k % tw) * 16 + int(gl_LocalInvocationID.x % 16u);
+    int y = box.y + (k / tw) * 16 + int(gl_LocalInvocationID.x / 16u);
+    if (x > box.z || y > box.w) return;
+    vec4 s0 = p.setup.v[4 * t];
+    visit(t, s0.xyz, p.setup.v[4 * t + 1].xyz, p.setup.v[4 * t + 2].xyz, s0.w, x, y);
+}
+#else
 void main() {
     uint t = linear_id(WG);
     if (t >= p.ntri) return;
     ivec4 box = floatBitsToInt(p.setup.v[4 * t + 3]);
-    if (box.x > box.z || box.y > box.w) return;
+    if (box.x > box.z || box.y > box.w || tiles_of(box) > 0) return;
     vec4 s0 = p.setup.v[4 * t];
     vec3 na = s0.xyz, nb = p.setup.v[4 * t + 1].xyz, nc = p.setup.v[4 * t + 2].xyz;
     float det = s0.w;
     for (int y = box.y; y <= box.w; ++y) {
-        for (int x = box.x; x <= box.z; ++x) {
-            float z;
-            vec3 l;
-            if (!sample_tri(na, nb, nc, det, uint(x), uint(y), z, l)) continue;
-            uint pix = uint(y) * p.res + uint(x);
-            uint bits = floatBitsToUint(z);
-            if (p.pass == 0u) {
-                if (bits < p.depth.v[pix]) atomicMin(p.depth.v[pix], bits);   // early out: fewer atomics
-            } else if (p.depth.v[pix] == bits) {
-                atomicMin(p.ids.v[pix], t);
-            }
-        }
+        for (int x = box.x; x <= box.z; ++x) visit(t, na, nb, nc, det, x, y);
     }
+}
+#endif
+#elif defined(PASS_ARGS)
+void main() {
+    if (linear_id(WG) != 0u) return;
+    uint n = p.counts.v[0];
+    uint gx = min(n, 65535u);
+    p.counts.v[4] = gx;
+    p.counts.v[5] = gx == 0u ? 0u : (n + 65534u) / 65535u;
+    p.counts.v[6] = 1u;
 }
 #else
 void main() {

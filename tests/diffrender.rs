@@ -8,13 +8,13 @@ mod common;
 use common::{gpu_test, Rng};
 use dimer::ops::binary::mul;
 use dimer::ops::reduce::sum_all;
+use dimer::render::antialias::{antialias, coverage, EdgeTable};
 use dimer::render::camera::Camera;
 use dimer::render::interpolate::interpolate_raster;
 use dimer::render::losses::{view_losses, ViewTargets};
 use dimer::render::normals::{shading_normals, vertex_normals};
 use dimer::render::raster::raster;
 use dimer::{Context, Tape, Tensor};
-use dimer::render::antialias::{antialias, coverage, EdgeTable};
 use glam::{DMat4, DVec2, DVec3, DVec4};
 
 /// A small scene: `n` random triangles in front of `cam`, inside the frame.
@@ -100,14 +100,13 @@ fn grads_on_gpu(
     let out = interpolate_raster(&rast, &a).unwrap();
     let wa = Tensor::from_f32(ctx, w.0, vec![r, r, c]).unwrap();
     let wb = Tensor::from_f32(ctx, w.1, vec![r, r, 4]).unwrap();
-    let loss = dimer::ops::axpy::add(&sum_all(&mul(&out, &wa).unwrap()).unwrap(), &sum_all(&mul(&rast.bary, &wb).unwrap()).unwrap())
-        .unwrap();
-    let g = tape.backward(&loss).unwrap();
-    (
-        rast.ids.to_vec_u32().unwrap(),
-        g.get(&p).unwrap().to_vec_f32().unwrap(),
-        g.get(&a).unwrap().to_vec_f32().unwrap(),
+    let loss = dimer::ops::axpy::add(
+        &sum_all(&mul(&out, &wa).unwrap()).unwrap(),
+        &sum_all(&mul(&rast.bary, &wb).unwrap()).unwrap(),
     )
+    .unwrap();
+    let g = tape.backward(&loss).unwrap();
+    (rast.ids.to_vec_u32().unwrap(), g.get(&p).unwrap().to_vec_f32().unwrap(), g.get(&a).unwrap().to_vec_f32().unwrap())
 }
 
 #[test]
@@ -379,9 +378,17 @@ fn normals_and_view_losses_pass_gradient_checks() {
         let res = 7usize;
         let cam = Camera::orbit(10.0, 20.0, 3.0, 40.0);
         let x = rng.vec_uniform(res * res * 3, -1.0, 1.0);
-        common::gradcheck("shading_normals", &[(x, vec![res, res, 3])], |x| shading_normals(&x[0], &cam), 1e-3, 2e-2, 60);
+        common::gradcheck(
+            "shading_normals",
+            &[(x, vec![res, res, 3])],
+            |x| shading_normals(&x[0], &cam),
+            1e-3,
+            2e-2,
+            60,
+        );
         let n = res * res;
-        let gtn: Vec<[f32; 3]> = (0..n).map(|_| [rng.normal() as f32, rng.normal() as f32, rng.normal() as f32]).collect();
+        let gtn: Vec<[f32; 3]> =
+            (0..n).map(|_| [rng.normal() as f32, rng.normal() as f32, rng.normal() as f32]).collect();
         let gtd = rng.vec_uniform(n, 2.0, 3.0);
         let gtm: Vec<f32> = (0..n).map(|i| (i % 3 != 0) as u32 as f32).collect();
         let gt = ViewTargets::new(ctx, res as u32, &gtn, &gtd, &gtm, "test").unwrap();
@@ -440,7 +447,8 @@ fn sdf_to_rendered_losses_gradient_matches_finite_differences() {
             .iter()
             .map(|cam| {
                 let r = render_geometry(&base_surface, cam, res).unwrap();
-                let d: Vec<f32> = r.depth.to_vec_f32().unwrap().iter().map(|&d| if d > 0.0 { d + 0.2 } else { 1.0 }).collect();
+                let d: Vec<f32> =
+                    r.depth.to_vec_f32().unwrap().iter().map(|&d| if d > 0.0 { d + 0.2 } else { 1.0 }).collect();
                 let nrm: Vec<[f32; 3]> = (0..npix).map(|_| [0.6, 0.0, 0.8]).collect();
                 let m: Vec<f32> = (0..npix).map(|i| ((i / res as usize) < 20) as u32 as f32).collect();
                 ViewTargets::new(ctx, res, &nrm, &d, &m, "target").unwrap()

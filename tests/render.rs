@@ -303,52 +303,60 @@ fn triangle_ids_and_barycentrics_reproduce_the_nearest_hit() {
             }
         }
         let gpu = GpuMesh::upload(ctx, &mesh, NormalMode::Face).unwrap();
-        let res = 64;
-        let cam = Camera::orbit(70.0, 15.0, 3.5, 30.0);
-        let rast = rasterize(&gpu, &cam, res).unwrap();
-        let ids = rast.ids.to_vec_u32().unwrap();
-        let bary = rast.bary.to_vec_f32().unwrap();
-        let pos: Vec<f32> = mesh.positions.iter().flatten().copied().collect();
-        let hit =
-            interpolate(&gpu, &rast, &Tensor::from_f32(ctx, &pos, vec![mesh.positions.len(), 3]).unwrap()).unwrap();
-        let hit = hit.to_vec_f32().unwrap();
-        let (mut covered, mut wrong, mut coverage_diff) = (0, 0, 0u32);
-        for py in 0..res {
-            for px in 0..res {
-                let i = (py * res + px) as usize;
-                let (o, d) = cam.ray(px as f32, py as f32, res);
-                let cpu = cpu_cast(&mesh, o, d);
-                let id = ids[i];
-                match cpu {
-                    None => coverage_diff += (id != 0) as u32,
-                    Some(_) if id == 0 => coverage_diff += 1,
-                    Some((t, k)) => {
-                        covered += 1;
-                        let p = Vec3::new(hit[3 * i], hit[3 * i + 1], hit[3 * i + 2]);
-                        let (u, v, z, dist) = (bary[4 * i], bary[4 * i + 1], bary[4 * i + 2], bary[4 * i + 3]);
-                        assert!(u >= -1e-5 && v >= -1e-5 && u + v <= 1.0 + 1e-5, "barycentrics ({u}, {v})");
-                        // The interpolated point lies on the pixel's ray at the reported distance.
-                        assert!((p - (o + d * dist)).length() < 1e-4, "hit {p} vs ray point {}", o + d * dist);
-                        if id - 1 == k as u32 {
-                            assert!(((t as f32) - dist).abs() < 1e-4, "distance {dist} vs CPU {t}");
-                        }
-                        let zc = -(cam.w2c() * p.extend(1.0)).z;
-                        assert!((zc - z).abs() < 1e-4, "z-depth {z} vs {zc}");
-                        if id - 1 != k as u32 {
-                            wrong += 1; // only legitimate where two triangles meet at that depth
+        // At 64² most boxes stay below the tiled pass's 256 pixels, at 157² most go to it.
+        for res in [64u32, 157] {
+            let cam = Camera::orbit(70.0, 15.0, 3.5, 30.0);
+            let rast = rasterize(&gpu, &cam, res).unwrap();
+            let ids = rast.ids.to_vec_u32().unwrap();
+            let bary = rast.bary.to_vec_f32().unwrap();
+            let pos: Vec<f32> = mesh.positions.iter().flatten().copied().collect();
+            let hit =
+                interpolate(&gpu, &rast, &Tensor::from_f32(ctx, &pos, vec![mesh.positions.len(), 3]).unwrap()).unwrap();
+            let hit = hit.to_vec_f32().unwrap();
+            let (mut covered, mut wrong, mut coverage_diff) = (0, 0, 0u32);
+            for py in 0..res {
+                for px in 0..res {
+                    let i = (py * res + px) as usize;
+                    let (o, d) = cam.ray(px as f32, py as f32, res);
+                    let cpu = cpu_cast(&mesh, o, d);
+                    let id = ids[i];
+                    match cpu {
+                        None => coverage_diff += (id != 0) as u32,
+                        Some(_) if id == 0 => coverage_diff += 1,
+                        Some((t, k)) => {
+                            covered += 1;
+                            let p = Vec3::new(hit[3 * i], hit[3 * i + 1], hit[3 * i + 2]);
+                            let (u, v, z, dist) = (bary[4 * i], bary[4 * i + 1], bary[4 * i + 2], bary[4 * i + 3]);
+                            assert!(u >= -1e-5 && v >= -1e-5 && u + v <= 1.0 + 1e-5, "barycentrics ({u}, {v})");
+                            // The interpolated point lies on the pixel's ray at the reported distance
+                            // (to f32 precision relative to the distance: grazing triangles at 157²
+                            // reach ~4e-5 of it).
                             assert!(
-                                ((t as f32) - dist).abs() < 1e-4,
-                                "pixel ({px},{py}): triangle {} at {dist}, CPU {k} at {t}",
-                                id - 1
+                                (p - (o + d * dist)).length() < 1e-4 * dist,
+                                "hit {p} vs ray point {} (distance {dist}, pixel {px},{py}, res {res})",
+                                o + d * dist
                             );
+                            if id - 1 == k as u32 {
+                                assert!(((t as f32) - dist).abs() < 1e-4 * dist, "distance {dist} vs CPU {t}");
+                            }
+                            let zc = -(cam.w2c() * p.extend(1.0)).z;
+                            assert!((zc - z).abs() < 1e-4 * z, "z-depth {z} vs {zc}");
+                            if id - 1 != k as u32 {
+                                wrong += 1; // only legitimate where two triangles meet at that depth
+                                assert!(
+                                    ((t as f32) - dist).abs() < 1e-4,
+                                    "pixel ({px},{py}): triangle {} at {dist}, CPU {k} at {t}",
+                                    id - 1
+                                );
+                            }
                         }
                     }
                 }
             }
+            assert!(covered > 500, "{covered}");
+            assert!(wrong <= 3, "{res}²: {wrong} pixels chose another triangle than the nearest");
+            assert!(coverage_diff <= 2, "{res}²: {coverage_diff} pixels where GPU and CPU coverage differ");
         }
-        assert!(covered > 500, "{covered}");
-        assert!(wrong <= 3, "{wrong} pixels chose another triangle than the nearest");
-        assert!(coverage_diff <= 2, "{coverage_diff} pixels where GPU and CPU coverage differ");
     });
 }
 

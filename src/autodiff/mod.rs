@@ -160,4 +160,3 @@ pub fn record(inputs: &[&Tensor], out: Tensor, make: impl FnOnce() -> Box<dyn Ba
     tape.0.lock().unwrap().entries.push(Entry { out: out.id(), inputs: ids, op: make() });
     out
 }
-

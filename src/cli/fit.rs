@@ -47,9 +47,11 @@ pub struct Args {
 fn parse_stages(s: &str) -> anyhow::Result<Vec<Stage>> {
     s.split(',')
         .map(|part| {
-            let v: Vec<u32> = part.split(':').map(|x| x.trim().parse::<u32>()).collect::<Result<_, _>>().map_err(|_| {
-                anyhow!("--stages `{part}`: expected GRID:ITERATIONS:RES with positive integers")
-            })?;
+            let v: Vec<u32> = part
+                .split(':')
+                .map(|x| x.trim().parse::<u32>())
+                .collect::<Result<_, _>>()
+                .map_err(|_| anyhow!("--stages `{part}`: expected GRID:ITERATIONS:RES with positive integers"))?;
             match v[..] {
                 [grid, iterations, res] => Ok(Stage { grid, iterations, res }),
                 _ => bail!("--stages `{part}`: expected GRID:ITERATIONS:RES"),
@@ -101,7 +103,10 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     }
     crate::io::write_file(work.join("log.jsonl"), &log)?;
     let series = |f: fn(&FitStep) -> f32| r.log.iter().map(|s| (s.step, f(s))).collect::<Vec<_>>();
-    loss_curve(&work.join("loss.png"), &[series(|s| s.normal), series(|s| s.depth), series(|s| s.mask), series(|s| s.eikonal)])?;
+    loss_curve(
+        &work.join("loss.png"),
+        &[series(|s| s.normal), series(|s| s.depth), series(|s| s.mask), series(|s| s.eikonal)],
+    )?;
     if let Some(r) = ctx.profile_report() {
         eprintln!("{r}");
     }

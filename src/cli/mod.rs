@@ -3,10 +3,10 @@
 use clap::{Parser, Subcommand};
 
 mod baseline;
-mod fit;
 mod dataset;
 mod eval;
 mod extract;
+mod fit;
 mod info;
 mod init_weights;
 mod reconstruct;

@@ -29,7 +29,12 @@ impl ViewTargets {
         if normals.len() != n || depth.len() != n || mask.len() != n {
             return Err(Error::invalid(
                 "ViewTargets",
-                format!("{what}: {} normals, {} depths, {} mask values for {n} pixels", normals.len(), depth.len(), mask.len()),
+                format!(
+                    "{what}: {} normals, {} depths, {} mask values for {n} pixels",
+                    normals.len(),
+                    depth.len(),
+                    mask.len()
+                ),
             ));
         }
         let mut d = Vec::with_capacity(5 * n);
@@ -94,7 +99,13 @@ impl Backward for ViewBwd {
         let dd = Tensor::empty(ctx, self.depth.shape().clone(), DType::F32)?;
         let dm = Tensor::empty(ctx, self.mask.shape().clone(), DType::F32)?;
         let mut a = Args::new();
-        let p = Push { gy: a.read(gy), dst: a.write(&dn), ddepth: a.write(&dd), dmask: a.write(&dm), ..self.push(&mut a, npix) };
+        let p = Push {
+            gy: a.read(gy),
+            dst: a.write(&dn),
+            ddepth: a.write(&dd),
+            dmask: a.write(&dm),
+            ..self.push(&mut a, npix)
+        };
         ctx.launch(Shader::ViewLossesBwd, &p, a.spec(&[256]), grid_1d(npix as u64, 256))?;
         Ok(vec![Some(dn), Some(dd), Some(dm)])
     }

@@ -45,7 +45,13 @@ fn face_sums(positions: &Tensor, triangles: &Tensor) -> Result<Tensor> {
     let acc = ScatterAcc::new(ctx, 3 * nv, "vertex normal sums")?;
     if nt > 0 {
         let mut a = Args::new();
-        let p = Push { x: a.read(positions), tris: a.read(triangles), dst: a.write(&acc), n: nt as u32, ..Default::default() };
+        let p = Push {
+            x: a.read(positions),
+            tris: a.read(triangles),
+            dst: a.write(&acc),
+            n: nt as u32,
+            ..Default::default()
+        };
         let shader = acc.pick(Shader::VnFaces, Shader::VnFacesNative, Shader::VnFacesCas);
         ctx.launch(shader, &p, a.spec(&[256]), grid_1d(nt as u64, 256))?;
     }
@@ -117,7 +123,8 @@ fn norm_op(x: &Tensor, cam: Option<Tensor>) -> Result<Tensor> {
     let out = Tensor::empty(ctx, x.shape().clone(), DType::F32)?;
     if n > 0 {
         let mut a = Args::new();
-        let p = Push { x: a.read(x), dst: a.write(&out), cam: a.read_opt(cam.as_ref()), n: n as u32, ..Default::default() };
+        let p =
+            Push { x: a.read(x), dst: a.write(&out), cam: a.read_opt(cam.as_ref()), n: n as u32, ..Default::default() };
         ctx.launch(Shader::Normalize3, &p, a.spec(&[256]), grid_1d(n as u64, 256))?;
     }
     let bwd = NormBwd { x: x.detach(), cam };

@@ -7,7 +7,10 @@
 //! per-triangle kernel then loops over the box twice: pass 0 takes `atomicMin` of the z-depth
 //! bits (positive floats order like their bit patterns), pass 1 writes the triangle index with
 //! `atomicMin` where its depth equals the stored one (ties between coplanar duplicates → the
-//! lowest index). A per-pixel resolve recomputes the barycentrics of the winning triangle.
+//! lowest index). Triangles whose box holds more than 256 pixels do not loop on one lane: their
+//! 16×16 tiles are counted, scanned (`ops::scan`) and run as one work group per tile with one
+//! invocation per pixel (an indirect dispatch; no count is read back). A per-pixel resolve
+//! recomputes the barycentrics of the winning triangle.
 //!
 //! Conventions: pixel centres at +0.5, row 0 at the top (as `Camera::ray`); the pixel ray is
 //! `d = ((x+.5)/S − .5)/f, (.5 − (y+.5)/S)/f, −1)` in camera space; both triangle
@@ -21,9 +24,10 @@
 use super::camera::Camera;
 use super::texture::pack_materials;
 use crate::autodiff::{grad_if, record, Backward};
-use crate::ops::scatter::ScatterAcc;
 use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::mesh::Mesh;
+use crate::ops::scan::scan;
+use crate::ops::scatter::ScatterAcc;
 use crate::tensor::{DType, Tensor};
 use crate::{Context, Error, Result};
 
@@ -167,12 +171,12 @@ pub struct Raster {
 
 push_block! {
     /// `Push` of glsl/raster.comp under PASS_SETUP (checked at launch).
-    struct SetupPush { pos: u64, tris: u64, setup: u64, ntri: u32, res: u32, focal: f32, near: f32, w2c: [f32; 12] }
+    struct SetupPush { pos: u64, tris: u64, setup: u64, tiles: u64, ntri: u32, res: u32, focal: f32, near: f32, w2c: [f32; 12] }
 }
 
 push_block! {
     /// `Push` of glsl/raster.comp for the per-triangle passes and the resolve (checked at launch).
-    struct TriPush { setup: u64, depth: u64, ids: u64, bary: u64, ntri: u32, res: u32, focal: f32, pass: u32 }
+    struct TriPush { setup: u64, depth: u64, ids: u64, bary: u64, tiles: u64, counts: u64, ntri: u32, res: u32, focal: f32, pass: u32 }
 }
 
 push_block! {
@@ -233,11 +237,14 @@ pub fn raster(positions: &Tensor, triangles: &Tensor, cam: &Camera, res: u32) ->
     let focal = cam.focal();
     let tri = TriPush { ntri: nt, res, focal, ..Default::default() };
     if nt > 0 {
+        let tiles = ctx.alloc(4 * nt as u64, "raster big-triangle tiles")?;
+        let counts = ctx.alloc(32, "raster tile count")?;
         let mut a = Args::new();
         let sp = SetupPush {
             pos: a.read(positions),
             tris: a.read(triangles),
             setup: a.write(&setup),
+            tiles: a.write(&tiles),
             ntri: nt,
             res,
             focal,
@@ -245,14 +252,35 @@ pub fn raster(positions: &Tensor, triangles: &Tensor, cam: &Camera, res: u32) ->
             w2c: w2c_rows(cam),
         };
         ctx.launch(Shader::RasterSetup, &sp, a.spec(&[64]), grid_1d(nt as u64, 64))?;
-        // Pass 0: atomicMin of the depth bits.
+        // Big triangles: tile offsets and the dispatch arguments of the tiled pass.
+        scan(ctx, &tiles, nt as u64, &counts, 0, None)?;
         let mut a = Args::new();
-        let tp = TriPush { setup: a.read(&setup), depth: a.write(&depth), pass: 0, ..tri };
-        ctx.launch(Shader::RasterTri, &tp, a.spec(&[64]), grid_1d(nt as u64, 64))?;
-        // Pass 1: the triangle index where its depth equals the stored one.
-        let mut a = Args::new();
-        let tp = TriPush { setup: a.read(&setup), depth: a.read(&depth), ids: a.write(&ids), pass: 1, ..tri };
-        ctx.launch(Shader::RasterTri, &tp, a.spec(&[64]), grid_1d(nt as u64, 64))?;
+        let ap = TriPush { counts: a.write(&counts), ..tri };
+        ctx.launch(Shader::RasterArgs, &ap, a.spec(&[64]), [1, 1, 1])?;
+        for pass in 0..2 {
+            // Pass 0: atomicMin of the depth bits; pass 1: the triangle index where its depth
+            // equals the stored one. Small triangles loop over their box, big ones are tiled.
+            let mut a = Args::new();
+            let tp = TriPush {
+                setup: a.read(&setup),
+                depth: if pass == 0 { a.write(&depth) } else { a.read(&depth) },
+                ids: if pass == 1 { a.write(&ids) } else { 0 },
+                pass,
+                ..tri
+            };
+            ctx.launch(Shader::RasterTri, &tp, a.spec(&[64]), grid_1d(nt as u64, 64))?;
+            let mut a = Args::new();
+            let tp = TriPush {
+                setup: a.read(&setup),
+                depth: if pass == 0 { a.write(&depth) } else { a.read(&depth) },
+                ids: if pass == 1 { a.write(&ids) } else { 0 },
+                tiles: a.read(&tiles),
+                counts: a.read(&counts),
+                pass,
+                ..tri
+            };
+            ctx.launch_indirect(Shader::RasterBig, &tp, a.spec(&[256]), &counts, 16)?;
+        }
     }
     let mut a = Args::new();
     let tp = TriPush { setup: a.read(&setup), ids: a.write(&ids), bary: a.write(&bary), pass: 2, ..tri };

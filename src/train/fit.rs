@@ -136,7 +136,8 @@ pub fn fit(ctx: &Context, views: &FitViews, opts: &FitOptions, work: &Path, prog
             let rec = step(ctx, &sdf, &m, &v, &cams, &targets, st, opts, &state)?;
             state.done += 1;
             state.log.push(rec);
-            let finished: u32 = opts.stages[..state.stage as usize].iter().map(|s| s.iterations).sum::<u32>() + state.done;
+            let finished: u32 =
+                opts.stages[..state.stage as usize].iter().map(|s| s.iterations).sum::<u32>() + state.done;
             progress(finished, total, &rec);
             if state.done % opts.checkpoint_every.max(1) == 0 || state.done == st.iterations {
                 save_state(work, &state, &sdf, &m, &v)?;

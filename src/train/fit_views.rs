@@ -138,13 +138,19 @@ fn read_view(dir: &Path, e: &ViewEntry, depth_scale: Option<f32>) -> Result<View
     let mp = dir.join(format!("{}_mask.png", e.name));
     for p in [&np, &mp] {
         if !p.is_file() {
-            return Err(Error::format(p, format!("missing (view `{}` has neither {}.exr nor this PNG)", e.name, e.name)));
+            return Err(Error::format(
+                p,
+                format!("missing (view `{}` has neither {}.exr nor this PNG)", e.name, e.name),
+            ));
         }
     }
     let nimg = image::load(&np)?.to_rgb();
     let mimg = image::load(&mp)?.to_gray();
     if (nimg.width, nimg.height) != (mimg.width, mimg.height) || nimg.width != nimg.height {
-        return Err(Error::format(&mp, format!("{}×{} mask for a {}×{} normal map", mimg.width, mimg.height, nimg.width, nimg.height)));
+        return Err(Error::format(
+            &mp,
+            format!("{}×{} mask for a {}×{} normal map", mimg.width, mimg.height, nimg.width, nimg.height),
+        ));
     }
     let n = nimg.width * nimg.height;
     let mask: Vec<f32> = mimg.data.iter().map(|v| v.clamp(0.0, 1.0)).collect();
