@@ -1,8 +1,11 @@
 //! The geometry branch's 3-D losses on the network's SDF (paper §3.2), composed from taped ops so
 //! that their gradients reach every weight: L_sdf on the grid vertices and L_eik at random points.
-//! (The rendered losses L_nor, L_dep, L_mask, L_spec, L_diff need the differentiable rasterizer.)
+//! (The rendered losses L_nor, L_dep, L_mask, L_spec, L_diff need the differentiable rasterizer;
+//! [`image_loss`] is their image term.)
 
+use crate::eval::lpips::Lpips;
 use crate::model::heads::PackedHead;
+use crate::ops::axpy::{axpby, scale};
 use crate::ops::binary::{add_scalar, mul};
 use crate::ops::gemm::matmul;
 use crate::ops::layout::reshape;
@@ -55,4 +58,19 @@ pub fn eikonal_loss(head: &PackedHead, planes: &Tensor, points: &[[f32; 3]], h: 
     let norm = unary(Unary::Sqrt, &add_scalar(&sq, 1e-12)?)?;
     let dev = add_scalar(&norm, -1.0)?;
     mean_all(&unary(Unary::Square, &dev)?)
+}
+
+/// The image loss of PRM's `compute_loss` (docs/architecture.md §5.2), which DiMeR's L_spec and
+/// L_diff use on the rendered light maps: with both images mapped from [0,1] to [−1,1],
+/// `mse(2·pred − 1, 2·target − 1) + w_lpips·LPIPS(pred, target)` (PRM: w_lpips = 2, VGG), as a
+/// [1] tensor. The MSE on [−1,1] is 4× the MSE on [0,1]; LPIPS maps to [−1,1] itself
+/// ([`Lpips::loss`]). `lpips` = None leaves the MSE term alone (e.g. without LPIPS weights).
+///
+/// `pred`, `target`: [H, W, 3] f32 in [0,1]; `pred` may be tracked, `target` must not be.
+pub fn image_loss(lpips: Option<&Lpips>, pred: &Tensor, target: &Tensor, w_lpips: f32) -> Result<Tensor> {
+    let m = mse(pred, target)?;
+    match lpips {
+        None => scale(&m, 4.0),
+        Some(lp) => axpby(4.0, &m, w_lpips, &lp.loss(pred, target)?),
+    }
 }

@@ -22,6 +22,8 @@ use std::path::{Path, PathBuf};
 
 use crate::io::image::Image;
 
+mod loss;
+
 /// The LPIPS feature network (`--lpips alex|vgg`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Backbone {
@@ -102,6 +104,7 @@ pub fn weights_dir() -> PathBuf {
     crate::io::cache_dir().unwrap_or_else(|| PathBuf::from(".cache/dimer")).join("lpips")
 }
 
+#[derive(Clone)]
 struct ConvLayer {
     oc: usize,
     ic: usize,
@@ -122,13 +125,16 @@ pub struct Lpips {
 }
 
 push_block! {
-    /// Mirrors `Push` in glsl/conv2d.comp (checked at launch). The head pass reuses the slots:
-    /// `x` and `wt` hold the two feature maps, `bias` the linear weights.
+    /// Mirrors `Push` in glsl/conv2d.comp (checked at launch). The head passes reuse the slots:
+    /// `x` and `wt` hold the two feature maps, `bias` the linear weights; `dy`/`dx` are the
+    /// gradients at a pass's output and input (backward passes only).
     struct ConvPush {
         x: u64,
         wt: u64,
         bias: u64,
         y: u64,
+        dy: u64,
+        dx: u64,
         ic: u32,
         ih: u32,
         iw: u32,
@@ -139,17 +145,38 @@ push_block! {
         stride: u32,
         pad: u32,
         relu: u32,
+        scale: f32,
+        _pad: u32,
     }
 }
 
 const WG: u32 = 64;
 
 /// A feature map on the device: [C][H][W].
+#[derive(Clone)]
 pub struct Feature {
     pub t: Tensor,
     pub c: usize,
     pub h: usize,
     pub w: usize,
+}
+
+/// One image's forward pass.
+struct Trace {
+    /// With `keep`: the input layer's output, then the output of every conv and pool step in
+    /// plan order (empty without `keep`).
+    acts: Vec<Feature>,
+    /// The tapped feature maps, in order.
+    taps: Vec<Feature>,
+}
+
+/// (H, W) of an f32 [H, W, 3] image tensor.
+fn image_dims(op: &'static str, img: &Tensor) -> Result<(usize, usize)> {
+    img.expect_dtype(op, DType::F32)?;
+    match img.dims() {
+        &[h, w, 3] if h > 0 && w > 0 => Ok((h, w)),
+        d => Err(Error::Shape { op, expected: "[H, W, 3]".into(), got: d.to_vec() }),
+    }
 }
 
 impl Lpips {
@@ -220,32 +247,50 @@ impl Lpips {
 
     /// The five tapped feature maps of an RGB image in [0, 1] (after the scaling layer).
     pub fn features(&self, img: &Image) -> Result<Vec<Feature>> {
+        Ok(self.trace(&self.upload(img)?, false)?.taps)
+    }
+
+    /// An RGB image as a [H, W, 3] tensor.
+    fn upload(&self, img: &Image) -> Result<Tensor> {
         if img.channels != 3 {
             return Err(Error::invalid("lpips", format!("expected an RGB image, got {} channels", img.channels)));
         }
-        const SHIFT: [f32; 3] = [-0.030, -0.088, -0.188];
-        const SCALE: [f32; 3] = [0.458, 0.448, 0.450];
-        let n = img.width * img.height;
-        let mut x = vec![0f32; 3 * n];
-        for i in 0..n {
-            for c in 0..3 {
-                x[c * n + i] = ((img.data[3 * i + c] * 2.0 - 1.0) - SHIFT[c]) / SCALE[c];
-            }
-        }
-        let mut cur = Feature { t: Tensor::from_f32(&self.ctx, &x, 3 * n)?, c: 3, h: img.height, w: img.width };
-        let mut taps = Vec::new();
+        Tensor::from_f32(&self.ctx, &img.data, [img.height, img.width, 3])
+    }
+
+    /// The network on `img` [H, W, 3] f32 in [0, 1]: the input layer (`lpips_prep_f32`), then the
+    /// plan. `keep` also returns every intermediate activation (what the backward pass needs).
+    fn trace(&self, img: &Tensor, keep: bool) -> Result<Trace> {
+        let (h, w) = image_dims("lpips", img)?;
+        let x = Tensor::empty(&self.ctx, 3 * h * w, DType::F32)?;
+        let mut a = Args::new();
+        let push = ConvPush { x: a.read(img), y: a.write(&x), ih: h as u32, iw: w as u32, ..Default::default() };
+        self.ctx.launch(Shader::LpipsPrepF32, &push, a.spec(&[WG]), grid_1d((3 * h * w) as u64, WG))?;
+        let mut cur = Feature { t: x, c: 3, h, w };
+        let mut tr = Trace { acts: Vec::new(), taps: Vec::new() };
         let mut ci = 0;
         for s in &self.plan {
-            match *s {
+            let next = match *s {
                 Step::Conv(..) => {
-                    cur = self.conv(&cur, &self.convs[ci])?;
                     ci += 1;
+                    self.conv(&cur, &self.convs[ci - 1])?
                 }
-                Step::Pool(k, st) => cur = self.pool(&cur, k, st)?,
-                Step::Tap => taps.push(Feature { t: cur.t.clone(), c: cur.c, h: cur.h, w: cur.w }),
+                Step::Pool(k, st) => self.pool(&cur, k, st)?,
+                Step::Tap => {
+                    tr.taps.push(cur.clone());
+                    continue;
+                }
+            };
+            if keep {
+                tr.acts.push(std::mem::replace(&mut cur, next));
+            } else {
+                cur = next;
             }
         }
-        Ok(taps)
+        if keep {
+            tr.acts.push(cur);
+        }
+        Ok(tr)
     }
 
     fn conv(&self, x: &Feature, l: &ConvLayer) -> Result<Feature> {
@@ -274,6 +319,7 @@ impl Lpips {
             stride: l.stride as u32,
             pad: l.pad as u32,
             relu: 1,
+            ..Default::default()
         };
         let threads = l.oc.div_ceil(4) * oh * ow;
         let flops = (2 * l.oc * oh * ow * l.ic * l.k * l.k) as u64;
@@ -308,7 +354,7 @@ impl Lpips {
     }
 
     /// LPIPS distance between two RGB images in [0, 1] of the same size; also returns the five
-    /// per-layer terms.
+    /// per-layer terms (each averaged in f64 on the host).
     pub fn distance_layers(&self, a: &Image, b: &Image) -> Result<(f64, Vec<f64>)> {
         if (a.width, a.height, a.channels) != (b.width, b.height, b.channels) {
             return Err(Error::invalid(
@@ -316,10 +362,19 @@ impl Lpips {
                 format!("image sizes differ: {}x{} vs {}x{}", a.width, a.height, b.width, b.height),
             ));
         }
-        let fa = self.features(a)?;
-        let fb = self.features(b)?;
+        let maps = self.head_maps(&self.features(a)?, &self.features(b)?)?;
+        let mut layers = Vec::new();
+        for m in &maps {
+            let v = m.to_vec_f32()?;
+            layers.push(v.iter().map(|&x| x as f64).sum::<f64>() / v.len() as f64);
+        }
+        Ok((layers.iter().sum(), layers))
+    }
+
+    /// The per-pixel layer terms (`lpips_head_f32`) of two images' taps: one [h·w] map per layer.
+    fn head_maps(&self, fa: &[Feature], fb: &[Feature]) -> Result<Vec<Tensor>> {
         let mut maps = Vec::new();
-        for ((x, y), lin) in fa.iter().zip(&fb).zip(&self.lins) {
+        for ((x, y), lin) in fa.iter().zip(fb).zip(&self.lins) {
             let npix = x.h * x.w;
             let out = Tensor::empty(&self.ctx, npix, DType::F32)?;
             let mut args = Args::new();
@@ -336,12 +391,7 @@ impl Lpips {
             self.ctx.launch(Shader::LpipsHeadF32, &push, args.spec(&[WG]), grid_1d(npix as u64, WG))?;
             maps.push(out);
         }
-        let mut layers = Vec::new();
-        for m in &maps {
-            let v = m.to_vec_f32()?;
-            layers.push(v.iter().map(|&x| x as f64).sum::<f64>() / v.len() as f64);
-        }
-        Ok((layers.iter().sum(), layers))
+        Ok(maps)
     }
 
     pub fn distance(&self, a: &Image, b: &Image) -> Result<f64> {
