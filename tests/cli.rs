@@ -114,3 +114,105 @@ fn roundtrip_script_survives_a_bad_mesh() {
     assert_eq!(row2.split(',').take(4).collect::<Vec<_>>(), cols[..4].to_vec());
     let _ = std::fs::remove_dir_all(&root);
 }
+
+/// A thin hexagonal rod along the cube diagonal, (−1,−1,−1) → (1,1,1): normalised, its ends
+/// reach √3 from the origin, beyond what the zero123pp cameras (radius 4, fov 30°) see.
+fn diagonal_rod_obj() -> String {
+    let d = [1.0f64, 1.0, 1.0].map(|v| v / 3f64.sqrt());
+    let u = [1.0f64, -1.0, 0.0].map(|v| v / 2f64.sqrt());
+    let w = [d[1] * u[2] - d[2] * u[1], d[2] * u[0] - d[0] * u[2], d[0] * u[1] - d[1] * u[0]];
+    let mut s = String::new();
+    for end in [-1.0f64, 1.0] {
+        for k in 0..6 {
+            let a = k as f64 * std::f64::consts::PI / 3.0;
+            let p: Vec<f64> =
+                (0..3).map(|i| end * 3f64.sqrt() * d[i] + 0.08 * (a.cos() * u[i] + a.sin() * w[i])).collect();
+            s += &format!("v {} {} {}\n", p[0], p[1], p[2]);
+        }
+    }
+    for k in 0..6 {
+        let (a, b) = (k + 1, (k + 1) % 6 + 1);
+        s += &format!("f {a} {b} {}\nf {a} {} {}\n", b + 6, b + 6, a + 6);
+    }
+    s += "f 1 3 5\nf 7 11 9\n";
+    s
+}
+
+/// Foreground pixels on the image border, over every view's mask.
+fn border_pixels(dir: &std::path::Path, views: usize) -> usize {
+    (0..views)
+        .map(|i| {
+            let m = image::open(dir.join(format!("view_{i:02}_mask.png"))).unwrap().to_luma8();
+            let (w, h) = m.dimensions();
+            m.enumerate_pixels()
+                .filter(|(x, y, p)| (*x == 0 || *y == 0 || *x == w - 1 || *y == h - 1) && p[0] > 0)
+                .count()
+        })
+        .sum()
+}
+
+#[test]
+fn render_frame_fit_keeps_the_object_inside_every_view_and_box_is_unchanged() {
+    let dir = common::tmp_dir("cli-frame");
+    let mesh = dir.join("rod.obj");
+    std::fs::write(&mesh, diagonal_rod_obj()).unwrap();
+    let render = |frame: Option<&str>, out: &str| {
+        let mut c = dimer();
+        c.args(["--validate", "render"]).arg(&mesh).args(["--views", "zero123pp", "--res", "64", "--ss", "1"]);
+        if let Some(f) = frame {
+            c.args(["--frame", f]);
+        }
+        let o = c.arg("--out").arg(dir.join(out)).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success(), "dimer render --frame {frame:?} failed:\n{err}");
+        assert!(!err.contains("[vulkan"), "validation messages:\n{err}");
+        dir.join(out)
+    };
+    let (default, boxed, fit) = (render(None, "default"), render(Some("box"), "box"), render(Some("fit"), "fit"));
+    // --frame box is the default, and writes what dimer wrote before the option: no frame_scale.
+    let mut names: Vec<_> = std::fs::read_dir(&default).unwrap().flatten().map(|e| e.file_name()).collect();
+    names.sort();
+    assert!(names.len() > 40, "{names:?}");
+    for n in &names {
+        if n.to_string_lossy().ends_with(".exr") {
+            // The EXR writer's block order varies from run to run (already before --frame): the
+            // decoded channels are what must match.
+            let read = |d: &std::path::Path| exr::prelude::read_first_flat_layer_from_file(d.join(n)).unwrap();
+            let (a, b) = (read(&default), read(&boxed));
+            assert!(a.layer_data.channel_data.list == b.layer_data.channel_data.list, "{n:?} differs");
+        } else {
+            assert!(std::fs::read(default.join(n)).unwrap() == std::fs::read(boxed.join(n)).unwrap(), "{n:?} differs");
+        }
+    }
+    let cams = std::fs::read_to_string(default.join("cameras.json")).unwrap();
+    assert!(!cams.contains("frame_scale"), "--frame box must not write frame_scale");
+    assert!(border_pixels(&default, 6) > 0, "the rod should be cut by some view with --frame box");
+    // --frame fit: nothing on the border, the factor recorded (numeric and in the transform).
+    assert_eq!(border_pixels(&fit, 6), 0, "--frame fit left foreground on an image border");
+    let f = dimer::io::views::ViewsFile::read(fit.join("cameras.json")).unwrap();
+    let s = f.frame_scale();
+    assert!(f.transform.contains("frame_scale"), "{}", f.transform);
+    // Every zero123pp camera looks at the origin from 4.0 with fov 30°: the sphere that fits has
+    // radius 4·sin(0.95·15°), over the farthest vertex of the normalised rod (computed here).
+    let ext = {
+        let text = diagonal_rod_obj();
+        let vs: Vec<[f64; 3]> = text
+            .lines()
+            .filter_map(|l| l.strip_prefix("v "))
+            .map(|l| {
+                let v: Vec<f64> = l.split(' ').map(|x| x.parse().unwrap()).collect();
+                [v[0], v[1], v[2]]
+            })
+            .collect();
+        let lo = (0..3).map(|k| vs.iter().map(|v| v[k]).fold(f64::INFINITY, f64::min)).collect::<Vec<_>>();
+        let hi = (0..3).map(|k| vs.iter().map(|v| v[k]).fold(f64::NEG_INFINITY, f64::max)).collect::<Vec<_>>();
+        let c: Vec<f64> = (0..3).map(|k| 0.5 * (lo[k] + hi[k])).collect();
+        let side = (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max);
+        let r = vs.iter().map(|v| (0..3).map(|k| (v[k] - c[k]).powi(2)).sum::<f64>().sqrt()).fold(0.0, f64::max);
+        r * 2.0 / side
+    };
+    let want = 4.0 * (0.95 * 15f64.to_radians()).sin() / ext;
+    eprintln!("frame_scale {s} (expected {want:.6})");
+    assert!(s < 1.0 && (s as f64 - want).abs() < 1e-4, "frame_scale {s}, expected {want}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -5,12 +5,16 @@
 //!    s = 2 / (longest AABB side), so the mesh spans [−1, 1] along its longest axis;
 //! 2. always: the file is read as DiMeR's exported OBJ/GLB frame (Y-up, the azimuth-0 camera on
 //!    −Z, §2.6) and converted to the triplane frame (Z-up) by `Mesh::to_triplane_frame`:
-//!    (x, y, z)_file ↦ (−z, x, y)_triplane. The cameras of the view set live in that frame.
+//!    (x, y, z)_file ↦ (−z, x, y)_triplane. The cameras of the view set live in that frame;
+//! 3. with `--frame fit` (default `box`: nothing): p ← p·s about the origin, s ≤ 1 the largest
+//!    factor for which the bounding sphere about the origin fits every view with a 5 % margin
+//!    (`render::gt::fit_scale`), recorded as `frame_scale`. zero123++ / Kiss3DGen images show the
+//!    whole object, which the zero123pp cameras (radius 4, fov 30°) cut for a normalised one.
 
 use crate::gpu::{Context, ContextOptions};
 use crate::mesh::Mesh;
 use crate::render::camera::ViewSet;
-use crate::render::gt::{render_view, write_views, GtOptions, Provenance};
+use crate::render::gt::{fit_scale, render_view, write_views, Frame, GtOptions, Provenance};
 use crate::render::raster::{GpuMesh, NormalMode};
 use anyhow::anyhow;
 use std::path::PathBuf;
@@ -37,6 +41,10 @@ pub struct Args {
     /// Shading normals: vertex (interpolated; the file's or area-weighted) or face (flat).
     #[arg(long, value_enum, default_value = "vertex")]
     pub normals: NormalMode,
+    /// Framing: box (as normalised; views may cut the object) or fit (scaled down about the
+    /// origin until every view shows it whole; the factor goes to cameras.json as frame_scale).
+    #[arg(long, value_enum, default_value = "box")]
+    pub frame: Frame,
     /// Base-colour texture (PNG/JPEG, sRGB) applied to every material, replacing the mesh's.
     #[arg(long)]
     pub texture: Option<PathBuf>,
@@ -78,14 +86,29 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
         (Some(c), Some(s))
     };
     mesh.to_triplane_frame();
+    let cams = set.cameras();
+    let frame_scale = match a.frame {
+        Frame::Box => None,
+        Frame::Fit => {
+            let s = fit_scale(&cams, &mesh.positions)?;
+            for p in &mut mesh.positions {
+                *p = p.map(|v| v * s);
+            }
+            Some(s)
+        }
+    };
     let transform = format!(
-        "{}file frame = DiMeR's exported OBJ frame (Y-up, azimuth-0 camera on -Z) -> triplane frame (Z-up): (x, y, z) -> (-z, x, y)",
-        if a.no_normalize { "" } else { "p <- (p - normalize_center) * normalize_scale (AABB centre, longest side to [-1, 1]); then " }
+        "{}file frame = DiMeR's exported OBJ frame (Y-up, azimuth-0 camera on -Z) -> triplane frame (Z-up): (x, y, z) -> (-z, x, y){}",
+        if a.no_normalize { "" } else { "p <- (p - normalize_center) * normalize_scale (AABB centre, longest side to [-1, 1]); then " },
+        if frame_scale.is_some() {
+            "; then p <- p * frame_scale (--frame fit: the bounding sphere about the origin inside every view, 5% margin)"
+        } else {
+            ""
+        }
     );
     let ctx = Context::with_options(opts)?;
     let gpu = GpuMesh::upload(&ctx, &mesh, normals)?;
     let gt = GtOptions { res: a.res, ss: a.ss, ..Default::default() };
-    let cams = set.cameras();
     let bar = indicatif::ProgressBar::new(cams.len() as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} views ({elapsed})")
@@ -101,8 +124,13 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     }
     let render_s = t0.elapsed().as_secs_f64();
     bar.set_message("writing");
-    let prov =
-        Provenance { mesh: a.mesh.display().to_string(), transform, normalize_center: center, normalize_scale: scale };
+    let prov = Provenance {
+        mesh: a.mesh.display().to_string(),
+        transform,
+        normalize_center: center,
+        normalize_scale: scale,
+        frame_scale,
+    };
     let files = write_views(&a.out, &views, &gt, &prov)?;
     bar.finish_and_clear();
     let msgs = ctx.validation_messages();

@@ -25,6 +25,11 @@ pub struct ViewsFile {
     pub normalize_center: Option<[f32; 3]>,
     #[serde(default)]
     pub normalize_scale: Option<f32>,
+    /// `dimer render --frame fit`: the prepared mesh was then scaled about the origin by this
+    /// factor (≤ 1); divide a reconstruction by it to return to the normalised frame. Absent (old
+    /// files, `--frame box`): 1, see [`ViewsFile::frame_scale`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frame_scale: Option<f32>,
     /// Output side in pixels and supersampling factor of the renders.
     #[serde(default)]
     pub resolution: Option<u32>,
@@ -94,6 +99,11 @@ impl ViewsFile {
             matrices: "row-major 4x4; projection is OpenGL (near 0.1, far 1000)".into(),
             ..Default::default()
         }
+    }
+
+    /// The framing factor of the renders: `frame_scale`, or 1 when the file has none.
+    pub fn frame_scale(&self) -> f32 {
+        self.frame_scale.unwrap_or(1.0)
     }
 
     /// Reads and validates a views file: valid JSON with a non-empty `views` array whose every
@@ -218,6 +228,7 @@ mod tests {
         std::fs::write(&p, format!(r#"{{"views": [{{"embedding": [{e}]}}, {{"index": 7, "embedding": [{e}]}}]}}"#))
             .unwrap();
         let f = ViewsFile::read(&p).unwrap();
+        assert_eq!(f.frame_scale(), 1.0, "absent frame_scale reads as 1");
         let v = f.entries(&p).unwrap();
         assert_eq!(v[0].name, "view_00");
         assert_eq!(v[1].name, "view_07");
@@ -226,6 +237,10 @@ mod tests {
         let q = d.join("again.json");
         f.write(&q).unwrap();
         assert_eq!(ViewsFile::read(&q).unwrap(), f);
+        assert!(!std::fs::read_to_string(&q).unwrap().contains("frame_scale"), "None is not written");
+        let fit = ViewsFile { frame_scale: Some(0.75), ..f.clone() };
+        fit.write(&q).unwrap();
+        assert_eq!(ViewsFile::read(&q).unwrap().frame_scale(), 0.75);
         for (text, want) in [
             ("{ nope".to_string(), "not valid JSON"),
             (r#"{"views": []}"#.into(), "`views` is empty"),

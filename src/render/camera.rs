@@ -82,6 +82,17 @@ impl Camera {
         Mat4::perspective_rh_gl((self.fov_deg as f64).to_radians() as f32, 1.0, 0.1, 1000.0)
     }
 
+    /// The radius of the largest sphere about the world origin that lies inside this camera's
+    /// view frustum with its half-angle shrunk by the fraction `margin` (0.05: 5 %); 0 when the
+    /// origin is not in front of the camera. With the origin at (x, y, −d) in camera space and
+    /// half-angle θ, that is min over the four side planes of the distance d·sinθ − |x or y|·cosθ.
+    pub fn inscribed_radius(&self, margin: f32) -> f32 {
+        let o = self.w2c() * Vec4::W;
+        let half = (self.fov_deg as f64).to_radians() * 0.5 * (1.0 - margin as f64);
+        let lateral = o.x.abs().max(o.y.abs()) as f64;
+        ((-o.z as f64) * half.sin() - lateral * half.cos()).max(0.0) as f32
+    }
+
     /// World → clip space.
     pub fn view_proj(&self) -> Mat4 {
         self.projection() * self.w2c()

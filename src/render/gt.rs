@@ -327,6 +327,34 @@ pub struct Provenance {
     pub transform: String,
     pub normalize_center: Option<[f32; 3]>,
     pub normalize_scale: Option<f32>,
+    /// `--frame fit`'s factor (`None`: `--frame box`, not written).
+    pub frame_scale: Option<f32>,
+}
+
+/// How `dimer render` frames the object (`--frame`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum Frame {
+    /// As prepared (normalised to [−1, 1] along its longest side): a view may cut the object.
+    #[default]
+    Box,
+    /// Scaled about the origin by [`fit_scale`], so every view shows the whole object.
+    Fit,
+}
+
+/// `--frame fit` keeps this fraction of each view's half-angle free.
+pub const FRAME_MARGIN: f32 = 0.05;
+
+/// The largest factor s ≤ 1 for which the bounding sphere about the origin of `positions`
+/// (radius max ‖p‖), scaled by s, lies inside every camera's frustum shrunk by [`FRAME_MARGIN`]
+/// (`Camera::inscribed_radius`). 1 for an empty or point-like mesh; an error when the origin is
+/// outside a view (no scale fits).
+pub fn fit_scale(cams: &[Camera], positions: &[[f32; 3]]) -> Result<f32> {
+    let r = positions.iter().map(|p| glam::Vec3::from(*p).length()).fold(0.0f32, f32::max);
+    let fit = cams.iter().map(|c| c.inscribed_radius(FRAME_MARGIN)).fold(f32::INFINITY, f32::min);
+    if fit <= 0.0 {
+        return Err(Error::invalid("render --frame fit", "the origin is not inside every view, no scale fits"));
+    }
+    Ok(if r > 0.0 { (fit / r).min(1.0) } else { 1.0 })
 }
 
 /// Writes every view's files into `dir` (created if needed), `cameras.json` and
@@ -339,6 +367,7 @@ pub fn write_views(dir: &Path, views: &[GtView], opts: &GtOptions, prov: &Proven
     let mut file = ViewsFile::new(prov.mesh.clone(), prov.transform.clone());
     file.normalize_center = prov.normalize_center;
     file.normalize_scale = prov.normalize_scale;
+    file.frame_scale = prov.frame_scale;
     file.resolution = Some(opts.res);
     file.supersampling = Some(opts.ss);
     for (i, v) in views.iter().enumerate() {

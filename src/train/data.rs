@@ -106,6 +106,7 @@ pub fn build_object(ctx: &Context, mesh_path: &Path, out: &Path, o: &BuildOption
         transform: "p <- (p - normalize_center) * normalize_scale; then (x, y, z) -> (-z, x, y)".into(),
         normalize_center: Some(c),
         normalize_scale: Some(s),
+        frame_scale: None,
     };
     write_views(&dir.join("views"), &views, &gt, &prov)?;
     let grid = Grid::new(o.grid, o.grid_scale);
