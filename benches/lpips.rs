@@ -1,7 +1,8 @@
 //! LPIPS as a loss (`Lpips::loss`): forward alone and forward + backward (d/d pred through the
 //! tape) for AlexNet and VGG at 512² (`DIMER_LPIPS_SIDE` changes the side), median of
 //! `DIMER_LPIPS_REPS` runs (default 3) after a warm-up. Needs the LPIPS weights
-//! (python3 tools/convert_lpips.py). Run: `cargo bench --bench lpips`.
+//! (python3 tools/convert_lpips.py). Run: `cargo bench --bench lpips` (`DIMER_PROFILE=1`: also
+//! the per-kernel table of each backbone's timed runs).
 
 use dimer::eval::lpips::{Backbone, Lpips};
 use dimer::{Context, Tape, Tensor};
@@ -44,6 +45,7 @@ fn main() {
             g.get(&p).unwrap().to_vec_f32().unwrap()[0]
         };
         both(); // warm-up: pipeline creation
+        ctx.profile_reset();
         let time = |f: &dyn Fn() -> f32| {
             median(
                 (0..reps)
@@ -64,5 +66,8 @@ fn main() {
             tb * 1e3,
             (tb - tf) * 1e3
         );
+        if let Some(r) = ctx.profile_report() {
+            println!("{r}");
+        }
     }
 }

@@ -57,8 +57,7 @@ const float SCALE[3] = float[3](0.458, 0.448, 0.450);
 // The first output index o ≥ 0 with o·s ≤ i + pad ≤ o·s + k − 1, and one past the last (< n).
 ivec2 covering(int i, int pad, int k, int s, int n) {
     int q = i + pad;
-    int lo = max(0, (q - k + s) / s);  // ceil((q − k + 1)/s) for q − k + 1 ≥ 0; 0 below
-    if (q - k + 1 < 0) lo = 0;
+    int lo = q - k + 1 <= 0 ? 0 : (q - k + s) / s;  // ceil((q − k + 1)/s), at least 0
     int hi = min(n, q / s + 1);
     return ivec2(lo, hi);
 }
