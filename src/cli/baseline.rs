@@ -4,7 +4,6 @@
 use crate::eval::baselines::{sphere, visual_hull, Mask};
 use crate::gpu::{Context, ContextOptions};
 use crate::io::image;
-use crate::io::views::read_cameras;
 use crate::render::camera::Camera;
 use anyhow::bail;
 use std::path::PathBuf;
@@ -35,7 +34,8 @@ pub struct Args {
 }
 
 pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
-    let entries = read_cameras(a.views.join("cameras.json"))?;
+    let file = crate::io::views::ViewsFile::read(a.views.join("cameras.json"))?;
+    let entries = file.entries(&a.views.join("cameras.json"))?;
     let mut masks = Vec::new();
     for e in &entries {
         let p = a.views.join(format!("{}_mask.png", e.name));
@@ -54,6 +54,11 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     };
     if mesh.triangles.is_empty() {
         bail!("{}: the baseline is empty (no grid vertex lies inside every mask)", a.views.display());
+    }
+    // Back to the normalised frame when the views were rendered with `--frame fit`.
+    let k = 1.0 / file.frame_scale();
+    for p in mesh.positions.iter_mut() {
+        *p = p.map(|x| x * k);
     }
     mesh.from_triplane_frame();
     mesh.save(&a.out)?;

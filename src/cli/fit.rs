@@ -24,7 +24,7 @@ pub struct Args {
     #[arg(long, default_value = "64:150:256,128:150:512,192:100:512")]
     pub stages: String,
     /// Adam's learning rate at a 64-cube grid (it scales with the cell size).
-    #[arg(long, default_value_t = 3e-3)]
+    #[arg(long, default_value_t = 2e-3)]
     pub lr: f32,
     #[arg(long, default_value_t = 1.0)]
     pub w_normal: f32,
@@ -110,14 +110,16 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     if let Some(r) = ctx.profile_report() {
         eprintln!("{r}");
     }
-    let mut mesh = r.mesh;
+    let mut mesh = r.mesh.clone();
     mesh.from_triplane_frame();
     mesh.save(&a.out)?;
     println!(
-        "{} vertices, {} triangles in {:.1} s; wrote {} (log, loss curve: {})",
+        "{} vertices, {} triangles in {:.1} s; {:.1}% of the surface area is seen by no view (shaped by the \
+         visual hull and the regulariser there); wrote {} (log, loss curve: {})",
         mesh.positions.len(),
         mesh.triangles.len(),
         t0.elapsed().as_secs_f64(),
+        100.0 * r.unseen_area,
         a.out.display(),
         work.display()
     );

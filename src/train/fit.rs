@@ -24,6 +24,7 @@ use crate::ops::adamw::{adamw_update, Hyper};
 use crate::ops::axpy::axpby;
 use crate::ops::binary::mul;
 use crate::ops::reduce::sum_all;
+use crate::render::camera::Camera;
 use crate::render::diff::{render_geometry, Surface};
 use crate::render::losses::{view_losses, ViewTargets};
 use crate::tensor::{DType, Tensor};
@@ -65,7 +66,7 @@ impl Default for FitOptions {
                 Stage { grid: 128, iterations: 150, res: 512 },
                 Stage { grid: 192, iterations: 100, res: 512 },
             ],
-            lr: 3e-3,
+            lr: 2e-3,
             w_normal: 1.0,
             w_depth: 1.0,
             w_mask: 1.0,
@@ -105,6 +106,8 @@ pub struct FitResult {
     /// In the normalised frame of the views (triplane, Z-up), scaled back by 1/frame_scale.
     pub mesh: Mesh,
     pub log: Vec<FitStep>,
+    /// The fraction of the surface area no view sees (at the last stage's render size).
+    pub unseen_area: f32,
 }
 
 /// Progress reports: (steps done, steps in all, the last step).
@@ -154,12 +157,38 @@ pub fn fit(ctx: &Context, views: &FitViews, opts: &FitOptions, work: &Path, prog
         }
     }
     let last = opts.stages.last().expect("checked: at least one stage");
-    let mut mesh = extract(&sdf, last.grid as usize, opts.scale, Method::Dmc)?.to_mesh()?;
+    let ext = extract(&sdf, last.grid as usize, opts.scale, Method::Dmc)?;
+    let mut mesh = ext.to_mesh()?;
+    let unseen = unseen_fraction(&ext.vertices, &ext.faces, &mesh, &cams, last.res)?;
     let s = 1.0 / views.frame_scale;
     for p in mesh.positions.iter_mut() {
         *p = p.map(|x| x * s);
     }
-    Ok(FitResult { mesh, log: state.log })
+    Ok(FitResult { mesh, log: state.log, unseen_area: unseen })
+}
+
+/// The fraction of the surface's area that no view sees (no pixel centre of any view lands on
+/// the face): shape there comes from the visual hull and the regulariser, not from the views.
+fn unseen_fraction(pos: &Tensor, faces: &Tensor, mesh: &Mesh, cams: &[Camera], res: u32) -> Result<f32> {
+    let mut seen = vec![false; mesh.triangles.len()];
+    for cam in cams {
+        let r = crate::render::raster::raster(pos, faces, cam, res)?;
+        for id in r.ids.to_vec_u32()? {
+            if id > 0 {
+                seen[id as usize - 1] = true;
+            }
+        }
+    }
+    let (mut all, mut hidden) = (0f64, 0f64);
+    for (t, s) in mesh.triangles.iter().zip(&seen) {
+        let [a, b, c] = t.map(|i| glam::Vec3::from_array(mesh.positions[i as usize]).as_dvec3());
+        let area = (b - a).cross(c - a).length() * 0.5;
+        all += area;
+        if !s {
+            hidden += area;
+        }
+    }
+    Ok(if all > 0.0 { (hidden / all) as f32 } else { 0.0 })
 }
 
 fn check_options(views: &FitViews, opts: &FitOptions) -> Result<()> {
@@ -237,7 +266,7 @@ fn step(
     sdf: &Tensor,
     m: &Tensor,
     v: &Tensor,
-    cams: &[crate::render::camera::Camera],
+    cams: &[Camera],
     targets: &[ViewTargets],
     st: Stage,
     opts: &FitOptions,
@@ -274,7 +303,9 @@ fn step(
     let loss = axpby(1.0, &total.expect("at least one view"), opts.w_eikonal, &eik)?;
     let grads = tape.backward(&loss)?;
     let g = grads.get(&s).ok_or_else(|| Error::invalid("fit", "no gradient reached the SDF grid"))?;
-    let h = Hyper { lr: opts.lr * 64.0 / st.grid as f32, weight_decay: 0.0, ..Default::default() };
+    // `lr` at 64 cubes, scaled with the cell size, decaying ×10 over each stage.
+    let decay = 0.1f32.powf(state.done as f32 / st.iterations as f32);
+    let h = Hyper { lr: opts.lr * 64.0 / st.grid as f32 * decay, weight_decay: 0.0, ..Default::default() };
     adamw_update(sdf, g, m, v, &h, state.done + 1)?;
     let p = parts.to_vec_f32()?;
     Ok(FitStep {

@@ -38,7 +38,10 @@ impl FitViews {
         }
         let file = ViewsFile::read(&path)?;
         let entries = file.entries(&path)?;
-        let frame_scale = frame_scale_of(&path)?;
+        let frame_scale = file.frame_scale();
+        if !(frame_scale.is_finite() && frame_scale > 0.0) {
+            return Err(Error::format(&path, format!("`frame_scale` {frame_scale} is not a positive number")));
+        }
         let mut views = Vec::with_capacity(entries.len());
         let mut res = 0u32;
         for (i, e) in entries.iter().enumerate() {
@@ -96,18 +99,6 @@ impl FitViews {
                 ViewTargets::new(ctx, res, &n, &d, &m, &v.name)
             })
             .collect()
-    }
-}
-
-fn frame_scale_of(path: &Path) -> Result<f32> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::format(path, e.to_string()))?;
-    match v.get("frame_scale") {
-        None | Some(serde_json::Value::Null) => Ok(1.0),
-        Some(s) => match s.as_f64() {
-            Some(s) if s.is_finite() && s > 0.0 => Ok(s as f32),
-            _ => Err(Error::format(path, format!("`frame_scale` {s} is not a positive number"))),
-        },
     }
 }
 
