@@ -4,10 +4,11 @@
 //! masks (the geometry branch's L_nor, L_dep, L_mask, paper §3.2) plus the eikonal regulariser.
 //!
 //! Schedule: coarse to fine (`Stage`: grid cubes per side, iterations, render size); the first
-//! grid is the signed distance of the views' visual hull (computed on at most a 64-cube grid,
-//! then trilinearly resampled), and each later stage starts from the previous grid resampled
+//! grid is the signed distance of the views' depth hull (space carving with the depth maps; the
+//! visual hull of the masks when there is no depth), computed on at most a 64-cube grid
+//! and trilinearly resampled; each later stage starts from the previous grid resampled
 //! trilinearly onto the finer one. The learning rate is `lr` at 64 cubes and scales with the
-//! cell size. Checkpoints (the grid, Adam's moments, stage and step) are written atomically to
+//! cell size, decaying ×10 over each stage. Checkpoints (the grid, Adam's moments, stage and step) are written atomically to
 //! the work folder and a rerun resumes from them.
 //!
 //! Frames: the fit runs in the views' frame (triplane, Z-up, scaled by `frame_scale` when the
@@ -15,7 +16,7 @@
 
 use super::fit_views::FitViews;
 use crate::autodiff::Tape;
-use crate::eval::baselines::{visual_hull, Mask};
+use crate::eval::baselines::{project, visual_hull, Mask};
 use crate::geometry::flexicubes::{extract, Method};
 use crate::geometry::losses::{eikonal_loss, Eikonal};
 use crate::geometry::sdf_grid::{sdf_grid, Grid};
@@ -209,12 +210,21 @@ fn check_options(views: &FitViews, opts: &FitOptions) -> Result<()> {
     Ok(())
 }
 
-/// The signed distance, on the first grid, of the visual hull of the views' masks.
+/// The signed distance, on the first grid, of the views' hull: with depth, the **depth hull**
+/// (a grid vertex is outside when any view sees it outside the mask or in front of the visible
+/// surface, i.e. nearer than that pixel's depth by more than 1.5 cells: space carving, which
+/// also removes the concavities some view looks into); without depth, the visual hull.
 fn hull_sdf(ctx: &Context, views: &FitViews, grid: u32, scale: f32) -> Result<Tensor> {
     let cams: Vec<_> = views.views.iter().map(|v| v.camera).collect();
     let masks: Vec<Mask> = views.views.iter().map(|v| Mask { res: views.res as usize, values: &v.mask }).collect();
     let g0 = grid.min(64);
-    let hull = visual_hull(ctx, &cams, &masks, g0 as usize, scale)?;
+    let hull = if views.has_depth() {
+        let field = depth_hull_field(views, g0 as usize, scale);
+        let t = Tensor::from_f32(ctx, &field, field.len())?;
+        extract(&t, g0 as usize, scale, Method::Dmc)?.to_mesh()?
+    } else {
+        visual_hull(ctx, &cams, &masks, g0 as usize, scale)?
+    };
     if hull.triangles.is_empty() {
         return Err(Error::invalid(
             "fit",
@@ -223,6 +233,36 @@ fn hull_sdf(ctx: &Context, views: &FitViews, grid: u32, scale: f32) -> Result<Te
     }
     let sdf = sdf_grid(ctx, &hull, &Grid::new(g0, scale))?;
     resample(ctx, &sdf, g0, grid)
+}
+
+/// −1 inside the depth hull, +1 outside, on the (n+1)³ grid (see `hull_sdf`).
+fn depth_hull_field(views: &FitViews, n: usize, scale: f32) -> Vec<f32> {
+    let r = n + 1;
+    let res = views.res as usize;
+    let tol = 1.5 * scale / n as f32;
+    let mut out = Vec::with_capacity(r * r * r);
+    for i in 0..r {
+        for j in 0..r {
+            for k in 0..r {
+                let p = (glam::Vec3::new(i as f32, j as f32, k as f32) / n as f32 - 0.5) * scale;
+                let inside = views.views.iter().all(|v| {
+                    let Some((x, y)) = project(&v.camera, p, res) else { return false };
+                    let (x, y) = (x.round(), y.round());
+                    if x < 0.0 || y < 0.0 || x >= res as f32 || y >= res as f32 {
+                        return false;
+                    }
+                    let px = y as usize * res + x as usize;
+                    if v.mask[px] < 0.5 {
+                        return false;
+                    }
+                    let d = v.depth.as_ref().map_or(0.0, |d| d[px]);
+                    !(d > 0.0 && (p - v.camera.position()).length() < d - tol)
+                });
+                out.push(if inside { -1.0 } else { 1.0 });
+            }
+        }
+    }
+    out
 }
 
 /// The grid of `from` cubes per side resampled trilinearly onto `to` cubes (same extent).
