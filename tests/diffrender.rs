@@ -81,6 +81,7 @@ fn cpu_loss(
     l
 }
 
+#[allow(clippy::too_many_arguments)]
 fn grads_on_gpu(
     ctx: &Context,
     pos: &[f32],

@@ -12,7 +12,7 @@ use dimer::render::camera::*;
 use dimer::render::gt::{render_view, GtOptions, GtView, Pass};
 use dimer::render::interpolate::interpolate;
 use dimer::render::raster::{rasterize, GpuMesh, NormalMode};
-use dimer::{Tape, Tensor};
+use dimer::Tensor;
 use glam::Vec3;
 
 /// Icosphere of radius `r`, `level` subdivisions (20·4^level triangles), outward winding.
