@@ -58,7 +58,10 @@ fn fit_recovers_spot_better_than_its_hull_and_resumes() {
     run(&["fit", views.to_str().unwrap(), "--out", out.to_str().unwrap(), "--stages", stages]);
     assert_eq!(std::fs::read(&out).unwrap(), before, "resuming a finished fit changed the mesh");
     // Other options against the same work folder: refused, naming the file.
-    let o = dimer().args(["fit", views.to_str().unwrap(), "--out", out.to_str().unwrap(), "--stages", "32:10:64"]).output().unwrap();
+    let o = dimer()
+        .args(["fit", views.to_str().unwrap(), "--out", out.to_str().unwrap(), "--stages", "32:10:64"])
+        .output()
+        .unwrap();
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && e.contains("state.json") && e.contains("other fit options"), "{e}");
 }
@@ -75,13 +78,30 @@ fn fit_names_the_missing_or_broken_input() {
     run(&["render", mesh.to_str().unwrap(), "--views", "demo4", "--res", "32", "--out", views.to_str().unwrap()]);
     std::fs::remove_file(views.join("view_01.exr")).unwrap();
     std::fs::remove_file(views.join("view_01_mask.png")).unwrap();
-    let o = dimer().args(["fit", views.to_str().unwrap(), "--out", d.join("x.glb").to_str().unwrap()]).output().unwrap();
+    let o =
+        dimer().args(["fit", views.to_str().unwrap(), "--out", d.join("x.glb").to_str().unwrap()]).output().unwrap();
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && e.contains("view_01") && e.contains("missing"), "{e}");
     // A stage whose render size does not divide the views'.
-    run(&["render", mesh.to_str().unwrap(), "--views", "demo4", "--res", "32", "--out", d.join("v2").to_str().unwrap()]);
+    run(&[
+        "render",
+        mesh.to_str().unwrap(),
+        "--views",
+        "demo4",
+        "--res",
+        "32",
+        "--out",
+        d.join("v2").to_str().unwrap(),
+    ]);
     let o = dimer()
-        .args(["fit", d.join("v2").to_str().unwrap(), "--out", d.join("y.glb").to_str().unwrap(), "--stages", "16:5:24"])
+        .args([
+            "fit",
+            d.join("v2").to_str().unwrap(),
+            "--out",
+            d.join("y.glb").to_str().unwrap(),
+            "--stages",
+            "16:5:24",
+        ])
         .output()
         .unwrap();
     let e = String::from_utf8_lossy(&o.stderr);
