@@ -157,7 +157,17 @@ bool analyse(uint p0, uint p1, uint axis, out Pair r) {
     vec2 a = x[best], b = x[(best + 1) % 3];
     if (abs(b.y - a.y) < abs(b.x - a.x)) return false;   // the other axis handles flat edges
     uint va = v[best], vb = v[(best + 1) % 3], vo = v[(best + 2) % 3];
-    int w = wing_of(va, vb, vo);
+    // Most pairs inside a fine mesh are two neighbours across the exit edge: q's own triangle
+    // holds both of its vertices, and its third vertex is the wing, with no table lookup.
+    int w = -2;
+    uint iq = p.ids.v[q];
+    if (iq != 0u) {
+        uint tq = iq - 1u;
+        uint q0 = p.tris.v[3 * tq], q1 = p.tris.v[3 * tq + 1], q2 = p.tris.v[3 * tq + 2];
+        bool ha = q0 == va || q1 == va || q2 == va, hb = q0 == vb || q1 == vb || q2 == vb;
+        if (ha && hb) w = int(q0 != va && q0 != vb ? q0 : (q1 != va && q1 != vb ? q1 : q2));
+    }
+    if (w == -2) w = wing_of(va, vb, vo);
     if (w >= 0) {
         vec3 cw = to_cam(uint(w));
         if (-cw.z >= p.cam.v[13]) {
