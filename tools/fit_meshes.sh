@@ -19,7 +19,7 @@ out="$1"; src="${2:-../shared/data/meshes}"; stages="${3:-}"; shift $(( $# < 3 ?
 bin="${DIMER_BIN:-target/release/dimer}"
 [ -x "$bin" ] || cargo build --release --quiet || exit 1
 stage_args=(); [ -n "$stages" ] && stage_args=(--stages "$stages")
-grid=$(echo "${stages:-64:150:256,128:150:512,192:100:512}" | awk -F, '{print $NF}' | cut -d: -f1)
+grid=$(echo "${stages:-64:120:256,128:80:256}" | awk -F, '{print $NF}' | cut -d: -f1)
 mkdir -p "$out/views" "$out/gt" "$out/fit" "$out/hull" "$out/oracle" "$out/logs" "$out/work"
 names=("$@")
 [ ${#names[@]} -eq 0 ] && for d in "$src"/*/; do names+=("$(basename "$d")"); done

@@ -21,7 +21,7 @@ pub struct Args {
     #[arg(long)]
     pub work: Option<PathBuf>,
     /// Stages GRID:ITERATIONS:RES, comma-separated (coarse to fine).
-    #[arg(long, default_value = "64:150:256,128:150:512,192:100:512")]
+    #[arg(long, default_value = "64:120:256,128:80:256")]
     pub stages: String,
     /// Adam's learning rate at a 64-cube grid (it scales with the cell size).
     #[arg(long, default_value_t = 2e-3)]

@@ -62,11 +62,7 @@ pub struct FitOptions {
 impl Default for FitOptions {
     fn default() -> Self {
         FitOptions {
-            stages: vec![
-                Stage { grid: 64, iterations: 150, res: 256 },
-                Stage { grid: 128, iterations: 150, res: 512 },
-                Stage { grid: 192, iterations: 100, res: 512 },
-            ],
+            stages: vec![Stage { grid: 64, iterations: 120, res: 256 }, Stage { grid: 128, iterations: 80, res: 256 }],
             lr: 2e-3,
             w_normal: 1.0,
             w_depth: 1.0,
