@@ -4,7 +4,8 @@
 # against the original mesh, and the DiMeR network run on the rendered views with freshly
 # initialised (untrained) `tiny` weights saved to and loaded from safetensors (that mesh is noise:
 # the run proves the pipeline), then the shipped trained geometry model on the same object, scored
-# beside the visual-hull baseline.
+# beside the visual-hull baseline; last, `dimer fit` recovers the cow from six framed views by
+# optimisation through the differentiable renderer (a few minutes on lavapipe), scored too.
 # Outputs land in ${1:-out/spot}.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -32,6 +33,11 @@ mkdir -p "$out/trained" "$out/hull"
 "$bin" baseline "$out/views" --kind hull --grid 64 --out "$out/hull/spot.glb"
 "$bin" eval --pred "$out/trained/spot.glb" --gt "$mesh" --out "$out/eval-trained"
 "$bin" eval --pred "$out/hull/spot.glb" --gt "$mesh" --out "$out/eval-hull"
+# dimer fit: six zero123pp views framed so nothing is clipped, a short coarse-to-fine schedule.
+"$bin" render "$mesh" --views zero123pp --res 256 --frame fit --out "$out/views-framed"
+"$bin" fit "$out/views-framed" --stages 48:80:128,96:60:256 --out "$out/fit/spot.glb"
+"$bin" eval --pred "$out/fit/spot.glb" --gt "$mesh" --out "$out/eval-fit"
 echo "demo: views and contact sheet in $out/views, mesh $out/spot.glb, scores and sheet in $out/eval,"
 echo "      untrained-network mesh $out/reconstruct-untrained.glb, trained-model mesh $out/trained/spot.glb"
-echo "      (scored in $out/eval-trained, beside the visual hull in $out/eval-hull)"
+echo "      (scored in $out/eval-trained, beside the visual hull in $out/eval-hull),"
+echo "      the fitted mesh $out/fit/spot.glb (scored in $out/eval-fit; loss curve in $out/fit/spot.glb.fit)"
