@@ -11,11 +11,12 @@
 //        (min+1) | (max+1) << 32, values the opposite vertices (+1) of the first two faces.
 // pairs: per pixel p, the analysis of its pairs (p, right) and (p, down) as a signed blend
 //        weight: +alpha when p1 is the target (blended towards p0), -alpha when p0 is, 0 when
-//        the pair does not count -> pairs [P, 2].
+//        the pair does not count, and its front triangle and exit edge (t << 2 | edge, as
+//        float bits) -> pairs [P, 4] = (w right, code right, w down, code down).
 // fwd:   per pixel p, over its four neighbour pairs (read from `pairs`): where p is the target,
 //        out[p] += alpha (c[src] - c[p]); elsewhere out = c.
 // bwd:   per pixel, d color[p] (gathered, no atomics) and, for its own pairs with alpha != 0,
-//        the analysis again and d(loss)/d(crossing) carried to the silhouette edge's two
+//        from their edge codes, d(loss)/d(crossing) carried to the silhouette edge's two
 //        vertices (scatter_add).
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
@@ -39,7 +40,7 @@ layout(push_constant, scalar) uniform Push {
     F32Buf acc;      // [V, 3] (bwd) scatter target
     U64Buf keys;     // [cap] edge keys, then [cap, 2] u32 opposite vertices + 1
     F32Buf cam;      // [14]: rows of w2c [R | t] (12), focal, near
-    F32Buf pairs;    // [P, 2] signed blend weights of (p, right), (p, down)
+    F32Buf pairs;    // [P, 4] signed blend weight and edge code of (p, right), (p, down)
     uint cap_mask;   // capacity - 1 (a power of two)
     uint ntri;
     uint res;
@@ -125,6 +126,7 @@ struct Pair {
     uint va, vb;   // the silhouette edge's vertices
     uint ref;      // the pixel of the front triangle
     float s;       // +1 when p1 lies in +axis from ref, else -1
+    uint code;     // front triangle << 2 | exit edge
 };
 
 bool analyse(uint p0, uint p1, uint axis, out Pair r) {
@@ -181,6 +183,7 @@ bool analyse(uint p0, uint p1, uint axis, out Pair r) {
     }
     r.va = va;
     r.vb = vb;
+    r.code = (t << 2) | uint(best);
     r.ref = ref;
     r.s = s;
     if (tb >= 0.5) {
@@ -197,7 +200,7 @@ float pair_weight(uint i, int k, bool has, out bool target) {
     target = false;
     if (!has) return 0.0;
     uint S = p.res;
-    float w = k == 0 ? p.pairs.v[2 * (i - 1u)] : k == 1 ? p.pairs.v[2 * i] : k == 2 ? p.pairs.v[2 * (i - S) + 1] : p.pairs.v[2 * i + 1];
+    float w = k == 0 ? p.pairs.v[4 * (i - 1u)] : k == 1 ? p.pairs.v[4 * i] : k == 2 ? p.pairs.v[4 * (i - S) + 2] : p.pairs.v[4 * i + 2];
     // +w: p1 is the target; i is p1 in pairs 0 and 2.
     bool i_is_p1 = (k & 1) == 0;
     target = (w > 0.0) == i_is_p1;
@@ -217,8 +220,13 @@ void main() {
     for (int k = 1; k < 4; k += 2) {
         Pair r;
         float w = 0.0;
-        if (has[k] && analyse(p0s[k], p1s[k], uint(k / 2), r)) w = r.target == p1s[k] ? r.alpha : -r.alpha;
-        p.pairs.v[2 * i + uint(k / 2)] = w;
+        uint code = 0u;
+        if (has[k] && analyse(p0s[k], p1s[k], uint(k / 2), r)) {
+            w = r.target == p1s[k] ? r.alpha : -r.alpha;
+            code = r.code;
+        }
+        p.pairs.v[4 * i + 2 * uint(k / 2)] = w;
+        p.pairs.v[4 * i + 2 * uint(k / 2) + 1] = uintBitsToFloat(code);
     }
 #elif defined(PASS_FWD)
     for (uint ch = 0u; ch < C; ++ch) p.dst.v[i * C + ch] = p.color.v[i * C + ch];
@@ -244,8 +252,19 @@ void main() {
             for (uint ch = 0u; ch < C; ++ch) p.dst.v[i * C + ch] += wk * p.gy.v[other * C + ch];
         }
         if ((k & 1) == 0 || acc == 0ul) continue;   // positions: once per pair, from p0 = i
+        // The pair as the forward analysed it, from its edge code.
         Pair r;
-        if (!analyse(p0s[k], p1s[k], uint(k / 2), r)) continue;
+        uint code = floatBitsToUint(p.pairs.v[4 * i + 2 * uint(k / 2) + 1]);
+        uint T = code >> 2, e = code & 3u;
+        r.va = p.tris.v[3 * T + e];
+        r.vb = p.tris.v[3 * T + (e + 1u) % 3u];
+        bool ref0 = p.ids.v[p0s[k]] == T + 1u;
+        r.ref = ref0 ? p0s[k] : p1s[k];
+        r.s = ref0 ? 1.0 : -1.0;
+        bool to_p1 = (k == 1 ? p.pairs.v[4 * i] : p.pairs.v[4 * i + 2]) > 0.0;
+        r.target = to_p1 ? p1s[k] : p0s[k];
+        r.src = to_p1 ? p0s[k] : p1s[k];
+        r.dadt = r.target == r.ref ? -1.0 : 1.0;
         uint tg_px = r.target;
         float dd = 0.0;
         for (uint ch = 0u; ch < C; ++ch)

@@ -20,8 +20,8 @@
 //!    `out[ref] += α·(c[q] − c[ref])`. α ∈ [0, ½], continuous at t = ½.
 //!
 //! Passes: `aa_pairs` analyses each pixel's (right, down) pairs once into signed blend weights,
-//! `aa_fwd` gathers them per pixel; the backward reuses them and analyses again only the pairs
-//! that blend (the silhouette's), for their edge.
+//! with their front triangle and exit edge, `aa_fwd` gathers them per pixel; the backward
+//! reuses them (no second analysis).
 //!
 //! Backward: colours get the blend weights' transpose (gathered per pixel, no atomics); the
 //! positions get `dL/dt = ±Σ_c gy[target]·(c[src] − c[target])` carried through the crossing
@@ -125,7 +125,7 @@ pub fn antialias(color: &Tensor, raster: &Raster, positions: &Tensor, edges: &Ed
         keys: edges.keys.clone(),
         cap: edges.cap,
         cam: Tensor::from_f32(ctx, &cam, cam.len())?,
-        pairs: Tensor::empty(ctx, vec![r * r, 2], DType::F32)?,
+        pairs: Tensor::empty(ctx, vec![r * r, 4], DType::F32)?,
         res: raster.res,
     };
     let groups = grid_1d((r * r) as u64, 256);
@@ -147,7 +147,8 @@ struct AaBwd {
     keys: Buffer,
     cap: u32,
     cam: Tensor,
-    /// [P, 2] signed blend weights of each pixel's (right, down) pairs, from the forward.
+    /// [P, 4] signed blend weight and edge code of each pixel's (right, down) pairs, from the
+    /// forward.
     pairs: Tensor,
     res: u32,
 }
