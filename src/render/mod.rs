@@ -3,5 +3,6 @@
 pub mod camera;
 pub mod gt;
 pub mod interpolate;
+pub mod pbr;
 pub mod raster;
 pub mod texture;

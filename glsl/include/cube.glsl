@@ -1,0 +1,87 @@
+// Cube-map conventions of the PBR kernels (src/render/pbr, docs/pbr.md): OpenGL face order and
+// nvdiffrec's `cube_to_dir`. Face f holds the directions A[f] + u·U[f] + v·V[f], (u, v) in
+// [-1, 1]²; texel (i, j) of an N² face (column i, row j) has its centre at
+// u = 2(i + 0.5)/N - 1, v = 2(j + 0.5)/N - 1. A level is stored [6, N, N, 3] f32, texel
+// (f, j, i) at ((f·N + j)·N + i)·3. Directions are in the env's (render, Y-up) frame.
+#ifndef DIMER_CUBE_GLSL
+#define DIMER_CUBE_GLSL
+
+const float PI = 3.14159265358979;
+
+const vec3 CUBE_A[6] = vec3[6](vec3(1, 0, 0), vec3(-1, 0, 0), vec3(0, 1, 0), vec3(0, -1, 0), vec3(0, 0, 1), vec3(0, 0, -1));
+const vec3 CUBE_U[6] = vec3[6](vec3(0, 0, -1), vec3(0, 0, 1), vec3(1, 0, 0), vec3(1, 0, 0), vec3(1, 0, 0), vec3(-1, 0, 0));
+const vec3 CUBE_V[6] = vec3[6](vec3(0, -1, 0), vec3(0, -1, 0), vec3(0, 0, 1), vec3(0, 0, -1), vec3(0, -1, 0), vec3(0, -1, 0));
+
+// The (unnormalised) direction of face coordinates (u, v) on face f.
+vec3 cube_dir(uint f, float u, float v) {
+    return CUBE_A[f] + u * CUBE_U[f] + v * CUBE_V[f];
+}
+
+// Face coordinate of texel index i on an n-texel side (its centre).
+float cube_coord(int i, uint n) {
+    return 2.0 * (float(i) + 0.5) / float(n) - 1.0;
+}
+
+// The face a direction falls on: its largest |component| (ties go to x, then y).
+uint cube_face(vec3 d) {
+    vec3 a = abs(d);
+    if (a.x >= a.y && a.x >= a.z) return d.x >= 0.0 ? 0u : 1u;
+    if (a.y >= a.z) return d.y >= 0.0 ? 2u : 3u;
+    return d.z >= 0.0 ? 4u : 5u;
+}
+
+vec3 load3(F32Buf b, uint t) {
+    return vec3(b.v[3u * t], b.v[3u * t + 1u], b.v[3u * t + 2u]);
+}
+
+// Flat index of texel (i, j) of face f, where one of i, j may lie one texel outside [0, n):
+// such a tap is the texel of the neighbouring face that holds the tap's extended centre
+// direction (which is the mirrored texel across the seam).
+uint cube_texel(uint f, int i, int j, uint n) {
+    int ni = int(n);
+    if (i >= 0 && j >= 0 && i < ni && j < ni) return (f * n + uint(j)) * n + uint(i);
+    vec3 d = cube_dir(f, cube_coord(i, n), cube_coord(j, n));
+    uint g = cube_face(d);
+    float w = dot(d, CUBE_A[g]);
+    float u = dot(d, CUBE_U[g]) / w, v = dot(d, CUBE_V[g]) / w;
+    int ii = clamp(int(floor((u + 1.0) * 0.5 * float(n))), 0, ni - 1);
+    int jj = clamp(int(floor((v + 1.0) * 0.5 * float(n))), 0, ni - 1);
+    return (g * n + uint(jj)) * n + uint(ii);
+}
+
+// The value of bilinear tap (i, j) of face f (one texel outside the face at most, per axis):
+// across an edge the mirrored texel of the neighbour; a corner tap, where three faces meet, is
+// the mean of its two edge neighbours' taps (so the choice is symmetric and well defined).
+vec3 cube_tap(F32Buf lvl, uint f, int i, int j, uint n) {
+    int ni = int(n);
+    bool oi = i < 0 || i >= ni, oj = j < 0 || j >= ni;
+    if (oi && oj) {
+        return 0.5 * (load3(lvl, cube_texel(f, i, clamp(j, 0, ni - 1), n)) + load3(lvl, cube_texel(f, clamp(i, 0, ni - 1), j, n)));
+    }
+    return load3(lvl, cube_texel(f, i, j, n));
+}
+
+// Seam-aware bilinear lookup of level `lvl` (n² faces) in direction d (any length > 0).
+// `jac[k]` is d(colour)/d(d[k]) (the face projection's and the bilinear weights' derivative).
+vec3 cube_bilinear(F32Buf lvl, uint n, vec3 d, out mat3 jac) {
+    uint f = cube_face(d);
+    float w = dot(d, CUBE_A[f]);
+    float u = dot(d, CUBE_U[f]) / w, v = dot(d, CUBE_V[f]) / w;
+    vec3 du = (CUBE_U[f] - u * CUBE_A[f]) / w;
+    vec3 dv = (CUBE_V[f] - v * CUBE_A[f]) / w;
+    float x = (u + 1.0) * 0.5 * float(n) - 0.5, y = (v + 1.0) * 0.5 * float(n) - 0.5;
+    float x0 = floor(x), y0 = floor(y);
+    float tx = x - x0, ty = y - y0;
+    int i0 = int(x0), j0 = int(y0);
+    vec3 c00 = cube_tap(lvl, f, i0, j0, n);
+    vec3 c10 = cube_tap(lvl, f, i0 + 1, j0, n);
+    vec3 c01 = cube_tap(lvl, f, i0, j0 + 1, n);
+    vec3 c11 = cube_tap(lvl, f, i0 + 1, j0 + 1, n);
+    vec3 dtx = (1.0 - ty) * (c10 - c00) + ty * (c11 - c01);
+    vec3 dty = (1.0 - tx) * (c01 - c00) + tx * (c11 - c10);
+    float s = 0.5 * float(n);
+    jac = outerProduct(dtx, s * du) + outerProduct(dty, s * dv);
+    return (1.0 - ty) * ((1.0 - tx) * c00 + tx * c10) + ty * ((1.0 - tx) * c01 + tx * c11);
+}
+
+#endif

@@ -1,0 +1,164 @@
+#version 460
+//! variant pbr_shade_fwd PASS_FWD
+//! variant pbr_shade_bwd PASS_BWD
+// Split-sum light maps per pixel (src/render/pbr/shade.rs, docs/pbr.md): PRM's shade_with_env.
+//   wo = normalize(campos - pos), n' = normalize(n) flipped to face wo (two-sided shading),
+//   R = 2 (wo.n') n' - wo,
+//   diffuse  = cube(irradiance, n'),  specular = lerp(cube(spec_lo, R), cube(spec_hi, R), frac),
+//   shaded   = specular (spec_col FG.x + FG.y) + diffuse kd (1 - m), FG = LUT(max(wo.n', 1e-4), r)
+//   (channels 6..8, only when channels == 9), every output clamp(srgb(x), 0, 1).
+// Directions are looked up in the env's render frame (y, z, x) of the triplane frame. Pixels
+// with mask <= 0 get `bg` (fwd) and no gradient (bwd); masked-in pixels with a non-finite or
+// zero normal or position count into status (fwd) and are treated as background.
+// bwd: recomputes the pixel and writes d/d normals and d/d positions from gy (no atomics).
+#extension GL_GOOGLE_include_directive : require
+#include "common.glsl"
+#include "cube.glsl"
+
+layout(constant_id = 0) const uint WG = 64;
+layout(local_size_x_id = 0) in;
+
+layout(push_constant, scalar) uniform Push {
+    F32Buf nrm;       // [P, 3] world (triplane-frame) normals, any length
+    F32Buf pos;       // [P, 3] world positions
+    F32Buf mask;      // [P]
+    F32Buf diffuse;   // [6, n_diff, n_diff, 3] irradiance
+    F32Buf spec_lo;   // [6, n_lo, n_lo, 3] prefiltered level floor(mip)
+    F32Buf spec_hi;   // [6, n_hi, n_hi, 3] level floor(mip) + 1 (read when frac > 0)
+    F32Buf lut;       // [256, 256, 2] BRDF table (read when channels == 9)
+    F32Buf prm;       // [10]: campos xyz, frac, roughness, metallic, kd rgb, bg
+    F32Buf out_;      // fwd: [P, channels]; bwd: d normals [P, 3]
+    F32Buf dpos;      // bwd: d positions [P, 3]
+    uint64_t aux;     // fwd: U32Buf status [2] (bad-pixel count, first bad pixel); bwd: F32Buf gy [P, channels]
+    uint npix;
+    uint n_diff;
+    uint n_lo;
+    uint n_hi;
+    uint channels;    // 6 (diffuse, specular) or 9 (+ shaded)
+} p;
+
+layout(buffer_reference, std430, buffer_reference_align = 4) buffer StatusBuf { uint v[]; };
+
+const uint LUT_N = 256u;
+
+// Triplane frame -> the env's render frame, and the transpose for gradients.
+vec3 to_env(vec3 d) { return vec3(d.y, d.z, d.x); }
+vec3 from_env(vec3 g) { return vec3(g.z, g.x, g.y); }
+
+bool finite3(vec3 v) {
+    uvec3 b = floatBitsToUint(v) & 0x7f800000u;
+    return all(notEqual(b, uvec3(0x7f800000u)));
+}
+
+float srgb(float f) {
+    return f <= 0.0031308 ? f * 12.92 : 1.055 * pow(max(f, 0.0031308), 1.0 / 2.4) - 0.055;
+}
+vec3 srgb3(vec3 f) { return vec3(srgb(f.x), srgb(f.y), srgb(f.z)); }
+
+// d clamp(srgb(f), 0, 1)/df: zero where the clamp is active.
+float srgb_grad(float f) {
+    float s = srgb(f);
+    if (!(s > 0.0 && s < 1.0)) return 0.0;
+    return f <= 0.0031308 ? 12.92 : (1.055 / 2.4) * pow(f, 1.0 / 2.4 - 1.0);
+}
+vec3 srgb_grad3(vec3 f) { return vec3(srgb_grad(f.x), srgb_grad(f.y), srgb_grad(f.z)); }
+
+vec2 lut_at(uint r, uint c) {
+    uint t = r * LUT_N + c;
+    return vec2(p.lut.v[2u * t], p.lut.v[2u * t + 1u]);
+}
+
+// Bilinear LUT lookup at (NdotV, roughness), texel centres, clamped; dnov = d(FG)/d(NdotV).
+vec2 lut_bilinear(float nov, float r, out vec2 dnov) {
+    float s = float(LUT_N);
+    float xr = nov * s - 0.5, yr = r * s - 0.5;
+    float x = clamp(xr, 0.0, s - 1.0), y = clamp(yr, 0.0, s - 1.0);
+    float x0 = min(floor(x), s - 2.0), y0 = min(floor(y), s - 2.0);
+    float tx = x - x0, ty = y - y0;
+    uint i = uint(x0), j = uint(y0);
+    vec2 a = mix(lut_at(j, i), lut_at(j, i + 1u), tx);
+    vec2 b = mix(lut_at(j + 1u, i), lut_at(j + 1u, i + 1u), tx);
+    vec2 da = lut_at(j, i + 1u) - lut_at(j, i), db = lut_at(j + 1u, i + 1u) - lut_at(j + 1u, i);
+    dnov = (xr > 0.0 && xr < s - 1.0) ? s * mix(da, db, ty) : vec2(0.0);
+    return mix(a, b, ty);
+}
+
+void main() {
+    uint i = linear_id(WG);
+    if (i >= p.npix) return;
+    uint C = p.channels;
+    vec3 campos = vec3(p.prm.v[0], p.prm.v[1], p.prm.v[2]);
+    float frac = p.prm.v[3], rough = p.prm.v[4], metal = p.prm.v[5];
+    vec3 kd = vec3(p.prm.v[6], p.prm.v[7], p.prm.v[8]);
+    bool inside = p.mask.v[i] > 0.0;
+    vec3 n = load3(p.nrm, i), x = load3(p.pos, i);
+    vec3 q = campos - x;
+    float ln = length(n), lq = length(q);
+    bool bad = inside && !(finite3(n) && finite3(x) && finite3(vec3(ln, lq, 0.0)) && ln > 1e-20 && lq > 1e-20);
+#if defined(PASS_FWD)
+    if (bad) {
+        atomicAdd(StatusBuf(p.aux).v[0], 1u);
+        atomicMin(StatusBuf(p.aux).v[1], i);
+    }
+    if (!inside || bad) {
+        for (uint c = 0u; c < C; ++c) p.out_.v[i * C + c] = p.prm.v[9];
+        return;
+    }
+#else
+    if (!inside || bad) {
+        for (uint c = 0u; c < 3u; ++c) {
+            p.out_.v[3u * i + c] = 0.0;
+            p.dpos.v[3u * i + c] = 0.0;
+        }
+        return;
+    }
+#endif
+    vec3 wo = q / lq, nh = n / ln;
+    float sgn = dot(nh, wo) > 0.0 ? 1.0 : -1.0;
+    vec3 ns = sgn * nh;
+    float von = dot(wo, ns);
+    vec3 R = 2.0 * von * ns - wo;
+    mat3 jd, jl, jh = mat3(0.0);
+    vec3 dlin = cube_bilinear(p.diffuse, p.n_diff, to_env(ns), jd);
+    vec3 slin = cube_bilinear(p.spec_lo, p.n_lo, to_env(R), jl);
+    if (frac > 0.0) {
+        vec3 shi = cube_bilinear(p.spec_hi, p.n_hi, to_env(R), jh);
+        slin = mix(slin, shi, frac);
+    }
+    vec3 spec_col = 0.04 * (1.0 - metal) + kd * metal, diff_col = kd * (1.0 - metal);
+    vec2 fg = vec2(0.0), dfg = vec2(0.0);
+    vec3 shlin = vec3(0.0);
+    if (C == 9u) {
+        fg = lut_bilinear(max(von, 1e-4), rough, dfg);
+        if (von < 1e-4) dfg = vec2(0.0);
+        shlin = slin * (spec_col * fg.x + fg.y) + dlin * diff_col;
+    }
+#if defined(PASS_FWD)
+    vec3 o[3] = vec3[3](srgb3(dlin), srgb3(slin), srgb3(shlin));
+    for (uint c = 0u; c < C; ++c) p.out_.v[i * C + c] = clamp(o[c / 3u][c % 3u], 0.0, 1.0);
+#else
+    F32Buf gy = F32Buf(p.aux);
+    vec3 gd = vec3(gy.v[i * C], gy.v[i * C + 1u], gy.v[i * C + 2u]) * srgb_grad3(dlin);
+    vec3 gs = vec3(gy.v[i * C + 3u], gy.v[i * C + 4u], gy.v[i * C + 5u]) * srgb_grad3(slin);
+    vec3 g_ns = vec3(0.0), g_wo = vec3(0.0);
+    if (C == 9u) {
+        vec3 gsh = vec3(gy.v[i * C + 6u], gy.v[i * C + 7u], gy.v[i * C + 8u]) * srgb_grad3(shlin);
+        gd += gsh * diff_col;
+        gs += gsh * (spec_col * fg.x + fg.y);
+        float gnov = dot(gsh, slin * spec_col) * dfg.x + dot(gsh, slin) * dfg.y;
+        g_ns += gnov * wo;
+        g_wo += gnov * ns;
+    }
+    g_ns += from_env(transpose(jd) * gd);
+    vec3 gR = from_env(transpose((1.0 - frac) * jl + frac * jh) * gs);
+    g_ns += 2.0 * (von * gR + dot(gR, ns) * wo);
+    g_wo += 2.0 * dot(gR, ns) * ns - gR;
+    vec3 g_nh = sgn * g_ns;
+    vec3 gn = (g_nh - nh * dot(nh, g_nh)) / ln;
+    vec3 gq = (g_wo - wo * dot(wo, g_wo)) / lq;
+    for (uint c = 0u; c < 3u; ++c) {
+        p.out_.v[3u * i + c] = gn[c];
+        p.dpos.v[3u * i + c] = -gq[c];
+    }
+#endif
+}
