@@ -8,7 +8,7 @@
 //   latlong:    equirect [h, w, 3] -> cube (nvdiffrec latlong_to_cubemap: texel centres,
 //               u = atan2(d.x, -d.z)/2pi + 0.5, v = acos(d.y)/pi, bilinear, wrap in u, clamp in v)
 //   mip:        2x2 box average of the level above (src has 2n per side)
-//   prefilter:  GGX lobe average over the same level: sum(w c)/sum(w), w = (N.L) D(N.H) dOmega,
+//   prefilter:  GGX lobe average over a box level: sum(w c)/sum(w), w = (N.L) D(N.H) dOmega,
 //               texels with N.L >= cos_cut only (nvdiffrec's cone cut), V = N
 //   irradiance: sum(c clamp(N.L, 0, 0.999) Omega)/pi over every texel (exact texel solid angle)
 #extension GL_GOOGLE_include_directive : require
@@ -19,10 +19,10 @@ layout(constant_id = 0) const uint WG = 64;
 layout(local_size_x_id = 0) in;
 
 layout(push_constant, scalar) uniform Push {
-    F32Buf src;     // latlong: [h, w, 3]; mip: [6, 2n, 2n, 3]; prefilter, irradiance: [6, n, n, 3] (irradiance: [6, m, m, 3])
+    F32Buf src;     // latlong: [h, w, 3]; mip: [6, 2n, 2n, 3]; prefilter, irradiance: [6, m, m, 3]
     F32Buf dst;     // [6, n, n, 3]
     uint n;         // output side
-    uint src_w;     // latlong: w; irradiance: m (source side)
+    uint src_w;     // latlong: w; prefilter, irradiance: m (source side)
     uint src_h;     // latlong: h
     float alpha2;   // prefilter: roughness^4
     float cos_cut;  // prefilter: the cone cut on N.L
@@ -83,6 +83,9 @@ void main() {
     vec3 c = load3(p.src, b) + load3(p.src, b + 1u) + load3(p.src, b + m) + load3(p.src, b + m + 1u);
     store3(t, 0.25 * c);
 #elif defined(PASS_PREFILTER)
+    // The lobe is summed over the texels of `src`, a box level of side m = src_w (the output's
+    // own level, or a coarser one when the cone would hold more texels than the host's budget).
+    uint m = p.src_w;
     float cc = p.cos_cut, sc = sqrt(max(1.0 - cc * cc, 0.0));
     // A face's directions lie within acos(1/sqrt(3)) of its axis: the cone misses the face when
     // N.A < cos(cut + 54.74 deg).
@@ -90,7 +93,8 @@ void main() {
     vec3 acc = vec3(0.0);
     float wsum = 0.0;
     for (uint g = 0u; g < 6u; ++g) {
-        float na = dot(N, CUBE_A[g]), nu = dot(N, CUBE_U[g]), nv = dot(N, CUBE_V[g]);
+        vec3 fa = CUBE_A[g], fu = CUBE_U[g], fv = CUBE_V[g];
+        float na = dot(N, fa), nu = dot(N, fu), nv = dot(N, fv);
         if (na < cos_skip) continue;
         vec2 ur = vec2(-1.0, 1.0), vr = vec2(-1.0, 1.0);
         float den = na * na - sc * sc;
@@ -102,25 +106,26 @@ void main() {
             ur = vec2(nu * na - ru, nu * na + ru) / den;
             vr = vec2(nv * na - rv, nv * na + rv) / den;
         }
-        float h = 0.5 * float(n);
-        int i0 = max(int(ceil((ur.x + 1.0) * h - 0.5)) - 1, 0), i1 = min(int(floor((ur.y + 1.0) * h - 0.5)) + 1, int(n) - 1);
-        int j0 = max(int(ceil((vr.x + 1.0) * h - 0.5)) - 1, 0), j1 = min(int(floor((vr.y + 1.0) * h - 0.5)) + 1, int(n) - 1);
+        float h = 0.5 * float(m);
+        int i0 = max(int(ceil((ur.x + 1.0) * h - 0.5)) - 1, 0), i1 = min(int(floor((ur.y + 1.0) * h - 0.5)) + 1, int(m) - 1);
+        int j0 = max(int(ceil((vr.x + 1.0) * h - 0.5)) - 1, 0), j1 = min(int(floor((vr.y + 1.0) * h - 0.5)) + 1, int(m) - 1);
         for (int jj = j0; jj <= j1; ++jj) {
-            float v = cube_coord(jj, n);
+            vec3 row = fa + cube_coord(jj, m) * fv;
+            uint base = (g * m + uint(jj)) * m;
             for (int ii = i0; ii <= i1; ++ii) {
-                vec3 L = cube_dir(g, cube_coord(ii, n), v);
+                vec3 L = row + cube_coord(ii, m) * fu;
                 float il = inversesqrt(dot(L, L));
                 L *= il;
                 float nl = dot(N, L);
                 if (nl < cc) continue;
                 // D_GGX(N.H) with 1 - (N.H)² (1 - a²) written as |N-L|²/4 + (N.H)² a², which
                 // has no cancellation near N = L; (N.H)² = (1 + N.L)/2. The dOmega factor
-                // (2/n)² il³ keeps only il³: constants cancel in the normalisation.
+                // (2/m)² il³ keeps only il³: constants cancel in the normalisation.
                 vec3 nm = N - L;
                 float nh2 = 0.5 + 0.5 * min(nl, 1.0);
                 float d = 0.25 * dot(nm, nm) + nh2 * p.alpha2;
                 float wgt = nl * (p.alpha2 / (d * d)) * il * il * il;
-                acc += wgt * load3(p.src, (g * n + uint(jj)) * n + uint(ii));
+                acc += wgt * load3(p.src, base + uint(ii));
                 wsum += wgt;
             }
         }

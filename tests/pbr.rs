@@ -11,7 +11,7 @@ use common::{gpu_test, python_with, tmp_dir, Rng};
 use dimer::io::Image;
 use dimer::ops::layout::concat;
 use dimer::render::camera::Camera;
-use dimer::render::pbr::envmap::{cache_file, cone_cut};
+use dimer::render::pbr::envmap::{self, cache_file, cone_cut};
 use dimer::render::pbr::*;
 use dimer::{Context, Shape, Tape, Tensor};
 use std::f64::consts::PI;
@@ -151,9 +151,11 @@ fn env_and_light_maps_match_the_numpy_reference() {
     }
     gpu_test(|c| {
         let img = equirect(64, 32, sky);
-        let o = opts(24, 3);
+        // A small texel budget, so that level 1 (12², cut 67.8°: ~270 texels) sums over level 2.
+        let o = EnvOptions { max_cone_texels: 100.0, ..opts(24, 3) };
         let env = EnvMap::from_equirect(c, &img, &o).unwrap();
         assert_eq!(env.roughness, [0.04, 0.52, 1.0, 1.0]);
+        assert_eq!(envmap::source_level(&o.sizes().unwrap(), 1, cone_cut(0.52, o.cutoff), o.max_cone_texels), 2);
         // A cheaper table than the default (the reference computes the rows it reads with the
         // same sample count).
         let lut = brdf_lut_with(c, LUT_TEST_SAMPLES).unwrap();
@@ -169,7 +171,7 @@ fn env_and_light_maps_match_the_numpy_reference() {
             write_f32(&dir.join("mask.f32"), &s.mask);
             let cp = s.cam.position();
             let params = serde_json::json!({
-                "eq_w": 64, "eq_h": 32, "res": o.res, "min_res": o.min_res, "cutoff": o.cutoff,
+                "eq_w": 64, "eq_h": 32, "res": o.res, "min_res": o.min_res, "cutoff": o.cutoff, "max_cone_texels": o.max_cone_texels,
                 "H": s.h, "W": s.w, "campos": [cp.x, cp.y, cp.z], "roughness": r, "background": 1.0,
                 "shaded": true, "metallic": mat.metallic, "kd": mat.albedo, "lut_samples": LUT_TEST_SAMPLES,
             });
@@ -278,64 +280,71 @@ fn brdf_lut_matches_brute_force_quadrature() {
 #[test]
 fn prefiltered_lobes_match_direct_integration() {
     gpu_test(|c| {
-        let o = opts(48, 6);
-        let env = EnvMap::from_equirect(c, &equirect(256, 128, sky), &o).unwrap();
-        assert_eq!(env.roughness, [0.04, 0.52, 1.0, 1.0]);
         let pts = fibonacci(400_000);
         let skies: Vec<V3> = pts.iter().map(|&d| sky(d)).collect();
-        for (k, texels) in [
-            (0usize, [(2usize, 5usize, 30usize), (0, 23, 23), (4, 40, 7)]),
-            (1, [(2, 5, 15), (0, 11, 11), (5, 0, 23)]),
-            (2, [(2, 1, 8), (3, 6, 6), (1, 11, 0)]),
-        ] {
-            let n = env.level_size(k) as usize;
-            let got = env.specular[k].to_vec_f32().unwrap();
-            let r = env.roughness[k] as f64;
-            let a2 = r.powi(4);
-            let cc = cone_cut(r as f32, o.cutoff);
-            for (f, j, i) in texels {
-                let (f, j, i) = (f, j % n, i % n);
-                let nd = texel_dir(f, j, i, n);
-                let want = if k == 0 {
-                    sky(nd)
-                } else {
-                    let (mut acc, mut ws, mut full, mut wfull) = ([0.0; 3], 0.0, [0.0; 3], 0.0);
-                    for (l, s) in pts.iter().zip(&skies) {
-                        let nl = dot(nd, *l);
-                        if nl <= 0.0 {
-                            continue;
-                        }
-                        let nh2 = 0.5 + 0.5 * nl;
-                        let d = 1.0 - nh2 * (1.0 - a2);
-                        let w = nl * a2 / (d * d);
-                        for ch in 0..3 {
-                            full[ch] += w * s[ch];
+        let img = equirect(256, 128, sky);
+        // The default budget (every level sums its own texels) and one that makes level 1
+        // (24², ~1075 texels in its cone) sum over the 12² box level.
+        for budget in [4096.0, 300.0] {
+            let o = EnvOptions { max_cone_texels: budget, ..opts(48, 6) };
+            let env = EnvMap::from_equirect(c, &img, &o).unwrap();
+            assert_eq!(env.roughness, [0.04, 0.52, 1.0, 1.0]);
+            let src = envmap::source_level(&o.sizes().unwrap(), 1, cone_cut(0.52, o.cutoff), budget);
+            assert_eq!(src, if budget > 1000.0 { 1 } else { 2 });
+            for (k, texels) in [
+                (0usize, [(2usize, 5usize, 30usize), (0, 23, 23), (4, 40, 7)]),
+                (1, [(2, 5, 15), (0, 11, 11), (5, 0, 23)]),
+                (2, [(2, 1, 8), (3, 6, 6), (1, 11, 0)]),
+            ] {
+                let n = env.level_size(k) as usize;
+                let got = env.specular[k].to_vec_f32().unwrap();
+                let r = env.roughness[k] as f64;
+                let a2 = r.powi(4);
+                let cc = cone_cut(r as f32, o.cutoff);
+                for (f, j, i) in texels {
+                    let (f, j, i) = (f, j % n, i % n);
+                    let nd = texel_dir(f, j, i, n);
+                    let want = if k == 0 {
+                        sky(nd)
+                    } else {
+                        let (mut acc, mut ws, mut full, mut wfull) = ([0.0; 3], 0.0, [0.0; 3], 0.0);
+                        for (l, s) in pts.iter().zip(&skies) {
+                            let nl = dot(nd, *l);
+                            if nl <= 0.0 {
+                                continue;
+                            }
+                            let nh2 = 0.5 + 0.5 * nl;
+                            let d = 1.0 - nh2 * (1.0 - a2);
+                            let w = nl * a2 / (d * d);
+                            for ch in 0..3 {
+                                full[ch] += w * s[ch];
+                                if nl >= cc {
+                                    acc[ch] += w * s[ch];
+                                }
+                            }
+                            wfull += w;
                             if nl >= cc {
-                                acc[ch] += w * s[ch];
+                                ws += w;
                             }
                         }
-                        wfull += w;
-                        if nl >= cc {
-                            ws += w;
-                        }
-                    }
-                    eprintln!(
-                        "level {k} (r {r}): cone cut keeps {:.1}% of the lobe weight; full-lobe red {:.4} vs cut {:.4}",
+                        eprintln!(
+                        "budget {budget}: level {k} (r {r}): cone cut keeps {:.1}% of the lobe weight; full-lobe red {:.4} vs cut {:.4}",
                         100.0 * ws / wfull,
                         full[0] / wfull,
                         acc[0] / ws
                     );
-                    acc.map(|v| v / ws)
-                };
-                let g = texel(&got, f, j, i, n);
-                for ch in 0..3 {
-                    let rel = (g[ch] - want[ch]).abs() / want[ch].abs();
-                    assert!(
-                        rel < 0.02,
-                        "level {k} texel ({f},{j},{i}) ch {ch}: {} vs {} (rel {rel:.3})",
-                        g[ch],
-                        want[ch]
-                    );
+                        acc.map(|v| v / ws)
+                    };
+                    let g = texel(&got, f, j, i, n);
+                    for ch in 0..3 {
+                        let rel = (g[ch] - want[ch]).abs() / want[ch].abs();
+                        assert!(
+                            rel < 0.02,
+                            "budget {budget}: level {k} texel ({f},{j},{i}) ch {ch}: {} vs {} (rel {rel:.3})",
+                            g[ch],
+                            want[ch]
+                        );
+                    }
                 }
             }
         }

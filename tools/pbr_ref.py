@@ -60,15 +60,16 @@ def cone_cut(r, cutoff):
     return np.cos(th[np.argmax(cum >= cum[-1] * cutoff)])
 
 
-def prefilter(c, r, cutoff):
+def prefilter(c, r, cc, n_out):
+    """Level of side n_out filtered with roughness r and cone cut cc over the texels of box
+    level c (the output's own or a coarser one)."""
     n = c.shape[1]
     a2 = r ** 4
-    cc = cone_cut(r, cutoff)
     L = texel_dirs(n).reshape(-1, 3)
     il = 1 / np.linalg.norm(L, axis=1)
     L = L * il[:, None]
     col = c.reshape(-1, 3)
-    N = L.copy()
+    N = normalize(texel_dirs(n_out)).reshape(-1, 3)
     out = np.zeros_like(N)
     for s in range(0, len(N), 512):
         nl = N[s : s + 512] @ L.T
@@ -76,7 +77,7 @@ def prefilter(c, r, cutoff):
         d = 1 - nh2 * (1 - a2)
         w = np.where(nl >= cc, nl * a2 / (d * d) * il[None, :] ** 3, 0)
         out[s : s + 512] = (w @ col) / w.sum(1, keepdims=True)
-    return out.reshape(c.shape)
+    return out.reshape(6, n_out, n_out, 3)
 
 
 def irradiance(c):
@@ -186,7 +187,7 @@ def srgb(f):
     return np.clip(np.where(f <= 0.0031308, f * 12.92, 1.055 * np.maximum(f, 0.0031308) ** (1 / 2.4) - 0.055), 0, 1)
 
 
-def build_env(img, res, min_res, cutoff):
+def build_env(img, res, min_res, cutoff, budget):
     sizes = [res]
     while sizes[-1] > min_res:
         sizes.append(sizes[-1] // 2)
@@ -195,7 +196,13 @@ def build_env(img, res, min_res, cutoff):
     base = [latlong_to_cube(img, res)]
     for _ in sizes[1:]:
         base.append(box_mip(base[-1]))
-    spec = [prefilter(b, r, cutoff) for b, r in zip(base, rough)]
+    spec = []
+    for k, r in enumerate(rough):
+        cc = cone_cut(r, cutoff)
+        s = k  # the source box level: the first within the texel budget
+        while s + 1 < L and 3 * sizes[s] ** 2 * (1 - cc) > budget:
+            s += 1
+        spec.append(prefilter(base[s], r, cc, sizes[k]))
     return spec, irradiance(base[-1]), rough
 
 
@@ -205,7 +212,7 @@ def main():
     rd = lambda name, shape: np.fromfile(os.path.join(d, name), "<f4").astype(float).reshape(shape)
     img = rd("equirect.f32", (p["eq_h"], p["eq_w"], 3))
     t0 = time.perf_counter()
-    spec, diff, rough = build_env(img, p["res"], p["min_res"], p["cutoff"])
+    spec, diff, rough = build_env(img, p["res"], p["min_res"], p["cutoff"], p["max_cone_texels"])
     if "--bench" in sys.argv:
         print(f"numpy envmap {p['res']}: {time.perf_counter() - t0:.3f} s")
     for k, s in enumerate(spec):

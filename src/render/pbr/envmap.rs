@@ -31,11 +31,16 @@ pub struct EnvOptions {
     pub min_res: u32,
     /// Fraction of the uniform-θ cumulative GGX NDF kept by the cone cut (nvdiffrec: 0.99).
     pub cutoff: f64,
+    /// Texel budget of one lobe: a level whose cone would cover more texels of its own box
+    /// level (3·n²·(1 − cos cut)) sums over the first coarser box level within the budget
+    /// (nvdiffrec always uses the own level; this bounds the cost of the mid roughnesses,
+    /// whose lobes span ≥ 7 source texels at the default, docs/pbr.md).
+    pub max_cone_texels: f64,
 }
 
 impl Default for EnvOptions {
     fn default() -> Self {
-        EnvOptions { res: 512, min_res: 16, cutoff: 0.99 }
+        EnvOptions { res: 512, min_res: 16, cutoff: 0.99, max_cone_texels: 4096.0 }
     }
 }
 
@@ -44,7 +49,12 @@ impl EnvOptions {
     /// that the roughness ladder has two ends and the r = 1 level).
     pub fn sizes(&self) -> Result<Vec<u32>> {
         const OP: &str = "EnvOptions";
-        if self.res == 0 || self.min_res == 0 || !(self.cutoff > 0.0 && self.cutoff <= 1.0) {
+        if self.res == 0
+            || self.min_res == 0
+            || !(self.cutoff > 0.0 && self.cutoff <= 1.0)
+            || self.max_cone_texels.is_nan()
+            || self.max_cone_texels < 1.0
+        {
             return Err(Error::invalid(OP, format!("bad options {self:?}")));
         }
         let mut sizes = vec![self.res];
@@ -103,6 +113,16 @@ pub fn cone_cut(roughness: f32, cutoff: f64) -> f64 {
     let target = acc * cutoff;
     let idx = cum.iter().position(|&v| v >= target).unwrap_or(S - 1);
     theta(idx).cos()
+}
+
+/// The box level whose texels the prefilter of level `k` sums over: the first `s ≥ k` with
+/// 3·n_s²·(1 − cos_cut) ≤ `max_cone_texels`, else the last level.
+pub fn source_level(sizes: &[u32], k: usize, cos_cut: f64, max_cone_texels: f64) -> usize {
+    let mut s = k;
+    while s + 1 < sizes.len() && 3.0 * (sizes[s] as f64).powi(2) * (1.0 - cos_cut) > max_cone_texels {
+        s += 1;
+    }
+    s
 }
 
 /// A preprocessed environment: what split-sum shading reads. Cube tensors are
@@ -175,7 +195,9 @@ impl EnvMap {
         for (k, &n) in sizes.iter().enumerate() {
             let t = cube(n)?;
             let r = roughness[k];
-            run(Shader::PbrPrefilter, &base[k], &t, n, 0, 0, r.powi(4), cone_cut(r, opts.cutoff) as f32)?;
+            let cc = cone_cut(r, opts.cutoff);
+            let s = source_level(&sizes, k, cc, opts.max_cone_texels);
+            run(Shader::PbrPrefilter, &base[s], &t, n, sizes[s], 0, r.powi(4), cc as f32)?;
             specular.push(t);
         }
         let m = *sizes.last().unwrap();
@@ -287,7 +309,7 @@ fn cache_name(path: &Path, hash: u64, o: &EnvOptions) -> String {
         .file_stem()
         .map(|s| s.to_string_lossy().chars().filter(|c| c.is_ascii_alphanumeric() || *c == '_').take(48).collect())
         .unwrap_or_default();
-    format!("{stem}-{hash:016x}-{}-{}-{}.v{CACHE_VERSION}.env", o.res, o.min_res, o.cutoff)
+    format!("{stem}-{hash:016x}-{}-{}-{}-{}.v{CACHE_VERSION}.env", o.res, o.min_res, o.cutoff, o.max_cone_texels)
 }
 
 fn header(hash: u64, o: &EnvOptions, levels: usize) -> Vec<u8> {
@@ -296,6 +318,7 @@ fn header(hash: u64, o: &EnvOptions, levels: usize) -> Vec<u8> {
         h.extend_from_slice(&v.to_le_bytes());
     }
     h.extend_from_slice(&o.cutoff.to_le_bytes());
+    h.extend_from_slice(&o.max_cone_texels.to_le_bytes());
     h.extend_from_slice(&hash.to_le_bytes());
     h
 }
