@@ -93,7 +93,7 @@ void main() {
     vec3 acc = vec3(0.0);
     float wsum = 0.0;
     for (uint g = 0u; g < 6u; ++g) {
-        vec3 fa = CUBE_A[g], fu = CUBE_U[g], fv = CUBE_V[g];
+        vec3 fa = cube_a(g), fu = cube_u(g), fv = cube_v(g);
         float na = dot(N, fa), nu = dot(N, fu), nv = dot(N, fv);
         if (na < cos_skip) continue;
         vec2 ur = vec2(-1.0, 1.0), vr = vec2(-1.0, 1.0);

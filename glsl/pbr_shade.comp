@@ -134,8 +134,15 @@ void main() {
         shlin = slin * (spec_col * fg.x + fg.y) + dlin * diff_col;
     }
 #if defined(PASS_FWD)
-    vec3 o[3] = vec3[3](srgb3(dlin), srgb3(slin), srgb3(shlin));
-    for (uint c = 0u; c < C; ++c) p.out_.v[i * C + c] = clamp(o[c / 3u][c % 3u], 0.0, 1.0);
+    vec3 od = clamp(srgb3(dlin), 0.0, 1.0), os = clamp(srgb3(slin), 0.0, 1.0);
+    for (uint c = 0u; c < 3u; ++c) {
+        p.out_.v[i * C + c] = od[c];
+        p.out_.v[i * C + 3u + c] = os[c];
+    }
+    if (C == 9u) {
+        vec3 oh = clamp(srgb3(shlin), 0.0, 1.0);
+        for (uint c = 0u; c < 3u; ++c) p.out_.v[i * C + 6u + c] = oh[c];
+    }
 #else
     F32Buf gy = F32Buf(p.aux);
     vec3 gd = vec3(gy.v[i * C], gy.v[i * C + 1u], gy.v[i * C + 2u]) * srgb_grad3(dlin);

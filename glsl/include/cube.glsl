@@ -1,5 +1,5 @@
 // Cube-map conventions of the PBR kernels (src/render/pbr, docs/pbr.md): OpenGL face order and
-// nvdiffrec's `cube_to_dir`. Face f holds the directions A[f] + u·U[f] + v·V[f], (u, v) in
+// nvdiffrec's `cube_to_dir`. Face f holds the directions A(f) + u·U(f) + v·V(f), (u, v) in
 // [-1, 1]²; texel (i, j) of an N² face (column i, row j) has its centre at
 // u = 2(i + 0.5)/N - 1, v = 2(j + 0.5)/N - 1. A level is stored [6, N, N, 3] f32, texel
 // (f, j, i) at ((f·N + j)·N + i)·3. Directions are in the env's (render, Y-up) frame.
@@ -8,13 +8,22 @@
 
 const float PI = 3.14159265358979;
 
-const vec3 CUBE_A[6] = vec3[6](vec3(1, 0, 0), vec3(-1, 0, 0), vec3(0, 1, 0), vec3(0, -1, 0), vec3(0, 0, 1), vec3(0, 0, -1));
-const vec3 CUBE_U[6] = vec3[6](vec3(0, 0, -1), vec3(0, 0, 1), vec3(1, 0, 0), vec3(1, 0, 0), vec3(1, 0, 0), vec3(-1, 0, 0));
-const vec3 CUBE_V[6] = vec3[6](vec3(0, -1, 0), vec3(0, -1, 0), vec3(0, 0, 1), vec3(0, 0, -1), vec3(0, -1, 0), vec3(0, -1, 0));
+// The face frames as selects, not constant arrays: llvmpipe turns a dynamically indexed
+// constant array into per-lane memory gathers.
+vec3 cube_a(uint f) {
+    float s = (f & 1u) == 0u ? 1.0 : -1.0;
+    return f < 2u ? vec3(s, 0.0, 0.0) : f < 4u ? vec3(0.0, s, 0.0) : vec3(0.0, 0.0, s);
+}
+vec3 cube_u(uint f) {
+    return f == 0u ? vec3(0.0, 0.0, -1.0) : f == 1u ? vec3(0.0, 0.0, 1.0) : f == 5u ? vec3(-1.0, 0.0, 0.0) : vec3(1.0, 0.0, 0.0);
+}
+vec3 cube_v(uint f) {
+    return f == 2u ? vec3(0.0, 0.0, 1.0) : f == 3u ? vec3(0.0, 0.0, -1.0) : vec3(0.0, -1.0, 0.0);
+}
 
 // The (unnormalised) direction of face coordinates (u, v) on face f.
 vec3 cube_dir(uint f, float u, float v) {
-    return CUBE_A[f] + u * CUBE_U[f] + v * CUBE_V[f];
+    return cube_a(f) + u * cube_u(f) + v * cube_v(f);
 }
 
 // Face coordinate of texel index i on an n-texel side (its centre).
@@ -42,8 +51,8 @@ uint cube_texel(uint f, int i, int j, uint n) {
     if (i >= 0 && j >= 0 && i < ni && j < ni) return (f * n + uint(j)) * n + uint(i);
     vec3 d = cube_dir(f, cube_coord(i, n), cube_coord(j, n));
     uint g = cube_face(d);
-    float w = dot(d, CUBE_A[g]);
-    float u = dot(d, CUBE_U[g]) / w, v = dot(d, CUBE_V[g]) / w;
+    float w = dot(d, cube_a(g));
+    float u = dot(d, cube_u(g)) / w, v = dot(d, cube_v(g)) / w;
     int ii = clamp(int(floor((u + 1.0) * 0.5 * float(n))), 0, ni - 1);
     int jj = clamp(int(floor((v + 1.0) * 0.5 * float(n))), 0, ni - 1);
     return (g * n + uint(jj)) * n + uint(ii);
@@ -65,10 +74,11 @@ vec3 cube_tap(F32Buf lvl, uint f, int i, int j, uint n) {
 // `jac[k]` is d(colour)/d(d[k]) (the face projection's and the bilinear weights' derivative).
 vec3 cube_bilinear(F32Buf lvl, uint n, vec3 d, out mat3 jac) {
     uint f = cube_face(d);
-    float w = dot(d, CUBE_A[f]);
-    float u = dot(d, CUBE_U[f]) / w, v = dot(d, CUBE_V[f]) / w;
-    vec3 du = (CUBE_U[f] - u * CUBE_A[f]) / w;
-    vec3 dv = (CUBE_V[f] - v * CUBE_A[f]) / w;
+    vec3 fa = cube_a(f), fu = cube_u(f), fv = cube_v(f);
+    float w = dot(d, fa);
+    float u = dot(d, fu) / w, v = dot(d, fv) / w;
+    vec3 du = (fu - u * fa) / w;
+    vec3 dv = (fv - v * fa) / w;
     float x = (u + 1.0) * 0.5 * float(n) - 0.5, y = (v + 1.0) * 0.5 * float(n) - 0.5;
     float x0 = floor(x), y0 = floor(y);
     float tx = x - x0, ty = y - y0;

@@ -214,8 +214,8 @@ impl EnvMap {
     }
 
     /// `load` with an explicit cache folder (`None`: no cache). The cache file is keyed by the
-    /// source's content hash and the options; a corrupt or stale one is recomputed with a
-    /// warning on stderr.
+    /// source's content hash and the options; a corrupt or stale one is recomputed, and a
+    /// cache that cannot be written is skipped, each with a warning on stderr.
     pub fn load_in(ctx: &Context, path: impl AsRef<Path>, opts: &EnvOptions, cache: Option<&Path>) -> Result<EnvMap> {
         let path = path.as_ref();
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
@@ -236,8 +236,12 @@ impl EnvMap {
             e => e,
         })?;
         if let (Some(f), Some(dir)) = (file, cache) {
-            std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-            write_cache(&env, &f, hash)?;
+            // A cache that cannot be written costs time next run, not this result.
+            let written =
+                std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e)).and_then(|_| write_cache(&env, &f, hash));
+            if let Err(e) = written {
+                eprintln!("warning: could not write the envmap cache ({e})");
+            }
         }
         Ok(env)
     }
