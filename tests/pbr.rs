@@ -277,6 +277,8 @@ fn brdf_lut_matches_brute_force_quadrature() {
 
 /// (c) Prefiltered texels against direct integration of the continuous environment over the
 /// same GGX lobe and cone (400K Fibonacci directions); r = 0.04 against the radiance itself.
+/// The cut itself (not tested away: the reference applies it too) keeps 98% of the r = 0.52
+/// lobe's weight; the test prints the full-lobe value beside it.
 #[test]
 fn prefiltered_lobes_match_direct_integration() {
     gpu_test(|c| {
@@ -285,7 +287,8 @@ fn prefiltered_lobes_match_direct_integration() {
         let img = equirect(256, 128, sky);
         // The default budget (every level sums its own texels) and one that makes level 1
         // (24², ~1075 texels in its cone) sum over the 12² box level.
-        for budget in [4096.0, 300.0] {
+        // Measured: ≤ 2.4e-3 with every level's own texels, ≤ 9.3e-3 with the coarser sources.
+        for (budget, tol) in [(4096.0, 5e-3), (300.0, 1.5e-2)] {
             let o = EnvOptions { max_cone_texels: budget, ..opts(48, 6) };
             let env = EnvMap::from_equirect(c, &img, &o).unwrap();
             assert_eq!(env.roughness, [0.04, 0.52, 1.0, 1.0]);
@@ -336,10 +339,12 @@ fn prefiltered_lobes_match_direct_integration() {
                         acc.map(|v| v / ws)
                     };
                     let g = texel(&got, f, j, i, n);
+                    let worst = (0..3).map(|ch| (g[ch] - want[ch]).abs() / want[ch].abs()).fold(0.0, f64::max);
+                    eprintln!("budget {budget}: level {k} texel ({f},{j},{i}): max relative error {worst:.2e}");
                     for ch in 0..3 {
                         let rel = (g[ch] - want[ch]).abs() / want[ch].abs();
                         assert!(
-                            rel < 0.02,
+                            rel < tol,
                             "budget {budget}: level {k} texel ({f},{j},{i}) ch {ch}: {} vs {} (rel {rel:.3})",
                             g[ch],
                             want[ch]
@@ -351,7 +356,8 @@ fn prefiltered_lobes_match_direct_integration() {
     });
 }
 
-/// (d) Irradiance texels against ∫ L(ω) max(N·ω, 0) dω / π of the continuous environment.
+/// (d) Irradiance texels against ∫ L(ω) max(N·ω, 0) dω / π of the continuous environment
+/// (measured ≤ 1.4e-3 relative).
 #[test]
 fn irradiance_matches_cosine_integration() {
     gpu_test(|c| {
@@ -373,14 +379,11 @@ fn irradiance_matches_cosine_integration() {
                 }
             }
             let g = texel(&got, f, j, i, 16);
+            let worst = (0..3).map(|ch| (g[ch] - want[ch]).abs() / want[ch]).fold(0.0, f64::max);
+            eprintln!("irradiance texel ({f},{j},{i}): max relative error {worst:.2e}");
             for ch in 0..3 {
                 let rel = (g[ch] - want[ch]).abs() / want[ch];
-                assert!(
-                    rel < 0.015,
-                    "irradiance texel ({f},{j},{i}) ch {ch}: {} vs {} (rel {rel:.4})",
-                    g[ch],
-                    want[ch]
-                );
+                assert!(rel < 5e-3, "irradiance texel ({f},{j},{i}) ch {ch}: {} vs {} (rel {rel:.4})", g[ch], want[ch]);
             }
         }
     });
@@ -569,6 +572,33 @@ fn the_env_cache_round_trips_and_survives_corruption() {
         assert_eq!(host(&EnvMap::load_in(c, &src, &o, Some(&cache)).unwrap()), first, "after truncation");
         // Other options get another file.
         assert_ne!(cache_file(&cache, &src, &opts(48, 6)).unwrap(), file);
+        let _ = std::fs::remove_dir_all(&dir);
+    });
+}
+
+/// An `.exr` source (R, G, B channels, stored sorted by name) gives the same env as its pixels
+/// handed to `from_equirect`; an EXR without colour channels is refused by name.
+#[test]
+fn exr_sources_load_by_channel_name() {
+    gpu_test(|c| {
+        let dir = tmp_dir("pbr-exr");
+        let img = equirect(64, 32, sky);
+        let o = opts(24, 3);
+        let path = dir.join("sky.exr");
+        dimer::io::image::save_exr(&path, &img, &["R", "G", "B"]).unwrap();
+        let host = |e: &EnvMap| -> Vec<Vec<f32>> {
+            e.specular.iter().chain([&e.diffuse]).map(|t| t.to_vec_f32().unwrap()).collect()
+        };
+        let loaded = load_equirect(&path).unwrap();
+        assert_eq!(loaded.data, img.data, "the R, G, B channels in order");
+        let a = host(&EnvMap::load_in(c, &path, &o, None).unwrap());
+        let b = host(&EnvMap::from_equirect(c, &img, &o).unwrap());
+        assert_eq!(a, b);
+        let xy = Image::new(4, 2, 2, vec![0.5; 16]).unwrap();
+        let bad = dir.join("xy.exr");
+        dimer::io::image::save_exr(&bad, &xy, &["X", "Y"]).unwrap();
+        let e = load_equirect(&bad).err().unwrap().to_string();
+        assert!(e.contains("xy.exr") && e.contains("R, G, B"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     });
 }
