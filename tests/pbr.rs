@@ -436,6 +436,66 @@ fn frames_follow_the_official_convention() {
     });
 }
 
+/// The seam-aware lookup is continuous across cube edges and at cube corners: mirror
+/// directions within 1e-4 of an edge or corner read nearly the same value of a checkerboard
+/// env at r = 0.04 (level 0 of a 24² cube), where a wrong neighbour texel would jump by the
+/// checker contrast.
+#[test]
+fn cube_lookups_are_continuous_at_edges_and_corners() {
+    gpu_test(|c| {
+        let img = equirect(256, 128, |d| {
+            let u = d[0].atan2(-d[2]) / (2.0 * PI) + 0.5;
+            let v = d[1].clamp(-1.0, 1.0).acos() / PI;
+            let x = if ((u * 64.0).floor() + (v * 32.0).floor()) as i64 % 2 == 0 { 0.1 } else { 0.9 };
+            [x, 1.0 - x, 0.3 + 0.4 * u]
+        });
+        let env = EnvMap::from_equirect(c, &img, &opts(24, 3)).unwrap();
+        // Render-frame points on edges (one coordinate ±1 shared by two faces) and corners.
+        let targets: [V3; 8] = [
+            [1.0, 1.0, 0.3],
+            [1.0, 0.2, -1.0],
+            [-0.4, 1.0, 1.0],
+            [-1.0, -0.7, -1.0],
+            [1.0, 1.0, 1.0],
+            [-1.0, 1.0, -1.0],
+            [1.0, -1.0, -1.0],
+            [-1.0, -1.0, 1.0],
+        ];
+        let mut rng = Rng::new(9);
+        let mut worst = 0f64;
+        for t in targets {
+            let t = normalize(t);
+            let rw = [t[2], t[0], t[1]]; // render (a, b, c) is world (c, a, b)
+            let (az, el) = (rw[1].atan2(rw[0]).to_degrees(), rw[2].asin().to_degrees());
+            let cam = Camera::orbit(az as f32 + 20.0, el as f32 * 0.5, 4.0, 30.0);
+            let p = cam.position();
+            let wo = normalize([p.x as f64, p.y as f64, p.z as f64]);
+            let mut normals = Vec::new();
+            for k in 0..9 {
+                let d = if k == 0 {
+                    rw
+                } else {
+                    let q = normalize([rng.normal(), rng.normal(), rng.normal()]);
+                    normalize([rw[0] + 1e-4 * q[0], rw[1] + 1e-4 * q[1], rw[2] + 1e-4 * q[2]])
+                };
+                normals.extend(normalize([wo[0] + d[0], wo[1] + d[1], wo[2] + d[2]]).map(|x| x as f32));
+            }
+            let nt = Tensor::from_f32(c, &normals, vec![1, 9, 3]).unwrap();
+            let pt = Tensor::zeros(c, vec![1, 9, 3], dimer::DType::F32).unwrap();
+            let mt = Tensor::full(c, vec![1, 9], 1.0).unwrap();
+            let g = GBuffer { normals: &nt, positions: &pt, mask: &mt, camera: &cam };
+            let s = light_maps(&env, &g, 0.04).unwrap().specular.to_vec_f32().unwrap();
+            for k in 1..9 {
+                for ch in 0..3 {
+                    worst = worst.max((s[3 * k + ch] - s[ch]).abs() as f64);
+                }
+            }
+        }
+        eprintln!("largest change within 1e-4 of an edge or corner: {worst:.2e}");
+        assert!(worst < 5e-3, "the cube lookup jumps by {worst} across a seam");
+    });
+}
+
 /// Central differences with a kink guard: bilinear filtering, the sRGB clamp and the LUT make
 /// the op piecewise smooth, so a probe whose one-sided differences disagree has a kink inside
 /// [x − ε, x + ε] and is skipped (at most a quarter of the probes may be).

@@ -95,7 +95,8 @@ def irradiance(c):
 def cube_texel(c, f, i, j):
     """Texel values at (face f, column i, row j); a tap one texel outside the face (on one
     axis) is the neighbouring face's texel holding the extended centre direction, a corner tap
-    (outside on both axes) the mean of the taps at (i, clip(j)) and (clip(i), j)."""
+    (outside on both axes) the mean of the taps at (clip(i), clip(j)), (i, clip(j)) and
+    (clip(i), j)."""
     n = c.shape[1]
     corner = ((i < 0) | (i >= n)) & ((j < 0) | (j >= n))
     if corner.any():
@@ -103,7 +104,8 @@ def cube_texel(c, f, i, j):
         k = ~corner
         out[k] = cube_texel(c, f[k], i[k], j[k])
         fc, ic, jc = f[corner], i[corner], j[corner]
-        out[corner] = 0.5 * (cube_texel(c, fc, ic, np.clip(jc, 0, n - 1)) + cube_texel(c, fc, np.clip(ic, 0, n - 1), jc))
+        ci, cj = np.clip(ic, 0, n - 1), np.clip(jc, 0, n - 1)
+        out[corner] = (c[fc, cj, ci] + cube_texel(c, fc, ic, cj) + cube_texel(c, fc, ci, jc)) / 3
         return out
     out_ = (i < 0) | (j < 0) | (i >= n) | (j >= n)
     ff, ii, jj = f.copy(), i.copy(), j.copy()

@@ -60,12 +60,15 @@ uint cube_texel(uint f, int i, int j, uint n) {
 
 // The value of bilinear tap (i, j) of face f (one texel outside the face at most, per axis):
 // across an edge the mirrored texel of the neighbour; a corner tap, where three faces meet, is
-// the mean of its two edge neighbours' taps (so the choice is symmetric and well defined).
+// the mean of the three corner texels (the face's own and its two edge neighbours'), which makes
+// the lookup continuous across both edges and at the cube corner itself.
 vec3 cube_tap(F32Buf lvl, uint f, int i, int j, uint n) {
     int ni = int(n);
     bool oi = i < 0 || i >= ni, oj = j < 0 || j >= ni;
     if (oi && oj) {
-        return 0.5 * (load3(lvl, cube_texel(f, i, clamp(j, 0, ni - 1), n)) + load3(lvl, cube_texel(f, clamp(i, 0, ni - 1), j, n)));
+        int ci = clamp(i, 0, ni - 1), cj = clamp(j, 0, ni - 1);
+        vec3 own = load3(lvl, (f * n + uint(cj)) * n + uint(ci));
+        return (own + load3(lvl, cube_texel(f, i, cj, n)) + load3(lvl, cube_texel(f, ci, j, n))) / 3.0;
     }
     return load3(lvl, cube_texel(f, i, j, n));
 }
