@@ -6,11 +6,12 @@
 //   R = 2 (wo.n') n' - wo,
 //   diffuse  = cube(irradiance, n'),  specular = lerp(cube(spec_lo, R), cube(spec_hi, R), frac),
 //   shaded   = specular (spec_col FG.x + FG.y) + diffuse kd (1 - m), FG = LUT(max(wo.n', 1e-4), r)
-//   (channels 6..8, only when channels == 9), every output clamp(srgb(x), 0, 1).
+//   (only when SHADED), every output clamp(srgb(x), 0, 1), each [P, 3].
 // Directions are looked up in the env's render frame (y, z, x) of the triplane frame. Pixels
 // with mask <= 0 get `bg` (fwd) and no gradient (bwd); masked-in pixels with a non-finite or
 // zero normal or position count into status (fwd) and are treated as background.
-// bwd: recomputes the pixel and writes d/d normals and d/d positions from gy (no atomics).
+// bwd: recomputes the pixel and writes d/d normals and d/d positions from the gy of one output
+// (`mode`), evaluating only the lookups that output depends on (no atomics).
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 #include "cube.glsl"
@@ -25,17 +26,20 @@ layout(push_constant, scalar) uniform Push {
     F32Buf diffuse;   // [6, n_diff, n_diff, 3] irradiance
     F32Buf spec_lo;   // [6, n_lo, n_lo, 3] prefiltered level floor(mip)
     F32Buf spec_hi;   // [6, n_hi, n_hi, 3] level floor(mip) + 1 (read when frac > 0)
-    F32Buf lut;       // [256, 256, 2] BRDF table (read when channels == 9)
+    F32Buf lut;       // [256, 256, 2] BRDF table (read for the shaded image)
     F32Buf prm;       // [10]: campos xyz, frac, roughness, metallic, kd rgb, bg
-    F32Buf out_;      // fwd: [P, channels]; bwd: d normals [P, 3]
-    F32Buf dpos;      // bwd: d positions [P, 3]
-    uint64_t aux;     // fwd: U32Buf status [2] (bad-pixel count, first bad pixel); bwd: F32Buf gy [P, channels]
+    F32Buf out_d;     // fwd: diffuse light map [P, 3]; bwd: d normals [P, 3]
+    F32Buf out_s;     // fwd: specular light map [P, 3]; bwd: d positions [P, 3]
+    F32Buf out_h;     // fwd: shaded image [P, 3] (SHADED); bwd: gy [P, 3] of output `mode`
+    uint64_t status;  // fwd: U32Buf [2] (bad-pixel count, first bad pixel)
     uint npix;
     uint n_diff;
     uint n_lo;
     uint n_hi;
-    uint channels;    // 6 (diffuse, specular) or 9 (+ shaded)
+    uint mode;        // fwd: 1 = also the shaded image; bwd: which output gy is for (MODE_*)
 } p;
+
+const uint MODE_DIFFUSE = 0u, MODE_SPECULAR = 1u, MODE_SHADED = 2u;
 
 layout(buffer_reference, std430, buffer_reference_align = 4) buffer StatusBuf { uint v[]; };
 
@@ -44,6 +48,12 @@ const uint LUT_N = 256u;
 // Triplane frame -> the env's render frame, and the transpose for gradients.
 vec3 to_env(vec3 d) { return vec3(d.y, d.z, d.x); }
 vec3 from_env(vec3 g) { return vec3(g.z, g.x, g.y); }
+
+void store3(F32Buf b, uint t, vec3 v) {
+    b.v[3u * t] = v.x;
+    b.v[3u * t + 1u] = v.y;
+    b.v[3u * t + 2u] = v.z;
+}
 
 bool finite3(vec3 v) {
     uvec3 b = floatBitsToUint(v) & 0x7f800000u;
@@ -86,7 +96,11 @@ vec2 lut_bilinear(float nov, float r, out vec2 dnov) {
 void main() {
     uint i = linear_id(WG);
     if (i >= p.npix) return;
-    uint C = p.channels;
+#if defined(PASS_FWD)
+    bool want_d = true, want_s = true, want_h = p.mode == 1u;
+#else
+    bool want_d = p.mode != MODE_SPECULAR, want_s = p.mode != MODE_DIFFUSE, want_h = p.mode == MODE_SHADED;
+#endif
     vec3 campos = vec3(p.prm.v[0], p.prm.v[1], p.prm.v[2]);
     float frac = p.prm.v[3], rough = p.prm.v[4], metal = p.prm.v[5];
     vec3 kd = vec3(p.prm.v[6], p.prm.v[7], p.prm.v[8]);
@@ -97,19 +111,20 @@ void main() {
     bool bad = inside && !(finite3(n) && finite3(x) && finite3(vec3(ln, lq, 0.0)) && ln > 1e-20 && lq > 1e-20);
 #if defined(PASS_FWD)
     if (bad) {
-        atomicAdd(StatusBuf(p.aux).v[0], 1u);
-        atomicMin(StatusBuf(p.aux).v[1], i);
+        atomicAdd(StatusBuf(p.status).v[0], 1u);
+        atomicMin(StatusBuf(p.status).v[1], i);
     }
     if (!inside || bad) {
-        for (uint c = 0u; c < C; ++c) p.out_.v[i * C + c] = p.prm.v[9];
+        float bg = p.prm.v[9];
+        store3(p.out_d, i, vec3(bg));
+        store3(p.out_s, i, vec3(bg));
+        if (want_h) store3(p.out_h, i, vec3(bg));
         return;
     }
 #else
     if (!inside || bad) {
-        for (uint c = 0u; c < 3u; ++c) {
-            p.out_.v[3u * i + c] = 0.0;
-            p.dpos.v[3u * i + c] = 0.0;
-        }
+        store3(p.out_d, i, vec3(0.0));
+        store3(p.out_s, i, vec3(0.0));
         return;
     }
 #endif
@@ -118,40 +133,38 @@ void main() {
     vec3 ns = sgn * nh;
     float von = dot(wo, ns);
     vec3 R = 2.0 * von * ns - wo;
-    mat3 jd, jl, jh = mat3(0.0);
-    vec3 dlin = cube_bilinear(p.diffuse, p.n_diff, to_env(ns), jd);
-    vec3 slin = cube_bilinear(p.spec_lo, p.n_lo, to_env(R), jl);
-    if (frac > 0.0) {
-        vec3 shi = cube_bilinear(p.spec_hi, p.n_hi, to_env(R), jh);
-        slin = mix(slin, shi, frac);
+    mat3 jd = mat3(0.0), jl = mat3(0.0), jh = mat3(0.0);
+    vec3 dlin = vec3(0.0), slin = vec3(0.0);
+    if (want_d || want_h) dlin = cube_bilinear(p.diffuse, p.n_diff, to_env(ns), jd);
+    if (want_s || want_h) {
+        slin = cube_bilinear(p.spec_lo, p.n_lo, to_env(R), jl);
+        if (frac > 0.0) {
+            vec3 shi = cube_bilinear(p.spec_hi, p.n_hi, to_env(R), jh);
+            slin = mix(slin, shi, frac);
+        }
     }
     vec3 spec_col = 0.04 * (1.0 - metal) + kd * metal, diff_col = kd * (1.0 - metal);
     vec2 fg = vec2(0.0), dfg = vec2(0.0);
     vec3 shlin = vec3(0.0);
-    if (C == 9u) {
+    if (want_h) {
         fg = lut_bilinear(max(von, 1e-4), rough, dfg);
         if (von < 1e-4) dfg = vec2(0.0);
         shlin = slin * (spec_col * fg.x + fg.y) + dlin * diff_col;
     }
 #if defined(PASS_FWD)
-    vec3 od = clamp(srgb3(dlin), 0.0, 1.0), os = clamp(srgb3(slin), 0.0, 1.0);
-    for (uint c = 0u; c < 3u; ++c) {
-        p.out_.v[i * C + c] = od[c];
-        p.out_.v[i * C + 3u + c] = os[c];
-    }
-    if (C == 9u) {
-        vec3 oh = clamp(srgb3(shlin), 0.0, 1.0);
-        for (uint c = 0u; c < 3u; ++c) p.out_.v[i * C + 6u + c] = oh[c];
-    }
+    store3(p.out_d, i, clamp(srgb3(dlin), 0.0, 1.0));
+    store3(p.out_s, i, clamp(srgb3(slin), 0.0, 1.0));
+    if (want_h) store3(p.out_h, i, clamp(srgb3(shlin), 0.0, 1.0));
 #else
-    F32Buf gy = F32Buf(p.aux);
-    vec3 gd = vec3(gy.v[i * C], gy.v[i * C + 1u], gy.v[i * C + 2u]) * srgb_grad3(dlin);
-    vec3 gs = vec3(gy.v[i * C + 3u], gy.v[i * C + 4u], gy.v[i * C + 5u]) * srgb_grad3(slin);
+    vec3 gy = load3(p.out_h, i);
+    vec3 gd = vec3(0.0), gs = vec3(0.0);
     vec3 g_ns = vec3(0.0), g_wo = vec3(0.0);
-    if (C == 9u) {
-        vec3 gsh = vec3(gy.v[i * C + 6u], gy.v[i * C + 7u], gy.v[i * C + 8u]) * srgb_grad3(shlin);
-        gd += gsh * diff_col;
-        gs += gsh * (spec_col * fg.x + fg.y);
+    if (p.mode == MODE_DIFFUSE) gd = gy * srgb_grad3(dlin);
+    if (p.mode == MODE_SPECULAR) gs = gy * srgb_grad3(slin);
+    if (want_h) {
+        vec3 gsh = gy * srgb_grad3(shlin);
+        gd = gsh * diff_col;
+        gs = gsh * (spec_col * fg.x + fg.y);
         float gnov = dot(gsh, slin * spec_col) * dfg.x + dot(gsh, slin) * dfg.y;
         g_ns += gnov * wo;
         g_wo += gnov * ns;
@@ -163,9 +176,7 @@ void main() {
     vec3 g_nh = sgn * g_ns;
     vec3 gn = (g_nh - nh * dot(nh, g_nh)) / ln;
     vec3 gq = (g_wo - wo * dot(wo, g_wo)) / lq;
-    for (uint c = 0u; c < 3u; ++c) {
-        p.out_.v[3u * i + c] = gn[c];
-        p.dpos.v[3u * i + c] = -gq[c];
-    }
+    store3(p.out_d, i, gn);
+    store3(p.out_s, i, -gq);
 #endif
 }

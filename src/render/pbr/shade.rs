@@ -6,7 +6,6 @@ use super::envmap::EnvMap;
 use super::lut::LUT_SIZE;
 use crate::autodiff::{record, refuse_tracked, Backward};
 use crate::gpu::{grid_1d, push_block, Args, Shader};
-use crate::ops::layout::slice;
 use crate::render::camera::Camera;
 use crate::tensor::{DType, Tensor};
 use crate::{Error, Result};
@@ -15,9 +14,17 @@ push_block! {
     /// Mirrors `Push` in glsl/pbr_shade.comp (checked at launch).
     struct ShadePush {
         nrm: u64, pos: u64, mask: u64, diffuse: u64, spec_lo: u64, spec_hi: u64, lut: u64, prm: u64,
-        out_: u64, dpos: u64, aux: u64,
-        npix: u32, n_diff: u32, n_lo: u32, n_hi: u32, channels: u32, _pad: u32,
+        out_d: u64, out_s: u64, out_h: u64, status: u64,
+        npix: u32, n_diff: u32, n_lo: u32, n_hi: u32, mode: u32, _pad: u32,
     }
+}
+
+/// Which output a backward pass is for (`MODE_*` in glsl/pbr_shade.comp).
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Output {
+    Diffuse = 0,
+    Specular = 1,
+    Shaded = 2,
 }
 
 const WG: u32 = 64;
@@ -135,40 +142,60 @@ pub fn shade(env: &EnvMap, g: &GBuffer, o: &ShadeOptions) -> Result<LightMaps> {
         mat.albedo[2],
         o.background,
     ];
+    let (h3, hw) = (vec![h, w, 3], h * w);
     let k = Kernel {
         prm: Tensor::from_f32(ctx, &prm, vec![prm.len()])?,
         diffuse: env.diffuse.clone(),
         lo: env.specular[lo].clone(),
         hi: env.specular[hi].clone(),
         lut: lut.cloned(),
-        npix: (h * w) as u32,
-        channels: if lut.is_some() { 9 } else { 6 },
+        npix: hw as u32,
+        normals: g.normals.detach(),
+        positions: g.positions.detach(),
+        mask: g.mask.detach(),
     };
     let status = Tensor::from_u32(ctx, &[0, u32::MAX], vec![2])?;
-    let out = Tensor::empty(ctx, vec![h, w, k.channels as usize], DType::F32)?;
-    k.launch(Shader::PbrShadeFwd, g.normals, g.positions, g.mask, [&out, &out], &status)?;
+    let d = Tensor::empty(ctx, h3.clone(), DType::F32)?;
+    let s = Tensor::empty(ctx, h3.clone(), DType::F32)?;
+    let sh = lut.map(|_| Tensor::empty(ctx, h3, DType::F32)).transpose()?;
+    let mut a = Args::new();
+    let push = ShadePush {
+        out_d: a.write(&d),
+        out_s: a.write(&s),
+        out_h: a.write_opt(sh.as_ref()),
+        status: a.write(&status),
+        mode: sh.is_some() as u32,
+        ..k.push(&mut a)
+    };
+    ctx.launch(Shader::PbrShadeFwd, &push, a.spec(&[WG]), grid_1d(hw as u64, WG))?;
     if o.check_inputs {
-        let s = status.to_vec_u32()?;
-        if s[0] > 0 {
+        let st = status.to_vec_u32()?;
+        if st[0] > 0 {
             return Err(Error::invalid(
                 OP,
                 format!(
                     "{} pixels inside the mask have a non-finite or zero-length normal or position \
                      (first at row {}, column {})",
-                    s[0],
-                    s[1] as usize / w,
-                    s[1] as usize % w
+                    st[0],
+                    st[1] as usize / w,
+                    st[1] as usize % w
                 ),
             ));
         }
     }
-    let (normals, positions, mask) = (g.normals.detach(), g.positions.detach(), g.mask.detach());
-    let out = record(&[g.normals, g.positions], out, move || Box::new(ShadeBwd { k, normals, positions, mask }));
-    let part = |i: usize| slice(&out, 2, 3 * i, 3);
-    Ok(LightMaps { diffuse: part(0)?, specular: part(1)?, shaded: if lut.is_some() { Some(part(2)?) } else { None } })
+    // Three tape records, one per output: each backward evaluates only what its output reads.
+    let inputs = [g.normals, g.positions];
+    let rec = |t: Tensor, which: Output| record(&inputs, t, || Box::new(ShadeBwd { k: k.clone(), which }));
+    Ok(LightMaps {
+        diffuse: rec(d, Output::Diffuse),
+        specular: rec(s, Output::Specular),
+        shaded: sh.map(|t| rec(t, Output::Shaded)),
+    })
 }
 
-/// What both passes read besides the per-pixel inputs.
+/// What both passes read: the per-pixel inputs (detached) and the env levels, table and
+/// parameters of the view.
+#[derive(Clone)]
 struct Kernel {
     prm: Tensor,
     diffuse: Tensor,
@@ -176,61 +203,52 @@ struct Kernel {
     hi: Tensor,
     lut: Option<Tensor>,
     npix: u32,
-    channels: u32,
-}
-
-impl Kernel {
-    /// fwd: `outs[0]` = the packed output, `aux` = status. bwd: `outs` = (d normals,
-    /// d positions), `aux` = gy.
-    fn launch(
-        &self,
-        shader: Shader,
-        nrm: &Tensor,
-        pos: &Tensor,
-        mask: &Tensor,
-        outs: [&Tensor; 2],
-        aux: &Tensor,
-    ) -> Result<()> {
-        let fwd = shader == Shader::PbrShadeFwd;
-        let mut a = Args::new();
-        let side = |t: &Tensor| t.dims()[1] as u32;
-        let push = ShadePush {
-            nrm: a.read(nrm),
-            pos: a.read(pos),
-            mask: a.read(mask),
-            diffuse: a.read(&self.diffuse),
-            spec_lo: a.read(&self.lo),
-            spec_hi: a.read(&self.hi),
-            lut: a.read_opt(self.lut.as_ref()),
-            prm: a.read(&self.prm),
-            out_: a.write(outs[0]),
-            dpos: if fwd { 0 } else { a.write(outs[1]) },
-            aux: if fwd { a.write(aux) } else { a.read(aux) },
-            npix: self.npix,
-            n_diff: side(&self.diffuse),
-            n_lo: side(&self.lo),
-            n_hi: side(&self.hi),
-            channels: self.channels,
-            _pad: 0,
-        };
-        nrm.ctx().launch(shader, &push, a.spec(&[WG]), grid_1d(self.npix as u64, WG))?;
-        Ok(())
-    }
-}
-
-struct ShadeBwd {
-    k: Kernel,
     normals: Tensor,
     positions: Tensor,
     mask: Tensor,
 }
 
+impl Kernel {
+    /// The push fields of the inputs (outputs, status and mode are the caller's).
+    fn push<'a>(&'a self, a: &mut Args<'a>) -> ShadePush {
+        let side = |t: &Tensor| t.dims()[1] as u32;
+        ShadePush {
+            nrm: a.read(&self.normals),
+            pos: a.read(&self.positions),
+            mask: a.read(&self.mask),
+            diffuse: a.read(&self.diffuse),
+            spec_lo: a.read(&self.lo),
+            spec_hi: a.read(&self.hi),
+            lut: a.read_opt(self.lut.as_ref()),
+            prm: a.read(&self.prm),
+            npix: self.npix,
+            n_diff: side(&self.diffuse),
+            n_lo: side(&self.lo),
+            n_hi: side(&self.hi),
+            ..Default::default()
+        }
+    }
+}
+
+struct ShadeBwd {
+    k: Kernel,
+    which: Output,
+}
+
 impl Backward for ShadeBwd {
     fn backward(&self, gy: &Tensor, needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
-        let dims = self.normals.dims().to_vec();
+        let dims = self.k.normals.dims().to_vec();
         let dn = Tensor::empty(gy.ctx(), dims.clone(), DType::F32)?;
         let dp = Tensor::empty(gy.ctx(), dims, DType::F32)?;
-        self.k.launch(Shader::PbrShadeBwd, &self.normals, &self.positions, &self.mask, [&dn, &dp], gy)?;
+        let mut a = Args::new();
+        let push = ShadePush {
+            out_d: a.write(&dn),
+            out_s: a.write(&dp),
+            out_h: a.read(gy),
+            mode: self.which as u32,
+            ..self.k.push(&mut a)
+        };
+        gy.ctx().launch(Shader::PbrShadeBwd, &push, a.spec(&[WG]), grid_1d(self.k.npix as u64, WG))?;
         Ok(vec![needs[0].then_some(dn), needs[1].then_some(dp)])
     }
     fn name(&self) -> &'static str {
