@@ -10,8 +10,8 @@
 // Directions are looked up in the env's render frame (y, z, x) of the triplane frame. Pixels
 // with mask <= 0 get `bg` (fwd) and no gradient (bwd); masked-in pixels with a non-finite or
 // zero normal or position count into status (fwd) and are treated as background.
-// bwd: recomputes the pixel and writes d/d normals and d/d positions from the gy of one output
-// (`mode`), evaluating only the lookups that output depends on (no atomics).
+// bwd: recomputes the pixel and writes d/d normals and d/d positions from the gy of the outputs
+// present in `mode`, evaluating only the lookups they depend on (no atomics).
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 #include "cube.glsl"
@@ -28,18 +28,19 @@ layout(push_constant, scalar) uniform Push {
     F32Buf spec_hi;   // [6, n_hi, n_hi, 3] level floor(mip) + 1 (read when frac > 0)
     F32Buf lut;       // [256, 256, 2] BRDF table (read for the shaded image)
     F32Buf prm;       // [10]: campos xyz, frac, roughness, metallic, kd rgb, bg
-    F32Buf out_d;     // fwd: diffuse light map [P, 3]; bwd: d normals [P, 3]
-    F32Buf out_s;     // fwd: specular light map [P, 3]; bwd: d positions [P, 3]
-    F32Buf out_h;     // fwd: shaded image [P, 3] (SHADED); bwd: gy [P, 3] of output `mode`
-    uint64_t status;  // fwd: U32Buf [2] (bad-pixel count, first bad pixel)
+    F32Buf d;         // fwd: diffuse light map [P, 3]; bwd: its gy (MODE_DIFFUSE)
+    F32Buf s;         // fwd: specular light map [P, 3]; bwd: its gy (MODE_SPECULAR)
+    F32Buf h;         // fwd: shaded image [P, 3] (MODE_SHADED); bwd: its gy (MODE_SHADED)
+    F32Buf gn;        // bwd: d normals [P, 3]
+    uint64_t gp;      // fwd: U32Buf status [2] (bad-pixel count, first bad pixel); bwd: F32Buf d positions [P, 3]
     uint npix;
     uint n_diff;
     uint n_lo;
     uint n_hi;
-    uint mode;        // fwd: 1 = also the shaded image; bwd: which output gy is for (MODE_*)
+    uint mode;        // bits MODE_*: fwd: MODE_SHADED = also the shaded image; bwd: the gys present
 } p;
 
-const uint MODE_DIFFUSE = 0u, MODE_SPECULAR = 1u, MODE_SHADED = 2u;
+const uint MODE_DIFFUSE = 1u, MODE_SPECULAR = 2u, MODE_SHADED = 4u;
 
 layout(buffer_reference, std430, buffer_reference_align = 4) buffer StatusBuf { uint v[]; };
 
@@ -96,10 +97,11 @@ vec2 lut_bilinear(float nov, float r, out vec2 dnov) {
 void main() {
     uint i = linear_id(WG);
     if (i >= p.npix) return;
+    bool want_h = (p.mode & MODE_SHADED) != 0u;
 #if defined(PASS_FWD)
-    bool want_d = true, want_s = true, want_h = p.mode == 1u;
+    bool want_d = true, want_s = true;
 #else
-    bool want_d = p.mode != MODE_SPECULAR, want_s = p.mode != MODE_DIFFUSE, want_h = p.mode == MODE_SHADED;
+    bool want_d = (p.mode & MODE_DIFFUSE) != 0u, want_s = (p.mode & MODE_SPECULAR) != 0u;
 #endif
     vec3 campos = vec3(p.prm.v[0], p.prm.v[1], p.prm.v[2]);
     float frac = p.prm.v[3], rough = p.prm.v[4], metal = p.prm.v[5];
@@ -111,20 +113,20 @@ void main() {
     bool bad = inside && !(finite3(n) && finite3(x) && finite3(vec3(ln, lq, 0.0)) && ln > 1e-20 && lq > 1e-20);
 #if defined(PASS_FWD)
     if (bad) {
-        atomicAdd(StatusBuf(p.status).v[0], 1u);
-        atomicMin(StatusBuf(p.status).v[1], i);
+        atomicAdd(StatusBuf(p.gp).v[0], 1u);
+        atomicMin(StatusBuf(p.gp).v[1], i);
     }
     if (!inside || bad) {
         float bg = p.prm.v[9];
-        store3(p.out_d, i, vec3(bg));
-        store3(p.out_s, i, vec3(bg));
-        if (want_h) store3(p.out_h, i, vec3(bg));
+        store3(p.d, i, vec3(bg));
+        store3(p.s, i, vec3(bg));
+        if (want_h) store3(p.h, i, vec3(bg));
         return;
     }
 #else
     if (!inside || bad) {
-        store3(p.out_d, i, vec3(0.0));
-        store3(p.out_s, i, vec3(0.0));
+        store3(p.gn, i, vec3(0.0));
+        store3(F32Buf(p.gp), i, vec3(0.0));
         return;
     }
 #endif
@@ -152,19 +154,18 @@ void main() {
         shlin = slin * (spec_col * fg.x + fg.y) + dlin * diff_col;
     }
 #if defined(PASS_FWD)
-    store3(p.out_d, i, clamp(srgb3(dlin), 0.0, 1.0));
-    store3(p.out_s, i, clamp(srgb3(slin), 0.0, 1.0));
-    if (want_h) store3(p.out_h, i, clamp(srgb3(shlin), 0.0, 1.0));
+    store3(p.d, i, clamp(srgb3(dlin), 0.0, 1.0));
+    store3(p.s, i, clamp(srgb3(slin), 0.0, 1.0));
+    if (want_h) store3(p.h, i, clamp(srgb3(shlin), 0.0, 1.0));
 #else
-    vec3 gy = load3(p.out_h, i);
     vec3 gd = vec3(0.0), gs = vec3(0.0);
     vec3 g_ns = vec3(0.0), g_wo = vec3(0.0);
-    if (p.mode == MODE_DIFFUSE) gd = gy * srgb_grad3(dlin);
-    if (p.mode == MODE_SPECULAR) gs = gy * srgb_grad3(slin);
+    if (want_d) gd = load3(p.d, i) * srgb_grad3(dlin);
+    if (want_s) gs = load3(p.s, i) * srgb_grad3(slin);
     if (want_h) {
-        vec3 gsh = gy * srgb_grad3(shlin);
-        gd = gsh * diff_col;
-        gs = gsh * (spec_col * fg.x + fg.y);
+        vec3 gsh = load3(p.h, i) * srgb_grad3(shlin);
+        gd += gsh * diff_col;
+        gs += gsh * (spec_col * fg.x + fg.y);
         float gnov = dot(gsh, slin * spec_col) * dfg.x + dot(gsh, slin) * dfg.y;
         g_ns += gnov * wo;
         g_wo += gnov * ns;
@@ -176,7 +177,7 @@ void main() {
     vec3 g_nh = sgn * g_ns;
     vec3 gn = (g_nh - nh * dot(nh, g_nh)) / ln;
     vec3 gq = (g_wo - wo * dot(wo, g_wo)) / lq;
-    store3(p.out_d, i, gn);
-    store3(p.out_s, i, -gq);
+    store3(p.gn, i, gn);
+    store3(F32Buf(p.gp), i, -gq);
 #endif
 }

@@ -573,7 +573,16 @@ fn shading_gradients_match_finite_differences() {
         let inside: Vec<usize> = (0..s.h * s.w).filter(|&i| s.mask[i] > 0.0).collect();
         let inputs = [(s.normals.clone(), vec![s.h, s.w, 3]), (s.positions.clone(), vec![s.h, s.w, 3])];
         let mat = Material { metallic: 0.4, albedo: [0.7, 0.4, 0.3] };
-        for (r, shaded) in [(0.3f32, true), (1.0, true), (1.0, false)] {
+        // (roughness, with the shaded image, which outputs the checked function returns: all
+        // three, or a subset, so that the backward runs with only some gradients present).
+        let cases: [(f32, bool, &[usize]); 5] = [
+            (0.3, true, &[0, 1, 2]),
+            (1.0, true, &[0, 1, 2]),
+            (1.0, false, &[0, 1]),
+            (0.3, true, &[1]),
+            (0.7, true, &[0, 2]),
+        ];
+        for (r, shaded, picks) in cases {
             let f = |ts: &[Tensor]| {
                 let g = GBuffer { normals: &ts[0], positions: &ts[1], mask: &mt, camera: &s.cam };
                 let mut o = ShadeOptions::new(r);
@@ -581,12 +590,24 @@ fn shading_gradients_match_finite_differences() {
                     o.shaded = Some((mat, &lut));
                 }
                 let lm = shade(&env, &g, &o)?;
-                match &lm.shaded {
-                    Some(sh) => concat(&[&lm.diffuse, &lm.specular, sh], 2),
-                    None => concat(&[&lm.diffuse, &lm.specular], 2),
+                let all = [Some(&lm.diffuse), Some(&lm.specular), lm.shaded.as_ref()];
+                let parts: Vec<&Tensor> = picks.iter().map(|&k| all[k].unwrap()).collect();
+                if parts.len() == 1 {
+                    Ok(parts[0].clone())
+                } else {
+                    concat(&parts, 2)
                 }
             };
-            let g = fd_check(c, &format!("shade r={r} shaded={shaded}"), &inputs, &inside, f, 5e-4, 1e-2, 40);
+            let g = fd_check(
+                c,
+                &format!("shade r={r} shaded={shaded} outputs {picks:?}"),
+                &inputs,
+                &inside,
+                f,
+                5e-4,
+                1e-2,
+                40,
+            );
             // Background pixels get no gradient.
             for (i, m) in s.mask.iter().enumerate() {
                 if *m == 0.0 {

@@ -1,6 +1,9 @@
 //! Per-pixel split-sum shading (`glsl/pbr_shade.comp`): PRM's `shade_with_env` light maps and
-//! the optional shaded image, as one tape op differentiable with respect to the normals and the
-//! positions (per-pixel gradients, no atomics).
+//! the optional shaded image, differentiable with respect to the normals and the positions
+//! (per-pixel gradients, no atomics). One forward dispatch writes every output, and one backward
+//! dispatch takes the gradients of whichever outputs received one, evaluating only the lookups
+//! those read (diffuse: the irradiance; specular: the two prefiltered levels; shaded: all and the
+//! LUT).
 
 use super::envmap::EnvMap;
 use super::lut::LUT_SIZE;
@@ -9,23 +12,22 @@ use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::render::camera::Camera;
 use crate::tensor::{DType, Tensor};
 use crate::{Error, Result};
+use std::sync::{Arc, Mutex};
 
 push_block! {
     /// Mirrors `Push` in glsl/pbr_shade.comp (checked at launch).
     struct ShadePush {
         nrm: u64, pos: u64, mask: u64, diffuse: u64, spec_lo: u64, spec_hi: u64, lut: u64, prm: u64,
-        out_d: u64, out_s: u64, out_h: u64, status: u64,
+        d: u64, s: u64, h: u64, gn: u64, gp: u64,
         npix: u32, n_diff: u32, n_lo: u32, n_hi: u32, mode: u32, _pad: u32,
     }
 }
 
-/// Which output a backward pass is for (`MODE_*` in glsl/pbr_shade.comp).
-#[derive(Clone, Copy, Debug, PartialEq)]
-enum Output {
-    Diffuse = 0,
-    Specular = 1,
-    Shaded = 2,
-}
+/// The outputs, as `MODE_*` bits of glsl/pbr_shade.comp and indices of `Routed`.
+const OUTPUTS: [u32; 3] = [1, 2, 4];
+
+/// The gradients the outputs' records received, waiting for the anchor's backward.
+type Routed = Arc<Mutex<[Option<Tensor>; 3]>>;
 
 const WG: u32 = 64;
 const OP: &str = "pbr::shade";
@@ -160,11 +162,11 @@ pub fn shade(env: &EnvMap, g: &GBuffer, o: &ShadeOptions) -> Result<LightMaps> {
     let sh = lut.map(|_| Tensor::empty(ctx, h3, DType::F32)).transpose()?;
     let mut a = Args::new();
     let push = ShadePush {
-        out_d: a.write(&d),
-        out_s: a.write(&s),
-        out_h: a.write_opt(sh.as_ref()),
-        status: a.write(&status),
-        mode: sh.is_some() as u32,
+        d: a.write(&d),
+        s: a.write(&s),
+        h: a.write_opt(sh.as_ref()),
+        gp: a.write(&status),
+        mode: if sh.is_some() { OUTPUTS[2] } else { 0 },
         ..k.push(&mut a)
     };
     ctx.launch(Shader::PbrShadeFwd, &push, a.spec(&[WG]), grid_1d(hw as u64, WG))?;
@@ -183,14 +185,32 @@ pub fn shade(env: &EnvMap, g: &GBuffer, o: &ShadeOptions) -> Result<LightMaps> {
             ));
         }
     }
-    // Three tape records, one per output: each backward evaluates only what its output reads.
-    let inputs = [g.normals, g.positions];
-    let rec = |t: Tensor, which: Output| record(&inputs, t, || Box::new(ShadeBwd { k: k.clone(), which }));
-    Ok(LightMaps {
-        diffuse: rec(d, Output::Diffuse),
-        specular: rec(s, Output::Specular),
-        shaded: sh.map(|t| rec(t, Output::Shaded)),
-    })
+    // A multi-output op on a single-output tape: a hidden one-element `anchor` is recorded on
+    // the inputs, each output is recorded on the anchor. Backward visits the outputs first (they
+    // were recorded later); each parks its gradient in `routed` and hands the anchor a zero, and
+    // the anchor's backward then runs one kernel for all the gradients that arrived.
+    let routed: Routed = Arc::default();
+    let anchor = record(&[g.normals, g.positions], Tensor::zeros(ctx, vec![1], DType::F32)?, || {
+        Box::new(ShadeBwd { k, routed: routed.clone() })
+    });
+    let rec = |t: Tensor, which: usize| record(&[&anchor], t, || Box::new(Route { which, routed: routed.clone() }));
+    Ok(LightMaps { diffuse: rec(d, 0), specular: rec(s, 1), shaded: sh.map(|t| rec(t, 2)) })
+}
+
+/// Parks one output's gradient for the anchor (see `shade`).
+struct Route {
+    which: usize,
+    routed: Routed,
+}
+
+impl Backward for Route {
+    fn backward(&self, gy: &Tensor, _needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        self.routed.lock().unwrap()[self.which] = Some(gy.clone());
+        Ok(vec![Some(Tensor::zeros(gy.ctx(), vec![1], DType::F32)?)])
+    }
+    fn name(&self) -> &'static str {
+        OP
+    }
 }
 
 /// What both passes read: the per-pixel inputs (detached) and the env levels, table and
@@ -232,23 +252,28 @@ impl Kernel {
 
 struct ShadeBwd {
     k: Kernel,
-    which: Output,
+    routed: Routed,
 }
 
 impl Backward for ShadeBwd {
-    fn backward(&self, gy: &Tensor, needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
+    fn backward(&self, _anchor: &Tensor, needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
+        let gys = std::mem::take(&mut *self.routed.lock().unwrap());
+        let ctx = self.k.normals.ctx();
         let dims = self.k.normals.dims().to_vec();
-        let dn = Tensor::empty(gy.ctx(), dims.clone(), DType::F32)?;
-        let dp = Tensor::empty(gy.ctx(), dims, DType::F32)?;
+        let dn = Tensor::empty(ctx, dims.clone(), DType::F32)?;
+        let dp = Tensor::empty(ctx, dims, DType::F32)?;
         let mut a = Args::new();
+        let mode = gys.iter().zip(OUTPUTS).filter(|(g, _)| g.is_some()).map(|(_, m)| m).sum();
         let push = ShadePush {
-            out_d: a.write(&dn),
-            out_s: a.write(&dp),
-            out_h: a.read(gy),
-            mode: self.which as u32,
+            d: a.read_opt(gys[0].as_ref()),
+            s: a.read_opt(gys[1].as_ref()),
+            h: a.read_opt(gys[2].as_ref()),
+            gn: a.write(&dn),
+            gp: a.write(&dp),
+            mode,
             ..self.k.push(&mut a)
         };
-        gy.ctx().launch(Shader::PbrShadeBwd, &push, a.spec(&[WG]), grid_1d(self.k.npix as u64, WG))?;
+        ctx.launch(Shader::PbrShadeBwd, &push, a.spec(&[WG]), grid_1d(self.k.npix as u64, WG))?;
         Ok(vec![needs[0].then_some(dn), needs[1].then_some(dp)])
     }
     fn name(&self) -> &'static str {
