@@ -751,6 +751,10 @@ fn bad_inputs_are_clear_errors() {
         let lm = shade(&env, &GBuffer { normals: &nt, mask: &mt, ..g }, &so).unwrap();
         let d = lm.diffuse.to_vec_f32().unwrap();
         assert!(d.iter().all(|v| v.is_finite()) && d[18..21] == [1.0; 3], "{:?}", &d[18..21]);
+        // A [H, W, 1] mask reads like [H, W].
+        let m1 = Tensor::from_f32(c, &s.mask, vec![5, 4, 1]).unwrap();
+        let a = light_maps(&env, &GBuffer { mask: &m1, ..g }, 0.5).unwrap().specular.to_vec_f32().unwrap();
+        assert_eq!(a, light_maps(&env, &g, 0.5).unwrap().specular.to_vec_f32().unwrap());
         // A tracked mask is refused (it would get no gradient).
         let tape = Tape::new();
         let tm = tape.watch(&m);

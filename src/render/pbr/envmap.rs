@@ -125,8 +125,10 @@ pub fn source_level(sizes: &[u32], k: usize, cos_cut: f64, max_cone_texels: f64)
     s
 }
 
-/// A preprocessed environment: what split-sum shading reads. Cube tensors are
+/// A preprocessed environment: what split-sum shading reads (cheap to clone: the tensors are
+/// shared). Cube tensors are
 /// `[6, n, n, 3]` f32, OpenGL face order, in the env's (render, Y-up) frame (docs/pbr.md).
+#[derive(Clone)]
 pub struct EnvMap {
     /// GGX-prefiltered radiance, level k of side `res >> k`, filtered with `roughness[k]`.
     pub specular: Vec<Tensor>,
