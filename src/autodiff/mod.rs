@@ -6,7 +6,7 @@
 //! (see `ops/unary.rs`). Saved tensors are `detach`ed, so the tape never owns itself.
 
 use crate::tensor::Tensor;
-use crate::Result;
+use crate::{Error, Result};
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
@@ -159,4 +159,18 @@ pub fn record(inputs: &[&Tensor], out: Tensor, make: impl FnOnce() -> Box<dyn Ba
     out.tape = Some(tape.clone());
     tape.0.lock().unwrap().entries.push(Entry { out: out.id(), inputs: ids, op: make() });
     out
+}
+
+/// Refuses tracked inputs that an op does not differentiate: without a backward for them it
+/// would record nothing, and a trainer would get zero gradients without a message (candle's
+/// `BackwardNotSupported`).
+pub(crate) fn refuse_tracked(op: &'static str, inputs: &[&Tensor]) -> Result<()> {
+    if inputs.iter().any(|t| t.is_tracked()) {
+        return Err(Error::invalid(
+            op,
+            "this input is not differentiated by the op but is tracked by a tape; detach it \
+             (Tensor::detach) to run the op outside the tape",
+        ));
+    }
+    Ok(())
 }
