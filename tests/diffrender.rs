@@ -508,3 +508,84 @@ fn sdf_to_rendered_losses_gradient_matches_finite_differences() {
         assert!(agree >= 7, "only {agree} of 8 directions agree within 2%");
     });
 }
+
+/// L_spec + L_diff (light maps of the predicted surface against the truth's, MSE part): zero
+/// on the truth itself, and on a perturbed surface its gradient to the positions agrees with
+/// central differences of the GPU forward along random directions (each pixel's triangle held).
+#[test]
+fn light_map_loss_is_zero_on_the_truth_and_its_gradient_matches_finite_differences() {
+    use dimer::io::Image;
+    use dimer::render::diff::{render_geometry, Surface};
+    use dimer::render::pbr::{EnvMap, EnvOptions};
+    use dimer::train::losses::{light_map_loss, light_maps_of};
+    gpu_test(|ctx| {
+        let mut rng = Rng::new(21);
+        // A smooth synthetic environment (equirect 64×32).
+        let (w, h) = (64usize, 32usize);
+        let mut px = Vec::with_capacity(w * h * 3);
+        for y in 0..h {
+            for x in 0..w {
+                let (u, v) = (x as f32 / w as f32 * 6.283, y as f32 / h as f32 * 3.1416);
+                px.extend([1.0 + 0.8 * u.sin() * v.sin(), 0.6 + 0.5 * (2.0 * v).cos(), 0.8 + 0.6 * (u + v).cos()]);
+            }
+        }
+        let env = EnvMap::from_equirect(
+            ctx,
+            &Image::new(w, h, 3, px).unwrap(),
+            &EnvOptions { res: 32, min_res: 8, ..Default::default() },
+        )
+        .unwrap();
+        let mut pos: Vec<f32> = Vec::new();
+        for d in [[1., 0., 0.], [-1., 0., 0.], [0., 1., 0.], [0., -1., 0.], [0., 0., 1.], [0., 0., -1.]] {
+            for x in d {
+                pos.push(0.8 * x as f32);
+            }
+        }
+        let tris: Vec<u32> = vec![0, 2, 4, 2, 1, 4, 1, 3, 4, 3, 0, 4, 2, 0, 5, 1, 2, 5, 3, 1, 5, 0, 3, 5];
+        let t = Tensor::from_u32(ctx, &tris, vec![8, 3]).unwrap();
+        let cam = Camera::orbit(25.0, 30.0, 3.0, 40.0);
+        let (res, r) = (31u32, 0.4f32);
+        let truth = {
+            let p = Tensor::from_f32(ctx, &pos, vec![6, 3]).unwrap();
+            let s = Surface::new(&p, &t).unwrap();
+            let v = render_geometry(&s, &cam, res).unwrap();
+            light_maps_of(&env, &s, &v, r).unwrap()
+        };
+        let loss_at = |p: &[f32], tape: Option<&Tape>| {
+            let x = Tensor::from_f32(ctx, p, vec![6, 3]).unwrap();
+            let x = tape.map_or(x.clone(), |tp| tp.watch(&x));
+            let s = Surface::new(&x, &t).unwrap();
+            let v = render_geometry(&s, &cam, res).unwrap();
+            let ids = v.raster.ids.to_vec_u32().unwrap();
+            (light_map_loss(&env, &s, &v, &truth, r, None, 2.0).unwrap(), x, ids)
+        };
+        let (l0, _, _) = loss_at(&pos, None);
+        assert!(l0.item().unwrap().abs() < 1e-7, "the truth against itself: {}", l0.item().unwrap());
+        let pert: Vec<f32> = pos.iter().map(|&x| x + rng.range(-0.05, 0.05) as f32).collect();
+        let tape = Tape::new();
+        let (l, x, base) = loss_at(&pert, Some(&tape));
+        assert!(l.item().unwrap() > 1e-4, "a perturbed surface scores {}", l.item().unwrap());
+        let g = tape.backward(&l).unwrap().get(&x).unwrap().to_vec_f32().unwrap();
+        let (mut agree, mut checked, mut tried) = (0, 0, 0);
+        while checked < 6 && tried < 40 {
+            tried += 1;
+            let dir = rng.vec_normal(pert.len(), 1.0);
+            let eps = 1e-4f32; // at 1e-3 the sRGB clamp and the texel lookups' kinks are in reach
+            let at = |s: f32| {
+                let p: Vec<f32> = pert.iter().zip(&dir).map(|(&a, &b)| a + s * eps * b).collect();
+                let (l, _, ids) = loss_at(&p, None);
+                (l.item().unwrap() as f64, ids == base)
+            };
+            let ((fp, sp), (fm, sm)) = (at(1.0), at(-1.0));
+            if !(sp && sm) {
+                continue;
+            }
+            let fd = (fp - fm) / (2.0 * eps as f64);
+            let an: f64 = g.iter().zip(&dir).map(|(&a, &b)| a as f64 * b as f64).sum();
+            eprintln!("light maps, direction {tried}: tape {an:.5e}, central differences {fd:.5e}");
+            agree += ((an - fd).abs() <= 0.03 * fd.abs().max(an.abs())) as u32;
+            checked += 1;
+        }
+        assert!(checked >= 4 && agree + 1 >= checked, "{agree} of {checked} directions agree within 3%");
+    });
+}

@@ -1,7 +1,8 @@
-//! The geometry branch's 3-D losses on the network's SDF (paper §3.2), composed from taped ops so
-//! that their gradients reach every weight: L_sdf on the grid vertices and L_eik at random points.
-//! (The rendered losses L_nor, L_dep, L_mask, L_spec, L_diff need the differentiable rasterizer;
-//! [`image_loss`] is their image term.)
+//! The geometry branch's losses (paper §3.2), composed from taped ops so that their gradients
+//! reach every weight: L_sdf on the grid vertices and L_eik at random points on the network's
+//! SDF; [`image_loss`] (MSE + LPIPS) and the light-map losses L_spec + L_diff
+//! ([`light_map_loss`]) on rendered views. L_nor, L_dep and L_mask are
+//! `render::losses::view_losses`.
 
 use crate::eval::lpips::Lpips;
 use crate::model::heads::PackedHead;
@@ -11,6 +12,10 @@ use crate::ops::gemm::matmul;
 use crate::ops::layout::reshape;
 use crate::ops::reduce::{mean_all, mse, sum};
 use crate::ops::unary::{unary, Unary};
+use crate::render::antialias::coverage;
+use crate::render::diff::{GeometryRender, Surface};
+use crate::render::interpolate::interpolate_raster;
+use crate::render::pbr::{light_maps, EnvMap, GBuffer, LightMaps};
 use crate::tensor::Tensor;
 use crate::{Error, Result};
 
@@ -73,4 +78,38 @@ pub fn image_loss(lpips: Option<&Lpips>, pred: &Tensor, target: &Tensor, w_lpips
         None => scale(&m, 4.0),
         Some(lp) => axpby(4.0, &m, w_lpips, &lp.loss(pred, target)?),
     }
+}
+
+/// The light maps (diffuse, specular) of a rendered view of a surface under `env` at roughness
+/// `r`: the G-buffer is the render's normals, its interpolated surface points and its coverage
+/// (the pixels a triangle covers; the light maps do not differentiate the mask, the antialiased
+/// mask loss does).
+pub fn light_maps_of(env: &EnvMap, surf: &Surface, view: &GeometryRender, r: f32) -> Result<LightMaps> {
+    let positions = interpolate_raster(&view.raster, &surf.positions)?;
+    let mask = coverage(&view.raster)?.detach();
+    light_maps(
+        env,
+        &GBuffer { normals: &view.normal, positions: &positions, mask: &mask, camera: &view.raster.camera },
+        r,
+    )
+}
+
+/// DiMeR's L_spec + L_diff for one view (paper §3.2, PRM's light-map supervision): the
+/// predicted surface's specular and diffuse light maps against the ground truth's, under the
+/// same environment, roughness and view, each by `image_loss` (MSE on [−1, 1] + `w_lpips`·LPIPS;
+/// PRM: VGG, 2). Returns [L_spec, L_diff] summed as one [1] tensor, differentiable in the
+/// predicted surface's positions (through normals and surface points).
+pub fn light_map_loss(
+    env: &EnvMap,
+    surf: &Surface,
+    view: &GeometryRender,
+    gt: &LightMaps,
+    r: f32,
+    lpips: Option<&Lpips>,
+    w_lpips: f32,
+) -> Result<Tensor> {
+    let p = light_maps_of(env, surf, view, r)?;
+    let spec = image_loss(lpips, &p.specular, &gt.specular.detach(), w_lpips)?;
+    let diff = image_loss(lpips, &p.diffuse, &gt.diffuse.detach(), w_lpips)?;
+    crate::ops::axpy::add(&spec, &diff)
 }
