@@ -525,7 +525,7 @@ fn light_map_loss_is_zero_on_the_truth_and_its_gradient_matches_finite_differenc
         let mut px = Vec::with_capacity(w * h * 3);
         for y in 0..h {
             for x in 0..w {
-                let (u, v) = (x as f32 / w as f32 * 6.283, y as f32 / h as f32 * 3.1416);
+                let (u, v) = (x as f32 / w as f32 * std::f32::consts::TAU, y as f32 / h as f32 * std::f32::consts::PI);
                 px.extend([1.0 + 0.8 * u.sin() * v.sin(), 0.6 + 0.5 * (2.0 * v).cos(), 0.8 + 0.6 * (u + v).cos()]);
             }
         }
