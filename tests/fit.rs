@@ -34,7 +34,7 @@ fn fit_recovers_spot_better_than_its_hull_and_resumes() {
     let text = String::from_utf8_lossy(&o.stdout).to_string();
     assert!(text.contains("seen by no view"), "{text}");
     let work = d.join("spot.glb.fit");
-    for f in ["loss.png", "log.jsonl", "state.json", "sdf.bin"] {
+    for f in ["loss.png", "log.jsonl", "state.json", "sdf.bin", "sheet.png"] {
         assert!(work.join(f).is_file(), "{f} missing from the work folder");
     }
     let log = std::fs::read_to_string(work.join("log.jsonl")).unwrap();

@@ -1,6 +1,6 @@
 //! `dimer fit VIEWS_DIR --out mesh.glb`: a mesh from a views folder by optimisation (no learned
-//! weights), `train::fit`. Progress bar, loss curve, log and checkpoints in the work folder; a
-//! rerun with the same options resumes.
+//! weights), `train::fit`. Progress bar, loss curve, log, checkpoints and a sheet of the result
+//! beside the inputs in the work folder; a rerun with the same options resumes.
 
 use crate::gpu::{Context, ContextOptions};
 use crate::train::fit::{fit, FitOptions, FitStep, Stage};
@@ -107,6 +107,7 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
         &work.join("loss.png"),
         &[series(|s| s.normal), series(|s| s.depth), series(|s| s.mask), series(|s| s.eikonal)],
     )?;
+    crate::train::fit::write_fit_sheet(&ctx, &views, &r.mesh, &work.join("sheet.png"), 192)?;
     if let Some(r) = ctx.profile_report() {
         eprintln!("{r}");
     }
@@ -115,7 +116,7 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     mesh.save(&a.out)?;
     println!(
         "{} vertices, {} triangles in {:.1} s; {:.1}% of the surface area is seen by no view (shaped by the \
-         visual hull and the regulariser there); wrote {} (log, loss curve: {})",
+         visual hull and the regulariser there); wrote {} (log, loss curve, sheet: {})",
         mesh.positions.len(),
         mesh.triangles.len(),
         t0.elapsed().as_secs_f64(),

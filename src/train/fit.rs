@@ -399,3 +399,52 @@ fn load_state(ctx: &Context, work: &Path, opts: &FitOptions) -> Result<Option<Lo
     let t = |k: usize| Tensor::from_f32(ctx, &f[k * n..(k + 1) * n], n);
     Ok(Some((state, t(0)?, Some((t(1)?, t(2)?)))))
 }
+
+/// The picture of a fit: one row per view, the input normal map, the fitted mesh's normal map
+/// from the same camera, and the masks compared (grey both, red input only, blue fit only),
+/// each `tile` pixels (normals in the render frame encoded (n+1)/2, white background, as
+/// `dimer render` writes them). `mesh` is the fit's result (divided by `frame_scale`).
+pub fn write_fit_sheet(ctx: &Context, views: &FitViews, mesh: &Mesh, path: &Path, tile: u32) -> Result<()> {
+    use crate::render::camera::triplane_to_render;
+    use crate::render::gt::{render_view, GtOptions, Pass};
+    use crate::render::raster::{GpuMesh, NormalMode};
+    let mut m = mesh.clone();
+    for p in m.positions.iter_mut() {
+        *p = p.map(|x| x * views.frame_scale);
+    }
+    let gpu = GpuMesh::upload(ctx, &m, NormalMode::Vertex)?;
+    let (t, gap) = (tile as usize, 4usize);
+    let cols = 3;
+    let (w, h) = (cols * (t + gap) + gap, views.views.len() * (t + gap) + gap);
+    let mut px = vec![255u8; w * h * 3];
+    let src = views.res as usize;
+    for (row, v) in views.views.iter().enumerate() {
+        let r = render_view(&gpu, &v.camera, &GtOptions { res: tile, ss: 2, ambient: 0.25 })?;
+        let fit_n = r.rgb8(Pass::NormalWorld);
+        let y0 = gap + row * (t + gap);
+        for y in 0..t {
+            for x in 0..t {
+                let i = (y * src / t) * src + x * src / t;
+                let mi = v.mask[i];
+                let n = (triplane_to_render(glam::Vec3::from_array(v.normals[i])) + glam::Vec3::ONE) * 0.5;
+                let c = n * mi + glam::Vec3::splat(1.0 - mi);
+                let input = [c.x, c.y, c.z].map(crate::io::image::to_u8);
+                let j = y * t + x;
+                let fitted = [fit_n[3 * j], fit_n[3 * j + 1], fit_n[3 * j + 2]];
+                let mf = r.mask(j);
+                let cmp = match (mi >= 0.5, mf >= 0.5) {
+                    (true, true) => [150, 150, 150],
+                    (true, false) => [220, 40, 40],
+                    (false, true) => [40, 90, 220],
+                    (false, false) => [255, 255, 255],
+                };
+                for (col, rgb) in [input, fitted, cmp].iter().enumerate() {
+                    let o = ((y0 + y) * w + gap + col * (t + gap) + x) * 3;
+                    px[o..o + 3].copy_from_slice(rgb);
+                }
+            }
+        }
+    }
+    let img = crate::io::image::Image::from_u8(w, h, 3, &px)?;
+    crate::io::image::save_png(path, &img, crate::io::image::PngDepth::Eight)
+}
