@@ -104,17 +104,28 @@ int wing_of(uint a, uint b, uint o) {
     return -1;
 }
 
+// The camera, read once per invocation (main calls load_camera): on llvmpipe every buffer load
+// is a per-lane gather, and the analysis projects up to seven vertices per pair.
+vec4 cam_r0, cam_r1, cam_r2;
+float cam_focal, cam_near;
+
+void load_camera() {
+    cam_r0 = vec4(W2C(0), W2C(1), W2C(2), W2C(3));
+    cam_r1 = vec4(W2C(4), W2C(5), W2C(6), W2C(7));
+    cam_r2 = vec4(W2C(8), W2C(9), W2C(10), W2C(11));
+    cam_focal = p.cam.v[12];
+    cam_near = p.cam.v[13];
+}
+
 vec3 to_cam(uint v) {
-    vec3 q = vec3(p.pos.v[3 * v], p.pos.v[3 * v + 1], p.pos.v[3 * v + 2]);
-    return vec3(W2C(0) * q.x + W2C(1) * q.y + W2C(2) * q.z + W2C(3),
-                W2C(4) * q.x + W2C(5) * q.y + W2C(6) * q.z + W2C(7),
-                W2C(8) * q.x + W2C(9) * q.y + W2C(10) * q.z + W2C(11));
+    vec4 q = vec4(p.pos.v[3 * v], p.pos.v[3 * v + 1], p.pos.v[3 * v + 2], 1.0);
+    return vec3(dot(cam_r0, q), dot(cam_r1, q), dot(cam_r2, q));
 }
 
 // Continuous pixel coordinates (pixel i's centre at i, rows down) of a camera-space point.
 vec2 to_pixel(vec3 c) {
     float zc = -c.z, S = float(p.res);
-    return vec2((c.x / zc * p.cam.v[12] + 0.5) * S - 0.5, (0.5 - c.y / zc * p.cam.v[12]) * S - 0.5);
+    return vec2((c.x / zc * cam_focal + 0.5) * S - 0.5, (0.5 - c.y / zc * cam_focal) * S - 0.5);
 }
 
 // One neighbour pair (p0, p1 = p0 + 1 along x for axis 0, + res along y for axis 1).
@@ -141,7 +152,7 @@ bool analyse(uint p0, uint p1, uint axis, out Pair r) {
     vec2 x[3];
     for (int k = 0; k < 3; ++k) {
         vec3 cv = to_cam(v[k]);
-        if (-cv.z < p.cam.v[13]) return false;
+        if (-cv.z < cam_near) return false;
         vec2 px = to_pixel(cv) - c;
         x[k] = axis == 0u ? px : px.yx;   // (along the pair, across it)
     }
@@ -172,7 +183,7 @@ bool analyse(uint p0, uint p1, uint axis, out Pair r) {
     if (w == -2) w = wing_of(va, vb, vo);
     if (w >= 0) {
         vec3 cw = to_cam(uint(w));
-        if (-cw.z >= p.cam.v[13]) {
+        if (-cw.z >= cam_near) {
             vec2 pw = to_pixel(cw) - c, po = x[(best + 2) % 3];
             if (axis == 1u) pw = pw.yx;
             vec2 e = b - a;
@@ -210,6 +221,7 @@ float pair_weight(uint i, int k, bool has, out bool target) {
 void main() {
     uint i = linear_id(WG);
     if (i >= p.res * p.res) return;
+    load_camera();
     uint S = p.res, C = p.channels;
     uint x = i % S, y = i / S;
     // The four pairs holding i: (left, i), (i, right), (up, i), (i, down).
@@ -284,8 +296,8 @@ void main() {
         if (axis == 1u) { ga = ga.yx; gb = gb.yx; }
         // Pixel coordinates of a camera-space point (x, y, z), zc = -z:
         // px = (x/zc f + 1/2) S - 1/2, py = (1/2 - y/zc f) S - 1/2.
-        mat3 rt = mat3(W2C(0), W2C(1), W2C(2), W2C(4), W2C(5), W2C(6), W2C(8), W2C(9), W2C(10));
-        float fS = p.cam.v[12] * float(S);
+        mat3 rt = mat3(cam_r0.xyz, cam_r1.xyz, cam_r2.xyz);
+        float fS = cam_focal * float(S);
         for (int e = 0; e < 2; ++e) {
             vec3 cv = e == 0 ? ca : cb;
             vec2 g = e == 0 ? ga : gb;
