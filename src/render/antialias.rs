@@ -91,9 +91,18 @@ impl EdgeTable {
 /// The raster's coverage as a [res, res, 1] f32 mask (1 where a triangle covers the pixel
 /// centre), the usual input of `antialias` for a silhouette mask: the interpolation of a
 /// constant 1 (u + v + (1 − u − v) = 1), so it stays on the GPU.
+/// Not on the tape: its derivative with respect to the barycentrics is zero.
 pub fn coverage(raster: &Raster) -> Result<Tensor> {
     let ones = Tensor::full(raster.ids.ctx(), vec![raster.positions.dims()[0], 1], 1.0)?;
-    super::interpolate::interpolate_raster(raster, &ones)
+    let untracked = Raster {
+        res: raster.res,
+        ids: raster.ids.clone(),
+        bary: raster.bary.detach(),
+        positions: raster.positions.clone(),
+        triangles: raster.triangles.clone(),
+        camera: raster.camera,
+    };
+    super::interpolate::interpolate_raster(&untracked, &ones)
 }
 
 /// Antialiases `color` [res, res, C] rendered with `raster` (see the module doc); `edges` is the
