@@ -3,17 +3,21 @@
 //! variant geo_eik_fwd PASS_EIK_FWD
 //! variant geo_eik_bwd PASS_EIK_BWD NATIVE_FLOAT_ATOMICS
 //! variant geo_eik_bwd_cas PASS_EIK_BWD CAS_ATOMICS
+//! variant geo_eik_bwd_fixed PASS_EIK_BWD FIXED_ATOMICS
 //! variant geo_l2_bwd PASS_L2_BWD
 // 3-D supervision losses on a dense SDF grid (src/geometry/losses.rs).
 // geo_reduce: out[group] = factor * sum over a grid-stride slice of (mode 0) a[i] or (mode 1)
 //   (a[i] - b[i])^2; run with many groups, then once with one group over the partial sums.
 // geo_eik_fwd: per random point, (|grad f| - 1)^2 with grad f by central differences of the
-//   trilinear interpolant. geo_eik_bwd: scatters d/d(grid) (float atomics, include/atomics.glsl:
+//   trilinear interpolant. geo_eik_bwd: scatters d/d(grid) (scatter_add, include/atomics.glsl: 64-bit fixed point in _fixed, float atomics
 //   native, or compare-and-swap in the _cas variant). geo_l2_bwd: d/ds of mean (s - gt)^2.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 #if defined(NATIVE_FLOAT_ATOMICS)
 #extension GL_EXT_shader_atomic_float : require
+#endif
+#if defined(FIXED_ATOMICS)
+#extension GL_EXT_shader_atomic_int64 : require
 #endif
 #include "grid.glsl"
 #if defined(PASS_EIK_BWD)
@@ -87,7 +91,7 @@ void scatter(vec3 x, float g) {
     for (uint k = 0u; k < 8u; k++) {
         uvec3 o = uvec3(k & 1u, (k >> 1) & 1u, (k >> 2) & 1u);
         vec3 w = mix(1.0 - f, f, vec3(o));
-        atomic_add_f32(F32Buf(uint64_t(p.res_out)), vid(i0 + o), w.x * w.y * w.z * g);
+        scatter_add(uint64_t(p.res_out), vid(i0 + o), w.x * w.y * w.z * g);
     }
 }
 #endif

@@ -1,7 +1,7 @@
 //! `dimer fit` end to end at small sizes: views of the spot cow rendered by `dimer render`, a
 //! short coarse-to-fine fit, scored against the mesh and against the depth hull it starts from;
-//! a rerun resumes from the finished checkpoint; changed options and bad folders are clear
-//! errors.
+//! a rerun resumes from the finished checkpoint; two fits agree byte for byte; changed options
+//! and bad folders are clear errors.
 
 mod common;
 
@@ -57,6 +57,15 @@ fn fit_recovers_spot_better_than_its_hull_and_resumes() {
     let before = std::fs::read(&out).unwrap();
     run(&["fit", views.to_str().unwrap(), "--out", out.to_str().unwrap(), "--stages", stages]);
     assert_eq!(std::fs::read(&out).unwrap(), before, "resuming a finished fit changed the mesh");
+    // Deterministic: two short fits from scratch give the same mesh, byte for byte (every
+    // scatter in the renderer, DMC and the eikonal term sums in fixed point).
+    let (a, b) = (d.join("a.glb"), d.join("b.glb"));
+    for o in [&a, &b] {
+        run(&["fit", views.to_str().unwrap(), "--out", o.to_str().unwrap(), "--stages", "24:8:64"]);
+    }
+    if common::ctx().deterministic_scatter() {
+        assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap(), "two identical fits differ");
+    }
     // Other options against the same work folder: refused, naming the file.
     let o = dimer()
         .args(["fit", views.to_str().unwrap(), "--out", out.to_str().unwrap(), "--stages", "32:10:64"])

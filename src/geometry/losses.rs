@@ -16,6 +16,7 @@
 
 use crate::autodiff::{record, Backward};
 use crate::gpu::{grid_1d, push_block, Args, Shader};
+use crate::ops::scatter::ScatterAcc;
 use crate::tensor::{DType, Tensor};
 use crate::{Error, Result};
 
@@ -127,12 +128,12 @@ struct EikonalBwd {
 impl Backward for EikonalBwd {
     fn backward(&self, gy: &Tensor, _needs: &[bool]) -> Result<Vec<Option<Tensor>>> {
         let ctx = self.grid.ctx();
-        let g = Tensor::zeros(ctx, self.grid.shape().clone(), DType::F32)?;
+        let acc = ScatterAcc::new(ctx, self.grid.numel(), "eikonal d grid")?;
         let mut args = Args::new();
-        let p = Push { a: args.read(&self.grid), res_out: args.write(&g), gy: args.read(gy), ..self.settings };
-        let shader = if ctx.native_float_atomics() { Shader::GeoEikBwd } else { Shader::GeoEikBwdCas };
+        let p = Push { a: args.read(&self.grid), res_out: args.write(&acc), gy: args.read(gy), ..self.settings };
+        let shader = acc.pick(Shader::GeoEikBwdFixed, Shader::GeoEikBwd, Shader::GeoEikBwdCas);
         ctx.launch(shader, &p, args.spec(&[WG]), grid_1d(p.n as u64, WG))?;
-        Ok(vec![Some(g)])
+        Ok(vec![Some(acc.finish(self.grid.shape().clone())?)])
     }
     fn name(&self) -> &'static str {
         "eikonal_loss"
