@@ -11,7 +11,7 @@
 #
 #   tools/fit_meshes.sh OUT [MESH_DIR] [STAGES] [NAMES...]
 #
-# Results: OUT/table.csv (one row per mesh) and OUT/eval-{fit,hull,oracle}/ (sheets). A failing
+# Results: OUT/table.csv (one row per mesh) and OUT/eval-{fit,hull,oracle}/NAME/ (scores, sheets). A failing
 # mesh is reported and the others go on; rerunning skips finished fits.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -32,11 +32,7 @@ for name in "${names[@]}"; do
      ! "$bin" render "$mesh" --views zero123pp --res 512 --frame fit --out "$v" >"$out/logs/$name.render.log" 2>&1; then
     echo "$name: render failed: $(tail -1 "$out/logs/$name.render.log")" >&2; continue
   fi
-  ln -sf "$(readlink -f "$mesh")" "$out/gt/$name.${mesh##*.}"
-  for f in "$d"/*; do   # what the mesh file refers to (MTL, textures, .bin), not other meshes
-    case "$f" in *.obj|*.glb|*.gltf|*.ply|*.OBJ|*.GLB) continue ;; esac
-    ln -sf "$(readlink -f "$f")" "$out/gt/" 2>/dev/null
-  done
+  readlink -f "$mesh" >"$out/gt/$name.path"   # scored against the file itself (its textures resolve)
   if [ ! -f "$out/fit/$name.glb" ]; then
     start=$(date +%s.%N)
     if "$bin" fit "$v" --out "$out/fit/$name.glb" --work "$out/work/$name" "${stage_args[@]}" >"$out/logs/$name.fit.log" 2>&1; then
@@ -52,15 +48,24 @@ for name in "${names[@]}"; do
     echo "$name: oracle failed: $(tail -1 "$out/logs/$name.oracle.log")" >&2
 done
 for m in fit hull oracle; do
-  "$bin" eval --pred "$out/$m" --gt "$out/gt" --out "$out/eval-$m" >"$out/logs/eval-$m.log" 2>&1 ||
-    echo "eval $m failed: $(tail -1 "$out/logs/eval-$m.log")" >&2
+  for p in "$out"/gt/*.path; do
+    name=$(basename "$p" .path)
+    [ -f "$out/$m/$name.glb" ] || continue
+    "$bin" eval --pred "$out/$m/$name.glb" --gt "$(cat "$p")" --out "$out/eval-$m/$name" >"$out/logs/eval-$m-$name.log" 2>&1 ||
+      echo "$name: eval $m failed: $(tail -1 "$out/logs/eval-$m-$name.log")" >&2
+  done
 done
 python3 - "$out" <<'PY'
 import csv, os, re, sys
 out = sys.argv[1]
 def rows(m):
-    p = os.path.join(out, f"eval-{m}", "eval.csv")
-    return {r["name"]: r for r in csv.DictReader(open(p))} if os.path.exists(p) else {}
+    d, got = os.path.join(out, f"eval-{m}"), {}
+    for name in (os.listdir(d) if os.path.isdir(d) else []):
+        p = os.path.join(d, name, "eval.csv")
+        if os.path.exists(p):
+            for r in csv.DictReader(open(p)):
+                got[name] = r
+    return got
 fit, hull, oracle = rows("fit"), rows("hull"), rows("oracle")
 with open(os.path.join(out, "table.csv"), "w") as f:
     w = csv.writer(f)
