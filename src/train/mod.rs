@@ -2,8 +2,10 @@
 //! from taped ops, and the geometry branch's training step with checkpoint and resume.
 //!
 //! Landed so far: the geometry branch with the 3-D losses (L_sdf on the grid, L_eik at random
-//! points, paper §3.2). The rendered losses, the texture branch, the dataset builder and the CLI
-//! follow (issue 11).
+//! points, paper §3.2), the dataset builder and `dimer train`; the rendered losses' building
+//! blocks (`render::losses::view_losses`, `losses::{image_loss, light_map_loss}`,
+//! `render::diff::render_geometry`) and `dimer fit` (`fit`), which uses them without a network.
+//! Wiring the rendered losses into the network's step and the texture branch follow (issue 11).
 
 pub mod data;
 pub mod fit;
