@@ -96,12 +96,7 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     };
     let r = fit(&ctx, &views, &fo, &work, &mut report)?;
     bar.finish();
-    let mut log = Vec::new();
-    for s in &r.log {
-        log.extend(serde_json::to_vec(s)?);
-        log.push(b'\n');
-    }
-    crate::io::write_file(work.join("log.jsonl"), &log)?;
+    crate::train::run::write_jsonl(&work.join("log.jsonl"), &r.log)?;
     let series = |f: fn(&FitStep) -> f32| r.log.iter().map(|s| (s.step, f(s))).collect::<Vec<_>>();
     loss_curve(
         &work.join("loss.png"),

@@ -24,12 +24,14 @@ pub struct Mask<'a> {
 }
 
 impl Mask<'_> {
-    fn inside(&self, px: f32, py: f32) -> bool {
+    /// The index of the pixel (x, y) lands in when it is inside the mask.
+    fn inside_pixel(&self, px: f32, py: f32) -> Option<usize> {
         let (x, y) = (px.round(), py.round());
         if x < 0.0 || y < 0.0 || x >= self.res as f32 || y >= self.res as f32 {
-            return false;
+            return None;
         }
-        self.values[y as usize * self.res + x as usize] >= 0.5
+        let i = y as usize * self.res + x as usize;
+        (self.values[i] >= 0.5).then_some(i)
     }
 
     /// (min x, min y, max x, max y) of the inside pixels, or `None` for an empty mask.
@@ -104,7 +106,27 @@ pub fn fit_sphere(cams: &[Camera], masks: &[Mask]) -> Result<(Vec3, f32)> {
 /// The visual-hull field on the (N+1)³ grid (vertex (i/N − 0.5)·scale): −1 where the vertex
 /// projects inside every mask, +1 elsewhere, in grid order.
 pub fn visual_hull_field(cams: &[Camera], masks: &[Mask], n: usize, scale: f32) -> Result<Vec<f32>> {
+    carved_field(cams, masks, None, n, scale, 0.0)
+}
+
+/// `visual_hull_field`, also carved by depth (space carving): with `depths` (per view, the
+/// Euclidean depth at each mask pixel, 0 = unknown), a vertex is outside too where some view
+/// sees it nearer than that pixel's depth by more than `tol`, i.e. in the free space in front
+/// of the visible surface.
+pub fn carved_field(
+    cams: &[Camera],
+    masks: &[Mask],
+    depths: Option<&[&[f32]]>,
+    n: usize,
+    scale: f32,
+    tol: f32,
+) -> Result<Vec<f32>> {
     check(cams, masks)?;
+    if let Some(d) = depths {
+        if d.len() != masks.len() || d.iter().zip(masks).any(|(d, m)| d.len() != m.values.len()) {
+            return Err(Error::invalid("baseline", "one depth map per mask, of the mask's size"));
+        }
+    }
     let r = n + 1;
     let mut out = Vec::with_capacity(r * r * r);
     for i in 0..r {
@@ -112,9 +134,11 @@ pub fn visual_hull_field(cams: &[Camera], masks: &[Mask], n: usize, scale: f32) 
             for k in 0..r {
                 let p = Vec3::new(i as f32, j as f32, k as f32) / n as f32 - 0.5;
                 let p = p * scale;
-                let inside = cams.iter().zip(masks).all(|(cam, m)| match project(cam, p, m.res) {
-                    Some((x, y)) => m.inside(x, y),
-                    None => false,
+                let inside = cams.iter().zip(masks).enumerate().all(|(v, (cam, m))| {
+                    let Some((x, y)) = project(cam, p, m.res) else { return false };
+                    let Some(px) = m.inside_pixel(x, y) else { return false };
+                    let d = depths.map_or(0.0, |d| d[v][px]);
+                    !(d > 0.0 && (p - cam.position()).length() < d - tol)
                 });
                 out.push(if inside { -1.0 } else { 1.0 });
             }

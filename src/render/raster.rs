@@ -295,17 +295,6 @@ pub fn raster(positions: &Tensor, triangles: &Tensor, cam: &Camera, res: u32) ->
 
 /// d(bary) [res, res, 4] → d(positions) [V, 3] (glsl/raster.comp PASS_BWD; scatter by
 /// `ops::scatter`, deterministic by default).
-pub fn raster_bwd(raster: &Raster, gbary: &Tensor) -> Result<Tensor> {
-    let b = RasterBwd {
-        positions: raster.positions.clone(),
-        triangles: raster.triangles.clone(),
-        ids: raster.ids.clone(),
-        camera: raster.camera,
-        res: raster.res,
-    };
-    b.grad(gbary)
-}
-
 struct RasterBwd {
     positions: Tensor,
     triangles: Tensor,

@@ -16,13 +16,13 @@
 
 use super::fit_views::FitViews;
 use crate::autodiff::Tape;
-use crate::eval::baselines::{project, visual_hull, Mask};
+use crate::eval::baselines::{carved_field, visual_hull, Mask};
 use crate::geometry::flexicubes::{extract, Method};
 use crate::geometry::losses::{eikonal_loss, Eikonal};
 use crate::geometry::sdf_grid::{sdf_grid, Grid};
 use crate::mesh::Mesh;
 use crate::ops::adamw::{adamw_update, Hyper};
-use crate::ops::axpy::axpby;
+use crate::ops::axpy::{axpby, scale};
 use crate::ops::binary::mul;
 use crate::ops::reduce::sum_all;
 use crate::render::camera::Camera;
@@ -215,7 +215,8 @@ fn hull_sdf(ctx: &Context, views: &FitViews, grid: u32, scale: f32) -> Result<Te
     let masks: Vec<Mask> = views.views.iter().map(|v| Mask { res: views.res as usize, values: &v.mask }).collect();
     let g0 = grid.min(64);
     let hull = if views.has_depth() {
-        let field = depth_hull_field(views, g0 as usize, scale);
+        let depths: Vec<&[f32]> = views.views.iter().filter_map(|v| v.depth.as_deref()).collect();
+        let field = carved_field(&cams, &masks, Some(&depths), g0 as usize, scale, 1.5 * scale / g0 as f32)?;
         let t = Tensor::from_f32(ctx, &field, field.len())?;
         extract(&t, g0 as usize, scale, Method::Dmc)?.to_mesh()?
     } else {
@@ -229,36 +230,6 @@ fn hull_sdf(ctx: &Context, views: &FitViews, grid: u32, scale: f32) -> Result<Te
     }
     let sdf = sdf_grid(ctx, &hull, &Grid::new(g0, scale))?;
     resample(ctx, &sdf, g0, grid)
-}
-
-/// −1 inside the depth hull, +1 outside, on the (n+1)³ grid (see `hull_sdf`).
-fn depth_hull_field(views: &FitViews, n: usize, scale: f32) -> Vec<f32> {
-    let r = n + 1;
-    let res = views.res as usize;
-    let tol = 1.5 * scale / n as f32;
-    let mut out = Vec::with_capacity(r * r * r);
-    for i in 0..r {
-        for j in 0..r {
-            for k in 0..r {
-                let p = (glam::Vec3::new(i as f32, j as f32, k as f32) / n as f32 - 0.5) * scale;
-                let inside = views.views.iter().all(|v| {
-                    let Some((x, y)) = project(&v.camera, p, res) else { return false };
-                    let (x, y) = (x.round(), y.round());
-                    if x < 0.0 || y < 0.0 || x >= res as f32 || y >= res as f32 {
-                        return false;
-                    }
-                    let px = y as usize * res + x as usize;
-                    if v.mask[px] < 0.5 {
-                        return false;
-                    }
-                    let d = v.depth.as_ref().map_or(0.0, |d| d[px]);
-                    !(d > 0.0 && (p - v.camera.position()).length() < d - tol)
-                });
-                out.push(if inside { -1.0 } else { 1.0 });
-            }
-        }
-    }
-    out
 }
 
 /// The grid of `from` cubes per side resampled trilinearly onto `to` cubes (same extent).
@@ -325,7 +296,7 @@ fn step(
         parts = axpby(1.0, &parts, k, &l.detach())?;
         let lw = sum_all(&mul(&l, &w)?)?;
         total = Some(match total {
-            None => axpby(k, &lw, 0.0, &lw)?,
+            None => scale(&lw, k)?,
             Some(t) => axpby(1.0, &t, k, &lw)?,
         });
     }

@@ -96,7 +96,7 @@ fn read_jsonl<T: serde::de::DeserializeOwned>(path: &Path) -> Vec<T> {
 }
 
 /// Writes `items` as a JSON-lines file, atomically.
-fn write_jsonl<T: serde::Serialize>(path: &Path, items: &[T]) -> Result<()> {
+pub(crate) fn write_jsonl<T: serde::Serialize>(path: &Path, items: &[T]) -> Result<()> {
     let mut text = String::new();
     for x in items {
         text.push_str(&serde_json::to_string(x).map_err(|e| Error::invalid("train", e.to_string()))?);
