@@ -8,7 +8,7 @@ use dimer::model::{Config, Weights};
 use dimer::ops::adamw::Hyper;
 use dimer::ops::binary::mul;
 use dimer::ops::reduce::sum_all;
-use dimer::train::geometry::{geometry_loss, GeometryOpts, GeometrySample, Trainer};
+use dimer::train::geometry::{geometry_loss, Extras, GeometryOpts, GeometrySample, Trainer};
 use dimer::train::losses::{eikonal_loss, sdf_grid_loss};
 use dimer::train::optim::Schedule;
 use dimer::train::{named_grads, watch};
@@ -37,11 +37,13 @@ fn sample(ctx: &Context, c: &Config, n: usize, seed: u64) -> GeometrySample {
         }
     }
     GeometrySample {
-        normals: Tensor::from_f32(ctx, &normals, [k, s, s, 3]).unwrap(),
+        images: Tensor::from_f32(ctx, &normals, [k, s, s, 3]).unwrap(),
         cameras: Tensor::from_f32(ctx, &cams, [k, 16]).unwrap(),
         sdf: Tensor::from_f32(ctx, &sdf, [(n + 1).pow(3)]).unwrap(),
         grid_n: n,
         grid_scale: scale,
+        views: Vec::new(),
+        gt: None,
     }
 }
 
@@ -81,7 +83,8 @@ fn whole_geometry_network_gradient_matches_finite_differences() {
     let o = GeometryOpts { eik_points: pts.len(), ..Default::default() };
     let tape = Tape::new();
     let watched = watch(&tape, &w).unwrap();
-    let (loss, l_sdf, l_eik) = geometry_loss(&watched, &s, &pts, &o).unwrap();
+    let (loss, parts) = geometry_loss(&watched, &s, &pts, &o, &Extras::default(), &[]).unwrap();
+    let (l_sdf, l_eik) = (parts.l_sdf, parts.l_eik);
     assert!(l_sdf > 0.0 && l_eik > 0.0, "{l_sdf} {l_eik}");
     let grads = tape.backward(&loss).unwrap();
     let g: BTreeMap<String, Tensor> = named_grads(&grads, &watched).into_iter().collect();
@@ -100,10 +103,10 @@ fn whole_geometry_network_gradient_matches_finite_differences() {
     // and the head (and d context) through random projections of the SDF. The losses' own
     // gradients are checked below, with respect to the planes. The steps are short: the heads'
     // ReLUs make the read-outs piecewise linear, and longer steps cross kinks.
-    let ctx_out = dimer::model::vit::encode(&w, &s.normals, &s.cameras).unwrap();
+    let ctx_out = dimer::model::vit::encode(&w, &s.images, &s.cameras).unwrap();
     let proj = Tensor::from_f32(&ctx, &rng.vec_normal(ctx_out.numel(), 1.0), ctx_out.dims().to_vec()).unwrap();
     let enc_loss = |ww: &Weights| -> dimer::Result<Tensor> {
-        let e = dimer::model::vit::encode(ww, &s.normals, &s.cameras)?;
+        let e = dimer::model::vit::encode(ww, &s.images, &s.cameras)?;
         sum_all(&mul(&e, &proj)?)
     };
     // The decoder and head through a random projection of the SDF they give on the grid and at
@@ -303,7 +306,7 @@ fn cli_dataset_and_train_survive_kill_and_resume() {
         let mut c = common::dimer();
         c.args(["train", "--data", data.to_str().unwrap(), "--out", run.to_str().unwrap()])
             .args(["--steps", &steps.to_string(), "--checkpoint-every", "2", "--eik-points", "500", "--lr", "1e-3"])
-            .args(["--warmup", "2", "--views", "3"]);
+            .args(["--warmup", "2", "--views", "3", "--sup-views", "2", "--sup-res", "32"]);
         if resume {
             c.arg("--resume");
         }

@@ -1,5 +1,6 @@
-//! `dimer train --data DATA --out RUN [--config tiny] [--steps N] [--resume]`: trains the
-//! geometry branch (L_sdf + L_eik so far) on a `dimer dataset` folder.
+//! `dimer train --data DATA --out RUN [--config tiny] [--branch geometry|texture] [--steps N]
+//! [--resume]`: trains one branch on a `dimer dataset` folder (geometry: L_sdf + L_eik + L_nor +
+//! L_dep + L_mask + L_spec + L_diff; texture: MSE + LPIPS of the RGB head on the GT surface).
 
 use crate::gpu::{Context, ContextOptions};
 use crate::model::{load_weights, Config};
@@ -8,6 +9,7 @@ use crate::train::data::Dataset;
 use crate::train::geometry::GeometryOpts;
 use crate::train::optim::Schedule;
 use crate::train::run::{train, Ended, RunConfig};
+use crate::train::sample::{Branch, DrawOptions};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -22,15 +24,31 @@ pub struct Args {
     /// Model config: tiny, small, official or a JSON file.
     #[arg(long, default_value = "tiny")]
     pub config: String,
+    /// Which network: geometry (normal maps in) or texture (RGB in).
+    #[arg(long, default_value = "geometry")]
+    pub branch: Branch,
     /// Initial weights: `random:CONFIG[:SEED]` or a safetensors file (default: random, seeded).
     #[arg(long)]
     pub init: Option<String>,
     /// Total steps (with --resume: the new total).
     #[arg(long, default_value_t = 1000)]
     pub steps: u32,
-    /// Input views per sample.
+    /// Input views per sample (random cameras, DiMeR's ranges).
     #[arg(long, default_value_t = 4)]
     pub views: usize,
+    /// Supervision views per sample and their size.
+    #[arg(long, default_value_t = 4)]
+    pub sup_views: usize,
+    #[arg(long, default_value_t = 64)]
+    pub sup_res: u32,
+    /// Probability that a sample is moved (scale so the longest side spans 2·U(min-scale, 1),
+    /// shift up to --shift per axis).
+    #[arg(long, default_value_t = 0.5)]
+    pub augment: f32,
+    #[arg(long, default_value_t = 0.5)]
+    pub min_scale: f32,
+    #[arg(long, default_value_t = 0.1)]
+    pub shift: f32,
     /// Objects per step (gradient accumulation).
     #[arg(long, default_value_t = 1)]
     pub batch: usize,
@@ -45,9 +63,35 @@ pub struct Args {
     /// Eikonal points per step (the paper: 200000).
     #[arg(long, default_value_t = 20000)]
     pub eik_points: usize,
-    /// Weight of L_eik (L_sdf has weight 1).
+    /// Loss weights (the paper: all 1; L_eik here 0.1 by default, as its 20K points are noisier
+    /// than the paper's 200K).
+    #[arg(long, default_value_t = 1.0)]
+    pub w_sdf: f32,
     #[arg(long, default_value_t = 0.1)]
     pub w_eik: f32,
+    #[arg(long, default_value_t = 1.0)]
+    pub w_normal: f32,
+    #[arg(long, default_value_t = 1.0)]
+    pub w_depth: f32,
+    #[arg(long, default_value_t = 1.0)]
+    pub w_mask: f32,
+    #[arg(long, default_value_t = 1.0)]
+    pub w_spec: f32,
+    #[arg(long, default_value_t = 1.0)]
+    pub w_diff: f32,
+    /// LPIPS weight inside L_spec, L_diff and L_t.
+    #[arg(long, default_value_t = 1.0)]
+    pub w_lpips: f32,
+    /// Supervision views that also get the light-map losses.
+    #[arg(long, default_value_t = 1)]
+    pub pbr_views: usize,
+    /// Environment maps (.hdr/.exr) for L_spec / L_diff (default: the ones shipped in
+    /// assets/envmaps).
+    #[arg(long = "env")]
+    pub envs: Vec<PathBuf>,
+    /// Cube side of the environment maps.
+    #[arg(long, default_value_t = 128)]
+    pub env_res: u32,
     #[arg(long, default_value_t = 100)]
     pub checkpoint_every: u32,
     #[arg(long, default_value_t = 0)]
@@ -61,23 +105,47 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     let config = Config::resolve(&a.config)?;
     let ctx = Context::with_options(opts)?;
     let t_load = std::time::Instant::now();
-    let data = Dataset::load(&a.data, "train", config.input_res)?;
+    let data = Dataset::load(&a.data, "train")?;
     eprintln!("dimer train: {} objects loaded in {:.1} s", data.objects.len(), t_load.elapsed().as_secs_f64());
     let init = match &a.init {
         Some(spec) => load_weights(&ctx, spec, Some(&a.config))?,
         None => crate::model::Weights::random(&ctx, config.clone(), a.seed)?,
     };
+    let envs = if a.envs.is_empty() { shipped_envs() } else { a.envs.clone() };
     let cfg = RunConfig {
         config: a.config.clone(),
-        views: a.views,
+        branch: a.branch,
+        draw: DrawOptions {
+            views: a.views,
+            sup_views: a.sup_views,
+            sup_res: a.sup_res,
+            camera_noise: a.camera_noise,
+            augment: a.augment,
+            min_scale: a.min_scale,
+            shift: a.shift,
+        },
         batch: a.batch,
-        camera_noise: a.camera_noise,
         steps: a.steps,
         checkpoint_every: a.checkpoint_every,
         seed: a.seed,
         hyper: Hyper { lr: a.lr, beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.01 },
         schedule: Schedule { lr: a.lr, warmup: a.warmup, total: a.steps, min_ratio: 0.1 },
-        geometry: GeometryOpts { eik_points: a.eik_points, w_eik: a.w_eik, ..Default::default() },
+        geometry: GeometryOpts {
+            w_sdf: a.w_sdf,
+            w_eik: a.w_eik,
+            eik_points: a.eik_points,
+            w_normal: a.w_normal,
+            w_depth: a.w_depth,
+            w_mask: a.w_mask,
+            w_spec: a.w_spec,
+            w_diff: a.w_diff,
+            w_lpips: a.w_lpips,
+            pbr_views: a.pbr_views,
+            ..Default::default()
+        },
+        envs,
+        env_res: a.env_res,
+        val_objects: 16,
     };
     let bar = indicatif::ProgressBar::new(a.steps as u64);
     bar.set_style(
@@ -94,10 +162,17 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     let t0 = std::time::Instant::now();
     // Held-out objects, when the dataset has any: validation losses at each checkpoint (a bad
     // held-out object is an error, not a silently skipped validation).
-    let val = Some(Dataset::load_any(&a.data, "val", config.input_res)?).filter(|v| !v.objects.is_empty());
+    let val = Some(Dataset::load_any(&a.data, "val")?).filter(|v| !v.objects.is_empty());
     let (log, ended) = train(&ctx, &data, init, &a.out, &cfg, a.resume, val.as_ref(), &STOP, &mut |l| {
         bar.set_position(l.step as u64);
-        bar.set_message(format!("loss {:.4e} (sdf {:.3e}, eik {:.3e})", l.loss, l.l_sdf, l.l_eik));
+        let p = &l.parts;
+        bar.set_message(match a.branch {
+            Branch::Geometry => format!(
+                "loss {:.3e} (sdf {:.2e} eik {:.2e} nor {:.2e} dep {:.2e} mask {:.2e} spec {:.2e} diff {:.2e})",
+                l.loss, p.l_sdf, p.l_eik, p.l_normal, p.l_depth, p.l_mask, p.l_spec, p.l_diff
+            ),
+            Branch::Texture => format!("loss {:.3e}", l.loss),
+        });
     })?;
     bar.finish_and_clear();
     let msgs = ctx.validation_messages();
@@ -121,4 +196,24 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// The environment maps shipped in `assets/envmaps` (CC0, Poly Haven), found beside the
+/// executable's source tree or the working folder.
+fn shipped_envs() -> Vec<PathBuf> {
+    let dirs = [PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/envmaps"), PathBuf::from("assets/envmaps")];
+    for d in dirs {
+        if let Ok(rd) = std::fs::read_dir(&d) {
+            let mut v: Vec<PathBuf> = rd
+                .flatten()
+                .map(|e| e.path())
+                .filter(|p| p.extension().is_some_and(|e| e == "hdr" || e == "exr"))
+                .collect();
+            if !v.is_empty() {
+                v.sort();
+                return v;
+            }
+        }
+    }
+    Vec::new()
 }

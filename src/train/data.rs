@@ -1,19 +1,22 @@
 //! Training data on disk: one folder per object, built from mesh files by [`build`] (`dimer
 //! dataset`) and read back by [`Dataset::load`] (`dimer train`).
 //!
-//! `DATA/<name>/` holds `views/` (what `dimer render` writes: per view `view_NN_normal_world.png`,
-//! RGB, masks, depth, and `cameras.json`), `sdf.sdf` (the GT SDF grid, `dimer sdf`'s format) and,
-//! written last, `object.json` (source mesh, views, grid, split): an object without it is
-//! unfinished and is rebuilt on the next run, so a build killed at any point resumes. The mesh is
-//! normalised as DiMeR's training data (AABB centre at the origin, longest side spanning [−1, 1])
-//! and moved to the triplane frame (Z-up) for both the views and the SDF. About one object in ten
-//! (by a hash of its name) is held out from training (`split: "val"`).
+//! `DATA/<name>/` holds `mesh.glb` (the normalised mesh with its materials, in the triplane
+//! frame), `views/` (what `dimer render` writes: per view `view_NN_normal_world.png`, RGB,
+//! albedo, masks, depth, and `cameras.json`), `sdf.sdf` (the GT SDF grid, `dimer sdf`'s format)
+//! and, written last, `object.json` (source mesh, views, grid, split, format version): an object
+//! without it, or of an older version, is unfinished and is rebuilt on the next run, so a build
+//! killed at any point resumes. The mesh is normalised as DiMeR's training data (AABB centre at
+//! the origin, longest side spanning [−1, 1]) and moved to the triplane frame (Z-up) for the
+//! mesh, the views and the SDF. About one object in ten (by a hash of its name) is held out from
+//! training (`split: "val"`).
+//!
+//! Training draws its samples from `mesh.glb` (`train::sample`: moved, random cameras, rendered
+//! on the fly); the cached views are the fixed inputs for evaluation (`dimer reconstruct` /
+//! `tools/eval_geometry.sh` on the held-out split) and the cached SDF serves unmoved draws.
 
 use crate::geometry::{Grid, Precision, SdfCache, SdfMesh};
-use crate::io::image::Image;
-use crate::io::views::{read_cameras, read_images};
 use crate::mesh::Mesh;
-use crate::model::preprocess::resize_bilinear;
 use crate::render::camera::ViewSet;
 use crate::render::gt::{render_view, write_views, GtOptions, Provenance};
 use crate::render::raster::{GpuMesh, NormalMode};
@@ -39,9 +42,14 @@ impl Default for BuildOptions {
     }
 }
 
+/// The folder layout `build_object` writes (1: no `mesh.glb`).
+pub const FORMAT: u32 = 2;
+
 /// `object.json`: what an object folder holds.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ObjectInfo {
+    #[serde(default = "format_1")]
+    pub format: u32,
     pub name: String,
     pub mesh: String,
     pub split: String,
@@ -50,6 +58,10 @@ pub struct ObjectInfo {
     pub grid: u32,
     pub grid_scale: f32,
     pub triangles: usize,
+}
+
+fn format_1() -> u32 {
+    1
 }
 
 /// What happened to one input mesh.
@@ -82,7 +94,12 @@ pub fn build_object(ctx: &Context, mesh_path: &Path, out: &Path, o: &BuildOption
     let info_path = dir.join("object.json");
     if let Ok(bytes) = std::fs::read(&info_path) {
         if let Ok(info) = serde_json::from_slice::<ObjectInfo>(&bytes) {
-            if info.views == o.views && info.res == o.res && info.grid == o.grid && info.grid_scale == o.grid_scale {
+            if info.format == FORMAT
+                && info.views == o.views
+                && info.res == o.res
+                && info.grid == o.grid
+                && info.grid_scale == o.grid_scale
+            {
                 return Ok(Outcome::Kept);
             }
         }
@@ -109,10 +126,12 @@ pub fn build_object(ctx: &Context, mesh_path: &Path, out: &Path, o: &BuildOption
         frame_scale: None,
     };
     write_views(&dir.join("views"), &views, &gt, &prov)?;
+    mesh.save(dir.join("mesh.glb"))?;
     let grid = Grid::new(o.grid, o.grid_scale);
     let sdf = SdfMesh::new(ctx, "dataset", &mesh)?.grid(&grid, false)?.0;
     SdfCache::from_tensor(&sdf, &mesh, &grid, Precision::F32)?.save(dir.join("sdf.sdf"))?;
     let info = ObjectInfo {
+        format: FORMAT,
         name: name.clone(),
         mesh: mesh_path.display().to_string(),
         split: split_of(&name).into(),
@@ -167,11 +186,10 @@ pub fn mesh_files(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(v)
 }
 
-/// One object in memory: its views (normal maps already at the model's input size) and GT SDF.
+/// One object in memory: its normalised mesh (triplane frame) and cached GT SDF.
 pub struct Object {
     pub info: ObjectInfo,
-    pub normals: Vec<Image>,
-    pub embeddings: Vec<[f32; 16]>,
+    pub mesh: Mesh,
     pub sdf: Vec<f32>,
 }
 
@@ -182,18 +200,18 @@ pub struct Dataset {
 
 impl Dataset {
     /// `load_any`, and an error naming `dir` when it has no finished object of `split`.
-    pub fn load(dir: &Path, split: &str, input_res: usize) -> Result<Dataset> {
-        let d = Dataset::load_any(dir, split, input_res)?;
+    pub fn load(dir: &Path, split: &str) -> Result<Dataset> {
+        let d = Dataset::load_any(dir, split)?;
         if d.objects.is_empty() {
             return Err(Error::format(dir, format!("no finished `{split}` objects (build them with `dimer dataset`)")));
         }
         Ok(d)
     }
 
-    /// Reads every finished object of `split` under `dir` (possibly none), normal maps resized
-    /// to `input_res`. Unfinished folders (no `object.json`) are skipped; an object whose files
-    /// are bad is an error naming the file.
-    pub fn load_any(dir: &Path, split: &str, input_res: usize) -> Result<Dataset> {
+    /// Reads every finished object of `split` under `dir` (possibly none). Unfinished folders
+    /// (no `object.json`) are skipped; an object of an older format or whose files are bad is
+    /// an error naming the file.
+    pub fn load_any(dir: &Path, split: &str) -> Result<Dataset> {
         let rd = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
         let mut dirs: Vec<PathBuf> =
             rd.flatten().map(|e| e.path()).filter(|p| p.join("object.json").is_file()).collect();
@@ -206,12 +224,15 @@ impl Dataset {
             if info.split != split {
                 continue;
             }
-            let views_dir = d.join("views");
-            let entries = read_cameras(views_dir.join("cameras.json"))?;
-            let normals: Vec<Image> = read_images(&views_dir, &entries, "normal_world")?
-                .iter()
-                .map(|im| resize_bilinear(im, input_res, input_res))
-                .collect();
+            if info.format != FORMAT {
+                return Err(Error::format(
+                    &ip,
+                    format!(
+                        "dataset format {} (this build reads {FORMAT}): rerun `dimer dataset` over the same --out to upgrade",
+                        info.format
+                    ),
+                ));
+            }
             let cache = SdfCache::load(d.join("sdf.sdf"))?;
             if cache.grid.res != info.grid {
                 return Err(Error::format(
@@ -219,12 +240,8 @@ impl Dataset {
                     format!("grid {} but object.json says {}", cache.grid.res, info.grid),
                 ));
             }
-            objects.push(Object {
-                info,
-                normals,
-                embeddings: entries.iter().map(|e| e.embedding).collect(),
-                sdf: cache.values,
-            });
+            let mesh = Mesh::load(d.join("mesh.glb"))?;
+            objects.push(Object { info, mesh, sdf: cache.values });
         }
         Ok(Dataset { objects })
     }

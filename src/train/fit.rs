@@ -15,6 +15,7 @@
 //! views were rendered with `--frame fit`); the result is scaled back by 1/`frame_scale`.
 
 use super::fit_views::FitViews;
+use super::losses::rendered_view_losses;
 use crate::autodiff::Tape;
 use crate::eval::baselines::{carved_field, visual_hull, Mask};
 use crate::geometry::flexicubes::{extract, Method};
@@ -22,12 +23,10 @@ use crate::geometry::losses::{eikonal_loss, Eikonal};
 use crate::geometry::sdf_grid::{sdf_grid, Grid};
 use crate::mesh::Mesh;
 use crate::ops::adamw::{adamw_update, Hyper};
-use crate::ops::axpy::{axpby, scale};
-use crate::ops::binary::mul;
-use crate::ops::reduce::sum_all;
+use crate::ops::axpy::axpby;
 use crate::render::camera::Camera;
-use crate::render::diff::{render_geometry, Surface};
-use crate::render::losses::{view_losses, ViewTargets};
+use crate::render::diff::Surface;
+use crate::render::losses::ViewTargets;
 use crate::tensor::{DType, Tensor};
 use crate::{Context, Error, Result};
 use serde::{Deserialize, Serialize};
@@ -133,7 +132,7 @@ pub fn fit(ctx: &Context, views: &FitViews, opts: &FitOptions, work: &Path, prog
             None => (Tensor::zeros(ctx, n, DType::F32)?, Tensor::zeros(ctx, n, DType::F32)?),
         };
         while state.done < st.iterations {
-            let rec = step(ctx, &sdf, &m, &v, &cams, &targets, st, opts, &state)?;
+            let rec = step(&sdf, &m, &v, &cams, &targets, st, opts, &state)?;
             state.done += 1;
             state.log.push(rec);
             let finished: u32 =
@@ -269,7 +268,6 @@ pub fn resample(ctx: &Context, sdf: &Tensor, from: u32, to: u32) -> Result<Tenso
 
 #[allow(clippy::too_many_arguments)]
 fn step(
-    ctx: &Context,
     sdf: &Tensor,
     m: &Tensor,
     v: &Tensor,
@@ -286,20 +284,8 @@ fn step(
         return Err(Error::invalid("fit", "the surface vanished (no sign change left in the grid)"));
     }
     let surf = Surface::new(&ext.vertices, &ext.faces)?;
-    let w = Tensor::from_f32(ctx, &[opts.w_normal, opts.w_depth, opts.w_mask], 3)?;
-    let mut total: Option<Tensor> = None;
-    let mut parts = Tensor::zeros(ctx, 3, DType::F32)?;
-    let k = 1.0 / cams.len() as f32;
-    for (cam, gt) in cams.iter().zip(targets) {
-        let r = render_geometry(&surf, cam, st.res)?;
-        let l = view_losses(&r.normal, &r.depth, &r.mask, gt)?;
-        parts = axpby(1.0, &parts, k, &l.detach())?;
-        let lw = sum_all(&mul(&l, &w)?)?;
-        total = Some(match total {
-            None => scale(&lw, k)?,
-            Some(t) => axpby(1.0, &t, k, &lw)?,
-        });
-    }
+    let views: Vec<(&Camera, &ViewTargets)> = cams.iter().zip(targets).collect();
+    let r = rendered_view_losses(&surf, &views, [opts.w_normal, opts.w_depth, opts.w_mask])?;
     let step_no = state.log.len() as u32;
     let eik = eikonal_loss(
         &s,
@@ -307,14 +293,14 @@ fn step(
         opts.scale,
         Eikonal { points: opts.eikonal_points, seed: opts.seed ^ step_no.wrapping_mul(0x9E37_79B9), h: None },
     )?;
-    let loss = axpby(1.0, &total.expect("at least one view"), opts.w_eikonal, &eik)?;
+    let loss = axpby(1.0, &r.total, opts.w_eikonal, &eik)?;
     let grads = tape.backward(&loss)?;
     let g = grads.get(&s).ok_or_else(|| Error::invalid("fit", "no gradient reached the SDF grid"))?;
     // `lr` at 64 cubes, scaled with the cell size, decaying ×10 over each stage.
     let decay = 0.1f32.powf(state.done as f32 / st.iterations as f32);
     let h = Hyper { lr: opts.lr * 64.0 / st.grid as f32 * decay, weight_decay: 0.0, ..Default::default() };
     adamw_update(sdf, g, m, v, &h, state.done + 1)?;
-    let p = parts.to_vec_f32()?;
+    let p = r.parts;
     Ok(FitStep {
         step: step_no,
         stage: state.stage,

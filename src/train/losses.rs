@@ -13,9 +13,12 @@ use crate::ops::layout::reshape;
 use crate::ops::reduce::{mean_all, mse, sum};
 use crate::ops::unary::{unary, Unary};
 use crate::render::antialias::coverage;
-use crate::render::diff::{GeometryRender, Surface};
+use crate::render::camera::Camera;
+use crate::render::diff::{render_geometry, GeometryRender, Surface};
 use crate::render::interpolate::interpolate_raster;
+use crate::render::losses::{view_losses, ViewTargets};
 use crate::render::pbr::{light_maps, EnvMap, GBuffer, LightMaps};
+use crate::tensor::DType;
 use crate::tensor::Tensor;
 use crate::{Error, Result};
 
@@ -112,4 +115,39 @@ pub fn light_map_loss(
     let spec = image_loss(lpips, &p.specular, &gt.specular.detach(), w_lpips)?;
     let diff = image_loss(lpips, &p.diffuse, &gt.diffuse.detach(), w_lpips)?;
     crate::ops::axpy::add(&spec, &diff)
+}
+
+/// The rendered geometry terms over several views: the taped total
+/// Σ_views (w_nor·L_nor + w_dep·L_dep + w_mask·L_mask) / views, the unweighted means
+/// [L_nor, L_dep, L_mask] and each view's render (for further losses on the same renders).
+pub struct RenderedLosses {
+    pub total: Tensor,
+    pub parts: [f32; 3],
+    pub renders: Vec<GeometryRender>,
+}
+
+/// [`RenderedLosses`] of `surf` seen from each (camera, targets) at the targets' size.
+pub fn rendered_view_losses(surf: &Surface, views: &[(&Camera, &ViewTargets)], w: [f32; 3]) -> Result<RenderedLosses> {
+    if views.is_empty() {
+        return Err(Error::invalid("rendered_view_losses", "no views"));
+    }
+    let ctx = surf.positions.ctx();
+    let wt = Tensor::from_f32(ctx, &w, 3)?;
+    let k = 1.0 / views.len() as f32;
+    let mut total: Option<Tensor> = None;
+    let mut parts = Tensor::zeros(ctx, 3, DType::F32)?;
+    let mut renders = Vec::with_capacity(views.len());
+    for (cam, gt) in views {
+        let r = render_geometry(surf, cam, gt.res)?;
+        let l = view_losses(&r.normal, &r.depth, &r.mask, gt)?;
+        parts = axpby(1.0, &parts, k, &l.detach())?;
+        let lw = crate::ops::reduce::sum_all(&mul(&l, &wt)?)?;
+        total = Some(match total {
+            None => scale(&lw, k)?,
+            Some(t) => axpby(1.0, &t, k, &lw)?,
+        });
+        renders.push(r);
+    }
+    let p = parts.to_vec_f32()?;
+    Ok(RenderedLosses { total: total.expect("at least one view"), parts: [p[0], p[1], p[2]], renders })
 }

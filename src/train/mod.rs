@@ -16,6 +16,7 @@ pub mod optim;
 pub mod plot;
 pub mod procedural;
 pub mod run;
+pub mod sample;
 
 use crate::autodiff::{Grads, Tape};
 use crate::model::Weights;

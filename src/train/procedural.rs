@@ -55,6 +55,12 @@ struct Part {
     centre: Vec3,
     /// Subtracted from what came before instead of joined to it.
     hole: bool,
+    /// Linear base colour, and a second colour in stripes along `stripe_axis` (period
+    /// `stripe_period`; 0: plain).
+    colour: Vec3,
+    stripe: Vec3,
+    stripe_axis: Vec3,
+    stripe_period: f32,
 }
 
 /// A random composition of primitives.
@@ -63,6 +69,15 @@ pub struct Shape {
     parts: Vec<Part>,
     /// Smooth-union radius (0: sharp).
     blend: f32,
+}
+
+/// HSV (all in [0, 1]) → linear RGB.
+fn hsv(h: f32, s: f32, v: f32) -> Vec3 {
+    let k = |n: f32| {
+        let k = (n + h * 6.0) % 6.0;
+        v - v * s * k.min(4.0 - k).clamp(0.0, 1.0)
+    };
+    Vec3::new(k(5.0), k(3.0), k(1.0))
 }
 
 fn smin(a: f32, b: f32, k: f32) -> f32 {
@@ -104,10 +119,35 @@ impl Shape {
             let rot = Mat3::from_quat(Quat::from_axis_angle(axis, u(0.0, std::f32::consts::TAU)));
             let spread = if i == 0 || hole { 0.15 } else { 0.45 };
             let centre = Vec3::new(u(-spread, spread), u(-spread, spread), u(-spread, spread));
-            parts.push(Part { prim, rot, centre, hole });
+            let colour = hsv(u(0.0, 1.0), u(0.2, 0.9), u(0.25, 0.95));
+            let stripe = hsv(u(0.0, 1.0), u(0.1, 0.9), u(0.15, 0.95));
+            let stripe_axis = Vec3::new(u(-1.0, 1.0), u(-1.0, 1.0), u(-1.0, 1.0)).normalize_or(Vec3::X);
+            let stripe_period = if u(0.0, 1.0) < 0.4 { u(0.1, 0.5) } else { 0.0 };
+            parts.push(Part { prim, rot, centre, hole, colour, stripe, stripe_axis, stripe_period });
         }
         let blend = if u(0.0, 1.0) < 0.5 { u(0.02, 0.15) } else { 0.0 };
         Shape { parts, blend }
+    }
+
+    /// The colour at surface point `p` (linear RGB): that of the part whose surface is nearest,
+    /// striped for some parts (a hole's walls take the hole's colour).
+    pub fn colour(&self, p: Vec3) -> Vec3 {
+        let mut best = (f32::MAX, Vec3::ONE);
+        for part in &self.parts {
+            let q = part.rot.transpose() * (p - part.centre);
+            let e = part.prim.sdf(q).abs();
+            if e < best.0 {
+                let c = if part.stripe_period > 0.0
+                    && (q.dot(part.stripe_axis) / part.stripe_period).rem_euclid(1.0) < 0.5
+                {
+                    part.stripe
+                } else {
+                    part.colour
+                };
+                best = (e, c);
+            }
+        }
+        best.1
     }
 
     /// The implicit field at `p` (negative inside).
@@ -146,6 +186,7 @@ impl Shape {
         if m.triangles.is_empty() {
             return Err(Error::invalid("procedural", "the shape has no surface on the grid"));
         }
+        m.colors = Some(m.positions.iter().map(|&p| self.colour(Vec3::from_array(p)).extend(1.0).to_array()).collect());
         m.normalize();
         Ok(m)
     }

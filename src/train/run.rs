@@ -7,9 +7,10 @@
 //! a resumed run repeats an uninterrupted one exactly.
 
 use super::data::{Dataset, Object};
-use super::geometry::{GeometryOpts, GeometrySample, StepLog, Trainer};
+use super::geometry::{Extras, GeometryOpts, GeometrySample, Parts, StepLog, Trainer};
 use super::optim::Schedule;
-use crate::model::{vit, Weights};
+use super::sample::{draw as draw_sample, Branch, DrawOptions, Source};
+use crate::model::Weights;
 use crate::ops::adamw::Hyper;
 use crate::seeded::SplitMix64;
 use crate::tensor::Tensor;
@@ -23,69 +24,66 @@ use std::sync::atomic::{AtomicBool, Ordering};
 pub struct RunConfig {
     /// Model config name or file (as `--config` takes it).
     pub config: String,
-    /// Input views per sample (drawn from the object's views).
-    pub views: usize,
-    /// Objects per step (gradient accumulation).
-    #[serde(default = "one")]
-    pub batch: usize,
-    /// Camera-embedding noise amplitude at training time (uniform; the paper's "slight noise").
     #[serde(default)]
-    pub camera_noise: f32,
+    pub branch: Branch,
+    /// How samples are drawn (views, supervision, camera noise, scale / shift augmentation).
+    pub draw: DrawOptions,
+    /// Objects per step (gradient accumulation).
+    pub batch: usize,
     pub steps: u32,
     pub checkpoint_every: u32,
     pub seed: u64,
     pub hyper: Hyper,
     pub schedule: Schedule,
     pub geometry: GeometryOpts,
+    /// Environment maps (`.hdr` / `.exr`) for L_spec / L_diff.
+    #[serde(default)]
+    pub envs: Vec<std::path::PathBuf>,
+    /// Held-out objects validated at each checkpoint.
+    /// Cube side of the environment maps' level 0 (PRM: 512; smaller is faster on a CPU).
+    #[serde(default = "env_res")]
+    pub env_res: u32,
+    #[serde(default = "sixteen")]
+    pub val_objects: usize,
 }
 
-fn one() -> usize {
-    1
+fn env_res() -> u32 {
+    128
 }
 
-/// The object index and view indices of draw `step`, from (seed, step) only.
-pub fn pick(seed: u64, step: u32, objects: usize, views_of: &dyn Fn(usize) -> usize, k: usize) -> (usize, Vec<usize>) {
-    let mut rng = SplitMix64::new(seed ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+fn sixteen() -> usize {
+    16
+}
+
+/// The object index of draw `draw` and the seed of its sample, from (seed, draw) only.
+pub fn pick(seed: u64, draw: u32, objects: usize) -> (usize, u64) {
+    let mut rng = SplitMix64::new(seed ^ (draw as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
     let o = (rng.next_u64() % objects as u64) as usize;
-    let n = views_of(o);
-    let mut idx: Vec<usize> = (0..n).collect();
-    for i in 0..k.min(n) {
-        let j = i + (rng.next_u64() % (n - i) as u64) as usize;
-        idx.swap(i, j);
-    }
-    idx.truncate(k.min(n));
-    (o, idx)
+    (o, rng.next_u64())
 }
 
-/// The model inputs for `views` of `obj`; with `noise = Some((amplitude, seed))` every camera
-/// embedding entry gets U(−amplitude, amplitude) added (DiMeR's camera noise; 0.02 in training).
+/// The sample of `obj` with draw seed `seed` (moved unless `fixed`).
 fn sample(
     ctx: &Context,
     w: &Weights,
+    cfg: &RunConfig,
     obj: &Object,
     sdf: &Tensor,
-    views: &[usize],
-    noise: Option<(f32, u64)>,
+    seed: u64,
+    fixed: bool,
 ) -> Result<GeometrySample> {
-    let res = w.config.input_res;
-    let data: Vec<Vec<f32>> = views.iter().map(|&i| obj.normals[i].data.clone()).collect();
-    let mut embs: Vec<[f32; 16]> = views.iter().map(|&i| obj.embeddings[i]).collect();
-    if let Some((a, seed)) = noise.filter(|n| n.0 > 0.0) {
-        let mut rng = SplitMix64::new(seed);
-        for e in &mut embs {
-            for v in e.iter_mut() {
-                *v += a * (2.0 * rng.uniform() as f32 - 1.0);
-            }
-        }
-    }
-    let (normals, cameras) = vit::upload_inputs(ctx, &data, res, &embs)?;
-    Ok(GeometrySample {
-        normals,
-        cameras,
-        sdf: sdf.clone(),
-        grid_n: obj.info.grid as usize,
-        grid_scale: obj.info.grid_scale,
-    })
+    let src = Source { name: &obj.info.name, mesh: &obj.mesh, sdf: Some(sdf) };
+    draw_sample(
+        ctx,
+        &src,
+        &cfg.draw,
+        cfg.branch,
+        w.config.input_res,
+        obj.info.grid as usize,
+        obj.info.grid_scale,
+        seed,
+        !fixed,
+    )
 }
 
 /// The parsable lines of a JSON-lines log (a missing file is empty; a torn last line of a killed
@@ -111,33 +109,27 @@ pub struct ValLog {
     pub step: u32,
     pub objects: usize,
     pub loss: f32,
-    pub l_sdf: f32,
-    pub l_eik: f32,
+    #[serde(flatten)]
+    pub parts: Parts,
 }
 
-/// Mean losses of the trainer's weights over (up to `max`) objects of `val`, each with its first
-/// `k` views and fixed eikonal points.
-fn validate(ctx: &Context, t: &Trainer, val: &Dataset, k: usize, max: usize) -> Result<ValLog> {
-    let n = val.objects.len().min(max);
-    let (mut loss, mut l_sdf, mut l_eik) = (0.0, 0.0, 0.0);
+/// Mean losses of the trainer's weights over (up to `cfg.val_objects`) objects of `val`, each
+/// unmoved, with cameras and points fixed by its index.
+fn validate(ctx: &Context, t: &Trainer, cfg: &RunConfig, val: &Dataset) -> Result<ValLog> {
+    let n = val.objects.len().min(cfg.val_objects);
+    let (mut loss, mut parts) = (0.0, Parts::default());
     for (i, o) in val.objects.iter().take(n).enumerate() {
-        let views: Vec<usize> = (0..k.min(o.normals.len())).collect();
         let sdf = Tensor::from_f32(ctx, &o.sdf, [o.sdf.len()])?;
-        let (l, ls, le) = t.evaluate(&sample(ctx, &t.weights, o, &sdf, &views, None)?, 1000 + i as u64)?;
+        let s = sample(ctx, &t.weights, cfg, o, &sdf, 0x7A11_0000 + i as u64, true)?;
+        let (l, p) = t.evaluate(&s, 1000 + i as u64)?;
         loss += l / n as f32;
-        l_sdf += ls / n as f32;
-        l_eik += le / n as f32;
+        parts.add_scaled(&p, 1.0 / n as f32);
     }
-    Ok(ValLog { step: t.steps(), objects: n, loss, l_sdf, l_eik })
+    Ok(ValLog { step: t.steps(), objects: n, loss, parts })
 }
 
 fn draw(run: &Path, log: &[StepLog], val: &[ValLog]) -> Result<()> {
-    let series = vec![
-        log.iter().map(|s| (s.step, s.loss)).collect(),
-        log.iter().map(|s| (s.step, s.l_sdf)).collect(),
-        log.iter().map(|s| (s.step, s.l_eik)).collect(),
-        val.iter().map(|s| (s.step, s.l_sdf)).collect(),
-    ];
+    let series = vec![log.iter().map(|s| (s.step, s.loss)).collect(), val.iter().map(|s| (s.step, s.loss)).collect()];
     super::plot::loss_curve(&run.join("loss.png"), &series)
 }
 
@@ -173,9 +165,10 @@ pub fn train(
         let t = Trainer::load(ctx, run)?;
         (t, RunConfig { steps: cfg.steps, ..saved })
     } else {
-        let t = Trainer::new(init, cfg.hyper, cfg.schedule, cfg.geometry, cfg.seed);
+        let t = Trainer::new(init, cfg.hyper, cfg.schedule, cfg.geometry, cfg.seed).with_branch(cfg.branch);
         (t, cfg.clone())
     };
+    trainer.extras = extras(ctx, &cfg)?;
     let json = serde_json::to_vec_pretty(&cfg).map_err(|e| Error::invalid("train", e.to_string()))?;
     crate::io::write_file(&cfg_path, &json)?;
     // The log up to the checkpoint (a killed run may have logged steps past it).
@@ -194,9 +187,8 @@ pub fn train(
         let mut batch = Vec::with_capacity(b);
         for j in 0..b {
             let draw = (step - 1) * b as u32 + j as u32 + 1;
-            let (oi, views) = pick(cfg.seed, draw, data.objects.len(), &|o| data.objects[o].normals.len(), cfg.views);
-            let noise = Some((cfg.camera_noise, cfg.seed ^ 0xCA3E_0000 ^ draw as u64));
-            batch.push(sample(ctx, &trainer.weights, &data.objects[oi], &sdfs[oi], &views, noise)?);
+            let (oi, seed) = pick(cfg.seed, draw, data.objects.len());
+            batch.push(sample(ctx, &trainer.weights, &cfg, &data.objects[oi], &sdfs[oi], seed, false)?);
         }
         let l = trainer.step_batch(&batch)?;
         let line = serde_json::to_string(&l).map_err(|e| Error::invalid("train", e.to_string()))?;
@@ -208,7 +200,7 @@ pub fn train(
             file.sync_data().map_err(|e| Error::io(&log_path, e))?;
             trainer.save(run)?;
             if let Some(v) = val {
-                vals.push(validate(ctx, &trainer, v, cfg.views, 16)?);
+                vals.push(validate(ctx, &trainer, &cfg, v)?);
                 write_jsonl(&val_path, &vals)?;
             }
             draw(run, &log, &vals)?;
@@ -223,4 +215,38 @@ pub fn train(
         crate::model::safetensors::SaveDtype::F32,
     )?;
     Ok((log, Ended::Done))
+}
+
+/// The environment maps and LPIPS network a run's losses need: envs when L_spec / L_diff are on,
+/// LPIPS (VGG, PRM's choice) when its weight is not zero and the weights are installed
+/// (`tools/setup.sh`); without them the image losses are MSE only, with a warning.
+fn extras(ctx: &Context, cfg: &RunConfig) -> Result<Extras> {
+    let g = &cfg.geometry;
+    let pbr = cfg.branch == Branch::Geometry && (g.w_spec != 0.0 || g.w_diff != 0.0) && g.pbr_views > 0;
+    let mut envs = Vec::new();
+    if pbr {
+        if cfg.envs.is_empty() {
+            return Err(Error::invalid(
+                "train",
+                "L_spec / L_diff need environment maps (--env FILE.hdr ...), or set their weights to 0",
+            ));
+        }
+        let o = crate::render::pbr::EnvOptions { res: cfg.env_res, ..Default::default() };
+        for p in &cfg.envs {
+            envs.push(crate::render::pbr::EnvMap::load(ctx, p, &o)?);
+        }
+    }
+    let images = pbr || cfg.branch == Branch::Texture;
+    let lpips = if images && g.w_lpips != 0.0 {
+        match crate::eval::lpips::Lpips::load(ctx, crate::eval::lpips::Backbone::Vgg) {
+            Ok(l) => Some(l),
+            Err(e) => {
+                eprintln!("dimer train: warning: LPIPS unavailable ({e}); the image losses are MSE only");
+                None
+            }
+        }
+    } else {
+        None
+    };
+    Ok(Extras { envs, lpips })
 }
