@@ -79,9 +79,12 @@ pub struct Args {
     pub w_spec: f32,
     #[arg(long, default_value_t = 1.0)]
     pub w_diff: f32,
-    /// LPIPS weight inside L_spec, L_diff and L_t.
+    /// LPIPS weight inside L_spec, L_diff and L_t, and its network (PRM: vgg; alex is ~20×
+    /// cheaper on a CPU).
     #[arg(long, default_value_t = 1.0)]
     pub w_lpips: f32,
+    #[arg(long, value_enum, default_value = "vgg")]
+    pub lpips: crate::eval::lpips::Backbone,
     /// Supervision views that also get the light-map losses.
     #[arg(long, default_value_t = 1)]
     pub pbr_views: usize,
@@ -94,6 +97,9 @@ pub struct Args {
     pub env_res: u32,
     #[arg(long, default_value_t = 100)]
     pub checkpoint_every: u32,
+    /// Held-out objects validated (losses, CD, F1, val.png) at each checkpoint (0: none).
+    #[arg(long, default_value_t = 8)]
+    pub val_objects: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Continue from the run folder's latest checkpoint (its train.json wins, but --steps).
@@ -145,7 +151,8 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
         },
         envs,
         env_res: a.env_res,
-        val_objects: 16,
+        lpips: a.lpips,
+        val_objects: a.val_objects,
     };
     let bar = indicatif::ProgressBar::new(a.steps as u64);
     bar.set_style(

@@ -40,11 +40,18 @@ pub struct RunConfig {
     #[serde(default)]
     pub envs: Vec<std::path::PathBuf>,
     /// Held-out objects validated at each checkpoint.
+    /// The LPIPS network of the image losses (PRM: VGG; AlexNet is ~20× cheaper).
+    #[serde(default = "vgg")]
+    pub lpips: crate::eval::lpips::Backbone,
     /// Cube side of the environment maps' level 0 (PRM: 512; smaller is faster on a CPU).
     #[serde(default = "env_res")]
     pub env_res: u32,
     #[serde(default = "sixteen")]
     pub val_objects: usize,
+}
+
+fn vgg() -> crate::eval::lpips::Backbone {
+    crate::eval::lpips::Backbone::Vgg
 }
 
 fn env_res() -> u32 {
@@ -103,7 +110,9 @@ pub(crate) fn write_jsonl<T: serde::Serialize>(path: &Path, items: &[T]) -> Resu
     crate::io::write_file(path, text.as_bytes())
 }
 
-/// One validation point: the mean losses over the validation objects after `step`.
+/// One validation point: the mean losses over the validation objects after `step` and, for
+/// the geometry branch, the mean Chamfer distance and F1@0.1 of their extracted meshes
+/// (`dimer eval`'s code: 32K points, `rescale` alignment).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ValLog {
     pub step: u32,
@@ -111,21 +120,94 @@ pub struct ValLog {
     pub loss: f32,
     #[serde(flatten)]
     pub parts: Parts,
+    #[serde(default)]
+    pub cd: f32,
+    #[serde(default)]
+    pub f1: f32,
 }
 
 /// Mean losses of the trainer's weights over (up to `cfg.val_objects`) objects of `val`, each
-/// unmoved, with cameras and points fixed by its index.
-fn validate(ctx: &Context, t: &Trainer, cfg: &RunConfig, val: &Dataset) -> Result<ValLog> {
+/// unmoved, with cameras and points fixed by its index; for the geometry branch also CD / F1
+/// of the extracted meshes, and `sheet` (when given) shows the first four: GT | prediction.
+fn validate(ctx: &Context, t: &Trainer, cfg: &RunConfig, val: &Dataset, sheet: Option<&Path>) -> Result<ValLog> {
     let n = val.objects.len().min(cfg.val_objects);
-    let (mut loss, mut parts) = (0.0, Parts::default());
+    let (mut loss, mut parts, mut cd, mut f1) = (0.0, Parts::default(), 0.0, 0.0);
+    let mut tiles = Vec::new();
     for (i, o) in val.objects.iter().take(n).enumerate() {
         let sdf = Tensor::from_f32(ctx, &o.sdf, [o.sdf.len()])?;
         let s = sample(ctx, &t.weights, cfg, o, &sdf, 0x7A11_0000 + i as u64, true)?;
         let (l, p) = t.evaluate(&s, 1000 + i as u64)?;
         loss += l / n as f32;
         parts.add_scaled(&p, 1.0 / n as f32);
+        if t.branch == Branch::Geometry {
+            let mesh = predicted_mesh(&t.weights, &s)?;
+            let (c, f) = score(ctx, &mesh, &o.mesh)?;
+            cd += c / n as f32;
+            f1 += f / n as f32;
+            if sheet.is_some() && tiles.len() < 4 {
+                tiles.push((o.mesh.clone(), mesh));
+            }
+        }
     }
-    Ok(ValLog { step: t.steps(), objects: n, loss, parts })
+    if let Some(path) = sheet.filter(|_| !tiles.is_empty()) {
+        write_val_sheet(ctx, &tiles, path)?;
+    }
+    Ok(ValLog { step: t.steps(), objects: n, loss, parts, cd, f1 })
+}
+
+/// The geometry network's mesh for `s`: its SDF on the sample's grid, DMC.
+fn predicted_mesh(w: &Weights, s: &GeometrySample) -> Result<crate::mesh::Mesh> {
+    use crate::model::heads::{Head, PackedHead};
+    let planes = crate::model::triplane::planes(w, &crate::model::vit::encode(w, &s.images, &s.cameras)?)?;
+    let grid = PackedHead::new(w, Head::Sdf)?.query_grid(&planes, s.grid_n, s.grid_scale)?;
+    let grid = crate::ops::layout::reshape(&grid, [grid.numel()])?;
+    crate::geometry::flexicubes::extract(&grid, s.grid_n, s.grid_scale, crate::geometry::flexicubes::Method::Dmc)?
+        .to_mesh()
+}
+
+/// (CD-L2 mean, F1@0.1) of `pred` against `gt` as `dimer eval` scores them (32K surface points
+/// each, `rescale`); an empty prediction scores (1, 0).
+fn score(ctx: &Context, pred: &crate::mesh::Mesh, gt: &crate::mesh::Mesh) -> Result<(f32, f32)> {
+    use crate::eval::chamfer::{score_points, Align};
+    use crate::eval::sample::sample_surface;
+    if pred.triangles.is_empty() {
+        return Ok((1.0, 0.0));
+    }
+    let p = sample_surface(pred, 32_768, 1, false, "prediction")?.points;
+    let g = sample_surface(gt, 32_768, 2, false, "ground truth")?.points;
+    let s = score_points(ctx, &p, &g, Align::Rescale, 0.1)?;
+    Ok((s.cd_l2_mean as f32, s.fscore.f1 as f32))
+}
+
+/// One row per object: the GT mesh's and the prediction's world normals from two cameras.
+fn write_val_sheet(ctx: &Context, tiles: &[(crate::mesh::Mesh, crate::mesh::Mesh)], path: &Path) -> Result<()> {
+    use crate::render::camera::Camera;
+    use crate::render::gt::{render_view, GtOptions, Pass};
+    use crate::render::raster::{GpuMesh, NormalMode};
+    let (t, gap) = (128usize, 4usize);
+    let cams = [Camera::orbit(30.0, 20.0, 4.0, 30.0), Camera::orbit(210.0, -10.0, 4.0, 30.0)];
+    let cols = 2 * cams.len();
+    let (w, h) = (cols * (t + gap) + gap, tiles.len() * (t + gap) + gap);
+    let mut px = vec![255u8; w * h * 3];
+    for (row, (gt, pred)) in tiles.iter().enumerate() {
+        for (m, mesh) in [gt, pred].iter().enumerate() {
+            if mesh.triangles.is_empty() {
+                continue;
+            }
+            let gpu = GpuMesh::upload(ctx, mesh, NormalMode::Vertex)?;
+            for (c, cam) in cams.iter().enumerate() {
+                let v = render_view(&gpu, cam, &GtOptions { res: t as u32, ss: 2, ambient: 0.25 })?;
+                let rgb = v.rgb8(Pass::NormalWorld);
+                let (x0, y0) = (gap + (c * 2 + m) * (t + gap), gap + row * (t + gap));
+                for y in 0..t {
+                    let o = ((y0 + y) * w + x0) * 3;
+                    px[o..o + 3 * t].copy_from_slice(&rgb[y * t * 3..(y + 1) * t * 3]);
+                }
+            }
+        }
+    }
+    let img = crate::io::image::Image::from_u8(w, h, 3, &px)?;
+    crate::io::image::save_png(path, &img, crate::io::image::PngDepth::Eight)
 }
 
 fn draw(run: &Path, log: &[StepLog], val: &[ValLog]) -> Result<()> {
@@ -199,8 +281,8 @@ pub fn train(
         if cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0 || step == cfg.steps || stopping {
             file.sync_data().map_err(|e| Error::io(&log_path, e))?;
             trainer.save(run)?;
-            if let Some(v) = val {
-                vals.push(validate(ctx, &trainer, &cfg, v)?);
+            if let Some(v) = val.filter(|_| cfg.val_objects > 0) {
+                vals.push(validate(ctx, &trainer, &cfg, v, Some(&run.join("val.png")))?);
                 write_jsonl(&val_path, &vals)?;
             }
             draw(run, &log, &vals)?;
@@ -218,7 +300,7 @@ pub fn train(
 }
 
 /// The environment maps and LPIPS network a run's losses need: envs when L_spec / L_diff are on,
-/// LPIPS (VGG, PRM's choice) when its weight is not zero and the weights are installed
+/// LPIPS (`cfg.lpips`) when its weight is not zero and the weights are installed
 /// (`tools/setup.sh`); without them the image losses are MSE only, with a warning.
 fn extras(ctx: &Context, cfg: &RunConfig) -> Result<Extras> {
     let g = &cfg.geometry;
@@ -238,7 +320,7 @@ fn extras(ctx: &Context, cfg: &RunConfig) -> Result<Extras> {
     }
     let images = pbr || cfg.branch == Branch::Texture;
     let lpips = if images && g.w_lpips != 0.0 {
-        match crate::eval::lpips::Lpips::load(ctx, crate::eval::lpips::Backbone::Vgg) {
+        match crate::eval::lpips::Lpips::load(ctx, cfg.lpips) {
             Ok(l) => Some(l),
             Err(e) => {
                 eprintln!("dimer train: warning: LPIPS unavailable ({e}); the image losses are MSE only");

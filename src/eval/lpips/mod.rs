@@ -28,7 +28,8 @@ use crate::io::image::Image;
 mod loss;
 
 /// The LPIPS feature network (`--lpips alex|vgg`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Backbone {
     /// AlexNet (LPIPS's default).
     Alex,
