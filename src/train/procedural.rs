@@ -1,6 +1,7 @@
 //! Procedural training shapes: seeded random compositions of primitives (spheres, rounded
-//! boxes, tori, capped cylinders, superquadrics), each rotated and placed at random, combined by
-//! (smooth) union, with a subtracted hole in some, as an implicit field sampled on a grid and
+//! boxes, tori, capped cylinders, superquadrics, revolved profiles, some with a torus handle),
+//! each rotated and placed at random, combined by (smooth) union, with a subtracted hole in
+//! some and a sinusoidal displacement in a quarter, coloured per part (plain or striped), as an implicit field sampled on a grid and
 //! extracted with our DMC. The same seed gives the same mesh on every machine (SplitMix64; the
 //! field is evaluated on the host in f32).
 
@@ -14,11 +15,52 @@ use glam::{Mat3, Quat, Vec3};
 /// One primitive in its own frame (centred at the origin).
 #[derive(Clone, Copy, Debug)]
 enum Prim {
-    Sphere { r: f32 },
-    RoundBox { half: Vec3, round: f32 },
-    Torus { major: f32, minor: f32 },
-    Cylinder { r: f32, half_h: f32 },
-    Superquadric { abc: Vec3, e: f32 },
+    Sphere {
+        r: f32,
+    },
+    RoundBox {
+        half: Vec3,
+        round: f32,
+    },
+    Torus {
+        major: f32,
+        minor: f32,
+    },
+    Cylinder {
+        r: f32,
+        half_h: f32,
+    },
+    Superquadric {
+        abc: Vec3,
+        e: f32,
+    },
+    /// A closed profile in the (r, z) half-plane revolved about z (vases, bottles, bowls): the
+    /// polygon (0, z₀), (r₁, z₁), …, (0, z_last).
+    Revolved {
+        profile: [glam::Vec2; 6],
+    },
+}
+
+/// Signed distance to the closed polygon `v` in 2-D (negative inside; the even-odd rule).
+fn polygon_sdf(v: &[glam::Vec2], p: glam::Vec2) -> f32 {
+    let mut d = (p - v[0]).length_squared();
+    let mut inside = false;
+    let mut j = v.len() - 1;
+    for i in 0..v.len() {
+        let e = v[j] - v[i];
+        let w = p - v[i];
+        let b = w - e * (w.dot(e) / e.length_squared().max(1e-12)).clamp(0.0, 1.0);
+        d = d.min(b.length_squared());
+        if (v[i].y > p.y) != (v[j].y > p.y) && p.x < (v[j].x - v[i].x) * (p.y - v[i].y) / (v[j].y - v[i].y) + v[i].x {
+            inside = !inside;
+        }
+        j = i;
+    }
+    if inside {
+        -d.sqrt()
+    } else {
+        d.sqrt()
+    }
 }
 
 impl Prim {
@@ -42,6 +84,16 @@ impl Prim {
                 let q = (p / abc).abs();
                 let f = (q.x.powf(e) + q.y.powf(e) + q.z.powf(e)).powf(1.0 / e);
                 (f - 1.0) * abc.min_element()
+            }
+            Prim::Revolved { profile } => {
+                let q = glam::Vec2::new(glam::Vec2::new(p.x, p.y).length(), p.z);
+                // Mirror about the axis so the polygon's axis edge is interior, not a wall.
+                let mut both = [glam::Vec2::ZERO; 12];
+                for (k, v) in profile.iter().enumerate() {
+                    both[k] = *v;
+                    both[11 - k] = glam::Vec2::new(-v.x, v.y);
+                }
+                polygon_sdf(&both, q)
             }
         }
     }
@@ -69,6 +121,9 @@ pub struct Shape {
     parts: Vec<Part>,
     /// Smooth-union radius (0: sharp).
     blend: f32,
+    /// A displaced surface: amplitude, frequency and phases of a product of sines added to the
+    /// field (amplitude 0: none).
+    displace: (f32, f32, Vec3),
 }
 
 /// HSV (all in [0, 1]) → linear RGB.
@@ -100,7 +155,7 @@ impl Shape {
             if hole && u(0.0, 1.0) > 0.35 {
                 break;
             }
-            let kind = u(0.0, 5.0) as u32;
+            let kind = u(0.0, 6.0) as u32;
             let s = if hole { u(0.15, 0.35) } else { u(0.3, 0.7) };
             let prim = match kind {
                 0 => Prim::Sphere { r: s },
@@ -113,7 +168,18 @@ impl Shape {
                     Prim::Torus { major, minor: major * u(0.2, 0.45) }
                 }
                 3 => Prim::Cylinder { r: s * u(0.3, 0.8), half_h: s * u(0.5, 1.2) },
-                _ => Prim::Superquadric { abc: Vec3::new(u(0.5, 1.0), u(0.5, 1.0), u(0.5, 1.0)) * s, e: u(0.8, 5.0) },
+                4 => Prim::Superquadric { abc: Vec3::new(u(0.5, 1.0), u(0.5, 1.0), u(0.5, 1.0)) * s, e: u(0.8, 5.0) },
+                _ => {
+                    // A vessel: radii at six rising heights, closed at both ends on the axis.
+                    let h = s * u(0.8, 1.6);
+                    let mut profile = [glam::Vec2::ZERO; 6];
+                    profile[0] = glam::Vec2::new(0.0, -h);
+                    for (k, pt) in profile.iter_mut().enumerate().skip(1).take(4) {
+                        *pt = glam::Vec2::new(s * u(0.25, 0.9), -h + 2.0 * h * k as f32 / 5.0);
+                    }
+                    profile[5] = glam::Vec2::new(0.0, h);
+                    Prim::Revolved { profile }
+                }
             };
             let axis = Vec3::new(u(-1.0, 1.0), u(-1.0, 1.0), u(-1.0, 1.0)).normalize_or(Vec3::Z);
             let rot = Mat3::from_quat(Quat::from_axis_angle(axis, u(0.0, std::f32::consts::TAU)));
@@ -124,9 +190,31 @@ impl Shape {
             let stripe_axis = Vec3::new(u(-1.0, 1.0), u(-1.0, 1.0), u(-1.0, 1.0)).normalize_or(Vec3::X);
             let stripe_period = if u(0.0, 1.0) < 0.4 { u(0.1, 0.5) } else { 0.0 };
             parts.push(Part { prim, rot, centre, hole, colour, stripe, stripe_axis, stripe_period });
+            // Vessels get a handle half the time: a torus on the side, its ring in the axis plane.
+            if let (Prim::Revolved { profile }, false) = (prim, hole) {
+                if u(0.0, 1.0) < 0.5 {
+                    let r = profile[2].x.max(profile[3].x);
+                    let major = s * u(0.25, 0.45);
+                    let handle = Prim::Torus { major, minor: major * u(0.15, 0.3) };
+                    let side = rot * Vec3::new(r + 0.5 * major, 0.0, 0.0);
+                    let turn = rot * Mat3::from_rotation_x(std::f32::consts::FRAC_PI_2);
+                    parts.push(Part {
+                        prim: handle,
+                        rot: turn,
+                        centre: centre + side,
+                        hole: false,
+                        ..parts[parts.len() - 1]
+                    });
+                }
+            }
         }
         let blend = if u(0.0, 1.0) < 0.5 { u(0.02, 0.15) } else { 0.0 };
-        Shape { parts, blend }
+        let displace = if u(0.0, 1.0) < 0.25 {
+            (u(0.01, 0.04), u(6.0, 18.0), Vec3::new(u(0.0, 6.3), u(0.0, 6.3), u(0.0, 6.3)))
+        } else {
+            (0.0, 0.0, Vec3::ZERO)
+        };
+        Shape { parts, blend, displace }
     }
 
     /// The colour at surface point `p` (linear RGB): that of the part whose surface is nearest,
@@ -163,6 +251,10 @@ impl Shape {
             } else {
                 smin(d, e, self.blend)
             };
+        }
+        let (a, f, ph) = self.displace;
+        if a != 0.0 {
+            d += a * (f * p.x + ph.x).sin() * (f * p.y + ph.y).sin() * (f * p.z + ph.z).sin();
         }
         d
     }
@@ -238,6 +330,13 @@ mod tests {
         let torus = Prim::Torus { major: 0.6, minor: 0.2 };
         assert!((torus.sdf(Vec3::new(0.6, 0.0, 0.0)) + 0.2).abs() < 1e-6);
         assert!(torus.sdf(Vec3::ZERO) > 0.0, "the torus has a hole");
+        let v = |r: f32, z: f32| glam::Vec2::new(r, z);
+        let vase = Prim::Revolved {
+            profile: [v(0.0, -1.0), v(0.5, -0.6), v(0.5, -0.2), v(0.5, 0.2), v(0.5, 0.6), v(0.0, 1.0)],
+        };
+        assert!((vase.sdf(Vec3::ZERO) + 0.5).abs() < 1e-6, "{}", vase.sdf(Vec3::ZERO));
+        assert!((vase.sdf(Vec3::new(0.0, 1.0, 0.0)) - 0.5).abs() < 1e-6);
+        assert!((vase.sdf(Vec3::new(0.6, 0.0, 0.0)) - 0.1).abs() < 1e-6);
         let cyl = Prim::Cylinder { r: 0.3, half_h: 0.5 };
         assert!((cyl.sdf(Vec3::new(0.0, 0.0, 1.0)) - 0.5).abs() < 1e-6);
     }
