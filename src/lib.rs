@@ -7,6 +7,7 @@
 #![deny(unsafe_code)]
 
 pub mod autodiff;
+pub mod batch;
 pub mod cli;
 pub mod error;
 pub mod eval;

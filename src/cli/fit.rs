@@ -44,7 +44,7 @@ pub struct Args {
     pub seed: u32,
 }
 
-fn parse_stages(s: &str) -> anyhow::Result<Vec<Stage>> {
+pub(super) fn parse_stages(s: &str) -> anyhow::Result<Vec<Stage>> {
     s.split(',')
         .map(|part| {
             let v: Vec<u32> = part

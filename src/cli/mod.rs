@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 
 mod baseline;
+mod batch;
 mod dataset;
 mod eval;
 mod extract;
@@ -54,6 +55,9 @@ enum Cmd {
     Train(train::Args),
     /// Mesh from normal maps (+ vertex colours from RGB views) with DiMeR: what `dimer render` writes in, a mesh out.
     Reconstruct(reconstruct::Args),
+    /// Many items (views folders, zero123++ grids, Kiss3DGen bundles) to finished meshes:
+    /// resumable, shardable, one report and preview per item.
+    Batch(batch::Args),
 }
 
 /// Entry point of the binary; returns the process exit code.
@@ -73,6 +77,7 @@ pub fn run() -> i32 {
         Cmd::Baseline(a) => baseline::run(opts, a),
         Cmd::Fit(a) => fit::run(opts, a),
         Cmd::Train(a) => train::run(opts, a),
+        Cmd::Batch(a) => batch::run(opts, a),
     };
     match r {
         Ok(()) => 0,
