@@ -22,8 +22,8 @@
 //! fully opaque, else from the normal map's background colour: white (1, 1, 1) or grey
 //! (0.5, 0.5, 0.5), detected from the tile border unless given. Neither colour encodes a unit
 //! normal (every unit normal is ≥ 0.21 away from white and ≥ 0.29 from grey in some channel), so
-//! the mask is the distance to the background colour, ramped from 0 at 0.02 to 1 at 0.2, and the
-//! normal under a partly covered pixel is un-composited with it. RGB is re-composited over white
+//! the mask is solved from it (`background_mask`: 0 within 0.02 of the background colour, 1 inside,
+//! the coverage on the rim) and the normal under a partly covered pixel is un-composited with it. RGB is re-composited over white
 //! (what the texture branch was trained on, §3).
 
 use crate::io::image::{self, Image};
@@ -169,7 +169,8 @@ pub fn read_item(src: &ItemSource, opts: &InputOptions) -> Result<Decoded> {
         ItemSource::Views { dir } => read_views(dir, opts),
         ItemSource::Zero123pp { normals, rgb } => {
             let n = image::load(normals)?;
-            let tiles_n = split_grid(&n, 2, 3, normals, "a zero123++ v1.2 grid is 2 columns × 3 rows (640×960 for 320² tiles)")?;
+            let tiles_n =
+                split_grid(&n, 2, 3, normals, "a zero123++ v1.2 grid is 2 columns × 3 rows (640×960 for 320² tiles)")?;
             let mut warnings = Vec::new();
             let tiles_rgb = match rgb {
                 Some(p) => {
@@ -177,7 +178,14 @@ pub fn read_item(src: &ItemSource, opts: &InputOptions) -> Result<Decoded> {
                     if (r.width, r.height) != (n.width, n.height) {
                         return Err(Error::format(
                             p,
-                            format!("{}×{}, but the normal grid {} is {}×{}", r.width, r.height, normals.display(), n.width, n.height),
+                            format!(
+                                "{}×{}, but the normal grid {} is {}×{}",
+                                r.width,
+                                r.height,
+                                normals.display(),
+                                n.width,
+                                n.height
+                            ),
                         ));
                     }
                     Some(split_grid(&r, 2, 3, p, "")?)
@@ -209,7 +217,10 @@ pub fn read_item(src: &ItemSource, opts: &InputOptions) -> Result<Decoded> {
 
 fn read_views(dir: &Path, opts: &InputOptions) -> Result<Decoded> {
     if opts.normal_space == Some(NormalSpace::Camera) {
-        return Err(Error::format(dir, "a views folder carries world normals; `normal_space: camera` applies to grids"));
+        return Err(Error::format(
+            dir,
+            "a views folder carries world normals; `normal_space: camera` applies to grids",
+        ));
     }
     if !dir.is_dir() {
         return Err(Error::format(dir, "not a folder (a views item is a folder with cameras.json)"));
@@ -258,7 +269,10 @@ pub fn split_grid(img: &Image, cols: usize, rows: usize, path: &Path, expect: &s
     if t == 0 || w % cols != 0 || h % rows != 0 || h / rows != t {
         return Err(Error::format(
             path,
-            format!("{w}×{h} is not a grid of {cols}×{rows} square tiles{}{expect}", if expect.is_empty() { "" } else { ": " }),
+            format!(
+                "{w}×{h} is not a grid of {cols}×{rows} square tiles{}{expect}",
+                if expect.is_empty() { "" } else { ": " }
+            ),
         ));
     }
     if img.data.iter().any(|v| !v.is_finite()) {
@@ -334,6 +348,63 @@ fn background(tile: &Image, bg: Background, path: &Path, view: usize) -> Result<
 const MASK_LO: f32 = 0.02;
 const MASK_HI: f32 = 0.2;
 
+/// The coverage of each pixel of a normal tile composited over the grey level `bg` (module
+/// docs). With c' = 2c − 1 = m·n + (1 − m)·b, b = (2bg − 1)·(1, 1, 1) and n a unit normal:
+/// background where c is within `MASK_LO` of the background colour; 1 inside (the pixel and
+/// its 8 neighbours differ from it); on the rim, for grey (b = 0) exactly m = |c'|, for white
+/// the least-squares m of c' − b = m·(n₀ − b) with n₀ the nearest inside pixel's normal (5×5),
+/// else the distance ramp.
+fn background_mask(img: &Image, bg: f32) -> Vec<f32> {
+    let t = img.width;
+    let b = Vec3::splat(2.0 * bg - 1.0);
+    let dist: Vec<f32> = (0..t * t).map(|k| (rgb_at(img, k) - Vec3::splat(bg)).abs().max_element()).collect();
+    let fg = |x: i64, y: i64| {
+        x < 0 || y < 0 || x >= t as i64 || y >= t as i64 || dist[y as usize * t + x as usize] > MASK_LO
+    };
+    let inside: Vec<bool> = (0..t * t)
+        .map(|k| {
+            let (x, y) = ((k % t) as i64, (k / t) as i64);
+            (-1..=1).all(|dy| (-1..=1).all(|dx| fg(x + dx, y + dy)))
+        })
+        .collect();
+    (0..t * t)
+        .map(|k| {
+            if dist[k] <= MASK_LO {
+                return 0.0;
+            }
+            if inside[k] {
+                return 1.0;
+            }
+            let c = rgb_at(img, k) * 2.0 - Vec3::ONE;
+            if bg == 0.5 {
+                return c.length().min(1.0);
+            }
+            let (x, y) = ((k % t) as i64, (k / t) as i64);
+            let mut best: Option<(i64, usize)> = None;
+            for dy in -2..=2i64 {
+                for dx in -2..=2i64 {
+                    let (xx, yy) = (x + dx, y + dy);
+                    if xx < 0 || yy < 0 || xx >= t as i64 || yy >= t as i64 {
+                        continue;
+                    }
+                    let j = yy as usize * t + xx as usize;
+                    let r = dx * dx + dy * dy;
+                    if inside[j] && best.is_none_or(|(r0, _)| r < r0) {
+                        best = Some((r, j));
+                    }
+                }
+            }
+            match best {
+                Some((_, j)) => {
+                    let n0 = (rgb_at(img, j) * 2.0 - Vec3::ONE).normalize_or_zero() - b;
+                    ((c - b).dot(n0) / n0.length_squared().max(1e-6)).clamp(0.0, 1.0)
+                }
+                None => ((dist[k] - MASK_LO) / (MASK_HI - MASK_LO)).clamp(0.0, 1.0),
+            }
+        })
+        .collect()
+}
+
 fn decode_tiles(
     path: &Path,
     normals: Vec<Image>,
@@ -350,21 +421,17 @@ fn decode_tiles(
         let r = rgb.as_ref().map(|r| &r[i]);
         let alpha_src = r.filter(|r| has_alpha(r)).or(Some(n).filter(|n| has_alpha(n)));
         let use_alpha = match opts.mask {
-            MaskSource::Alpha => {
-                Some(alpha_src.ok_or_else(|| Error::format(path, format!("view {i}: `mask: alpha` but no image has alpha")))?)
-            }
+            MaskSource::Alpha => Some(
+                alpha_src
+                    .ok_or_else(|| Error::format(path, format!("view {i}: `mask: alpha` but no image has alpha")))?,
+            ),
             MaskSource::Auto => alpha_src,
             MaskSource::Background => None,
         };
         let bg_n = if has_alpha(n) { 1.0 } else { background(n, opts.background, path, i)? };
         let mask: Vec<f32> = match use_alpha {
             Some(img) => alpha(img),
-            None => (0..t * t)
-                .map(|k| {
-                    let d = (rgb_at(n, k) - Vec3::splat(bg_n)).abs().max_element();
-                    ((d - MASK_LO) / (MASK_HI - MASK_LO)).clamp(0.0, 1.0)
-                })
-                .collect(),
+            None => background_mask(n, bg_n),
         };
         if mask.iter().all(|&m| m < 0.5) {
             return Err(Error::format(path, format!("view {i}: the mask is empty (no foreground found)")));

@@ -40,7 +40,9 @@ pub fn discover(path: &Path) -> Result<Vec<Item>> {
         match path.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase()).as_deref() {
             Some("jsonl" | "ndjson") => parse_jsonl(&text, base, path)?,
             Some("csv") => parse_csv(&text, base, path)?,
-            _ => return Err(Error::format(path, "not a manifest: expected a .jsonl or .csv file, or a folder of items")),
+            _ => {
+                return Err(Error::format(path, "not a manifest: expected a .jsonl or .csv file, or a folder of items"))
+            }
         }
     };
     let mut seen: HashMap<&str, usize> = HashMap::new();
@@ -108,10 +110,9 @@ fn source_from_path(p: &Path, kind: Option<InputKind>) -> std::result::Result<It
         return Ok(match k {
             InputKind::Views => ItemSource::Views { dir: p.to_path_buf() },
             InputKind::Kiss3d => ItemSource::Kiss3d { bundle: p.join("bundle.png") },
-            InputKind::Zero123pp => ItemSource::Zero123pp {
-                normals: p.join("normals.png"),
-                rgb: has("rgb.png").then(|| p.join("rgb.png")),
-            },
+            InputKind::Zero123pp => {
+                ItemSource::Zero123pp { normals: p.join("normals.png"), rgb: has("rgb.png").then(|| p.join("rgb.png")) }
+            }
         });
     }
     match kind {
@@ -130,7 +131,8 @@ fn source_from_files(
     kind: Option<InputKind>,
 ) -> std::result::Result<ItemSource, String> {
     let get = |k: &str| files.get(k).cloned();
-    let unknown: Vec<&String> = files.keys().filter(|k| !matches!(k.as_str(), "dir" | "rgb" | "normals" | "bundle")).collect();
+    let unknown: Vec<&String> =
+        files.keys().filter(|k| !matches!(k.as_str(), "dir" | "rgb" | "normals" | "bundle")).collect();
     if !unknown.is_empty() {
         return Err(format!("unknown input key(s) {unknown:?}: use dir, rgb + normals, or bundle"));
     }
@@ -176,7 +178,9 @@ enum JsonInputs {
 fn parse_kind(s: Option<&str>) -> std::result::Result<Option<InputKind>, String> {
     match s {
         None | Some("") => Ok(None),
-        Some(k) => InputKind::parse(k).map(Some).ok_or_else(|| format!("kind `{k}`: expected views, zero123pp or kiss3d")),
+        Some(k) => {
+            InputKind::parse(k).map(Some).ok_or_else(|| format!("kind `{k}`: expected views, zero123pp or kiss3d"))
+        }
     }
 }
 
@@ -297,8 +301,8 @@ impl Shard {
             }
         };
         if let Some(id) = num("SLURM_ARRAY_TASK_ID")? {
-            let count = num("SLURM_ARRAY_TASK_COUNT")?
-                .ok_or("SLURM_ARRAY_TASK_ID is set but SLURM_ARRAY_TASK_COUNT is not")?;
+            let count =
+                num("SLURM_ARRAY_TASK_COUNT")?.ok_or("SLURM_ARRAY_TASK_ID is set but SLURM_ARRAY_TASK_COUNT is not")?;
             let min = num("SLURM_ARRAY_TASK_MIN")?.unwrap_or(0);
             let index = id.checked_sub(min).ok_or("SLURM_ARRAY_TASK_ID is below SLURM_ARRAY_TASK_MIN")?;
             return Shard::parse(&format!("{index}/{count}"))
@@ -308,7 +312,9 @@ impl Shard {
         if let Some(index) = num("JOB_COMPLETION_INDEX")? {
             let count = num("DIMER_SHARD_COUNT")?
                 .ok_or("JOB_COMPLETION_INDEX is set but DIMER_SHARD_COUNT is not: set it to the Job's completions")?;
-            return Shard::parse(&format!("{index}/{count}")).map(Some).map_err(|e| format!("{e} (from JOB_COMPLETION_INDEX)"));
+            return Shard::parse(&format!("{index}/{count}"))
+                .map(Some)
+                .map_err(|e| format!("{e} (from JOB_COMPLETION_INDEX)"));
         }
         Ok(None)
     }
@@ -316,7 +322,8 @@ impl Shard {
     /// Whether item `id` belongs to this shard: FNV-1a of the id, modulo the count (independent
     /// of the manifest's order, so adding items moves no existing item to another shard).
     pub fn contains(&self, id: &str) -> bool {
-        self.count <= 1 || super::resume::fnv1a(id.as_bytes(), super::resume::FNV_OFFSET) % self.count as u64 == self.index as u64
+        self.count <= 1
+            || super::resume::fnv1a(id.as_bytes(), super::resume::FNV_OFFSET) % self.count as u64 == self.index as u64
     }
 
     /// A file-name tag: empty for one shard, `.shard-I-of-N` otherwise.

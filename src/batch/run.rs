@@ -170,7 +170,7 @@ pub fn run_batch(ctx: &Context, all: &[Item], opts: &BatchOptions, progress: Pro
     let run_id = format!("{}-{}", std::process::id(), unix_now());
     let t0 = Instant::now();
 
-    std::thread::scope(|s| -> Result<BatchSummary> {
+    let summary = std::thread::scope(|s| -> Result<BatchSummary> {
         let (to_gpu, from_reader) = sync_channel::<Prepared>(2);
         let (to_writer, from_gpu) = sync_channel::<Done>(2);
         let layout_r = layout.clone();
@@ -184,7 +184,12 @@ pub fn run_batch(ctx: &Context, all: &[Item], opts: &BatchOptions, progress: Pro
         let summary = writer.join().map_err(|_| Error::invalid("batch", "the writer thread panicked"))??;
         gpu?;
         Ok(BatchSummary { wall: t0.elapsed().as_secs_f64(), ..summary })
-    })
+    })?;
+    // Empty staging and work folders go (remove_dir fails, harmlessly, on a non-empty one).
+    for d in [layout.staging.clone(), opts.out.join(".staging"), opts.out.join(".work")] {
+        let _ = std::fs::remove_dir(d);
+    }
+    Ok(summary)
 }
 
 fn unix_now() -> u64 {
@@ -192,18 +197,17 @@ fn unix_now() -> u64 {
 }
 
 fn load_model(ctx: &Context, opts: &BatchOptions) -> Result<Model> {
-    let geometry = match (opts.mode, &opts.weights) {
-        (Mode::Feedforward, Some(w)) => Some(load_weights(ctx, w, opts.config.as_deref())?),
-        (Mode::Feedforward, None) => {
-            return Err(Error::invalid(
+    let geometry =
+        match (opts.mode, &opts.weights) {
+            (Mode::Feedforward, Some(w)) => Some(load_weights(ctx, w, opts.config.as_deref())?),
+            (Mode::Feedforward, None) => return Err(Error::invalid(
                 "batch",
                 "--mode feedforward needs --weights: no trained DiMeR model ships yet (convert the official one with \
                  tools/convert_checkpoint.py, or try the small assets/models/dimer-mini-geometry-v0.safetensors); \
                  --mode fit needs no weights",
-            ))
-        }
-        (Mode::Fit, _) => None,
-    };
+            )),
+            (Mode::Fit, _) => None,
+        };
     let texture = match &opts.texture_weights {
         Some(w) => Some(load_weights(ctx, w, opts.config.as_deref())?),
         None => None,
@@ -245,9 +249,11 @@ fn reader(
 ) {
     for (index, it) in items.iter().enumerate() {
         let t = Instant::now();
-        let item_opts = format!("{base}|{}|{}", it.source.kind().name(), serde_json::to_string(&it.options).unwrap_or_default());
+        let item_opts =
+            format!("{base}|{}|{}", it.source.kind().name(), serde_json::to_string(&it.options).unwrap_or_default());
         let files = it.source.files();
-        let hash = files.as_ref().map_err(|e| e.to_string()).and_then(|f| item_hash(f, &item_opts).map_err(|e| e.to_string()));
+        let hash =
+            files.as_ref().map_err(|e| e.to_string()).and_then(|f| item_hash(f, &item_opts).map_err(|e| e.to_string()));
         let (hash, input) = match hash {
             Ok(h) => {
                 if !force {
@@ -294,7 +300,8 @@ fn gpu_loop(
                     Ok((mesh, floaters, preview, thumb)) => {
                         let _ = std::fs::remove_dir_all(&work);
                         let msgs = ctx.validation_messages();
-                        warnings.extend(msgs[before.min(msgs.len())..].iter().map(|m| format!("Vulkan validation: {m}")));
+                        warnings
+                            .extend(msgs[before.min(msgs.len())..].iter().map(|m| format!("Vulkan validation: {m}")));
                         Done::Computed(Box::new(Computed {
                             index: p.index,
                             hash: p.hash,
@@ -345,7 +352,8 @@ fn compute(
     let cams: Vec<CameraInput> = d.views.views.iter().map(|v| CameraInput::Camera(v.camera)).collect();
     let mut mesh = match opts.mode {
         Mode::Fit => timed(stages, "fit", || {
-            let fo = FitOptions { w_depth: if d.views.has_depth() { opts.fit.w_depth } else { 0.0 }, ..opts.fit.clone() };
+            let fo =
+                FitOptions { w_depth: if d.views.has_depth() { opts.fit.w_depth } else { 0.0 }, ..opts.fit.clone() };
             Ok(fit(ctx, &d.views, &fo, work, &mut |_, _, _| {})?.mesh)
         })?,
         Mode::Feedforward => {
@@ -378,7 +386,9 @@ fn compute(
                 let mut st = Vec::new();
                 vertex_colors(ctx, w, rgb, &cams, &q, &mut st)
             })?;
-            mesh.colors = Some(col.iter().map(|c| [srgb_to_linear(c[0]), srgb_to_linear(c[1]), srgb_to_linear(c[2]), 1.0]).collect());
+            mesh.colors = Some(
+                col.iter().map(|c| [srgb_to_linear(c[0]), srgb_to_linear(c[1]), srgb_to_linear(c[2]), 1.0]).collect(),
+            );
         }
         (Some(_), None) => warnings.push("texture weights given but the item has no RGB: no colours".into()),
         (None, Some(_)) => warnings.push("RGB given but no --texture-weights: no colours".into()),

@@ -1,0 +1,680 @@
+//! `dimer batch` and its library: the input readers against our own GT renders tiled into
+//! zero123++ / Kiss3DGen grids, manifests, shards, the end-to-end batch (formats, glTF
+//! validation, reports, resume) and the kill -9 test.
+
+mod common;
+
+use common::{dimer, tmp_dir};
+use dimer::batch::inputs::{Background, MaskSource, NormalSpace};
+use dimer::batch::jobs::check_id;
+use dimer::batch::{discover, read_item, InputOptions, ItemSource, Shard};
+use dimer::io::image::{load, load_exr, save_exr, save_png, Image, PngDepth};
+use dimer::io::views::read_cameras;
+use dimer::render::camera::{render_to_triplane, ViewSet};
+use glam::Vec3;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+/// Renders of the shipped spot mesh at 64²: zero123pp and demo4 view sets (`--frame fit`, as the
+/// generators show the whole object), rendered once per test binary.
+struct Fixture {
+    z123: PathBuf,
+    demo4: PathBuf,
+}
+
+fn fixture() -> &'static Fixture {
+    static F: OnceLock<Fixture> = OnceLock::new();
+    F.get_or_init(|| {
+        let dir = tmp_dir("batch-fixture");
+        let mesh = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/spot/spot.obj");
+        for (set, out) in [("zero123pp", "z123"), ("demo4", "demo4")] {
+            let o = dimer()
+                .args(["--validate", "render"])
+                .arg(&mesh)
+                .args(["--views", set, "--res", "64", "--frame", "fit", "--out"])
+                .arg(dir.join(out))
+                .output()
+                .unwrap();
+            assert!(o.status.success(), "dimer render: {}", String::from_utf8_lossy(&o.stderr));
+        }
+        Fixture { z123: dir.join("z123"), demo4: dir.join("demo4") }
+    })
+}
+
+fn view_png(dir: &Path, i: usize, pass: &str) -> Image {
+    load(dir.join(format!("view_{i:02}_{pass}.png"))).unwrap()
+}
+
+/// Tiles images (all t², same channels) into `cols` columns, row-major.
+fn tile(images: &[Image], cols: usize) -> Image {
+    let (t, c) = (images[0].width, images[0].channels);
+    let rows = images.len().div_ceil(cols);
+    let w = cols * t;
+    let mut data = vec![0f32; w * rows * t * c];
+    for (k, im) in images.iter().enumerate() {
+        let (x0, y0) = ((k % cols) * t, (k / cols) * t);
+        for y in 0..t {
+            for x in 0..t {
+                for ch in 0..c {
+                    data[((y0 + y) * w + x0 + x) * c + ch] = im.data[(y * t + x) * c + ch];
+                }
+            }
+        }
+    }
+    Image::new(w, rows * t, c, data).unwrap()
+}
+
+/// A white-background render moved onto background `bg` with its mask: c − (1 − m)(1 − bg).
+fn on_background(img: &Image, mask: &Image, bg: f32) -> Image {
+    let mut out = img.clone();
+    for (i, px) in out.data.chunks_exact_mut(3).enumerate() {
+        let m = mask.data[i * mask.channels];
+        for v in px {
+            *v -= (1.0 - m) * (1.0 - bg);
+        }
+    }
+    out
+}
+
+/// RGBA with straight alpha = the mask: the colour un-composited from white.
+fn with_alpha(img: &Image, mask: &Image) -> Image {
+    let n = img.width * img.height;
+    let mut data = Vec::with_capacity(n * 4);
+    for i in 0..n {
+        let m = mask.data[i * mask.channels];
+        for c in 0..3 {
+            let v = img.data[i * 3 + c];
+            data.push(if m > 1e-3 { ((v - (1.0 - m)) / m).clamp(0.0, 1.0) } else { 0.0 });
+        }
+        data.push(m);
+    }
+    Image::new(img.width, img.height, 4, data).unwrap()
+}
+
+fn save(img: &Image, path: &Path) -> PathBuf {
+    save_png(path, img, PngDepth::Eight).unwrap();
+    path.to_path_buf()
+}
+
+/// The GT of a rendered view: triplane-frame normals and the mask (from its EXR).
+fn gt(dir: &Path, i: usize) -> (Vec<Vec3>, Vec<f32>) {
+    let (img, names) = load_exr(dir.join(format!("view_{i:02}.exr"))).unwrap();
+    let ch = |n: &str| names.iter().position(|x| x == n).unwrap();
+    let (m, x, y, z) = (ch("mask"), ch("normal_world.X"), ch("normal_world.Y"), ch("normal_world.Z"));
+    let c = img.channels;
+    let n = img.width * img.height;
+    let px = |i: usize, k: usize| img.data[i * c + k];
+    let normals =
+        (0..n).map(|i| render_to_triplane(Vec3::new(px(i, x), px(i, y), px(i, z))).normalize_or_zero()).collect();
+    (normals, (0..n).map(|i| px(i, m)).collect())
+}
+
+/// Checks a decoded item against the GT renders in `dir`: cameras as cameras.json says, mask
+/// IoU, mean angular error of the normals on the interior.
+fn check_against_gt(d: &dimer::batch::Decoded, dir: &Path, what: &str) {
+    let cams = read_cameras(dir.join("cameras.json")).unwrap();
+    assert_eq!(d.views.views.len(), cams.len(), "{what}");
+    for (k, (v, c)) in d.views.views.iter().zip(&cams).enumerate() {
+        let e = v.camera.embedding();
+        let diff = e.iter().zip(&c.embedding).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(diff < 1e-4, "{what} view {k}: camera differs by {diff}");
+        let (gn, gm) = gt(dir, k);
+        let (mut inter, mut union) = (0f64, 0f64);
+        let (mut err, mut count) = (0f64, 0);
+        for i in 0..gm.len() {
+            // Soft IoU: the GT mask is a coverage (multiples of 1/4 at ss 2), so is ours.
+            inter += gm[i].min(v.mask[i]) as f64;
+            union += gm[i].max(v.mask[i]) as f64;
+            if gm[i] > 0.999 && v.mask[i] > 0.999 {
+                let dot = gn[i].dot(Vec3::from_array(v.normals[i])).clamp(-1.0, 1.0);
+                err += (dot as f64).acos().to_degrees();
+                count += 1;
+            }
+        }
+        let iou = inter / union;
+        let mean = err / count as f64;
+        eprintln!("{what} view {k}: mask IoU {iou:.4}, normal error {mean:.2}° over {count} px");
+        assert!(iou > 0.98, "{what} view {k}: mask IoU {iou}");
+        assert!(count > 300 && mean < 2.0, "{what} view {k}: mean normal error {mean}° over {count} px");
+    }
+}
+
+fn z123_grids(dir: &Path, tag: &str, bg: f32, normal_pass: &str, alpha: bool) -> ItemSource {
+    let f = fixture();
+    let (mut rgb, mut nrm) = (Vec::new(), Vec::new());
+    for i in 0..6 {
+        let mask = view_png(&f.z123, i, "mask");
+        let (r, n) = (view_png(&f.z123, i, "rgb"), view_png(&f.z123, i, normal_pass));
+        if alpha {
+            rgb.push(with_alpha(&r, &mask));
+            nrm.push(with_alpha(&n, &mask));
+        } else {
+            rgb.push(on_background(&r, &mask, bg));
+            nrm.push(on_background(&n, &mask, bg));
+        }
+    }
+    let (g_rgb, g_n) = (tile(&rgb, 2), tile(&nrm, 2));
+    assert_eq!((g_rgb.width, g_rgb.height), (128, 192));
+    ItemSource::Zero123pp {
+        normals: save(&g_n, &dir.join(format!("{tag}_normals.png"))),
+        rgb: Some(save(&g_rgb, &dir.join(format!("{tag}_rgb.png")))),
+    }
+}
+
+fn kiss3d_bundle(path: &Path) -> ItemSource {
+    let f = fixture();
+    let mut tiles: Vec<Image> = (0..4).map(|i| view_png(&f.demo4, i, "rgb")).collect();
+    tiles.extend((0..4).map(|i| view_png(&f.demo4, i, "normal_local")));
+    let b = tile(&tiles, 4);
+    assert_eq!((b.width, b.height), (256, 128));
+    ItemSource::Kiss3d { bundle: save(&b, path) }
+}
+
+#[test]
+fn zero123pp_grids_decode_to_the_gt_cameras_normals_and_masks() {
+    let f = fixture();
+    let dir = tmp_dir("batch-z123");
+    // Camera-space (Lotus) normals on white, on grey (detected and given), with alpha; world normals.
+    let cases = [
+        ("white", 1.0, "normal_local", false, InputOptions::default()),
+        ("grey", 0.5, "normal_local", false, InputOptions::default()),
+        ("grey-given", 0.5, "normal_local", false, InputOptions { background: Background::Grey, ..Default::default() }),
+        ("alpha", 1.0, "normal_local", true, InputOptions { mask: MaskSource::Alpha, ..Default::default() }),
+        (
+            "world",
+            1.0,
+            "normal_world",
+            false,
+            InputOptions { normal_space: Some(NormalSpace::World), ..Default::default() },
+        ),
+    ];
+    for (tag, bg, pass, alpha, opts) in cases {
+        let src = z123_grids(&dir, tag, bg, pass, alpha);
+        let d = read_item(&src, &opts).unwrap_or_else(|e| panic!("{tag}: {e}"));
+        check_against_gt(&d, &f.z123, tag);
+        assert!(d.warnings.iter().any(|w| w.contains("64² tiles")), "{tag}: {:?}", d.warnings);
+        // RGB comes back over white, whatever the grid's background.
+        let rgb = d.rgb.as_ref().unwrap();
+        let want = view_png(&f.z123, 0, "rgb");
+        let e = rgb[0].data.iter().zip(&want.data).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(e < 0.02, "{tag}: RGB over white differs by {e}");
+    }
+    // Reading camera-space normals as world normals is caught by the GT comparison: the check can fail.
+    let src = z123_grids(&dir, "wrong", 1.0, "normal_local", false);
+    let wrong =
+        read_item(&src, &InputOptions { normal_space: Some(NormalSpace::World), ..Default::default() }).unwrap();
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| check_against_gt(&wrong, &f.z123, "wrong")));
+    assert!(r.is_err(), "camera-space normals read as world normals passed the GT check");
+}
+
+#[test]
+fn kiss3d_bundles_decode_to_the_demo_cameras() {
+    let f = fixture();
+    let dir = tmp_dir("batch-kiss3d");
+    let src = kiss3d_bundle(&dir.join("bundle.png"));
+    let d = read_item(&src, &InputOptions::default()).unwrap();
+    check_against_gt(&d, &f.demo4, "kiss3d");
+    let want: Vec<[f32; 16]> = ViewSet::Demo4.cameras().iter().map(|c| c.embedding()).collect();
+    assert_eq!(d.views.views.iter().map(|v| v.camera.embedding()).collect::<Vec<_>>(), want);
+    assert_eq!(d.rgb.as_ref().unwrap().len(), 4);
+}
+
+#[test]
+fn a_views_folder_reads_and_bad_inputs_name_the_file() {
+    let f = fixture();
+    let dir = tmp_dir("batch-bad");
+    let d = read_item(&ItemSource::Views { dir: f.z123.clone() }, &InputOptions::default()).unwrap();
+    assert_eq!((d.views.views.len(), d.views.res), (6, 64));
+    assert!(d.views.has_depth() && d.rgb.is_some());
+    let err = |src: &ItemSource| read_item(src, &InputOptions::default()).err().expect("must fail").to_string();
+    // Mis-sized grids.
+    let sq = save(&Image::new(100, 100, 3, vec![1.0; 30000]).unwrap(), &dir.join("square.png"));
+    let e = err(&ItemSource::Zero123pp { normals: sq.clone(), rgb: None });
+    assert!(e.contains("square.png") && e.contains("not a grid of 2×3"), "{e}");
+    let e = err(&ItemSource::Kiss3d { bundle: sq });
+    assert!(e.contains("square.png") && e.contains("4×2"), "{e}");
+    // RGB and normal grids of different sizes.
+    let good = z123_grids(&dir, "good", 1.0, "normal_local", false);
+    let ItemSource::Zero123pp { normals, .. } = &good else { unreachable!() };
+    let small = save(&Image::new(64, 96, 3, vec![1.0; 64 * 96 * 3]).unwrap(), &dir.join("small_rgb.png"));
+    let e = err(&ItemSource::Zero123pp { normals: normals.clone(), rgb: Some(small) });
+    assert!(e.contains("small_rgb.png") && e.contains("64×96"), "{e}");
+    // Truncated and corrupt files.
+    let bytes = std::fs::read(normals).unwrap();
+    let cut = dir.join("truncated.png");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let e = err(&ItemSource::Zero123pp { normals: cut, rgb: None });
+    assert!(e.contains("truncated.png") && e.contains("cannot decode"), "{e}");
+    let junk = dir.join("junk.png");
+    std::fs::write(&junk, b"\x89PNG\r\n\x1a\n garbage").unwrap();
+    assert!(err(&ItemSource::Kiss3d { bundle: junk }).contains("junk.png"));
+    // A background that is neither white nor grey, and an empty image.
+    let black = save(&Image::new(128, 192, 3, vec![0.0; 128 * 192 * 3]).unwrap(), &dir.join("black.png"));
+    let e = err(&ItemSource::Zero123pp { normals: black.clone(), rgb: None });
+    assert!(e.contains("black.png") && e.contains("neither white nor grey"), "{e}");
+    let white = save(&Image::new(128, 192, 3, vec![1.0; 128 * 192 * 3]).unwrap(), &dir.join("white.png"));
+    let e = err(&ItemSource::Zero123pp { normals: white, rgb: None });
+    assert!(e.contains("white.png") && e.contains("mask is empty"), "{e}");
+    // A NaN in a views folder's EXR.
+    let v = nan_views(&dir.join("nan"));
+    let e = err(&ItemSource::Views { dir: v });
+    assert!(e.contains("view_02.exr") && e.contains("non-finite"), "{e}");
+    let e = err(&ItemSource::Views { dir: dir.join("absent") });
+    assert!(e.contains("absent") && e.contains("not a folder"), "{e}");
+}
+
+/// A copy of the zero123pp views folder whose view_02.exr has a NaN in the mask.
+fn nan_views(to: &Path) -> PathBuf {
+    let f = fixture();
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(&f.z123).unwrap().flatten() {
+        std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+    }
+    let p = to.join("view_02.exr");
+    let (mut img, names) = load_exr(&p).unwrap();
+    let m = names.iter().position(|n| n == "mask").unwrap();
+    let c = img.channels;
+    img.data[(32 * 64 + 32) * c + m] = f32::NAN;
+    let refs: Vec<&str> = names.iter().map(String::as_str).collect();
+    save_exr(&p, &img, &refs).unwrap();
+    to.to_path_buf()
+}
+
+#[test]
+fn manifests_and_folders_list_items_and_errors_name_the_line() {
+    let f = fixture();
+    let dir = tmp_dir("batch-manifest");
+    std::fs::create_dir_all(dir.join("z/normals-only")).unwrap();
+    std::fs::write(dir.join("z/normals-only/normals.png"), b"x").unwrap();
+    let jsonl = dir.join("m.jsonl");
+    let views = f.z123.display().to_string();
+    std::fs::write(
+        &jsonl,
+        format!(
+            "# a comment\n\
+             {{\"id\": \"v1\", \"inputs\": \"{views}\"}}\n\n\
+             {{\"id\": \"z1\", \"kind\": \"zero123++\", \"inputs\": {{\"rgb\": \"a.png\", \"normals\": \"b.png\"}}, \"overrides\": {{\"normal_space\": \"world\", \"background\": \"grey\"}}}}\n\
+             {{\"id\": \"k1\", \"kind\": \"kiss3d\", \"inputs\": \"k.png\"}}\n\
+             {{\"id\": \"z2\", \"inputs\": \"z/normals-only\"}}\n"
+        ),
+    )
+    .unwrap();
+    let items = discover(&jsonl).unwrap();
+    assert_eq!(items.iter().map(|i| i.id.as_str()).collect::<Vec<_>>(), ["v1", "z1", "k1", "z2"]);
+    assert_eq!(items[0].source, ItemSource::Views { dir: f.z123.clone() });
+    assert_eq!(items[1].source, ItemSource::Zero123pp { normals: dir.join("b.png"), rgb: Some(dir.join("a.png")) });
+    assert_eq!(items[1].options.normal_space, Some(NormalSpace::World));
+    assert_eq!(items[1].options.background, Background::Grey);
+    assert_eq!(items[2].source, ItemSource::Kiss3d { bundle: dir.join("k.png") });
+    assert_eq!(items[3].source, ItemSource::Zero123pp { normals: dir.join("z/normals-only/normals.png"), rgb: None });
+    let csv = dir.join("m.csv");
+    std::fs::write(
+        &csv,
+        format!("id,kind,inputs,overrides\nv1,,{views},\nz1,zero123pp,rgb=a.png;normals=b.png,normal_space=world;mask=alpha\nk1,kiss3d,k.png,\n"),
+    )
+    .unwrap();
+    let c = discover(&csv).unwrap();
+    assert_eq!(c.len(), 3);
+    assert_eq!(
+        c[..2].iter().map(|i| &i.source).collect::<Vec<_>>(),
+        items[..2].iter().map(|i| &i.source).collect::<Vec<_>>()
+    );
+    assert_eq!(c[1].options.mask, MaskSource::Alpha);
+    // A folder of items: sub-folders by name, hidden ones skipped.
+    let folder = dir.join("folder");
+    std::fs::create_dir_all(folder.join(".hidden")).unwrap();
+    std::fs::create_dir_all(folder.join("b-kiss")).unwrap();
+    std::fs::write(folder.join("b-kiss/bundle.png"), b"x").unwrap();
+    std::fs::create_dir_all(folder.join("a-views")).unwrap();
+    std::fs::copy(f.z123.join("cameras.json"), folder.join("a-views/cameras.json")).unwrap();
+    let fo = discover(&folder).unwrap();
+    assert_eq!(fo.iter().map(|i| i.id.as_str()).collect::<Vec<_>>(), ["a-views", "b-kiss"]);
+    assert!(matches!(fo[1].source, ItemSource::Kiss3d { .. }));
+    // Errors: file and line.
+    for (text, want) in [
+        ("{\"id\": \"a\", \"inputs\": \"x\"}\n{\"id\": \"a\", \"kind\": \"kiss3d\", \"inputs\": \"x\"}\n", "line 1: "),
+        ("{\"id\": \"a\", \"kind\": \"kiss3d\", \"inputs\": \"x\"}\n{\"id\": \"a\", \"kind\": \"kiss3d\", \"inputs\": \"y\"}\n", "used by items 1 and 2"),
+        ("{\"id\": \"../up\", \"kind\": \"kiss3d\", \"inputs\": \"x\"}\n", "line 1: id `../up`"),
+        ("\n{\"id\": \"a\", \"kind\": \"nerf\", \"inputs\": \"x\"}\n", "line 2: kind `nerf`"),
+        ("{\"id\": \"a\", \"kind\": \"kiss3d\", \"inputs\": \"x\", \"overrides\": {\"colour\": 1}}\n", "line 1: unknown field `colour`"),
+        ("{\"id\": \"a\", \"inputs\": {\"rgb\": \"x\"}}\n", "line 1: inputs need"),
+        ("{nope\n", "line 1: "),
+    ] {
+        std::fs::write(&jsonl, text).unwrap();
+        let e = discover(&jsonl).expect_err(text).to_string();
+        assert!(e.contains("m.jsonl") && e.contains(want), "{text}: {e}");
+    }
+    std::fs::write(&csv, "id,path\na,b\n").unwrap();
+    assert!(discover(&csv).unwrap_err().to_string().contains("needs `id` and `inputs`"));
+    std::fs::write(&csv, "id,inputs,kind\na,b\n").unwrap();
+    assert!(discover(&csv).unwrap_err().to_string().contains("line 2: 2 fields"));
+    assert!(discover(&dir.join("m.txt")).is_err());
+    assert!(
+        check_id("ok-1.x_y").is_ok() && check_id(".x").is_err() && check_id("a/b").is_err() && check_id("").is_err()
+    );
+}
+
+#[test]
+fn shards_partition_the_items_deterministically_and_default_from_the_scheduler() {
+    let ids: Vec<String> = (0..200).map(|i| format!("item-{i}")).collect();
+    for n in [1u32, 2, 3, 7] {
+        let mut owner = vec![None; ids.len()];
+        for i in 0..n {
+            let s = Shard::parse(&format!("{i}/{n}")).unwrap();
+            for (k, id) in ids.iter().enumerate() {
+                if s.contains(id) {
+                    assert!(owner[k].is_none(), "{id} in two shards of {n}");
+                    owner[k] = Some(i);
+                }
+            }
+        }
+        assert!(owner.iter().all(Option::is_some), "every item in some shard of {n}");
+        for i in 0..n {
+            let c = owner.iter().filter(|o| **o == Some(i)).count();
+            assert!(c as f64 > 0.5 * 200.0 / n as f64, "shard {i}/{n} has only {c} of 200");
+        }
+    }
+    // Membership depends on the id only (not on the other items or their order).
+    assert_eq!(Shard::parse("1/3").unwrap().contains("item-5"), Shard { index: 1, count: 3 }.contains("item-5"));
+    for bad in ["3/3", "1", "a/2", "0/0", "-1/2"] {
+        assert!(Shard::parse(bad).is_err(), "{bad}");
+    }
+    fn env<'a>(pairs: &'a [(&'static str, &'static str)]) -> impl Fn(&str) -> Option<String> + 'a {
+        move |k: &str| pairs.iter().find(|(a, _)| *a == k).map(|(_, v)| v.to_string())
+    }
+    assert_eq!(Shard::from_env(env(&[])).unwrap(), None);
+    let slurm = [("SLURM_ARRAY_TASK_ID", "2"), ("SLURM_ARRAY_TASK_COUNT", "4")];
+    assert_eq!(Shard::from_env(env(&slurm)).unwrap(), Some(Shard { index: 2, count: 4 }));
+    let slurm1 = [("SLURM_ARRAY_TASK_ID", "4"), ("SLURM_ARRAY_TASK_COUNT", "4"), ("SLURM_ARRAY_TASK_MIN", "1")];
+    assert_eq!(Shard::from_env(env(&slurm1)).unwrap(), Some(Shard { index: 3, count: 4 }));
+    let k8s = [("JOB_COMPLETION_INDEX", "0"), ("DIMER_SHARD_COUNT", "5")];
+    assert_eq!(Shard::from_env(env(&k8s)).unwrap(), Some(Shard { index: 0, count: 5 }));
+    assert!(Shard::from_env(env(&[("JOB_COMPLETION_INDEX", "0")])).unwrap_err().contains("DIMER_SHARD_COUNT"));
+    assert!(Shard::from_env(env(&[("SLURM_ARRAY_TASK_ID", "5"), ("SLURM_ARRAY_TASK_COUNT", "4")])).is_err());
+    assert!(Shard::from_env(env(&[("SLURM_ARRAY_TASK_ID", "x"), ("SLURM_ARRAY_TASK_COUNT", "4")])).is_err());
+}
+
+// ---------------------------------------------------------------------------------------------
+// End to end
+
+const FAST: [&str; 6] = ["--stages", "16:5:32", "--eik-points", "2000", "--preview-tile", "32"];
+
+fn batch(args: &[&str], manifest: &Path, out: &Path) -> (String, String) {
+    let o = dimer().args(["--validate", "batch"]).arg(manifest).arg("--out").arg(out).args(args).output().unwrap();
+    let (so, se) = (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned());
+    assert!(o.status.success(), "dimer batch failed:\n{so}\n{se}");
+    assert!(!se.contains("[vulkan"), "validation messages:\n{se}");
+    (so, se)
+}
+
+/// (computed, finished earlier, failed) from the last line of a batch run.
+fn counts(stdout: &str) -> (usize, usize, usize) {
+    let line = stdout.lines().find(|l| l.contains(" computed, ")).unwrap_or_else(|| panic!("{stdout}"));
+    let num = |key: &str| -> usize {
+        let i = line.find(key).unwrap_or_else(|| panic!("{line}"));
+        line[..i].trim_end().rsplit([' ', ',']).next().unwrap().parse().unwrap()
+    };
+    (num(" computed"), num(" finished earlier"), num(" failed"))
+}
+
+fn report(out: &Path, id: &str) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(out.join("items").join(id).join("report.json")).unwrap()).unwrap()
+}
+
+fn validate_glbs(files: &[PathBuf]) {
+    if Command::new("node").arg("--version").output().is_err() {
+        eprintln!("skipping glTF validation: node is absent (tools/setup.sh)");
+        return;
+    }
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    assert!(
+        root.join("tools/node/node_modules/gltf-validator").is_dir(),
+        "gltf-validator is not installed: run tools/setup.sh"
+    );
+    let o = Command::new("node").arg(root.join("tools/validate_gltf.mjs")).args(files).output().unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let reports: Vec<serde_json::Value> = stdout.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(reports.len(), files.len(), "{stdout}\n{}", String::from_utf8_lossy(&o.stderr));
+    for (f, r) in files.iter().zip(&reports) {
+        let i = &r["issues"];
+        assert_eq!(i["numErrors"].as_u64(), Some(0), "{}: {}", f.display(), i["messages"]);
+        assert_eq!(i["numWarnings"].as_u64(), Some(0), "{}: {}", f.display(), i["messages"]);
+    }
+}
+
+#[test]
+fn a_batch_of_three_kinds_writes_valid_assets_and_a_rerun_skips_them() {
+    let f = fixture();
+    let dir = tmp_dir("batch-e2e");
+    z123_grids(&dir, "g", 0.5, "normal_local", false);
+    kiss3d_bundle(&dir.join("k.png"));
+    let manifest = dir.join("m.jsonl");
+    let write_manifest = |bg: &str| {
+        std::fs::write(
+            &manifest,
+            format!(
+                "{{\"id\": \"views\", \"inputs\": \"{}\"}}\n\
+                 {{\"id\": \"grid\", \"inputs\": {{\"rgb\": \"g_rgb.png\", \"normals\": \"g_normals.png\"}}, \"overrides\": {{\"background\": \"{bg}\"}}}}\n\
+                 {{\"id\": \"bundle\", \"kind\": \"kiss3d\", \"inputs\": \"k.png\"}}\n",
+                f.z123.display()
+            ),
+        )
+        .unwrap()
+    };
+    write_manifest("grey");
+    let out = dir.join("out");
+    let mut args = FAST.to_vec();
+    args.extend(["--format", "glb,obj,ply"]);
+    let (so, _) = batch(&args, &manifest, &out);
+    assert_eq!(counts(&so), (3, 0, 0), "{so}");
+    let mut glbs = Vec::new();
+    for id in ["views", "grid", "bundle"] {
+        let d = out.join("items").join(id);
+        let r = report(&out, id);
+        assert_eq!(r["status"], "ok", "{id}: {r}");
+        for f in ["mesh.glb", "mesh.obj", "mesh.mtl", "mesh.ply", "preview.png", "thumb.png", "report.json"] {
+            assert!(d.join(f).is_file(), "{id}: no {f}");
+            assert!(r["outputs"].as_array().unwrap().iter().any(|o| o == f), "{id}: {f} not listed");
+        }
+        for stage in ["decode", "fit", "floaters", "preview", "write"] {
+            assert!(r["seconds"][stage].as_f64().is_some(), "{id}: no time for {stage}: {r}");
+        }
+        let m = dimer::mesh::Mesh::load(d.join("mesh.glb")).unwrap();
+        assert_eq!(m.triangles.len() as u64, r["triangles"].as_u64().unwrap());
+        assert_eq!(dimer::mesh::Mesh::load(d.join("mesh.ply")).unwrap().triangles.len(), m.triangles.len());
+        // Y-up: spot stands on its legs, taller than deep along Y; the object fits ±1.05.
+        let (lo, hi) = m.bounds().unwrap();
+        assert!(lo.iter().chain(&hi).all(|v| v.abs() <= 1.06), "{id}: bounds {lo:?} {hi:?}");
+        let p = load(d.join("preview.png")).unwrap();
+        assert!(p.width > 3 * 32 && p.height > 3 * 32);
+        glbs.push(d.join("mesh.glb"));
+    }
+    validate_glbs(&glbs);
+    let summary = std::fs::read_to_string(out.join("summary.jsonl")).unwrap();
+    assert_eq!(summary.lines().count(), 3);
+    let csv = std::fs::read_to_string(out.join("summary.csv")).unwrap();
+    assert!(csv.starts_with("id,status,kind,") && csv.lines().count() == 4, "{csv}");
+    assert!(out.join("contact_sheet.png").is_file());
+    // A rerun skips everything (reports unchanged); --resume says the same.
+    let before: Vec<String> = ["views", "grid", "bundle"].iter().map(|id| report(&out, id).to_string()).collect();
+    let (so, _) = batch(&args, &manifest, &out);
+    assert_eq!(counts(&so), (0, 3, 0), "{so}");
+    let mut resume = args.clone();
+    resume.push("--resume");
+    assert_eq!(counts(&batch(&resume, &manifest, &out).0), (0, 3, 0));
+    let after: Vec<String> = ["views", "grid", "bundle"].iter().map(|id| report(&out, id).to_string()).collect();
+    assert_eq!(before, after);
+    // Changing one item's overrides redoes that item only; other options redo all of them.
+    write_manifest("auto");
+    assert_eq!(counts(&batch(&args, &manifest, &out).0), (1, 2, 0));
+    let mut other = args.clone();
+    other.extend(["--min-component", "0.1"]);
+    assert_eq!(counts(&batch(&other, &manifest, &out).0), (3, 0, 0));
+    let o =
+        dimer().args(["batch"]).arg(&manifest).arg("--out").arg(dir.join("fresh")).arg("--resume").output().unwrap();
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("no earlier batch"));
+}
+
+#[test]
+fn feedforward_needs_weights_and_colours_the_mesh_with_the_texture_model() {
+    let f = fixture();
+    let dir = tmp_dir("batch-ff");
+    let manifest = dir.join("m.csv");
+    std::fs::write(&manifest, format!("id,inputs\nspot,{}\n", f.z123.display())).unwrap();
+    let o = dimer()
+        .args(["batch"])
+        .arg(&manifest)
+        .arg("--out")
+        .arg(dir.join("o"))
+        .args(["--mode", "feedforward"])
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("needs --weights") && e.contains("no trained DiMeR model ships"), "{e}");
+    let out = dir.join("out");
+    let args = [
+        "--mode",
+        "feedforward",
+        "--weights",
+        "random:tiny",
+        "--texture-weights",
+        "random:tiny:1",
+        "--preview-tile",
+        "32",
+    ];
+    let (so, _) = batch(&args, &manifest, &out);
+    assert_eq!(counts(&so), (1, 0, 0), "{so}");
+    let r = report(&out, "spot");
+    assert!(r["seconds"]["network"].as_f64().is_some() && r["seconds"]["colours"].as_f64().is_some(), "{r}");
+    // Random weights leave SDF noise all over the grid: the floater pass removes pieces.
+    assert!(r["floaters"]["removed_components"].as_u64().unwrap() > 0, "{r}");
+    let glb = out.join("items/spot/mesh.glb");
+    let m = dimer::mesh::Mesh::load(&glb).unwrap();
+    assert!(m.colors.is_some(), "vertex colours from the texture model");
+    validate_glbs(&[glb]);
+}
+
+#[test]
+fn a_killed_batch_resumes_without_redoing_or_leaving_half_written_items() {
+    let f = fixture();
+    let dir = tmp_dir("batch-kill");
+    z123_grids(&dir, "g", 1.0, "normal_local", false);
+    kiss3d_bundle(&dir.join("k.png"));
+    nan_views(&dir.join("nan"));
+    let bytes = std::fs::read(dir.join("g_normals.png")).unwrap();
+    std::fs::write(dir.join("cut.png"), &bytes[..bytes.len() * 2 / 3]).unwrap();
+    save(&Image::new(200, 100, 3, vec![1.0; 60000]).unwrap(), &dir.join("odd.png"));
+    let mut lines = Vec::new();
+    let bad = [(4, "cut"), (9, "odd"), (15, "nan")];
+    for i in 0..20 {
+        let id = format!("item-{i:02}");
+        let line = match bad.iter().find(|b| b.0 == i).map(|b| b.1) {
+            Some("cut") => format!("{{\"id\": \"{id}\", \"inputs\": {{\"normals\": \"cut.png\"}}}}"),
+            Some("odd") => format!("{{\"id\": \"{id}\", \"kind\": \"kiss3d\", \"inputs\": \"odd.png\"}}"),
+            Some(_) => format!("{{\"id\": \"{id}\", \"inputs\": \"nan\"}}"),
+            None => match i % 3 {
+                0 => format!("{{\"id\": \"{id}\", \"inputs\": \"{}\"}}", f.demo4.display()),
+                1 => format!(
+                    "{{\"id\": \"{id}\", \"inputs\": {{\"rgb\": \"g_rgb.png\", \"normals\": \"g_normals.png\"}}}}"
+                ),
+                _ => format!("{{\"id\": \"{id}\", \"kind\": \"kiss3d\", \"inputs\": \"k.png\"}}"),
+            },
+        };
+        lines.push(line);
+    }
+    let manifest = dir.join("m.jsonl");
+    std::fs::write(&manifest, lines.join("\n") + "\n").unwrap();
+    let out = dir.join("out");
+    let items = out.join("items");
+    let ok_reports = || -> Vec<(String, String)> {
+        let mut v = Vec::new();
+        for e in std::fs::read_dir(&items).into_iter().flatten().flatten() {
+            let id = e.file_name().to_string_lossy().into_owned();
+            if let Ok(t) = std::fs::read_to_string(e.path().join("report.json")) {
+                if t.contains("\"status\": \"ok\"") {
+                    v.push((id, t));
+                }
+            }
+        }
+        v.sort();
+        v
+    };
+    // Run 1, killed with SIGKILL once a few items are done.
+    let mut child = dimer()
+        .args(["--validate", "batch"])
+        .arg(&manifest)
+        .arg("--out")
+        .arg(&out)
+        .args(FAST)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while ok_reports().len() < 4 {
+        assert!(child.try_wait().unwrap().is_none(), "the batch ended before it could be killed");
+        assert!(t0.elapsed().as_secs() < 300, "no progress");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    let done1 = ok_reports();
+    assert!(done1.len() < 17, "all items finished before the kill ({})", done1.len());
+    // Nothing half-written: every item folder is complete, no temporary file under items/.
+    for e in std::fs::read_dir(&items).unwrap().flatten() {
+        let d = e.path();
+        assert!(d.join("report.json").is_file(), "{}: an item folder without its report", d.display());
+        let r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(d.join("report.json")).unwrap()).unwrap();
+        for o in r["outputs"].as_array().unwrap() {
+            assert!(d.join(o.as_str().unwrap()).is_file(), "{}: {o} missing", d.display());
+        }
+        for f in std::fs::read_dir(&d).unwrap().flatten() {
+            assert!(!f.file_name().to_string_lossy().ends_with(".tmp"), "{}: temporary file left", d.display());
+        }
+    }
+    // Run 2 finishes the rest; what run 1 finished is not redone.
+    let (so, _) = batch(&FAST, &manifest, &out);
+    let (computed, reused, failed) = counts(&so);
+    assert_eq!((computed, reused, failed), (17 - done1.len(), done1.len(), 3), "{so}");
+    let done2 = ok_reports();
+    assert_eq!(done2.len(), 17);
+    for (id, text) in &done1 {
+        let now = &done2.iter().find(|(i, _)| i == id).unwrap().1;
+        assert_eq!(text, now, "{id} was redone");
+    }
+    for (i, why) in bad {
+        let r = report(&out, &format!("item-{i:02}"));
+        assert_eq!(r["status"], "failed");
+        let reason = r["reason"].as_str().unwrap();
+        let want = match why {
+            "cut" => "cut.png",
+            "odd" => "odd.png",
+            _ => "non-finite",
+        };
+        assert!(reason.contains(want), "item {i}: {reason}");
+        assert!(so.contains(&format!("FAILED item-{i:02}")), "{so}");
+    }
+    let summary = std::fs::read_to_string(out.join("summary.jsonl")).unwrap();
+    assert_eq!(summary.lines().count(), 20);
+    assert_eq!(summary.lines().filter(|l| l.contains("\"status\":\"failed\"")).count(), 3);
+    // Run 3: nothing left to do but the failures.
+    assert_eq!(counts(&batch(&FAST, &manifest, &out).0), (0, 17, 3));
+    let staging = out.join(".staging");
+    let left: Vec<_> = walk(&staging);
+    assert!(left.is_empty(), "staging not cleaned: {left:?}");
+}
+
+fn walk(d: &Path) -> Vec<PathBuf> {
+    let mut v = Vec::new();
+    for e in std::fs::read_dir(d).into_iter().flatten().flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            v.extend(walk(&p));
+        } else {
+            v.push(p);
+        }
+    }
+    v
+}
