@@ -549,7 +549,10 @@ fn writer(
                 let index = c.index;
                 let stages = c.stages.clone();
                 let it = items[index];
-                let row = match write_item(it, *c, layout, opts, run) {
+                let tw = Instant::now();
+                let written = write_item(it, *c, layout, opts, run);
+                *summary.stages.entry("write".into()).or_default() += tw.elapsed().as_secs_f64();
+                let row = match written {
                     Ok(row) => {
                         summary.computed += 1;
                         row
