@@ -4,10 +4,10 @@
 //! itself.
 
 use super::inputs::Decoded;
-use crate::io::image::{to_u8, Image};
+use crate::io::image::{linear_to_srgb, to_u8, Image};
 use crate::mesh::Mesh;
 use crate::render::camera::triplane_to_render;
-use crate::render::gt::{render_view, GtOptions, Pass};
+use crate::render::gt::{render_view, GtOptions, GtView, Pass};
 use crate::render::raster::{GpuMesh, NormalMode};
 use crate::{Context, Result};
 use glam::Vec3;
@@ -60,7 +60,7 @@ pub fn preview(ctx: &Context, d: &Decoded, mesh: &Mesh, tile: usize) -> Result<(
         });
         let r = render_view(&gpu, &v.camera, &opts)?;
         let normal = r.rgb8(Pass::NormalWorld);
-        let lit = r.rgb8(Pass::Lit);
+        let lit = shaded(&r);
         put(row, col + 1, &|x, y| {
             let j = (y * tile + x) * 3;
             [normal[j], normal[j + 1], normal[j + 2]]
@@ -71,12 +71,26 @@ pub fn preview(ctx: &Context, d: &Decoded, mesh: &Mesh, tile: usize) -> Result<(
         });
         if row == 0 {
             let t = render_view(&gpu, &v.camera, &GtOptions { res: THUMB as u32, ..opts })?;
-            thumb = Some(Image::from_u8(THUMB, THUMB, 3, &t.rgb8(Pass::Lit))?);
+            thumb = Some(Image::from_u8(THUMB, THUMB, 3, &shaded(&t))?);
         }
     }
     let thumb = thumb.expect("a decoded item has at least one view");
     Ok((Image::from_u8(w, h, 3, &px)?, thumb))
 }
+
+/// The lit pass over a light grey background (an uncoloured mesh is white, so over white its
+/// outline would vanish), 8-bit sRGB.
+fn shaded(v: &GtView) -> Vec<u8> {
+    let n = (v.res * v.res) as usize;
+    (0..n)
+        .flat_map(|i| {
+            let m = v.mask(i);
+            v.lit(i).to_array().map(|c| to_u8(linear_to_srgb(c) * m + BACKDROP * (1.0 - m)))
+        })
+        .collect()
+}
+
+const BACKDROP: f32 = 0.82;
 
 /// The contact sheet: thumbnails in a grid of `cols` columns, a red tile for a failed item and
 /// a grey one for an item without a thumbnail.

@@ -315,6 +315,8 @@ fn gpu_loop(
                         }))
                     }
                     Err(e) => {
+                        // A failed fit is redone from the start on the next run.
+                        let _ = std::fs::remove_dir_all(&work);
                         if matches!(e, Error::Gpu(crate::gpu::GpuError::DeviceLost)) {
                             return Err(e);
                         }
