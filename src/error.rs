@@ -17,6 +17,9 @@ pub enum Error {
     Io { path: PathBuf, source: std::io::Error },
     #[error("{path}: {msg}")]
     Format { path: PathBuf, msg: String },
+    /// A data-parallel collective failed on `rank`: `msg` names the peer and what went wrong.
+    #[error("collective, rank {rank}: {msg}")]
+    Collective { rank: usize, msg: String },
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

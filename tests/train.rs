@@ -254,22 +254,6 @@ fn training_lowers_the_loss_and_resumes_from_its_checkpoint() {
     assert!(ctx.validation_messages().is_empty(), "{:?}", ctx.validation_messages());
 }
 
-fn cube_obj(h: f32) -> String {
-    let mut s = String::new();
-    for i in 0..8 {
-        let p = [(i & 1) as f32, ((i >> 1) & 1) as f32, ((i >> 2) & 1) as f32].map(|v| (2.0 * v - 1.0) * h);
-        s += &format!("v {} {} {}\n", p[0], p[1], p[2]);
-    }
-    for f in [[1, 3, 4, 2], [5, 6, 8, 7], [1, 2, 6, 5], [3, 7, 8, 4], [1, 5, 7, 3], [2, 4, 8, 6]] {
-        s += &format!("f {} {} {}\nf {} {} {}\n", f[0], f[1], f[2], f[0], f[2], f[3]);
-    }
-    s
-}
-
-fn log_of(run: &std::path::Path) -> Vec<String> {
-    std::fs::read_to_string(run.join("log.jsonl")).unwrap().lines().map(|l| l.to_string()).collect()
-}
-
 /// `dimer dataset` builds objects from a folder (a corrupt mesh is reported and skipped, a rerun
 /// keeps finished objects), and `dimer train` killed with SIGKILL mid-run and resumed writes
 /// exactly the log of an uninterrupted run.
@@ -278,8 +262,8 @@ fn cli_dataset_and_train_survive_kill_and_resume() {
     let tmp = tmp_dir("train-cli");
     let meshes = tmp.join("meshes");
     std::fs::create_dir_all(&meshes).unwrap();
-    std::fs::write(meshes.join("cube.obj"), cube_obj(0.6)).unwrap();
-    std::fs::write(meshes.join("slab.obj"), cube_obj(0.3)).unwrap();
+    std::fs::write(meshes.join("cube.obj"), common::cube_obj(0.6)).unwrap();
+    std::fs::write(meshes.join("slab.obj"), common::cube_obj(0.3)).unwrap();
     std::fs::write(meshes.join("broken.obj"), "v 0 0 0\nf 1 2 3\n").unwrap();
     let data = tmp.join("data");
     let ds = |extra: &[&str]| {
@@ -312,7 +296,7 @@ fn cli_dataset_and_train_survive_kill_and_resume() {
     let straight = tmp.join("straight");
     let out = train(&straight, 8, false).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let want = log_of(&straight);
+    let want = common::log_of(&straight);
     assert_eq!(want.len(), 8);
     assert!(straight.join("loss.png").is_file() && straight.join("model.safetensors").is_file());
     // Killed once at least one checkpoint exists and some steps past it are logged.
@@ -333,7 +317,7 @@ fn cli_dataset_and_train_survive_kill_and_resume() {
     let _ = child.wait();
     let out = train(&killed, 8, true).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let got = log_of(&killed);
+    let got = common::log_of(&killed);
     // Bit-exact where the device sums gradients in fixed point (lavapipe does).
     assert_eq!(got, want, "resumed log differs from the uninterrupted run");
     // SIGTERM: the run finishes its step, checkpoints it and exits with a message; resuming
@@ -353,7 +337,7 @@ fn cli_dataset_and_train_survive_kill_and_resume() {
     let _ = std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status();
     let out = child.wait_with_output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
-    let logged = log_of(&termed).len();
+    let logged = common::log_of(&termed).len();
     if logged < 8 {
         assert!(!out.status.success() && err.contains("interrupted after step"), "{err}");
         let latest = std::fs::read_to_string(termed.join("latest")).unwrap();
@@ -361,7 +345,7 @@ fn cli_dataset_and_train_survive_kill_and_resume() {
     }
     let out = train(&termed, 8, true).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    assert_eq!(log_of(&termed), want, "log after SIGTERM and resume differs");
+    assert_eq!(common::log_of(&termed), want, "log after SIGTERM and resume differs");
 }
 
 /// Gradient accumulation: a batch of two copies of a sample (no eikonal term, whose points each

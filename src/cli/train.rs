@@ -1,5 +1,6 @@
 //! `dimer train --data DATA --out RUN [--config tiny] [--steps N] [--resume]`: trains the
-//! geometry branch (L_sdf + L_eik so far) on a `dimer dataset` folder.
+//! geometry branch (L_sdf + L_eik so far) on a `dimer dataset` folder; data parallel with
+//! `--world N --rank R --rendezvous HOST:PORT [--collective tcp|mpi]` (docs/parallel.md).
 
 use crate::gpu::{Context, ContextOptions};
 use crate::model::{load_weights, Config};
@@ -7,6 +8,7 @@ use crate::ops::adamw::Hyper;
 use crate::train::data::Dataset;
 use crate::train::geometry::GeometryOpts;
 use crate::train::optim::Schedule;
+use crate::train::parallel::{Backend, DataParallel, Launch, LaunchArgs};
 use crate::train::run::{train, Ended, RunConfig};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -55,14 +57,57 @@ pub struct Args {
     /// Continue from the run folder's latest checkpoint (its train.json wins, but --steps).
     #[arg(long)]
     pub resume: bool,
+    /// Data parallel: number of processes (default: DIMER_WORLD, OMPI_COMM_WORLD_SIZE,
+    /// SLURM_STEP_NUM_TASKS or SLURM_NTASKS, else 1). --batch is per process.
+    #[arg(long)]
+    pub world: Option<usize>,
+    /// This process's rank, 0..world (default: DIMER_RANK, OMPI_COMM_WORLD_RANK, SLURM_PROCID).
+    #[arg(long)]
+    pub rank: Option<usize>,
+    /// HOST:PORT where rank 0 listens (tcp; default: DIMER_RENDEZVOUS, under Slurm
+    /// SLURM_LAUNCH_NODE_IPADDR and a port from the job id).
+    #[arg(long)]
+    pub rendezvous: Option<String>,
+    /// tcp, or mpi (a build with `--features mpi`; its default under mpirun).
+    #[arg(long, value_enum)]
+    pub collective: Option<CollectiveArg>,
+    /// Seconds to wait for another rank (start-up and each all-reduce) before failing.
+    #[arg(long, default_value_t = 600)]
+    pub collective_timeout: u64,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum CollectiveArg {
+    Tcp,
+    Mpi,
 }
 
 pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     let config = Config::resolve(&a.config)?;
+    let launch = Launch::resolve(
+        &LaunchArgs {
+            world: a.world,
+            rank: a.rank,
+            rendezvous: a.rendezvous.clone(),
+            backend: a.collective.map(|c| match c {
+                CollectiveArg::Tcp => Backend::Tcp,
+                CollectiveArg::Mpi => Backend::Mpi,
+            }),
+            timeout: std::time::Duration::from_secs(a.collective_timeout.max(1)),
+        },
+        &|k| std::env::var(k).ok(),
+    )?;
     let ctx = Context::with_options(opts)?;
     let t_load = std::time::Instant::now();
     let data = Dataset::load(&a.data, "train", config.input_res)?;
-    eprintln!("dimer train: {} objects loaded in {:.1} s", data.objects.len(), t_load.elapsed().as_secs_f64());
+    let collective = launch.open()?;
+    let (rank, world) = (collective.rank(), collective.world());
+    if world > 1 {
+        eprintln!("dimer train: rank {rank} of {world} ({:?}; {})", launch.backend, launch.source);
+    }
+    if rank == 0 {
+        eprintln!("dimer train: {} objects loaded in {:.1} s", data.objects.len(), t_load.elapsed().as_secs_f64());
+    }
     let init = match &a.init {
         Some(spec) => load_weights(&ctx, spec, Some(&a.config))?,
         None => crate::model::Weights::random(&ctx, config.clone(), a.seed)?,
@@ -78,8 +123,10 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
         hyper: Hyper { lr: a.lr, beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.01 },
         schedule: Schedule { lr: a.lr, warmup: a.warmup, total: a.steps, min_ratio: 0.1 },
         geometry: GeometryOpts { eik_points: a.eik_points, w_eik: a.w_eik, ..Default::default() },
+        world,
     };
-    let bar = indicatif::ProgressBar::new(a.steps as u64);
+    // Rank 0 shows progress and validates; the others only train.
+    let bar = if rank == 0 { indicatif::ProgressBar::new(a.steps as u64) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
         indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} steps ({per_sec}, eta {eta})")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
@@ -94,11 +141,16 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     let t0 = std::time::Instant::now();
     // Held-out objects, when the dataset has any: validation losses at each checkpoint (a bad
     // held-out object is an error, not a silently skipped validation).
-    let val = Some(Dataset::load_any(&a.data, "val", config.input_res)?).filter(|v| !v.objects.is_empty());
-    let (log, ended) = train(&ctx, &data, init, &a.out, &cfg, a.resume, val.as_ref(), &STOP, &mut |l| {
+    let val = match rank {
+        0 => Some(Dataset::load_any(&a.data, "val", config.input_res)?).filter(|v| !v.objects.is_empty()),
+        _ => None,
+    };
+    let progress = &mut |l: &crate::train::geometry::StepLog| {
         bar.set_position(l.step as u64);
         bar.set_message(format!("loss {:.4e} (sdf {:.3e}, eik {:.3e})", l.loss, l.l_sdf, l.l_eik));
-    })?;
+    };
+    let parallel = DataParallel::new(collective);
+    let (log, ended) = train(&ctx, &data, init, &a.out, &cfg, a.resume, val.as_ref(), &STOP, progress, parallel)?;
     bar.finish_and_clear();
     let msgs = ctx.validation_messages();
     if !msgs.is_empty() {
@@ -106,9 +158,13 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     }
     if ended == Ended::Stopped {
         let step = log.last().map_or(0, |l| l.step);
-        anyhow::bail!("interrupted after step {step}: checkpoint written to {}; `--resume` continues", a.out.display());
+        let by = if rank == 0 { "" } else { " by rank 0" };
+        anyhow::bail!(
+            "interrupted after step {step}: checkpoint written{by} to {}; `--resume` continues",
+            a.out.display()
+        );
     }
-    if let (Some(f), Some(l)) = (log.first(), log.last()) {
+    if let (0, Some(f), Some(l)) = (rank, log.first(), log.last()) {
         println!(
             "{} objects, steps {}..{}: loss {:.4e} -> {:.4e} in {:.1} s; wrote {}",
             data.objects.len(),

@@ -8,6 +8,7 @@
 
 use super::losses::{eikonal_loss, sdf_grid_loss};
 use super::optim::{clip_grad_norm, AdamW, Schedule};
+use super::parallel::DataParallel;
 use super::{named_grads, watch};
 use crate::autodiff::Tape;
 use crate::model::heads::{Head, PackedHead};
@@ -118,11 +119,20 @@ pub struct Trainer {
     pub schedule: Schedule,
     pub opts: GeometryOpts,
     rng: SplitMix64,
+    /// The ranks a step's gradients are averaged over (data parallel; one process by default).
+    pub parallel: DataParallel,
 }
 
 impl Trainer {
     pub fn new(weights: Weights, hyper: Hyper, schedule: Schedule, opts: GeometryOpts, seed: u64) -> Trainer {
-        Trainer { weights, opt: AdamW::new(hyper), schedule, opts, rng: SplitMix64::new(seed) }
+        Trainer {
+            weights,
+            opt: AdamW::new(hyper),
+            schedule,
+            opts,
+            rng: SplitMix64::new(seed),
+            parallel: DataParallel::default(),
+        }
     }
 
     /// Steps taken so far.
@@ -154,6 +164,12 @@ impl Trainer {
         let inv = 1.0 / batch.len() as f32;
         let (mut value, mut l_sdf, mut l_eik) = (0.0f32, 0.0f32, 0.0f32);
         let mut acc: Vec<(String, Tensor)> = Vec::new();
+        // Data parallel: this rank's samples are numbers r·B.. of a global batch of W·B, so its
+        // eikonal stream skips the points of the ranks before it (and, after the batch, of those
+        // after it): every rank's stream stays that of one process with batch W·B.
+        let (rank, world) = (self.parallel.rank() as u64, self.parallel.world() as u64);
+        let per_rank = 3 * (self.eik_count() * batch.len()) as u64;
+        self.rng.skip(rank * per_rank);
         for s in batch {
             let points = uniform_points(self.eik_count(), &mut self.rng);
             let tape = Tape::new();
@@ -184,6 +200,10 @@ impl Trainer {
         } else {
             acc.into_iter().map(|(n, t)| Ok((n, crate::ops::axpy::scale(&t, inv)?))).collect::<Result<_>>()?
         };
+        self.rng.skip((world - 1 - rank) * per_rank);
+        // Data parallel: the mean over every rank's batch (nothing happens for one process).
+        self.parallel.all_reduce_grads(&mut g)?;
+        let [value, l_sdf, l_eik] = self.parallel.mean([value, l_sdf, l_eik])?;
         let grad_norm = clip_grad_norm(&mut g, self.opts.clip)?;
         let lr = self.schedule.at(self.steps() + 1);
         let params: Vec<(&str, &Tensor, &Tensor)> =
@@ -246,6 +266,13 @@ impl Trainer {
         if opt.steps() != st.step {
             return Err(Error::format(&sp, format!("step {} but the optimizer state is at {}", st.step, opt.steps())));
         }
-        Ok(Trainer { weights, opt, schedule: st.schedule, opts: st.opts, rng: SplitMix64::new(st.rng) })
+        Ok(Trainer {
+            weights,
+            opt,
+            schedule: st.schedule,
+            opts: st.opts,
+            rng: SplitMix64::new(st.rng),
+            parallel: DataParallel::default(),
+        })
     }
 }

@@ -7,12 +7,16 @@
 //! `render::diff::render_geometry`) and `dimer fit` (`fit`), which uses them without a network.
 //! Wiring the rendered losses into the network's step and the texture branch follow (issue 11).
 
+pub mod collective;
+#[cfg(feature = "mpi")]
+pub mod collective_mpi;
 pub mod data;
 pub mod fit;
 pub mod fit_views;
 pub mod geometry;
 pub mod losses;
 pub mod optim;
+pub mod parallel;
 pub mod plot;
 pub mod procedural;
 pub mod run;

@@ -9,6 +9,7 @@
 use super::data::{Dataset, Object};
 use super::geometry::{GeometryOpts, GeometrySample, StepLog, Trainer};
 use super::optim::Schedule;
+use super::parallel::DataParallel;
 use crate::model::{vit, Weights};
 use crate::ops::adamw::Hyper;
 use crate::seeded::SplitMix64;
@@ -37,10 +38,17 @@ pub struct RunConfig {
     pub hyper: Hyper,
     pub schedule: Schedule,
     pub geometry: GeometryOpts,
+    /// Data-parallel processes; `batch` is per process (the global batch is world × batch).
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub world: usize,
 }
 
 fn one() -> usize {
     1
+}
+
+fn is_one(n: &usize) -> bool {
+    *n == 1
 }
 
 /// The object index and view indices of draw `step`, from (seed, step) only.
@@ -153,6 +161,8 @@ pub enum Ended {
 /// Trains from `init` (or, with `resume`, from the run folder's latest checkpoint, with its
 /// `train.json`; `cfg.steps` may extend the run) and returns the whole log. `progress(log)` after
 /// each step. When `stop` becomes true the run checkpoints after the current step and returns.
+/// With `parallel` over several ranks (`cfg.world` of them) each takes its share of every
+/// step's draws, and only rank 0 writes the run folder ([`super::parallel`]).
 #[allow(clippy::too_many_arguments)]
 pub fn train(
     ctx: &Context,
@@ -164,26 +174,39 @@ pub fn train(
     val: Option<&Dataset>,
     stop: &AtomicBool,
     progress: &mut dyn FnMut(&StepLog),
+    parallel: DataParallel,
 ) -> Result<(Vec<StepLog>, Ended)> {
-    std::fs::create_dir_all(run).map_err(|e| Error::io(run, e))?;
+    let root = parallel.is_root();
+    if root {
+        std::fs::create_dir_all(run).map_err(|e| Error::io(run, e))?;
+    }
     let cfg_path = run.join("train.json");
     let (mut trainer, cfg) = if resume && run.join("latest").is_file() {
         let bytes = std::fs::read(&cfg_path).map_err(|e| Error::io(&cfg_path, e))?;
         let saved: RunConfig = serde_json::from_slice(&bytes).map_err(|e| Error::format(&cfg_path, e.to_string()))?;
         let t = Trainer::load(ctx, run)?;
-        (t, RunConfig { steps: cfg.steps, ..saved })
+        (t, RunConfig { steps: cfg.steps, ..super::parallel::reshard(saved, cfg.world, &cfg_path)? })
     } else {
         let t = Trainer::new(init, cfg.hyper, cfg.schedule, cfg.geometry, cfg.seed);
         (t, cfg.clone())
     };
     let json = serde_json::to_vec_pretty(&cfg).map_err(|e| Error::invalid("train", e.to_string()))?;
-    crate::io::write_file(&cfg_path, &json)?;
+    // Data parallel: every rank has the same settings, data and weights, or none starts.
+    trainer.parallel = parallel;
+    super::parallel::check_start(&mut trainer, &json, data, cfg.world)?;
+    if root {
+        crate::io::write_file(&cfg_path, &json)?;
+    }
     // The log up to the checkpoint (a killed run may have logged steps past it).
     let log_path = run.join("log.jsonl");
     let upto = trainer.steps();
     let mut log: Vec<StepLog> = read_jsonl::<StepLog>(&log_path).into_iter().filter(|s| s.step <= upto).collect();
-    write_jsonl(&log_path, &log)?;
-    let mut file = std::fs::OpenOptions::new().append(true).open(&log_path).map_err(|e| Error::io(&log_path, e))?;
+    let mut file = if root {
+        write_jsonl(&log_path, &log)?;
+        Some(std::fs::OpenOptions::new().append(true).open(&log_path).map_err(|e| Error::io(&log_path, e))?)
+    } else {
+        None
+    };
     let val_path = run.join("val.jsonl");
     let mut vals: Vec<ValLog> = read_jsonl::<ValLog>(&val_path).into_iter().filter(|v| v.step <= upto).collect();
     let sdfs: Vec<Tensor> =
@@ -193,18 +216,26 @@ pub fn train(
         let b = cfg.batch.max(1);
         let mut batch = Vec::with_capacity(b);
         for j in 0..b {
-            let draw = (step - 1) * b as u32 + j as u32 + 1;
+            // Rank r's share of the global batch of world × b draws.
+            let draw = (step - 1) * (cfg.world * b) as u32 + (trainer.parallel.rank() * b + j) as u32 + 1;
             let (oi, views) = pick(cfg.seed, draw, data.objects.len(), &|o| data.objects[o].normals.len(), cfg.views);
             let noise = Some((cfg.camera_noise, cfg.seed ^ 0xCA3E_0000 ^ draw as u64));
             batch.push(sample(ctx, &trainer.weights, &data.objects[oi], &sdfs[oi], &views, noise)?);
         }
         let l = trainer.step_batch(&batch)?;
-        let line = serde_json::to_string(&l).map_err(|e| Error::invalid("train", e.to_string()))?;
-        writeln!(file, "{line}").map_err(|e| Error::io(&log_path, e))?;
+        if let Some(file) = file.as_mut() {
+            let line = serde_json::to_string(&l).map_err(|e| Error::invalid("train", e.to_string()))?;
+            writeln!(file, "{line}").map_err(|e| Error::io(&log_path, e))?;
+        }
         log.push(l);
         progress(&l);
-        let stopping = stop.load(Ordering::SeqCst);
-        if cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0 || step == cfg.steps || stopping {
+        // A signal that reached any rank stops them all at this step.
+        let stopping = trainer.parallel.any(stop.load(Ordering::SeqCst))?;
+        let checkpoint = cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0 || step == cfg.steps || stopping;
+        if checkpoint {
+            trainer.parallel.check_weights(&trainer.weights, step)?;
+        }
+        if let Some(file) = file.as_mut().filter(|_| checkpoint) {
             file.sync_data().map_err(|e| Error::io(&log_path, e))?;
             trainer.save(run)?;
             if let Some(v) = val {
@@ -217,10 +248,12 @@ pub fn train(
             return Ok((log, Ended::Stopped));
         }
     }
-    crate::model::safetensors::save(
-        run.join("model.safetensors"),
-        &trainer.weights,
-        crate::model::safetensors::SaveDtype::F32,
-    )?;
+    if root {
+        crate::model::safetensors::save(
+            run.join("model.safetensors"),
+            &trainer.weights,
+            crate::model::safetensors::SaveDtype::F32,
+        )?;
+    }
     Ok((log, Ended::Done))
 }

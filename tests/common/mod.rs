@@ -18,10 +18,30 @@ pub fn tmp_dir(tag: &str) -> PathBuf {
     d
 }
 
-/// The `dimer` binary of this build, with `DIMER_DEVICE` cleared (tests choose the device).
+/// The `dimer` binary of this build, with `DIMER_DEVICE` and the launchers' world and rank
+/// variables cleared (tests choose the device and the world: a test run inside an `mpirun` or
+/// a Slurm job step must not make `dimer train` wait for ranks that never come).
 pub fn dimer() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_dimer"));
     c.env_remove("DIMER_DEVICE");
+    for v in [
+        "DIMER_WORLD",
+        "DIMER_RANK",
+        "DIMER_RENDEZVOUS",
+        "OMPI_COMM_WORLD_SIZE",
+        "OMPI_COMM_WORLD_RANK",
+        "PMI_SIZE",
+        "PMIX_RANK",
+        "SLURM_STEP_NUM_TASKS",
+        "SLURM_NTASKS",
+        "SLURM_STEP_ID",
+        "SLURM_STEPID",
+        "SLURM_PROCID",
+        "SLURM_LAUNCH_NODE_IPADDR",
+        "SLURM_JOB_ID",
+    ] {
+        c.env_remove(v);
+    }
     c
 }
 
@@ -291,4 +311,22 @@ pub fn lively_weights(
         tensors.insert(name, Tensor::from_f32(ctx, &data, shape).unwrap());
     }
     (dimer::model::Weights::new(config, tensors, "<test>").unwrap(), host)
+}
+
+/// An axis-aligned cube of half-size `h` as OBJ text (12 triangles).
+pub fn cube_obj(h: f32) -> String {
+    let mut s = String::new();
+    for i in 0..8 {
+        let p = [(i & 1) as f32, ((i >> 1) & 1) as f32, ((i >> 2) & 1) as f32].map(|v| (2.0 * v - 1.0) * h);
+        s += &format!("v {} {} {}\n", p[0], p[1], p[2]);
+    }
+    for f in [[1, 3, 4, 2], [5, 6, 8, 7], [1, 2, 6, 5], [3, 7, 8, 4], [1, 5, 7, 3], [2, 4, 8, 6]] {
+        s += &format!("f {} {} {}\nf {} {} {}\n", f[0], f[1], f[2], f[0], f[2], f[3]);
+    }
+    s
+}
+
+/// The lines of a run folder's `log.jsonl`.
+pub fn log_of(run: &std::path::Path) -> Vec<String> {
+    std::fs::read_to_string(run.join("log.jsonl")).unwrap().lines().map(|l| l.to_string()).collect()
 }
