@@ -5,6 +5,7 @@
 use crate::gpu::{Context, ContextOptions};
 use crate::model::{load_weights, Config};
 use crate::ops::adamw::Hyper;
+use crate::train::collective::Collective;
 use crate::train::data::Dataset;
 use crate::train::geometry::GeometryOpts;
 use crate::train::optim::Schedule;
@@ -101,6 +102,28 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     let t_load = std::time::Instant::now();
     let data = Dataset::load(&a.data, "train", config.input_res)?;
     let collective = launch.open()?;
+    let outcome = train_rank(&ctx, &a, config, &data, collective, &launch, t_load);
+    // MPI ends here: finalised after a clean end or a stop (every rank gets here), aborted after
+    // an error, which may have struck this rank alone while the others wait for it inside a
+    // collective (MPI_Finalize would wait for them in turn).
+    crate::train::parallel::finish(outcome.as_ref().err().map(|e| format!("{e:#}")));
+    match outcome? {
+        Some(interrupted) => anyhow::bail!("{interrupted}"),
+        None => Ok(()),
+    }
+}
+
+/// This rank's part of `run` after the collective is open: `Some(message)` when a signal
+/// stopped the run.
+fn train_rank(
+    ctx: &Context,
+    a: &Args,
+    config: Config,
+    data: &Dataset,
+    collective: Box<dyn Collective>,
+    launch: &Launch,
+    t_load: std::time::Instant,
+) -> anyhow::Result<Option<String>> {
     let (rank, world) = (collective.rank(), collective.world());
     if world > 1 {
         eprintln!("dimer train: rank {rank} of {world} ({:?}; {})", launch.backend, launch.source);
@@ -109,8 +132,8 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
         eprintln!("dimer train: {} objects loaded in {:.1} s", data.objects.len(), t_load.elapsed().as_secs_f64());
     }
     let init = match &a.init {
-        Some(spec) => load_weights(&ctx, spec, Some(&a.config))?,
-        None => crate::model::Weights::random(&ctx, config.clone(), a.seed)?,
+        Some(spec) => load_weights(ctx, spec, Some(&a.config))?,
+        None => crate::model::Weights::random(ctx, config.clone(), a.seed)?,
     };
     let cfg = RunConfig {
         config: a.config.clone(),
@@ -150,7 +173,7 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
         bar.set_message(format!("loss {:.4e} (sdf {:.3e}, eik {:.3e})", l.loss, l.l_sdf, l.l_eik));
     };
     let parallel = DataParallel::new(collective);
-    let (log, ended) = train(&ctx, &data, init, &a.out, &cfg, a.resume, val.as_ref(), &STOP, progress, parallel)?;
+    let (log, ended) = train(ctx, data, init, &a.out, &cfg, a.resume, val.as_ref(), &STOP, progress, parallel)?;
     bar.finish_and_clear();
     let msgs = ctx.validation_messages();
     if !msgs.is_empty() {
@@ -159,10 +182,10 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     if ended == Ended::Stopped {
         let step = log.last().map_or(0, |l| l.step);
         let by = if rank == 0 { "" } else { " by rank 0" };
-        anyhow::bail!(
+        return Ok(Some(format!(
             "interrupted after step {step}: checkpoint written{by} to {}; `--resume` continues",
             a.out.display()
-        );
+        )));
     }
     if let (0, Some(f), Some(l)) = (rank, log.first(), log.last()) {
         println!(
@@ -176,5 +199,5 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
             a.out.join("model.safetensors").display()
         );
     }
-    Ok(())
+    Ok(None)
 }

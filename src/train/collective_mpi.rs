@@ -2,13 +2,23 @@
 //! [`collective`](super::collective) with each round an `MPI_Sendrecv` to the right neighbour
 //! and from the left, so the sums are bit-identical on every rank and from run to run (which
 //! `MPI_Allreduce` does not promise), and a broadcast with `MPI_Bcast`. MPI is initialised once
-//! per process; its errors are fatal (the MPI default: the launcher ends the job).
+//! per process; its own errors are fatal (the MPI default: the launcher ends the job), and a
+//! rank that fails aborts the job ([`finish`]).
 
 use super::collective::{ring_all_reduce, Collective, Kind, Shift, PIECE};
 use crate::{Error, Result};
+use mpi::environment::Universe;
 use mpi::point_to_point::send_receive_into_with_tags;
 use mpi::topology::{Communicator, SimpleCommunicator};
 use mpi::traits::{Equivalence, Root};
+use std::cell::RefCell;
+
+thread_local! {
+    /// The MPI environment of this process, from [`Mpi::init`] to [`finish`]. `Mpi` does not own
+    /// it: dropping it finalises MPI, and a rank that fails must not finalise (that waits for the
+    /// other ranks, which wait for it) but abort.
+    static UNIVERSE: RefCell<Option<Universe>> = const { RefCell::new(None) };
+}
 
 /// This process's place in `MPI_COMM_WORLD`.
 pub struct Mpi {
@@ -16,18 +26,30 @@ pub struct Mpi {
     rank: usize,
     size: usize,
     scratch: Vec<f32>,
-    // Dropped last: finalises MPI.
-    _universe: mpi::environment::Universe,
 }
 
 impl Mpi {
-    /// Initialises MPI (an error when this process did so before).
+    /// Initialises MPI (an error when this process did so before). Call [`finish`] at the end.
     pub fn init() -> Result<Mpi> {
         let universe =
             mpi::initialize().ok_or_else(|| Error::invalid("mpi", "MPI is already initialised in this process"))?;
         let world = universe.world();
         let (rank, size) = (world.rank() as usize, world.size() as usize);
-        Ok(Mpi { world, rank, size, scratch: Vec::new(), _universe: universe })
+        UNIVERSE.with(|u| *u.borrow_mut() = Some(universe));
+        Ok(Mpi { world, rank, size, scratch: Vec::new() })
+    }
+}
+
+/// Finalises MPI after a clean end (`error` None); otherwise prints the error and aborts the
+/// job. Nothing when MPI was not initialised.
+pub fn finish(error: Option<String>) {
+    let Some(universe) = UNIVERSE.with(|u| u.borrow_mut().take()) else { return };
+    match error {
+        None => drop(universe),
+        Some(e) => {
+            eprintln!("dimer: error: {e}");
+            universe.world().abort(1)
+        }
     }
 }
 

@@ -209,6 +209,17 @@ pub fn check_start(t: &mut Trainer, settings: &[u8], data: &Dataset, world: usiz
     t.parallel.check_run(&String::from_utf8_lossy(settings), &objects, &t.weights, step)
 }
 
+/// Ends the process's MPI session, if [`Launch::open`] started one (nothing otherwise): MPI is
+/// finalised after a clean end (`error` None); after a failure the error is printed and the job
+/// aborted (`MPI_Abort`), since the other ranks may be waiting for this one inside a collective
+/// and would never return.
+pub fn finish(error: Option<String>) {
+    #[cfg(feature = "mpi")]
+    super::collective_mpi::finish(error);
+    #[cfg(not(feature = "mpi"))]
+    let _ = error;
+}
+
 /// Which collective a multi-process run uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Backend {
