@@ -139,7 +139,7 @@ fn rendered_terms_reach_every_geometry_weight() {
     let watched = watch(&tape, &w).unwrap();
     let (loss, parts) = geometry_loss(&watched, &s, &[], &o, &extras, &pbr).unwrap();
     eprintln!("{parts:?}");
-    assert!(parts.faces > 0 && parts.l_normal > 0.0 && parts.l_mask > 0.0 && parts.l_depth > 0.0, "{parts:?}");
+    assert!(parts.faces > 0.0 && parts.l_normal > 0.0 && parts.l_mask > 0.0 && parts.l_depth > 0.0, "{parts:?}");
     assert!(parts.l_spec > 0.0 && parts.l_diff > 0.0, "{parts:?}");
     let g: BTreeMap<String, Tensor> = named_grads(&tape.backward(&loss).unwrap(), &watched).into_iter().collect();
     for n in w.names().filter(|n| !n.contains("net_rgb") && !n.contains("net_material")) {

@@ -1,13 +1,17 @@
 //! `dimer train --data DATA --out RUN [--config tiny] [--branch geometry|texture] [--steps N]
 //! [--resume]`: trains one branch on a `dimer dataset` folder (geometry: L_sdf + L_eik + L_nor +
-//! L_dep + L_mask + L_spec + L_diff; texture: MSE + LPIPS of the RGB head on the GT surface).
+//! L_dep + L_mask + L_spec + L_diff; texture: MSE + LPIPS of the RGB head on the GT surface);
+//! data parallel with `--world N --rank R --rendezvous HOST:PORT [--collective tcp|mpi]`
+//! (docs/parallel.md).
 
 use crate::gpu::{Context, ContextOptions};
 use crate::model::{load_weights, Config};
 use crate::ops::adamw::Hyper;
+use crate::train::collective::Collective;
 use crate::train::data::Dataset;
 use crate::train::geometry::GeometryOpts;
 use crate::train::optim::Schedule;
+use crate::train::parallel::{Backend, DataParallel, Launch, LaunchArgs};
 use crate::train::run::{train, Ended, RunConfig};
 use crate::train::sample::{Branch, DrawOptions};
 use std::path::PathBuf;
@@ -105,17 +109,82 @@ pub struct Args {
     /// Continue from the run folder's latest checkpoint (its train.json wins, but --steps).
     #[arg(long)]
     pub resume: bool,
+    /// Data parallel: number of processes (default: DIMER_WORLD, OMPI_COMM_WORLD_SIZE,
+    /// SLURM_STEP_NUM_TASKS or SLURM_NTASKS, else 1). --batch is per process.
+    #[arg(long)]
+    pub world: Option<usize>,
+    /// This process's rank, 0..world (default: DIMER_RANK, OMPI_COMM_WORLD_RANK, SLURM_PROCID).
+    #[arg(long)]
+    pub rank: Option<usize>,
+    /// HOST:PORT where rank 0 listens (tcp; default: DIMER_RENDEZVOUS, under Slurm
+    /// SLURM_LAUNCH_NODE_IPADDR and a port from the job id).
+    #[arg(long)]
+    pub rendezvous: Option<String>,
+    /// tcp, or mpi (a build with `--features mpi`; its default under mpirun).
+    #[arg(long, value_enum)]
+    pub collective: Option<CollectiveArg>,
+    /// Seconds to wait for another rank (start-up and each all-reduce) before failing.
+    #[arg(long, default_value_t = 600)]
+    pub collective_timeout: u64,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum CollectiveArg {
+    Tcp,
+    Mpi,
 }
 
 pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     let config = Config::resolve(&a.config)?;
+    let launch = Launch::resolve(
+        &LaunchArgs {
+            world: a.world,
+            rank: a.rank,
+            rendezvous: a.rendezvous.clone(),
+            backend: a.collective.map(|c| match c {
+                CollectiveArg::Tcp => Backend::Tcp,
+                CollectiveArg::Mpi => Backend::Mpi,
+            }),
+            timeout: std::time::Duration::from_secs(a.collective_timeout.max(1)),
+        },
+        &|k| std::env::var(k).ok(),
+    )?;
     let ctx = Context::with_options(opts)?;
     let t_load = std::time::Instant::now();
     let data = Dataset::load(&a.data, "train")?;
-    eprintln!("dimer train: {} objects loaded in {:.1} s", data.objects.len(), t_load.elapsed().as_secs_f64());
+    let collective = launch.open()?;
+    let outcome = train_rank(&ctx, &a, config, &data, collective, &launch, t_load);
+    // MPI ends here: finalised after a clean end or a stop (every rank gets here), aborted after
+    // an error, which may have struck this rank alone while the others wait for it inside a
+    // collective (MPI_Finalize would wait for them in turn).
+    crate::train::parallel::finish(outcome.as_ref().err().map(|e| format!("{e:#}")));
+    match outcome? {
+        Some(interrupted) => anyhow::bail!("{interrupted}"),
+        None => Ok(()),
+    }
+}
+
+/// This rank's part of `run` after the collective is open: `Some(message)` when a signal
+/// stopped the run.
+fn train_rank(
+    ctx: &Context,
+    a: &Args,
+    config: Config,
+    data: &Dataset,
+    collective: Box<dyn Collective>,
+    launch: &Launch,
+    t_load: std::time::Instant,
+) -> anyhow::Result<Option<String>> {
+    let (rank, world) = (collective.rank(), collective.world());
+    if world > 1 {
+        eprintln!("dimer train: rank {rank} of {world} ({:?}; {})", launch.backend, launch.source);
+    }
+    if rank == 0 {
+        eprintln!("dimer train: {} objects loaded in {:.1} s", data.objects.len(), t_load.elapsed().as_secs_f64());
+    }
     let init = match &a.init {
-        Some(spec) => load_weights(&ctx, spec, Some(&a.config))?,
-        None => crate::model::Weights::random(&ctx, config.clone(), a.seed)?,
+        Some(spec) => load_weights(ctx, spec, Some(&a.config))?,
+        None => crate::model::Weights::random(ctx, config.clone(), a.seed)?,
     };
     let envs = if a.envs.is_empty() { shipped_envs() } else { a.envs.clone() };
     let cfg = RunConfig {
@@ -153,8 +222,10 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
         env_res: a.env_res,
         lpips: a.lpips,
         val_objects: a.val_objects,
+        world,
     };
-    let bar = indicatif::ProgressBar::new(a.steps as u64);
+    // Rank 0 shows progress and validates; the others only train.
+    let bar = if rank == 0 { indicatif::ProgressBar::new(a.steps as u64) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
         indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} steps ({per_sec}, eta {eta})")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
@@ -169,8 +240,11 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     let t0 = std::time::Instant::now();
     // Held-out objects, when the dataset has any: validation losses at each checkpoint (a bad
     // held-out object is an error, not a silently skipped validation).
-    let val = Some(Dataset::load_any(&a.data, "val")?).filter(|v| !v.objects.is_empty());
-    let (log, ended) = train(&ctx, &data, init, &a.out, &cfg, a.resume, val.as_ref(), &STOP, &mut |l| {
+    let val = match rank {
+        0 => Some(Dataset::load_any(&a.data, "val")?).filter(|v| !v.objects.is_empty()),
+        _ => None,
+    };
+    let progress = &mut |l: &crate::train::geometry::StepLog| {
         bar.set_position(l.step as u64);
         let p = &l.parts;
         bar.set_message(match a.branch {
@@ -180,7 +254,9 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
             ),
             Branch::Texture => format!("loss {:.3e}", l.loss),
         });
-    })?;
+    };
+    let parallel = DataParallel::new(collective);
+    let (log, ended) = train(ctx, data, init, &a.out, &cfg, a.resume, val.as_ref(), &STOP, progress, parallel)?;
     bar.finish_and_clear();
     let msgs = ctx.validation_messages();
     if !msgs.is_empty() {
@@ -188,9 +264,13 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     }
     if ended == Ended::Stopped {
         let step = log.last().map_or(0, |l| l.step);
-        anyhow::bail!("interrupted after step {step}: checkpoint written to {}; `--resume` continues", a.out.display());
+        let by = if rank == 0 { "" } else { " by rank 0" };
+        return Ok(Some(format!(
+            "interrupted after step {step}: checkpoint written{by} to {}; `--resume` continues",
+            a.out.display()
+        )));
     }
-    if let (Some(f), Some(l)) = (log.first(), log.last()) {
+    if let (0, Some(f), Some(l)) = (rank, log.first(), log.last()) {
         println!(
             "{} objects, steps {}..{}: loss {:.4e} -> {:.4e} in {:.1} s; wrote {}",
             data.objects.len(),
@@ -202,7 +282,7 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
             a.out.join("model.safetensors").display()
         );
     }
-    Ok(())
+    Ok(None)
 }
 
 /// The environment maps shipped in `assets/envmaps` (CC0, Poly Haven), found beside the

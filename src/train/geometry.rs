@@ -12,6 +12,7 @@
 
 use super::losses::{eikonal_loss, image_loss, light_maps_of, rendered_view_losses};
 use super::optim::{clip_grad_norm, AdamW, Schedule};
+use super::parallel::DataParallel;
 pub use super::sample::Branch;
 use super::{named_grads, watch};
 use crate::autodiff::Tape;
@@ -141,13 +142,14 @@ pub struct Parts {
     pub l_diff: f32,
     #[serde(default)]
     pub l_rgb: f32,
-    /// Triangles of the extracted mesh (0: no surface yet, rendered terms skipped).
+    /// Triangles of the extracted mesh, the mean over the batch (0: no surface yet, rendered
+    /// terms skipped).
     #[serde(default)]
-    pub faces: u32,
+    pub faces: f32,
 }
 
 impl Parts {
-    /// self += k·o (the face count: the larger).
+    /// self += k·o.
     pub fn add_scaled(&mut self, o: &Parts, k: f32) {
         self.l_sdf += k * o.l_sdf;
         self.l_eik += k * o.l_eik;
@@ -157,7 +159,7 @@ impl Parts {
         self.l_spec += k * o.l_spec;
         self.l_diff += k * o.l_diff;
         self.l_rgb += k * o.l_rgb;
-        self.faces = self.faces.max(o.faces);
+        self.faces += k * o.faces;
     }
 }
 
@@ -226,7 +228,7 @@ pub fn geometry_loss_from_context(
     }
     if o.rendered() && !s.views.is_empty() {
         let ext = extract(&pred, s.grid_n, s.grid_scale, Method::DmcTraining)?;
-        parts.faces = ext.num_faces() as u32;
+        parts.faces = ext.num_faces() as f32;
         // No surface yet (no sign change in the grid): the 3-D terms alone pull one in.
         if ext.num_faces() > 0 {
             let surf = Surface::new(&ext.vertices, &ext.faces)?;
@@ -313,6 +315,8 @@ pub struct Trainer {
     /// Environment maps and LPIPS (not part of the checkpoint: the run's config names them).
     pub extras: Extras,
     rng: SplitMix64,
+    /// The ranks a step's gradients are averaged over (data parallel; one process by default).
+    pub parallel: DataParallel,
 }
 
 impl Trainer {
@@ -325,6 +329,7 @@ impl Trainer {
             branch: Branch::Geometry,
             extras: Extras::default(),
             rng: SplitMix64::new(seed),
+            parallel: DataParallel::default(),
         }
     }
 
@@ -349,6 +354,15 @@ impl Trainer {
             self.opts.eik_points
         } else {
             0
+        }
+    }
+
+    /// How many numbers `loss` draws from the step's stream per sample (eikonal points: 3 each;
+    /// light maps: an environment and a roughness per view).
+    fn draws_per_sample(&self) -> u64 {
+        match self.branch {
+            Branch::Geometry => 3 * self.eik_count() as u64 + 2 * self.opts.pbr_views as u64,
+            Branch::Texture => 0,
         }
     }
 
@@ -381,6 +395,12 @@ impl Trainer {
         let mut value = 0.0f32;
         let mut parts = Parts::default();
         let mut acc: Vec<(String, Tensor)> = Vec::new();
+        // Data parallel: this rank's samples are numbers r·B.. of a global batch of W·B, so its
+        // stream skips the draws of the ranks before it (and, after the batch, of those after
+        // it): every rank's stream stays that of one process with batch W·B.
+        let (rank, world) = (self.parallel.rank() as u64, self.parallel.world() as u64);
+        let per_rank = self.draws_per_sample() * batch.len() as u64;
+        self.rng.skip(rank * per_rank);
         for s in batch {
             let mut rng = self.rng.clone();
             let tape = Tape::new();
@@ -411,6 +431,14 @@ impl Trainer {
         } else {
             acc.into_iter().map(|(n, t)| Ok((n, crate::ops::axpy::scale(&t, inv)?))).collect::<Result<_>>()?
         };
+        self.rng.skip((world - 1 - rank) * per_rank);
+        // Data parallel: the mean over every rank's batch (nothing happens for one process).
+        self.parallel.all_reduce_grads(&mut g)?;
+        let p = &parts;
+        let [value, l_sdf, l_eik, l_normal, l_depth, l_mask, l_spec, l_diff, l_rgb, faces] = self
+            .parallel
+            .mean([value, p.l_sdf, p.l_eik, p.l_normal, p.l_depth, p.l_mask, p.l_spec, p.l_diff, p.l_rgb, p.faces])?;
+        let parts = Parts { l_sdf, l_eik, l_normal, l_depth, l_mask, l_spec, l_diff, l_rgb, faces };
         let grad_norm = clip_grad_norm(&mut g, self.opts.clip)?;
         let lr = self.schedule.at(self.steps() + 1);
         let params: Vec<(&str, &Tensor, &Tensor)> =
@@ -487,6 +515,7 @@ impl Trainer {
             branch: st.branch,
             extras: Extras::default(),
             rng: SplitMix64::new(st.rng),
+            parallel: DataParallel::default(),
         })
     }
 }
