@@ -33,6 +33,7 @@
 //! * **Missing textures and MTL files** are errors naming the missing file, unless
 //!   `LoadOptions::lenient` is set: then the material loses its texture and a warning is returned.
 
+pub mod atlas;
 pub mod components;
 pub mod gltf;
 pub mod mtl;
