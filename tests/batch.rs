@@ -1,6 +1,6 @@
 //! `dimer batch` and its library: the input readers against our own GT renders tiled into
 //! zero123++ / Kiss3DGen grids, manifests, shards, the end-to-end batch (formats, glTF
-//! validation, reports, resume) and the kill -9 test.
+//! validation, reports, resume), `feedforward+fit` and its start grid, and the kill -9 test.
 
 mod common;
 
@@ -517,7 +517,7 @@ fn a_batch_of_three_kinds_writes_valid_assets_and_a_rerun_skips_them() {
 }
 
 #[test]
-fn feedforward_needs_weights_and_colours_the_mesh_with_the_texture_model() {
+fn feedforward_needs_weights_and_bakes_or_vertex_colours_the_texture_model() {
     let f = fixture();
     let dir = tmp_dir("batch-ff");
     let manifest = dir.join("m.csv");
@@ -531,7 +531,7 @@ fn feedforward_needs_weights_and_colours_the_mesh_with_the_texture_model() {
         .output()
         .unwrap();
     let e = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && e.contains("needs --weights") && e.contains("no trained DiMeR model ships"), "{e}");
+    assert!(!o.status.success() && e.contains("need --weights") && e.contains("no trained DiMeR model ships"), "{e}");
     let out = dir.join("out");
     let args = [
         "--mode",
@@ -542,6 +542,9 @@ fn feedforward_needs_weights_and_colours_the_mesh_with_the_texture_model() {
         "random:tiny:1",
         "--preview-tile",
         "32",
+        // Random weights leave a noisy surface of ~2000 charts: 64² cannot hold their gutters.
+        "--texture-res",
+        "512",
     ];
     let (so, _) = batch(&args, &manifest, &out);
     assert_eq!(counts(&so), (1, 0, 0), "{so}");
@@ -549,10 +552,101 @@ fn feedforward_needs_weights_and_colours_the_mesh_with_the_texture_model() {
     assert!(r["seconds"]["network"].as_f64().is_some() && r["seconds"]["colours"].as_f64().is_some(), "{r}");
     // Random weights leave SDF noise all over the grid: the floater pass removes pieces.
     assert!(r["floaters"]["removed_components"].as_u64().unwrap() > 0, "{r}");
+    // The default: a baked texture in a UV atlas, no vertex colours.
     let glb = out.join("items/spot/mesh.glb");
     let m = dimer::mesh::Mesh::load(&glb).unwrap();
-    assert!(m.colors.is_some(), "vertex colours from the texture model");
+    assert!(m.colors.is_none() && m.uvs.is_some(), "a textured mesh");
+    let tex = m.materials[0].base_color_texture.as_ref().expect("a base-colour texture");
+    assert_eq!((tex.width, tex.height), (512, 512));
+    assert!(tex.rgba8.chunks_exact(4).any(|t| t[..3] != tex.rgba8[..3]), "a constant texture");
+    assert!(m.materials[0].roughness < 1.0 && m.materials[0].roughness > 0.0, "roughness from the material head");
+    // --colors vertex: COLOR_0 instead.
+    let mut vargs = args.to_vec();
+    vargs.extend(["--colors", "vertex"]);
+    let vout = dir.join("vout");
+    assert_eq!(counts(&batch(&vargs, &manifest, &vout).0), (1, 0, 0));
+    let vglb = vout.join("items/spot/mesh.glb");
+    let vm = dimer::mesh::Mesh::load(&vglb).unwrap();
+    assert!(vm.colors.is_some() && vm.uvs.is_none(), "vertex colours from the texture model");
+    validate_glbs(&[glb, vglb]);
+}
+
+#[test]
+fn feedforward_fit_refines_the_network_grid_and_writes_valid_assets() {
+    let f = fixture();
+    let dir = tmp_dir("batch-fffit");
+    let manifest = dir.join("m.csv");
+    std::fs::write(&manifest, format!("id,inputs\nspot,{}\n", f.z123.display())).unwrap();
+    let o = dimer()
+        .args(["batch"])
+        .arg(&manifest)
+        .arg("--out")
+        .arg(dir.join("o"))
+        .args(["--mode", "feedforward+fit"])
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("need --weights"), "{e}");
+    let out = dir.join("out");
+    let mut args = FAST.to_vec();
+    args.extend(["--mode", "feedforward+fit", "--weights", "random:tiny", "--format", "glb,obj"]);
+    let (so, _) = batch(&args, &manifest, &out);
+    assert_eq!(counts(&so), (1, 0, 0), "{so}");
+    let r = report(&out, "spot");
+    assert_eq!(r["mode"], "feedforward+fit", "{r}");
+    assert!(r["seconds"]["network"].as_f64().is_some() && r["seconds"]["fit"].as_f64().is_some(), "{r}");
+    assert!(r["triangles"].as_u64().unwrap() > 0, "{r}");
+    let glb = out.join("items/spot/mesh.glb");
     validate_glbs(&[glb]);
+    // The fit's checkpoints went with the commit; a rerun skips the item.
+    assert!(!out.join(".work").exists());
+    assert_eq!(counts(&batch(&args, &manifest, &out).0), (0, 1, 0));
+}
+
+/// The start grid of `feedforward+fit` is the network's field in the views' frame: with the
+/// network's extent it is the network's own grid resampled; with another extent the head is
+/// queried at the fit's vertices, and where those vertices coincide with the network's (twice
+/// the extent and twice the cubes: fit vertex i + N/2 is network vertex i) the values agree.
+#[test]
+fn the_feedforward_fit_start_is_the_network_field_on_the_fit_grid() {
+    use dimer::model::infer::{reconstruct_geometry, CameraInput, ReconstructOptions};
+    use dimer::train::fit::{FitOptions, Stage};
+    common::gpu_test(|ctx| {
+        let f = fixture();
+        let d = read_item(&ItemSource::Views { dir: f.z123.clone() }, &InputOptions::default()).unwrap();
+        let w = dimer::model::load_weights(ctx, "random:tiny", None).unwrap();
+        let cams: Vec<CameraInput> = d.views.views.iter().map(|v| CameraInput::Camera(v.camera)).collect();
+        let normals = dimer::batch::inputs::clean_normal_images(&d.views);
+        let geo = reconstruct_geometry(ctx, &w, &normals, &cams, &ReconstructOptions::default()).unwrap();
+        let (n, s) = (geo.grid_res, w.config.grid_scale);
+        let net = geo.sdf.to_vec_f32().unwrap();
+        let stage = |grid| vec![Stage { grid, iterations: 1, res: 32 }];
+        // Same extent and grid: the network's values themselves.
+        let same = FitOptions { stages: stage(n as u32), scale: s, ..Default::default() };
+        assert_eq!(dimer::batch::network_init(&w, &geo, &same).unwrap().to_vec_f32().unwrap(), net);
+        // Same extent, twice the cubes: every other vertex is a network vertex.
+        let fine = FitOptions { stages: stage(2 * n as u32), scale: s, ..Default::default() };
+        let v = dimer::batch::network_init(&w, &geo, &fine).unwrap().to_vec_f32().unwrap();
+        let (a, b) = (n + 1, 2 * n + 1);
+        for (i, j, k) in [(0, 0, 0), (3, 7, 11), (n, n / 2, 1), (n / 2, n / 2, n / 2)] {
+            assert_eq!(v[(2 * i * b + 2 * j) * b + 2 * k], net[(i * a + j) * a + k], "vertex {i},{j},{k}");
+        }
+        // Twice the extent: the head is queried there.
+        let wide = FitOptions { stages: stage(2 * n as u32), scale: 2.0 * s, ..Default::default() };
+        let v = dimer::batch::network_init(&w, &geo, &wide).unwrap().to_vec_f32().unwrap();
+        let h = n / 2;
+        let mut worst = 0f32;
+        for i in 0..a {
+            for j in 0..a {
+                for k in 0..a {
+                    let q = v[((i + h) * b + j + h) * b + k + h];
+                    let p = net[(i * a + j) * a + k];
+                    worst = worst.max((q - p).abs() / (1e-3 + p.abs()));
+                }
+            }
+        }
+        assert!(worst < 1e-3, "queried and grid values differ by {worst} (relative)");
+    });
 }
 
 #[test]

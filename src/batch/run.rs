@@ -19,11 +19,15 @@ use super::preview::{contact_sheet, preview};
 use super::resume::{finished, item_hash, Layout};
 use crate::io::image::{self, srgb_to_linear, Image, PngDepth};
 use crate::mesh::components::{remove_floaters, FloaterReport};
-use crate::mesh::Mesh;
-use crate::model::infer::{reconstruct_geometry, vertex_colors, CameraInput, ReconstructOptions};
+use crate::mesh::{atlas, Material, Mesh};
+use crate::model::heads::{Head, PackedHead};
+use crate::model::infer::{
+    reconstruct_geometry, texture_fields, vertex_colors, CameraInput, Geometry, ReconstructOptions,
+};
 use crate::model::preprocess::NormalEncoding;
 use crate::model::{load_weights, Weights};
-use crate::train::fit::{fit, FitOptions};
+use crate::tensor::Tensor;
+use crate::train::fit::{fit, fit_from, resample, FitOptions};
 use crate::{Context, Error, Result};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -41,6 +45,21 @@ pub enum Mode {
     Feedforward,
     /// `dimer fit` per item (optimisation, no weights).
     Fit,
+    /// The network's SDF, refined by `dimer fit` from it (instead of from the views' hull).
+    #[serde(rename = "feedforward+fit")]
+    #[value(name = "feedforward+fit")]
+    FeedforwardFit,
+}
+
+/// How the texture model's colours are stored.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Colors {
+    /// A baked base-colour texture in a UV atlas (`mesh::atlas`), metallic and roughness as
+    /// the material's factors.
+    Texture,
+    /// One colour per vertex (`COLOR_0`).
+    Vertex,
 }
 
 /// Output mesh formats.
@@ -77,6 +96,10 @@ pub struct BatchOptions {
     /// Extraction grid of the network (its config's `grid_res` when `None`).
     pub grid_res: Option<usize>,
     pub fit: FitOptions,
+    /// Colours as a baked texture or per vertex.
+    pub colors: Colors,
+    /// Side of the baked texture in texels.
+    pub texture_res: u32,
     pub formats: Vec<Format>,
     /// Floater removal: components below this fraction of the largest one's area go (0: off).
     pub min_component: f64,
@@ -199,10 +222,10 @@ fn unix_now() -> u64 {
 fn load_model(ctx: &Context, opts: &BatchOptions) -> Result<Model> {
     let geometry =
         match (opts.mode, &opts.weights) {
-            (Mode::Feedforward, Some(w)) => Some(load_weights(ctx, w, opts.config.as_deref())?),
-            (Mode::Feedforward, None) => return Err(Error::invalid(
+            (Mode::Feedforward | Mode::FeedforwardFit, Some(w)) => Some(load_weights(ctx, w, opts.config.as_deref())?),
+            (Mode::Feedforward | Mode::FeedforwardFit, None) => return Err(Error::invalid(
                 "batch",
-                "--mode feedforward needs --weights: no trained DiMeR model ships yet (convert the official one with \
+                "--mode feedforward and feedforward+fit need --weights: no trained DiMeR model ships yet (convert the official one with \
                  tools/convert_checkpoint.py, or try the small assets/models/dimer-mini-geometry-v0.safetensors); \
                  --mode fit needs no weights",
             )),
@@ -352,17 +375,25 @@ fn compute(
     warnings: &mut Vec<String>,
 ) -> Result<Outputs> {
     let cams: Vec<CameraInput> = d.views.views.iter().map(|v| CameraInput::Camera(v.camera)).collect();
+    let fo = FitOptions { w_depth: if d.views.has_depth() { opts.fit.w_depth } else { 0.0 }, ..opts.fit.clone() };
+    let network = || {
+        let w = model.geometry.as_ref().expect("load_model checked");
+        let normals = clean_normal_images(&d.views);
+        let ro = ReconstructOptions { encoding: NormalEncoding::Clean, grid_res: opts.grid_res, masks: None };
+        reconstruct_geometry(ctx, w, &normals, &cams, &ro)
+    };
     let mut mesh = match opts.mode {
-        Mode::Fit => timed(stages, "fit", || {
-            let fo =
-                FitOptions { w_depth: if d.views.has_depth() { opts.fit.w_depth } else { 0.0 }, ..opts.fit.clone() };
-            Ok(fit(ctx, &d.views, &fo, work, &mut |_, _, _| {})?.mesh)
-        })?,
-        Mode::Feedforward => {
+        Mode::Fit => timed(stages, "fit", || Ok(fit(ctx, &d.views, &fo, work, &mut |_, _, _| {})?.mesh))?,
+        Mode::FeedforwardFit => {
             let w = model.geometry.as_ref().expect("load_model checked");
-            let normals = clean_normal_images(&d.views);
-            let ro = ReconstructOptions { encoding: NormalEncoding::Clean, grid_res: opts.grid_res, masks: None };
-            let geo = timed(stages, "network", || reconstruct_geometry(ctx, w, &normals, &cams, &ro))?;
+            let init = timed(stages, "network", || {
+                let geo = network()?;
+                network_init(w, &geo, &fo)
+            })?;
+            timed(stages, "fit", || Ok(fit_from(ctx, &d.views, &fo, Some(&init), work, &mut |_, _, _| {})?.mesh))?
+        }
+        Mode::Feedforward => {
+            let geo = timed(stages, "network", network)?;
             let mut m = geo.mesh;
             let s = 1.0 / d.views.frame_scale;
             for p in m.positions.iter_mut() {
@@ -378,6 +409,11 @@ fn compute(
     let floaters = remove_floaters(&mut mesh, opts.min_component);
     stages.insert("floaters".into(), t.elapsed().as_secs_f64());
     match (&model.texture, &d.rgb) {
+        (Some(w), Some(rgb)) if opts.colors == Colors::Texture => {
+            let (m, charts) = timed(stages, "colours", || bake(ctx, w, rgb, &cams, &mesh, d.views.frame_scale, opts))?;
+            warnings.extend((charts > 20_000).then(|| format!("{charts} UV charts: a noisy surface wastes the atlas")));
+            mesh = m;
+        }
         (Some(w), Some(rgb)) => {
             // The texture branch is queried in the views' frame.
             let mut q = mesh.clone();
@@ -399,6 +435,66 @@ fn compute(
     let (preview, thumb) = timed(stages, "preview", || preview(ctx, d, &mesh, opts.preview_tile))?;
     mesh.from_triplane_frame();
     Ok((mesh, floaters, preview, thumb))
+}
+
+/// `mesh` (normalised triplane frame) unwrapped into a `texture_res`² atlas with its base colour
+/// baked from the texture model, queried at each covered texel's surface point (in the views'
+/// frame, × `frame_scale`), seams dilated; metallic and roughness (their means over the covered
+/// texels) become the material's factors. Returns the mesh and the number of charts.
+pub fn bake(
+    ctx: &Context,
+    w: &Weights,
+    rgb: &[Image],
+    cams: &[CameraInput],
+    mesh: &Mesh,
+    frame_scale: f32,
+    opts: &BatchOptions,
+) -> Result<(Mesh, usize)> {
+    let res = opts.texture_res;
+    if !(16..=8192).contains(&res) {
+        return Err(Error::invalid("batch", format!("texture size {res} is outside 16..=8192")));
+    }
+    let mut mat = Vec::new();
+    let (mut m, tex, charts) = atlas::bake(mesh, res, |pts| {
+        let q: Vec<[f32; 3]> = pts.iter().map(|p| p.map(|x| x * frame_scale)).collect();
+        let (col, mr) = texture_fields(ctx, w, rgb, cams, &q, &mut Vec::new())?;
+        mat = mr;
+        Ok(col)
+    })?;
+    let k = mat.len().max(1) as f32;
+    let (metallic, roughness) = mat.iter().fold((0f32, 0f32), |(a, b), m| (a + m[0] / k, b + m[1] / k));
+    m.colors = None;
+    m.materials = vec![Material {
+        name: "baked".into(),
+        base_color: [1.0; 4],
+        base_color_texture: Some(tex),
+        metallic: if mat.is_empty() { 0.0 } else { metallic },
+        roughness: if mat.is_empty() { 1.0 } else { roughness },
+    }];
+    m.triangle_material.clear();
+    Ok((m, charts))
+}
+
+/// The network's SDF on the fit's first grid, the start of `feedforward+fit`.
+///
+/// Frames: the network is given the views' own cameras, so its triplane (and `geo.sdf`, over
+/// [−grid_scale/2, grid_scale/2]³) lives in the views' frame, the normalised object scaled by
+/// `frame_scale`, which is where `fit` works too (both divide by `frame_scale` at the end). The
+/// two grids differ in resolution and possibly in extent (`grid_scale` vs the fit's `scale`):
+/// with equal extents the network's grid is resampled trilinearly (`train::fit::resample`),
+/// otherwise the SDF head is queried at the fit's grid vertices.
+pub fn network_init(w: &Weights, geo: &Geometry, fo: &FitOptions) -> Result<Tensor> {
+    let g0 = fo.stages.first().ok_or_else(|| Error::invalid("batch", "no fit stages"))?.grid;
+    let sdf = if (w.config.grid_scale - fo.scale).abs() <= 1e-6 {
+        resample(geo.sdf.ctx(), &geo.sdf, geo.grid_res as u32, g0)?
+    } else {
+        PackedHead::new(w, Head::Sdf)?.query_grid(&geo.planes, g0 as usize, fo.scale)?
+    };
+    let v = sdf.to_vec_f32()?;
+    if !(v.iter().any(|&x| x < 0.0) && v.iter().any(|&x| x > 0.0)) {
+        return Err(Error::invalid("batch", "the network's SDF has no surface inside the fit's grid"));
+    }
+    Ok(sdf)
 }
 
 fn report_base(it: &Item, hash: &str, run: &str, files: &[PathBuf]) -> serde_json::Value {

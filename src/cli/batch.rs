@@ -1,8 +1,9 @@
-//! `dimer batch MANIFEST|DIR --out DIR [--mode fit|feedforward] [--weights W] [--shard I/N]
+//! `dimer batch MANIFEST|DIR --out DIR [--mode fit|feedforward|feedforward+fit] [--weights W]
+//! [--colors texture|vertex] [--texture-res N] [--shard I/N]
 //! [--format glb,obj,ply] [--resume|--force]`: argument parsing and printing around
 //! `batch::run_batch` (docs/batch.md).
 
-use crate::batch::{discover, run_batch, BatchOptions, Format, Mode, Row, Shard};
+use crate::batch::{discover, run_batch, BatchOptions, Colors, Format, Mode, Row, Shard};
 use crate::gpu::{Context, ContextOptions};
 use crate::train::fit::FitOptions;
 use anyhow::{anyhow, bail};
@@ -15,7 +16,8 @@ pub struct Args {
     /// Output folder: items/ID/ per item, summary.jsonl / .csv, contact_sheet.png.
     #[arg(long)]
     pub out: PathBuf,
-    /// fit: `dimer fit` per item (no weights); feedforward: the network (needs --weights).
+    /// fit: `dimer fit` per item (no weights); feedforward: the network (needs --weights);
+    /// feedforward+fit: the network's SDF refined by the fit.
     #[arg(long, value_enum, default_value = "fit")]
     pub mode: Mode,
     /// Geometry model for feedforward: a .safetensors file or random:tiny|small|official[:SEED].
@@ -41,6 +43,12 @@ pub struct Args {
     pub eik_points: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u32,
+    /// Colours from --texture-weights: a baked base-colour texture in a UV atlas, or per vertex.
+    #[arg(long, value_enum, default_value = "texture")]
+    pub colors: Colors,
+    /// Side of the baked texture in texels (--colors texture).
+    #[arg(long, default_value_t = 1024)]
+    pub texture_res: u32,
     /// Output formats, comma-separated.
     #[arg(long, value_enum, value_delimiter = ',', default_value = "glb")]
     pub format: Vec<Format>,
@@ -89,6 +97,8 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
             seed: a.seed,
             ..Default::default()
         },
+        colors: a.colors,
+        texture_res: a.texture_res,
         formats,
         min_component: a.min_component,
         preview_tile: a.preview_tile,

@@ -200,6 +200,36 @@ pub fn vertex_colors(
     Ok(col.chunks_exact(3).map(|c| [c[0].clamp(0.0, 1.0), c[1].clamp(0.0, 1.0), c[2].clamp(0.0, 1.0)]).collect())
 }
 
+/// Per point: base colour (sRGB-encoded, [0, 1]) and (metallic, roughness).
+pub type TextureFields = (Vec<[f32; 3]>, Vec<[f32; 2]>);
+
+/// The texture model's fields at arbitrary points (triplane frame, the views' frame as for
+/// `vertex_colors`): `net_rgb` clamped to [0, 1] and `net_material` (metallic, roughness).
+pub fn texture_fields(
+    ctx: &Context,
+    w: &Weights,
+    rgb: &[Image],
+    cameras: &[CameraInput],
+    points: &[[f32; 3]],
+    stages: &mut Vec<StageTime>,
+) -> Result<TextureFields> {
+    check_inputs(rgb, cameras)?;
+    let planes = forward_planes(ctx, w, rgb, cameras, stages)?;
+    if points.is_empty() {
+        return Ok((Vec::new(), Vec::new()));
+    }
+    let t0 = Instant::now();
+    let pts: Vec<f32> = points.iter().flatten().copied().collect();
+    let pts = Tensor::from_f32(ctx, &pts, [points.len(), 3])?;
+    let col = PackedHead::new(w, Head::Rgb)?.query(&planes, &pts)?.to_vec_f32()?;
+    let mat = PackedHead::new(w, Head::Material)?.query(&planes, &pts)?.to_vec_f32()?;
+    stages.push(StageTime { stage: "texture fields", seconds: t0.elapsed().as_secs_f64(), flops: 0 });
+    Ok((
+        col.chunks_exact(3).map(|c| [c[0].clamp(0.0, 1.0), c[1].clamp(0.0, 1.0), c[2].clamp(0.0, 1.0)]).collect(),
+        mat.chunks_exact(2).map(|m| [m[0].clamp(0.0, 1.0), m[1].clamp(0.0, 1.0)]).collect(),
+    ))
+}
+
 /// Formats stage times as a table (FLOPs, ms, GFLOP/s).
 pub fn stage_report(stages: &[StageTime]) -> String {
     let mut s = format!("{:<16} {:>12} {:>10} {:>9}\n", "stage", "GFLOP", "ms", "GFLOP/s");

@@ -7,7 +7,8 @@
 //! grid is the signed distance of the views' depth hull (space carving with the depth maps; the
 //! visual hull of the masks when there is no depth), computed on at most a 64-cube grid
 //! and trilinearly resampled; each later stage starts from the previous grid resampled
-//! trilinearly onto the finer one. The learning rate is `lr` at 64 cubes and scales with the
+//! trilinearly onto the finer one. [`fit_from`] starts from a given first grid instead (e.g. the
+//! network's SDF, `dimer batch --mode feedforward+fit`). The learning rate is `lr` at 64 cubes and scales with the
 //! cell size, decaying ×10 over each stage. Checkpoints (the grid, Adam's moments, stage and step) are written atomically to
 //! the work folder and a rerun resumes from them.
 //!
@@ -96,6 +97,10 @@ struct State {
     /// Steps done in this stage.
     done: u32,
     log: Vec<FitStep>,
+    /// FNV-1a of the initial grid's values (`fit_from`), `None` for the hull: a resume with
+    /// another start is refused. Absent in older states (read as the hull).
+    #[serde(default)]
+    init: Option<String>,
 }
 
 pub struct FitResult {
@@ -109,17 +114,42 @@ pub struct FitResult {
 /// Progress reports: (steps done, steps in all, the last step).
 pub type Progress<'a> = &'a mut dyn FnMut(u32, u32, &FitStep);
 
-/// Runs (or resumes, from `work`) the fit of `views`.
+/// Runs (or resumes, from `work`) the fit of `views`, starting from the views' hull.
 pub fn fit(ctx: &Context, views: &FitViews, opts: &FitOptions, work: &Path, progress: Progress) -> Result<FitResult> {
+    fit_from(ctx, views, opts, None, work, progress)
+}
+
+/// [`fit`], starting from `init` when given: the SDF on the first stage's grid
+/// (`(stages[0].grid + 1)³` values, negative inside, layout of `geometry::sdf_grid`) over
+/// [−scale/2, scale/2]³ **in the views' frame** (the normalised object scaled by
+/// `views.frame_scale`, where the cameras are). Resuming checks that `init` is the one the
+/// state was started from.
+pub fn fit_from(
+    ctx: &Context,
+    views: &FitViews,
+    opts: &FitOptions,
+    init: Option<&Tensor>,
+    work: &Path,
+    progress: Progress,
+) -> Result<FitResult> {
     check_options(views, opts)?;
+    let g = opts.stages[0].grid;
+    let init = match init {
+        Some(t) => Some(check_init(t, g)?),
+        None => None,
+    };
+    let init_id = init.as_ref().map(|(_, id)| id.clone());
     std::fs::create_dir_all(work).map_err(|e| Error::io(work, e))?;
     let total: u32 = opts.stages.iter().map(|s| s.iterations).sum();
-    let (mut state, mut sdf, mut moments) = match load_state(ctx, work, opts)? {
+    let (mut state, mut sdf, mut moments) = match load_state(ctx, work, opts, &init_id)? {
         Some(s) => s,
         None => {
-            let g = opts.stages[0].grid;
-            let sdf = hull_sdf(ctx, views, g, opts.scale)?;
-            (State { options: opts.clone(), stage: 0, done: 0, log: Vec::new() }, sdf, None)
+            let sdf = match init {
+                // A copy: the fit updates its grid in place.
+                Some((v, _)) => Tensor::from_f32(ctx, &v, v.len())?,
+                None => hull_sdf(ctx, views, g, opts.scale)?,
+            };
+            (State { options: opts.clone(), stage: 0, done: 0, log: Vec::new(), init: init_id }, sdf, None)
         }
     };
     let cams: Vec<_> = views.views.iter().map(|v| v.camera).collect();
@@ -185,6 +215,29 @@ fn unseen_fraction(pos: &Tensor, faces: &Tensor, mesh: &Mesh, cams: &[Camera], r
         }
     }
     Ok(if all > 0.0 { (hidden / all) as f32 } else { 0.0 })
+}
+
+/// Checks an initial grid (size, finite, a sign change); returns its values and fingerprint.
+fn check_init(t: &Tensor, grid: u32) -> Result<(Vec<f32>, String)> {
+    let n = (grid as usize + 1).pow(3);
+    if t.numel() != n {
+        return Err(Error::invalid(
+            "fit",
+            format!("the initial SDF has {} values, the first stage's {grid}-cube grid needs {n}", t.numel()),
+        ));
+    }
+    let v = t.to_vec_f32()?;
+    if v.iter().any(|x| !x.is_finite()) {
+        return Err(Error::invalid("fit", "the initial SDF holds non-finite values"));
+    }
+    if !(v.iter().any(|&x| x < 0.0) && v.iter().any(|&x| x > 0.0)) {
+        return Err(Error::invalid("fit", "the initial SDF has no surface (no sign change on the first grid)"));
+    }
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in v.iter().flat_map(|x| x.to_le_bytes()) {
+        h = (h ^ b as u64).wrapping_mul(0x100_0000_01b3);
+    }
+    Ok((v, format!("{h:016x}")))
 }
 
 fn check_options(views: &FitViews, opts: &FitOptions) -> Result<()> {
@@ -330,7 +383,7 @@ fn save_state(work: &Path, state: &State, sdf: &Tensor, m: &Tensor, v: &Tensor) 
 
 type Loaded = (State, Tensor, Option<(Tensor, Tensor)>);
 
-fn load_state(ctx: &Context, work: &Path, opts: &FitOptions) -> Result<Option<Loaded>> {
+fn load_state(ctx: &Context, work: &Path, opts: &FitOptions, init: &Option<String>) -> Result<Option<Loaded>> {
     let (js, bin) = state_paths(work);
     if !js.is_file() {
         return Ok(None);
@@ -341,6 +394,17 @@ fn load_state(ctx: &Context, work: &Path, opts: &FitOptions) -> Result<Option<Lo
         return Err(Error::format(
             &js,
             "was written with other fit options: resume with the same options or use a new --work folder",
+        ));
+    }
+    if &state.init != init {
+        let name = |i: &Option<String>| i.as_ref().map_or("the views' hull".to_string(), |h| format!("grid {h}"));
+        return Err(Error::format(
+            &js,
+            format!(
+                "was started from {}, this fit starts from {}: use a new --work folder",
+                name(&state.init),
+                name(init)
+            ),
         ));
     }
     let g = opts.stages.get(state.stage as usize).map_or(opts.stages.last().expect("checked").grid, |s| s.grid);
