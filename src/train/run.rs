@@ -28,8 +28,10 @@ pub struct RunConfig {
     #[serde(default)]
     pub branch: Branch,
     /// How samples are drawn (views, supervision, camera noise, scale / shift augmentation).
+    #[serde(default)]
     pub draw: DrawOptions,
     /// Objects per step (gradient accumulation).
+    #[serde(default = "one")]
     pub batch: usize,
     pub steps: u32,
     pub checkpoint_every: u32,
