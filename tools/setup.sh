@@ -21,6 +21,13 @@ if ! python3 -c "import numpy, scipy, skimage, trimesh, PIL, safetensors" >/dev/
   python3 -m pip install -q numpy scipy scikit-image trimesh pillow safetensors \
     || python3 -m pip install -q --break-system-packages numpy scipy scikit-image trimesh pillow safetensors
 fi
+# JAX (CPU wheels, ~10 s): the independent autodiff gradient of the geometry loss
+# (tools/jax_geometry_loss.py, tests/train_jax.rs) and the JAX column of `cargo bench --bench
+# train_step`.
+if ! python3 -c "import jax" >/dev/null 2>&1; then
+  echo "setup: installing jax"
+  python3 -m pip install -q jax || python3 -m pip install -q --break-system-packages jax
+fi
 # The Khronos glTF-Validator checks every GLB the tests write (tools/validate_gltf.mjs).
 HERE="$(cd "$(dirname "$0")" && pwd)"
 if command -v npm >/dev/null 2>&1; then

@@ -161,7 +161,8 @@ impl PackedHead {
     /// Per chunk of points: the `save` pass stores features, activations and
     /// D3 = gy·transform', the `bwd` pass back-propagates to D2, D1, D0, scatters d(features)
     /// into d(planes) and writes d(points); the weight gradients are then GEMMs
-    /// (dWₗ = Dₗᵀ·Aₗ₋₁, fixed order) and the bias gradients column sums. The scatter sums in
+    /// (dWₗ = Dₗᵀ·Aₗ₋₁ per block of SPLIT_K points, fixed order; `weight_grad`) and the bias
+    /// gradients column sums. The scatter sums in
     /// 64-bit fixed point (`Context::deterministic_scatter`: bit-identical from run to run, each
     /// contribution rounded to 2^-32) or, on devices without 64-bit atomics or with
     /// `cas_atomics`, with float compare-and-swap (order-dependent last bits).
@@ -201,6 +202,7 @@ impl PackedHead {
         let mut dparams: Option<Tensor> = None;
         let per_point = 4 * (f + 6 * h + k);
         let chunk = (ctx.tuning().scratch_bytes / per_point).clamp(1, m.max(1));
+        let chunk = if chunk > SPLIT_K { chunk / SPLIT_K * SPLIT_K } else { chunk };
         let bwd = if fixed { Shader::TriplaneMlpBwd } else { Shader::TriplaneMlpBwdCas };
         let mut first = 0;
         while first < m {
@@ -233,11 +235,9 @@ impl PackedHead {
                     (block(&acts, 0, f)?, block(&acts, f, h)?, block(&acts, f + h, h)?, block(&acts, f + 2 * h, h)?);
                 let (d0, d1, d2, d3) =
                     (block(&grads, 0, h)?, block(&grads, h, h)?, block(&grads, 2 * h, h)?, block(&grads, 3 * h, k)?);
-                let tn = GemmOpts { trans_a: true, ..Default::default() };
                 let mut parts = Vec::with_capacity(8);
                 for (d, x, cols) in [(&d0, &feat, h), (&d1, &a0, h), (&d2, &a1, h), (&d3, &a2, k)] {
-                    let dw = gemm(d, x, None, &tn)?;
-                    parts.push(reshape(&dw, [dw.numel()])?);
+                    parts.push(weight_grad(d, x)?);
                     parts.push(sum_cols(OP, d, None, 1, mc, cols)?);
                 }
                 let refs: Vec<&Tensor> = parts.iter().collect();
@@ -279,6 +279,37 @@ impl PackedHead {
         let n1 = n + 1;
         self.run(planes, None, n1 * n1 * n1, (n as u32, scale))
     }
+}
+
+/// Rows per block of a weight gradient's sum over query points (see [`weight_grad`]); the
+/// backward's chunks of points are multiples of it.
+const SPLIT_K: usize = 4096;
+
+/// dW = Dᵀ·X for D [m, p], X [m, q] → [p·q] (flat), summed per block of SPLIT_K rows (one
+/// batched GEMM) and then over the blocks by a tree reduction. A single f32 accumulator over
+/// every query point (1.2M at the paper's 200K eikonal points) drifts by percents from the f64
+/// sum (tests/train_jax.rs, docs/training-checks.md).
+fn weight_grad(d: &Tensor, x: &Tensor) -> Result<Tensor> {
+    let (m, p) = d.shape().dims2(OP)?;
+    let (_, q) = x.shape().dims2(OP)?;
+    let tn = GemmOpts { trans_a: true, ..Default::default() };
+    let rows = |t: &Tensor, r0: usize, n: usize| if n == m { Ok(t.clone()) } else { slice(t, 0, r0, n) };
+    let blocks = m / SPLIT_K;
+    let body = blocks * SPLIT_K;
+    let mut dw = None;
+    if blocks > 0 {
+        let db = reshape(&rows(d, 0, body)?, [blocks, SPLIT_K, p])?;
+        let xb = reshape(&rows(x, 0, body)?, [blocks, SPLIT_K, q])?;
+        dw = Some(sum_cols(OP, &gemm(&db, &xb, None, &tn)?, None, 1, blocks, p * q)?);
+    }
+    if body < m {
+        let tail = reshape(&gemm(&rows(d, body, m - body)?, &rows(x, body, m - body)?, None, &tn)?, [p * q])?;
+        dw = Some(match dw {
+            None => tail,
+            Some(a) => add(&a, &tail)?,
+        });
+    }
+    dw.ok_or_else(|| Error::invalid(OP, "no points"))
 }
 
 push_block! {
