@@ -19,6 +19,7 @@ pub mod mesh;
 pub mod model;
 pub mod ops;
 pub mod render;
+pub mod roofline;
 pub mod seeded;
 pub mod tensor;
 pub mod train;

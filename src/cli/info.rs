@@ -1,8 +1,17 @@
 //! `dimer info`: devices, the chosen one, and the capabilities that matter to dimer.
 
 use crate::gpu::{list_devices, Context, ContextOptions};
+use crate::roofline;
 
-pub fn run(opts: ContextOptions) -> anyhow::Result<()> {
+#[derive(clap::Args)]
+pub struct Args {
+    /// Also measure this device's roofline (FMA throughput, bandwidth by load width, access
+    /// rates, dispatch overhead; seconds on lavapipe) and cache it for the DIMER_PROFILE table.
+    #[arg(long)]
+    bench: bool,
+}
+
+pub fn run(opts: ContextOptions, args: Args) -> anyhow::Result<()> {
     let devices = list_devices()?;
     println!("Vulkan devices:");
     for d in &devices {
@@ -36,6 +45,15 @@ pub fn run(opts: ContextOptions) -> anyhow::Result<()> {
         );
     }
     smoke(&ctx)?;
+    if args.bench {
+        let bar = indicatif::ProgressBar::new_spinner();
+        let r = roofline::measure(&ctx, |pass| bar.set_message(format!("roofline: {pass}")))?;
+        bar.finish_and_clear();
+        print!("{}", r.report());
+        if let Some(path) = r.save()? {
+            println!("  cached in {} (the DIMER_PROFILE=1 table reads it)", path.display());
+        }
+    }
     let msgs = ctx.validation_messages();
     if !msgs.is_empty() {
         anyhow::bail!("{} validation message(s) during the smoke test", msgs.len());

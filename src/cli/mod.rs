@@ -31,7 +31,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Cmd {
     /// List Vulkan devices, the chosen one, and the limits and features dimer uses.
-    Info,
+    Info(info::Args),
     /// Ground-truth renders (normals, depth, mask, RGB) of a mesh from a view set.
     Render(render::Args),
     /// Score predicted meshes (and optionally renders) against ground truth: CD, F1, PSNR, SSIM, LPIPS.
@@ -65,7 +65,7 @@ pub fn run() -> i32 {
     let cli = Cli::parse();
     let opts = crate::ContextOptions { device: cli.device, validate: cli.validate, ..Default::default() };
     let r = match cli.cmd {
-        Cmd::Info => info::run(opts),
+        Cmd::Info(a) => info::run(opts, a),
         Cmd::Render(a) => render::run(opts, a),
         Cmd::Eval(a) => eval::run(opts, a),
         Cmd::EvalNormals(a) => eval::run_normals(a),

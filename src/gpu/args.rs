@@ -70,6 +70,7 @@ pub struct Args<'a> {
     writes: Vec<&'a Buffer>,
     spec: Vec<u32>,
     flops: u64,
+    bytes: Option<u64>,
 }
 
 impl<'a> Args<'a> {
@@ -111,9 +112,17 @@ impl<'a> Args<'a> {
         self
     }
 
+    /// Bytes the kernel moves to and from memory, for the profiler's GB/s column (default: the
+    /// sizes of the buffers it declares, i.e. each read and written once).
+    pub fn bytes(mut self, bytes: u64) -> Self {
+        self.bytes = Some(bytes);
+        self
+    }
+
     /// The recorder's view of this dispatch.
     fn kernel<'s>(&'s self, shader: Shader, push: &'s [u8], groups: [u32; 3]) -> Kernel<'s> {
-        Kernel { shader, spec: &self.spec, push, groups, reads: &self.reads, writes: &self.writes, flops: self.flops }
+        let bytes = self.bytes.unwrap_or_else(|| self.reads.iter().chain(&self.writes).map(|b| b.size()).sum());
+        Kernel { shader, spec: &self.spec, push, groups, reads: &self.reads, writes: &self.writes, flops: self.flops, bytes }
     }
 }
 

@@ -322,9 +322,10 @@ impl Context {
     }
 
     /// The per-kernel table (kernel, calls, total ms, GFLOP/s) when profiling is on.
+    /// The roof column reads the roofline `dimer info --bench` cached for this device.
     pub fn profile_report(&self) -> Option<String> {
         let _ = self.sync();
-        self.shared.profiler.as_ref().map(|p| p.lock().unwrap().report())
+        self.shared.profiler.as_ref().map(|p| p.lock().unwrap().report(cached_peaks(&self.shared.info)))
     }
 
     /// Forgets the profile so far (after a warm-up, whose first dispatches include lavapipe's
@@ -342,6 +343,11 @@ impl Context {
     }
 }
 
+/// The peaks of the roofline `dimer info --bench` cached for this device, if any.
+fn cached_peaks(info: &DeviceInfo) -> Option<super::profile::Peaks> {
+    crate::roofline::Roofline::cached(&info.name).map(|r| super::profile::Peaks { gflops: r.peak_gflops(), gbps: r.peak_gbps() })
+}
+
 impl Drop for Shared {
     fn drop(&mut self) {
         // Finish outstanding work so buffers kept alive by the recorder can go.
@@ -351,7 +357,7 @@ impl Drop for Shared {
         if let Some(p) = &self.profiler {
             if let Ok(p) = p.lock() {
                 if p.has_rows() {
-                    eprintln!("{}", p.report());
+                    eprintln!("{}", p.report(cached_peaks(&self.info)));
                 }
             }
         }

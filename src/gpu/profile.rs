@@ -1,19 +1,28 @@
-//! Per-kernel timestamp totals behind `DIMER_PROFILE=1`.
+//! Per-kernel timestamp totals behind `DIMER_PROFILE=1`, with each kernel's achieved GFLOP/s and
+//! GB/s as a fraction of the device's measured roofline (`crate::roofline`) when one is known.
 
 use super::Shader;
 use std::collections::BTreeMap;
 
+/// A device's peaks, from `crate::roofline`: f32 GFLOP/s and streaming GB/s.
+#[derive(Clone, Copy, Debug)]
+pub struct Peaks {
+    pub gflops: f64,
+    pub gbps: f64,
+}
+
 #[derive(Default)]
 pub(crate) struct Profiler {
-    rows: BTreeMap<Shader, (u64, u64, u64)>, // calls, total ns, flops
+    rows: BTreeMap<Shader, (u64, u64, u64, u64)>, // calls, total ns, flops, bytes
 }
 
 impl Profiler {
-    pub(crate) fn add(&mut self, s: Shader, ns: u64, flops: u64) {
+    pub(crate) fn add(&mut self, s: Shader, ns: u64, flops: u64, bytes: u64) {
         let e = self.rows.entry(s).or_default();
         e.0 += 1;
         e.1 += ns;
         e.2 += flops;
+        e.3 += bytes;
     }
 
     pub(crate) fn clear(&mut self) {
@@ -24,23 +33,43 @@ impl Profiler {
         !self.rows.is_empty()
     }
 
-    pub(crate) fn report(&self) -> String {
+    /// The table, slowest kernel first. GB/s counts the bytes a kernel declares (by default its
+    /// buffers' sizes: a lower bound of its traffic when it reads each once, an upper bound when
+    /// it touches a part). With `peaks`, "roof" is the larger of GFLOP/s ÷ peak GFLOP/s and
+    /// GB/s ÷ peak GB/s: how close the kernel runs to whichever limit binds it.
+    pub(crate) fn report(&self, peaks: Option<Peaks>) -> String {
         let mut rows: Vec<_> = self.rows.iter().collect();
         rows.sort_by_key(|r| std::cmp::Reverse(r.1 .1));
         let total: u64 = rows.iter().map(|r| r.1 .1).sum();
-        let mut s = format!("{:<28} {:>8} {:>12} {:>7} {:>10}\n", "kernel", "calls", "total ms", "%", "GFLOP/s");
-        for (k, (calls, ns, flops)) in rows {
-            let gf = if *flops > 0 && *ns > 0 { format!("{:.2}", *flops as f64 / *ns as f64) } else { "-".into() };
+        let mut s = format!(
+            "{:<28} {:>8} {:>12} {:>7} {:>10} {:>9} {:>7}\n",
+            "kernel", "calls", "total ms", "%", "GFLOP/s", "GB/s", "roof"
+        );
+        for (k, (calls, ns, flops, bytes)) in rows {
+            let rate = |x: u64| (x > 0 && *ns > 0).then(|| x as f64 / *ns as f64);
+            let (gf, gb) = (rate(*flops), rate(*bytes));
+            let show = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.2}"));
+            let roof = peaks.and_then(|p| {
+                let f = gf.map(|g| g / p.gflops.max(1e-9)).unwrap_or(0.0);
+                let b = gb.map(|g| g / p.gbps.max(1e-9)).unwrap_or(0.0);
+                (f > 0.0 || b > 0.0).then(|| format!("{:.1}%", 100.0 * f.max(b)))
+            });
             s += &format!(
-                "{:<28} {:>8} {:>12.3} {:>6.1}% {:>10}\n",
+                "{:<28} {:>8} {:>12.3} {:>6.1}% {:>10} {:>9} {:>7}\n",
                 k.name(),
                 calls,
                 *ns as f64 / 1e6,
                 100.0 * *ns as f64 / total.max(1) as f64,
-                gf
+                show(gf),
+                show(gb),
+                roof.unwrap_or_else(|| "-".into())
             );
         }
         s += &format!("{:<28} {:>8} {:>12.3}\n", "total", "", total as f64 / 1e6);
+        match peaks {
+            Some(p) => s += &format!("roof: of {:.2} GFLOP/s and {:.2} GB/s (the cached roofline)\n", p.gflops, p.gbps),
+            None => s += "roof: no cached roofline for this device (run `dimer info --bench` once)\n",
+        }
         s
     }
 }

@@ -25,6 +25,7 @@ pub(crate) struct Kernel<'a> {
     pub reads: &'a [&'a Buffer],
     pub writes: &'a [&'a Buffer],
     pub flops: u64,
+    pub bytes: u64,
 }
 
 pub(crate) struct Recorder {
@@ -39,7 +40,7 @@ pub(crate) struct Recorder {
     written: HashSet<u64>,
     read: HashSet<u64>,
     query: Option<vk::QueryPool>,
-    labels: Vec<(Shader, u64)>,
+    labels: Vec<(Shader, u64, u64)>, // kernel, flops, bytes
     pub barriers: u64,
 }
 
@@ -155,7 +156,7 @@ impl Recorder {
         }
     }
 
-    fn after_command(&mut self, shared: &Shared, label: Option<(Shader, u64)>) -> Result<(), GpuError> {
+    fn after_command(&mut self, shared: &Shared, label: Option<(Shader, u64, u64)>) -> Result<(), GpuError> {
         if let (Some(q), Some(l)) = (self.query, label) {
             self.labels.push(l);
             // SAFETY: recording; index < MAX_PER_SUBMIT + 1.
@@ -221,8 +222,8 @@ impl Recorder {
                             .map_err(|r| GpuError::vk("vkGetQueryPoolResults", r))?
                     };
                     let mut prof = p.lock().unwrap();
-                    for (i, (shader, flops)) in self.labels.iter().enumerate() {
-                        prof.add(*shader, ts[i + 1].saturating_sub(ts[i]), *flops);
+                    for (i, (shader, flops, bytes)) in self.labels.iter().enumerate() {
+                        prof.add(*shader, ts[i + 1].saturating_sub(ts[i]), *flops, *bytes);
                     }
                 }
             }
@@ -277,7 +278,7 @@ impl Context {
             }
             sh.device.cmd_dispatch(r.cmd, k.groups[0], k.groups[1], k.groups[2]);
         }
-        r.after_command(sh, Some((k.shader, k.flops)))
+        r.after_command(sh, Some((k.shader, k.flops, k.bytes)))
     }
 
     /// Records a dispatch whose work-group counts are three u32 at byte `offset` of `args`,
@@ -309,7 +310,7 @@ impl Context {
             }
             sh.device.cmd_dispatch_indirect(r.cmd, args.raw(), offset);
         }
-        r.after_command(sh, Some((k.shader, k.flops)))
+        r.after_command(sh, Some((k.shader, k.flops, k.bytes)))
     }
 
     /// A new device buffer of `bytes` bytes (contents undefined).

@@ -13,6 +13,7 @@ mod layer_norm;
 mod layout;
 mod modulate;
 mod reduce;
+mod roofline;
 mod runtime;
 mod softmax;
 mod train;
