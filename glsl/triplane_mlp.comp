@@ -4,6 +4,7 @@
 //! variant triplane_mlp_bwd PASS_BWD FIXED_ATOMICS
 //! variant triplane_mlp_bwd_cas PASS_BWD CAS_ATOMICS
 //! variant triplane_mlp_fixed PASS_FIXED
+//! variant triplane_mlp_sg PASS_SG
 // Fused triplane sampling + MLP head (§2.3, §2.4; src/model/heads.rs), one invocation per query
 // point. planes [3, C, R, R] (xy, xz, zy; bilinear, align_corners=False, zero padding) → 3C
 // features → Lin(3C,H) ReLU Lin(H,H) ReLU Lin(H,H) ReLU Lin(H,K) → output transform.
@@ -36,11 +37,18 @@
 #endif
 #include "codes.glsl"
 #include "atomics.glsl"
+#if defined(PASS_SG)
+#extension GL_KHR_shader_subgroup_basic : require
+#extension GL_KHR_shader_subgroup_ballot : require
+#endif
+#extension GL_EXT_control_flow_attributes : require
 
 layout(constant_id = 0) const uint WG = 64;
 layout(constant_id = 1) const uint C = 8;
 layout(constant_id = 2) const uint H = 16;
 layout(constant_id = 3) const uint K = 1;
+layout(constant_id = 4) const uint LANES = 8; // sg: the subgroup size the host expects
+layout(constant_id = 5) const uint TM = 4;    // sg: points per subgroup
 layout(local_size_x_id = 0) in;
 
 layout(push_constant, scalar) uniform Push {
@@ -127,10 +135,10 @@ void main() {
     if (i >= p.m) return;
     p.dst.v[i] = fixed_to_f32(U64Buf(uint64_t(p.dplanes)).v[i]);
 }
-#elif defined(PASS_FWD) || defined(PASS_SAVE)
-void main() {
-    uint i = linear_id(WG);
-    if (i >= p.m) return;
+#elif defined(PASS_FWD) || defined(PASS_SAVE) || defined(PASS_SG)
+// One point per invocation (fwd, save; the sg pass's fallback when the pipeline's subgroup size
+// is not LANES).
+void point_fwd(uint i) {
     uint gi = p.first + i;
     vec3 pt = point_of(gi);
     uint plane_size = p.res * p.res;
@@ -139,44 +147,44 @@ void main() {
 #endif
 
     float h0[H];
-    for (uint j = 0; j < H; ++j) h0[j] = p.params.v[OFF_B0 + j];
-    for (uint pl = 0; pl < 3; ++pl) {
+    [[dont_unroll]] for (uint j = 0; j < H; ++j) h0[j] = p.params.v[OFF_B0 + j];
+    [[dont_unroll]] for (uint pl = 0; pl < 3; ++pl) {
         uvec4 o;
         vec4 w, wdx, wdy;
         taps(plane_coords(pt, pl), o, w, wdx, wdy);
-        for (uint c = 0; c < C; ++c) {
+        [[dont_unroll]] for (uint c = 0; c < C; ++c) {
             uint col = pl * C + c;
             float f = tap_sum(col * plane_size, o, w);
 #if defined(PASS_SAVE)
             p.acts.v[i * F + col] = f;
 #endif
-            for (uint j = 0; j < H; ++j) h0[j] += p.params.v[j * F + col] * f;
+            [[dont_unroll]] for (uint j = 0; j < H; ++j) h0[j] += p.params.v[j * F + col] * f;
         }
     }
-    for (uint j = 0; j < H; ++j) h0[j] = max(h0[j], 0.0);
+    [[dont_unroll]] for (uint j = 0; j < H; ++j) h0[j] = max(h0[j], 0.0);
     float h1[H];
-    for (uint j = 0; j < H; ++j) {
+    [[dont_unroll]] for (uint j = 0; j < H; ++j) {
         float s = p.params.v[OFF_B1 + j];
-        for (uint k = 0; k < H; ++k) s += p.params.v[OFF_W1 + j * H + k] * h0[k];
+        [[dont_unroll]] for (uint k = 0; k < H; ++k) s += p.params.v[OFF_W1 + j * H + k] * h0[k];
         h1[j] = max(s, 0.0);
     }
 #if defined(PASS_SAVE)
-    for (uint j = 0; j < H; ++j) {
+    [[dont_unroll]] for (uint j = 0; j < H; ++j) {
         p.acts.v[off_a0 + i * H + j] = h0[j];
         p.acts.v[off_a0 + (p.m + i) * H + j] = h1[j];
     }
 #endif
-    for (uint j = 0; j < H; ++j) {
+    [[dont_unroll]] for (uint j = 0; j < H; ++j) {
         float s = p.params.v[OFF_B2 + j];
-        for (uint k = 0; k < H; ++k) s += p.params.v[OFF_W2 + j * H + k] * h1[k];
+        [[dont_unroll]] for (uint k = 0; k < H; ++k) s += p.params.v[OFF_W2 + j * H + k] * h1[k];
         h0[j] = max(s, 0.0);
     }
 #if defined(PASS_SAVE)
-    for (uint j = 0; j < H; ++j) p.acts.v[off_a0 + (2 * p.m + i) * H + j] = h0[j];
+    [[dont_unroll]] for (uint j = 0; j < H; ++j) p.acts.v[off_a0 + (2 * p.m + i) * H + j] = h0[j];
 #endif
-    for (uint o = 0; o < K; ++o) {
+    [[dont_unroll]] for (uint o = 0; o < K; ++o) {
         float s = p.params.v[OFF_B3 + o];
-        for (uint k = 0; k < H; ++k) s += p.params.v[OFF_W3 + o * H + k] * h0[k];
+        [[dont_unroll]] for (uint k = 0; k < H; ++k) s += p.params.v[OFF_W3 + o * H + k] * h0[k];
         float y = s, dy = 1.0;
         if (p.transform == HEAD_RGB) {
             float g = sigmoid(s);
@@ -188,13 +196,140 @@ void main() {
             y = o == 1 ? g * a + 0.0016 : g;
             dy = a * g * (1.0 - g);
         }
-#if defined(PASS_FWD)
+#if !defined(PASS_SAVE)
         p.dst.v[i * K + o] = y;
 #else
         p.grads.v[3 * p.m * H + i * K + o] = p.gy.v[gi * K + o] * dy;
 #endif
     }
 }
+
+#if !defined(PASS_SG)
+void main() {
+    uint i = linear_id(WG);
+    if (i < p.m) point_fwd(i);
+}
+#else
+// The sg forward: a subgroup of LANES lanes owns TM consecutive points; lane l holds feature /
+// hidden unit j = l + LANES·t (t < TF, TN) of each of them, so a weight is loaded by the lanes
+// that own its output (per-lane addresses, each weight once per subgroup and TM points) and an
+// input activation reaches every lane by a subgroup broadcast whose lane is a constant once the
+// loops are unrolled. llvmpipe turns same-address loads into per-lane gathers (the roofline's
+// "uniform-address loads" rate, ~5x below its constant-lane broadcasts), so the one-point-per-
+// invocation loop, which loads every weight in every lane, is bound by those loads.
+const uint TF = (F + LANES - 1) / LANES;
+const uint TN = (H + LANES - 1) / LANES;
+const uint TK = (K + LANES - 1) / LANES;
+
+float out_transform(float s, uint o) {
+    if (p.transform == HEAD_RGB) return sigmoid(s) * 1.002 - 0.001;
+    if (p.transform == HEAD_MATERIAL) {
+        float g = sigmoid(s);
+        return o == 1 ? g * (1.0 - 0.0016) + 0.0016 : g;
+    }
+    return s;
+}
+
+// One dense layer + ReLU over the subgroup's TM points: out[q][t] (unit lane + LANES·t) =
+// relu(b + Σ_k W[unit, k] · in_k), input k held by lane k % LANES in register k / LANES. The loop
+// over input blocks stays a loop (small code: lavapipe JIT-compiles every unrolled step); the
+// LANES broadcasts inside a block are unrolled, so their lane is a constant.
+#define DENSE(NAME, TI, NIN)                                                                      \
+void NAME(float src[TM][TI], uint off_w, uint off_b, out float dst[TM][TN]) {                     \
+    uint lane = gl_SubgroupInvocationID;                                                          \
+    float acc[TM][TN];                                                                            \
+    [[unroll]] for (uint t = 0; t < TN; ++t) {                                                    \
+        float b = p.params.v[off_b + min(lane + LANES * t, H - 1)];                               \
+        [[unroll]] for (uint q = 0; q < TM; ++q) acc[q][t] = b;                                   \
+    }                                                                                             \
+    [[dont_unroll]] for (uint kb = 0; kb < TI; ++kb) {                                                            \
+        float v[TM];                                                                              \
+        [[unroll]] for (uint q = 0; q < TM; ++q) v[q] = src[q][kb];                               \
+        [[unroll]] for (uint l = 0; l < LANES; ++l) {                                             \
+            uint k = min(kb * LANES + l, NIN - 1);                                                \
+            float w[TN];                                                                          \
+            [[unroll]] for (uint t = 0; t < TN; ++t) w[t] = p.params.v[off_w + min(lane + LANES * t, H - 1) * NIN + k]; \
+            [[unroll]] for (uint q = 0; q < TM; ++q) {                                            \
+                float b = subgroupBroadcast(v[q], l);                                             \
+                [[unroll]] for (uint t = 0; t < TN; ++t) acc[q][t] += w[t] * b;                   \
+            }                                                                                     \
+        }                                                                                         \
+    }                                                                                             \
+    [[unroll]] for (uint q = 0; q < TM; ++q) {                                                    \
+        [[unroll]] for (uint t = 0; t < TN; ++t) dst[q][t] = lane + LANES * t < H ? max(acc[q][t], 0.0) : 0.0; \
+    }                                                                                             \
+}
+DENSE(layer, TF, F)
+DENSE(hidden, TN, H)
+
+void main() {
+    uint lid = gl_LocalInvocationID.x;
+    uint group = gl_WorkGroupID.y * gl_NumWorkGroups.x + gl_WorkGroupID.x;
+    uint per_group = (WG / LANES) * TM;
+    if (gl_SubgroupSize != LANES) {
+        for (uint r = lid; r < per_group; r += WG) {
+            uint i = group * per_group + r;
+            if (i < p.m) point_fwd(i);
+        }
+        return;
+    }
+    uint lane = gl_SubgroupInvocationID;
+    uint p0 = group * per_group + gl_SubgroupID * TM;
+    if (p0 >= p.m) return; // subgroup-uniform
+    uint plane_size = p.res * p.res;
+
+    // Features: lane l samples features l, l + LANES, … of each point (plane k / C, channel k % C).
+    float x[TM][TF];
+    [[unroll]] for (uint q = 0; q < TM; ++q) {
+        vec3 pt = point_of(p.first + min(p0 + q, p.m - 1));
+        uvec4 o0, o1, o2;
+        vec4 w0, w1, w2, dx, dy;
+        taps(plane_coords(pt, 0), o0, w0, dx, dy);
+        taps(plane_coords(pt, 1), o1, w1, dx, dy);
+        taps(plane_coords(pt, 2), o2, w2, dx, dy);
+        [[dont_unroll]] for (uint t = 0; t < TF; ++t) {
+            uint k = lane + LANES * t;
+            uint kk = min(k, F - 1);
+            uint pl = kk / C;
+            uvec4 o = pl == 0 ? o0 : (pl == 1 ? o1 : o2);
+            vec4 w = pl == 0 ? w0 : (pl == 1 ? w1 : w2);
+            x[q][t] = k < F ? tap_sum(kk * plane_size, o, w) : 0.0;
+        }
+    }
+    // Layer 0 (F → H), then layers 1 and 2 (H → H), ReLU after each.
+    float h[TM][TN];
+    layer(x, 0, OFF_B0, h);
+    float g[TM][TN];
+    hidden(h, OFF_W1, OFF_B1, g);
+    hidden(g, OFF_W2, OFF_B2, h);
+    // Layer 3: H → K, lane l owning outputs l, l + LANES, …
+    float y[TM][TK];
+    [[unroll]] for (uint t = 0; t < TK; ++t) {
+        float b = p.params.v[OFF_B3 + min(lane + LANES * t, K - 1)];
+        [[unroll]] for (uint q = 0; q < TM; ++q) y[q][t] = b;
+    }
+    [[dont_unroll]] for (uint kb = 0; kb < TN; ++kb) {
+        float v[TM];
+        [[unroll]] for (uint q = 0; q < TM; ++q) v[q] = h[q][kb];
+        [[unroll]] for (uint l = 0; l < LANES; ++l) {
+            uint k = min(kb * LANES + l, H - 1);
+            float w[TK];
+            [[unroll]] for (uint t = 0; t < TK; ++t) w[t] = p.params.v[OFF_W3 + min(lane + LANES * t, K - 1) * H + k];
+            [[unroll]] for (uint q = 0; q < TM; ++q) {
+                float b = subgroupBroadcast(v[q], l);
+                [[unroll]] for (uint t = 0; t < TK; ++t) y[q][t] += w[t] * b;
+            }
+        }
+    }
+    [[unroll]] for (uint q = 0; q < TM; ++q) {
+        uint i = p0 + q;
+        [[unroll]] for (uint t = 0; t < TK; ++t) {
+            uint o = lane + LANES * t;
+            if (i < p.m && o < K) p.dst.v[i * K + o] = out_transform(y[q][t], o);
+        }
+    }
+}
+#endif
 #else
 void main() {
     uint i = linear_id(WG);

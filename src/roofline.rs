@@ -57,7 +57,11 @@ impl Roofline {
 
     /// Peak streaming bandwidth, GB/s: the best of the read widths and the write pass.
     pub fn peak_gbps(&self) -> f64 {
-        self.rates.iter().filter(|r| r.unit == "GB/s" && !r.name.starts_with("shared")).map(|r| r.value).fold(0.0, f64::max)
+        self.rates
+            .iter()
+            .filter(|r| r.unit == "GB/s" && !r.name.starts_with("shared"))
+            .map(|r| r.value)
+            .fold(0.0, f64::max)
     }
 
     /// A printable table.
@@ -225,11 +229,24 @@ fn setup(ctx: &Context, pass: Pass, size: Size) -> Result<Setup> {
 
 fn launch(ctx: &Context, pass: Pass, size: Size, s: &Setup) -> Result<()> {
     let mut g = Args::new();
-    let push =
-        Push { src: g.read(&s.src), dst: g.write(&s.dst), n: s.push_n, iters: size.iters, total: size.total, a: A, b: B, ..Default::default() };
+    let push = Push {
+        src: g.read(&s.src),
+        dst: g.write(&s.dst),
+        n: s.push_n,
+        iters: size.iters,
+        total: size.total,
+        a: A,
+        b: B,
+        ..Default::default()
+    };
     let groups = size.total / WG;
     let spec = [WG, ctx.caps().subgroup_size];
-    ctx.launch(pass.shader(), &push, g.spec(&spec).flops(work(pass, size, ctx.caps().subgroup_size) as u64), [groups, 1, 1])?;
+    ctx.launch(
+        pass.shader(),
+        &push,
+        g.spec(&spec).flops(work(pass, size, ctx.caps().subgroup_size) as u64),
+        [groups, 1, 1],
+    )?;
     Ok(())
 }
 
@@ -393,7 +410,9 @@ fn timing_size(ctx: &Context, pass: Pass) -> Size {
 /// Seconds per empty dispatch (`barrier` false: each writes its own buffer, so none waits;
 /// true: all write one buffer, so the tracker puts a barrier between every two).
 pub fn dispatch_seconds(ctx: &Context, barrier: bool, count: usize) -> Result<f64> {
-    let bufs: Vec<Tensor> = (0..if barrier { 1 } else { count }).map(|_| Tensor::empty(ctx, WG as usize, DType::F32)).collect::<Result<_>>()?;
+    let bufs: Vec<Tensor> = (0..if barrier { 1 } else { count })
+        .map(|_| Tensor::empty(ctx, WG as usize, DType::F32))
+        .collect::<Result<_>>()?;
     let run = || -> Result<f64> {
         let t0 = Instant::now();
         for k in 0..count {
@@ -412,7 +431,10 @@ pub fn dispatch_seconds(ctx: &Context, barrier: bool, count: usize) -> Result<f6
     }
     let got = bufs[0].to_vec_f32()?;
     if got.iter().enumerate().any(|(i, &v)| v != i as f32) {
-        return Err(Error::Invalid { op: "roofline", msg: "the empty pass (glsl/roofline.comp) wrote wrong values".into() });
+        return Err(Error::Invalid {
+            op: "roofline",
+            msg: "the empty pass (glsl/roofline.comp) wrote wrong values".into(),
+        });
     }
     Ok(best)
 }
@@ -426,18 +448,24 @@ pub fn measure(ctx: &Context, mut progress: impl FnMut(&str)) -> Result<Roofline
         }
         let (name, unit) = pass.label();
         progress(name);
-        let t0 = Instant::now();
         check(ctx, pass, check_size(pass))?;
-        let t1 = t0.elapsed().as_secs_f64();
         let size = timing_size(ctx, pass);
         let secs = time(ctx, pass, size, 0.04)?;
-        eprintln!("DEBUG {name}: check {t1:.2}s total {:.2}s, {secs}", t0.elapsed().as_secs_f64());
-        rates.push(Rate { name: name.into(), value: work(pass, size, ctx.caps().subgroup_size) / secs / 1e9, unit: unit.into() });
+        rates.push(Rate {
+            name: name.into(),
+            value: work(pass, size, ctx.caps().subgroup_size) / secs / 1e9,
+            unit: unit.into(),
+        });
     }
     progress("dispatch");
     let d = dispatch_seconds(ctx, false, 256)?;
     rates.push(Rate { name: "dispatch, no barrier".into(), value: d * 1e6, unit: "µs".into() });
     let b = dispatch_seconds(ctx, true, 256)?;
     rates.push(Rate { name: "dispatch + barrier".into(), value: b * 1e6, unit: "µs".into() });
-    Ok(Roofline { device: ctx.info().name.clone(), driver: ctx.caps().driver.clone(), subgroup_size: ctx.caps().subgroup_size, rates })
+    Ok(Roofline {
+        device: ctx.info().name.clone(),
+        driver: ctx.caps().driver.clone(),
+        subgroup_size: ctx.caps().subgroup_size,
+        rates,
+    })
 }

@@ -8,7 +8,7 @@ mod common;
 
 use common::{dimer, gpu_test, Rng};
 use dimer::io::image::Image;
-use dimer::model::heads::{Head, PackedHead};
+use dimer::model::heads::{Head, HeadKernel, PackedHead};
 use dimer::model::infer::{self, CameraInput, ReconstructOptions};
 use dimer::model::preprocess::{self, NormalEncoding};
 use dimer::model::{triplane, vit, Config, Weights};
@@ -568,17 +568,32 @@ fn fused_triplane_sampler_and_mlp_match_the_reference_at_awkward_sizes() {
         ]);
         let flat: Vec<f64> = pts.iter().flatten().copied().collect();
         let ptens = upload(ctx, &flat, &[m, 3]);
-        for head in [Head::Sdf, Head::Rgb, Head::Material] {
-            let ph = PackedHead::new(&w, head).unwrap();
-            let got = ph.query(&pt, &ptens).unwrap();
-            assert_eq!(got.dims(), &[m, head.outputs()]);
-            check(&format!("{head:?} at {m} points"), &host(&got), &ref_head(&c, &h, head, &planes, &pts));
+        // Every forward kernel: the subgroup-tiled one, its in-shader fallback (specialised for a
+        // subgroup size the device does not have) and the one-point-per-invocation one.
+        for kernel in [HeadKernel::Subgroup, HeadKernel::SubgroupFallback, HeadKernel::Point] {
+            for head in [Head::Sdf, Head::Rgb, Head::Material] {
+                let mut ph = PackedHead::new(&w, head).unwrap();
+                ph.kernel = kernel;
+                let got = ph.query(&pt, &ptens).unwrap();
+                assert_eq!(got.dims(), &[m, head.outputs()]);
+                check(
+                    &format!("{kernel:?} {head:?} at {m} points"),
+                    &host(&got),
+                    &ref_head(&c, &h, head, &planes, &pts),
+                );
+            }
+            let mut ph = PackedHead::new(&w, Head::Sdf).unwrap();
+            ph.kernel = kernel;
+            let n = 7;
+            let got = ph.query_grid(&pt, n, 2.1).unwrap();
+            assert_eq!(got.dims(), &[(n + 1).pow(3), 1]);
+            check(
+                &format!("{kernel:?} sdf on the 8³ grid"),
+                &host(&got),
+                &ref_head(&c, &h, Head::Sdf, &planes, &grid_points(n, 2.1)),
+            );
         }
         let ph = PackedHead::new(&w, Head::Sdf).unwrap();
-        let n = 7;
-        let got = ph.query_grid(&pt, n, 2.1).unwrap();
-        assert_eq!(got.dims(), &[(n + 1).pow(3), 1]);
-        check("sdf on the 8³ grid", &host(&got), &ref_head(&c, &h, Head::Sdf, &planes, &grid_points(n, 2.1)));
         // Wrong planes, wrong points: errors.
         assert!(ph.query(&Tensor::zeros(ctx, [3, 4, r, r], dimer::DType::F32).unwrap(), &ptens).is_err());
         assert!(ph.query(&pt, &Tensor::zeros(ctx, [4, 2], dimer::DType::F32).unwrap()).is_err());

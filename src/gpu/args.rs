@@ -122,7 +122,16 @@ impl<'a> Args<'a> {
     /// The recorder's view of this dispatch.
     fn kernel<'s>(&'s self, shader: Shader, push: &'s [u8], groups: [u32; 3]) -> Kernel<'s> {
         let bytes = self.bytes.unwrap_or_else(|| self.reads.iter().chain(&self.writes).map(|b| b.size()).sum());
-        Kernel { shader, spec: &self.spec, push, groups, reads: &self.reads, writes: &self.writes, flops: self.flops, bytes }
+        Kernel {
+            shader,
+            spec: &self.spec,
+            push,
+            groups,
+            reads: &self.reads,
+            writes: &self.writes,
+            flops: self.flops,
+            bytes,
+        }
     }
 }
 

@@ -345,7 +345,8 @@ impl Context {
 
 /// The peaks of the roofline `dimer info --bench` cached for this device, if any.
 fn cached_peaks(info: &DeviceInfo) -> Option<super::profile::Peaks> {
-    crate::roofline::Roofline::cached(&info.name).map(|r| super::profile::Peaks { gflops: r.peak_gflops(), gbps: r.peak_gbps() })
+    crate::roofline::Roofline::cached(&info.name)
+        .map(|r| super::profile::Peaks { gflops: r.peak_gflops(), gbps: r.peak_gbps() })
 }
 
 impl Drop for Shared {

@@ -62,6 +62,24 @@ pub struct PackedHead {
     pub channels: usize,
     pub hidden: usize,
     params: Tensor,
+    /// Which forward kernel `query` / `query_grid` run (default: the subgroup-tiled one).
+    pub kernel: HeadKernel,
+}
+
+/// The forward kernels of glsl/triplane_mlp.comp.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum HeadKernel {
+    /// `triplane_mlp_sg`: TM points per subgroup, hidden units spread over the lanes, inputs
+    /// shared by subgroup broadcasts (falls back to one point per invocation in-shader when
+    /// the pipeline's subgroup size is not the device's reported one).
+    #[default]
+    Subgroup,
+    /// `triplane_mlp`: one point per invocation (the reference layout; also what the backward
+    /// passes use).
+    Point,
+    /// `triplane_mlp_sg` specialised for a subgroup size the device does not have, so that it
+    /// takes its one-point-per-invocation fallback (tests that path).
+    SubgroupFallback,
 }
 
 impl PackedHead {
@@ -83,7 +101,7 @@ impl PackedHead {
             }
         }
         let refs: Vec<&Tensor> = flat.iter().collect();
-        Ok(PackedHead { head, channels: ch, hidden: h, params: concat(&refs, 0)? })
+        Ok(PackedHead { head, channels: ch, hidden: h, params: concat(&refs, 0)?, kernel: HeadKernel::default() })
     }
 
     fn check_planes(&self, planes: &Tensor) -> Result<usize> {
@@ -115,7 +133,22 @@ impl PackedHead {
         let f = 3 * self.channels;
         let h = self.hidden;
         let flops = m as u64 * (2 * (f * h + 2 * h * h + h * k) + 8 * f) as u64;
-        ctx.launch(Shader::TriplaneMlp, &push, a.spec(&self.spec()).flops(flops), grid_1d(m as u64, WG))?;
+        let lanes = ctx.caps().subgroup_size;
+        match self.kernel {
+            HeadKernel::Point => {
+                ctx.launch(Shader::TriplaneMlp, &push, a.spec(&self.spec()).flops(flops), grid_1d(m as u64, WG))?
+            }
+            HeadKernel::Subgroup | HeadKernel::SubgroupFallback => {
+                let lanes = if self.kernel == HeadKernel::Subgroup { lanes } else { lanes.max(2) / 2 };
+                let (spec, per_group) = self.sg_spec(lanes);
+                ctx.launch(
+                    Shader::TriplaneMlpSg,
+                    &push,
+                    a.spec(&spec).flops(flops),
+                    grid_1d(m.div_ceil(per_group) as u64, 1),
+                )?
+            }
+        }
         let mut inputs = vec![planes, &self.params];
         inputs.extend(points);
         Ok(record(&inputs, out, || {
@@ -131,6 +164,16 @@ impl PackedHead {
 
     fn detached(&self) -> PackedHead {
         PackedHead { params: self.params.detach(), ..*self }
+    }
+
+    /// The sg forward's specialisation (WG, C, H, K, LANES, TM) and its points per work group:
+    /// TM points per subgroup, so that a lane's accumulators (TM × ⌈H / LANES⌉) stay near 32.
+    fn sg_spec(&self, lanes: u32) -> ([u32; 6], usize) {
+        let lanes = lanes.clamp(1, WG);
+        let tn = (self.hidden as u32).div_ceil(lanes);
+        let tm = (32 / tn).clamp(1, 8);
+        let spec = [WG, self.channels as u32, self.hidden as u32, self.head.outputs() as u32, lanes, tm];
+        (spec, ((WG / lanes) * tm) as usize)
     }
 
     fn spec(&self) -> [u32; 4] {
