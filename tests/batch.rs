@@ -772,3 +772,80 @@ fn walk(d: &Path) -> Vec<PathBuf> {
     }
     v
 }
+
+/// Edges with their triangle counts (undirected), for the watertight and manifold checks.
+fn edge_uses(m: &dimer::mesh::Mesh) -> std::collections::HashMap<(u32, u32), usize> {
+    let mut edges = std::collections::HashMap::new();
+    for t in &m.triangles {
+        for k in 0..3 {
+            let (a, b) = (t[k], t[(k + 1) % 3]);
+            *edges.entry((a.min(b), a.max(b))).or_insert(0) += 1;
+        }
+    }
+    edges
+}
+
+/// A dense icosphere (81 920 triangles) decimated to 2 000: within the budget, still closed and
+/// manifold with the sphere's Euler characteristic 2, outward (positive volume), and its
+/// surface within a small Chamfer distance of the original's; colours and UVs are carried; a
+/// budget above the mesh's size changes nothing.
+#[test]
+fn decimation_meets_the_budget_and_keeps_a_sphere_closed_and_close() {
+    use dimer::eval::chamfer::{score_points, Align};
+    use dimer::eval::sample::sample_surface;
+    use dimer::mesh::decimate::decimate;
+    common::gpu_test(|ctx| {
+        let mut m = dimer::mesh::Mesh::icosphere(6, 1.0, [0.0; 3]);
+        m.colors = Some(m.positions.iter().map(|p| [0.5 + 0.5 * p[0], 0.5, 0.5, 1.0]).collect());
+        m.uvs = Some(m.positions.iter().map(|p| [0.5 + 0.5 * p[0], 0.5 + 0.5 * p[1]]).collect());
+        assert!(edge_uses(&m).values().all(|&c| c == 2));
+        let (d, r) = decimate(&m, 2000).unwrap();
+        assert!(d.triangles.len() <= 2000 && d.triangles.len() > 1500, "{r:?}");
+        assert_eq!((r.triangles_before, r.triangles_after), (81_920, d.triangles.len()));
+        assert!(!r.sloppy, "{r:?}");
+        let edges = edge_uses(&d);
+        assert!(edges.values().all(|&c| c == 2), "an open or non-manifold edge after decimation");
+        let euler = d.positions.len() as i64 - edges.len() as i64 + d.triangles.len() as i64;
+        assert_eq!(euler, 2, "genus changed");
+        assert!(d.volume() > 0.95 * m.volume(), "volume {} vs {}", d.volume(), m.volume());
+        // Kept vertices keep their attributes: the colour is still 0.5 + 0.5·x.
+        let (c, uv) = (d.colors.as_ref().unwrap(), d.uvs.as_ref().unwrap());
+        for (i, p) in d.positions.iter().enumerate() {
+            assert!((c[i][0] - (0.5 + 0.5 * p[0])).abs() < 1e-6 && (uv[i][1] - (0.5 + 0.5 * p[1])).abs() < 1e-6);
+        }
+        let a = sample_surface(&m, 20_000, 1, false, "dense").unwrap().points;
+        let b = sample_surface(&d, 20_000, 2, false, "decimated").unwrap().points;
+        let s = score_points(ctx, &b, &a, Align::None, 0.01).unwrap();
+        // Point spacing alone gives ≈ 0.005 at 20 000 points on a unit sphere.
+        assert!(s.cd_l2_mean < 0.02, "Chamfer {} after decimation", s.cd_l2_mean);
+        let (same, r) = decimate(&m, 100_000).unwrap();
+        assert_eq!(same, m);
+        assert_eq!((r.triangles_before, r.triangles_after), (81_920, 81_920));
+    });
+}
+
+/// `dimer batch --max-triangles` decimates before export and records it in report.json; the
+/// option is part of the item hash (a different budget redoes the item).
+#[test]
+fn a_batch_with_a_triangle_budget_decimates_and_reports_it() {
+    let f = fixture();
+    let dir = tmp_dir("batch-decimate");
+    let manifest = dir.join("m.csv");
+    std::fs::write(&manifest, format!("id,inputs\nspot,{}\n", f.z123.display())).unwrap();
+    let out = dir.join("out");
+    let mut args = FAST.to_vec();
+    args.extend(["--max-triangles", "300"]);
+    assert_eq!(counts(&batch(&args, &manifest, &out).0), (1, 0, 0));
+    let r = report(&out, "spot");
+    let d = &r["decimation"];
+    assert_eq!(d["max_triangles"], 300, "{r}");
+    assert!(d["triangles_before"].as_u64().unwrap() > 300, "{r}");
+    assert!(d["triangles_after"].as_u64().unwrap() <= 300, "{r}");
+    assert_eq!(r["triangles"], d["triangles_after"]);
+    assert!(r["seconds"]["decimate"].as_f64().is_some(), "{r}");
+    let m = dimer::mesh::Mesh::load(out.join("items/spot/mesh.glb")).unwrap();
+    assert_eq!(m.triangles.len() as u64, d["triangles_after"].as_u64().unwrap());
+    args.pop();
+    args.push("400");
+    assert_eq!(counts(&batch(&args, &manifest, &out).0), (1, 0, 0), "a new budget redoes the item");
+}

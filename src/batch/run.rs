@@ -19,6 +19,7 @@ use super::preview::{contact_sheet, preview};
 use super::resume::{finished, item_hash, Layout};
 use crate::io::image::{self, srgb_to_linear, Image, PngDepth};
 use crate::mesh::components::{remove_floaters, FloaterReport};
+use crate::mesh::decimate::{decimate, DecimateReport};
 use crate::mesh::{atlas, Material, Mesh};
 use crate::model::heads::{Head, PackedHead};
 use crate::model::infer::{
@@ -103,6 +104,11 @@ pub struct BatchOptions {
     pub formats: Vec<Format>,
     /// Floater removal: components below this fraction of the largest one's area go (0: off).
     pub min_component: f64,
+    /// Decimation to at most this many triangles (`mesh::decimate`) after floater removal and
+    /// before colouring, so atlas, texture and vertex colours are made for the decimated mesh.
+    /// Left out of the hashed options when unset, so earlier batches stay finished.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_triangles: Option<usize>,
     /// Side of a preview tile.
     pub preview_tile: usize,
     #[serde(skip)]
@@ -175,6 +181,7 @@ struct Computed {
     stages: BTreeMap<String, f64>,
     warnings: Vec<String>,
     floaters: FloaterReport,
+    decimation: Option<DecimateReport>,
     files: Vec<PathBuf>,
 }
 
@@ -320,7 +327,7 @@ fn gpu_loop(
                 let mut warnings = d.warnings.clone();
                 let before = ctx.validation_messages().len();
                 match compute(ctx, &d, opts, model, &work, &mut stages, &mut warnings) {
-                    Ok((mesh, floaters, preview, thumb)) => {
+                    Ok(Outputs { mesh, floaters, decimation, preview, thumb }) => {
                         let _ = std::fs::remove_dir_all(&work);
                         let msgs = ctx.validation_messages();
                         warnings
@@ -334,6 +341,7 @@ fn gpu_loop(
                             stages,
                             warnings,
                             floaters,
+                            decimation,
                             files: p.files,
                         }))
                     }
@@ -355,7 +363,15 @@ fn gpu_loop(
     Ok(())
 }
 
-type Outputs = (Mesh, FloaterReport, Image, Image);
+/// An item's GPU results: the mesh (exported frame), what floater removal and decimation did,
+/// the preview sheet and the thumbnail.
+struct Outputs {
+    mesh: Mesh,
+    floaters: FloaterReport,
+    decimation: Option<DecimateReport>,
+    preview: Image,
+    thumb: Image,
+}
 
 fn timed<T>(stages: &mut BTreeMap<String, f64>, name: &str, f: impl FnOnce() -> Result<T>) -> Result<T> {
     let t = Instant::now();
@@ -408,6 +424,19 @@ fn compute(
     let t = Instant::now();
     let floaters = remove_floaters(&mut mesh, opts.min_component);
     stages.insert("floaters".into(), t.elapsed().as_secs_f64());
+    let decimation = match opts.max_triangles {
+        Some(n) => {
+            let (m, r) = timed(stages, "decimate", || decimate(&mesh, n))?;
+            if r.sloppy {
+                warnings.push(format!(
+                    "decimation to {n} triangles needed vertex clustering: components may have merged or opened"
+                ));
+            }
+            mesh = m;
+            Some(r)
+        }
+        None => None,
+    };
     match (&model.texture, &d.rgb) {
         (Some(w), Some(rgb)) if opts.colors == Colors::Texture => {
             let (m, charts) = timed(stages, "colours", || bake(ctx, w, rgb, &cams, &mesh, d.views.frame_scale, opts))?;
@@ -434,7 +463,7 @@ fn compute(
     }
     let (preview, thumb) = timed(stages, "preview", || preview(ctx, d, &mesh, opts.preview_tile))?;
     mesh.from_triplane_frame();
-    Ok((mesh, floaters, preview, thumb))
+    Ok(Outputs { mesh, floaters, decimation, preview, thumb })
 }
 
 /// `mesh` (normalised triplane frame) unwrapped into a `texture_res`² atlas with its base colour
@@ -548,6 +577,7 @@ fn write_item(it: &Item, c: Computed, layout: &Layout, opts: &BatchOptions, run:
         "bounds": c.mesh.bounds(),
         "frame": "Y-up, azimuth-0 camera on -Z (DiMeR's OBJ frame); normalised object frame, 1 unit = 1 m",
         "floaters": c.floaters,
+        "decimation": c.decimation,
         "warnings": c.warnings,
         "outputs": outputs.iter().cloned().chain(["report.json".to_string()]).collect::<Vec<_>>(),
         "bytes": sizes,

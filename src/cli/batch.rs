@@ -1,6 +1,6 @@
 //! `dimer batch MANIFEST|DIR --out DIR [--mode fit|feedforward|feedforward+fit] [--weights W]
 //! [--colors texture|vertex] [--texture-res N] [--shard I/N]
-//! [--format glb,obj,ply] [--resume|--force]`: argument parsing and printing around
+//! [--format glb,obj,ply] [--max-triangles N] [--resume|--force]`: argument parsing and printing around
 //! `batch::run_batch` (docs/batch.md).
 
 use crate::batch::{discover, run_batch, BatchOptions, Colors, Format, Mode, Row, Shard};
@@ -55,6 +55,9 @@ pub struct Args {
     /// Floater removal: drop components with less than this fraction of the largest one's area (0: keep all).
     #[arg(long, default_value_t = 0.05)]
     pub min_component: f64,
+    /// Decimate each mesh to at most N triangles (quadric edge collapse, before colouring).
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_triangles: Option<u64>,
     /// Side of a preview tile in pixels.
     #[arg(long, default_value_t = 128)]
     pub preview_tile: usize,
@@ -101,6 +104,7 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
         texture_res: a.texture_res,
         formats,
         min_component: a.min_component,
+        max_triangles: a.max_triangles.map(|n| n as usize),
         preview_tile: a.preview_tile,
         shard,
         force: a.force,

@@ -1,5 +1,5 @@
 //! `dimer reconstruct --normals DIR --cameras cameras.json --weights W --out mesh.glb
-//! [--rgb DIR --texture-weights T] [--encoding clean|demo] [--grid-res N]`: DiMeR inference on
+//! [--rgb DIR --texture-weights T] [--encoding clean|demo] [--grid-res N] [--max-triangles N]`: DiMeR inference on
 //! what `dimer render` writes: per view `NAME_normal_world.png` (clean encoding) or
 //! `NAME_normal_local.png` + `NAME_mask.png` (demo encoding), `NAME_rgb.png`, and cameras.json
 //! with a `views` array whose entries carry `name` and the 16-d `embedding`.
@@ -50,6 +50,9 @@ pub struct Args {
     /// (needs shaderFloat16 + 16-bit storage; the default f32 path is the exact one).
     #[arg(long)]
     pub f16: bool,
+    /// Decimate the mesh to at most N triangles (quadric edge collapse, before the colours).
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_triangles: Option<u64>,
 }
 
 /// The f16 fast path of `w`, or an error naming the missing device feature.
@@ -94,6 +97,17 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
             geo.grid_res,
             geo.num_surface_cubes
         );
+    }
+    if let Some(n) = a.max_triangles {
+        let (m, r) = crate::mesh::decimate::decimate(&mesh, n as usize)?;
+        println!(
+            "decimated {} → {} triangles (relative error {:.2e})",
+            r.triangles_before, r.triangles_after, r.relative_error
+        );
+        if r.sloppy {
+            eprintln!("dimer: warning: decimation to {n} triangles needed vertex clustering: components may have merged or opened");
+        }
+        mesh = m;
     }
     if let (Some(rgb), Some(tw)) = (&rgb, &a.texture_weights) {
         let tex_w = load_weights(&ctx, tw, a.config.as_deref())?;

@@ -35,6 +35,7 @@
 
 pub mod atlas;
 pub mod components;
+pub mod decimate;
 pub mod gltf;
 pub mod mtl;
 pub mod obj;
