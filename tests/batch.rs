@@ -559,7 +559,12 @@ fn feedforward_needs_weights_and_bakes_or_vertex_colours_the_texture_model() {
     let tex = m.materials[0].base_color_texture.as_ref().expect("a base-colour texture");
     assert_eq!((tex.width, tex.height), (512, 512));
     assert!(tex.rgba8.chunks_exact(4).any(|t| t[..3] != tex.rgba8[..3]), "a constant texture");
-    assert!(m.materials[0].roughness < 1.0 && m.materials[0].roughness > 0.0, "roughness from the material head");
+    // Metallic and roughness from the material head, as a texture in the same atlas.
+    let mr = m.materials[0].metallic_roughness_texture.as_ref().expect("a metallic-roughness texture");
+    assert_eq!((mr.width, mr.height), (512, 512));
+    // Random weights leave the material head near its midpoint: roughness ≈ 0.5, not a default.
+    assert!(mr.rgba8.chunks_exact(4).all(|t| t[1] > 64 && t[1] < 192), "roughness not from the material head");
+    assert_eq!((m.materials[0].metallic, m.materials[0].roughness), (1.0, 1.0), "factors 1 with a texture");
     // --colors vertex: COLOR_0 instead.
     let mut vargs = args.to_vec();
     vargs.extend(["--colors", "vertex"]);
@@ -848,4 +853,63 @@ fn a_batch_with_a_triangle_budget_decimates_and_reports_it() {
     args.pop();
     args.push("400");
     assert_eq!(counts(&batch(&args, &manifest, &out).0), (1, 0, 0), "a new budget redoes the item");
+}
+
+/// The baked metallic-roughness texture holds the material head's values: at every covered
+/// texel, G and B are the head's roughness and metallic at that texel's surface point (within
+/// 8-bit rounding), R and A are 255 and the factors 1. The GLB embeds it beside the base colour
+/// and passes the validator; GLB and OBJ (`map_Pm` / `map_Pr` grey maps) read back the same map.
+#[test]
+fn the_metallic_roughness_texture_holds_the_material_head_at_its_texels() {
+    use dimer::model::infer::{texture_fields, CameraInput};
+    common::gpu_test(|ctx| {
+        let f = fixture();
+        let d = read_item(&ItemSource::Views { dir: f.z123.clone() }, &InputOptions::default()).unwrap();
+        let rgb = d.rgb.as_ref().expect("the fixture has RGB views");
+        let cams: Vec<CameraInput> = d.views.views.iter().map(|v| CameraInput::Camera(v.camera)).collect();
+        // Weights whose signals propagate, so the material head varies over the surface.
+        let (w, _) = common::lively_weights(ctx, dimer::model::Config::tiny(), 5);
+        let mesh = dimer::mesh::Mesh::icosphere(3, 0.6, [0.0; 3]);
+        let res = 128;
+        let (m, _) = dimer::batch::bake(ctx, &w, rgb, &cams, &mesh, d.views.frame_scale, res).unwrap();
+        let mat = &m.materials[0];
+        assert_eq!((mat.metallic, mat.roughness), (1.0, 1.0));
+        assert!(mat.base_color_texture.is_some());
+        let mr = mat.metallic_roughness_texture.clone().expect("a metallic-roughness texture");
+        // The last triangle covering a texel wrote it.
+        let last: std::collections::BTreeMap<u32, [f32; 3]> =
+            dimer::mesh::atlas::texel_points(&m, res).unwrap().into_iter().collect();
+        let q: Vec<[f32; 3]> = last.values().map(|p| p.map(|x| x * d.views.frame_scale)).collect();
+        let (_, head) = texture_fields(ctx, &w, rgb, &cams, &q, &mut Vec::new()).unwrap();
+        let (mut lo, mut hi) = (1f32, 0f32);
+        for (&i, h) in last.keys().zip(&head) {
+            let t = &mr.rgba8[4 * i as usize..4 * i as usize + 4];
+            let (r, g) = (t[2] as f32 / 255.0, t[1] as f32 / 255.0);
+            assert!((r - h[0]).abs() <= 0.5 / 255.0 + 1e-5, "texel {i}: metallic {r} vs the head's {}", h[0]);
+            assert!((g - h[1]).abs() <= 0.5 / 255.0 + 1e-5, "texel {i}: roughness {g} vs the head's {}", h[1]);
+            assert_eq!((t[0], t[3]), (255, 255));
+            lo = lo.min(h[1]);
+            hi = hi.max(h[1]);
+        }
+        assert!(hi - lo > 4.0 / 255.0, "the head's roughness barely varies ({lo}..{hi}): the check would be weak");
+        // Every texel is filled (dilation), and the mesh samples the map through its UVs.
+        assert!(last.len() < (res * res) as usize && mr.rgba8.chunks_exact(4).all(|t| t[0] == 255));
+        let [mm, rr] = m.metallic_roughness_at(0, [1.0 / 3.0; 3]);
+        assert!((0.0..=1.0).contains(&mm) && (0.0..=1.0).contains(&rr));
+        let dir = tmp_dir("batch-mr");
+        let mut out = m.clone();
+        out.from_triplane_frame();
+        let (glb, obj) = (dir.join("m.glb"), dir.join("m.obj"));
+        out.save(&glb).unwrap();
+        out.save(&obj).unwrap();
+        let mtl = std::fs::read_to_string(dir.join("m.mtl")).unwrap();
+        assert!(mtl.contains("map_Pm m_baked_metallic.png") && mtl.contains("map_Pr m_baked_roughness.png"), "{mtl}");
+        for p in [&glb, &obj] {
+            let back = dimer::mesh::Mesh::load(p).unwrap();
+            let bm = &back.materials[0];
+            assert_eq!(bm.metallic_roughness_texture.as_ref(), Some(&mr), "{}", p.display());
+            assert_eq!((bm.metallic, bm.roughness), (1.0, 1.0), "{}", p.display());
+        }
+        validate_glbs(&[glb]);
+    });
 }

@@ -135,6 +135,7 @@ fn generated_mesh(textured: bool, colored: bool) -> Mesh {
             base_color_texture: textured.then_some(tex),
             metallic: 0.0,
             roughness: 0.5,
+            metallic_roughness_texture: None,
         },
         Material {
             name: "bottom".into(),
@@ -142,6 +143,7 @@ fn generated_mesh(textured: bool, colored: bool) -> Mesh {
             base_color_texture: None,
             metallic: 0.25,
             roughness: 0.75,
+            metallic_roughness_texture: None,
         },
     ];
     m.validate(Path::new("generated")).unwrap();

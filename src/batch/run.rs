@@ -56,8 +56,8 @@ pub enum Mode {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Colors {
-    /// A baked base-colour texture in a UV atlas (`mesh::atlas`), metallic and roughness as
-    /// the material's factors.
+    /// A baked base-colour texture in a UV atlas (`mesh::atlas`) and a metallic-roughness
+    /// texture in the same atlas.
     Texture,
     /// One colour per vertex (`COLOR_0`).
     Vertex,
@@ -439,7 +439,8 @@ fn compute(
     };
     match (&model.texture, &d.rgb) {
         (Some(w), Some(rgb)) if opts.colors == Colors::Texture => {
-            let (m, charts) = timed(stages, "colours", || bake(ctx, w, rgb, &cams, &mesh, d.views.frame_scale, opts))?;
+            let (m, charts) =
+                timed(stages, "colours", || bake(ctx, w, rgb, &cams, &mesh, d.views.frame_scale, opts.texture_res))?;
             warnings.extend((charts > 20_000).then(|| format!("{charts} UV charts: a noisy surface wastes the atlas")));
             mesh = m;
         }
@@ -466,10 +467,12 @@ fn compute(
     Ok(Outputs { mesh, floaters, decimation, preview, thumb })
 }
 
-/// `mesh` (normalised triplane frame) unwrapped into a `texture_res`² atlas with its base colour
-/// baked from the texture model, queried at each covered texel's surface point (in the views'
-/// frame, × `frame_scale`), seams dilated; metallic and roughness (their means over the covered
-/// texels) become the material's factors. Returns the mesh and the number of charts.
+/// `mesh` (normalised triplane frame) unwrapped into a `res`² atlas with two maps baked from
+/// the texture model, queried at each covered texel's surface point (in the views' frame,
+/// × `frame_scale`): the base colour (sRGB, as the texture head gives it) and the material
+/// head's metallic and roughness as glTF's metallic-roughness texture (G = roughness,
+/// B = metallic, linear; R = 1, unused), the material's factors then 1. Seams are dilated alike
+/// (`atlas::bake_maps`). Returns the mesh and the number of charts.
 pub fn bake(
     ctx: &Context,
     w: &Weights,
@@ -477,28 +480,29 @@ pub fn bake(
     cams: &[CameraInput],
     mesh: &Mesh,
     frame_scale: f32,
-    opts: &BatchOptions,
+    res: u32,
 ) -> Result<(Mesh, usize)> {
-    let res = opts.texture_res;
     if !(16..=8192).contains(&res) {
         return Err(Error::invalid("batch", format!("texture size {res} is outside 16..=8192")));
     }
-    let mut mat = Vec::new();
-    let (mut m, tex, charts) = atlas::bake(mesh, res, |pts| {
+    let (mut m, mut maps, charts) = atlas::bake_maps(mesh, res, |pts| {
         let q: Vec<[f32; 3]> = pts.iter().map(|p| p.map(|x| x * frame_scale)).collect();
         let (col, mr) = texture_fields(ctx, w, rgb, cams, &q, &mut Vec::new())?;
-        mat = mr;
-        Ok(col)
+        if mr.len() != col.len() {
+            return Err(Error::invalid("batch", format!("{} material values for {} colours", mr.len(), col.len())));
+        }
+        Ok(vec![col, mr.iter().map(|m| [1.0, m[1], m[0]]).collect()])
     })?;
-    let k = mat.len().max(1) as f32;
-    let (metallic, roughness) = mat.iter().fold((0f32, 0f32), |(a, b), m| (a + m[0] / k, b + m[1] / k));
+    let metallic_roughness = maps.pop();
+    let base = maps.pop();
     m.colors = None;
     m.materials = vec![Material {
         name: "baked".into(),
         base_color: [1.0; 4],
-        base_color_texture: Some(tex),
-        metallic: if mat.is_empty() { 0.0 } else { metallic },
-        roughness: if mat.is_empty() { 1.0 } else { roughness },
+        base_color_texture: base,
+        metallic: 1.0,
+        roughness: 1.0,
+        metallic_roughness_texture: metallic_roughness,
     }];
     m.triangle_material.clear();
     Ok((m, charts))

@@ -313,29 +313,55 @@ pub fn bake(
     res: u32,
     field: impl FnOnce(&[[f32; 3]]) -> Result<Vec<[f32; 3]>>,
 ) -> Result<(Mesh, Texture, usize)> {
+    let (m, mut maps, charts) = bake_maps(mesh, res, |pts| Ok(vec![field(pts)?]))?;
+    let tex = maps.pop().ok_or_else(|| Error::invalid("atlas", "no map baked"))?;
+    Ok((m, tex, charts))
+}
+
+/// [`bake`] for several maps in one atlas (base colour and metallic-roughness): `field` returns
+/// one list of values per map, each a value per texel point, stored as given in 8 bits (RGB,
+/// alpha 255); every map is dilated the same way, so all are filled on the same texels.
+pub fn bake_maps(
+    mesh: &Mesh,
+    res: u32,
+    field: impl FnOnce(&[[f32; 3]]) -> Result<Vec<Vec<[f32; 3]>>>,
+) -> Result<(Mesh, Vec<Texture>, usize)> {
     let g = gutter(res);
     let (m, charts) = unwrap(mesh, res, g)?;
     let texels = texel_points(&m, res)?;
     let points: Vec<[f32; 3]> = texels.iter().map(|(_, p)| *p).collect();
-    let col = field(&points)?;
-    if col.len() != points.len() {
-        return Err(Error::invalid("atlas", format!("{} colours for {} texels", col.len(), points.len())));
+    let maps = field(&points)?;
+    let mut out = Vec::with_capacity(maps.len());
+    for (k, values) in maps.iter().enumerate() {
+        if values.len() != points.len() {
+            return Err(Error::invalid(
+                "atlas",
+                format!("map {k}: {} values for {} texels", values.len(), points.len()),
+            ));
+        }
+        out.push(fill_map(&texels, values, res, g));
     }
+    Ok((m, out, charts))
+}
+
+/// One `res`² RGBA8 texture: `values` at their texels (the last one wins where triangles share
+/// a texel), dilated over the gutters (`2·gutter + 2` passes) and the rest.
+fn fill_map(texels: &[(u32, [f32; 3])], values: &[[f32; 3]], res: u32, gutter: u32) -> Texture {
     let n = (res * res) as usize;
     let mut data = vec![0f32; 3 * n];
     let mut covered = vec![false; n];
-    for ((i, _), c) in texels.iter().zip(&col) {
+    for ((i, _), c) in texels.iter().zip(values) {
         let i = *i as usize;
         data[3 * i..3 * i + 3].copy_from_slice(c);
         covered[i] = true;
     }
-    dilate(&mut data, &mut covered, res, 3, 2 * g + 2);
+    dilate(&mut data, &mut covered, res, 3, 2 * gutter + 2);
     let mut rgba8 = Vec::with_capacity(4 * n);
     for c in data.chunks_exact(3) {
         rgba8.extend(c.iter().map(|&x| crate::io::image::to_u8(x)));
         rgba8.push(255);
     }
-    Ok((m, Texture { width: res, height: res, rgba8 }, charts))
+    Texture { width: res, height: res, rgba8 }
 }
 
 #[cfg(test)]

@@ -501,11 +501,26 @@ impl Loader<'_> {
                             base_color_texture: None,
                             metallic: pbr.metallic_factor(),
                             roughness: pbr.roughness_factor(),
+                            metallic_roughness_texture: None,
                         };
                         let mut set = 0;
                         if let Some(info) = pbr.base_color_texture() {
                             set = info.tex_coord();
                             mat.base_color_texture = self.image(info.texture().source(), &mut tex_cache)?;
+                        }
+                        if let Some(info) = pbr.metallic_roughness_texture() {
+                            if info.tex_coord() == set || pbr.base_color_texture().is_none() {
+                                set = info.tex_coord();
+                                mat.metallic_roughness_texture = self.image(info.texture().source(), &mut tex_cache)?;
+                            } else {
+                                self.warnings.push(format!(
+                                    "{}: material `{}`: the metallic-roughness texture uses TEXCOORD_{} and the base colour \
+                                     TEXCOORD_{set}; one UV set is kept, so the metallic-roughness texture is dropped",
+                                    self.path.display(),
+                                    mat.name,
+                                    info.tex_coord()
+                                ));
+                            }
                         }
                         let id = mesh.materials.len() as u32;
                         mesh.materials.push(mat);
@@ -711,6 +726,13 @@ pub fn to_glb(mesh: &Mesh, path: &Path) -> Result<Vec<u8>> {
             images.push(json!({ "bufferView": iv, "mimeType": "image/png" }));
             textures.push(json!({ "sampler": 0, "source": images.len() - 1 }));
             pbr["baseColorTexture"] = json!({ "index": textures.len() - 1 });
+        }
+        if let (Some(tex), true) = (&mat.metallic_roughness_texture, mesh.uvs.is_some()) {
+            let png = texture::encode_png(tex, path)?;
+            let iv = push_view(&mut bin, &png, None);
+            images.push(json!({ "bufferView": iv, "mimeType": "image/png" }));
+            textures.push(json!({ "sampler": 0, "source": images.len() - 1 }));
+            pbr["metallicRoughnessTexture"] = json!({ "index": textures.len() - 1 });
         }
         let mut m = json!({ "name": names[i], "pbrMetallicRoughness": pbr });
         if mat.base_color[3] < 1.0 {

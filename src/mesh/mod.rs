@@ -62,6 +62,9 @@ pub struct Material {
     pub base_color_texture: Option<Texture>,
     pub metallic: f32,
     pub roughness: f32,
+    /// glTF's `metallicRoughnessTexture`: linear values, G = roughness, B = metallic (R and A
+    /// unused), multiplied by `roughness` and `metallic`.
+    pub metallic_roughness_texture: Option<Texture>,
 }
 
 impl Default for Material {
@@ -72,6 +75,7 @@ impl Default for Material {
             base_color_texture: None,
             metallic: 0.0,
             roughness: 1.0,
+            metallic_roughness_texture: None,
         }
     }
 }
@@ -166,6 +170,23 @@ impl Mesh {
             }
         }
         c
+    }
+
+    /// (metallic, roughness) at barycentric coordinates `bary` of triangle `tri`: the material's
+    /// factors × the bilinear sample of its metallic-roughness texture (B, G; linear, not
+    /// decoded), when it has one and the mesh has UVs. (0, 1) without a material. Panics if
+    /// `tri` is out of range.
+    pub fn metallic_roughness_at(&self, tri: usize, bary: [f32; 3]) -> [f32; 2] {
+        let Some(mat) = self.materials.get(self.material_of(tri)) else { return [0.0, 1.0] };
+        let mut mr = [mat.metallic, mat.roughness];
+        if let (Some(tex), Some(uvs)) = (&mat.metallic_roughness_texture, &self.uvs) {
+            let t = self.triangles[tri];
+            let uv = [0, 1].map(|c| (0..3).map(|k| bary[k] * uvs[t[k] as usize][c]).sum::<f32>());
+            let s = tex.sample_raw(uv);
+            mr[0] *= s[2];
+            mr[1] *= s[1];
+        }
+        mr
     }
 
     /// Area-weighted smooth vertex normals from the geometry (unit length; [0,0,1] where a vertex

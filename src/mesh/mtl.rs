@@ -1,6 +1,7 @@
 //! Wavefront MTL: `newmtl`, `Kd` (linear base colour), `d` / `Tr` (opacity), `map_Kd` (base-colour
 //! texture, options such as `-s 1 1 1` or `-bm 1` skipped), `Pm` / `Pr` (PBR extension:
-//! metallic, roughness). Other statements are ignored.
+//! metallic, roughness) and their maps `map_Pm` / `map_Pr` (grey images, linear). Other
+//! statements are ignored.
 
 use crate::{Error, Result};
 use std::path::Path;
@@ -15,6 +16,9 @@ pub struct MtlMaterial {
     pub map_kd: Option<String>,
     pub metallic: Option<f32>,
     pub roughness: Option<f32>,
+    /// The `map_Pm` (metallic) and `map_Pr` (roughness) file names as written.
+    pub map_pm: Option<String>,
+    pub map_pr: Option<String>,
 }
 
 /// Parses MTL text; `path` names the file in errors.
@@ -38,7 +42,7 @@ pub fn parse(text: &str, path: &Path) -> Result<Vec<MtlMaterial>> {
             continue;
         }
         let Some(cur) = out.last_mut() else {
-            if matches!(key, "Kd" | "d" | "Tr" | "map_Kd" | "Pm" | "Pr") {
+            if matches!(key, "Kd" | "d" | "Tr" | "map_Kd" | "Pm" | "Pr" | "map_Pm" | "map_Pr") {
                 return Err(err(line, format!("`{key}` before any `newmtl`")));
             }
             continue;
@@ -59,12 +63,17 @@ pub fn parse(text: &str, path: &Path) -> Result<Vec<MtlMaterial>> {
             "Tr" => cur.d = Some(1.0 - num(rest.first().ok_or_else(|| err(line, "`Tr` without a value".into()))?)?),
             "Pm" => cur.metallic = Some(num(rest.first().ok_or_else(|| err(line, "`Pm` without a value".into()))?)?),
             "Pr" => cur.roughness = Some(num(rest.first().ok_or_else(|| err(line, "`Pr` without a value".into()))?)?),
-            "map_Kd" => {
+            "map_Kd" | "map_Pm" | "map_Pr" => {
                 let file = map_file(&rest);
                 if file.is_empty() {
-                    return Err(err(line, "`map_Kd` without a file name".into()));
+                    return Err(err(line, format!("`{key}` without a file name")));
                 }
-                cur.map_kd = Some(file);
+                let slot = match key {
+                    "map_Kd" => &mut cur.map_kd,
+                    "map_Pm" => &mut cur.map_pm,
+                    _ => &mut cur.map_pr,
+                };
+                *slot = Some(file);
             }
             _ => {}
         }

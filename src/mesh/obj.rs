@@ -69,35 +69,77 @@ pub fn load_with(path: &Path, opts: &LoadOptions, warnings: &mut Vec<String>) ->
         if let Some(r) = def.roughness {
             mat.roughness = r;
         }
-        if let Some(file) = &def.map_kd {
+        let mut map = |statement: &str, file: &Option<String>| -> Result<Option<super::Texture>> {
+            let Some(file) = file else { return Ok(None) };
             let tex_path = mtl_path.parent().unwrap_or(Path::new(".")).join(file);
-            let tex = match cache.get(&tex_path) {
-                Some(t) => t.clone(),
-                None => {
-                    let t = match texture::load(&tex_path) {
-                        Ok(t) => Some(t),
-                        Err(e) => {
-                            let msg = format!(
-                                "texture {} (map_Kd of material `{}` in {}): {e}",
-                                tex_path.display(),
-                                mat.name,
-                                mtl_path.display()
-                            );
-                            if !opts.lenient {
-                                return Err(Error::format(path, msg));
-                            }
-                            warnings.push(format!("{}: {msg}; material left untextured", path.display()));
-                            None
-                        }
-                    };
-                    cache.insert(tex_path.clone(), t.clone());
-                    t
+            if let Some(t) = cache.get(&tex_path) {
+                return Ok(t.clone());
+            }
+            let t = match texture::load(&tex_path) {
+                Ok(t) => Some(t),
+                Err(e) => {
+                    let msg = format!(
+                        "texture {} ({statement} of material `{}` in {}): {e}",
+                        tex_path.display(),
+                        mat.name,
+                        mtl_path.display()
+                    );
+                    if !opts.lenient {
+                        return Err(Error::format(path, msg));
+                    }
+                    warnings.push(format!("{}: {msg}; material left without it", path.display()));
+                    None
                 }
             };
-            mat.base_color_texture = tex;
+            cache.insert(tex_path, t.clone());
+            Ok(t)
+        };
+        let kd = map("map_Kd", &def.map_kd)?;
+        let pm = map("map_Pm", &def.map_pm)?;
+        let pr = map("map_Pr", &def.map_pr)?;
+        mat.base_color_texture = kd;
+        if pm.is_some() || pr.is_some() {
+            match metallic_roughness(pm.as_ref(), pr.as_ref()) {
+                Some(t) => {
+                    // A map gives the value itself unless a factor is stated.
+                    if pm.is_some() && def.metallic.is_none() {
+                        mat.metallic = 1.0;
+                    }
+                    if pr.is_some() && def.roughness.is_none() {
+                        mat.roughness = 1.0;
+                    }
+                    mat.metallic_roughness_texture = Some(t);
+                }
+                None => warnings.push(format!(
+                    "{}: material `{}`: map_Pm and map_Pr differ in size; both ignored",
+                    path.display(),
+                    mat.name
+                )),
+            }
         }
     }
     Ok(mesh)
+}
+
+/// One glTF-layout metallic-roughness texture (G = roughness, B = metallic) from OBJ's separate
+/// grey maps (their red channel); a missing map is 255 (the factor alone). `None` when both are
+/// given and differ in size.
+fn metallic_roughness(pm: Option<&super::Texture>, pr: Option<&super::Texture>) -> Option<super::Texture> {
+    let (w, h) = match (pm, pr) {
+        (Some(a), Some(b)) if (a.width, a.height) != (b.width, b.height) => return None,
+        (Some(a), _) | (None, Some(a)) => (a.width, a.height),
+        (None, None) => return None,
+    };
+    let n = (w * h) as usize;
+    let chan = |t: Option<&super::Texture>, i: usize| t.map_or(255, |t| t.rgba8[4 * i]);
+    let rgba8 = (0..n).flat_map(|i| [255, chan(pr, i), chan(pm, i), 255]).collect();
+    Some(super::Texture { width: w, height: h, rgba8 })
+}
+
+/// `tex`'s channel `c` as a grey RGBA texture (OBJ's single-value maps).
+fn channel(tex: &super::Texture, c: usize) -> super::Texture {
+    let rgba8 = tex.rgba8.chunks_exact(4).flat_map(|t| [t[c], t[c], t[c], 255]).collect();
+    super::Texture { width: tex.width, height: tex.height, rgba8 }
 }
 
 /// Parses OBJ text; `path` only names the source in errors. No file is read.
@@ -273,7 +315,8 @@ pub(crate) fn material_names(mesh: &Mesh) -> Vec<String> {
 }
 
 /// Writes `path` (.obj), `<stem>.mtl` and one `<stem>_<material>.png` per textured material
-/// beside it. Vertex colours are written as `v x y z r g b` (sRGB-encoded). Faces keep their
+/// beside it; a metallic-roughness texture becomes two grey maps of the PBR extension,
+/// `<stem>_<material>_metallic.png` (`map_Pm`) and `<stem>_<material>_roughness.png` (`map_Pr`). Vertex colours are written as `v x y z r g b` (sRGB-encoded). Faces keep their
 /// order, with a `usemtl` wherever the material changes.
 pub fn save(mesh: &Mesh, path: &Path) -> Result<()> {
     let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "mesh".into());
@@ -294,6 +337,14 @@ pub fn save(mesh: &Mesh, path: &Path) -> Result<()> {
             let png = texture::encode_png(tex, &dir.join(&png_name))?;
             write_file(dir.join(&png_name), &png)?;
             let _ = writeln!(mtl, "map_Kd {png_name}");
+        }
+        if let Some(tex) = &mat.metallic_roughness_texture {
+            for (key, what, c) in [("map_Pm", "metallic", 2), ("map_Pr", "roughness", 1)] {
+                let png_name = format!("{stem}_{name}_{what}.png");
+                let png = texture::encode_png(&channel(tex, c), &dir.join(&png_name))?;
+                write_file(dir.join(&png_name), &png)?;
+                let _ = writeln!(mtl, "{key} {png_name}");
+            }
         }
     }
     write_file(dir.join(&mtl_name), mtl.as_bytes())?;

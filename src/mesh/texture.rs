@@ -45,6 +45,19 @@ impl Texture {
     /// repeat wrapping, texel centres at (i + ½)/width. RGB is decoded sRGB → linear per texel
     /// before blending; alpha is returned as stored (/255). Result is linear RGBA.
     pub fn sample_linear(&self, uv: [f32; 2]) -> [f32; 4] {
+        let lin =
+            |t: [u8; 4]| [srgb8_to_linear(t[0]), srgb8_to_linear(t[1]), srgb8_to_linear(t[2]), t[3] as f32 / 255.0];
+        self.bilinear(uv, lin)
+    }
+
+    /// Bilinear sample at `uv` (as `sample_linear`) of the stored values /255, nothing decoded:
+    /// for data textures such as metallic-roughness, which glTF stores linearly.
+    pub fn sample_raw(&self, uv: [f32; 2]) -> [f32; 4] {
+        self.bilinear(uv, |t| t.map(|x| x as f32 / 255.0))
+    }
+
+    /// Bilinear filtering of `decode`d texels at `uv` (OBJ convention, repeat wrapping).
+    fn bilinear(&self, uv: [f32; 2], decode: impl Fn([u8; 4]) -> [f32; 4]) -> [f32; 4] {
         let u = if uv[0].is_finite() { uv[0] as f64 } else { 0.0 };
         let v = if uv[1].is_finite() { uv[1] as f64 } else { 0.0 };
         let x = u * self.width as f64 - 0.5;
@@ -52,8 +65,7 @@ impl Texture {
         let (x0, y0) = (x.floor(), y.floor());
         let (fx, fy) = ((x - x0) as f32, (y - y0) as f32);
         let (x0, y0) = (x0 as i64, y0 as i64);
-        let lin =
-            |t: [u8; 4]| [srgb8_to_linear(t[0]), srgb8_to_linear(t[1]), srgb8_to_linear(t[2]), t[3] as f32 / 255.0];
+        let lin = decode;
         let c00 = lin(self.texel(x0, y0));
         let c10 = lin(self.texel(x0 + 1, y0));
         let c01 = lin(self.texel(x0, y0 + 1));
