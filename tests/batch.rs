@@ -913,3 +913,50 @@ fn the_metallic_roughness_texture_holds_the_material_head_at_its_texels() {
         validate_glbs(&[glb]);
     });
 }
+
+/// A cube of half-size `h` with each face mapped onto the whole of `tex` (24 vertices, split
+/// per face), in one textured material.
+fn textured_cube(h: f32, tex: dimer::mesh::Texture) -> dimer::mesh::Mesh {
+    let mut m = dimer::mesh::Mesh::default();
+    // Per face: the axis, its sign, and the two in-plane axes (right-handed, outward winding).
+    for (axis, sign) in [(0, 1.0f32), (0, -1.0), (1, 1.0), (1, -1.0), (2, 1.0), (2, -1.0)] {
+        let (u, v) = ((axis + 1) % 3, (axis + 2) % 3);
+        let base = m.positions.len() as u32;
+        for (a, b) in [(-1.0f32, -1.0f32), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)] {
+            let mut p = [0f32; 3];
+            p[axis] = sign * h;
+            p[u] = a * h * sign;
+            p[v] = b * h;
+            m.positions.push(p);
+            m.uvs.get_or_insert_with(Vec::new).push([0.5 + 0.5 * a, 0.5 + 0.5 * b]);
+        }
+        m.triangles.extend([[base, base + 1, base + 2], [base, base + 2, base + 3]]);
+    }
+    m.materials = vec![dimer::mesh::Material { base_color_texture: Some(tex), ..Default::default() }];
+    m
+}
+
+/// The texture-quality measurement on a cube with an 8×8 checkerboard per face (cells of 0.15,
+/// about two vertex spacings of the 32-cube re-meshing): the baked atlas keeps the pattern,
+/// vertex colours blur it, so the baked export scores clearly higher against the GT renders.
+#[test]
+fn a_baked_texture_keeps_a_checkerboard_that_vertex_colours_blur() {
+    use dimer::eval::texture_quality::{measure, QualityOptions};
+    common::gpu_test(|ctx| {
+        let n = 64u32;
+        let rgba8 = (0..n * n)
+            .flat_map(|i| if ((i % n) / 8 + (i / n) / 8) % 2 == 0 { [230, 40, 30, 255] } else { [30, 200, 230, 255] })
+            .collect();
+        let mut gt = textured_cube(0.6, dimer::mesh::Texture { width: n, height: n, rgba8 });
+        gt.validate(Path::new("cube")).unwrap();
+        assert!(edge_uses(&gt).values().all(|&c| c <= 2));
+        gt.to_triplane_frame();
+        let o = QualityOptions { grid: 32, texture_res: 256, render_res: 128, ss: 1 };
+        let q = measure(ctx, &gt, &o, None).unwrap();
+        eprintln!("baked {:?}, vertex {:?}, {} triangles, {} charts", q.baked, q.vertex, q.triangles, q.charts);
+        assert!(q.baked.psnr > q.vertex.psnr + 3.0, "baked {:?} vs vertex {:?}", q.baked, q.vertex);
+        assert!(q.baked.ssim > q.vertex.ssim, "baked {:?} vs vertex {:?}", q.baked, q.vertex);
+        assert!(q.baked.psnr > 18.0, "the baked checkerboard is far from the GT: {:?}", q.baked);
+        assert!(q.baked.lpips.is_none());
+    });
+}

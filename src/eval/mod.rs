@@ -16,6 +16,7 @@ pub mod normals;
 pub mod report;
 pub mod sample;
 pub mod sheet;
+pub mod texture_quality;
 
 pub use chamfer::{score_points, Align, GeometryScores};
 pub use fscore::FScore;

@@ -36,6 +36,9 @@ pub struct Bvh {
     pub nodes: Vec<GpuNode>,
     /// [a.xyz, 0, b.xyz, 0, c.xyz, 0] per triangle, in the order the leaves reference.
     pub tris: Vec<[f32; 12]>,
+    /// The mesh's index of each triangle in `tris` (leaf order), for host queries that report
+    /// which triangle they hit (`geometry::closest`).
+    pub tri_ids: Vec<u32>,
     pub depth: usize,
 }
 
@@ -111,7 +114,7 @@ impl Bvh {
                 [a[0], a[1], a[2], 0.0, bb[0], bb[1], bb[2], 0.0, c[0], c[1], c[2], 0.0]
             })
             .collect();
-        Ok(Bvh { nodes: b.nodes, tris, depth: b.depth })
+        Ok(Bvh { nodes: b.nodes, tris, tri_ids: b.order, depth: b.depth })
     }
 
     /// The nodes as bytes (the GPU tensor's contents).

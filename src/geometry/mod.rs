@@ -3,6 +3,7 @@
 //! marching cubes and classic marching cubes); the 3-D supervision losses.
 
 pub mod bvh;
+pub mod closest;
 pub mod flexicubes;
 pub mod flexicubes_tables;
 pub mod losses;
