@@ -559,7 +559,12 @@ fn feedforward_needs_weights_and_bakes_or_vertex_colours_the_texture_model() {
     let tex = m.materials[0].base_color_texture.as_ref().expect("a base-colour texture");
     assert_eq!((tex.width, tex.height), (512, 512));
     assert!(tex.rgba8.chunks_exact(4).any(|t| t[..3] != tex.rgba8[..3]), "a constant texture");
-    assert!(m.materials[0].roughness < 1.0 && m.materials[0].roughness > 0.0, "roughness from the material head");
+    // Metallic and roughness from the material head, as a texture in the same atlas.
+    let mr = m.materials[0].metallic_roughness_texture.as_ref().expect("a metallic-roughness texture");
+    assert_eq!((mr.width, mr.height), (512, 512));
+    // Random weights leave the material head near its midpoint: roughness ≈ 0.5, not a default.
+    assert!(mr.rgba8.chunks_exact(4).all(|t| t[1] > 64 && t[1] < 192), "roughness not from the material head");
+    assert_eq!((m.materials[0].metallic, m.materials[0].roughness), (1.0, 1.0), "factors 1 with a texture");
     // --colors vertex: COLOR_0 instead.
     let mut vargs = args.to_vec();
     vargs.extend(["--colors", "vertex"]);
@@ -771,4 +776,187 @@ fn walk(d: &Path) -> Vec<PathBuf> {
         }
     }
     v
+}
+
+/// Edges with their triangle counts (undirected), for the watertight and manifold checks.
+fn edge_uses(m: &dimer::mesh::Mesh) -> std::collections::HashMap<(u32, u32), usize> {
+    let mut edges = std::collections::HashMap::new();
+    for t in &m.triangles {
+        for k in 0..3 {
+            let (a, b) = (t[k], t[(k + 1) % 3]);
+            *edges.entry((a.min(b), a.max(b))).or_insert(0) += 1;
+        }
+    }
+    edges
+}
+
+/// A dense icosphere (81 920 triangles) decimated to 2 000: within the budget, still closed and
+/// manifold with the sphere's Euler characteristic 2, outward (positive volume), and its
+/// surface within a small Chamfer distance of the original's; colours and UVs are carried; a
+/// budget above the mesh's size changes nothing.
+#[test]
+fn decimation_meets_the_budget_and_keeps_a_sphere_closed_and_close() {
+    use dimer::eval::chamfer::{score_points, Align};
+    use dimer::eval::sample::sample_surface;
+    use dimer::mesh::decimate::decimate;
+    common::gpu_test(|ctx| {
+        let mut m = dimer::mesh::Mesh::icosphere(6, 1.0, [0.0; 3]);
+        m.colors = Some(m.positions.iter().map(|p| [0.5 + 0.5 * p[0], 0.5, 0.5, 1.0]).collect());
+        m.uvs = Some(m.positions.iter().map(|p| [0.5 + 0.5 * p[0], 0.5 + 0.5 * p[1]]).collect());
+        assert!(edge_uses(&m).values().all(|&c| c == 2));
+        let (d, r) = decimate(&m, 2000).unwrap();
+        assert!(d.triangles.len() <= 2000 && d.triangles.len() > 1500, "{r:?}");
+        assert_eq!((r.triangles_before, r.triangles_after), (81_920, d.triangles.len()));
+        assert!(!r.sloppy, "{r:?}");
+        let edges = edge_uses(&d);
+        assert!(edges.values().all(|&c| c == 2), "an open or non-manifold edge after decimation");
+        let euler = d.positions.len() as i64 - edges.len() as i64 + d.triangles.len() as i64;
+        assert_eq!(euler, 2, "genus changed");
+        assert!(d.volume() > 0.95 * m.volume(), "volume {} vs {}", d.volume(), m.volume());
+        // Kept vertices keep their attributes: the colour is still 0.5 + 0.5·x.
+        let (c, uv) = (d.colors.as_ref().unwrap(), d.uvs.as_ref().unwrap());
+        for (i, p) in d.positions.iter().enumerate() {
+            assert!((c[i][0] - (0.5 + 0.5 * p[0])).abs() < 1e-6 && (uv[i][1] - (0.5 + 0.5 * p[1])).abs() < 1e-6);
+        }
+        let a = sample_surface(&m, 20_000, 1, false, "dense").unwrap().points;
+        let b = sample_surface(&d, 20_000, 2, false, "decimated").unwrap().points;
+        let s = score_points(ctx, &b, &a, Align::None, 0.01).unwrap();
+        // Point spacing alone gives ≈ 0.005 at 20 000 points on a unit sphere.
+        assert!(s.cd_l2_mean < 0.02, "Chamfer {} after decimation", s.cd_l2_mean);
+        let (same, r) = decimate(&m, 100_000).unwrap();
+        assert_eq!(same, m);
+        assert_eq!((r.triangles_before, r.triangles_after), (81_920, 81_920));
+    });
+}
+
+/// `dimer batch --max-triangles` decimates before export and records it in report.json; the
+/// option is part of the item hash (a different budget redoes the item).
+#[test]
+fn a_batch_with_a_triangle_budget_decimates_and_reports_it() {
+    let f = fixture();
+    let dir = tmp_dir("batch-decimate");
+    let manifest = dir.join("m.csv");
+    std::fs::write(&manifest, format!("id,inputs\nspot,{}\n", f.z123.display())).unwrap();
+    let out = dir.join("out");
+    let mut args = FAST.to_vec();
+    args.extend(["--max-triangles", "300"]);
+    assert_eq!(counts(&batch(&args, &manifest, &out).0), (1, 0, 0));
+    let r = report(&out, "spot");
+    let d = &r["decimation"];
+    assert_eq!(d["max_triangles"], 300, "{r}");
+    assert!(d["triangles_before"].as_u64().unwrap() > 300, "{r}");
+    assert!(d["triangles_after"].as_u64().unwrap() <= 300, "{r}");
+    assert_eq!(r["triangles"], d["triangles_after"]);
+    assert!(r["seconds"]["decimate"].as_f64().is_some(), "{r}");
+    let m = dimer::mesh::Mesh::load(out.join("items/spot/mesh.glb")).unwrap();
+    assert_eq!(m.triangles.len() as u64, d["triangles_after"].as_u64().unwrap());
+    args.pop();
+    args.push("400");
+    assert_eq!(counts(&batch(&args, &manifest, &out).0), (1, 0, 0), "a new budget redoes the item");
+}
+
+/// The baked metallic-roughness texture holds the material head's values: at every covered
+/// texel, G and B are the head's roughness and metallic at that texel's surface point (within
+/// 8-bit rounding), R and A are 255 and the factors 1. The GLB embeds it beside the base colour
+/// and passes the validator; GLB and OBJ (`map_Pm` / `map_Pr` grey maps) read back the same map.
+#[test]
+fn the_metallic_roughness_texture_holds_the_material_head_at_its_texels() {
+    use dimer::model::infer::{texture_fields, CameraInput};
+    common::gpu_test(|ctx| {
+        let f = fixture();
+        let d = read_item(&ItemSource::Views { dir: f.z123.clone() }, &InputOptions::default()).unwrap();
+        let rgb = d.rgb.as_ref().expect("the fixture has RGB views");
+        let cams: Vec<CameraInput> = d.views.views.iter().map(|v| CameraInput::Camera(v.camera)).collect();
+        // Weights whose signals propagate, so the material head varies over the surface.
+        let (w, _) = common::lively_weights(ctx, dimer::model::Config::tiny(), 5);
+        let mesh = dimer::mesh::Mesh::icosphere(3, 0.6, [0.0; 3]);
+        let res = 128;
+        let (m, _) = dimer::batch::bake(ctx, &w, rgb, &cams, &mesh, d.views.frame_scale, res).unwrap();
+        let mat = &m.materials[0];
+        assert_eq!((mat.metallic, mat.roughness), (1.0, 1.0));
+        assert!(mat.base_color_texture.is_some());
+        let mr = mat.metallic_roughness_texture.clone().expect("a metallic-roughness texture");
+        // The last triangle covering a texel wrote it.
+        let last: std::collections::BTreeMap<u32, [f32; 3]> =
+            dimer::mesh::atlas::texel_points(&m, res).unwrap().into_iter().collect();
+        let q: Vec<[f32; 3]> = last.values().map(|p| p.map(|x| x * d.views.frame_scale)).collect();
+        let (_, head) = texture_fields(ctx, &w, rgb, &cams, &q, &mut Vec::new()).unwrap();
+        let (mut lo, mut hi) = (1f32, 0f32);
+        for (&i, h) in last.keys().zip(&head) {
+            let t = &mr.rgba8[4 * i as usize..4 * i as usize + 4];
+            let (r, g) = (t[2] as f32 / 255.0, t[1] as f32 / 255.0);
+            assert!((r - h[0]).abs() <= 0.5 / 255.0 + 1e-5, "texel {i}: metallic {r} vs the head's {}", h[0]);
+            assert!((g - h[1]).abs() <= 0.5 / 255.0 + 1e-5, "texel {i}: roughness {g} vs the head's {}", h[1]);
+            assert_eq!((t[0], t[3]), (255, 255));
+            lo = lo.min(h[1]);
+            hi = hi.max(h[1]);
+        }
+        assert!(hi - lo > 4.0 / 255.0, "the head's roughness barely varies ({lo}..{hi}): the check would be weak");
+        // Every texel is filled (dilation), and the mesh samples the map through its UVs.
+        assert!(last.len() < (res * res) as usize && mr.rgba8.chunks_exact(4).all(|t| t[0] == 255));
+        let [mm, rr] = m.metallic_roughness_at(0, [1.0 / 3.0; 3]);
+        assert!((0.0..=1.0).contains(&mm) && (0.0..=1.0).contains(&rr));
+        let dir = tmp_dir("batch-mr");
+        let mut out = m.clone();
+        out.from_triplane_frame();
+        let (glb, obj) = (dir.join("m.glb"), dir.join("m.obj"));
+        out.save(&glb).unwrap();
+        out.save(&obj).unwrap();
+        let mtl = std::fs::read_to_string(dir.join("m.mtl")).unwrap();
+        assert!(mtl.contains("map_Pm m_baked_metallic.png") && mtl.contains("map_Pr m_baked_roughness.png"), "{mtl}");
+        for p in [&glb, &obj] {
+            let back = dimer::mesh::Mesh::load(p).unwrap();
+            let bm = &back.materials[0];
+            assert_eq!(bm.metallic_roughness_texture.as_ref(), Some(&mr), "{}", p.display());
+            assert_eq!((bm.metallic, bm.roughness), (1.0, 1.0), "{}", p.display());
+        }
+        validate_glbs(&[glb]);
+    });
+}
+
+/// A cube of half-size `h` with each face mapped onto the whole of `tex` (24 vertices, split
+/// per face), in one textured material.
+fn textured_cube(h: f32, tex: dimer::mesh::Texture) -> dimer::mesh::Mesh {
+    let mut m = dimer::mesh::Mesh::default();
+    // Per face: the axis, its sign, and the two in-plane axes (right-handed, outward winding).
+    for (axis, sign) in [(0, 1.0f32), (0, -1.0), (1, 1.0), (1, -1.0), (2, 1.0), (2, -1.0)] {
+        let (u, v) = ((axis + 1) % 3, (axis + 2) % 3);
+        let base = m.positions.len() as u32;
+        for (a, b) in [(-1.0f32, -1.0f32), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)] {
+            let mut p = [0f32; 3];
+            p[axis] = sign * h;
+            p[u] = a * h * sign;
+            p[v] = b * h;
+            m.positions.push(p);
+            m.uvs.get_or_insert_with(Vec::new).push([0.5 + 0.5 * a, 0.5 + 0.5 * b]);
+        }
+        m.triangles.extend([[base, base + 1, base + 2], [base, base + 2, base + 3]]);
+    }
+    m.materials = vec![dimer::mesh::Material { base_color_texture: Some(tex), ..Default::default() }];
+    m
+}
+
+/// The texture-quality measurement on a cube with an 8×8 checkerboard per face (cells of 0.15,
+/// about two vertex spacings of the 32-cube re-meshing): the baked atlas keeps the pattern,
+/// vertex colours blur it, so the baked export scores clearly higher against the GT renders.
+#[test]
+fn a_baked_texture_keeps_a_checkerboard_that_vertex_colours_blur() {
+    use dimer::eval::texture_quality::{measure, QualityOptions};
+    common::gpu_test(|ctx| {
+        let n = 64u32;
+        let rgba8 = (0..n * n)
+            .flat_map(|i| if ((i % n) / 8 + (i / n) / 8) % 2 == 0 { [230, 40, 30, 255] } else { [30, 200, 230, 255] })
+            .collect();
+        let mut gt = textured_cube(0.6, dimer::mesh::Texture { width: n, height: n, rgba8 });
+        gt.validate(Path::new("cube")).unwrap();
+        assert!(edge_uses(&gt).values().all(|&c| c <= 2));
+        gt.to_triplane_frame();
+        let o = QualityOptions { grid: 32, texture_res: 256, render_res: 128, ss: 1 };
+        let q = measure(ctx, &gt, &o, None).unwrap();
+        eprintln!("baked {:?}, vertex {:?}, {} triangles, {} charts", q.baked, q.vertex, q.triangles, q.charts);
+        assert!(q.baked.psnr > q.vertex.psnr + 3.0, "baked {:?} vs vertex {:?}", q.baked, q.vertex);
+        assert!(q.baked.ssim > q.vertex.ssim, "baked {:?} vs vertex {:?}", q.baked, q.vertex);
+        assert!(q.baked.psnr > 18.0, "the baked checkerboard is far from the GT: {:?}", q.baked);
+        assert!(q.baked.lpips.is_none());
+    });
 }

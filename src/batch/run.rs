@@ -19,6 +19,7 @@ use super::preview::{contact_sheet, preview};
 use super::resume::{finished, item_hash, Layout};
 use crate::io::image::{self, srgb_to_linear, Image, PngDepth};
 use crate::mesh::components::{remove_floaters, FloaterReport};
+use crate::mesh::decimate::{decimate, DecimateReport};
 use crate::mesh::{atlas, Material, Mesh};
 use crate::model::heads::{Head, PackedHead};
 use crate::model::infer::{
@@ -55,8 +56,8 @@ pub enum Mode {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Colors {
-    /// A baked base-colour texture in a UV atlas (`mesh::atlas`), metallic and roughness as
-    /// the material's factors.
+    /// A baked base-colour texture in a UV atlas (`mesh::atlas`) and a metallic-roughness
+    /// texture in the same atlas.
     Texture,
     /// One colour per vertex (`COLOR_0`).
     Vertex,
@@ -103,6 +104,11 @@ pub struct BatchOptions {
     pub formats: Vec<Format>,
     /// Floater removal: components below this fraction of the largest one's area go (0: off).
     pub min_component: f64,
+    /// Decimation to at most this many triangles (`mesh::decimate`) after floater removal and
+    /// before colouring, so atlas, texture and vertex colours are made for the decimated mesh.
+    /// Left out of the hashed options when unset, so earlier batches stay finished.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_triangles: Option<usize>,
     /// Side of a preview tile.
     pub preview_tile: usize,
     #[serde(skip)]
@@ -175,6 +181,7 @@ struct Computed {
     stages: BTreeMap<String, f64>,
     warnings: Vec<String>,
     floaters: FloaterReport,
+    decimation: Option<DecimateReport>,
     files: Vec<PathBuf>,
 }
 
@@ -320,7 +327,7 @@ fn gpu_loop(
                 let mut warnings = d.warnings.clone();
                 let before = ctx.validation_messages().len();
                 match compute(ctx, &d, opts, model, &work, &mut stages, &mut warnings) {
-                    Ok((mesh, floaters, preview, thumb)) => {
+                    Ok(Outputs { mesh, floaters, decimation, preview, thumb }) => {
                         let _ = std::fs::remove_dir_all(&work);
                         let msgs = ctx.validation_messages();
                         warnings
@@ -334,6 +341,7 @@ fn gpu_loop(
                             stages,
                             warnings,
                             floaters,
+                            decimation,
                             files: p.files,
                         }))
                     }
@@ -355,7 +363,15 @@ fn gpu_loop(
     Ok(())
 }
 
-type Outputs = (Mesh, FloaterReport, Image, Image);
+/// An item's GPU results: the mesh (exported frame), what floater removal and decimation did,
+/// the preview sheet and the thumbnail.
+struct Outputs {
+    mesh: Mesh,
+    floaters: FloaterReport,
+    decimation: Option<DecimateReport>,
+    preview: Image,
+    thumb: Image,
+}
 
 fn timed<T>(stages: &mut BTreeMap<String, f64>, name: &str, f: impl FnOnce() -> Result<T>) -> Result<T> {
     let t = Instant::now();
@@ -408,9 +424,23 @@ fn compute(
     let t = Instant::now();
     let floaters = remove_floaters(&mut mesh, opts.min_component);
     stages.insert("floaters".into(), t.elapsed().as_secs_f64());
+    let decimation = match opts.max_triangles {
+        Some(n) => {
+            let (m, r) = timed(stages, "decimate", || decimate(&mesh, n))?;
+            if r.sloppy {
+                warnings.push(format!(
+                    "decimation to {n} triangles needed vertex clustering: components may have merged or opened"
+                ));
+            }
+            mesh = m;
+            Some(r)
+        }
+        None => None,
+    };
     match (&model.texture, &d.rgb) {
         (Some(w), Some(rgb)) if opts.colors == Colors::Texture => {
-            let (m, charts) = timed(stages, "colours", || bake(ctx, w, rgb, &cams, &mesh, d.views.frame_scale, opts))?;
+            let (m, charts) =
+                timed(stages, "colours", || bake(ctx, w, rgb, &cams, &mesh, d.views.frame_scale, opts.texture_res))?;
             warnings.extend((charts > 20_000).then(|| format!("{charts} UV charts: a noisy surface wastes the atlas")));
             mesh = m;
         }
@@ -434,13 +464,15 @@ fn compute(
     }
     let (preview, thumb) = timed(stages, "preview", || preview(ctx, d, &mesh, opts.preview_tile))?;
     mesh.from_triplane_frame();
-    Ok((mesh, floaters, preview, thumb))
+    Ok(Outputs { mesh, floaters, decimation, preview, thumb })
 }
 
-/// `mesh` (normalised triplane frame) unwrapped into a `texture_res`² atlas with its base colour
-/// baked from the texture model, queried at each covered texel's surface point (in the views'
-/// frame, × `frame_scale`), seams dilated; metallic and roughness (their means over the covered
-/// texels) become the material's factors. Returns the mesh and the number of charts.
+/// `mesh` (normalised triplane frame) unwrapped into a `res`² atlas with two maps baked from
+/// the texture model, queried at each covered texel's surface point (in the views' frame,
+/// × `frame_scale`): the base colour (sRGB, as the texture head gives it) and the material
+/// head's metallic and roughness as glTF's metallic-roughness texture (G = roughness,
+/// B = metallic, linear; R = 1, unused), the material's factors then 1. Seams are dilated alike
+/// (`atlas::bake_maps`). Returns the mesh and the number of charts.
 pub fn bake(
     ctx: &Context,
     w: &Weights,
@@ -448,28 +480,29 @@ pub fn bake(
     cams: &[CameraInput],
     mesh: &Mesh,
     frame_scale: f32,
-    opts: &BatchOptions,
+    res: u32,
 ) -> Result<(Mesh, usize)> {
-    let res = opts.texture_res;
     if !(16..=8192).contains(&res) {
         return Err(Error::invalid("batch", format!("texture size {res} is outside 16..=8192")));
     }
-    let mut mat = Vec::new();
-    let (mut m, tex, charts) = atlas::bake(mesh, res, |pts| {
+    let (mut m, mut maps, charts) = atlas::bake_maps(mesh, res, |pts| {
         let q: Vec<[f32; 3]> = pts.iter().map(|p| p.map(|x| x * frame_scale)).collect();
         let (col, mr) = texture_fields(ctx, w, rgb, cams, &q, &mut Vec::new())?;
-        mat = mr;
-        Ok(col)
+        if mr.len() != col.len() {
+            return Err(Error::invalid("batch", format!("{} material values for {} colours", mr.len(), col.len())));
+        }
+        Ok(vec![col, mr.iter().map(|m| [1.0, m[1], m[0]]).collect()])
     })?;
-    let k = mat.len().max(1) as f32;
-    let (metallic, roughness) = mat.iter().fold((0f32, 0f32), |(a, b), m| (a + m[0] / k, b + m[1] / k));
+    let metallic_roughness = maps.pop();
+    let base = maps.pop();
     m.colors = None;
     m.materials = vec![Material {
         name: "baked".into(),
         base_color: [1.0; 4],
-        base_color_texture: Some(tex),
-        metallic: if mat.is_empty() { 0.0 } else { metallic },
-        roughness: if mat.is_empty() { 1.0 } else { roughness },
+        base_color_texture: base,
+        metallic: 1.0,
+        roughness: 1.0,
+        metallic_roughness_texture: metallic_roughness,
     }];
     m.triangle_material.clear();
     Ok((m, charts))
@@ -548,6 +581,7 @@ fn write_item(it: &Item, c: Computed, layout: &Layout, opts: &BatchOptions, run:
         "bounds": c.mesh.bounds(),
         "frame": "Y-up, azimuth-0 camera on -Z (DiMeR's OBJ frame); normalised object frame, 1 unit = 1 m",
         "floaters": c.floaters,
+        "decimation": c.decimation,
         "warnings": c.warnings,
         "outputs": outputs.iter().cloned().chain(["report.json".to_string()]).collect::<Vec<_>>(),
         "bytes": sizes,
