@@ -5,6 +5,7 @@
 //! variant triplane_mlp_bwd_cas PASS_BWD CAS_ATOMICS
 //! variant triplane_mlp_fixed PASS_FIXED
 //! variant triplane_mlp_sg PASS_SG
+//! variant triplane_mlp_proj PASS_PROJ
 // Fused triplane sampling + MLP head (§2.3, §2.4; src/model/heads.rs), one invocation per query
 // point. planes [3, C, R, R] (xy, xz, zy; bilinear, align_corners=False, zero padding) → 3C
 // features → Lin(3C,H) ReLU Lin(H,H) ReLU Lin(H,H) ReLU Lin(H,K) → output transform.
@@ -56,7 +57,7 @@ layout(push_constant, scalar) uniform Push {
     F32Buf points;
     F32Buf params;
     F32Buf dst;      // fwd
-    F32Buf acts;     // save: written; bwd: read
+    F32Buf acts;     // save: written; bwd: read; sg: the proj pass's rows (grid mode), or 0
     F32Buf grads;    // save: D3 written; bwd: D3 read, D0..D2 written
     F32Buf gy;       // save: d(loss)/d(output) [M, K]
     F32Buf dplanes;  // bwd: accumulated, or 0
@@ -134,6 +135,31 @@ void main() {
     uint i = linear_id(WG);
     if (i >= p.m) return;
     p.dst.v[i] = fixed_to_f32(U64Buf(uint64_t(p.dplanes)).v[i]);
+}
+#elif defined(PASS_PROJ)
+// Grid mode's layer 0, factored by plane: on the (N+1)³ grid the xy plane is sampled at
+// (ix, iy) whatever iz, so W0·[f_xy; f_xz; f_zy] = P_xy[ix, iy] + P_xz[ix, iz] + P_zy[iz, iy]
+// with P_pl[a, b] = W0[:, pl·C .. pl·C + C] · f_pl(a, b). Invocation i of 3·(N+1)² writes
+// P[i] (H values, dst [3, (N+1)², H]); the sg pass adds the three rows and the bias.
+void main() {
+    uint i = linear_id(WG);
+    uint n1 = p.grid_n + 1;
+    if (i >= 3 * n1 * n1) return;
+    uint pl = i / (n1 * n1);
+    uint ab = i % (n1 * n1);
+    float fn = float(p.grid_n);
+    vec2 g = (vec2(float(ab / n1) / fn, float(ab % n1) / fn) - 0.5) * p.grid_scale;
+    uvec4 o;
+    vec4 w, wdx, wdy;
+    taps(g, o, w, wdx, wdy);
+    uint plane_size = p.res * p.res;
+    float f[C];
+    [[dont_unroll]] for (uint c = 0; c < C; ++c) f[c] = tap_sum((pl * C + c) * plane_size, o, w);
+    [[dont_unroll]] for (uint j = 0; j < H; ++j) {
+        float s = 0.0;
+        [[dont_unroll]] for (uint c = 0; c < C; ++c) s += p.params.v[j * F + pl * C + c] * f[c];
+        p.dst.v[i * H + j] = s;
+    }
 }
 #elif defined(PASS_FWD) || defined(PASS_SAVE) || defined(PASS_SG)
 // One point per invocation (fwd, save; the sg pass's fallback when the pipeline's subgroup size
@@ -278,6 +304,21 @@ void main() {
     if (p0 >= p.m) return; // subgroup-uniform
     uint plane_size = p.res * p.res;
 
+    float h[TM][TN];
+    if (p.grid_n > 0 && uint64_t(p.acts) != 0) {
+        // Grid mode with the proj pass's rows in `acts`: layer 0 = the three planes' rows + b0.
+        uint n1 = p.grid_n + 1;
+        [[unroll]] for (uint q = 0; q < TM; ++q) {
+            uint gi = min(p0 + q, p.m - 1);
+            uint ix = gi / (n1 * n1), iy = (gi / n1) % n1, iz = gi % n1;
+            uint r0 = ix * n1 + iy, r1 = n1 * n1 + ix * n1 + iz, r2 = 2 * n1 * n1 + iz * n1 + iy;
+            [[unroll]] for (uint t = 0; t < TN; ++t) {
+                uint j = min(lane + LANES * t, H - 1);
+                float v = p.params.v[OFF_B0 + j] + p.acts.v[r0 * H + j] + p.acts.v[r1 * H + j] + p.acts.v[r2 * H + j];
+                h[q][t] = lane + LANES * t < H ? max(v, 0.0) : 0.0;
+            }
+        }
+    } else {
     // Features: lane l samples features l, l + LANES, … of each point (plane k / C, channel k % C).
     float x[TM][TF];
     [[unroll]] for (uint q = 0; q < TM; ++q) {
@@ -297,8 +338,8 @@ void main() {
         }
     }
     // Layer 0 (F → H), then layers 1 and 2 (H → H), ReLU after each.
-    float h[TM][TN];
     layer(x, 0, OFF_B0, h);
+    }
     float g[TM][TN];
     hidden(h, OFF_W1, OFF_B1, g);
     hidden(g, OFF_W2, OFF_B2, h);

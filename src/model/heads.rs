@@ -128,11 +128,23 @@ impl PackedHead {
         if m > u32::MAX as usize / 4 {
             return Err(Error::invalid(OP, format!("{m} points exceed the 32-bit index range")));
         }
-        let mut a = Args::new();
-        let push = Push { dst: a.write(&out), ..self.inputs(&mut a, planes, points, self.push(m, 0, r, grid)) };
         let f = 3 * self.channels;
         let h = self.hidden;
-        let flops = m as u64 * (2 * (f * h + 2 * h * h + h * k) + 8 * f) as u64;
+        // Grid mode in the sg kernel: layer 0 factored by plane (the proj pass), so a grid
+        // vertex costs three row reads instead of 3C bilinear samples and a 3C × H product.
+        let rows = if grid.0 > 0 && self.kernel == HeadKernel::Subgroup {
+            Some(self.plane_rows(planes, r, grid)?)
+        } else {
+            None
+        };
+        let mut a = Args::new();
+        let push = Push {
+            dst: a.write(&out),
+            acts: a.read_opt(rows.as_ref()),
+            ..self.inputs(&mut a, planes, points, self.push(m, 0, r, grid))
+        };
+        let layer0 = if rows.is_some() { 3 * h } else { f * h + 4 * f };
+        let flops = m as u64 * (2 * (layer0 + 2 * h * h + h * k)) as u64;
         let lanes = ctx.caps().subgroup_size;
         match self.kernel {
             HeadKernel::Point => {
@@ -164,6 +176,24 @@ impl PackedHead {
 
     fn detached(&self) -> PackedHead {
         PackedHead { params: self.params.detach(), ..*self }
+    }
+
+    /// The proj pass: P [3, (N+1)², H], plane pl's share of layer 0 at each pair of grid
+    /// coordinates (see glsl/triplane_mlp.comp).
+    fn plane_rows(&self, planes: &Tensor, res: usize, grid: (u32, f32)) -> Result<Tensor> {
+        let n1 = grid.0 as usize + 1;
+        let count = 3 * n1 * n1;
+        let rows = Tensor::empty(planes.ctx(), [3, n1 * n1, self.hidden], DType::F32)?;
+        let mut a = Args::new();
+        let push = Push { dst: a.write(&rows), ..self.inputs(&mut a, planes, None, self.push(count, 0, res, grid)) };
+        let flops = (count * (2 * self.channels * self.hidden + 8 * self.channels)) as u64;
+        planes.ctx().launch(
+            Shader::TriplaneMlpProj,
+            &push,
+            a.spec(&self.spec()).flops(flops),
+            grid_1d(count as u64, WG),
+        )?;
+        Ok(rows)
     }
 
     /// The sg forward's specialisation (WG, C, H, K, LANES, TM) and its points per work group:
