@@ -5,6 +5,7 @@
 //! variant triplane_mlp_bwd_cas PASS_BWD CAS_ATOMICS
 //! variant triplane_mlp_fixed PASS_FIXED
 //! variant triplane_mlp_sg PASS_SG
+//! variant triplane_mlp_sg_save PASS_SG PASS_SAVE
 //! variant triplane_mlp_proj PASS_PROJ
 // Fused triplane sampling + MLP head (§2.3, §2.4; src/model/heads.rs), one invocation per query
 // point. planes [3, C, R, R] (xy, xz, zy; bilinear, align_corners=False, zero padding) → 3C
@@ -288,6 +289,33 @@ void NAME(float src[TM][TI], uint off_w, uint off_b, out float dst[TM][TN]) {   
 DENSE(layer, TF, F)
 DENSE(hidden, TN, H)
 
+// d(output transform)/d(pre-transform output).
+float out_derivative(float s, uint o) {
+    if (p.transform == HEAD_RGB) {
+        float g = sigmoid(s);
+        return 1.002 * g * (1.0 - g);
+    }
+    if (p.transform == HEAD_MATERIAL) {
+        float g = sigmoid(s);
+        return (o == 1 ? 1.0 - 0.0016 : 1.0) * g * (1.0 - g);
+    }
+    return 1.0;
+}
+
+// Writes the subgroup's hidden units v[q][t] (unit lane + LANES·t of point p0 + q) to acts
+// from `off` ([m, H], planar like the save pass's).
+void save_units(float v[TM][TN], uint off) {
+    uint lane = gl_SubgroupInvocationID;
+    uint group = gl_WorkGroupID.y * gl_NumWorkGroups.x + gl_WorkGroupID.x;
+    uint p0 = group * (WG / LANES) * TM + gl_SubgroupID * TM;
+    [[unroll]] for (uint q = 0; q < TM; ++q) {
+        [[unroll]] for (uint t = 0; t < TN; ++t) {
+            uint j = lane + LANES * t;
+            if (p0 + q < p.m && j < H) p.acts.v[off + (p0 + q) * H + j] = v[q][t];
+        }
+    }
+}
+
 void main() {
     uint lid = gl_LocalInvocationID.x;
     uint group = gl_WorkGroupID.y * gl_NumWorkGroups.x + gl_WorkGroupID.x;
@@ -305,7 +333,13 @@ void main() {
     uint plane_size = p.res * p.res;
 
     float h[TM][TN];
+#if defined(PASS_SAVE)
+    // The backward's save pass (see the header): features, activations and D3 of the chunk.
+    uint off_a0 = p.m * F;
+    if (false) {
+#else
     if (p.grid_n > 0 && uint64_t(p.acts) != 0) {
+#endif
         // Grid mode with the proj pass's rows in `acts`: layer 0 = the three planes' rows + b0.
         uint n1 = p.grid_n + 1;
         [[unroll]] for (uint q = 0; q < TM; ++q) {
@@ -337,12 +371,27 @@ void main() {
             x[q][t] = k < F ? tap_sum(kk * plane_size, o, w) : 0.0;
         }
     }
+#if defined(PASS_SAVE)
+    [[unroll]] for (uint q = 0; q < TM; ++q) {
+        [[dont_unroll]] for (uint t = 0; t < TF; ++t) {
+            uint k = lane + LANES * t;
+            if (p0 + q < p.m && k < F) p.acts.v[(p0 + q) * F + k] = x[q][t];
+        }
+    }
+#endif
     // Layer 0 (F → H), then layers 1 and 2 (H → H), ReLU after each.
     layer(x, 0, OFF_B0, h);
     }
     float g[TM][TN];
     hidden(h, OFF_W1, OFF_B1, g);
+#if defined(PASS_SAVE)
+    save_units(h, off_a0);
+    save_units(g, off_a0 + p.m * H);
+#endif
     hidden(g, OFF_W2, OFF_B2, h);
+#if defined(PASS_SAVE)
+    save_units(h, off_a0 + 2 * p.m * H);
+#endif
     // Layer 3: H → K, lane l owning outputs l, l + LANES, …
     float y[TM][TK];
     [[unroll]] for (uint t = 0; t < TK; ++t) {
@@ -366,7 +415,11 @@ void main() {
         uint i = p0 + q;
         [[unroll]] for (uint t = 0; t < TK; ++t) {
             uint o = lane + LANES * t;
+#if defined(PASS_SAVE)
+            if (i < p.m && o < K) p.grads.v[3 * p.m * H + i * K + o] = p.gy.v[(p.first + i) * K + o] * out_derivative(y[q][t], o);
+#else
             if (i < p.m && o < K) p.dst.v[i * K + o] = out_transform(y[q][t], o);
+#endif
         }
     }
 }
@@ -379,31 +432,31 @@ void main() {
     uint off_a0 = p.m * F;
     // D2 = (W3ᵀ D3) ∘ [A2 > 0]
     float d[H];
-    for (uint k = 0; k < H; ++k) d[k] = 0.0;
-    for (uint o = 0; o < K; ++o) {
+    [[dont_unroll]] for (uint k = 0; k < H; ++k) d[k] = 0.0;
+    [[dont_unroll]] for (uint o = 0; o < K; ++o) {
         float g = p.grads.v[3 * p.m * H + i * K + o];
-        for (uint k = 0; k < H; ++k) d[k] += p.params.v[OFF_W3 + o * H + k] * g;
+        [[dont_unroll]] for (uint k = 0; k < H; ++k) d[k] += p.params.v[OFF_W3 + o * H + k] * g;
     }
-    for (uint k = 0; k < H; ++k) {
+    [[dont_unroll]] for (uint k = 0; k < H; ++k) {
         if (p.acts.v[off_a0 + (2 * p.m + i) * H + k] <= 0.0) d[k] = 0.0;
         p.grads.v[(2 * p.m + i) * H + k] = d[k];
     }
     // D1 = (W2ᵀ D2) ∘ [A1 > 0]
     float e[H];
-    for (uint k = 0; k < H; ++k) e[k] = 0.0;
-    for (uint j = 0; j < H; ++j) {
-        for (uint k = 0; k < H; ++k) e[k] += p.params.v[OFF_W2 + j * H + k] * d[j];
+    [[dont_unroll]] for (uint k = 0; k < H; ++k) e[k] = 0.0;
+    [[dont_unroll]] for (uint j = 0; j < H; ++j) {
+        [[dont_unroll]] for (uint k = 0; k < H; ++k) e[k] += p.params.v[OFF_W2 + j * H + k] * d[j];
     }
-    for (uint k = 0; k < H; ++k) {
+    [[dont_unroll]] for (uint k = 0; k < H; ++k) {
         if (p.acts.v[off_a0 + (p.m + i) * H + k] <= 0.0) e[k] = 0.0;
         p.grads.v[(p.m + i) * H + k] = e[k];
     }
     // D0 = (W1ᵀ D1) ∘ [A0 > 0]
-    for (uint k = 0; k < H; ++k) d[k] = 0.0;
-    for (uint j = 0; j < H; ++j) {
-        for (uint k = 0; k < H; ++k) d[k] += p.params.v[OFF_W1 + j * H + k] * e[j];
+    [[dont_unroll]] for (uint k = 0; k < H; ++k) d[k] = 0.0;
+    [[dont_unroll]] for (uint j = 0; j < H; ++j) {
+        [[dont_unroll]] for (uint k = 0; k < H; ++k) d[k] += p.params.v[OFF_W1 + j * H + k] * e[j];
     }
-    for (uint k = 0; k < H; ++k) {
+    [[dont_unroll]] for (uint k = 0; k < H; ++k) {
         if (p.acts.v[off_a0 + i * H + k] <= 0.0) d[k] = 0.0;
         p.grads.v[i * H + k] = d[k];
     }
@@ -415,15 +468,15 @@ void main() {
     vec3 pt = point_of(gi);
     vec3 dpt = vec3(0.0);
     uint plane_size = p.res * p.res;
-    for (uint pl = 0; pl < 3; ++pl) {
+    [[dont_unroll]] for (uint pl = 0; pl < 3; ++pl) {
         uvec4 o;
         vec4 w, wdx, wdy;
         taps(plane_coords(pt, pl), o, w, wdx, wdy);
         vec2 dg = vec2(0.0);
-        for (uint c = 0; c < C; ++c) {
+        [[dont_unroll]] for (uint c = 0; c < C; ++c) {
             uint col = pl * C + c;
             float df = 0.0;
-            for (uint j = 0; j < H; ++j) df += p.params.v[j * F + col] * d[j];
+            [[dont_unroll]] for (uint j = 0; j < H; ++j) df += p.params.v[j * F + col] * d[j];
             uint base = col * plane_size;
             if (want_planes) {
 #if defined(FIXED_ATOMICS)

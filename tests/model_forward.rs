@@ -644,7 +644,10 @@ fn fused_head_backward_matches_finite_differences_of_the_reference() {
             let pp = tape.watch(&upload(ctx, &flat, &[m, 3]));
             let watched: BTreeMap<String, Tensor> = w.iter().map(|(n, t)| (n.to_string(), tape.watch(t))).collect();
             let ww = Weights::new(c.clone(), watched, "<watched>").unwrap();
-            let ph = PackedHead::new(&ww, head).unwrap();
+            // The sg save pass; with CAS, its one-point-per-invocation fallback (the `Point`
+            // kernel's save code).
+            let mut ph = PackedHead::new(&ww, head).unwrap();
+            ph.kernel = if cas { HeadKernel::SubgroupFallback } else { HeadKernel::Subgroup };
             let out = match grid {
                 Some(n) => ph.query_grid(&pt, n, 2.3).unwrap(),
                 None => ph.query(&pt, &pp).unwrap(),

@@ -145,14 +145,12 @@ impl PackedHead {
         };
         let layer0 = if rows.is_some() { 3 * h } else { f * h + 4 * f };
         let flops = m as u64 * (2 * (layer0 + 2 * h * h + h * k)) as u64;
-        let lanes = ctx.caps().subgroup_size;
         match self.kernel {
             HeadKernel::Point => {
                 ctx.launch(Shader::TriplaneMlp, &push, a.spec(&self.spec()).flops(flops), grid_1d(m as u64, WG))?
             }
             HeadKernel::Subgroup | HeadKernel::SubgroupFallback => {
-                let lanes = if self.kernel == HeadKernel::Subgroup { lanes } else { lanes.max(2) / 2 };
-                let (spec, per_group) = self.sg_spec(lanes);
+                let (spec, per_group) = self.sg_spec(self.lanes(ctx));
                 ctx.launch(
                     Shader::TriplaneMlpSg,
                     &push,
@@ -194,6 +192,17 @@ impl PackedHead {
             grid_1d(count as u64, WG),
         )?;
         Ok(rows)
+    }
+
+    /// The subgroup size the sg passes are specialised for: the device's, or half of it for
+    /// `SubgroupFallback` (so the shader takes its one-point-per-invocation path).
+    fn lanes(&self, ctx: &crate::Context) -> u32 {
+        let lanes = ctx.caps().subgroup_size;
+        if self.kernel == HeadKernel::SubgroupFallback {
+            lanes.max(2) / 2
+        } else {
+            lanes
+        }
     }
 
     /// The sg forward's specialisation (WG, C, H, K, LANES, TM) and its points per work group:
@@ -290,7 +299,12 @@ impl PackedHead {
                 gy: a.read(gy),
                 ..self.inputs(&mut a, planes, points, self.push(mc, first, r, grid))
             };
-            ctx.launch(Shader::TriplaneMlpSave, &push, a.spec(&self.spec()), groups)?;
+            if self.kernel == HeadKernel::Point {
+                ctx.launch(Shader::TriplaneMlpSave, &push, a.spec(&self.spec()), groups)?;
+            } else {
+                let (spec, per_group) = self.sg_spec(self.lanes(ctx));
+                ctx.launch(Shader::TriplaneMlpSgSave, &push, a.spec(&spec), grid_1d(mc.div_ceil(per_group) as u64, 1))?;
+            }
             let mut a = Args::new();
             let push = Push {
                 acts: a.read(&acts),
