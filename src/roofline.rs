@@ -348,7 +348,8 @@ pub fn check(ctx: &Context, pass: Pass, size: Size) -> Result<()> {
         _ => 0.0,
     };
     for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
-        if !((g - w).abs() <= tol * w.abs().max(1.0)) {
+        let close = (g - w).abs() <= tol * w.abs().max(1.0); // false for NaN too
+        if !close {
             return Err(bad(i, g, w));
         }
     }

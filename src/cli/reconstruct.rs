@@ -27,9 +27,10 @@ pub struct Args {
     /// cameras.json as `dimer render` writes it.
     #[arg(long)]
     pub cameras: PathBuf,
-    /// Geometry model: a .safetensors file or random:tiny|small|official[:SEED].
+    /// Geometry model: a .safetensors file or random:tiny|small|official[:SEED]; default: the
+    /// shipped model (`DIMER_MODEL`, else assets/models/dimer-mini-geometry-v0.safetensors).
     #[arg(long)]
-    pub weights: String,
+    pub weights: Option<String>,
     /// Texture model (same forms as --weights); with --rgb, gives per-vertex colours.
     #[arg(long)]
     pub texture_weights: Option<String>,
@@ -83,7 +84,19 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     };
     let ctx = Context::with_options(opts)?;
     let t0 = std::time::Instant::now();
-    let geo_w = load_weights(&ctx, &a.weights, a.config.as_deref())?;
+    let weights = match &a.weights {
+        Some(w) => w.clone(),
+        None => {
+            let path = shipped_model()?;
+            eprintln!(
+                "using the shipped geometry model {} (mini, v0: see assets/models/README.md for how good it is; \
+                 on real scans it is still worse than the visual hull)",
+                path.display()
+            );
+            path.display().to_string()
+        }
+    };
+    let geo_w = load_weights(&ctx, &weights, a.config.as_deref())?;
     let geo_w = if a.f16 { half_precision(&ctx, &geo_w)? } else { geo_w };
     let cams: Vec<CameraInput> = views.iter().map(|v| CameraInput::Embedding(v.embedding)).collect();
     let ropts = ReconstructOptions { encoding, grid_res: a.grid_res, masks };
@@ -140,4 +153,24 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
         a.out.display()
     );
     Ok(())
+}
+
+/// The shipped geometry model: `DIMER_MODEL`, else the repository's
+/// assets/models/dimer-mini-geometry-v0.safetensors (the checkout this binary was built from).
+fn shipped_model() -> anyhow::Result<PathBuf> {
+    if let Some(p) = std::env::var_os("DIMER_MODEL") {
+        let p = PathBuf::from(p);
+        if !p.is_file() {
+            bail!("DIMER_MODEL={}: no such file", p.display());
+        }
+        return Ok(p);
+    }
+    let p = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/assets/models/dimer-mini-geometry-v0.safetensors"));
+    if !p.is_file() {
+        bail!(
+            "no --weights given and the shipped model {} is missing (set DIMER_MODEL or pass --weights)",
+            p.display()
+        );
+    }
+    Ok(p)
 }
