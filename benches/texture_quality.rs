@@ -117,28 +117,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let steps: Vec<String> = q.seconds.iter().map(|(k, v)| format!("{k} {v:.1}")).collect();
         eprintln!("{name}: {secs:.1} s ({})", steps.join(", "));
         save_png(out.join(format!("{name}_view0.png")), &side_by_side(&q.first_views), PngDepth::Eight)?;
+        let (b, v) = (&q.baked, &q.vertex);
+        let (lb, lv) = (lpips_cell(b), lpips_cell(v));
         println!(
-            "{:<20} {:>8} {:>7} | {:>7.2} {:>6.4} {:>6} | {:>7.2} {:>6.4} {:>6}",
-            name,
-            q.triangles,
-            q.charts,
-            q.baked.psnr,
-            q.baked.ssim,
-            lpips_cell(&q.baked),
-            q.vertex.psnr,
-            q.vertex.ssim,
-            lpips_cell(&q.vertex)
+            "{name:<20} {:>8} {:>7} | {:>7.2} {:>6.4} {lb:>6} | {:>7.2} {:>6.4} {lv:>6}",
+            q.triangles, q.charts, b.psnr, b.ssim, v.psnr, v.ssim
         );
         csv += &format!(
-            "{name},{},{},{:.4},{:.5},{},{:.4},{:.5},{},{secs:.1}\n",
-            q.triangles,
-            q.charts,
-            q.baked.psnr,
-            q.baked.ssim,
-            lpips_cell(&q.baked),
-            q.vertex.psnr,
-            q.vertex.ssim,
-            lpips_cell(&q.vertex)
+            "{name},{},{},{:.4},{:.5},{lb},{:.4},{:.5},{lv},{secs:.1}\n",
+            q.triangles, q.charts, b.psnr, b.ssim, v.psnr, v.ssim
         );
         dimer::io::write_file(out.join("texture_quality.csv"), csv.as_bytes())?;
     }

@@ -216,3 +216,27 @@ fn render_frame_fit_keeps_the_object_inside_every_view_and_box_is_unchanged() {
     assert!(s < 1.0 && (s as f64 - want).abs() < 1e-4, "frame_scale {s}, expected {want}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn warm_up_compiles_into_a_fresh_shader_cache() {
+    // A fresh Mesa cache: the warm-up must fill it (lavapipe writes compiled shaders there).
+    let mesa = common::tmp_dir("cli-warm-mesa");
+    let o = dimer()
+        .args(["--validate", "warm-up", "--configs", "tiny", "--grid-res", "16", "--res", "64"])
+        .env("MESA_SHADER_CACHE_DIR", &mesa)
+        .output()
+        .unwrap();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "warm-up failed:\n{out}\n{}", String::from_utf8_lossy(&o.stderr));
+    for step in ["render", "reconstruct tiny", "reconstruct (shipped model)", "done"] {
+        assert!(out.contains(&format!("warm-up: {step}")), "no `{step}` line:\n{out}");
+    }
+    let files = walk_count(&mesa);
+    assert!(files > 0, "the shader cache {} is still empty", mesa.display());
+}
+
+fn walk_count(d: &std::path::Path) -> usize {
+    std::fs::read_dir(d)
+        .map(|rd| rd.flatten().map(|e| if e.path().is_dir() { walk_count(&e.path()) } else { 1 }).sum())
+        .unwrap_or(0)
+}

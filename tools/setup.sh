@@ -45,4 +45,12 @@ if [ ! -f "$LPIPS_DIR/alex.safetensors" ] || [ ! -f "$LPIPS_DIR/vgg.safetensors"
   echo "setup: converting LPIPS weights into $LPIPS_DIR"
   python3 "$HERE/convert_lpips.py" --out "$LPIPS_DIR" || echo "setup: LPIPS weights unavailable (tests that need them will say so)"
 fi
+# Compile the kernels a first `dimer reconstruct` needs, once per machine: lavapipe compiles each
+# shader at its first dispatch and keeps it in Mesa's disk cache (~40 s here; README
+# "Performance"). DIMER_SKIP_WARMUP=1 skips it.
+if [ "${DIMER_SKIP_WARMUP:-0}" != 1 ] && command -v cargo >/dev/null 2>&1; then
+  echo "setup: building dimer and compiling its first-run kernels (dimer warm-up; DIMER_SKIP_WARMUP=1 skips)"
+  (cd "$HERE/.." && cargo run --release --quiet -- warm-up) \
+    || echo "setup: warm-up failed (each command will compile its kernels on its first run instead)"
+fi
 echo "setup: done"

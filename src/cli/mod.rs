@@ -14,6 +14,7 @@ mod reconstruct;
 mod render;
 mod sdf;
 mod train;
+mod warm_up;
 
 #[derive(Parser)]
 #[command(name = "dimer", version, about = "Vulkan-native DiMeR: feed-forward mesh reconstruction")]
@@ -58,6 +59,9 @@ enum Cmd {
     /// Many items (views folders, zero123++ grids, Kiss3DGen bundles) to finished meshes:
     /// resumable, shardable, one report and preview per item.
     Batch(batch::Args),
+    /// Compile, once per machine, the kernels a first `dimer reconstruct` needs (lavapipe keeps
+    /// compiled shaders in Mesa's disk cache); `tools/setup.sh` runs it.
+    WarmUp(warm_up::Args),
 }
 
 /// Entry point of the binary; returns the process exit code.
@@ -73,6 +77,7 @@ pub fn run() -> i32 {
         Cmd::Extract(a) => extract::run(opts, a),
         Cmd::InitWeights(a) => init_weights::run(a),
         Cmd::Reconstruct(a) => reconstruct::run(opts, a),
+        Cmd::WarmUp(a) => warm_up::run(opts, a),
         Cmd::Dataset(a) => dataset::run(opts, a),
         Cmd::Baseline(a) => baseline::run(opts, a),
         Cmd::Fit(a) => fit::run(opts, a),
