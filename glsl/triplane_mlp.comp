@@ -63,6 +63,7 @@ layout(push_constant, scalar) uniform Push {
     F32Buf gy;       // save: d(loss)/d(output) [M, K]
     F32Buf dplanes;  // bwd: accumulated, or 0
     F32Buf dpoints;  // bwd: [M, 3], or 0
+    F32Buf wsg;      // sg: W0, W1, W2 as [input][lane][t] for unit lane + LANES·t (zero-padded)
     uint m;          // points in this dispatch
     uint first;      // global index of its first point (fwd: 0)
     uint res;
@@ -257,6 +258,21 @@ float out_transform(float s, uint o) {
     return s;
 }
 
+// A lane's TN weights of one input from the sg weight layout `wsg` ([input][lane][t], so they are
+// side by side): as TN/2 64-bit loads when TN is even (llvmpipe's per-lane load loop costs the
+// same per component whatever its width: half the loads), else one by one.
+void load_units(uint base, out float w[TN]) {
+    if (TN % 2u == 0u) {
+        [[unroll]] for (uint tp = 0; tp < TN / 2u; ++tp) {
+            uint64_t x = U64Buf(uint64_t(p.wsg)).v[base / 2u + tp];
+            w[2u * tp] = uintBitsToFloat(uint(x));
+            w[2u * tp + 1u] = uintBitsToFloat(uint(x >> 32));
+        }
+    } else {
+        [[unroll]] for (uint t = 0; t < TN; ++t) w[t] = p.wsg.v[base + t];
+    }
+}
+
 // One dense layer + ReLU over the subgroup's TM points: out[q][t] (unit lane + LANES·t) =
 // relu(b + Σ_k W[unit, k] · in_k), input k held by lane k % LANES in register k / LANES. The loop
 // over input blocks stays a loop (small code: lavapipe JIT-compiles every unrolled step); the
@@ -275,7 +291,7 @@ void NAME(float src[TM][TI], uint off_w, uint off_b, out float dst[TM][TN]) {   
         [[unroll]] for (uint l = 0; l < LANES; ++l) {                                             \
             uint k = min(kb * LANES + l, NIN - 1);                                                \
             float w[TN];                                                                          \
-            [[unroll]] for (uint t = 0; t < TN; ++t) w[t] = p.params.v[off_w + min(lane + LANES * t, H - 1) * NIN + k]; \
+            load_units(off_w + (k * LANES + lane) * TN, w);                                     \
             [[unroll]] for (uint q = 0; q < TM; ++q) {                                            \
                 float b = subgroupBroadcast(v[q], l);                                             \
                 [[unroll]] for (uint t = 0; t < TN; ++t) acc[q][t] += w[t] * b;                   \
@@ -383,12 +399,12 @@ void main() {
     layer(x, 0, OFF_B0, h);
     }
     float g[TM][TN];
-    hidden(h, OFF_W1, OFF_B1, g);
+    hidden(h, F * LANES * TN, OFF_B1, g);
 #if defined(PASS_SAVE)
     save_units(h, off_a0);
     save_units(g, off_a0 + p.m * H);
 #endif
-    hidden(g, OFF_W2, OFF_B2, h);
+    hidden(g, (F + H) * LANES * TN, OFF_B2, h);
 #if defined(PASS_SAVE)
     save_units(h, off_a0 + 2 * p.m * H);
 #endif

@@ -14,7 +14,7 @@ use crate::autodiff::{record, Backward};
 use crate::gpu::{codes, grid_1d, push_block, Args, Shader};
 use crate::ops::axpy::add;
 use crate::ops::gemm::{gemm, GemmOpts};
-use crate::ops::layout::{concat, reshape, slice};
+use crate::ops::layout::{concat, permute, reshape, slice};
 use crate::ops::reduce::sum_cols;
 use crate::tensor::{DType, Tensor};
 use crate::{Error, Result};
@@ -137,10 +137,12 @@ impl PackedHead {
         } else {
             None
         };
+        let wsg = if self.kernel == HeadKernel::Point { None } else { Some(self.sg_weights(self.lanes(ctx))?) };
         let mut a = Args::new();
         let push = Push {
             dst: a.write(&out),
             acts: a.read_opt(rows.as_ref()),
+            wsg: a.read_opt(wsg.as_ref()),
             ..self.inputs(&mut a, planes, points, self.push(m, 0, r, grid))
         };
         let layer0 = if rows.is_some() { 3 * h } else { f * h + 4 * f };
@@ -203,6 +205,30 @@ impl PackedHead {
         } else {
             lanes
         }
+    }
+
+    /// W0, W1 and W2 in the sg passes' layout: per layer [input][lane][t] holding
+    /// W[lane + lanes·t, input] (zero for units ≥ H), so that a lane's weights of one input are
+    /// adjacent (glsl/triplane_mlp.comp `load_units`). Built on the device from the detached
+    /// parameters (a few thousand values).
+    fn sg_weights(&self, lanes: u32) -> Result<Tensor> {
+        let (h, f) = (self.hidden, 3 * self.channels);
+        let lanes = lanes.clamp(1, WG) as usize;
+        let tn = h.div_ceil(lanes);
+        let params = self.params.detach();
+        let mut parts = Vec::new();
+        for (off, nin) in [(0, f), (h * f + h, h), (h * f + h + h * h + h, h)] {
+            let w = reshape(&slice(&params, 0, off, h * nin)?, [h, nin])?;
+            let w = if tn * lanes > h {
+                let pad = Tensor::zeros(params.ctx(), [tn * lanes - h, nin], DType::F32)?;
+                concat(&[&w, &pad], 0)?
+            } else {
+                w
+            };
+            let w = permute(&reshape(&w, [tn, lanes, nin])?, &[2, 1, 0])?;
+            parts.push(reshape(&w, [nin * lanes * tn])?);
+        }
+        concat(&parts.iter().collect::<Vec<_>>(), 0)
     }
 
     /// The sg forward's specialisation (WG, C, H, K, LANES, TM) and its points per work group:
@@ -287,6 +313,7 @@ impl PackedHead {
         let chunk = if chunk > SPLIT_K { chunk / SPLIT_K * SPLIT_K } else { chunk };
         let bwd = if fixed { Shader::TriplaneMlpBwd } else { Shader::TriplaneMlpBwdCas };
         let mut first = 0;
+        let wsg = if self.kernel == HeadKernel::Point { None } else { Some(self.sg_weights(self.lanes(ctx))?) };
         while first < m {
             let mc = chunk.min(m - first);
             let acts = Tensor::empty(ctx, mc * (f + 3 * h), DType::F32)?;
@@ -297,6 +324,7 @@ impl PackedHead {
                 acts: a.write(&acts),
                 grads: a.write(&grads),
                 gy: a.read(gy),
+                wsg: a.read_opt(wsg.as_ref()),
                 ..self.inputs(&mut a, planes, points, self.push(mc, first, r, grid))
             };
             if self.kernel == HeadKernel::Point {
@@ -411,6 +439,7 @@ push_block! {
         gy: u64,
         dplanes: u64,
         dpoints: u64,
+        wsg: u64,
         m: u32,
         first: u32,
         res: u32,
