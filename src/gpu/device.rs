@@ -325,7 +325,7 @@ impl Context {
     /// The roof column reads the roofline `dimer info --bench` cached for this device.
     pub fn profile_report(&self) -> Option<String> {
         let _ = self.sync();
-        self.shared.profiler.as_ref().map(|p| p.lock().unwrap().report(cached_peaks(&self.shared.info)))
+        self.shared.profiler.as_ref().map(|p| p.lock().unwrap().take_report(cached_peaks(&self.shared.info)))
     }
 
     /// Forgets the profile so far (after a warm-up, whose first dispatches include lavapipe's
@@ -357,7 +357,7 @@ impl Drop for Shared {
         }
         if let Some(p) = &self.profiler {
             if let Ok(p) = p.lock() {
-                if p.has_rows() {
+                if p.unreported() {
                     eprintln!("{}", p.report(cached_peaks(&self.info)));
                 }
             }

@@ -14,6 +14,8 @@ pub struct Peaks {
 #[derive(Default)]
 pub(crate) struct Profiler {
     rows: BTreeMap<Shader, (u64, u64, u64, u64)>, // calls, total ns, flops, bytes
+    /// Nothing was added since the table was last handed out (so the exit print can skip it).
+    reported: bool,
 }
 
 impl Profiler {
@@ -23,6 +25,18 @@ impl Profiler {
         e.1 += ns;
         e.2 += flops;
         e.3 += bytes;
+        self.reported = false;
+    }
+
+    /// The table for a caller, marking it as shown.
+    pub(crate) fn take_report(&mut self, peaks: Option<Peaks>) -> String {
+        self.reported = true;
+        self.report(peaks)
+    }
+
+    /// Whether rows were added since the last `take_report`.
+    pub(crate) fn unreported(&self) -> bool {
+        self.has_rows() && !self.reported
     }
 
     pub(crate) fn clear(&mut self) {
@@ -71,5 +85,25 @@ impl Profiler {
             None => s += "roof: no cached roofline for this device (run `dimer info --bench` once)\n",
         }
         s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_exit_print_skips_a_table_already_shown_and_reports_the_roof() {
+        let mut p = Profiler::default();
+        assert!(!p.unreported(), "empty");
+        p.add(Shader::Axpy, 2_000_000, 4_000_000, 1_000_000);
+        assert!(p.unreported());
+        let t = p.take_report(Some(Peaks { gflops: 4.0, gbps: 1.0 }));
+        assert!(!p.unreported(), "shown");
+        // 4e6 flop in 2 ms = 2 GFLOP/s of 4 (50%), 1e6 bytes = 0.5 GB/s of 1 (50%).
+        assert!(t.contains("2.00") && t.contains("0.50") && t.contains("50.0%"), "{t}");
+        p.add(Shader::Axpy, 1, 0, 0);
+        assert!(p.unreported(), "a new row after the table");
+        assert!(p.report(None).contains("no cached roofline"));
     }
 }
