@@ -350,12 +350,14 @@ void main() {
 
     float h[TM][TN];
 #if defined(PASS_SAVE)
-    // The backward's save pass (see the header): features, activations and D3 of the chunk.
+    // The backward's save pass (see the header): features, activations and D3 of the chunk;
+    // the weight gradients need the features, so no factored rows.
     uint off_a0 = p.m * F;
-    if (false) {
+    const bool factored = false;
 #else
-    if (p.grid_n > 0 && uint64_t(p.acts) != 0) {
+    bool factored = p.grid_n > 0 && uint64_t(p.acts) != 0;
 #endif
+    if (factored) {
         // Grid mode with the proj pass's rows in `acts`: layer 0 = the three planes' rows + b0.
         uint n1 = p.grid_n + 1;
         [[unroll]] for (uint q = 0; q < TM; ++q) {
@@ -369,34 +371,34 @@ void main() {
             }
         }
     } else {
-    // Features: lane l samples features l, l + LANES, … of each point (plane k / C, channel k % C).
-    float x[TM][TF];
-    [[unroll]] for (uint q = 0; q < TM; ++q) {
-        vec3 pt = point_of(p.first + min(p0 + q, p.m - 1));
-        uvec4 o0, o1, o2;
-        vec4 w0, w1, w2, dx, dy;
-        taps(plane_coords(pt, 0), o0, w0, dx, dy);
-        taps(plane_coords(pt, 1), o1, w1, dx, dy);
-        taps(plane_coords(pt, 2), o2, w2, dx, dy);
-        [[dont_unroll]] for (uint t = 0; t < TF; ++t) {
-            uint k = lane + LANES * t;
-            uint kk = min(k, F - 1);
-            uint pl = kk / C;
-            uvec4 o = pl == 0 ? o0 : (pl == 1 ? o1 : o2);
-            vec4 w = pl == 0 ? w0 : (pl == 1 ? w1 : w2);
-            x[q][t] = k < F ? tap_sum(kk * plane_size, o, w) : 0.0;
+        // Features: lane l samples features l, l + LANES, … of each point (plane k / C, channel k % C).
+        float x[TM][TF];
+        [[unroll]] for (uint q = 0; q < TM; ++q) {
+            vec3 pt = point_of(p.first + min(p0 + q, p.m - 1));
+            uvec4 o0, o1, o2;
+            vec4 w0, w1, w2, dx, dy;
+            taps(plane_coords(pt, 0), o0, w0, dx, dy);
+            taps(plane_coords(pt, 1), o1, w1, dx, dy);
+            taps(plane_coords(pt, 2), o2, w2, dx, dy);
+            [[dont_unroll]] for (uint t = 0; t < TF; ++t) {
+                uint k = lane + LANES * t;
+                uint kk = min(k, F - 1);
+                uint pl = kk / C;
+                uvec4 o = pl == 0 ? o0 : (pl == 1 ? o1 : o2);
+                vec4 w = pl == 0 ? w0 : (pl == 1 ? w1 : w2);
+                x[q][t] = k < F ? tap_sum(kk * plane_size, o, w) : 0.0;
+            }
         }
-    }
 #if defined(PASS_SAVE)
-    [[unroll]] for (uint q = 0; q < TM; ++q) {
-        [[dont_unroll]] for (uint t = 0; t < TF; ++t) {
-            uint k = lane + LANES * t;
-            if (p0 + q < p.m && k < F) p.acts.v[(p0 + q) * F + k] = x[q][t];
+        [[unroll]] for (uint q = 0; q < TM; ++q) {
+            [[dont_unroll]] for (uint t = 0; t < TF; ++t) {
+                uint k = lane + LANES * t;
+                if (p0 + q < p.m && k < F) p.acts.v[(p0 + q) * F + k] = x[q][t];
+            }
         }
-    }
 #endif
-    // Layer 0 (F → H), then layers 1 and 2 (H → H), ReLU after each.
-    layer(x, 0, OFF_B0, h);
+        // Layer 0 (F → H), then layers 1 and 2 (H → H), ReLU after each.
+        layer(x, 0, OFF_B0, h);
     }
     float g[TM][TN];
     hidden(h, F * LANES * TN, OFF_B1, g);

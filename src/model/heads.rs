@@ -62,6 +62,9 @@ pub struct PackedHead {
     pub channels: usize,
     pub hidden: usize,
     params: Tensor,
+    /// W0–W2 in the sg passes' layout for the device's subgroup size (`sg_weights`; the
+    /// fallback specialisation does not read it).
+    wsg: Tensor,
     /// Which forward kernel `query` / `query_grid` run (default: the subgroup-tiled one).
     pub kernel: HeadKernel,
 }
@@ -101,7 +104,9 @@ impl PackedHead {
             }
         }
         let refs: Vec<&Tensor> = flat.iter().collect();
-        Ok(PackedHead { head, channels: ch, hidden: h, params: concat(&refs, 0)?, kernel: HeadKernel::default() })
+        let params = concat(&refs, 0)?;
+        let wsg = sg_weights(&params, ch, h, params.ctx().caps().subgroup_size)?;
+        Ok(PackedHead { head, channels: ch, hidden: h, params, wsg, kernel: HeadKernel::default() })
     }
 
     fn check_planes(&self, planes: &Tensor) -> Result<usize> {
@@ -137,12 +142,12 @@ impl PackedHead {
         } else {
             None
         };
-        let wsg = if self.kernel == HeadKernel::Point { None } else { Some(self.sg_weights(self.lanes(ctx))?) };
+        let wsg = (self.kernel != HeadKernel::Point).then_some(&self.wsg);
         let mut a = Args::new();
         let push = Push {
             dst: a.write(&out),
             acts: a.read_opt(rows.as_ref()),
-            wsg: a.read_opt(wsg.as_ref()),
+            wsg: a.read_opt(wsg),
             ..self.inputs(&mut a, planes, points, self.push(m, 0, r, grid))
         };
         let layer0 = if rows.is_some() { 3 * h } else { f * h + 4 * f };
@@ -175,7 +180,7 @@ impl PackedHead {
     }
 
     fn detached(&self) -> PackedHead {
-        PackedHead { params: self.params.detach(), ..*self }
+        PackedHead { params: self.params.detach(), wsg: self.wsg.clone(), ..*self }
     }
 
     /// The proj pass: P [3, (N+1)², H], plane pl's share of layer 0 at each pair of grid
@@ -205,30 +210,6 @@ impl PackedHead {
         } else {
             lanes
         }
-    }
-
-    /// W0, W1 and W2 in the sg passes' layout: per layer [input][lane][t] holding
-    /// W[lane + lanes·t, input] (zero for units ≥ H), so that a lane's weights of one input are
-    /// adjacent (glsl/triplane_mlp.comp `load_units`). Built on the device from the detached
-    /// parameters (a few thousand values).
-    fn sg_weights(&self, lanes: u32) -> Result<Tensor> {
-        let (h, f) = (self.hidden, 3 * self.channels);
-        let lanes = lanes.clamp(1, WG) as usize;
-        let tn = h.div_ceil(lanes);
-        let params = self.params.detach();
-        let mut parts = Vec::new();
-        for (off, nin) in [(0, f), (h * f + h, h), (h * f + h + h * h + h, h)] {
-            let w = reshape(&slice(&params, 0, off, h * nin)?, [h, nin])?;
-            let w = if tn * lanes > h {
-                let pad = Tensor::zeros(params.ctx(), [tn * lanes - h, nin], DType::F32)?;
-                concat(&[&w, &pad], 0)?
-            } else {
-                w
-            };
-            let w = permute(&reshape(&w, [tn, lanes, nin])?, &[2, 1, 0])?;
-            parts.push(reshape(&w, [nin * lanes * tn])?);
-        }
-        concat(&parts.iter().collect::<Vec<_>>(), 0)
     }
 
     /// The sg forward's specialisation (WG, C, H, K, LANES, TM) and its points per work group:
@@ -313,7 +294,7 @@ impl PackedHead {
         let chunk = if chunk > SPLIT_K { chunk / SPLIT_K * SPLIT_K } else { chunk };
         let bwd = if fixed { Shader::TriplaneMlpBwd } else { Shader::TriplaneMlpBwdCas };
         let mut first = 0;
-        let wsg = if self.kernel == HeadKernel::Point { None } else { Some(self.sg_weights(self.lanes(ctx))?) };
+        let wsg = (self.kernel != HeadKernel::Point).then_some(&self.wsg);
         while first < m {
             let mc = chunk.min(m - first);
             let acts = Tensor::empty(ctx, mc * (f + 3 * h), DType::F32)?;
@@ -324,7 +305,7 @@ impl PackedHead {
                 acts: a.write(&acts),
                 grads: a.write(&grads),
                 gy: a.read(gy),
-                wsg: a.read_opt(wsg.as_ref()),
+                wsg: a.read_opt(wsg),
                 ..self.inputs(&mut a, planes, points, self.push(mc, first, r, grid))
             };
             if self.kernel == HeadKernel::Point {
@@ -394,6 +375,30 @@ impl PackedHead {
         let n1 = n + 1;
         self.run(planes, None, n1 * n1 * n1, (n as u32, scale))
     }
+}
+
+/// W0, W1 and W2 of packed head parameters in the sg passes' layout: per layer [input][lane][t]
+/// holding W[lane + lanes·t, input] (zero for units ≥ H), so that a lane's weights of one input
+/// are adjacent (glsl/triplane_mlp.comp `load_units`). Built once per `PackedHead` on the device
+/// from the detached parameters (a few thousand values).
+fn sg_weights(params: &Tensor, channels: usize, h: usize, lanes: u32) -> Result<Tensor> {
+    let f = 3 * channels;
+    let lanes = lanes.clamp(1, WG) as usize;
+    let tn = h.div_ceil(lanes);
+    let params = params.detach();
+    let mut parts = Vec::new();
+    for (off, nin) in [(0, f), (h * f + h, h), (h * f + h + h * h + h, h)] {
+        let w = reshape(&slice(&params, 0, off, h * nin)?, [h, nin])?;
+        let w = if tn * lanes > h {
+            let pad = Tensor::zeros(params.ctx(), [tn * lanes - h, nin], DType::F32)?;
+            concat(&[&w, &pad], 0)?
+        } else {
+            w
+        };
+        let w = permute(&reshape(&w, [tn, lanes, nin])?, &[2, 1, 0])?;
+        parts.push(reshape(&w, [nin * lanes * tn])?);
+    }
+    concat(&parts.iter().collect::<Vec<_>>(), 0)
 }
 
 /// Rows per block of a weight gradient's sum over query points (see [`weight_grad`]); the
