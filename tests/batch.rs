@@ -516,22 +516,29 @@ fn a_batch_of_three_kinds_writes_valid_assets_and_a_rerun_skips_them() {
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("no earlier batch"));
 }
 
+/// A one-item manifest (the fixture's zero123++ grid as `spot`) in `dir`.
+fn spot_manifest(dir: &Path, f: &Fixture) -> PathBuf {
+    let manifest = dir.join("m.csv");
+    std::fs::write(&manifest, format!("id,inputs\nspot,{}\n", f.z123.display())).unwrap();
+    manifest
+}
+
+/// `dimer batch MANIFEST --mode MODE` without --weights: must fail; returns its stderr.
+fn refused_without_weights(manifest: &Path, dir: &Path, mode: &str) -> String {
+    let o =
+        dimer().args(["batch"]).arg(manifest).arg("--out").arg(dir.join("o")).args(["--mode", mode]).output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr).to_string();
+    assert!(!o.status.success(), "{mode} without --weights succeeded: {e}");
+    e
+}
+
 #[test]
 fn feedforward_needs_weights_and_bakes_or_vertex_colours_the_texture_model() {
     let f = fixture();
     let dir = tmp_dir("batch-ff");
-    let manifest = dir.join("m.csv");
-    std::fs::write(&manifest, format!("id,inputs\nspot,{}\n", f.z123.display())).unwrap();
-    let o = dimer()
-        .args(["batch"])
-        .arg(&manifest)
-        .arg("--out")
-        .arg(dir.join("o"))
-        .args(["--mode", "feedforward"])
-        .output()
-        .unwrap();
-    let e = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && e.contains("need --weights") && e.contains("no trained DiMeR model ships"), "{e}");
+    let manifest = spot_manifest(&dir, f);
+    let e = refused_without_weights(&manifest, &dir, "feedforward");
+    assert!(e.contains("need --weights") && e.contains("no trained DiMeR model ships"), "{e}");
     let out = dir.join("out");
     let args = [
         "--mode",
@@ -580,18 +587,9 @@ fn feedforward_needs_weights_and_bakes_or_vertex_colours_the_texture_model() {
 fn feedforward_fit_refines_the_network_grid_and_writes_valid_assets() {
     let f = fixture();
     let dir = tmp_dir("batch-fffit");
-    let manifest = dir.join("m.csv");
-    std::fs::write(&manifest, format!("id,inputs\nspot,{}\n", f.z123.display())).unwrap();
-    let o = dimer()
-        .args(["batch"])
-        .arg(&manifest)
-        .arg("--out")
-        .arg(dir.join("o"))
-        .args(["--mode", "feedforward+fit"])
-        .output()
-        .unwrap();
-    let e = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && e.contains("need --weights"), "{e}");
+    let manifest = spot_manifest(&dir, f);
+    let e = refused_without_weights(&manifest, &dir, "feedforward+fit");
+    assert!(e.contains("need --weights"), "{e}");
     let out = dir.join("out");
     let mut args = FAST.to_vec();
     args.extend(["--mode", "feedforward+fit", "--weights", "random:tiny", "--format", "glb,obj"]);
@@ -835,8 +833,7 @@ fn decimation_meets_the_budget_and_keeps_a_sphere_closed_and_close() {
 fn a_batch_with_a_triangle_budget_decimates_and_reports_it() {
     let f = fixture();
     let dir = tmp_dir("batch-decimate");
-    let manifest = dir.join("m.csv");
-    std::fs::write(&manifest, format!("id,inputs\nspot,{}\n", f.z123.display())).unwrap();
+    let manifest = spot_manifest(&dir, f);
     let out = dir.join("out");
     let mut args = FAST.to_vec();
     args.extend(["--max-triangles", "300"]);
