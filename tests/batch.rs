@@ -523,22 +523,91 @@ fn spot_manifest(dir: &Path, f: &Fixture) -> PathBuf {
     manifest
 }
 
-/// `dimer batch MANIFEST --mode MODE` without --weights: must fail; returns its stderr.
-fn refused_without_weights(manifest: &Path, dir: &Path, mode: &str) -> String {
-    let o =
-        dimer().args(["batch"]).arg(manifest).arg("--out").arg(dir.join("o")).args(["--mode", mode]).output().unwrap();
-    let e = String::from_utf8_lossy(&o.stderr).to_string();
-    assert!(!o.status.success(), "{mode} without --weights succeeded: {e}");
-    e
+/// `dimer batch MANIFEST --mode MODE` without --weights: the shipped model (or `DIMER_MODEL`).
+fn without_weights(manifest: &Path, out: &Path, mode: &str, model: Option<&Path>) -> std::process::Output {
+    let mut c = dimer();
+    c.args(["--validate", "batch"]).arg(manifest).arg("--out").arg(out).args(["--mode", mode]);
+    c.args(["--preview-tile", "32", "--stages", "16:5:32", "--eik-points", "2000"]);
+    if let Some(m) = model {
+        c.env("DIMER_MODEL", m);
+    }
+    c.output().unwrap()
 }
 
 #[test]
-fn feedforward_needs_weights_and_bakes_or_vertex_colours_the_texture_model() {
+fn feedforward_defaults_to_the_shipped_model_and_names_a_missing_one() {
+    let f = fixture();
+    let dir = tmp_dir("batch-shipped");
+    let manifest = spot_manifest(&dir, f);
+    let out = dir.join("out");
+    let o = without_weights(&manifest, &out, "feedforward", None);
+    let (so, se) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success(), "{so}\n{se}");
+    assert!(se.contains("using the shipped geometry model") && !se.contains("[vulkan"), "{se}");
+    assert_eq!(counts(&so), (1, 0, 0), "{so}");
+    let r = report(&out, "spot");
+    assert!(r["weights"].as_str().unwrap().ends_with("assets/models/dimer-mini-geometry-v0.safetensors"), "{r}");
+    assert!(r["triangles"].as_u64().unwrap() > 100, "{r}");
+    // DIMER_MODEL overrides it, and a missing file is named.
+    let missing = dir.join("no-such-model.safetensors");
+    let o = without_weights(&manifest, &dir.join("o2"), "feedforward+fit", Some(&missing));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("DIMER_MODEL") && e.contains("no-such-model.safetensors"), "{e}");
+}
+
+/// Several devices split the items (here lavapipe twice, two GPU threads): every item is made
+/// once, by one of them, and the assets are byte for byte those of a one-device run.
+#[test]
+fn two_devices_split_the_items_and_make_the_same_assets() {
+    let f = fixture();
+    let dir = tmp_dir("batch-devices");
+    let manifest = dir.join("m.csv");
+    let ids = ["a", "b", "c", "d", "e"];
+    let lines: String = ids.iter().map(|id| format!("{id},{}\n", f.z123.display())).collect();
+    std::fs::write(&manifest, format!("id,inputs\n{lines}")).unwrap();
+    let args = ["--mode", "feedforward", "--weights", "random:tiny", "--preview-tile", "32", "--format", "glb,ply"];
+    let one = dir.join("one");
+    assert_eq!(counts(&batch(&args, &manifest, &one).0), (5, 0, 0));
+    let two = dir.join("two");
+    let mut a2 = args.to_vec();
+    a2.extend(["--devices", "0,0"]);
+    let (so, se) = batch(&a2, &manifest, &two);
+    assert_eq!(counts(&so), (5, 0, 0), "{so}");
+    assert!(se.contains("splitting the items over 2 devices"), "{se}");
+    let mut used = std::collections::BTreeSet::new();
+    for id in ids {
+        let r = report(&two, id);
+        let d = r["device"].as_str().unwrap().to_string();
+        assert!(d.starts_with("0: ") || d.starts_with("1: "), "{id}: device {d}");
+        used.insert(d);
+        assert_eq!(report(&one, id)["device"].as_str().unwrap().split(':').next(), Some("0"));
+        for m in ["mesh.glb", "mesh.ply"] {
+            let (p, q) = (one.join("items").join(id).join(m), two.join("items").join(id).join(m));
+            assert!(std::fs::read(&p).unwrap() == std::fs::read(&q).unwrap(), "{id}/{m} differs between runs");
+        }
+    }
+    eprintln!("devices used: {used:?}");
+    let csv = std::fs::read_to_string(two.join("summary.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 6, "{csv}");
+    // A device that does not exist is named.
+    let o = dimer()
+        .args(["batch"])
+        .arg(&manifest)
+        .arg("--out")
+        .arg(dir.join("bad"))
+        .args(args)
+        .args(["--devices", "0,no-such-gpu"])
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("no-such-gpu"), "{e}");
+}
+
+#[test]
+fn feedforward_bakes_or_vertex_colours_the_texture_model() {
     let f = fixture();
     let dir = tmp_dir("batch-ff");
     let manifest = spot_manifest(&dir, f);
-    let e = refused_without_weights(&manifest, &dir, "feedforward");
-    assert!(e.contains("need --weights") && e.contains("no trained DiMeR model ships"), "{e}");
     let out = dir.join("out");
     let args = [
         "--mode",
@@ -588,8 +657,6 @@ fn feedforward_fit_refines_the_network_grid_and_writes_valid_assets() {
     let f = fixture();
     let dir = tmp_dir("batch-fffit");
     let manifest = spot_manifest(&dir, f);
-    let e = refused_without_weights(&manifest, &dir, "feedforward+fit");
-    assert!(e.contains("need --weights"), "{e}");
     let out = dir.join("out");
     let mut args = FAST.to_vec();
     args.extend(["--mode", "feedforward+fit", "--weights", "random:tiny", "--format", "glb,obj"]);

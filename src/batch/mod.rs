@@ -19,4 +19,4 @@ pub mod run;
 
 pub use inputs::{read_item, Decoded, InputKind, InputOptions, ItemSource};
 pub use jobs::{discover, Item, Shard};
-pub use run::{bake, network_init, run_batch, BatchOptions, BatchSummary, Colors, Format, Mode, Row};
+pub use run::{bake, network_init, run_batch, run_batch_on, BatchOptions, BatchSummary, Colors, Format, Mode, Row};

@@ -35,6 +35,7 @@ use serde_json::json;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// How meshes are made.
@@ -169,7 +170,14 @@ struct Prepared {
 enum Done {
     Reused(usize, serde_json::Value),
     Computed(Box<Computed>),
-    Failed { index: usize, hash: String, reason: String, stages: BTreeMap<String, f64>, warnings: Vec<String> },
+    Failed {
+        index: usize,
+        hash: String,
+        reason: String,
+        stages: BTreeMap<String, f64>,
+        warnings: Vec<String>,
+        device: String,
+    },
 }
 
 struct Computed {
@@ -183,10 +191,23 @@ struct Computed {
     floaters: FloaterReport,
     decimation: Option<DecimateReport>,
     files: Vec<PathBuf>,
+    /// `--devices` index and name of the device that made it.
+    device: String,
 }
 
 /// Runs the items of `shard` (the caller filters nothing; `opts.shard` does).
 pub fn run_batch(ctx: &Context, all: &[Item], opts: &BatchOptions, progress: Progress) -> Result<BatchSummary> {
+    run_batch_on(std::slice::from_ref(ctx), all, opts, progress)
+}
+
+/// [`run_batch`] over several devices: one GPU thread per context, each with its own copy of
+/// the weights, takes the next decoded item when it is free, so the items split by speed. The
+/// outputs do not depend on which device made them (the same device twice is allowed: two
+/// streams of work on one GPU); `report.json` records the device.
+pub fn run_batch_on(ctxs: &[Context], all: &[Item], opts: &BatchOptions, progress: Progress) -> Result<BatchSummary> {
+    if ctxs.is_empty() {
+        return Err(Error::invalid("batch", "no device to run on"));
+    }
     if opts.formats.is_empty() {
         return Err(Error::invalid("batch", "no output format"));
     }
@@ -195,14 +216,14 @@ pub fn run_batch(ctx: &Context, all: &[Item], opts: &BatchOptions, progress: Pro
     }
     let items: Vec<&Item> = all.iter().filter(|it| opts.shard.contains(&it.id)).collect();
     let layout = Layout::prepare(&opts.out, &opts.shard.tag())?;
-    let model = load_model(ctx, opts)?;
+    let models = ctxs.iter().map(|ctx| load_model(ctx, opts)).collect::<Result<Vec<Model>>>()?;
     let base_options = options_fingerprint(opts)?;
     let run_id = format!("{}-{}", std::process::id(), unix_now());
     let t0 = Instant::now();
 
     let summary = std::thread::scope(|s| -> Result<BatchSummary> {
-        let (to_gpu, from_reader) = sync_channel::<Prepared>(2);
-        let (to_writer, from_gpu) = sync_channel::<Done>(2);
+        let (to_gpu, from_reader) = sync_channel::<Prepared>(2 * ctxs.len());
+        let (to_writer, from_gpu) = sync_channel::<Done>(2 * ctxs.len());
         let layout_r = layout.clone();
         let items_r = items.clone();
         let base_r = base_options.clone();
@@ -210,9 +231,26 @@ pub fn run_batch(ctx: &Context, all: &[Item], opts: &BatchOptions, progress: Pro
         let to_writer_r = to_writer.clone();
         s.spawn(move || reader(&items_r, &layout_r, &base_r, force, to_gpu, to_writer_r));
         let writer = s.spawn(|| writer(&items, &layout, opts, &run_id, from_gpu, progress));
-        let gpu = gpu_loop(ctx, &items, &layout, opts, &model, from_reader, to_writer);
+        // The receiver goes when the last GPU thread ends, so the reader never waits on a
+        // batch that stopped (a lost device).
+        let from_reader = Arc::new(Mutex::new(from_reader));
+        let gpus: Vec<_> = ctxs
+            .iter()
+            .zip(&models)
+            .enumerate()
+            .map(|(device, (ctx, model))| {
+                let (rx, tx, items, layout) = (from_reader.clone(), to_writer.clone(), &items, &layout);
+                s.spawn(move || gpu_loop(Gpu { device, ctx, model }, items, layout, opts, rx, tx))
+            })
+            .collect();
+        drop((to_writer, from_reader));
+        let mut gpu_result = Ok(());
+        for g in gpus {
+            let r = g.join().map_err(|_| Error::invalid("batch", "a GPU thread panicked"))?;
+            gpu_result = gpu_result.and(r);
+        }
         let summary = writer.join().map_err(|_| Error::invalid("batch", "the writer thread panicked"))??;
-        gpu?;
+        gpu_result?;
         Ok(BatchSummary { wall: t0.elapsed().as_secs_f64(), ..summary })
     })?;
     // Empty staging and work folders go (remove_dir fails, harmlessly, on a non-empty one).
@@ -227,17 +265,17 @@ fn unix_now() -> u64 {
 }
 
 fn load_model(ctx: &Context, opts: &BatchOptions) -> Result<Model> {
-    let geometry =
-        match (opts.mode, &opts.weights) {
-            (Mode::Feedforward | Mode::FeedforwardFit, Some(w)) => Some(load_weights(ctx, w, opts.config.as_deref())?),
-            (Mode::Feedforward | Mode::FeedforwardFit, None) => return Err(Error::invalid(
+    let geometry = match (opts.mode, &opts.weights) {
+        (Mode::Feedforward | Mode::FeedforwardFit, Some(w)) => Some(load_weights(ctx, w, opts.config.as_deref())?),
+        (Mode::Feedforward | Mode::FeedforwardFit, None) => {
+            return Err(Error::invalid(
                 "batch",
-                "--mode feedforward and feedforward+fit need --weights: no trained DiMeR model ships yet (convert the official one with \
-                 tools/convert_checkpoint.py, or try the small assets/models/dimer-mini-geometry-v0.safetensors); \
-                 --mode fit needs no weights",
-            )),
-            (Mode::Fit, _) => None,
-        };
+                "--mode feedforward and feedforward+fit need geometry weights (`dimer batch` defaults to \
+                 model::shipped_model()); --mode fit needs none",
+            ))
+        }
+        (Mode::Fit, _) => None,
+    };
     let texture = match &opts.texture_weights {
         Some(w) => Some(load_weights(ctx, w, opts.config.as_deref())?),
         None => None,
@@ -308,19 +346,41 @@ fn reader(
     }
 }
 
+/// One device of the batch: its index in `--devices`, its context and its copy of the weights.
+struct Gpu<'a> {
+    device: usize,
+    ctx: &'a Context,
+    model: &'a Model,
+}
+
 fn gpu_loop(
-    ctx: &Context,
+    gpu: Gpu,
     items: &[&Item],
     layout: &Layout,
     opts: &BatchOptions,
-    model: &Model,
-    from_reader: Receiver<Prepared>,
+    from_reader: Arc<Mutex<Receiver<Prepared>>>,
     to_writer: SyncSender<Done>,
 ) -> Result<()> {
-    for p in from_reader {
+    let Gpu { device, ctx, model } = gpu;
+    let device_name = format!("{device}: {}", ctx.info().name);
+    loop {
+        // Held only while waiting for the next item; a poisoned lock means another GPU thread
+        // panicked, which its join reports.
+        let next = match from_reader.lock() {
+            Ok(rx) => rx.recv(),
+            Err(_) => break,
+        };
+        let Ok(p) = next else { break };
         let mut stages = BTreeMap::from([("decode".to_string(), p.decode_s)]);
         let done = match p.input {
-            Err(reason) => Done::Failed { index: p.index, hash: p.hash, reason, stages, warnings: Vec::new() },
+            Err(reason) => Done::Failed {
+                index: p.index,
+                hash: p.hash,
+                reason,
+                stages,
+                warnings: Vec::new(),
+                device: device_name.clone(),
+            },
             Ok(d) => {
                 let it = items[p.index];
                 let work = layout.work_dir(&it.id, &p.hash);
@@ -343,6 +403,7 @@ fn gpu_loop(
                             floaters,
                             decimation,
                             files: p.files,
+                            device: device_name.clone(),
                         }))
                     }
                     Err(e) => {
@@ -351,7 +412,14 @@ fn gpu_loop(
                         if matches!(e, Error::Gpu(crate::gpu::GpuError::DeviceLost)) {
                             return Err(e);
                         }
-                        Done::Failed { index: p.index, hash: p.hash, reason: e.to_string(), stages, warnings }
+                        Done::Failed {
+                            index: p.index,
+                            hash: p.hash,
+                            reason: e.to_string(),
+                            stages,
+                            warnings,
+                            device: device_name.clone(),
+                        }
                     }
                 }
             }
@@ -574,6 +642,9 @@ fn write_item(it: &Item, c: Computed, layout: &Layout, opts: &BatchOptions, run:
     let extra = json!({
         "status": "ok",
         "mode": opts.mode,
+        "weights": opts.weights,
+        "texture_weights": opts.texture_weights,
+        "device": c.device,
         "seconds": stages,
         "seconds_total": total,
         "vertices": c.mesh.positions.len(),
@@ -612,6 +683,7 @@ fn merge(a: &mut serde_json::Value, b: serde_json::Value) {
 
 struct Failure<'a> {
     reason: &'a str,
+    device: &'a str,
     hash: &'a str,
     stages: &'a BTreeMap<String, f64>,
     warnings: &'a [String],
@@ -622,7 +694,7 @@ fn write_failure(it: &Item, f: &Failure, layout: &Layout, opts: &BatchOptions, r
     let mut r = report_base(it, f.hash, run, &it.source.files().unwrap_or_default());
     merge(
         &mut r,
-        json!({"status": "failed", "reason": f.reason, "mode": opts.mode, "seconds": f.stages, "warnings": f.warnings,
+        json!({"status": "failed", "reason": f.reason, "mode": opts.mode, "device": f.device, "seconds": f.stages, "warnings": f.warnings,
                "outputs": ["report.json"]}),
     );
     write_json(&dir.join("report.json"), &r)?;
@@ -679,7 +751,7 @@ fn writer(
             }
             Done::Computed(c) => {
                 let index = c.index;
-                let stages = c.stages.clone();
+                let (stages, device) = (c.stages.clone(), c.device.clone());
                 let it = items[index];
                 let tw = Instant::now();
                 let written = write_item(it, *c, layout, opts, run);
@@ -692,7 +764,7 @@ fn writer(
                     Err(e) => {
                         summary.failed += 1;
                         let reason = format!("writing the outputs: {e}");
-                        let f = Failure { reason: &reason, hash: "", stages: &stages, warnings: &[] };
+                        let f = Failure { reason: &reason, device: &device, hash: "", stages: &stages, warnings: &[] };
                         write_failure(it, &f, layout, opts, run)?
                     }
                 };
@@ -701,9 +773,9 @@ fn writer(
                 }
                 (index, row)
             }
-            Done::Failed { index, hash, reason, stages, warnings } => {
+            Done::Failed { index, hash, reason, stages, warnings, device } => {
                 summary.failed += 1;
-                let f = Failure { reason: &reason, hash: &hash, stages: &stages, warnings: &warnings };
+                let f = Failure { reason: &reason, device: &device, hash: &hash, stages: &stages, warnings: &warnings };
                 (index, write_failure(items[index], &f, layout, opts, run)?)
             }
         };

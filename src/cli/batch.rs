@@ -1,9 +1,9 @@
 //! `dimer batch MANIFEST|DIR --out DIR [--mode fit|feedforward|feedforward+fit] [--weights W]
-//! [--colors texture|vertex] [--texture-res N] [--shard I/N]
+//! [--colors texture|vertex] [--texture-res N] [--shard I/N] [--devices 0,1]
 //! [--format glb,obj,ply] [--max-triangles N] [--resume|--force]`: argument parsing and printing around
 //! `batch::run_batch` (docs/batch.md).
 
-use crate::batch::{discover, run_batch, BatchOptions, Colors, Format, Mode, Row, Shard};
+use crate::batch::{discover, run_batch_on, BatchOptions, Colors, Format, Mode, Row, Shard};
 use crate::gpu::{Context, ContextOptions};
 use crate::train::fit::FitOptions;
 use anyhow::{anyhow, bail};
@@ -16,11 +16,12 @@ pub struct Args {
     /// Output folder: items/ID/ per item, summary.jsonl / .csv, contact_sheet.png.
     #[arg(long)]
     pub out: PathBuf,
-    /// fit: `dimer fit` per item (no weights); feedforward: the network (needs --weights);
-    /// feedforward+fit: the network's SDF refined by the fit.
+    /// fit: `dimer fit` per item (no weights); feedforward: the network (--weights, default the
+    /// shipped model); feedforward+fit: the network's SDF refined by the fit.
     #[arg(long, value_enum, default_value = "fit")]
     pub mode: Mode,
-    /// Geometry model for feedforward: a .safetensors file or random:tiny|small|official[:SEED].
+    /// Geometry model for feedforward: a .safetensors file or random:tiny|small|official[:SEED]
+    /// (default: the shipped model, `DIMER_MODEL` overrides).
     #[arg(long)]
     pub weights: Option<String>,
     /// Texture model: per-vertex colours from the items' RGB views (either mode).
@@ -65,6 +66,10 @@ pub struct Args {
     /// SLURM_ARRAY_TASK_COUNT or JOB_COMPLETION_INDEX / DIMER_SHARD_COUNT, else all items.
     #[arg(long)]
     pub shard: Option<String>,
+    /// Vulkan devices to split the items over, comma-separated indices or name substrings (as
+    /// `dimer info` lists them; one may repeat). Default: the one `--device` / DIMER_DEVICE picks.
+    #[arg(long, value_delimiter = ',')]
+    pub devices: Vec<String>,
     /// Continue an earlier batch in OUT (an error if OUT holds none). Finished items are skipped
     /// on any rerun over the same OUT; this only checks that there is something to resume.
     #[arg(long, conflicts_with = "force")]
@@ -86,10 +91,18 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     let mut formats = a.format.clone();
     formats.sort();
     formats.dedup();
+    let weights = match (&a.weights, a.mode) {
+        (None, Mode::Feedforward | Mode::FeedforwardFit) => {
+            let path = crate::model::shipped_model()?;
+            eprintln!("{}", crate::model::shipped_model_caveat(&path));
+            Some(path.display().to_string())
+        }
+        (w, _) => w.clone(),
+    };
     let bo = BatchOptions {
         out: a.out.clone(),
         mode: a.mode,
-        weights: a.weights.clone(),
+        weights,
         texture_weights: a.texture_weights.clone(),
         config: a.config.clone(),
         grid_res: a.grid_res,
@@ -109,7 +122,20 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
         shard,
         force: a.force,
     };
-    let ctx = Context::with_options(opts)?;
+    let ctxs = if a.devices.is_empty() {
+        vec![Context::with_options(opts)?]
+    } else {
+        let mut v = Vec::new();
+        for d in &a.devices {
+            let o = ContextOptions { device: Some(d.clone()), ..opts.clone() };
+            v.push(Context::with_options(o).map_err(|e| anyhow!("--devices: device `{d}`: {e}"))?);
+        }
+        v
+    };
+    if ctxs.len() > 1 {
+        let names: Vec<String> = ctxs.iter().enumerate().map(|(i, c)| format!("{i}: {}", c.info().name)).collect();
+        eprintln!("splitting the items over {} devices ({})", ctxs.len(), names.join(", "));
+    }
     let n = items.iter().filter(|it| shard.contains(&it.id)).count();
     let bar = indicatif::ProgressBar::new(n as u64);
     bar.set_style(
@@ -126,9 +152,9 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
         };
         bar.suspend(|| eprintln!("[{done}/{total}] {}: {what}", r.id));
     };
-    let s = run_batch(&ctx, &items, &bo, &progress)?;
+    let s = run_batch_on(&ctxs, &items, &bo, &progress)?;
     bar.finish_and_clear();
-    let msgs = ctx.validation_messages();
+    let msgs: Vec<String> = ctxs.iter().flat_map(|c| c.validation_messages()).collect();
     if !msgs.is_empty() {
         bail!("{} Vulkan validation message(s):\n{}", msgs.len(), msgs.join("\n"));
     }

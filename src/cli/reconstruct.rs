@@ -87,12 +87,8 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     let weights = match &a.weights {
         Some(w) => w.clone(),
         None => {
-            let path = shipped_model()?;
-            eprintln!(
-                "using the shipped geometry model {} (mini, v0: see assets/models/README.md for how good it is; \
-                 on real scans it is still worse than the visual hull)",
-                path.display()
-            );
+            let path = crate::model::shipped_model()?;
+            eprintln!("{}", crate::model::shipped_model_caveat(&path));
             path.display().to_string()
         }
     };
@@ -153,24 +149,4 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
         a.out.display()
     );
     Ok(())
-}
-
-/// The shipped geometry model: `DIMER_MODEL`, else the repository's
-/// assets/models/dimer-mini-geometry-v0.safetensors (the checkout this binary was built from).
-fn shipped_model() -> anyhow::Result<PathBuf> {
-    if let Some(p) = std::env::var_os("DIMER_MODEL") {
-        let p = PathBuf::from(p);
-        if !p.is_file() {
-            bail!("DIMER_MODEL={}: no such file", p.display());
-        }
-        return Ok(p);
-    }
-    let p = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/assets/models/dimer-mini-geometry-v0.safetensors"));
-    if !p.is_file() {
-        bail!(
-            "no --weights given and the shipped model {} is missing (set DIMER_MODEL or pass --weights)",
-            p.display()
-        );
-    }
-    Ok(p)
 }

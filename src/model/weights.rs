@@ -188,6 +188,44 @@ impl Weights {
     }
 }
 
+/// The geometry model this checkout ships: `DIMER_MODEL` when set, else
+/// `assets/models/dimer-mini-geometry-v0.safetensors` of the source tree the binary was built
+/// from. Its quality is in assets/models/README.md (on real scans it is still worse than the
+/// visual hull), so callers say which file they use.
+pub fn shipped_model() -> Result<std::path::PathBuf> {
+    const OP: &str = "shipped_model";
+    if let Some(p) = std::env::var_os("DIMER_MODEL") {
+        let p = std::path::PathBuf::from(p);
+        if !p.is_file() {
+            return Err(Error::invalid(OP, format!("DIMER_MODEL={}: no such file", p.display())));
+        }
+        return Ok(p);
+    }
+    let p = std::path::PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/assets/models/dimer-mini-geometry-v0.safetensors"
+    ));
+    if !p.is_file() {
+        return Err(Error::invalid(
+            OP,
+            format!(
+                "no --weights given and the shipped model {} is missing (set DIMER_MODEL or pass --weights)",
+                p.display()
+            ),
+        ));
+    }
+    Ok(p)
+}
+
+/// The line callers print when they fall back to [`shipped_model`].
+pub fn shipped_model_caveat(path: &std::path::Path) -> String {
+    format!(
+        "using the shipped geometry model {} (mini, v0: see assets/models/README.md for how good it is; \
+         on real scans it is still worse than the visual hull)",
+        path.display()
+    )
+}
+
 /// Weights from a spec: `random:CONFIG[:SEED]` (seeded `Weights::random` of the config named
 /// tiny, small or official; seed 0 by default) or a safetensors file, checked name by name
 /// against its config and loaded as f32. `config` (a name or a JSON file, `Config::resolve`)
