@@ -1,9 +1,11 @@
 //! One object's geometry eval (CD both forms + F1@0.1, 32K points each side, no alignment) on
-//! our GPU nearest neighbours versus scipy's cKDTree (tools/eval_ref.py, same points, same run).
+//! our nearest neighbours (the backend `NnBackend::auto` picks: host threads on a CPU device,
+//! the GPU kernel otherwise; both are timed) versus scipy's cKDTree (tools/eval_ref.py, same
+//! points, same run).
 //! Run: `cargo bench --bench eval` (needs ../shared/data/meshes and python3 with numpy/scipy).
 
 use dimer::eval::sample::sample_surface;
-use dimer::eval::{score_points, Align};
+use dimer::eval::{score_points, Align, NnBackend, PointGrid};
 use dimer::mesh::Mesh;
 use dimer::Context;
 use std::path::Path;
@@ -37,18 +39,25 @@ fn main() {
     println!("device: {}", ctx.info().name);
     // warm-up (pipeline creation)
     let s = score_points(&ctx, &pred, &gt, Align::None, 0.1).unwrap();
-    {
-        // where the time goes: binning + upload, and one query pass
-        let t = Instant::now();
-        let g = dimer::eval::PointGrid::new(&ctx, &gt).unwrap();
-        let tb = t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        let _ = g.query(&pred).unwrap();
+    println!("auto backend: {:?}", NnBackend::auto(&ctx));
+    for backend in [NnBackend::Device, NnBackend::Host] {
+        // Where the time goes: binning (+ upload), and both query directions of a Chamfer.
+        let mut best = (f64::INFINITY, f64::INFINITY);
+        for _ in 0..5 {
+            let t = Instant::now();
+            let g = PointGrid::with_backend(&ctx, &gt, backend).unwrap();
+            let p = PointGrid::with_backend(&ctx, &pred, backend).unwrap();
+            let tb = t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            let a = p.query_self_against(&g).unwrap();
+            let b = g.query_self_against(&p).unwrap();
+            assert_eq!((a.index.len(), b.index.len()), (n, n));
+            best = (best.0.min(tb), best.1.min(t.elapsed().as_secs_f64()));
+        }
         println!(
-            "breakdown: grid build+upload {:.2} ms, one query pass (32K, incl. query binning) {:.2} ms, grid dims {:?}",
-            tb * 1e3,
-            t.elapsed().as_secs_f64() * 1e3,
-            g.dims()
+            "{backend:?} NN: two grids built {:.2} ms, both query directions (2 × 32K) {:.2} ms (fastest of 5)",
+            best.0 * 1e3,
+            best.1 * 1e3
         );
     }
     let reps = 10;
@@ -62,7 +71,8 @@ fn main() {
     times.sort_by(f64::total_cmp);
     let ours = times[reps / 2];
     println!(
-        "dimer GPU grid NN: CD-L2 {:.6} CD-sq {:.6} F1 {:.4}; median {:.2} ms over {reps} runs (min {:.2} ms)",
+        "dimer grid NN ({:?}): CD-L2 {:.6} CD-sq {:.6} F1 {:.4}; median {:.2} ms over {reps} runs (min {:.2} ms)",
+        NnBackend::auto(&ctx),
         s.cd_l2_mean,
         s.cd_sq_sum,
         s.fscore.f1,

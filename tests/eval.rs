@@ -7,7 +7,7 @@ use common::{dimer, gpu_test, python_with, shared_meshes, tmp_dir, Rng};
 use dimer::eval::chamfer::{icp, rigid_fit, transform};
 use dimer::eval::image::{psnr, ssim};
 use dimer::eval::lpips::{weights_dir, Backbone, Lpips};
-use dimer::eval::nn::{brute_force, PointGrid};
+use dimer::eval::nn::{brute_force, NnBackend, PointGrid};
 use dimer::eval::normals;
 use dimer::eval::sample::sample_surface;
 use dimer::eval::{score_points, Align};
@@ -58,19 +58,33 @@ fn nn_matches_brute_force_awkward_sizes() {
             let mut qs = cloud(&mut rng, 700, -1.6, 1.6);
             qs.push([10.0, -7.0, 3.0]);
             qs.push(refs[0]);
-            let grid = PointGrid::new(ctx, &refs).unwrap();
-            let got = grid.query(&qs).unwrap();
             let want = brute_force(&refs, &qs);
-            for i in 0..qs.len() {
-                let g = got.dist2[i] as f64;
-                let w = want.dist2[i] as f64;
-                assert!((g - w).abs() <= 1e-5 * w.max(1e-6), "n={n} query {i}: GPU d² {g} vs brute force {w}");
-                let j = got.index[i] as usize;
-                let dj: f64 = (0..3).map(|k| (qs[i][k] as f64 - refs[j][k] as f64).powi(2)).sum();
-                assert!(
-                    (dj - w).abs() <= 1e-5 * w.max(1e-6),
-                    "n={n} query {i}: returned index {j} is at d² {dj}, best {w}"
-                );
+            for backend in [NnBackend::Device, NnBackend::Host] {
+                let grid = PointGrid::with_backend(ctx, &refs, backend).unwrap();
+                assert_eq!(grid.backend(), backend);
+                // Both the given queries and the grid's own points (the Chamfer path).
+                let got = grid.query(&qs).unwrap();
+                for i in 0..qs.len() {
+                    let g = got.dist2[i] as f64;
+                    let w = want.dist2[i] as f64;
+                    assert!(
+                        (g - w).abs() <= 1e-5 * w.max(1e-6),
+                        "{backend:?} n={n} query {i}: d² {g} vs brute force {w}"
+                    );
+                    let j = got.index[i] as usize;
+                    let dj: f64 = (0..3).map(|k| (qs[i][k] as f64 - refs[j][k] as f64).powi(2)).sum();
+                    assert!(
+                        (dj - w).abs() <= 1e-5 * w.max(1e-6),
+                        "{backend:?} n={n} query {i}: returned index {j} is at d² {dj}, best {w}"
+                    );
+                }
+                let qgrid = PointGrid::with_backend(ctx, &qs, backend).unwrap();
+                let own = qgrid.query_self_against(&grid).unwrap();
+                assert_eq!(own.index.len(), qs.len());
+                for i in 0..qs.len() {
+                    let (g, w) = (own.dist2[i] as f64, want.dist2[i] as f64);
+                    assert!((g - w).abs() <= 1e-5 * w.max(1e-6), "{backend:?} n={n} own query {i}: d² {g} vs {w}");
+                }
             }
         }
     });

@@ -21,5 +21,5 @@ pub mod texture_quality;
 pub use chamfer::{score_points, Align, GeometryScores};
 pub use fscore::FScore;
 pub use image::{psnr, ssim};
-pub use nn::PointGrid;
+pub use nn::{NnBackend, PointGrid};
 pub use sample::{sample_surface, Samples};

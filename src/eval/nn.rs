@@ -1,10 +1,18 @@
-//! Exact nearest neighbours on the GPU (`glsl/nn.comp`).
+//! Exact nearest neighbours: on the GPU (`glsl/nn.comp`) or, on a CPU device, in native host
+//! threads running the same search ([`NnBackend`]).
 //!
 //! The reference points are binned on the host into a uniform grid of cubic cells (a counting
-//! sort, O(n)); the grid and the sorted points live on the device and can be queried many times
-//! (ICP re-queries the same ground truth). Each query searches Chebyshev rings of cells outward
-//! and stops once the best distance is provably below anything in the next ring, so the result
-//! is the exact nearest neighbour (up to f32 rounding of the squared distances).
+//! sort, O(n)); the grid and the sorted points live on the device (or stay on the host) and can
+//! be queried many times (ICP re-queries the same ground truth). Each query searches Chebyshev
+//! rings of cells outward and stops once the best distance is provably below anything in the
+//! next ring, so the result is the exact nearest neighbour (up to f32 rounding of the squared
+//! distances).
+//!
+//! Why a host path: the search is a chain of scattered loads, and on lavapipe those run at
+//! ≈ 0.1 G loads/s (`dimer info --bench`, "scattered"), an order of magnitude below what the
+//! same CPU's caches give native code; every query also pays an upload and a read-back. So on
+//! a device whose type is CPU the host threads are the faster way to the same exact answer
+//! (`cargo bench --bench eval` times both); on a GPU the kernel is.
 
 use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::tensor::{DType, Tensor};
@@ -128,15 +136,43 @@ fn bin(points: &[[f32; 3]]) -> Binned {
     Binned { lo, h, dims, starts, sorted }
 }
 
-/// A point set uploaded with its grid, ready to answer nearest-neighbour queries.
+/// Where [`PointGrid`] queries run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NnBackend {
+    /// `glsl/nn.comp` on the context's device.
+    Device,
+    /// The same search in native threads on the host (one per core).
+    Host,
+}
+
+impl NnBackend {
+    /// `Host` on a device of type CPU (lavapipe, SwiftShader), `Device` otherwise;
+    /// `DIMER_NN=host|device` overrides.
+    pub fn auto(ctx: &Context) -> NnBackend {
+        match std::env::var("DIMER_NN").as_deref() {
+            Ok("host") => NnBackend::Host,
+            Ok("device") => NnBackend::Device,
+            _ if ctx.info().kind == "CPU" => NnBackend::Host,
+            _ => NnBackend::Device,
+        }
+    }
+}
+
+/// The binned reference points, where the queries read them.
+enum Storage {
+    Device { pts: Tensor, cells: Tensor },
+    Host { sorted: Vec<f32>, starts: Vec<u32> },
+}
+
+/// A point set binned into its grid (and uploaded, for [`NnBackend::Device`]), ready to answer
+/// nearest-neighbour queries.
 pub struct PointGrid {
     ctx: Context,
     n: usize,
     lo: [f32; 3],
     h: f32,
     dims: [i32; 3],
-    pts: Tensor,
-    cells: Tensor,
+    storage: Storage,
     /// The points themselves in Morton order of their cells (spatially coherent queries).
     morton_host: Vec<f32>,
 }
@@ -159,17 +195,34 @@ fn check(op: &'static str, points: &[[f32; 3]]) -> Result<()> {
 }
 
 impl PointGrid {
-    /// Bins and uploads `points` (at least one, all finite).
+    /// Bins `points` (at least one, all finite) for the backend [`NnBackend::auto`] picks.
     pub fn new(ctx: &Context, points: &[[f32; 3]]) -> Result<PointGrid> {
+        Self::with_backend(ctx, points, NnBackend::auto(ctx))
+    }
+
+    /// Bins `points` and, for [`NnBackend::Device`], uploads them.
+    pub fn with_backend(ctx: &Context, points: &[[f32; 3]], backend: NnBackend) -> Result<PointGrid> {
         check("nn::PointGrid", points)?;
         if points.is_empty() {
             return Err(Error::invalid("nn::PointGrid", "the reference point set is empty"));
         }
         let b = bin(points);
-        let pts = Tensor::from_f32(ctx, &b.sorted, b.sorted.len())?;
-        let cells = Tensor::from_u32(ctx, &b.starts, b.starts.len())?;
         let morton_host = morton_packed(points, b.lo, b.h, b.dims);
-        Ok(PointGrid { ctx: ctx.clone(), n: points.len(), lo: b.lo, h: b.h, dims: b.dims, pts, cells, morton_host })
+        let storage = match backend {
+            NnBackend::Device => Storage::Device {
+                pts: Tensor::from_f32(ctx, &b.sorted, b.sorted.len())?,
+                cells: Tensor::from_u32(ctx, &b.starts, b.starts.len())?,
+            },
+            NnBackend::Host => Storage::Host { sorted: b.sorted, starts: b.starts },
+        };
+        Ok(PointGrid { ctx: ctx.clone(), n: points.len(), lo: b.lo, h: b.h, dims: b.dims, storage, morton_host })
+    }
+
+    pub fn backend(&self) -> NnBackend {
+        match self.storage {
+            Storage::Device { .. } => NnBackend::Device,
+            Storage::Host { .. } => NnBackend::Host,
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -203,13 +256,20 @@ impl PointGrid {
         if nq == 0 {
             return Ok(Nearest { dist2: vec![], index: vec![] });
         }
+        let (pts, cells) = match &self.storage {
+            Storage::Device { pts, cells } => (pts, cells),
+            Storage::Host { sorted, starts } => {
+                let cells = HostCells { lo: self.lo, h: self.h, dims: self.dims, starts, pts: sorted };
+                return Ok(cells.query(packed));
+            }
+        };
         let q = Tensor::from_f32(&self.ctx, packed, packed.len())?;
         let out_d = Tensor::empty(&self.ctx, nq, DType::F32)?;
         let out_i = Tensor::empty(&self.ctx, nq, DType::U32)?;
         let mut a = Args::new();
         let push = Push {
-            pts: a.read(&self.pts),
-            cells: a.read(&self.cells),
+            pts: a.read(pts),
+            cells: a.read(cells),
             queries: a.read(&q),
             out_d: a.write(&out_d),
             out_i: a.write(&out_i),
@@ -224,6 +284,134 @@ impl PointGrid {
         self.ctx.launch(Shader::Nn, &push, a.spec(&[wg, sg]), grid_1d(nq as u64, wg))?;
         Ok(Nearest { dist2: out_d.to_vec_f32()?, index: out_i.to_vec_u32()? })
     }
+}
+
+/// The binned points as the host search reads them (the layout of the device buffers).
+struct HostCells<'a> {
+    lo: [f32; 3],
+    h: f32,
+    dims: [i32; 3],
+    /// Offsets into `pts` (in points), one per cell plus the end; cell (z·ny + y)·nx + x.
+    starts: &'a [u32],
+    /// xyz + original index bits per point, in cell order.
+    pts: &'a [f32],
+}
+
+/// Squared distance from `v` to the slab [lo + i·h, lo + (i+1)·h) along one axis.
+fn slab2(v: f32, lo: f32, h: f32, i: i32) -> f32 {
+    let a = lo + i as f32 * h;
+    let d = (a - v).max(v - (a + h)).max(0.0);
+    d * d
+}
+
+impl HostCells<'_> {
+    /// Nearest neighbours of `packed` (xyz + original index bits, Morton order), split into
+    /// one contiguous run of queries per core; results in the queries' original order.
+    fn query(&self, packed: &[f32]) -> Nearest {
+        let nq = packed.len() / 4;
+        let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(nq.div_ceil(256)).max(1);
+        let per = nq.div_ceil(threads);
+        let parts: Vec<Vec<(u32, f32, u32)>> = std::thread::scope(|s| {
+            let handles: Vec<_> = packed.chunks(4 * per).map(|run| s.spawn(move || self.query_run(run))).collect();
+            handles.into_iter().map(|h| h.join().expect("nn host thread")).collect()
+        });
+        let mut out = Nearest { dist2: vec![0.0; nq], index: vec![0; nq] };
+        for (idx, d2, i) in parts.into_iter().flatten() {
+            out.dist2[idx as usize] = d2;
+            out.index[idx as usize] = i;
+        }
+        out
+    }
+
+    /// (original query index, best d², best point's original index) for a run of queries.
+    /// Each search starts from the previous query's answer (a real point, so a valid bound:
+    /// consecutive queries are neighbours in Morton order), then visits the rings as
+    /// `glsl/nn.comp` does.
+    fn query_run(&self, run: &[f32]) -> Vec<(u32, f32, u32)> {
+        let mut out = Vec::with_capacity(run.len() / 4);
+        let mut seed: Option<([f32; 3], u32)> = None;
+        for q4 in run.chunks_exact(4) {
+            let q = [q4[0], q4[1], q4[2]];
+            let mut best = (f32::INFINITY, u32::MAX, [0f32; 3]);
+            if let Some((p, i)) = seed {
+                best = (dist2(p, q), i, p);
+            }
+            self.search(q, &mut best);
+            seed = Some((best.2, best.1));
+            out.push((q4[3].to_bits(), best.0, best.1));
+        }
+        out
+    }
+
+    fn scan(&self, a: u32, b: u32, q: [f32; 3], best: &mut (f32, u32, [f32; 3])) {
+        for r in self.pts[4 * a as usize..4 * b as usize].chunks_exact(4) {
+            let p = [r[0], r[1], r[2]];
+            let d2 = dist2(p, q);
+            if d2 < best.0 {
+                *best = (d2, r[3].to_bits(), p);
+            }
+        }
+    }
+
+    fn cell(&self, x: i32, y: i32, z: i32) -> usize {
+        ((z * self.dims[1] + y) * self.dims[0] + x) as usize
+    }
+
+    fn search(&self, q: [f32; 3], best: &mut (f32, u32, [f32; 3])) {
+        let (lo, h, dims) = (self.lo, self.h, self.dims);
+        let rel = [0, 1, 2].map(|k| (q[k] - lo[k]) / h);
+        let c = [0, 1, 2].map(|k| (rel[k].floor() as i32).clamp(0, dims[k] - 1));
+        let f = [0, 1, 2].map(|k| rel[k] - c[k] as f32);
+        let m = f.iter().map(|&v| v.min(1.0 - v)).fold(f32::INFINITY, f32::min).max(0.0) * h;
+        let own = self.cell(c[0], c[1], c[2]);
+        self.scan(self.starts[own], self.starts[own + 1], q, best);
+        let maxr = dims[0].max(dims[1]).max(dims[2]);
+        for r in 1..=maxr {
+            let lb0 = (r - 1) as f32 * h + m;
+            if best.0 <= lb0 * lb0 {
+                break;
+            }
+            let (z0, z1) = ((c[2] - r).max(0), (c[2] + r).min(dims[2] - 1));
+            let (y0, y1) = ((c[1] - r).max(0), (c[1] + r).min(dims[1] - 1));
+            let (x0, x1) = ((c[0] - r).max(0), (c[0] + r).min(dims[0] - 1));
+            for z in z0..=z1 {
+                let zface = (z - c[2]).abs() == r;
+                let dz2 = slab2(q[2], lo[2], h, z);
+                if dz2 > best.0 {
+                    continue;
+                }
+                for y in y0..=y1 {
+                    let dyz2 = dz2 + slab2(q[1], lo[1], h, y);
+                    if dyz2 > best.0 {
+                        continue;
+                    }
+                    if zface || (y - c[1]).abs() == r {
+                        let (mut a, mut b) = (x0, x1);
+                        if best.0 < f32::INFINITY {
+                            let s = (best.0 - dyz2).sqrt();
+                            a = a.max(((q[0] - s - lo[0]) / h).floor() as i32);
+                            b = b.min(((q[0] + s - lo[0]) / h).floor() as i32);
+                        }
+                        if a <= b {
+                            self.scan(self.starts[self.cell(a, y, z)], self.starts[self.cell(b, y, z) + 1], q, best);
+                        }
+                    } else {
+                        for x in [c[0] - r, c[0] + r] {
+                            if (0..dims[0]).contains(&x) && dyz2 + slab2(q[0], lo[0], h, x) <= best.0 {
+                                let k = self.cell(x, y, z);
+                                self.scan(self.starts[k], self.starts[k + 1], q, best);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn dist2(p: [f32; 3], q: [f32; 3]) -> f32 {
+    let d = [p[0] - q[0], p[1] - q[1], p[2] - q[2]];
+    d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
 }
 
 /// Brute-force nearest neighbours on the host in f64 (for tests and tiny sets).
