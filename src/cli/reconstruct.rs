@@ -138,14 +138,18 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
     if let Some(r) = ctx.profile_report() {
         print!("{r}");
     }
+    let mem = ctx.memory_stats();
     println!(
-        "reconstructed {} views ({} config, grid {}³) into {} vertices, {} triangles in {:.2} s; wrote {}",
+        "reconstructed {} views ({} config, grid {}³) into {} vertices, {} triangles in {:.2} s \
+         (peak device memory {:.0} MiB of {:.0}); wrote {}",
         views.len(),
         geo_w.config.name,
         geo.grid_res,
         mesh.positions.len(),
         mesh.triangles.len(),
         t0.elapsed().as_secs_f64(),
+        mem.peak as f64 / (1 << 20) as f64,
+        mem.budget as f64 / (1 << 20) as f64,
         a.out.display()
     );
     Ok(())

@@ -19,10 +19,14 @@ use crate::tensor::{DType, Tensor};
 use crate::{Context, Error, Result};
 
 const WG: u32 = 64;
-/// Cells along the longest side per cube root of the point count (tuned on lavapipe with
-/// 32K-point surface samples, `cargo bench --bench eval`: 1.5–2.5 is a plateau, 3 is ~15%
-/// slower; at most NN_CELL_FACTOR³·n cells in all).
+/// Cells along the longest side per cube root of the point count, for the device kernel (tuned
+/// on lavapipe with 32K-point surface samples, `cargo bench --bench eval`: 1.5–2.5 is a
+/// plateau, 3 is ~15% slower; at most NN_CELL_FACTOR³·n cells in all).
 const NN_CELL_FACTOR: f64 = 2.0;
+/// The same for the host search, where a cell costs a cache line of offsets and the dense
+/// offsets array is built per grid (32K points, both directions: factor 1.0 / 1.5 / 2.0 / 3.0
+/// took 16.9 / 13.7 / 16.6 / 22.8 ms to query and 2.8 / 2.2 / 4.1 / 8.6 ms to build).
+const NN_CELL_FACTOR_HOST: f64 = 1.5;
 
 push_block! {
     /// Mirrors `Push` in glsl/nn.comp (checked at launch).
@@ -88,7 +92,7 @@ fn morton_packed(points: &[[f32; 3]], lo: [f32; 3], h: f32, dims: [i32; 3]) -> V
     out
 }
 
-fn bin(points: &[[f32; 3]]) -> Binned {
+fn bin(points: &[[f32; 3]], factor: f64) -> Binned {
     let n = points.len();
     let mut lo = [f32::INFINITY; 3];
     let mut hi = [f32::NEG_INFINITY; 3];
@@ -100,9 +104,9 @@ fn bin(points: &[[f32; 3]]) -> Binned {
     }
     let ext: Vec<f32> = (0..3).map(|k| hi[k] - lo[k]).collect();
     let emax = ext.iter().cloned().fold(0.0f32, f32::max).max(1e-6);
-    // NN_CELL_FACTOR·n^(1/3) cells along the longest side (at most 256): for surface samples
-    // that leaves a few points per occupied cell.
-    let g = ((NN_CELL_FACTOR * (n as f64).cbrt()).ceil() as i32).clamp(1, 256);
+    // factor·n^(1/3) cells along the longest side (at most 256): for surface samples that
+    // leaves a few points per occupied cell.
+    let g = ((factor * (n as f64).cbrt()).ceil() as i32).clamp(1, 256);
     let h = emax / g as f32 * (1.0 + 1e-5);
     let dims = [0, 1, 2].map(|k| ((ext[k] / h).floor() as i32 + 1).clamp(1, 256));
     let ncell = (dims[0] * dims[1] * dims[2]) as usize;
@@ -158,10 +162,11 @@ impl NnBackend {
     }
 }
 
-/// The binned reference points, where the queries read them.
+/// The binned reference points, where the queries read them: on the device, or on the host,
+/// where the points in cell order are [`PointGrid::self_queries`] and `starts` their cells.
 enum Storage {
     Device { pts: Tensor, cells: Tensor },
-    Host { sorted: Vec<f32>, starts: Vec<u32> },
+    Host { starts: Vec<u32> },
 }
 
 /// A point set binned into its grid (and uploaded, for [`NnBackend::Device`]), ready to answer
@@ -173,8 +178,10 @@ pub struct PointGrid {
     h: f32,
     dims: [i32; 3],
     storage: Storage,
-    /// The points themselves in Morton order of their cells (spatially coherent queries).
-    morton_host: Vec<f32>,
+    /// The grid's own points as packed queries (xyz + original index bits) in a spatially
+    /// coherent order: Morton order of their cells for the device (neighbouring invocations walk
+    /// the same cells), cell order for the host (the binned points themselves, no sort).
+    self_queries: Vec<f32>,
 }
 
 /// Nearest neighbour of every query: squared distance and index into the reference set.
@@ -206,16 +213,19 @@ impl PointGrid {
         if points.is_empty() {
             return Err(Error::invalid("nn::PointGrid", "the reference point set is empty"));
         }
-        let b = bin(points);
-        let morton_host = morton_packed(points, b.lo, b.h, b.dims);
-        let storage = match backend {
-            NnBackend::Device => Storage::Device {
-                pts: Tensor::from_f32(ctx, &b.sorted, b.sorted.len())?,
-                cells: Tensor::from_u32(ctx, &b.starts, b.starts.len())?,
-            },
-            NnBackend::Host => Storage::Host { sorted: b.sorted, starts: b.starts },
+        let b = bin(points, if backend == NnBackend::Host { NN_CELL_FACTOR_HOST } else { NN_CELL_FACTOR });
+        let (storage, self_queries) = match backend {
+            NnBackend::Device => (
+                Storage::Device {
+                    pts: Tensor::from_f32(ctx, &b.sorted, b.sorted.len())?,
+                    cells: Tensor::from_u32(ctx, &b.starts, b.starts.len())?,
+                },
+                morton_packed(points, b.lo, b.h, b.dims),
+            ),
+            // The binned points are both what the search reads and the self-queries.
+            NnBackend::Host => (Storage::Host { starts: b.starts }, b.sorted),
         };
-        Ok(PointGrid { ctx: ctx.clone(), n: points.len(), lo: b.lo, h: b.h, dims: b.dims, storage, morton_host })
+        Ok(PointGrid { ctx: ctx.clone(), n: points.len(), lo: b.lo, h: b.h, dims: b.dims, storage, self_queries })
     }
 
     pub fn backend(&self) -> NnBackend {
@@ -249,7 +259,7 @@ impl PointGrid {
     /// The grid's own points as queries against `other` (both directions of a Chamfer distance
     /// reuse the binning done for the grids). Results are in the original order of `self`.
     pub fn query_self_against(&self, other: &PointGrid) -> Result<Nearest> {
-        other.query_packed(&self.morton_host, self.n)
+        other.query_packed(&self.self_queries, self.n)
     }
 
     fn query_packed(&self, packed: &[f32], nq: usize) -> Result<Nearest> {
@@ -258,8 +268,9 @@ impl PointGrid {
         }
         let (pts, cells) = match &self.storage {
             Storage::Device { pts, cells } => (pts, cells),
-            Storage::Host { sorted, starts } => {
-                let cells = HostCells { lo: self.lo, h: self.h, dims: self.dims, starts, pts: sorted };
+            Storage::Host { starts } => {
+                let pts = &self.self_queries;
+                let cells = HostCells { lo: self.lo, h: self.h, dims: self.dims, starts, pts };
                 return Ok(cells.query(packed));
             }
         };
