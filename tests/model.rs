@@ -149,6 +149,25 @@ fn safetensors_round_trip_f32_and_f16() {
         // F32 file loaded as F16.
         let h2 = load(ctx, &p32, &LoadOptions { dtype: LoadDtype::F16, config: None }).unwrap();
         assert_eq!(h2.get("transformer.pos_embed").unwrap().dtype(), dimer::DType::F16);
+        // The f16 fast path straight from either file: tensor for tensor what converting the
+        // loaded f32 weights gives (dtype and bits), with projections in f16 and heads in f32.
+        for file in [&p32, &p16] {
+            let opts = LoadOptions { dtype: LoadDtype::F16Projections, config: None };
+            let got = load(ctx, file, &opts).unwrap();
+            let src = load(ctx, file, &LoadOptions { dtype: LoadDtype::F32, config: None }).unwrap();
+            let want = src.with_f16_projections().unwrap();
+            let mut halves = 0;
+            for (n, t) in want.iter() {
+                let g = got.get(n).unwrap();
+                assert_eq!(g.dtype(), t.dtype(), "`{n}` dtype");
+                assert_eq!(g.to_vec_f32().unwrap(), t.to_vec_f32().unwrap(), "`{n}` values");
+                halves += (t.dtype() == dimer::DType::F16) as usize;
+                if n.starts_with("synthesizer.") {
+                    assert_eq!(g.dtype(), dimer::DType::F32, "`{n}`: heads stay f32");
+                }
+            }
+            assert!(halves > 10, "only {halves} f16 tensors");
+        }
         std::fs::remove_dir_all(&d).ok();
     });
 }

@@ -12,7 +12,7 @@ use crate::io::image::srgb_to_linear;
 use crate::io::views::{read_cameras, read_images, read_masks};
 use crate::model::infer::{reconstruct_geometry, stage_report, vertex_colors, CameraInput, ReconstructOptions};
 use crate::model::preprocess::NormalEncoding;
-use crate::model::{load_weights, Weights};
+use crate::model::{load_weights, load_weights_as, LoadDtype, Weights};
 use anyhow::bail;
 use std::path::PathBuf;
 
@@ -57,11 +57,17 @@ pub struct Args {
 }
 
 /// The f16 fast path of `w`, or an error naming the missing device feature.
-fn half_precision(ctx: &Context, w: &Weights) -> anyhow::Result<Weights> {
+/// Weights from `spec`; with `f16` the projections are stored as f16 straight from the file
+/// (`LoadDtype::F16Projections`: the official config's f32 projections alone are 1.5 GB, most of
+/// lavapipe's 2 GiB heap).
+fn load_model(ctx: &Context, spec: &str, config: Option<&str>, f16: bool) -> anyhow::Result<Weights> {
+    if !f16 {
+        return Ok(load_weights(ctx, spec, config)?);
+    }
     if !ctx.caps().storage_16bit {
         bail!("--f16: device `{}` lacks shaderFloat16 / 16-bit storage (or DIMER_DISABLE_F16 is set)", ctx.info().name);
     }
-    Ok(w.with_f16_projections()?)
+    Ok(load_weights_as(ctx, spec, config, LoadDtype::F16Projections)?)
 }
 
 pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
@@ -92,8 +98,7 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
             path.display().to_string()
         }
     };
-    let geo_w = load_weights(&ctx, &weights, a.config.as_deref())?;
-    let geo_w = if a.f16 { half_precision(&ctx, &geo_w)? } else { geo_w };
+    let geo_w = load_model(&ctx, &weights, a.config.as_deref(), a.f16)?;
     let cams: Vec<CameraInput> = views.iter().map(|v| CameraInput::Embedding(v.embedding)).collect();
     let ropts = ReconstructOptions { encoding, grid_res: a.grid_res, masks };
     let geo = reconstruct_geometry(&ctx, &geo_w, &normals, &cams, &ropts)?;
@@ -119,8 +124,7 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
         mesh = m;
     }
     if let (Some(rgb), Some(tw)) = (&rgb, &a.texture_weights) {
-        let tex_w = load_weights(&ctx, tw, a.config.as_deref())?;
-        let tex_w = if a.f16 { half_precision(&ctx, &tex_w)? } else { tex_w };
+        let tex_w = load_model(&ctx, tw, a.config.as_deref(), a.f16)?;
         if tex_w.config != geo_w.config {
             bail!("texture weights are config `{}`, geometry weights `{}`", tex_w.config.name, geo_w.config.name);
         }

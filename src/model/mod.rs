@@ -13,4 +13,4 @@ pub mod weights;
 
 pub use self::safetensors::{check_header, load, save, FileDtype, LoadDtype, LoadOptions, SaveDtype};
 pub use config::Config;
-pub use weights::{expected_keys, load_weights, shipped_model, shipped_model_caveat, Weights};
+pub use weights::{expected_keys, load_weights, load_weights_as, shipped_model, shipped_model_caveat, Weights};

@@ -62,6 +62,16 @@ pub enum LoadDtype {
     Keep,
     F32,
     F16,
+    /// The f16 fast path's mix ([`Weights::with_f16_projections`](super::Weights::with_f16_projections)):
+    /// 2-D projection matrices outside the heads as F16, everything else F32, decoded tensor by
+    /// tensor, so an official-size model never holds an f32 copy of its projections.
+    F16Projections,
+}
+
+/// Whether the f16 fast path stores tensor `name` of `shape` as f16: the 2-D projection
+/// matrices the transformer GEMMs read, not the triplane MLP heads (`synthesizer.`).
+pub fn is_f16_projection(name: &str, shape: &[usize]) -> bool {
+    shape.len() == 2 && !name.starts_with("synthesizer.")
 }
 
 #[derive(Clone, Debug, Default)]
@@ -327,11 +337,16 @@ pub fn load(ctx: &Context, path: impl AsRef<Path>, opts: &LoadOptions) -> Result
         bytes.resize((e.end - e.start) as usize, 0);
         reader.seek(SeekFrom::Start(e.start)).map_err(|e| Error::io(path, e))?;
         reader.read_exact(&mut bytes).map_err(|e| Error::io(path, e))?;
-        let values = decode(&bytes, e.dtype, opts.dtype);
+        let want = match opts.dtype {
+            LoadDtype::F16Projections if is_f16_projection(&e.name, &e.shape) => LoadDtype::F16,
+            LoadDtype::F16Projections => LoadDtype::F32,
+            d => d,
+        };
+        let values = decode(&bytes, e.dtype, want);
         let bad = match &values {
             Values::F32(v) => non_finite(&e.name, v.iter().copied(), ""),
             Values::F16(v) => {
-                let converted = e.dtype == FileDtype::F16 || opts.dtype != LoadDtype::F16;
+                let converted = e.dtype == FileDtype::F16 || want != LoadDtype::F16;
                 non_finite(
                     &e.name,
                     v.iter().map(|h| h.to_f32()),

@@ -175,7 +175,7 @@ impl Weights {
         let mut tensors = BTreeMap::new();
         for (name, t) in &self.tensors {
             let projection =
-                t.dims().len() == 2 && !name.starts_with("synthesizer.") && t.dtype() == crate::tensor::DType::F32;
+                super::safetensors::is_f16_projection(name, t.dims()) && t.dtype() == crate::tensor::DType::F32;
             let t = if projection { crate::ops::cast::to_f16(&t.detach())? } else { t.clone() };
             tensors.insert(name.clone(), t);
         }
@@ -231,6 +231,13 @@ pub fn shipped_model_caveat(path: &std::path::Path) -> String {
 /// against its config and loaded as f32. `config` (a name or a JSON file, `Config::resolve`)
 /// is needed for files without `dimer_config` metadata and must agree with it otherwise.
 pub fn load_weights(ctx: &Context, spec: &str, config: Option<&str>) -> Result<Weights> {
+    load_weights_as(ctx, spec, config, super::LoadDtype::F32)
+}
+
+/// [`load_weights`] with the storage of a file's tensors chosen by `dtype`
+/// (`LoadDtype::F16Projections`: the f16 fast path without an f32 copy of the projections;
+/// random weights are made in f32 and converted).
+pub fn load_weights_as(ctx: &Context, spec: &str, config: Option<&str>, dtype: super::LoadDtype) -> Result<Weights> {
     const OP: &str = "load_weights";
     if let Some(rest) = spec.strip_prefix("random:") {
         let mut it = rest.split(':');
@@ -247,9 +254,13 @@ pub fn load_weights(ctx: &Context, spec: &str, config: Option<&str>) -> Result<W
         if it.next().is_some() {
             return Err(Error::invalid(OP, format!("weights `{spec}`: expected random:CONFIG[:SEED]")));
         }
-        return Weights::random(ctx, config, seed);
+        let w = Weights::random(ctx, config, seed)?;
+        return match dtype {
+            super::LoadDtype::F16Projections => w.with_f16_projections(),
+            _ => Ok(w),
+        };
     }
     let config = config.map(Config::resolve).transpose()?;
-    let opts = super::LoadOptions { dtype: super::LoadDtype::F32, config };
+    let opts = super::LoadOptions { dtype, config };
     super::load(ctx, spec, &opts)
 }
