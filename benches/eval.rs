@@ -40,6 +40,25 @@ fn main() {
     // warm-up (pipeline creation)
     let s = score_points(&ctx, &pred, &gt, Align::None, 0.1).unwrap();
     println!("auto backend: {:?}", NnBackend::auto(&ctx));
+    {
+        let mut best = (f64::INFINITY, f64::INFINITY);
+        for _ in 0..5 {
+            let t = Instant::now();
+            let (p, g) = PointGrid::pair(&ctx, &pred, &gt).unwrap();
+            let tb = t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            let a = p.query_self_against(&g).unwrap();
+            let b = g.query_self_against(&p).unwrap();
+            assert_eq!((a.index.len(), b.index.len()), (n, n));
+            best = (best.0.min(tb), best.1.min(t.elapsed().as_secs_f64()));
+        }
+        println!(
+            "{:?} NN, both sets in one cell geometry (what score_points uses): grids built {:.2} ms, both directions {:.2} ms",
+            NnBackend::auto(&ctx),
+            best.0 * 1e3,
+            best.1 * 1e3
+        );
+    }
     for backend in [NnBackend::Device, NnBackend::Host] {
         // Where the time goes: binning (+ upload), and both query directions of a Chamfer.
         let mut best = (f64::INFINITY, f64::INFINITY);

@@ -59,6 +59,16 @@ fn nn_matches_brute_force_awkward_sizes() {
             qs.push([10.0, -7.0, 3.0]);
             qs.push(refs[0]);
             let want = brute_force(&refs, &qs);
+            // Both sets in one cell geometry (the shared-cell search on the host).
+            let (qg, rg) = PointGrid::pair(ctx, &qs, &refs).unwrap();
+            let (got, back) = (qg.query_self_against(&rg).unwrap(), rg.query_self_against(&qg).unwrap());
+            let want_back = brute_force(&qs, &refs);
+            for (got, want, what) in [(&got, &want, "queries"), (&back, &want_back, "refs")] {
+                for i in 0..want.dist2.len() {
+                    let (g, w) = (got.dist2[i] as f64, want.dist2[i] as f64);
+                    assert!((g - w).abs() <= 1e-5 * w.max(1e-6), "pair n={n} {what} {i}: d² {g} vs brute force {w}");
+                }
+            }
             for backend in [NnBackend::Device, NnBackend::Host] {
                 let grid = PointGrid::with_backend(ctx, &refs, backend).unwrap();
                 assert_eq!(grid.backend(), backend);

@@ -298,8 +298,8 @@ pub fn score_points_aligned(
         (alignment.pred_center, alignment.pred_scale) = normalize_points(&mut p);
         (alignment.gt_center, alignment.gt_scale) = normalize_points(&mut g);
     }
-    let gt_grid = PointGrid::new(ctx, &g)?;
     let icp_rms = if align == Align::Icp {
+        let gt_grid = PointGrid::new(ctx, &g)?;
         let (rms, r, t) = icp_motion(&mut p, &g, &gt_grid, ICP_ITERS)?;
         alignment.rotation = r;
         alignment.translation = t;
@@ -307,7 +307,8 @@ pub fn score_points_aligned(
     } else {
         None
     };
-    let pred_grid = PointGrid::new(ctx, &p)?;
+    // Both sets in one cell geometry (the host search shares each cell's candidates).
+    let (pred_grid, gt_grid) = PointGrid::pair(ctx, &p, &g)?;
     let p2g = pred_grid.query_self_against(&gt_grid)?;
     let g2p = gt_grid.query_self_against(&pred_grid)?;
     let (cd_l2_mean, cd_sq_sum, pred_to_gt, gt_to_pred) = chamfer_from(&p2g, &g2p);

@@ -92,8 +92,19 @@ fn morton_packed(points: &[[f32; 3]], lo: [f32; 3], h: f32, dims: [i32; 3]) -> V
     out
 }
 
-fn bin(points: &[[f32; 3]], factor: f64) -> Binned {
-    let n = points.len();
+/// Cell geometry (origin, side, cells per axis) over the box `lo`..`hi` for `n` points:
+/// factor·n^(1/3) cells along the longest side (at most 256), which for surface samples leaves
+/// a few points per occupied cell.
+fn geometry(lo: [f32; 3], hi: [f32; 3], n: usize, factor: f64) -> ([f32; 3], f32, [i32; 3]) {
+    let ext: Vec<f32> = (0..3).map(|k| hi[k] - lo[k]).collect();
+    let emax = ext.iter().cloned().fold(0.0f32, f32::max).max(1e-6);
+    let g = ((factor * (n as f64).cbrt()).ceil() as i32).clamp(1, 256);
+    let h = emax / g as f32 * (1.0 + 1e-5);
+    let dims = [0, 1, 2].map(|k| ((ext[k] / h).floor() as i32 + 1).clamp(1, 256));
+    (lo, h, dims)
+}
+
+fn bounds(points: &[[f32; 3]]) -> ([f32; 3], [f32; 3]) {
     let mut lo = [f32::INFINITY; 3];
     let mut hi = [f32::NEG_INFINITY; 3];
     for p in points {
@@ -102,13 +113,18 @@ fn bin(points: &[[f32; 3]], factor: f64) -> Binned {
             hi[k] = hi[k].max(p[k]);
         }
     }
-    let ext: Vec<f32> = (0..3).map(|k| hi[k] - lo[k]).collect();
-    let emax = ext.iter().cloned().fold(0.0f32, f32::max).max(1e-6);
-    // factor·n^(1/3) cells along the longest side (at most 256): for surface samples that
-    // leaves a few points per occupied cell.
-    let g = ((factor * (n as f64).cbrt()).ceil() as i32).clamp(1, 256);
-    let h = emax / g as f32 * (1.0 + 1e-5);
-    let dims = [0, 1, 2].map(|k| ((ext[k] / h).floor() as i32 + 1).clamp(1, 256));
+    (lo, hi)
+}
+
+fn bin(points: &[[f32; 3]], factor: f64) -> Binned {
+    let (lo, hi) = bounds(points);
+    bin_in(points, geometry(lo, hi, points.len(), factor))
+}
+
+/// Counting sort of `points` into the cells of `geom` (points outside go to the nearest cell).
+fn bin_in(points: &[[f32; 3]], geom: ([f32; 3], f32, [i32; 3])) -> Binned {
+    let (lo, h, dims) = geom;
+    let n = points.len();
     let ncell = (dims[0] * dims[1] * dims[2]) as usize;
     let cells: Vec<usize> = points
         .iter()
@@ -214,6 +230,10 @@ impl PointGrid {
             return Err(Error::invalid("nn::PointGrid", "the reference point set is empty"));
         }
         let b = bin(points, if backend == NnBackend::Host { NN_CELL_FACTOR_HOST } else { NN_CELL_FACTOR });
+        Self::from_binned(ctx, points, b, backend)
+    }
+
+    fn from_binned(ctx: &Context, points: &[[f32; 3]], b: Binned, backend: NnBackend) -> Result<PointGrid> {
         let (storage, self_queries) = match backend {
             NnBackend::Device => (
                 Storage::Device {
@@ -226,6 +246,26 @@ impl PointGrid {
             NnBackend::Host => (Storage::Host { starts: b.starts }, b.sorted),
         };
         Ok(PointGrid { ctx: ctx.clone(), n: points.len(), lo: b.lo, h: b.h, dims: b.dims, storage, self_queries })
+    }
+
+    /// Both sets of a Chamfer distance binned into one cell geometry (over both sets' bounds),
+    /// each as [`PointGrid::with_backend`] would. On the host, `a.query_self_against(&b)` then
+    /// walks the shared cells: the candidates of a cell's 3³ neighbourhood are gathered once
+    /// for all queries in that cell.
+    pub fn pair(ctx: &Context, a: &[[f32; 3]], b: &[[f32; 3]]) -> Result<(PointGrid, PointGrid)> {
+        let backend = NnBackend::auto(ctx);
+        for (what, pts) in [("first", a), ("second", b)] {
+            check("nn::PointGrid::pair", pts)?;
+            if pts.is_empty() {
+                return Err(Error::invalid("nn::PointGrid::pair", format!("the {what} point set is empty")));
+            }
+        }
+        let ((la, ha), (lb, hb)) = (bounds(a), bounds(b));
+        let lo = [0, 1, 2].map(|k| la[k].min(lb[k]));
+        let hi = [0, 1, 2].map(|k| ha[k].max(hb[k]));
+        let factor = if backend == NnBackend::Host { NN_CELL_FACTOR_HOST } else { NN_CELL_FACTOR };
+        let geom = geometry(lo, hi, a.len().max(b.len()), factor);
+        Ok((Self::from_binned(ctx, a, bin_in(a, geom), backend)?, Self::from_binned(ctx, b, bin_in(b, geom), backend)?))
     }
 
     pub fn backend(&self) -> NnBackend {
@@ -259,7 +299,21 @@ impl PointGrid {
     /// The grid's own points as queries against `other` (both directions of a Chamfer distance
     /// reuse the binning done for the grids). Results are in the original order of `self`.
     pub fn query_self_against(&self, other: &PointGrid) -> Result<Nearest> {
+        if let (Some(me), Some(them)) = (self.host_cells(), other.host_cells()) {
+            if (me.lo, me.h, me.dims) == (them.lo, them.h, them.dims) {
+                return Ok(them.query_cells(&me));
+            }
+        }
         other.query_packed(&self.self_queries, self.n)
+    }
+
+    fn host_cells(&self) -> Option<HostCells<'_>> {
+        match &self.storage {
+            Storage::Host { starts } => {
+                Some(HostCells { lo: self.lo, h: self.h, dims: self.dims, starts, pts: &self.self_queries })
+            }
+            Storage::Device { .. } => None,
+        }
     }
 
     fn query_packed(&self, packed: &[f32], nq: usize) -> Result<Nearest> {
@@ -268,10 +322,8 @@ impl PointGrid {
         }
         let (pts, cells) = match &self.storage {
             Storage::Device { pts, cells } => (pts, cells),
-            Storage::Host { starts } => {
-                let pts = &self.self_queries;
-                let cells = HostCells { lo: self.lo, h: self.h, dims: self.dims, starts, pts };
-                return Ok(cells.query(packed));
+            Storage::Host { .. } => {
+                return Ok(self.host_cells().expect("host storage").query(packed));
             }
         };
         let q = Tensor::from_f32(&self.ctx, packed, packed.len())?;
@@ -330,6 +382,78 @@ impl HostCells<'_> {
         for (idx, d2, i) in parts.into_iter().flatten() {
             out.dist2[idx as usize] = d2;
             out.index[idx as usize] = i;
+        }
+        out
+    }
+
+    /// Nearest neighbours of the points of `queries`, binned in this grid's own cells: per
+    /// query cell, the points of the 3³ neighbouring cells are gathered once and scanned for
+    /// each of its queries; a query whose best is not provably final after that (farther than
+    /// h + its distance to its cell's faces) goes on with the ring search. Query cells are
+    /// split into one contiguous range per core, balanced by query count.
+    fn query_cells(&self, queries: &HostCells) -> Nearest {
+        let nq = queries.pts.len() / 4;
+        let ncell = queries.starts.len() - 1;
+        let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(nq.div_ceil(256)).max(1);
+        // Cell ranges with about nq / threads queries each.
+        let mut cuts = vec![0usize];
+        for t in 1..threads {
+            let target = (t * nq / threads) as u32;
+            cuts.push(queries.starts.partition_point(|&s| s < target).min(ncell).max(*cuts.last().unwrap()));
+        }
+        cuts.push(ncell);
+        let parts: Vec<Vec<(u32, f32, u32)>> = std::thread::scope(|s| {
+            let handles: Vec<_> =
+                cuts.windows(2).map(|w| (w[0], w[1])).map(|(a, b)| s.spawn(move || self.cells_run(queries, a, b))).collect();
+            handles.into_iter().map(|h| h.join().expect("nn host thread")).collect()
+        });
+        let mut out = Nearest { dist2: vec![0.0; nq], index: vec![0; nq] };
+        for (idx, d2, i) in parts.into_iter().flatten() {
+            out.dist2[idx as usize] = d2;
+            out.index[idx as usize] = i;
+        }
+        out
+    }
+
+    fn cells_run(&self, queries: &HostCells, c0: usize, c1: usize) -> Vec<(u32, f32, u32)> {
+        let (lo, h, dims) = (self.lo, self.h, self.dims);
+        let mut out = Vec::new();
+        let mut cand: Vec<[f32; 4]> = Vec::new();
+        for c in c0..c1 {
+            let (qa, qb) = (queries.starts[c] as usize, queries.starts[c + 1] as usize);
+            if qa == qb {
+                continue;
+            }
+            let (x, y, z) = (c as i32 % dims[0], (c as i32 / dims[0]) % dims[1], c as i32 / (dims[0] * dims[1]));
+            cand.clear();
+            let (x0, x1) = ((x - 1).max(0), (x + 1).min(dims[0] - 1));
+            for zz in (z - 1).max(0)..=(z + 1).min(dims[2] - 1) {
+                for yy in (y - 1).max(0)..=(y + 1).min(dims[1] - 1) {
+                    let (a, b) = (self.starts[self.cell(x0, yy, zz)], self.starts[self.cell(x1, yy, zz) + 1]);
+                    cand.extend(self.pts[4 * a as usize..4 * b as usize].chunks_exact(4).map(|r| [r[0], r[1], r[2], r[3]]));
+                }
+            }
+            // The cell's box, for each query's distance to its faces.
+            let cell_lo = [lo[0] + x as f32 * h, lo[1] + y as f32 * h, lo[2] + z as f32 * h];
+            for q4 in queries.pts[4 * qa..4 * qb].chunks_exact(4) {
+                let q = [q4[0], q4[1], q4[2]];
+                let mut best = (f32::INFINITY, u32::MAX, [0f32; 3]);
+                for r in &cand {
+                    let d2 = dist2([r[0], r[1], r[2]], q);
+                    if d2 < best.0 {
+                        best = (d2, r[3].to_bits(), [r[0], r[1], r[2]]);
+                    }
+                }
+                let m = (0..3)
+                    .map(|k| (q[k] - cell_lo[k]).min(cell_lo[k] + h - q[k]))
+                    .fold(f32::INFINITY, f32::min)
+                    .max(0.0);
+                let bound = h + m;
+                if best.0 > bound * bound {
+                    self.search(q, &mut best);
+                }
+                out.push((q4[3].to_bits(), best.0, best.1));
+            }
         }
         out
     }

@@ -67,6 +67,9 @@ pub struct ContextOptions {
     /// Scratch budget in bytes of one chunk of a chunked backward pass (the fused heads');
     /// default 128 MiB.
     pub scratch_bytes: Option<usize>,
+    /// Cap on the device memory dimer allocates, in bytes (below the heap's size: sharing a
+    /// GPU, or tests of the out-of-memory paths); falls back to `DIMER_MEMORY_BUDGET`.
+    pub memory_budget: Option<u64>,
 }
 
 /// Environment knobs and tuning overrides, resolved once at context creation.
@@ -253,7 +256,14 @@ impl Context {
 
         let names = b.debug.as_ref().map(|_| ash::ext::debug_utils::Device::new(inst, &device));
         let mut memory = MemoryState::new(inst, &device, physical, &caps)?;
-        Arc::get_mut(&mut memory).expect("fresh").names = names.clone();
+        let cap = opts.memory_budget.or_else(|| std::env::var("DIMER_MEMORY_BUDGET").ok().and_then(|v| v.parse().ok()));
+        {
+            let m = Arc::get_mut(&mut memory).expect("fresh");
+            m.names = names.clone();
+            if let Some(c) = cap {
+                m.budget = m.budget.min(c);
+            }
+        }
         let mut pipelines = PipelineCache::new(&device, &info)?;
         pipelines.names = names;
         let recorder = Recorder::new(&device, queue_family, profile && timestamps)?;

@@ -14,7 +14,7 @@ pub(crate) struct MemoryState {
     device: ash::Device,
     live: AtomicU64,
     peak: AtomicU64,
-    budget: u64,
+    pub(crate) budget: u64,
     max_alloc: u64,
     next_id: AtomicU64,
     /// Debug names for buffers (with validation).

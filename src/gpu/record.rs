@@ -314,8 +314,27 @@ impl Context {
     }
 
     /// A new device buffer of `bytes` bytes (contents undefined).
+    ///
+    /// Out of budget, it first finishes the recorded work and retries: the recorder holds every
+    /// buffer of un-submitted work, so temporaries the caller already dropped (a forward's
+    /// intermediates, up to `MAX_PER_SUBMIT` commands of them) are only freed by a submit.
     pub fn alloc(&self, bytes: u64, name: &str) -> Result<Buffer, GpuError> {
-        self.shared.memory.create_buffer(bytes, MemoryLocation::GpuOnly, name)
+        let sh = &*self.shared;
+        match sh.memory.create_buffer(bytes, MemoryLocation::GpuOnly, name) {
+            Err(GpuError::OutOfMemory { .. }) => {
+                // try_lock: an allocation made while this thread records (it holds the lock)
+                // cannot flush; it reports the error as it stands.
+                if let Ok(mut r) = sh.recorder.try_lock() {
+                    if !r.keep.is_empty() {
+                        r.flush(sh)?;
+                        drop(r);
+                        return sh.memory.create_buffer(bytes, MemoryLocation::GpuOnly, name);
+                    }
+                }
+                sh.memory.create_buffer(bytes, MemoryLocation::GpuOnly, name)
+            }
+            r => r,
+        }
     }
 
     /// Records a fill of the whole buffer with the 32-bit pattern `value` (0 for zeros).

@@ -92,6 +92,33 @@ fn out_of_memory_is_a_clear_error() {
     });
 }
 
+/// A chain of element-wise ops whose temporaries are dropped as it goes, recorded without a
+/// sync: the recorder holds them until a submit, so the chain needs more than the budget
+/// unless an allocation out of budget submits the work first (and it must then still compute
+/// the right values). A capped budget (`ContextOptions::memory_budget`) keeps it small.
+#[test]
+fn out_of_budget_allocations_finish_recorded_work_and_retry() {
+    let budget = 24u64 << 20;
+    let opts = dimer::ContextOptions { validate: true, memory_budget: Some(budget), ..Default::default() };
+    let own = dimer::Context::with_options(opts).unwrap();
+    assert_eq!(own.memory_stats().budget, budget);
+    let n = 1 << 20; // 4 MiB a tensor: 6 fit, the chain makes 16
+    let x0: Vec<f32> = (0..n).map(|i| (i % 7) as f32 - 3.0).collect();
+    let mut x = Tensor::from_f32(&own, &x0, n).unwrap();
+    for _ in 0..8 {
+        x = scale(&relu(&x).unwrap(), 0.5).unwrap();
+    }
+    let got = x.to_vec_f32().unwrap();
+    for (i, (&g, &a)) in got.iter().zip(&x0).enumerate().step_by(997) {
+        assert_eq!(g, a.max(0.0) / 256.0, "element {i}");
+    }
+    assert!(own.memory_stats().peak <= budget);
+    // Beyond the budget with nothing to release: still the clear error.
+    let e = Tensor::empty(&own, (budget / 4) as usize + 1024, DType::F32).unwrap_err().to_string();
+    assert!(e.contains("bytes"), "{e}");
+    assert!(own.validation_messages().is_empty(), "{:?}", own.validation_messages());
+}
+
 #[test]
 fn shape_mismatch_is_an_error_not_a_panic() {
     gpu_test(|c| {
