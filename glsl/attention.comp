@@ -26,8 +26,9 @@
 // the streamed rows is unrolled ([[unroll]] with spec-constant bounds), and the host rejects
 // streamed lengths above that cap on llvmpipe.
 //
-// Specialization constants: 0 WG (rows per group, a multiple of SG), 1 HD (head dim D),
-// 2 SG (the device's subgroup size). Grid: x = row blocks, y + 65535 z = head; groups past
+// Specialization constants: 0 WG (invocations per group, a multiple of SG), 1 HD (head dim
+// D), 2 SG (the device's subgroup size), 3 RQ (query rows per invocation of the forward).
+// Grid: x = row blocks, y + 65535 z = head; groups past
 // the heads exit (uniformly). Exponentials run in base 2: scores carry scale * log2(e).
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
@@ -37,6 +38,7 @@
 layout(constant_id = 0) const uint WG = 64;
 layout(constant_id = 1) const uint HD = 64;
 layout(constant_id = 2) const uint SG = 8;  // subgroup size (the device's, fixed)
+layout(constant_id = 3) const uint RQ = 1;  // forward: query rows per invocation
 layout(local_size_x_id = 0) in;
 
 layout(push_constant, scalar) uniform Push {
@@ -75,7 +77,10 @@ void main() {
 #else
 
 const uint NC = (HD + SG - 1) / SG;  // row chunks of SG elements
-const uint KB = 4;                    // forward: keys per softmax block
+// Forward: keys per softmax block. One rescale per key costs little next to RQ rows of
+// FMAs, and KB = 1 halves the unrolled code of KB = 4 at the same speed (4 heads × 1024
+// tokens, D = 64, RQ = 8: 105 vs 104 ms, pipeline creation 7.6 vs 15.7 s).
+const uint KB = 1;
 
 // Loads chunk c of row r of a [*, HD] matrix spread over the subgroup: lane l gets element
 // c*SG + l (0 past HD). Every lane of the subgroup then reads element c*SG + i with
@@ -101,7 +106,80 @@ void main() {
     // Rows past the end compute on a clamped row (every lane must take part in the subgroup
     // broadcasts) and write nothing.
 
-#if defined(PASS_FWD) || defined(PASS_DQ)
+#if defined(PASS_FWD)
+    // ---- rows are queries, RQ of them per invocation; stream keys and values ----
+    // Each broadcast element of a streamed row feeds RQ FMAs (one per owned query row), so the
+    // broadcasts, which bind this kernel on lavapipe, are amortised over RQ rows.
+    uint row0 = (gl_WorkGroupID.x * WG + gl_LocalInvocationID.x) * RQ;
+    float qr[RQ * HD];
+    float acc[RQ * HD];
+    float m[RQ];
+    float l[RQ];
+    [[unroll]] for (uint t = 0; t < RQ; t++) {
+        uint r = min(row0 + t, p.nq - 1);
+        [[unroll]] for (uint d = 0; d < HD; d++) {
+            qr[t * HD + d] = Q.v[r * HD + d] * qs;
+            acc[t * HD + d] = 0.0;
+        }
+        m[t] = NEG;
+        l[t] = 0.0;
+    }
+    for (uint j0 = 0; j0 < p.nk; j0 += KB) {
+        float x[RQ * KB];
+        float mt[RQ];
+        [[unroll]] for (uint t = 0; t < RQ; t++) mt[t] = m[t];
+        [[unroll]] for (uint b = 0; b < KB; b++) {
+            uint j = min(j0 + b, p.nk - 1);
+            float s[RQ];
+            [[unroll]] for (uint t = 0; t < RQ; t++) s[t] = 0.0;
+            [[unroll]] for (uint c = 0; c < NC; c++) {
+                float part = chunk(K, j, c);
+                [[unroll]] for (uint i = 0; i < SG; i++) {
+                    if (c * SG + i < HD) {
+                        float kv = subgroupBroadcast(part, i);
+                        [[unroll]] for (uint t = 0; t < RQ; t++) s[t] += qr[t * HD + c * SG + i] * kv;
+                    }
+                }
+            }
+            [[unroll]] for (uint t = 0; t < RQ; t++) {
+                x[t * KB + b] = j0 + b < p.nk ? s[t] : NEG;
+                mt[t] = max(mt[t], x[t * KB + b]);
+            }
+        }
+        [[unroll]] for (uint t = 0; t < RQ; t++) {
+            float corr = exp2(m[t] - mt[t]);
+            l[t] *= corr;
+            [[unroll]] for (uint d = 0; d < HD; d++) acc[t * HD + d] *= corr;
+            m[t] = mt[t];
+        }
+        [[unroll]] for (uint b = 0; b < KB; b++) {
+            uint j = min(j0 + b, p.nk - 1);
+            float pj[RQ];
+            [[unroll]] for (uint t = 0; t < RQ; t++) {
+                pj[t] = exp2(x[t * KB + b] - m[t]);
+                l[t] += pj[t];
+            }
+            [[unroll]] for (uint c = 0; c < NC; c++) {
+                float part = chunk(V, j, c);
+                [[unroll]] for (uint i = 0; i < SG; i++) {
+                    if (c * SG + i < HD) {
+                        float vv = subgroupBroadcast(part, i);
+                        [[unroll]] for (uint t = 0; t < RQ; t++) acc[t * HD + c * SG + i] += pj[t] * vv;
+                    }
+                }
+            }
+        }
+    }
+    F32Buf O = at(p.o, qoff);
+    [[unroll]] for (uint t = 0; t < RQ; t++) {
+        uint r = row0 + t;
+        if (r < p.nq) {
+            float inv = 1.0 / l[t];
+            [[unroll]] for (uint d = 0; d < HD; d++) O.v[r * HD + d] = acc[t * HD + d] * inv;
+            LSE.v[r] = m[t] * LN2 + log(l[t]);
+        }
+    }
+#elif defined(PASS_DQ)
     // ---- rows are queries; stream keys and values ----
     bool live = row < p.nq;
     uint r = min(row, p.nq - 1);
@@ -111,46 +189,6 @@ void main() {
         qr[d] = Q.v[r * HD + d] * qs;
         acc[d] = 0.0;
     }
-#if defined(PASS_FWD)
-    float m = NEG;
-    float l = 0.0;
-    for (uint j0 = 0; j0 < p.nk; j0 += KB) {
-        float x[KB];
-        float mt = m;
-        [[unroll]] for (uint b = 0; b < KB; b++) {
-            uint j = min(j0 + b, p.nk - 1);
-            float s = 0.0;
-            [[unroll]] for (uint c = 0; c < NC; c++) {
-                float part = chunk(K, j, c);
-                [[unroll]] for (uint i = 0; i < SG; i++) {
-                    if (c * SG + i < HD) s += qr[c * SG + i] * subgroupBroadcast(part, i);
-                }
-            }
-            x[b] = j0 + b < p.nk ? s : NEG;
-            mt = max(mt, x[b]);
-        }
-        float corr = exp2(m - mt);
-        l *= corr;
-        [[unroll]] for (uint d = 0; d < HD; d++) acc[d] *= corr;
-        m = mt;
-        [[unroll]] for (uint b = 0; b < KB; b++) {
-            uint j = min(j0 + b, p.nk - 1);
-            float pj = exp2(x[b] - m);
-            l += pj;
-            [[unroll]] for (uint c = 0; c < NC; c++) {
-                float part = chunk(V, j, c);
-                [[unroll]] for (uint i = 0; i < SG; i++) {
-                    if (c * SG + i < HD) acc[c * SG + i] += pj * subgroupBroadcast(part, i);
-                }
-            }
-        }
-    }
-    if (!live) return;
-    float inv = 1.0 / l;
-    F32Buf O = at(p.o, qoff);
-    [[unroll]] for (uint d = 0; d < HD; d++) O.v[row * HD + d] = acc[d] * inv;
-    LSE.v[row] = m * LN2 + log(l);
-#else
     float dor[HD];
     [[unroll]] for (uint d = 0; d < HD; d++) dor[d] = DO.v[r * HD + d];
     float l2 = LSE.v[r] * LOG2E;
@@ -179,7 +217,6 @@ void main() {
     if (!live) return;
     F32Buf DQ = at(p.g0, qoff);
     [[unroll]] for (uint d = 0; d < HD; d++) DQ.v[row * HD + d] = acc[d] * p.scale;
-#endif
 
 #elif defined(PASS_DKDV)
     // ---- rows are keys; stream queries, dO, lse and delta ----

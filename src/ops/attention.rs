@@ -29,9 +29,18 @@ push_block! {
 
 /// Largest supported head dimension.
 pub const MAX_HEAD_DIM: usize = 128;
-/// Rows (queries, or keys in the dK/dV pass) per work group, one invocation each (at least
-/// one subgroup).
+/// Invocations per work group (at least one subgroup); each owns one row (a query, or a key in
+/// the dK/dV pass), or `FWD_ROWS` query rows in the forward.
 const WG: u32 = 64;
+/// Query rows per invocation of the forward (`RQ` in glsl/attention.comp) at head dim `d`:
+/// each broadcast element of a streamed key or value row then feeds that many FMAs, which is
+/// what binds the kernel on lavapipe. `cargo bench --bench attention` (4 heads × 1024 tokens,
+/// D = 64): 1 / 2 / 4 / 8 rows ran at 2.2 / 3.3 / 7.0 / 10.3 GFLOP/s, our GEMM at 5.2–5.7 in
+/// the same runs; the registers (2·RQ·D floats) and the unrolled code grow with RQ·D, so
+/// RQ·D stays ≤ 512 (pipeline creation ≈ 7.6 s at 8 × 64 on lavapipe).
+fn fwd_rows(d: usize) -> usize {
+    (512 / d.max(1)).clamp(1, 8)
+}
 /// Threads per group of the delta pass.
 const WG_DELTA: u32 = 256;
 
@@ -139,8 +148,10 @@ pub fn attention_fwd(q: &Tensor, k: &Tensor, v: &Tensor, scale: Option<f32>) -> 
     let lse = Tensor::empty(ctx, [dm.b, dm.h, dm.nq], DType::F32)?;
     let mut a = Args::new();
     let push = Push { q: a.read(q), k: a.read(k), v: a.read(v), o: a.write(&o), lse: a.write(&lse), ..dm.push(scale) };
-    let a = a.spec(&dm.spec()).flops((4 * dm.bh() * dm.nq * dm.nk * dm.d) as u64);
-    ctx.launch(Shader::AttentionFwd, &push, a, dm.groups(dm.nq))?;
+    let rq = fwd_rows(dm.d);
+    let [wg, hd, sg] = dm.spec();
+    let a = a.spec(&[wg, hd, sg, rq as u32]).flops((4 * dm.bh() * dm.nq * dm.nk * dm.d) as u64);
+    ctx.launch(Shader::AttentionFwd, &push, a, dm.groups(dm.nq.div_ceil(rq)))?;
     Ok((o, lse))
 }
 
