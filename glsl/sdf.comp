@@ -5,7 +5,8 @@
 // (src/geometry/bvh.rs). Magnitude: exact point–triangle distance, nearest-first stack traversal
 // with box-distance pruning. Sign: generalised winding number (Barill et al. 2018, first-order
 // dipole far field, exact Van Oosterom–Strackee solid angles near field) through the same BVH;
-// inside where |w| > 0.5, and the distance is negated there.
+// inside where |w| > 0.5, and the distance is negated there. The grid variant measures the
+// distance once per subgroup for a packet of neighbouring vertices (packet_dist2).
 //
 // Node layout (4 vec4 = 64 bytes, mirrors `GpuNode` in bvh.rs):
 //   v[4i+0] = (lo.xyz, bits(first))   v[4i+1] = (hi.xyz, bits(count))
@@ -14,6 +15,14 @@
 // Triangles: 3 vec4 each (a, b, c; w unused), in BVH order.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
+#if defined(SDF_GRID)
+#extension GL_EXT_control_flow_attributes : require
+#extension GL_KHR_shader_subgroup_basic : require
+#extension GL_KHR_shader_subgroup_vote : require
+#extension GL_KHR_shader_subgroup_arithmetic : require
+#extension GL_KHR_shader_subgroup_ballot : require
+#extension GL_KHR_shader_subgroup_shuffle : require
+#endif
 
 layout(constant_id = 0) const uint WG = 64;
 layout(local_size_x_id = 0) in;
@@ -119,6 +128,76 @@ float unsigned_dist2(vec3 q) {
     return best;
 }
 
+#if defined(SDF_GRID)
+// Grid vertex of work item `w` (0..63) of the 4×4×4 brick at `origin`. The low three bits of w
+// pick a corner of a 2×2×2 octant and the high three the octant, so a subgroup of 8 lanes holds
+// one 2×2×2 block of vertices (32 lanes: a 4×4×2 slab, 64: the whole brick).
+uvec3 brick_vertex(uvec3 origin, uint w) {
+    return origin + uvec3(((w >> 4) & 2u) | ((w >> 2) & 1u), ((w >> 3) & 2u) | ((w >> 1) & 1u), ((w >> 2) & 2u) | (w & 1u));
+}
+
+vec3 grid_point(uvec3 v) {
+    return (vec3(v) / float(p.res) - 0.5) * p.scale;
+}
+
+// Squared unsigned distance at every vertex of the subgroup's packet: lane l holds work item
+// `sg_base + l` of the brick at `origin` (its point `q`; `valid` false past the grid's edge, where
+// the lane asks for nothing). One traversal per subgroup, with unsigned_dist2's order and
+// pruning: the stack is uniform, a child is pushed when any lane's box distance beats that lane's
+// best, and a leaf's triangles are spread over the lanes (lane l loads triangle first + k·SG + l,
+// once) while each lane measures its triangle from every packet vertex in turn, the lanes'
+// minimum going to that vertex's lane. Each vertex ends with the minimum of tri_dist2 over a
+// superset of the triangles its own traversal would reach, so the values are unsigned_dist2's.
+// On lavapipe, where each lane's global load is a scalar load, a triangle costs one load per
+// packet instead of one per vertex: the grid ran 1.8× faster.
+float packet_dist2(vec3 q, bool valid, uvec3 origin, uint sg_base) {
+    uint lid = gl_LocalInvocationID.x;
+    uint lane = gl_SubgroupInvocationID;
+    float best = valid ? 3.4e38 : 0.0;
+    uint sp = 0;
+    PUSH_ND(0u, box_dist2(q, load_vec4(p.nodes, 0).xyz, load_vec4(p.nodes, 1).xyz));
+    while (sp > 0) {
+        sp--;
+        if (!subgroupAny(s_dist[sp * WG + lid] < best)) continue;
+        uint i = s_node[sp * WG + lid];
+        vec4 a0 = load_vec4(p.nodes, 4 * i);
+        vec4 a1 = load_vec4(p.nodes, 4 * i + 1);
+        uint first = floatBitsToUint(a0.w);
+        uint cnt = floatBitsToUint(a1.w);
+        if (cnt > 0u) {
+            uint end = first + cnt;
+            [[dont_unroll]] for (uint base = first; base < end; base += gl_SubgroupSize) {
+                uint t = min(base + lane, end - 1u);
+                bool has = base + lane < end;
+                vec3 ta = load_vec4(p.tris, 3 * t).xyz, tb = load_vec4(p.tris, 3 * t + 1).xyz, tc = load_vec4(p.tris, 3 * t + 2).xyz;
+                vec3 tlo = min(min(ta, tb), tc), thi = max(max(ta, tb), tc);
+                [[dont_unroll]] for (uint v = 0u; v < gl_SubgroupSize; v++) {
+                    vec3 qv = grid_point(brick_vertex(origin, sg_base + v));
+                    float bv = subgroupShuffle(best, v);
+                    float d = 3.4e38;
+                    if (has && box_dist2(qv, tlo, thi) < bv) d = tri_dist2(qv, ta, tb, tc);
+                    float m = subgroupMin(d);
+                    if (lane == v) best = min(best, m);
+                }
+            }
+        } else {
+            uint l = i + 1u, r = first;
+            float dl = box_dist2(q, load_vec4(p.nodes, 4 * l).xyz, load_vec4(p.nodes, 4 * l + 1).xyz);
+            float dr = box_dist2(q, load_vec4(p.nodes, 4 * r).xyz, load_vec4(p.nodes, 4 * r + 1).xyz);
+            // Push the farther child (as the first lane sees them) first, so the nearer is next.
+            // (Subgroup operations stay outside && and ?:, whose short circuit would leave lanes
+            // out of them.)
+            bool left_near = subgroupBroadcastFirst(dl <= dr ? 1u : 0u) != 0u;
+            uint nf = left_near ? r : l, nn = left_near ? l : r;
+            float df = left_near ? dr : dl, dn = left_near ? dl : dr;
+            if (subgroupAny(df < best) && sp < STACK) PUSH_ND(nf, df);
+            if (subgroupAny(dn < best) && sp < STACK) PUSH_ND(nn, dn);
+        }
+    }
+    return best;
+}
+#endif
+
 // Signed solid angle of triangle (a, b, c) seen from q, divided by 4π.
 float tri_winding(vec3 q, vec3 a, vec3 b, vec3 c) {
     vec3 x = a - q, y = b - q, z = c - q;
@@ -173,19 +252,22 @@ void main() {
 #if defined(SDF_POINTS)
     uint idx = g;
     vec3 q = vec3(p.points.v[3 * idx], p.points.v[3 * idx + 1], p.points.v[3 * idx + 2]);
+    float d = sqrt(unsigned_dist2(q));
 #else
-    // Work items walk the grid in 4×4×4 bricks, so neighbouring invocations (SIMD lanes) query
-    // neighbouring points and follow nearly the same BVH path.
+    // One 4×4×4 brick of vertices per work group (the host starts every chunk on a brick, so the
+    // returns above are uniform); each subgroup measures its packet of the brick together.
     uint m = p.res + 1u;
     uint nb = (m + 3u) / 4u;
-    uint brick = g / 64u, within = g % 64u;
-    uint bx = brick / (nb * nb), by = (brick / nb) % nb, bz = brick % nb;
-    uint ix = bx * 4u + (within >> 4), iy = by * 4u + ((within >> 2) & 3u), iz = bz * 4u + (within & 3u);
-    if (ix >= m || iy >= m || iz >= m) return;
-    uint idx = (ix * m + iy) * m + iz;
-    vec3 q = (vec3(ix, iy, iz) / float(p.res) - 0.5) * p.scale;
+    uint brick = g / 64u;
+    uvec3 origin = 4u * uvec3(brick / (nb * nb), (brick / nb) % nb, brick % nb);
+    uint sg_base = gl_SubgroupID * gl_SubgroupSize;
+    uvec3 v = brick_vertex(origin, sg_base + gl_SubgroupInvocationID);
+    bool valid = all(lessThan(v, uvec3(m)));
+    vec3 q = grid_point(v);
+    float d = sqrt(packet_dist2(q, valid, origin, sg_base));
+    if (!valid) return;
+    uint idx = (v.x * m + v.y) * m + v.z;
 #endif
-    float d = sqrt(unsigned_dist2(q));
     float w = winding(q);
     p.out_sdf.v[idx] = abs(w) > 0.5 ? -d : d;
     if (uint64_t(p.out_w) != 0ul) p.out_w.v[idx] = w;

@@ -2,7 +2,18 @@
 //! points or at the vertices of DiMeR's grid, and its on-disk cache.
 //!
 //! **Magnitude** is the exact unsigned distance to the nearest triangle (f32 on the GPU), found
-//! by a nearest-first BVH traversal with box-distance pruning (`bvh.rs`).
+//! by a nearest-first BVH traversal with box-distance pruning (`bvh.rs`). On the grid, each
+//! subgroup (8 lanes on lavapipe: a 2×2×2 block of vertices) walks the BVH once for all its
+//! vertices and spreads a leaf's triangles over its lanes, so a triangle is loaded once per
+//! packet rather than once per vertex; every vertex still takes the minimum of the same
+//! point–triangle routine over a superset of what its own traversal reads, so the values are
+//! bit-identical to the per-point kernel's (`tests/geometry.rs` checks both at N = 37).
+//!
+//! Cost on lavapipe (2 cores shared with other jobs, so wall and process CPU time both quoted):
+//! the 193³ grid of the 97K-triangle tower_holes mesh (`cargo bench --bench sdf`) took 169 s and
+//! 211 s wall (180 s CPU) with one traversal per vertex, 121 s wall (117 s CPU) and 113 s CPU
+//! with packets. About 90 % of it is the distance, 10 % the winding number (measured with the
+//! far field accepting everything at β = 0).
 //!
 //! **Sign** is the generalised winding number w(p) = Σ solid angle / 4π (Jacobson et al. 2013),
 //! evaluated through the same BVH as Barill et al. 2018's fast winding number: a node whose
@@ -176,6 +187,14 @@ impl SdfMesh {
         progress: &mut dyn FnMut(u64, u64),
     ) -> Result<(Tensor, Option<Tensor>)> {
         grid.check("sdf_grid")?;
+        // glsl/sdf.comp: each subgroup measures a packet of one 64-vertex brick.
+        let sg = self.nodes.ctx().caps().subgroup_size;
+        if sg == 0 || WG % sg != 0 {
+            return Err(Error::invalid(
+                "sdf_grid",
+                format!("subgroup size {sg} does not divide the {WG}-vertex brick"),
+            ));
+        }
         let bricks = grid.side().div_ceil(4).pow(3);
         let q = Query {
             shader: Shader::SdfGrid,
