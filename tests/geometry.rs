@@ -269,6 +269,49 @@ fn sphere_signs_and_distances_match_the_analytic_sphere() {
     });
 }
 
+/// The grid kernel measures a subgroup's packet of vertices in one traversal (glsl/sdf.comp,
+/// packet_dist2). At N = 37 the 38 vertices per side leave partial bricks on three faces, whose
+/// lanes past the edge take part without asking for anything. Every vertex must get the points
+/// kernel's value (same distance routine, same sign code) and the brute-force distance, on a
+/// closed real mesh and on an open one.
+#[test]
+fn grid_packets_match_the_points_kernel_and_brute_force_at_an_odd_size() {
+    gpu_test(|c| {
+        let sphere = Mesh::icosphere(4, 0.8, [0.05, -0.1, 0.0]);
+        let mut holed = sphere.clone();
+        holed.triangles.retain(|t| t.iter().map(|&i| sphere.positions[i as usize][2]).sum::<f32>() / 3.0 <= 0.5);
+        let grid = Grid::new(37, 2.1);
+        let s = grid.side();
+        let mut gp = Vec::new();
+        for i in 0..s {
+            for j in 0..s {
+                for k in 0..s {
+                    gp.push(grid.position(i, j, k));
+                }
+            }
+        }
+        let gpt = upload_points(c, &gp);
+        for (name, m) in [("spot", spot()), ("holed sphere", holed)] {
+            let gv = sdf_grid(c, &m, &grid).unwrap().to_vec_f32().unwrap();
+            let pv = sdf_points(c, &m, &gpt).unwrap().to_vec_f32().unwrap();
+            let pv64: Vec<f64> = pv.iter().map(|&v| v as f64).collect();
+            common::assert_close(&format!("{name}: grid kernel vs points kernel"), &gv, &pv64, 0.0, 1e-6);
+            let flips = gv.iter().zip(&pv).filter(|(a, b)| (**a < 0.0) != (**b < 0.0)).count();
+            assert_eq!(flips, 0, "{name}: {flips} grid vertices with the other sign than the points kernel");
+            let (mut worst, mut inside) = (0f64, 0usize);
+            for idx in (0..gp.len()).step_by(11) {
+                let (d, _) = reference(&m, gp[idx].map(|x| x as f64));
+                let err = (gv[idx].abs() as f64 - d).abs();
+                worst = worst.max(err);
+                assert!(err <= 2e-5, "{name}: vertex {idx} {:?}: |sdf| {} vs exact {d}", gp[idx], gv[idx].abs());
+                inside += (gv[idx] < 0.0) as usize;
+            }
+            assert!(inside > 0, "{name}: no sampled vertex inside");
+            eprintln!("{name}: {} grid vertices, worst distance error {worst:.2e} on every 11th", gv.len());
+        }
+    });
+}
+
 #[test]
 fn open_meshes_keep_exact_distances_and_a_robust_sign() {
     gpu_test(|c| {
