@@ -146,10 +146,12 @@ vec3 grid_point(uvec3 v) {
 // pruning: the stack is uniform, a child is pushed when any lane's box distance beats that lane's
 // best, and a leaf's triangles are spread over the lanes (lane l loads triangle first + k·SG + l,
 // once) while each lane measures its triangle from every packet vertex in turn, the lanes'
-// minimum going to that vertex's lane. Each vertex ends with the minimum of tri_dist2 over a
-// superset of the triangles its own traversal would reach, so the values are unsigned_dist2's.
+// minimum going to that vertex's lane. Each vertex prunes with its own best and ends with the
+// minimum of tri_dist2 over every triangle that could be nearer, so the values are
+// unsigned_dist2's.
 // On lavapipe, where each lane's global load is a scalar load, a triangle costs one load per
-// packet instead of one per vertex: the grid ran 1.8× faster.
+// packet instead of one per vertex: the tower_holes grid at N = 192 took 103–117 s of CPU
+// instead of 180–187 s.
 float packet_dist2(vec3 q, bool valid, uvec3 origin, uint sg_base) {
     uint lid = gl_LocalInvocationID.x;
     uint lane = gl_SubgroupInvocationID;

@@ -5,15 +5,15 @@
 //! by a nearest-first BVH traversal with box-distance pruning (`bvh.rs`). On the grid, each
 //! subgroup (8 lanes on lavapipe: a 2×2×2 block of vertices) walks the BVH once for all its
 //! vertices and spreads a leaf's triangles over its lanes, so a triangle is loaded once per
-//! packet rather than once per vertex; every vertex still takes the minimum of the same
-//! point–triangle routine over a superset of what its own traversal reads, so the values are
-//! bit-identical to the per-point kernel's (`tests/geometry.rs` checks both at N = 37).
+//! packet rather than once per vertex. Each vertex still prunes with its own best distance and
+//! takes the minimum of the same point–triangle routine, and every node its own traversal would
+//! open is opened, so the values are those of one traversal per vertex (bit for bit on lavapipe;
+//! `tests/geometry.rs` checks the grid against the points kernel at N = 37).
 //!
-//! Cost on lavapipe (2 cores shared with other jobs, so wall and process CPU time both quoted):
-//! the 193³ grid of the 97K-triangle tower_holes mesh (`cargo bench --bench sdf`) took 169 s and
-//! 211 s wall (180 s CPU) with one traversal per vertex, 121 s wall (117 s CPU) and 113 s CPU
-//! with packets. About 90 % of it is the distance, 10 % the winding number (measured with the
-//! far field accepting everything at β = 0).
+//! Cost on lavapipe (2 cores shared with another job, so process CPU time is quoted beside wall
+//! time): the 193³ grid of the 97K-triangle tower_holes mesh took 169 s in `cargo bench --bench
+//! sdf` and 180–187 s CPU with one traversal per vertex; 107 s and 103–117 s CPU with packets.
+//! Almost all of it is the distance: without the winding number the grid took 100 s CPU.
 //!
 //! **Sign** is the generalised winding number w(p) = Σ solid angle / 4π (Jacobson et al. 2013),
 //! evaluated through the same BVH as Barill et al. 2018's fast winding number: a node whose
