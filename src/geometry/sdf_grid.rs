@@ -2,7 +2,18 @@
 //! points or at the vertices of DiMeR's grid, and its on-disk cache.
 //!
 //! **Magnitude** is the exact unsigned distance to the nearest triangle (f32 on the GPU), found
-//! by a nearest-first BVH traversal with box-distance pruning (`bvh.rs`).
+//! by a nearest-first BVH traversal with box-distance pruning (`bvh.rs`). On the grid, each
+//! subgroup (8 lanes on lavapipe: a 2×2×2 block of vertices) walks the BVH once for all its
+//! vertices and spreads a leaf's triangles over its lanes, so a triangle is loaded once per
+//! packet rather than once per vertex. Each vertex still prunes with its own best distance and
+//! takes the minimum of the same point–triangle routine, and every node its own traversal would
+//! open is opened, so the values are those of one traversal per vertex (bit for bit on lavapipe;
+//! `tests/geometry.rs` checks the grid against the points kernel at N = 37).
+//!
+//! Cost on lavapipe (2 cores shared with another job, so process CPU time is quoted beside wall
+//! time): the 193³ grid of the 97K-triangle tower_holes mesh took 169 s in `cargo bench --bench
+//! sdf` and 180–187 s CPU with one traversal per vertex; 107 s and 103–117 s CPU with packets.
+//! Almost all of it is the distance: without the winding number the grid took 100 s CPU.
 //!
 //! **Sign** is the generalised winding number w(p) = Σ solid angle / 4π (Jacobson et al. 2013),
 //! evaluated through the same BVH as Barill et al. 2018's fast winding number: a node whose
@@ -176,6 +187,14 @@ impl SdfMesh {
         progress: &mut dyn FnMut(u64, u64),
     ) -> Result<(Tensor, Option<Tensor>)> {
         grid.check("sdf_grid")?;
+        // glsl/sdf.comp: each subgroup measures a packet of one 64-vertex brick.
+        let sg = self.nodes.ctx().caps().subgroup_size;
+        if sg == 0 || WG % sg != 0 {
+            return Err(Error::invalid(
+                "sdf_grid",
+                format!("subgroup size {sg} does not divide the {WG}-vertex brick"),
+            ));
+        }
         let bricks = grid.side().div_ceil(4).pow(3);
         let q = Query {
             shader: Shader::SdfGrid,
