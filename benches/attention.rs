@@ -61,11 +61,7 @@ fn main() -> dimer::Result<()> {
     let t_g = best(&ctx, 3, &|| matmul(&a, &b))?;
     let gemm = 2.0 * (m as f64).powi(3) / t_g / 1e9;
     println!("dimer GEMM f32 1024^3:    {:8.1} ms  {gemm:6.2} GFLOP/s", t_g * 1e3);
-    println!(
-        "attention / GEMM per flop: forward {:.2}x, backward {:.2}x (target >= 0.5x)",
-        fwd / gemm,
-        bwd / gemm
-    );
+    println!("attention / GEMM per flop: forward {:.2}x, backward {:.2}x (target >= 0.5x)", fwd / gemm, bwd / gemm);
     let py = format!(
         "import numpy as np, time\n\
          h, n, d = {h}, {n}, {d}\n\

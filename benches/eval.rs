@@ -40,11 +40,13 @@ fn main() {
     // warm-up (pipeline creation)
     let s = score_points(&ctx, &pred, &gt, Align::None, 0.1).unwrap();
     println!("auto backend: {:?}", NnBackend::auto(&ctx));
-    {
+    // Where the time goes: binning (+ upload) and both query directions of a Chamfer, fastest
+    // of 5 runs each.
+    let split = |build: &dyn Fn() -> (PointGrid, PointGrid)| {
         let mut best = (f64::INFINITY, f64::INFINITY);
         for _ in 0..5 {
             let t = Instant::now();
-            let (p, g) = PointGrid::pair(&ctx, &pred, &gt).unwrap();
+            let (p, g) = build();
             let tb = t.elapsed().as_secs_f64();
             let t = Instant::now();
             let a = p.query_self_against(&g).unwrap();
@@ -52,31 +54,22 @@ fn main() {
             assert_eq!((a.index.len(), b.index.len()), (n, n));
             best = (best.0.min(tb), best.1.min(t.elapsed().as_secs_f64()));
         }
-        println!(
-            "{:?} NN, both sets in one cell geometry (what score_points uses): grids built {:.2} ms, both directions {:.2} ms",
-            NnBackend::auto(&ctx),
-            best.0 * 1e3,
-            best.1 * 1e3
-        );
-    }
+        (best.0 * 1e3, best.1 * 1e3)
+    };
+    let (b, q) = split(&|| PointGrid::pair(&ctx, &pred, &gt).unwrap());
+    println!(
+        "{:?} NN, both sets in one cell geometry (what score_points uses): grids built {b:.2} ms, both directions {q:.2} ms",
+        NnBackend::auto(&ctx)
+    );
     for backend in [NnBackend::Device, NnBackend::Host] {
-        // Where the time goes: binning (+ upload), and both query directions of a Chamfer.
-        let mut best = (f64::INFINITY, f64::INFINITY);
-        for _ in 0..5 {
-            let t = Instant::now();
-            let g = PointGrid::with_backend(&ctx, &gt, backend).unwrap();
-            let p = PointGrid::with_backend(&ctx, &pred, backend).unwrap();
-            let tb = t.elapsed().as_secs_f64();
-            let t = Instant::now();
-            let a = p.query_self_against(&g).unwrap();
-            let b = g.query_self_against(&p).unwrap();
-            assert_eq!((a.index.len(), b.index.len()), (n, n));
-            best = (best.0.min(tb), best.1.min(t.elapsed().as_secs_f64()));
-        }
+        let (b, q) = split(&|| {
+            (
+                PointGrid::with_backend(&ctx, &pred, backend).unwrap(),
+                PointGrid::with_backend(&ctx, &gt, backend).unwrap(),
+            )
+        });
         println!(
-            "{backend:?} NN: two grids built {:.2} ms, both query directions (2 × 32K) {:.2} ms (fastest of 5)",
-            best.0 * 1e3,
-            best.1 * 1e3
+            "{backend:?} NN, own cell geometries: two grids built {b:.2} ms, both query directions (2 × 32K) {q:.2} ms"
         );
     }
     let reps = 10;

@@ -367,23 +367,34 @@ fn slab2(v: f32, lo: f32, h: f32, i: i32) -> f32 {
     d * d
 }
 
+/// Threads for `nq` host queries: one per core, at least 256 queries each.
+fn host_threads(nq: usize) -> usize {
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(nq.div_ceil(256)).max(1)
+}
+
+/// Runs `work` on each part in its own thread and scatters the (original query index, d²,
+/// index) triples it returns into a [`Nearest`] of `nq` queries.
+fn gather_parallel<P: Sync>(nq: usize, parts: &[P], work: impl Fn(&P) -> Vec<(u32, f32, u32)> + Sync) -> Nearest {
+    let done: Vec<Vec<(u32, f32, u32)>> = std::thread::scope(|s| {
+        let handles: Vec<_> = parts.iter().map(|p| s.spawn(|| work(p))).collect();
+        handles.into_iter().map(|h| h.join().expect("nn host thread")).collect()
+    });
+    let mut out = Nearest { dist2: vec![0.0; nq], index: vec![0; nq] };
+    for (idx, d2, i) in done.into_iter().flatten() {
+        out.dist2[idx as usize] = d2;
+        out.index[idx as usize] = i;
+    }
+    out
+}
+
 impl HostCells<'_> {
     /// Nearest neighbours of `packed` (xyz + original index bits, Morton order), split into
     /// one contiguous run of queries per core; results in the queries' original order.
     fn query(&self, packed: &[f32]) -> Nearest {
         let nq = packed.len() / 4;
-        let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(nq.div_ceil(256)).max(1);
-        let per = nq.div_ceil(threads);
-        let parts: Vec<Vec<(u32, f32, u32)>> = std::thread::scope(|s| {
-            let handles: Vec<_> = packed.chunks(4 * per).map(|run| s.spawn(move || self.query_run(run))).collect();
-            handles.into_iter().map(|h| h.join().expect("nn host thread")).collect()
-        });
-        let mut out = Nearest { dist2: vec![0.0; nq], index: vec![0; nq] };
-        for (idx, d2, i) in parts.into_iter().flatten() {
-            out.dist2[idx as usize] = d2;
-            out.index[idx as usize] = i;
-        }
-        out
+        let per = nq.div_ceil(host_threads(nq));
+        let runs: Vec<&[f32]> = packed.chunks(4 * per).collect();
+        gather_parallel(nq, &runs, |run| self.query_run(run))
     }
 
     /// Nearest neighbours of the points of `queries`, binned in this grid's own cells: per
@@ -394,7 +405,7 @@ impl HostCells<'_> {
     fn query_cells(&self, queries: &HostCells) -> Nearest {
         let nq = queries.pts.len() / 4;
         let ncell = queries.starts.len() - 1;
-        let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(nq.div_ceil(256)).max(1);
+        let threads = host_threads(nq);
         // Cell ranges with about nq / threads queries each.
         let mut cuts = vec![0usize];
         for t in 1..threads {
@@ -402,17 +413,8 @@ impl HostCells<'_> {
             cuts.push(queries.starts.partition_point(|&s| s < target).min(ncell).max(*cuts.last().unwrap()));
         }
         cuts.push(ncell);
-        let parts: Vec<Vec<(u32, f32, u32)>> = std::thread::scope(|s| {
-            let handles: Vec<_> =
-                cuts.windows(2).map(|w| (w[0], w[1])).map(|(a, b)| s.spawn(move || self.cells_run(queries, a, b))).collect();
-            handles.into_iter().map(|h| h.join().expect("nn host thread")).collect()
-        });
-        let mut out = Nearest { dist2: vec![0.0; nq], index: vec![0; nq] };
-        for (idx, d2, i) in parts.into_iter().flatten() {
-            out.dist2[idx as usize] = d2;
-            out.index[idx as usize] = i;
-        }
-        out
+        let ranges: Vec<(usize, usize)> = cuts.windows(2).map(|w| (w[0], w[1])).collect();
+        gather_parallel(nq, &ranges, |&(a, b)| self.cells_run(queries, a, b))
     }
 
     fn cells_run(&self, queries: &HostCells, c0: usize, c1: usize) -> Vec<(u32, f32, u32)> {
@@ -430,7 +432,9 @@ impl HostCells<'_> {
             for zz in (z - 1).max(0)..=(z + 1).min(dims[2] - 1) {
                 for yy in (y - 1).max(0)..=(y + 1).min(dims[1] - 1) {
                     let (a, b) = (self.starts[self.cell(x0, yy, zz)], self.starts[self.cell(x1, yy, zz) + 1]);
-                    cand.extend(self.pts[4 * a as usize..4 * b as usize].chunks_exact(4).map(|r| [r[0], r[1], r[2], r[3]]));
+                    cand.extend(
+                        self.pts[4 * a as usize..4 * b as usize].chunks_exact(4).map(|r| [r[0], r[1], r[2], r[3]]),
+                    );
                 }
             }
             // The cell's box, for each query's distance to its faces.
