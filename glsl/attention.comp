@@ -6,8 +6,8 @@
 // Flash-style multi-head scaled-dot-product attention, f32, contiguous [BH, N, D] per tensor.
 //
 // Memory is linear in the sequence lengths: the Nq x Nk score matrix is never stored. Each
-// invocation owns one row (its vectors in registers, fully unrolled over HD) and streams the
-// other side row by row. A streamed row is loaded once per subgroup, spread over its lanes
+// invocation owns RQ rows (their vectors in registers, fully unrolled over HD) and streams the
+// other side row by row, so each broadcast element below feeds RQ FMAs. A streamed row is loaded once per subgroup, spread over its lanes
 // (lane l holds elements l, SG + l, ...), and each element reaches every lane by
 // subgroupBroadcast. This replaces a shared-memory tile: on lavapipe every shared or global
 // load inside a loop is a per-lane scalar loop, so one spread load per SG elements is ~3x
@@ -93,7 +93,6 @@ float chunk(F32Buf m, uint r, uint c) {
 void main() {
     uint head = gl_WorkGroupID.z * 65535u + gl_WorkGroupID.y;
     if (head >= p.bh) return;  // uniform over the group
-    uint row = gl_WorkGroupID.x * WG + gl_LocalInvocationID.x;
     uint64_t qoff = uint64_t(head) * p.nq * HD;
     uint64_t koff = uint64_t(head) * p.nk * HD;
     F32Buf Q = at(p.q, qoff);
@@ -180,90 +179,134 @@ void main() {
         }
     }
 #elif defined(PASS_DQ)
-    // ---- rows are queries; stream keys and values ----
-    bool live = row < p.nq;
-    uint r = min(row, p.nq - 1);
-    float qr[HD];
-    float acc[HD];
-    [[unroll]] for (uint d = 0; d < HD; d++) {
-        qr[d] = Q.v[r * HD + d] * qs;
-        acc[d] = 0.0;
+    // ---- rows are queries, RQ of them per invocation; stream keys and values ----
+    uint row0 = (gl_WorkGroupID.x * WG + gl_LocalInvocationID.x) * RQ;
+    float qr[RQ * HD];
+    float dor[RQ * HD];
+    float acc[RQ * HD];
+    float l2[RQ];
+    float dl[RQ];
+    [[unroll]] for (uint t = 0; t < RQ; t++) {
+        uint r = min(row0 + t, p.nq - 1);
+        [[unroll]] for (uint d = 0; d < HD; d++) {
+            qr[t * HD + d] = Q.v[r * HD + d] * qs;
+            dor[t * HD + d] = DO.v[r * HD + d];
+            acc[t * HD + d] = 0.0;
+        }
+        l2[t] = LSE.v[r] * LOG2E;
+        dl[t] = DL.v[r];
     }
-    float dor[HD];
-    [[unroll]] for (uint d = 0; d < HD; d++) dor[d] = DO.v[r * HD + d];
-    float l2 = LSE.v[r] * LOG2E;
-    float dl = DL.v[r];
     for (uint j = 0; j < p.nk; j++) {
         float kp[NC];
-        float s = 0.0;
-        float dp = 0.0;
+        float s[RQ];
+        float dp[RQ];
+        [[unroll]] for (uint t = 0; t < RQ; t++) {
+            s[t] = 0.0;
+            dp[t] = 0.0;
+        }
         [[unroll]] for (uint c = 0; c < NC; c++) {
             kp[c] = chunk(K, j, c);
             float vp = chunk(V, j, c);
             [[unroll]] for (uint i = 0; i < SG; i++) {
                 if (c * SG + i < HD) {
-                    s += qr[c * SG + i] * subgroupBroadcast(kp[c], i);
-                    dp += dor[c * SG + i] * subgroupBroadcast(vp, i);
+                    float kv = subgroupBroadcast(kp[c], i);
+                    float vv = subgroupBroadcast(vp, i);
+                    [[unroll]] for (uint t = 0; t < RQ; t++) {
+                        s[t] += qr[t * HD + c * SG + i] * kv;
+                        dp[t] += dor[t * HD + c * SG + i] * vv;
+                    }
                 }
             }
         }
-        float ds = exp2(s - l2) * (dp - dl);
+        float ds[RQ];
+        [[unroll]] for (uint t = 0; t < RQ; t++) ds[t] = exp2(s[t] - l2[t]) * (dp[t] - dl[t]);
         [[unroll]] for (uint c = 0; c < NC; c++) {
             [[unroll]] for (uint i = 0; i < SG; i++) {
-                if (c * SG + i < HD) acc[c * SG + i] += ds * subgroupBroadcast(kp[c], i);
+                if (c * SG + i < HD) {
+                    float kv = subgroupBroadcast(kp[c], i);
+                    [[unroll]] for (uint t = 0; t < RQ; t++) acc[t * HD + c * SG + i] += ds[t] * kv;
+                }
             }
         }
     }
-    if (!live) return;
     F32Buf DQ = at(p.g0, qoff);
-    [[unroll]] for (uint d = 0; d < HD; d++) DQ.v[row * HD + d] = acc[d] * p.scale;
+    [[unroll]] for (uint t = 0; t < RQ; t++) {
+        uint r = row0 + t;
+        if (r < p.nq) {
+            [[unroll]] for (uint d = 0; d < HD; d++) DQ.v[r * HD + d] = acc[t * HD + d] * p.scale;
+        }
+    }
 
 #elif defined(PASS_DKDV)
-    // ---- rows are keys; stream queries, dO, lse and delta ----
-    bool live = row < p.nk;
-    uint r = min(row, p.nk - 1);
-    float kr[HD];
-    float vr[HD];
-    float dk[HD];
-    float dv[HD];
-    [[unroll]] for (uint d = 0; d < HD; d++) {
-        kr[d] = K.v[r * HD + d] * qs;
-        vr[d] = V.v[r * HD + d];
-        dk[d] = 0.0;
-        dv[d] = 0.0;
+    // ---- rows are keys, RQ of them per invocation; stream queries, dO, lse and delta ----
+    uint row0 = (gl_WorkGroupID.x * WG + gl_LocalInvocationID.x) * RQ;
+    float kr[RQ * HD];
+    float vr[RQ * HD];
+    float dk[RQ * HD];
+    float dv[RQ * HD];
+    [[unroll]] for (uint t = 0; t < RQ; t++) {
+        uint r = min(row0 + t, p.nk - 1);
+        [[unroll]] for (uint d = 0; d < HD; d++) {
+            kr[t * HD + d] = K.v[r * HD + d] * qs;
+            vr[t * HD + d] = V.v[r * HD + d];
+            dk[t * HD + d] = 0.0;
+            dv[t * HD + d] = 0.0;
+        }
     }
     for (uint i = 0; i < p.nq; i++) {
         float qp[NC];
         float gp[NC];
-        float s = 0.0;
-        float dp = 0.0;
+        float s[RQ];
+        float dp[RQ];
+        [[unroll]] for (uint t = 0; t < RQ; t++) {
+            s[t] = 0.0;
+            dp[t] = 0.0;
+        }
         [[unroll]] for (uint c = 0; c < NC; c++) {
             qp[c] = chunk(Q, i, c);
             gp[c] = chunk(DO, i, c);
-            [[unroll]] for (uint t = 0; t < SG; t++) {
-                if (c * SG + t < HD) {
-                    s += kr[c * SG + t] * subgroupBroadcast(qp[c], t);
-                    dp += vr[c * SG + t] * subgroupBroadcast(gp[c], t);
+            [[unroll]] for (uint e = 0; e < SG; e++) {
+                if (c * SG + e < HD) {
+                    float qv = subgroupBroadcast(qp[c], e);
+                    float gv = subgroupBroadcast(gp[c], e);
+                    [[unroll]] for (uint t = 0; t < RQ; t++) {
+                        s[t] += kr[t * HD + c * SG + e] * qv;
+                        dp[t] += vr[t * HD + c * SG + e] * gv;
+                    }
                 }
             }
         }
-        float pi = exp2(s - LSE.v[i] * LOG2E);
-        float ds = pi * (dp - DL.v[i]);
+        float li = LSE.v[i] * LOG2E;
+        float di = DL.v[i];
+        float pi[RQ];
+        float ds[RQ];
+        [[unroll]] for (uint t = 0; t < RQ; t++) {
+            pi[t] = exp2(s[t] - li);
+            ds[t] = pi[t] * (dp[t] - di);
+        }
         [[unroll]] for (uint c = 0; c < NC; c++) {
-            [[unroll]] for (uint t = 0; t < SG; t++) {
-                if (c * SG + t < HD) {
-                    dv[c * SG + t] += pi * subgroupBroadcast(gp[c], t);
-                    dk[c * SG + t] += ds * subgroupBroadcast(qp[c], t);
+            [[unroll]] for (uint e = 0; e < SG; e++) {
+                if (c * SG + e < HD) {
+                    float gv = subgroupBroadcast(gp[c], e);
+                    float qv = subgroupBroadcast(qp[c], e);
+                    [[unroll]] for (uint t = 0; t < RQ; t++) {
+                        dv[t * HD + c * SG + e] += pi[t] * gv;
+                        dk[t * HD + c * SG + e] += ds[t] * qv;
+                    }
                 }
             }
         }
     }
-    if (!live) return;
     F32Buf DK = at(p.g0, koff);
     F32Buf DV = at(p.g1, koff);
-    [[unroll]] for (uint d = 0; d < HD; d++) {
-        DK.v[row * HD + d] = dk[d] * p.scale;
-        DV.v[row * HD + d] = dv[d];
+    [[unroll]] for (uint t = 0; t < RQ; t++) {
+        uint r = row0 + t;
+        if (r < p.nk) {
+            [[unroll]] for (uint d = 0; d < HD; d++) {
+                DK.v[r * HD + d] = dk[t * HD + d] * p.scale;
+                DV.v[r * HD + d] = dv[t * HD + d];
+            }
+        }
     }
 #endif
 }

@@ -29,8 +29,8 @@ push_block! {
 
 /// Largest supported head dimension.
 pub const MAX_HEAD_DIM: usize = 128;
-/// Invocations per work group (at least one subgroup); each owns one row (a query, or a key in
-/// the dK/dV pass), or `FWD_ROWS` query rows in the forward.
+/// Invocations per work group (at least one subgroup); each owns `fwd_rows` query rows in the
+/// forward, `bwd_rows` queries (dQ) or keys (dK/dV) in the backward.
 const WG: u32 = 64;
 /// Query rows per invocation of the forward (`RQ` in glsl/attention.comp) at head dim `d`:
 /// each broadcast element of a streamed key or value row then feeds that many FMAs, which is
@@ -40,6 +40,12 @@ const WG: u32 = 64;
 /// RQ·D stays ≤ 512 (pipeline creation ≈ 7.6 s at 8 × 64 on lavapipe).
 fn fwd_rows(d: usize) -> usize {
     (512 / d.max(1)).clamp(1, 8)
+}
+
+/// Rows per invocation of the backward's dQ and dK/dV passes, which keep three and four
+/// vectors per row in registers: RQ·D ≤ 256, at most 4.
+fn bwd_rows(d: usize) -> usize {
+    (256 / d.max(1)).clamp(1, 4)
 }
 /// Threads per group of the delta pass.
 const WG_DELTA: u32 = 256;
@@ -222,12 +228,16 @@ pub fn attention_bwd(
     }
     let saved = [q, k, v, lse, dout, &delta];
     let pairs = (dm.bh() * dm.nq * dm.nk * dm.d) as u64;
+    let rq = bwd_rows(dm.d);
+    let [wg, hd, sg] = dm.spec();
+    let bwd_spec = [wg, hd, sg, rq as u32];
     if need_kv {
         let dk = Tensor::empty(ctx, k.shape().clone(), DType::F32)?;
         let dv = Tensor::empty(ctx, k.shape().clone(), DType::F32)?;
         let mut a = Args::new();
         let push = Push { g0: a.write(&dk), g1: a.write(&dv), ..inputs(&mut a, saved, dm.push(scale)) };
-        ctx.launch(Shader::AttentionBwdDkdv, &push, a.spec(&dm.spec()).flops(8 * pairs), dm.groups(dm.nk))?;
+        let a = a.spec(&bwd_spec).flops(8 * pairs);
+        ctx.launch(Shader::AttentionBwdDkdv, &push, a, dm.groups(dm.nk.div_ceil(rq)))?;
         grads.dk = Some(dk);
         grads.dv = Some(dv);
     }
@@ -235,7 +245,8 @@ pub fn attention_bwd(
         let dq = Tensor::empty(ctx, q.shape().clone(), DType::F32)?;
         let mut a = Args::new();
         let push = Push { g0: a.write(&dq), ..inputs(&mut a, saved, dm.push(scale)) };
-        ctx.launch(Shader::AttentionBwdDq, &push, a.spec(&dm.spec()).flops(6 * pairs), dm.groups(dm.nq))?;
+        let a = a.spec(&bwd_spec).flops(6 * pairs);
+        ctx.launch(Shader::AttentionBwdDq, &push, a, dm.groups(dm.nq.div_ceil(rq)))?;
         grads.dq = Some(dq);
     }
     Ok(grads)
