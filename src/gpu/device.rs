@@ -255,15 +255,9 @@ impl Context {
         let queue = unsafe { device.get_device_queue(queue_family, 0) };
 
         let names = b.debug.as_ref().map(|_| ash::ext::debug_utils::Device::new(inst, &device));
-        let mut memory = MemoryState::new(inst, &device, physical, &caps)?;
         let cap = opts.memory_budget.or_else(|| std::env::var("DIMER_MEMORY_BUDGET").ok().and_then(|v| v.parse().ok()));
-        {
-            let m = Arc::get_mut(&mut memory).expect("fresh");
-            m.names = names.clone();
-            if let Some(c) = cap {
-                m.budget = m.budget.min(c);
-            }
-        }
+        let mut memory = MemoryState::new(inst, &device, physical, &caps, cap)?;
+        Arc::get_mut(&mut memory).expect("fresh").names = names.clone();
         let mut pipelines = PipelineCache::new(&device, &info)?;
         pipelines.names = names;
         let recorder = Recorder::new(&device, queue_family, profile && timestamps)?;

@@ -14,7 +14,7 @@ pub(crate) struct MemoryState {
     device: ash::Device,
     live: AtomicU64,
     peak: AtomicU64,
-    pub(crate) budget: u64,
+    budget: u64,
     max_alloc: u64,
     next_id: AtomicU64,
     /// Debug names for buffers (with validation).
@@ -35,6 +35,7 @@ impl MemoryState {
         device: &ash::Device,
         physical: vk::PhysicalDevice,
         caps: &Caps,
+        cap: Option<u64>,
     ) -> Result<Arc<Self>, GpuError> {
         let alloc = Allocator::new(&AllocatorCreateDesc {
             instance: instance.clone(),
@@ -45,7 +46,9 @@ impl MemoryState {
             allocation_sizes: Default::default(),
         })
         .map_err(|e| GpuError::Vk { call: "gpu_allocator::Allocator::new", result: map_alloc_err(&e) })?;
-        let budget = caps.heaps.iter().filter(|h| h.1).map(|h| h.0).max().unwrap_or(0);
+        // The largest device-local heap, or less when the caller caps it.
+        let heap = caps.heaps.iter().filter(|h| h.1).map(|h| h.0).max().unwrap_or(0);
+        let budget = cap.map_or(heap, |c| heap.min(c));
         Ok(Arc::new(MemoryState {
             alloc: Mutex::new(Some(alloc)),
             device: device.clone(),

@@ -321,18 +321,16 @@ impl Context {
     pub fn alloc(&self, bytes: u64, name: &str) -> Result<Buffer, GpuError> {
         let sh = &*self.shared;
         match sh.memory.create_buffer(bytes, MemoryLocation::GpuOnly, name) {
-            Err(GpuError::OutOfMemory { .. }) => {
-                // try_lock: an allocation made while this thread records (it holds the lock)
-                // cannot flush; it reports the error as it stands.
-                if let Ok(mut r) = sh.recorder.try_lock() {
-                    if !r.keep.is_empty() {
-                        r.flush(sh)?;
-                        drop(r);
-                        return sh.memory.create_buffer(bytes, MemoryLocation::GpuOnly, name);
-                    }
+            // try_lock: an allocation made while this thread records (it holds the lock) cannot
+            // flush, and with nothing kept there is nothing to free; either reports the error.
+            Err(e @ GpuError::OutOfMemory { .. }) => match sh.recorder.try_lock() {
+                Ok(mut r) if !r.keep.is_empty() => {
+                    r.flush(sh)?;
+                    drop(r);
+                    sh.memory.create_buffer(bytes, MemoryLocation::GpuOnly, name)
                 }
-                sh.memory.create_buffer(bytes, MemoryLocation::GpuOnly, name)
-            }
+                _ => Err(e),
+            },
             r => r,
         }
     }
