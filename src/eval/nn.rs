@@ -176,6 +176,14 @@ impl NnBackend {
             _ => NnBackend::Device,
         }
     }
+
+    /// Cells along the longest side per cube root of the point count for this backend.
+    fn cell_factor(self) -> f64 {
+        match self {
+            NnBackend::Device => NN_CELL_FACTOR,
+            NnBackend::Host => NN_CELL_FACTOR_HOST,
+        }
+    }
 }
 
 /// The binned reference points, where the queries read them: on the device, or on the host,
@@ -217,6 +225,15 @@ fn check(op: &'static str, points: &[[f32; 3]]) -> Result<()> {
     Ok(())
 }
 
+/// [`check`] for a set a grid is built from, which must also be non-empty.
+fn check_reference(op: &'static str, what: &str, points: &[[f32; 3]]) -> Result<()> {
+    check(op, points)?;
+    if points.is_empty() {
+        return Err(Error::invalid(op, format!("the {what} point set is empty")));
+    }
+    Ok(())
+}
+
 impl PointGrid {
     /// Bins `points` (at least one, all finite) for the backend [`NnBackend::auto`] picks.
     pub fn new(ctx: &Context, points: &[[f32; 3]]) -> Result<PointGrid> {
@@ -225,11 +242,8 @@ impl PointGrid {
 
     /// Bins `points` and, for [`NnBackend::Device`], uploads them.
     pub fn with_backend(ctx: &Context, points: &[[f32; 3]], backend: NnBackend) -> Result<PointGrid> {
-        check("nn::PointGrid", points)?;
-        if points.is_empty() {
-            return Err(Error::invalid("nn::PointGrid", "the reference point set is empty"));
-        }
-        let b = bin(points, if backend == NnBackend::Host { NN_CELL_FACTOR_HOST } else { NN_CELL_FACTOR });
+        check_reference("nn::PointGrid", "reference", points)?;
+        let b = bin(points, backend.cell_factor());
         Self::from_binned(ctx, points, b, backend)
     }
 
@@ -254,17 +268,12 @@ impl PointGrid {
     /// for all queries in that cell.
     pub fn pair(ctx: &Context, a: &[[f32; 3]], b: &[[f32; 3]]) -> Result<(PointGrid, PointGrid)> {
         let backend = NnBackend::auto(ctx);
-        for (what, pts) in [("first", a), ("second", b)] {
-            check("nn::PointGrid::pair", pts)?;
-            if pts.is_empty() {
-                return Err(Error::invalid("nn::PointGrid::pair", format!("the {what} point set is empty")));
-            }
-        }
+        check_reference("nn::PointGrid::pair", "first", a)?;
+        check_reference("nn::PointGrid::pair", "second", b)?;
         let ((la, ha), (lb, hb)) = (bounds(a), bounds(b));
         let lo = [0, 1, 2].map(|k| la[k].min(lb[k]));
         let hi = [0, 1, 2].map(|k| ha[k].max(hb[k]));
-        let factor = if backend == NnBackend::Host { NN_CELL_FACTOR_HOST } else { NN_CELL_FACTOR };
-        let geom = geometry(lo, hi, a.len().max(b.len()), factor);
+        let geom = geometry(lo, hi, a.len().max(b.len()), backend.cell_factor());
         Ok((Self::from_binned(ctx, a, bin_in(a, geom), backend)?, Self::from_binned(ctx, b, bin_in(b, geom), backend)?))
     }
 
@@ -388,7 +397,7 @@ fn gather_parallel<P: Sync>(nq: usize, parts: &[P], work: impl Fn(&P) -> Vec<(u3
 }
 
 impl HostCells<'_> {
-    /// Nearest neighbours of `packed` (xyz + original index bits, Morton order), split into
+    /// Nearest neighbours of `packed` (xyz + original index bits, spatially ordered), split into
     /// one contiguous run of queries per core; results in the queries' original order.
     fn query(&self, packed: &[f32]) -> Nearest {
         let nq = packed.len() / 4;
@@ -420,7 +429,7 @@ impl HostCells<'_> {
     fn cells_run(&self, queries: &HostCells, c0: usize, c1: usize) -> Vec<(u32, f32, u32)> {
         let (lo, h, dims) = (self.lo, self.h, self.dims);
         let mut out = Vec::new();
-        let mut cand: Vec<[f32; 4]> = Vec::new();
+        let mut cand: Vec<f32> = Vec::new();
         for c in c0..c1 {
             let (qa, qb) = (queries.starts[c] as usize, queries.starts[c + 1] as usize);
             if qa == qb {
@@ -432,9 +441,7 @@ impl HostCells<'_> {
             for zz in (z - 1).max(0)..=(z + 1).min(dims[2] - 1) {
                 for yy in (y - 1).max(0)..=(y + 1).min(dims[1] - 1) {
                     let (a, b) = (self.starts[self.cell(x0, yy, zz)], self.starts[self.cell(x1, yy, zz) + 1]);
-                    cand.extend(
-                        self.pts[4 * a as usize..4 * b as usize].chunks_exact(4).map(|r| [r[0], r[1], r[2], r[3]]),
-                    );
+                    cand.extend_from_slice(&self.pts[4 * a as usize..4 * b as usize]);
                 }
             }
             // The cell's box, for each query's distance to its faces.
@@ -442,12 +449,7 @@ impl HostCells<'_> {
             for q4 in queries.pts[4 * qa..4 * qb].chunks_exact(4) {
                 let q = [q4[0], q4[1], q4[2]];
                 let mut best = (f32::INFINITY, u32::MAX, [0f32; 3]);
-                for r in &cand {
-                    let d2 = dist2([r[0], r[1], r[2]], q);
-                    if d2 < best.0 {
-                        best = (d2, r[3].to_bits(), [r[0], r[1], r[2]]);
-                    }
-                }
+                scan_points(&cand, q, &mut best);
                 let m = (0..3)
                     .map(|k| (q[k] - cell_lo[k]).min(cell_lo[k] + h - q[k]))
                     .fold(f32::INFINITY, f32::min)
@@ -483,13 +485,7 @@ impl HostCells<'_> {
     }
 
     fn scan(&self, a: u32, b: u32, q: [f32; 3], best: &mut (f32, u32, [f32; 3])) {
-        for r in self.pts[4 * a as usize..4 * b as usize].chunks_exact(4) {
-            let p = [r[0], r[1], r[2]];
-            let d2 = dist2(p, q);
-            if d2 < best.0 {
-                *best = (d2, r[3].to_bits(), p);
-            }
-        }
+        scan_points(&self.pts[4 * a as usize..4 * b as usize], q, best);
     }
 
     fn cell(&self, x: i32, y: i32, z: i32) -> usize {
@@ -544,6 +540,17 @@ impl HostCells<'_> {
                     }
                 }
             }
+        }
+    }
+}
+
+/// Updates `best` (d², original index, point) with the nearer of `pts` (packed xyz + index bits).
+fn scan_points(pts: &[f32], q: [f32; 3], best: &mut (f32, u32, [f32; 3])) {
+    for r in pts.chunks_exact(4) {
+        let p = [r[0], r[1], r[2]];
+        let d2 = dist2(p, q);
+        if d2 < best.0 {
+            *best = (d2, r[3].to_bits(), p);
         }
     }
 }
