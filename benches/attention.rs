@@ -9,25 +9,18 @@
 
 mod common;
 
-use common::random;
+use common::{best_synced, random};
 use dimer::ops::attention::{attention_bwd, attention_fwd};
 use dimer::ops::gemm::matmul;
 use dimer::{Context, Tensor};
 use std::process::Command;
 use std::time::Instant;
 
+/// [`best_synced`] after one warm-up run.
 fn best<T>(ctx: &Context, reps: usize, f: &dyn Fn() -> dimer::Result<T>) -> dimer::Result<f64> {
     drop(f()?);
     ctx.sync()?;
-    let mut t_best = f64::INFINITY;
-    for _ in 0..reps {
-        let t = Instant::now();
-        let y = f()?;
-        ctx.sync()?;
-        t_best = t_best.min(t.elapsed().as_secs_f64());
-        drop(y);
-    }
-    Ok(t_best)
+    best_synced(ctx, reps, f)
 }
 
 fn main() -> dimer::Result<()> {
@@ -46,7 +39,7 @@ fn main() -> dimer::Result<()> {
         "first forward call (pipeline creation, compiled unless Mesa's cache has it): {:.2} s",
         t0.elapsed().as_secs_f64()
     );
-    let t_fwd = best(&ctx, 3, &|| attention_fwd(&q, &k, &v, None))?;
+    let t_fwd = best_synced(&ctx, 3, &|| attention_fwd(&q, &k, &v, None))?;
     let fwd = fwd_flop / t_fwd / 1e9;
     println!("dimer attention forward:  {:8.1} ms  {fwd:6.2} GFLOP/s", t_fwd * 1e3);
     let (o, lse) = attention_fwd(&q, &k, &v, None)?;

@@ -7,13 +7,12 @@
 
 mod common;
 
-use common::{cpu_seconds, random};
+use common::{best_synced, cpu_seconds, random};
 use dimer::ops::cast::to_f16;
 use dimer::ops::gemm::{linear, matmul};
 use dimer::{Context, Tensor};
 use std::collections::HashMap;
 use std::process::Command;
-use std::time::Instant;
 
 /// Best wall-clock GFLOP/s of `reps` timed runs of `f` (after one warm-up run), and GFLOP per
 /// CPU-second of those runs (lavapipe runs on this process's threads; that figure does not
@@ -21,15 +20,8 @@ use std::time::Instant;
 fn time(ctx: &Context, n: usize, reps: usize, f: &dyn Fn() -> dimer::Result<Tensor>) -> dimer::Result<(f64, f64)> {
     drop(f()?);
     ctx.sync()?;
-    let mut best = f64::INFINITY;
     let cpu0 = cpu_seconds();
-    for _ in 0..reps {
-        let t = Instant::now();
-        let y = f()?;
-        ctx.sync()?;
-        best = best.min(t.elapsed().as_secs_f64());
-        drop(y);
-    }
+    let best = best_synced(ctx, reps, f)?;
     let cpu = (cpu_seconds() - cpu0).max(0.01);
     let gflop = 2.0 * (n as f64).powi(3) / 1e9;
     Ok((gflop / best, gflop * reps as f64 / cpu))

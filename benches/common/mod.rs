@@ -26,6 +26,20 @@ pub fn best_of(k: usize, mut f: impl FnMut()) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
+/// The shortest wall time of `reps` runs of `f`, each timed up to `ctx.sync()` and its output
+/// dropped after (no warm-up: callers run one first, outside whatever else they measure).
+pub fn best_synced<T>(ctx: &dimer::Context, reps: usize, f: &dyn Fn() -> dimer::Result<T>) -> dimer::Result<f64> {
+    let mut best = f64::INFINITY;
+    for _ in 0..reps {
+        let t = Instant::now();
+        let y = f()?;
+        ctx.sync()?;
+        best = best.min(t.elapsed().as_secs_f64());
+        drop(y);
+    }
+    Ok(best)
+}
+
 /// `n` values uniform in [−1, 1) from the crate's seeded generator.
 pub fn random(n: usize, seed: u64) -> Vec<f32> {
     let mut rng = dimer::seeded::SplitMix64::new(seed);

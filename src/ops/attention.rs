@@ -71,8 +71,9 @@ impl Dims {
     fn push(&self, scale: f32) -> Push {
         Push { nq: self.nq as u32, nk: self.nk as u32, bh: self.bh() as u32, scale, ..Default::default() }
     }
-    fn spec(&self) -> [u32; 3] {
-        [self.wg, self.d as u32, self.sg]
+    /// Specialisation constants of the row passes: WG, HD, SG and `rq` rows per invocation.
+    fn spec(&self, rq: usize) -> [u32; 4] {
+        [self.wg, self.d as u32, self.sg, rq as u32]
     }
     /// Groups for `rows` rows per head: x = row blocks, y + 65535·z = head.
     fn groups(&self, rows: usize) -> [u32; 3] {
@@ -155,8 +156,7 @@ pub fn attention_fwd(q: &Tensor, k: &Tensor, v: &Tensor, scale: Option<f32>) -> 
     let mut a = Args::new();
     let push = Push { q: a.read(q), k: a.read(k), v: a.read(v), o: a.write(&o), lse: a.write(&lse), ..dm.push(scale) };
     let rq = fwd_rows(dm.d);
-    let [wg, hd, sg] = dm.spec();
-    let a = a.spec(&[wg, hd, sg, rq as u32]).flops((4 * dm.bh() * dm.nq * dm.nk * dm.d) as u64);
+    let a = a.spec(&dm.spec(rq)).flops((4 * dm.bh() * dm.nq * dm.nk * dm.d) as u64);
     ctx.launch(Shader::AttentionFwd, &push, a, dm.groups(dm.nq.div_ceil(rq)))?;
     Ok((o, lse))
 }
@@ -229,14 +229,12 @@ pub fn attention_bwd(
     let saved = [q, k, v, lse, dout, &delta];
     let pairs = (dm.bh() * dm.nq * dm.nk * dm.d) as u64;
     let rq = bwd_rows(dm.d);
-    let [wg, hd, sg] = dm.spec();
-    let bwd_spec = [wg, hd, sg, rq as u32];
     if need_kv {
         let dk = Tensor::empty(ctx, k.shape().clone(), DType::F32)?;
         let dv = Tensor::empty(ctx, k.shape().clone(), DType::F32)?;
         let mut a = Args::new();
         let push = Push { g0: a.write(&dk), g1: a.write(&dv), ..inputs(&mut a, saved, dm.push(scale)) };
-        let a = a.spec(&bwd_spec).flops(8 * pairs);
+        let a = a.spec(&dm.spec(rq)).flops(8 * pairs);
         ctx.launch(Shader::AttentionBwdDkdv, &push, a, dm.groups(dm.nk.div_ceil(rq)))?;
         grads.dk = Some(dk);
         grads.dv = Some(dv);
@@ -245,7 +243,7 @@ pub fn attention_bwd(
         let dq = Tensor::empty(ctx, q.shape().clone(), DType::F32)?;
         let mut a = Args::new();
         let push = Push { g0: a.write(&dq), ..inputs(&mut a, saved, dm.push(scale)) };
-        let a = a.spec(&bwd_spec).flops(6 * pairs);
+        let a = a.spec(&dm.spec(rq)).flops(6 * pairs);
         ctx.launch(Shader::AttentionBwdDq, &push, a, dm.groups(dm.nq.div_ceil(rq)))?;
         grads.dq = Some(dq);
     }
