@@ -363,6 +363,14 @@ fn gpu_loop(
 ) -> Result<()> {
     let Gpu { device, ctx, model } = gpu;
     let device_name = format!("{device}: {}", ctx.info().name);
+    let failed = |index, hash, reason, stages, warnings| Done::Failed {
+        index,
+        hash,
+        reason,
+        stages,
+        warnings,
+        device: device_name.clone(),
+    };
     loop {
         // Held only while waiting for the next item; a poisoned lock means another GPU thread
         // panicked, which its join reports.
@@ -373,14 +381,7 @@ fn gpu_loop(
         let Ok(p) = next else { break };
         let mut stages = BTreeMap::from([("decode".to_string(), p.decode_s)]);
         let done = match p.input {
-            Err(reason) => Done::Failed {
-                index: p.index,
-                hash: p.hash,
-                reason,
-                stages,
-                warnings: Vec::new(),
-                device: device_name.clone(),
-            },
+            Err(reason) => failed(p.index, p.hash, reason, stages, Vec::new()),
             Ok(d) => {
                 let it = items[p.index];
                 let work = layout.work_dir(&it.id, &p.hash);
@@ -412,14 +413,7 @@ fn gpu_loop(
                         if matches!(e, Error::Gpu(crate::gpu::GpuError::DeviceLost)) {
                             return Err(e);
                         }
-                        Done::Failed {
-                            index: p.index,
-                            hash: p.hash,
-                            reason: e.to_string(),
-                            stages,
-                            warnings,
-                            device: device_name.clone(),
-                        }
+                        failed(p.index, p.hash, e.to_string(), stages, warnings)
                     }
                 }
             }

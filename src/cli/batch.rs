@@ -1,7 +1,7 @@
 //! `dimer batch MANIFEST|DIR --out DIR [--mode fit|feedforward|feedforward+fit] [--weights W]
 //! [--colors texture|vertex] [--texture-res N] [--shard I/N] [--devices 0,1]
 //! [--format glb,obj,ply] [--max-triangles N] [--resume|--force]`: argument parsing and printing around
-//! `batch::run_batch` (docs/batch.md).
+//! `batch::run_batch_on` (docs/batch.md).
 
 use crate::batch::{discover, run_batch_on, BatchOptions, Colors, Format, Mode, Row, Shard};
 use crate::gpu::{Context, ContextOptions};

@@ -56,10 +56,9 @@ pub struct Args {
     pub max_triangles: Option<u64>,
 }
 
-/// The f16 fast path of `w`, or an error naming the missing device feature.
 /// Weights from `spec`; with `f16` the projections are stored as f16 straight from the file
 /// (`LoadDtype::F16Projections`: the official config's f32 projections alone are 1.5 GB, most of
-/// lavapipe's 2 GiB heap).
+/// lavapipe's 2 GiB heap), or an error naming the missing device feature.
 fn load_model(ctx: &Context, spec: &str, config: Option<&str>, f16: bool) -> anyhow::Result<Weights> {
     if !f16 {
         return Ok(load_weights(ctx, spec, config)?);

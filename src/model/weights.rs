@@ -257,7 +257,11 @@ pub fn load_weights_as(ctx: &Context, spec: &str, config: Option<&str>, dtype: s
         let w = Weights::random(ctx, config, seed)?;
         return match dtype {
             super::LoadDtype::F16Projections => w.with_f16_projections(),
-            _ => Ok(w),
+            super::LoadDtype::F16 => Err(Error::invalid(
+                OP,
+                format!("weights `{spec}`: random weights are made in f32 (or with f16 projections), not all-f16"),
+            )),
+            super::LoadDtype::Keep | super::LoadDtype::F32 => Ok(w),
         };
     }
     let config = config.map(Config::resolve).transpose()?;
