@@ -1,14 +1,18 @@
-//! GT SDF benchmark: the 193³ DiMeR grid (N = 192) of a ~100K-triangle mesh, point throughput,
-//! peak GPU memory, and a brute-force CPU reference (f64, one thread) measured in the same run on
-//! a subset of points, which also cross-checks the GPU values.
+//! GT SDF benchmark: the 193³ DiMeR grid (N = 192) of a ~100K-triangle mesh on each backend
+//! (`SdfBackend::Host`, the host threads; `Device`, `glsl/sdf.comp`), point throughput, peak GPU
+//! memory, the two backends' values compared, libigl's `signed_distance` (exact distance + fast
+//! winding number, `tools/igl_sdf.py`, when `pip install libigl` is there) timed on the same
+//! grid in the same run and compared with ours, and a brute-force CPU reference (f64, one
+//! thread) on a subset of points.
 //!
 //!   cargo bench --bench sdf                      (tower_holes from ../shared/data, else spot ×16)
 //!   DIMER_BENCH_RES=128 cargo bench --bench sdf  (another grid resolution)
 //!   DIMER_BENCH_MESH=path.obj cargo bench --bench sdf
+//!   DIMER_BENCH_SDF=host cargo bench --bench sdf (one backend; default host,device)
 
 mod common;
 
-use dimer::geometry::{Grid, SdfMesh};
+use dimer::geometry::{Grid, SdfBackend, SdfMesh};
 use dimer::mesh::Mesh;
 use dimer::{Context, Tensor};
 use std::path::Path;
@@ -81,68 +85,139 @@ fn main() {
         ("spot subdivided ×16", subdivide(&subdivide(&spot)))
     };
     mesh.normalize();
+    let backends: Vec<SdfBackend> = std::env::var("DIMER_BENCH_SDF")
+        .unwrap_or_else(|_| "host,device".into())
+        .split(',')
+        .map(|b| match b {
+            "host" => SdfBackend::Host,
+            "device" => SdfBackend::Device,
+            other => panic!("DIMER_BENCH_SDF: {other:?} is neither host nor device"),
+        })
+        .collect();
     let ctx = Context::new().expect("Vulkan context");
     println!("device: {} ({})", ctx.info().name, ctx.caps().driver);
     println!("mesh: {name}, {} vertices, {} triangles (normalised)", mesh.positions.len(), mesh.triangles.len());
-
-    let t = Instant::now();
-    let bvh = SdfMesh::new(&ctx, "bench", &mesh).expect("BVH");
-    ctx.sync().unwrap();
-    println!("BVH build + upload: {:.3} s ({} nodes, depth {})", t.elapsed().as_secs_f64(), bvh.num_nodes, bvh.depth);
-
-    // Warm-up (pipeline creation) on a tiny grid.
-    bvh.grid(&Grid::new(8, 2.1), false).unwrap();
-    ctx.sync().unwrap();
-
     let grid = Grid::new(res, 2.1);
-    ctx.reset_peak_memory();
-    let base = ctx.memory_stats().live;
-    let t = Instant::now();
-    let (sdf, _) = bvh.grid(&grid, false).unwrap();
-    ctx.sync().unwrap();
-    let dt = t.elapsed().as_secs_f64();
     let n = grid.num_vertices();
-    let stats = ctx.memory_stats();
-    let vals = sdf.to_vec_f32().unwrap();
-    let inside = vals.iter().filter(|&&v| v < 0.0).count();
-    println!(
-        "grid {}³ = {n} vertices: {dt:.2} s, {:.3} M points/s, {:.2}% inside, peak GPU memory {:.1} MiB ({:.1} MiB above the BVH)",
-        res + 1,
-        n as f64 / dt / 1e6,
-        100.0 * inside as f64 / n as f64,
-        stats.peak as f64 / (1 << 20) as f64,
-        (stats.peak - base) as f64 / (1 << 20) as f64
-    );
-    assert!(vals[0] > 0.0, "grid corner must be outside");
-
-    // Random points.
     let m = 1usize << 20;
     let pts: Vec<f32> = common::random(3 * m, 0x1234_5678).iter().map(|v| v * 1.05).collect();
     let pt = Tensor::from_f32(&ctx, &pts, [m, 3]).unwrap();
-    let t = Instant::now();
-    let (ps, _) = bvh.points(&pt, false).unwrap();
-    ctx.sync().unwrap();
-    let dtp = t.elapsed().as_secs_f64();
-    println!("points: {m} uniform in [-1.05, 1.05]³: {dtp:.2} s, {:.3} M points/s", m as f64 / dtp / 1e6);
+
+    let mut grids: Vec<(SdfBackend, Vec<f32>, f64)> = Vec::new();
+    let mut point_values = Vec::new();
+    for &backend in &backends {
+        let t = Instant::now();
+        let bvh = SdfMesh::with_backend(&ctx, "bench", &mesh, backend).expect("BVH");
+        ctx.sync().unwrap();
+        println!(
+            "[{backend:?}] BVH build{}: {:.3} s ({} nodes, depth {})",
+            if backend == SdfBackend::Device { " + upload" } else { "" },
+            t.elapsed().as_secs_f64(),
+            bvh.num_nodes,
+            bvh.depth
+        );
+        // Warm-up (pipeline creation) on a tiny grid.
+        bvh.grid(&Grid::new(8, 2.1), false).unwrap();
+        ctx.sync().unwrap();
+
+        ctx.reset_peak_memory();
+        let base = ctx.memory_stats().live;
+        let (t, c) = (Instant::now(), common::cpu_seconds());
+        let (sdf, _) = bvh.grid(&grid, false).unwrap();
+        ctx.sync().unwrap();
+        let (dt, dc) = (t.elapsed().as_secs_f64(), common::cpu_seconds() - c);
+        let stats = ctx.memory_stats();
+        let vals = sdf.to_vec_f32().unwrap();
+        let inside = vals.iter().filter(|&&v| v < 0.0).count();
+        println!(
+            "[{backend:?}] grid {}³ = {n} vertices: {dt:.2} s ({dc:.1} s CPU), {:.3} M points/s, {:.2}% inside, peak GPU memory {:.1} MiB ({:.1} MiB above the BVH)",
+            res + 1,
+            n as f64 / dt / 1e6,
+            100.0 * inside as f64 / n as f64,
+            stats.peak as f64 / (1 << 20) as f64,
+            (stats.peak - base) as f64 / (1 << 20) as f64
+        );
+        assert!(vals[0] > 0.0, "grid corner must be outside");
+
+        let t = Instant::now();
+        let (ps, _) = bvh.points(&pt, false).unwrap();
+        ctx.sync().unwrap();
+        let dtp = t.elapsed().as_secs_f64();
+        println!(
+            "[{backend:?}] points: {m} uniform in [-1.05, 1.05]³: {dtp:.2} s, {:.3} M points/s",
+            m as f64 / dtp / 1e6
+        );
+        point_values.push(ps.to_vec_f32().unwrap());
+        grids.push((backend, vals, dt));
+    }
+    if let [(_, a, ta), (_, b, tb)] = &grids[..] {
+        let worst = a.iter().zip(b).map(|(x, y)| (x.abs() - y.abs()).abs()).fold(0f32, f32::max);
+        let differ = a.iter().zip(b).filter(|(x, y)| x != y).count();
+        let flips = a.iter().zip(b).filter(|(x, y)| (**x < 0.0) != (**y < 0.0)).count();
+        println!(
+            "{:?} vs {:?}: {differ} of {n} grid values differ (worst |distance| difference {worst:.2e}, {flips} signs); time ratio {:.2}×",
+            grids[0].0,
+            grids[1].0,
+            tb / ta
+        );
+    }
+
+    // libigl on the same grid of the same (normalised) mesh, in the same run.
+    let dir = std::env::temp_dir().join(format!("dimer-bench-sdf-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut bin = Vec::new();
+    bin.extend((mesh.positions.len() as u32).to_le_bytes());
+    bin.extend((mesh.triangles.len() as u32).to_le_bytes());
+    bin.extend(mesh.positions.iter().flatten().flat_map(|v| v.to_le_bytes()));
+    bin.extend(mesh.triangles.iter().flatten().flat_map(|v| v.to_le_bytes()));
+    std::fs::write(dir.join("mesh.bin"), bin).unwrap();
+    let (first, ours, t_ours) = &grids[0];
+    std::fs::write(dir.join("ours.f32"), ours.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>()).unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/igl_sdf.py");
+    match std::process::Command::new("python3")
+        .arg(&script)
+        .arg(dir.join("mesh.bin"))
+        .arg(res.to_string())
+        .arg("2.1")
+        .arg(dir.join("ours.f32"))
+        .output()
+    {
+        Ok(out) => {
+            let text = String::from_utf8_lossy(&out.stdout);
+            for line in text.lines().filter(|l| !l.starts_with("REF_SECONDS")) {
+                println!("{line}");
+            }
+            eprint!("{}", String::from_utf8_lossy(&out.stderr));
+            if let Some(r) = text.lines().find_map(|l| l.strip_prefix("REF_SECONDS ")?.trim().parse::<f64>().ok()) {
+                println!(
+                    "[{first:?}] vs libigl on the same grid: {:.2}× its speed ({t_ours:.2} s vs {r:.2} s)",
+                    r / t_ours
+                );
+            }
+        }
+        Err(e) => println!("libigl reference not run: python3: {e}"),
+    }
+    let _ = std::fs::remove_dir_all(&dir);
 
     // CPU brute-force reference (unsigned distance, f64, one thread) on a subset.
-    let ps = ps.to_vec_f32().unwrap();
     let k = 64;
     let tris: Vec<[[f64; 3]; 3]> =
         mesh.triangles.iter().map(|t| t.map(|i| mesh.positions[i as usize].map(|x| x as f64))).collect();
     let t = Instant::now();
-    let mut worst = 0f64;
+    let mut worst = vec![0f64; point_values.len()];
     for i in 0..k {
         let p = [0, 1, 2].map(|c| pts[3 * i + c] as f64);
         let d = tris.iter().map(|&tr| dist_tri(p, tr)).fold(f64::INFINITY, f64::min);
-        worst = worst.max((ps[i].abs() as f64 - d).abs());
+        for (w, ps) in worst.iter_mut().zip(&point_values) {
+            *w = w.max((ps[i].abs() as f64 - d).abs());
+        }
     }
     let dtc = t.elapsed().as_secs_f64();
     println!(
-        "CPU brute force (f64, 1 thread, all {} triangles): {k} points in {dtc:.2} s = {:.0} points/s; GPU/CPU speed-up {:.0}×; worst |GPU − CPU| {worst:.2e}",
+        "CPU brute force (f64, 1 thread, all {} triangles): {k} points in {dtc:.2} s = {:.0} points/s; worst |ours − brute force| {:?}",
         tris.len(),
         k as f64 / dtc,
-        (m as f64 / dtp) / (k as f64 / dtc)
+        worst.iter().zip(&backends).map(|(w, b)| format!("{b:?} {w:.2e}")).collect::<Vec<_>>()
     );
-    assert!(worst < 1e-4, "GPU distances disagree with the CPU reference");
+    assert!(worst.iter().all(|&w| w < 1e-4), "distances disagree with the CPU reference");
 }

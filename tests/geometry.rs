@@ -6,7 +6,9 @@
 mod common;
 
 use common::{gpu_test, Rng};
-use dimer::geometry::{mesh_hash, sdf_grid, sdf_grid_cached, sdf_points, winding_points, Grid, Precision, SdfCache};
+use dimer::geometry::{
+    mesh_hash, sdf_grid, sdf_grid_cached, sdf_points, Grid, Precision, SdfBackend, SdfCache, SdfMesh,
+};
 use dimer::mesh::Mesh;
 use dimer::{Context, Tensor};
 use std::path::{Path, PathBuf};
@@ -108,11 +110,38 @@ fn upload_points(c: &Context, pts: &[[f32; 3]]) -> Tensor {
     Tensor::from_f32(c, &flat, [pts.len(), 3]).unwrap()
 }
 
-/// GPU SDF at `pts` against the brute-force reference: |sdf| within `atol` of the exact
+/// Both backends: the kernel on the device and the host threads (auto picks the host on lavapipe).
+const BACKENDS: [SdfBackend; 2] = [SdfBackend::Device, SdfBackend::Host];
+
+fn mesh_on(c: &Context, m: &Mesh, b: SdfBackend) -> SdfMesh {
+    let s = SdfMesh::with_backend(c, "test", m, b).unwrap();
+    assert_eq!(s.backend(), b);
+    s
+}
+/// Signed distances at `pts` on backend `b`.
+fn sdf_on(c: &Context, m: &Mesh, pts: &Tensor, b: SdfBackend) -> Vec<f32> {
+    mesh_on(c, m, b).points(pts, false).unwrap().0.to_vec_f32().unwrap()
+}
+/// Winding numbers at `pts` on backend `b`.
+fn winding_on(c: &Context, m: &Mesh, pts: &Tensor, b: SdfBackend) -> Vec<f32> {
+    mesh_on(c, m, b).points(pts, true).unwrap().1.unwrap().to_vec_f32().unwrap()
+}
+/// The grid SDF on backend `b`.
+fn grid_on(c: &Context, m: &Mesh, g: &Grid, b: SdfBackend) -> Vec<f32> {
+    mesh_on(c, m, b).grid(g, false).unwrap().0.to_vec_f32().unwrap()
+}
+
+/// The SDF at `pts` on each backend against the brute-force reference: |sdf| within `atol` of the exact
 /// distance everywhere; sign equal to the exact winding number's (|w| > 0.5) wherever the point
 /// is not on the surface (d > 1e-4) and w is not ambiguous (||w| − 0.5| > 0.05).
 fn check_against_reference(c: &Context, name: &str, m: &Mesh, pts: &[[f32; 3]], atol: f64) {
-    let got = sdf_points(c, m, &upload_points(c, pts)).unwrap().to_vec_f32().unwrap();
+    let t = upload_points(c, pts);
+    for b in BACKENDS {
+        check_backend_against_reference(&format!("{name} ({b:?})"), m, pts, &sdf_on(c, m, &t, b), atol);
+    }
+}
+
+fn check_backend_against_reference(name: &str, m: &Mesh, pts: &[[f32; 3]], got: &[f32], atol: f64) {
     let (mut worst, mut sign_checked, mut inside) = (0f64, 0usize, 0usize);
     for (i, p) in pts.iter().enumerate() {
         let (d, w) = reference(m, p.map(|x| x as f64));
@@ -191,25 +220,30 @@ fn box_grid_equals_the_analytic_box_sdf_in_grid_order() {
         let m = box_mesh(lo, hi);
         assert!((m.volume() - 0.35).abs() < 1e-6, "box mesh must be outward");
         let grid = Grid::new(24, 2.1);
-        let got = sdf_grid(c, &m, &grid).unwrap().to_vec_f32().unwrap();
-        assert_eq!(got.len(), 25 * 25 * 25);
-        let mut inside = 0;
-        for i in 0..25 {
-            for j in 0..25 {
-                for k in 0..25 {
-                    let p = [i, j, k].map(|v| (v as f64 / 24.0 - 0.5) * 2.1);
-                    let want = box_sdf(p, lo, hi);
-                    let g = got[grid.index(i, j, k)] as f64;
-                    assert!((g.abs() - want.abs()).abs() < 1e-5, "vertex ({i},{j},{k}) at {p:?}: {g} vs {want}");
-                    if want.abs() > 1e-4 {
-                        assert_eq!(g < 0.0, want < 0.0, "sign at vertex ({i},{j},{k}) {p:?}: {g} vs {want}");
-                        inside += (want < 0.0) as usize;
+        for b in BACKENDS {
+            let got = grid_on(c, &m, &grid, b);
+            assert_eq!(got.len(), 25 * 25 * 25);
+            let mut inside = 0;
+            for i in 0..25 {
+                for j in 0..25 {
+                    for k in 0..25 {
+                        let p = [i, j, k].map(|v| (v as f64 / 24.0 - 0.5) * 2.1);
+                        let want = box_sdf(p, lo, hi);
+                        let g = got[grid.index(i, j, k)] as f64;
+                        assert!(
+                            (g.abs() - want.abs()).abs() < 1e-5,
+                            "{b:?}: vertex ({i},{j},{k}) at {p:?}: {g} vs {want}"
+                        );
+                        if want.abs() > 1e-4 {
+                            assert_eq!(g < 0.0, want < 0.0, "{b:?}: sign at vertex ({i},{j},{k}) {p:?}: {g} vs {want}");
+                            inside += (want < 0.0) as usize;
+                        }
                     }
                 }
             }
+            assert!(inside > 100);
+            assert!(got[0] > 0.0, "the grid corner must be outside");
         }
-        assert!(inside > 100);
-        assert!(got[0] > 0.0, "the grid corner must be outside");
     });
 }
 
@@ -230,42 +264,45 @@ fn sphere_signs_and_distances_match_the_analytic_sphere() {
             .fold(0.0, f64::max);
         let mut rng = Rng::new(7);
         let pts: Vec<[f32; 3]> = (0..4000).map(|_| [0; 3].map(|_| rng.range(-1.05, 1.05) as f32)).collect();
-        let got = sdf_points(c, &m, &upload_points(c, &pts)).unwrap().to_vec_f32().unwrap();
-        let mut inside = 0;
-        for (p, &g) in pts.iter().zip(&got) {
-            let want = norm([0, 1, 2].map(|k| p[k] as f64 - centre[k] as f64)) - r as f64;
-            assert!((g as f64 - want).abs() <= sag + 1e-5, "{p:?}: {g} vs analytic {want} (sagitta {sag:.2e})");
-            if want.abs() > sag + 1e-4 {
-                assert_eq!(g < 0.0, want < 0.0, "{p:?}: {g} vs {want}");
+        let t = upload_points(c, &pts);
+        for b in BACKENDS {
+            let got = sdf_on(c, &m, &t, b);
+            let mut inside = 0;
+            for (p, &g) in pts.iter().zip(&got) {
+                let want = norm([0, 1, 2].map(|k| p[k] as f64 - centre[k] as f64)) - r as f64;
+                assert!((g as f64 - want).abs() <= sag + 1e-5, "{p:?}: {g} vs analytic {want} (sagitta {sag:.2e})");
+                if want.abs() > sag + 1e-4 {
+                    assert_eq!(g < 0.0, want < 0.0, "{p:?}: {g} vs {want}");
+                }
+                inside += (g < 0.0) as usize;
             }
-            inside += (g < 0.0) as usize;
-        }
-        // Volume fraction of the ball in the box, ≈ (4/3 π 0.7³) / 2.1³ = 0.155.
-        let frac = inside as f64 / pts.len() as f64;
-        assert!((frac - 0.155).abs() < 0.03, "inside fraction {frac}");
+            // Volume fraction of the ball in the box, ≈ (4/3 π 0.7³) / 2.1³ = 0.155.
+            let frac = inside as f64 / pts.len() as f64;
+            assert!((frac - 0.155).abs() < 0.03, "inside fraction {frac}");
 
-        // The grid kernel and the points kernel agree at the grid's vertices.
-        let grid = Grid::new(20, 2.1);
-        let gv = sdf_grid(c, &m, &grid).unwrap().to_vec_f32().unwrap();
-        let mut gp = Vec::new();
-        for i in 0..21 {
-            for j in 0..21 {
-                for k in 0..21 {
-                    gp.push(grid.position(i, j, k));
+            // The grid kernel and the points kernel agree at the grid's vertices.
+            let grid = Grid::new(20, 2.1);
+            let gv = grid_on(c, &m, &grid, b);
+            let mut gp = Vec::new();
+            for i in 0..21 {
+                for j in 0..21 {
+                    for k in 0..21 {
+                        gp.push(grid.position(i, j, k));
+                    }
                 }
             }
-        }
-        let pv = sdf_points(c, &m, &upload_points(c, &gp)).unwrap().to_vec_f32().unwrap();
-        let pv: Vec<f64> = pv.iter().map(|&v| v as f64).collect();
-        common::assert_close("grid kernel vs points kernel", &gv, &pv, 0.0, 2e-6);
+            let pv = sdf_on(c, &m, &upload_points(c, &gp), b);
+            let pv: Vec<f64> = pv.iter().map(|&v| v as f64).collect();
+            common::assert_close(&format!("{b:?}: grid vs points"), &gv, &pv, 0.0, 2e-6);
 
-        // Reversed winding (an inside-out file) gives the same field: the sign uses |w|.
-        let mut inv = m.clone();
-        inv.reverse_winding();
-        let got_inv = sdf_points(c, &inv, &upload_points(c, &pts)).unwrap().to_vec_f32().unwrap();
-        let want: Vec<f64> = got.iter().map(|&v| v as f64).collect();
-        common::assert_close("inside-out sphere", &got_inv, &want, 0.0, 1e-6);
-        assert!(got.iter().zip(&got_inv).all(|(a, b)| (*a < 0.0) == (*b < 0.0)));
+            // Reversed winding (an inside-out file) gives the same field: the sign uses |w|.
+            let mut inv = m.clone();
+            inv.reverse_winding();
+            let got_inv = sdf_on(c, &inv, &t, b);
+            let want: Vec<f64> = got.iter().map(|&v| v as f64).collect();
+            common::assert_close(&format!("{b:?}: inside-out sphere"), &got_inv, &want, 0.0, 1e-6);
+            assert!(got.iter().zip(&got_inv).all(|(a, b)| (*a < 0.0) == (*b < 0.0)));
+        }
     });
 }
 
@@ -292,12 +329,21 @@ fn grid_packets_match_the_points_kernel_and_brute_force_at_an_odd_size() {
         }
         let gpt = upload_points(c, &gp);
         for (name, m) in [("spot", spot()), ("holed sphere", holed)] {
-            let gv = sdf_grid(c, &m, &grid).unwrap().to_vec_f32().unwrap();
-            let pv = sdf_points(c, &m, &gpt).unwrap().to_vec_f32().unwrap();
+            let gv = grid_on(c, &m, &grid, SdfBackend::Device);
+            let pv = sdf_on(c, &m, &gpt, SdfBackend::Device);
             let pv64: Vec<f64> = pv.iter().map(|&v| v as f64).collect();
             common::assert_close(&format!("{name}: grid kernel vs points kernel"), &gv, &pv64, 0.0, 1e-6);
             let flips = gv.iter().zip(&pv).filter(|(a, b)| (**a < 0.0) != (**b < 0.0)).count();
             assert_eq!(flips, 0, "{name}: {flips} grid vertices with the other sign than the points kernel");
+            // The host threads, seeded by each row's previous vertex, on the grid and at points.
+            for (what, hv) in [
+                ("host grid", grid_on(c, &m, &grid, SdfBackend::Host)),
+                ("host points", sdf_on(c, &m, &gpt, SdfBackend::Host)),
+            ] {
+                common::assert_close(&format!("{name}: {what} vs grid kernel"), &hv, &pv64, 0.0, 1e-6);
+                let flips = hv.iter().zip(&gv).filter(|(a, b)| (**a < 0.0) != (**b < 0.0)).count();
+                assert_eq!(flips, 0, "{name}: {flips} vertices where the {what} has the kernel's other sign");
+            }
             let (mut worst, mut inside) = (0f64, 0usize);
             for idx in (0..gp.len()).step_by(11) {
                 let (d, _) = reference(&m, gp[idx].map(|x| x as f64));
@@ -333,33 +379,35 @@ fn open_meshes_keep_exact_distances_and_a_robust_sign() {
             }
         }
         let t = upload_points(c, &pts);
-        let got = sdf_points(c, &holed, &t).unwrap().to_vec_f32().unwrap();
-        let w = winding_points(c, &holed, &t).unwrap().to_vec_f32().unwrap();
-        let mut werr = 0f64;
-        for (i, p) in pts.iter().enumerate() {
-            let (d, w_exact) = reference(&holed, p.map(|x| x as f64));
-            assert!((got[i].abs() as f64 - d).abs() < 2e-5, "{p:?}: |sdf| {} vs {d}", got[i]);
-            werr = werr.max((w[i] as f64 - w_exact).abs());
-            // First-order far field at β = 2: the measured worst error here is 2.3e-2.
-            assert!((w[i] as f64 - w_exact).abs() < 0.03, "{p:?}: fast winding {} vs exact {w_exact}", w[i]);
-            let inside = norm(p.map(|x| x as f64)) < 0.6;
-            assert_eq!(got[i] < 0.0, inside, "{p:?}: sdf {} with winding {}", got[i], w[i]);
-            if inside {
-                // The hole lowers w below 1 but not to the cut.
-                assert!(w[i] < 0.999 && w[i] > 0.6, "{p:?}: winding {}", w[i]);
+        for b in BACKENDS {
+            let got = sdf_on(c, &holed, &t, b);
+            let w = winding_on(c, &holed, &t, b);
+            let mut werr = 0f64;
+            for (i, p) in pts.iter().enumerate() {
+                let (d, w_exact) = reference(&holed, p.map(|x| x as f64));
+                assert!((got[i].abs() as f64 - d).abs() < 2e-5, "{b:?} {p:?}: |sdf| {} vs {d}", got[i]);
+                werr = werr.max((w[i] as f64 - w_exact).abs());
+                // First-order far field at β = 2: the measured worst error here is 2.3e-2.
+                assert!((w[i] as f64 - w_exact).abs() < 0.03, "{b:?} {p:?}: fast winding {} vs exact {w_exact}", w[i]);
+                let inside = norm(p.map(|x| x as f64)) < 0.6;
+                assert_eq!(got[i] < 0.0, inside, "{b:?} {p:?}: sdf {} with winding {}", got[i], w[i]);
+                if inside {
+                    // The hole lowers w below 1 but not to the cut.
+                    assert!(w[i] < 0.999 && w[i] > 0.6, "{p:?}: winding {}", w[i]);
+                }
             }
-        }
-        eprintln!("holed sphere: worst fast-winding error {werr:.2e}");
+            eprintln!("holed sphere ({b:?}): worst fast-winding error {werr:.2e}");
 
-        // A single open sheet has |w| < 0.5 on both sides: an unsigned distance.
-        let sheet = Mesh {
-            positions: vec![[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.5, 0.0]],
-            triangles: vec![[0, 1, 2], [0, 2, 3]],
-            ..Default::default()
-        };
-        let q = upload_points(c, &[[0.1, 0.2, 0.3], [0.1, 0.2, -0.3], [0.9, 0.0, 0.0]]);
-        let s = sdf_points(c, &sheet, &q).unwrap().to_vec_f32().unwrap();
-        common::assert_close("sheet", &s, &[0.3, 0.3, 0.4], 0.0, 1e-6);
+            // A single open sheet has |w| < 0.5 on both sides: an unsigned distance.
+            let sheet = Mesh {
+                positions: vec![[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.5, 0.0]],
+                triangles: vec![[0, 1, 2], [0, 2, 3]],
+                ..Default::default()
+            };
+            let q = upload_points(c, &[[0.1, 0.2, 0.3], [0.1, 0.2, -0.3], [0.9, 0.0, 0.0]]);
+            let s = sdf_on(c, &sheet, &q, b);
+            common::assert_close(&format!("{b:?}: sheet"), &s, &[0.3, 0.3, 0.4], 0.0, 1e-6);
+        }
     });
 }
 
@@ -374,6 +422,14 @@ fn bad_inputs_are_errors() {
         assert!(e.contains("sdf_grid") && e.contains("no triangles"), "{e}");
         let e = sdf_grid(c, &m, &Grid::new(0, 2.1)).unwrap_err().to_string();
         assert!(e.contains("resolution 0"), "{e}");
+        for b in BACKENDS {
+            let e = mesh_on(c, &m, b).points(&bad, false).unwrap_err().to_string();
+            assert!(e.contains("[M, 3]"), "{b:?}: {e}");
+            let e = mesh_on(c, &m, b).grid(&Grid::new(8, f32::NAN), false).unwrap_err().to_string();
+            assert!(e.contains("scale NaN"), "{b:?}: {e}");
+            let e = SdfMesh::with_backend(c, "test", &Mesh::default(), b).err().unwrap().to_string();
+            assert!(e.contains("no triangles"), "{b:?}: {e}");
+        }
     });
 }
 

@@ -9,7 +9,8 @@ pub mod flexicubes_tables;
 pub mod losses;
 pub mod marching_cubes;
 pub mod sdf_grid;
+mod sdf_host;
 
 pub use sdf_grid::{
-    mesh_hash, sdf_grid, sdf_grid_cached, sdf_points, winding_points, Grid, Precision, SdfCache, SdfMesh,
+    mesh_hash, sdf_grid, sdf_grid_cached, sdf_points, winding_points, Grid, Precision, SdfBackend, SdfCache, SdfMesh,
 };

@@ -1,19 +1,23 @@
-//! Ground-truth signed distance of a triangle mesh on the GPU (`glsl/sdf.comp`), at arbitrary
-//! points or at the vertices of DiMeR's grid, and its on-disk cache.
+//! Ground-truth signed distance of a triangle mesh, at arbitrary points or at the vertices of
+//! DiMeR's grid, and its on-disk cache. Two backends ([`SdfBackend`]) compute the same values:
+//! `glsl/sdf.comp` on a GPU, and host threads (`sdf_host.rs`) on a CPU device such as lavapipe,
+//! where a BVH traversal's scattered loads are ≈ 0.1 G/s.
 //!
-//! **Magnitude** is the exact unsigned distance to the nearest triangle (f32 on the GPU), found
-//! by a nearest-first BVH traversal with box-distance pruning (`bvh.rs`). On the grid, each
+//! **Magnitude** is the exact unsigned distance to the nearest triangle (f32), found by a
+//! nearest-first BVH traversal with box-distance pruning (`bvh.rs`). On the grid, each GPU
 //! subgroup (8 lanes on lavapipe: a 2×2×2 block of vertices) walks the BVH once for all its
 //! vertices and spreads a leaf's triangles over its lanes, so a triangle is loaded once per
 //! packet rather than once per vertex. Each vertex still prunes with its own best distance and
 //! takes the minimum of the same point–triangle routine, and every node its own traversal would
 //! open is opened, so the values are those of one traversal per vertex (bit for bit on lavapipe;
-//! `tests/geometry.rs` checks the grid against the points kernel at N = 37).
+//! `tests/geometry.rs` checks the grid against the points kernel at N = 37). The host threads
+//! run the same routines, seeding each traversal with the distance to the previous vertex's
+//! nearest triangle (the minimum is unchanged): bit-identical to the kernel on the 193³ grid of
+//! tower_holes.
 //!
-//! Cost on lavapipe (2 cores shared with another job, so process CPU time is quoted beside wall
-//! time): the 193³ grid of the 97K-triangle tower_holes mesh took 169 s in `cargo bench --bench
-//! sdf` and 180–187 s CPU with one traversal per vertex; 107 s and 103–117 s CPU with packets.
-//! Almost all of it is the distance: without the winding number the grid took 100 s CPU.
+//! Cost (`cargo bench --bench sdf`, the 193³ grid of the 97K-triangle tower_holes mesh, 2-vCPU
+//! VM): host threads 16.5 s; the kernel on lavapipe 62 s idle (107 s loaded; 169 s with one
+//! traversal per vertex); libigl 41.6 s in the same run.
 //!
 //! **Sign** is the generalised winding number w(p) = Σ solid angle / 4π (Jacobson et al. 2013),
 //! evaluated through the same BVH as Barill et al. 2018's fast winding number: a node whose
@@ -38,6 +42,7 @@
 //! index i·(N+1)² + j·(N+1) + k (docs/architecture.md §2.5).
 
 use super::bvh::Bvh;
+use super::sdf_host::HostSdf;
 use crate::gpu::{grid_1d, push_block, Args, Shader};
 use crate::mesh::Mesh;
 use crate::tensor::{DType, Tensor};
@@ -131,28 +136,80 @@ struct Query<'a> {
     with_winding: bool,
 }
 
-/// The mesh's BVH on the device: build once, query many times.
+/// Where [`SdfMesh`] queries run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SdfBackend {
+    /// `glsl/sdf.comp` on the context's device.
+    Device,
+    /// The same traversals in native threads on the host (`sdf_host.rs`), one per core.
+    Host,
+}
+
+impl SdfBackend {
+    /// `Host` on a device of type CPU (lavapipe, SwiftShader: their scattered loads, all a BVH
+    /// traversal does, run at ≈ 0.1 G/s), `Device` otherwise; `DIMER_SDF=host|device` overrides.
+    pub fn auto(ctx: &Context) -> SdfBackend {
+        match std::env::var("DIMER_SDF").as_deref() {
+            Ok("host") => SdfBackend::Host,
+            Ok("device") => SdfBackend::Device,
+            _ if ctx.info().kind == "CPU" => SdfBackend::Host,
+            _ => SdfBackend::Device,
+        }
+    }
+}
+
+/// The BVH where the queries read it.
+enum Store {
+    Device { nodes: Tensor, tris: Tensor },
+    Host(Bvh),
+}
+
+/// A mesh's BVH, on the device or the host ([`SdfBackend`]): build once, query many times.
+/// Results are device tensors either way.
 pub struct SdfMesh {
-    nodes: Tensor,
-    tris: Tensor,
+    ctx: Context,
+    store: Store,
     pub num_nodes: usize,
     pub num_triangles: usize,
     pub depth: usize,
 }
 
 impl SdfMesh {
-    /// Builds the BVH on the host and uploads it. `op` names the caller in errors.
+    /// Builds the BVH on the host and, for [`SdfBackend::Device`], uploads it; the backend is
+    /// [`SdfBackend::auto`]'s. `op` names the caller in errors.
     pub fn new(ctx: &Context, op: &'static str, mesh: &Mesh) -> Result<SdfMesh> {
+        Self::with_backend(ctx, op, mesh, SdfBackend::auto(ctx))
+    }
+
+    /// [`SdfMesh::new`] on the given backend.
+    pub fn with_backend(ctx: &Context, op: &'static str, mesh: &Mesh, backend: SdfBackend) -> Result<SdfMesh> {
         let bvh = Bvh::build(op, mesh)?;
-        let node_f32: &[f32] = bytemuck::cast_slice(&bvh.nodes);
-        let tri_f32: &[f32] = bytemuck::cast_slice(&bvh.tris);
-        Ok(SdfMesh {
-            nodes: Tensor::from_f32(ctx, node_f32, [node_f32.len()])?,
-            tris: Tensor::from_f32(ctx, tri_f32, [tri_f32.len()])?,
-            num_nodes: bvh.nodes.len(),
-            num_triangles: bvh.tris.len(),
-            depth: bvh.depth,
-        })
+        let (num_nodes, num_triangles, depth) = (bvh.nodes.len(), bvh.tris.len(), bvh.depth);
+        let store = match backend {
+            SdfBackend::Host => Store::Host(bvh),
+            SdfBackend::Device => {
+                let node_f32: &[f32] = bytemuck::cast_slice(&bvh.nodes);
+                let tri_f32: &[f32] = bytemuck::cast_slice(&bvh.tris);
+                Store::Device {
+                    nodes: Tensor::from_f32(ctx, node_f32, [node_f32.len()])?,
+                    tris: Tensor::from_f32(ctx, tri_f32, [tri_f32.len()])?,
+                }
+            }
+        };
+        Ok(SdfMesh { ctx: ctx.clone(), store, num_nodes, num_triangles, depth })
+    }
+
+    pub fn backend(&self) -> SdfBackend {
+        match self.store {
+            Store::Device { .. } => SdfBackend::Device,
+            Store::Host(_) => SdfBackend::Host,
+        }
+    }
+
+    /// Host results as device tensors.
+    fn upload(&self, (sdf, w): (Vec<f32>, Option<Vec<f32>>)) -> Result<(Tensor, Option<Tensor>)> {
+        let up = |v: &[f32]| Tensor::from_f32(&self.ctx, v, [v.len()]);
+        Ok((up(&sdf)?, w.as_deref().map(up).transpose()?))
     }
 
     /// Signed distances (and, with `with_winding`, winding numbers) at `points` [M, 3] f32.
@@ -163,6 +220,14 @@ impl SdfMesh {
         if three != 3 {
             return Err(Error::Shape { op: OP, expected: "[M, 3]".into(), got: points.dims().to_vec() });
         }
+        let (nodes, tris) = match &self.store {
+            Store::Device { nodes, tris } => (nodes, tris),
+            Store::Host(bvh) => {
+                let flat = points.to_vec_f32()?;
+                let pts: Vec<[f32; 3]> = flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+                return self.upload(HostSdf::new(bvh, BETA).points(&pts, with_winding));
+            }
+        };
         let q = Query {
             shader: Shader::SdfPoints,
             outputs: m,
@@ -171,7 +236,7 @@ impl SdfMesh {
             grid: Grid::default(),
             with_winding,
         };
-        self.run(q, &mut |_, _| {})
+        self.run(nodes, tris, q, &mut |_, _| {})
     }
 
     /// Signed distances at the (N+1)³ grid vertices, flat index i·(N+1)² + j·(N+1) + k.
@@ -187,8 +252,12 @@ impl SdfMesh {
         progress: &mut dyn FnMut(u64, u64),
     ) -> Result<(Tensor, Option<Tensor>)> {
         grid.check("sdf_grid")?;
+        let (nodes, tris) = match &self.store {
+            Store::Device { nodes, tris } => (nodes, tris),
+            Store::Host(bvh) => return self.upload(HostSdf::new(bvh, BETA).grid(grid, with_winding, progress)),
+        };
         // glsl/sdf.comp: each subgroup measures a packet of one 64-vertex brick.
-        let sg = self.nodes.ctx().caps().subgroup_size;
+        let sg = self.ctx.caps().subgroup_size;
         if sg == 0 || WG % sg != 0 {
             return Err(Error::invalid(
                 "sdf_grid",
@@ -204,13 +273,19 @@ impl SdfMesh {
             grid: *grid,
             with_winding,
         };
-        self.run(q, progress)
+        self.run(nodes, tris, q, progress)
     }
 
     /// Runs `q` in chunks sized from the measured time of the previous one.
-    fn run(&self, q: Query<'_>, progress: &mut dyn FnMut(u64, u64)) -> Result<(Tensor, Option<Tensor>)> {
+    fn run(
+        &self,
+        nodes: &Tensor,
+        tris: &Tensor,
+        q: Query<'_>,
+        progress: &mut dyn FnMut(u64, u64),
+    ) -> Result<(Tensor, Option<Tensor>)> {
         let Query { shader, outputs: m, items, points, grid, with_winding } = q;
-        let ctx = self.nodes.ctx();
+        let ctx = &self.ctx;
         if m > u32::MAX as usize / 3 || items > u32::MAX as usize {
             return Err(Error::invalid(shader.name(), format!("{m} points exceed the kernel's u32 indexing")));
         }
@@ -223,8 +298,8 @@ impl SdfMesh {
             let t0 = std::time::Instant::now();
             let mut a = Args::new();
             let push = Push {
-                nodes: a.read(&self.nodes),
-                tris: a.read(&self.tris),
+                nodes: a.read(nodes),
+                tris: a.read(tris),
                 points: a.read_opt(points),
                 out_sdf: a.write(&out),
                 out_w: a.write_opt(w.as_ref()),
