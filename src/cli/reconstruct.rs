@@ -10,7 +10,9 @@
 use crate::gpu::{Context, ContextOptions};
 use crate::io::image::srgb_to_linear;
 use crate::io::views::{read_cameras, read_images, read_masks};
-use crate::model::infer::{reconstruct_geometry, stage_report, vertex_colors, CameraInput, ReconstructOptions};
+use crate::model::infer::{
+    reconstruct_geometry, stage_report, vertex_colors, CameraInput, ReconstructOptions, StageTime,
+};
 use crate::model::preprocess::NormalEncoding;
 use crate::model::{load_weights, load_weights_as, LoadDtype, Weights};
 use anyhow::bail;
@@ -98,10 +100,12 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
         }
     };
     let geo_w = load_model(&ctx, &weights, a.config.as_deref(), a.f16)?;
+    ctx.sync()?;
+    let mut stages = vec![StageTime { stage: "weights", seconds: t0.elapsed().as_secs_f64(), flops: 0 }];
     let cams: Vec<CameraInput> = views.iter().map(|v| CameraInput::Embedding(v.embedding)).collect();
     let ropts = ReconstructOptions { encoding, grid_res: a.grid_res, masks };
     let geo = reconstruct_geometry(&ctx, &geo_w, &normals, &cams, &ropts)?;
-    let mut stages = geo.stages.clone();
+    stages.extend(geo.stages.iter().cloned());
     let mut mesh = geo.mesh;
     if mesh.triangles.is_empty() {
         bail!(
@@ -123,7 +127,10 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
         mesh = m;
     }
     if let (Some(rgb), Some(tw)) = (&rgb, &a.texture_weights) {
+        let t = std::time::Instant::now();
         let tex_w = load_model(&ctx, tw, a.config.as_deref(), a.f16)?;
+        ctx.sync()?;
+        stages.push(StageTime { stage: "weights", seconds: t.elapsed().as_secs_f64(), flops: 0 });
         if tex_w.config != geo_w.config {
             bail!("texture weights are config `{}`, geometry weights `{}`", tex_w.config.name, geo_w.config.name);
         }

@@ -142,9 +142,15 @@ impl Tile {
     }
 }
 
-/// Picks the tile for an M x N output. `over` (the context's `Tuning::gemm_tile`, from
-/// `DIMER_GEMM_TILE=sg_rows,sg_cols,tm,tn`) overrides the large-matrix choice.
-fn pick_tile(subgroup: u32, over: Option<[u32; 4]>, m: usize, n: usize) -> Tile {
+/// GEMMs below this many multiply-adds (and off the `linear` path) do not get the 32 × 8
+/// register tile: its fully unrolled loop costs ~300 ms to create per process even from Mesa's
+/// disk cache (seconds to compile cold), more than such a GEMM runs.
+const BIG_TILE_MIN_MACS: usize = 1 << 28;
+
+/// Picks the tile for an M x N output (`macs` = batch·M·N·K; `linear`: A and B both read as
+/// vec4 along K, the transformer's projections). `over` (the context's `Tuning::gemm_tile`,
+/// from `DIMER_GEMM_TILE=sg_rows,sg_cols,tm,tn`) overrides the large-matrix choice.
+fn pick_tile(subgroup: u32, over: Option<[u32; 4]>, m: usize, n: usize, macs: usize, linear: bool) -> Tile {
     // Lanes follow the subgroup so that A loads are subgroup-uniform (see the shader).
     let lanes = if subgroup.is_power_of_two() && (1..=128).contains(&subgroup) { subgroup } else { 32 };
     let lanes_n = lanes as usize;
@@ -156,7 +162,7 @@ fn pick_tile(subgroup: u32, over: Option<[u32; 4]>, m: usize, n: usize) -> Tile 
         }
     }
     let sgs = (256 / lanes).max(1); // subgroups per work group for the bigger tiles
-    if m >= 32 && n >= 16 * lanes_n {
+    if m >= 32 && n >= 16 * lanes_n && (linear || macs >= BIG_TILE_MIN_MACS) {
         // Register-blocked: 32 rows x 8 columns per lane (measured best on lavapipe, where
         // loads cost far more than the accumulators spilled to the stack).
         Tile::new(lanes, 1, 2, 32, 8)
@@ -240,7 +246,8 @@ fn raw(
             flags |= VEC_B;
         }
     }
-    let tile = pick_tile(ctx.caps().subgroup_size, ctx.tuning().gemm_tile, m, n);
+    let linear = flags & (VEC_A | VEC_B) == VEC_A | VEC_B;
+    let tile = pick_tile(ctx.caps().subgroup_size, ctx.tuning().gemm_tile, m, n, batch * m * n * k, linear);
     // 64-bit loads of B rows: 2 (f32) or 4 (f16) adjacent columns per load.
     let vw = 8 / esz as usize;
     if !vb.trans && n % vw == 0 && b.addr() % 8 == 0 && tile.tn as usize % vw == 0 {

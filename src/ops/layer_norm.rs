@@ -4,7 +4,7 @@
 
 use crate::autodiff::{record, Backward};
 use crate::gpu::{grid_1d, push_block, Args, Shader};
-use crate::ops::reduce::{check_u32, sum_cols, wg_for};
+use crate::ops::reduce::{check_u32, sum_cols};
 use crate::tensor::{DType, Shape, Tensor};
 use crate::{Error, Result};
 
@@ -26,6 +26,8 @@ push_block! {
 }
 
 const OP: &str = "layer_norm";
+/// Invocations per work group of the row passes (one subgroup per row).
+const ROW_WG: u32 = 64;
 /// Rows per partial sum in the dweight / dbias pass.
 const WB_CHUNK: usize = 256;
 const WB_WG: u32 = 64;
@@ -50,6 +52,14 @@ fn check(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>) -> Result<(
 
 fn flags(w: bool, b: bool) -> u32 {
     w as u32 | (b as u32) << 1
+}
+
+/// Specialisation (work-group size, rows per work group) and groups of a row pass.
+fn row_launch(x: &Tensor, rows: usize) -> ([u32; 2], [u32; 3]) {
+    let sg = x.ctx().caps().subgroup_size.clamp(1, ROW_WG);
+    let per = ROW_WG / sg;
+    let groups = if rows == 0 { [0, 1, 1] } else { grid_1d(rows.div_ceil(per as usize) as u64, 1) };
+    ([ROW_WG, per], groups)
 }
 
 /// The layer norm forward and the saved statistics: (y, mean [rows], rstd [rows]).
@@ -81,8 +91,8 @@ pub fn layer_norm_fwd(
         flags: flags(weight.is_some(), bias.is_some()),
         ..Default::default()
     };
-    let groups = if rows == 0 { [0, 1, 1] } else { grid_1d(rows as u64, 1) };
-    ctx.launch(Shader::LayerNormFwd, &push, a.spec(&[wg_for(cols)]).flops(8 * x.numel() as u64), groups)?;
+    let (spec, groups) = row_launch(x, rows);
+    ctx.launch(Shader::LayerNormFwd, &push, a.spec(&spec).flops(8 * x.numel() as u64), groups)?;
     Ok((y, mean, rstd))
 }
 
@@ -129,8 +139,8 @@ pub fn layer_norm_bwd_dx(
         flags: flags(weight.is_some(), false),
         ..Default::default()
     };
-    let groups = if rows == 0 { [0, 1, 1] } else { grid_1d(rows as u64, 1) };
-    ctx.launch(Shader::LayerNormBwdDx, &push, a.spec(&[wg_for(cols)]).flops(10 * x.numel() as u64), groups)?;
+    let (spec, groups) = row_launch(x, rows);
+    ctx.launch(Shader::LayerNormBwdDx, &push, a.spec(&spec).flops(10 * x.numel() as u64), groups)?;
     Ok(dx)
 }
 

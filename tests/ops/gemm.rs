@@ -119,8 +119,12 @@ fn gemm_awkward_sizes_match_f64_reference() {
             );
         }
         check(&mut rng, None, None, 130, 257, 64, false, GemmOpts::default());
-        // The large tile (32 x 8 per lane) with 64-bit B loads, for matmul and linear layouts.
+        // The large tile (32 x 8 per lane) with 64-bit B loads, for matmul and linear layouts;
+        // off the linear layout it needs 2^28 multiply-adds (BIG_TILE_MIN_MACS), below that the
+        // 8 x 4 tile runs (the first case).
         check(&mut rng, None, None, 100, 258, 72, true, GemmOpts::default());
+        check(&mut rng, None, None, 257, 1030, 1020, true, GemmOpts::default());
+        check(&mut rng, None, None, 257, 1030, 1020, false, GemmOpts { trans_a: true, ..Default::default() });
         check(&mut rng, None, None, 70, 300, 36, true, GemmOpts { trans_b: true, ..Default::default() });
         check(&mut rng, Some(2), Some(2), 33, 130, 40, false, GemmOpts { trans_b: true, ..Default::default() });
     });
