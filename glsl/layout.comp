@@ -8,12 +8,15 @@
 #include "common.glsl"
 
 layout(constant_id = 0) const uint WG = 256;
+// Elements per invocation, consecutive along the last dimension: the index decomposition (integer
+// divisions, which llvmpipe runs lane by lane) is paid once per CH elements.
+layout(constant_id = 1) const uint CH = 8;
 layout(local_size_x_id = 0) in;
 
 layout(push_constant, scalar) uniform Push {
     U32Buf src;
     U32Buf dst;
-    uint n;
+    uint n;      // work items: rows (the product of all but the last dim) × ceil(last / CH)
     uint src_off;
     uint dst_off;
     uint acc;
@@ -27,18 +30,26 @@ layout(push_constant, scalar) uniform Push {
 void main() {
     uint i = linear_id(WG);
     if (i >= p.n) return;
-    uint si = p.src_off;
-    uint di = p.dst_off;
-    uint rem = i;
-    for (int d = 5; d >= 6 - int(p.rank); --d) {
+    uint inner = p.shape[5];
+    uint chunks = (inner + CH - 1u) / CH;
+    uint rem = i / chunks;
+    uint j0 = (i % chunks) * CH;
+    uint si = p.src_off + j0 * p.sstr[5];
+    uint di = p.dst_off + j0 * p.dstr[5];
+    for (int d = 4; d >= 6 - int(p.rank); --d) {
         uint c = rem % p.shape[d];
         rem /= p.shape[d];
         si += c * p.sstr[d];
         di += c * p.dstr[d];
     }
-    uint v = p.src.v[si];
-    if (p.acc != 0u) {
-        v = floatBitsToUint(uintBitsToFloat(p.dst.v[di]) + uintBitsToFloat(v));
+    uint j1 = min(j0 + CH, inner);
+    for (uint j = j0; j < j1; ++j) {
+        uint v = p.src.v[si];
+        if (p.acc != 0u) {
+            v = floatBitsToUint(uintBitsToFloat(p.dst.v[di]) + uintBitsToFloat(v));
+        }
+        p.dst.v[di] = v;
+        si += p.sstr[5];
+        di += p.dstr[5];
     }
-    p.dst.v[di] = v;
 }

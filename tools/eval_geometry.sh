@@ -18,7 +18,7 @@ weights="$1"; out="$2"; mode="$3"; src="$4"; k="${5:-4}"
 bin="${DIMER_BIN:-target/release/dimer}"
 [ -x "$bin" ] || cargo build --release --quiet || exit 1
 res=$(python3 -c "import json,sys,struct; f=open(sys.argv[1],'rb'); n=struct.unpack('<Q',f.read(8))[0]; h=json.loads(f.read(n)); print(json.loads(h['__metadata__']['dimer_config'])['input_res'])" "$weights")
-mkdir -p "$out/views" "$out/gt" "$out/model" "$out/sphere" "$out/hull" "$out/logs"
+mkdir -p "$out/views" "$out/gt" "$out/model" "$out/sphere" "$out/hull" "$out/oracle" "$out/logs"
 # subset VIEWS_IN VIEWS_OUT: the first K views (cameras.json rewritten, images linked).
 subset() {
   python3 - "$1" "$2" "$k" <<'EOF'
@@ -37,12 +37,16 @@ json.dump(cams, open(os.path.join(dst, "cameras.json"), "w"), indent=1)
 EOF
 }
 n=0; failed=0
-if [ "$mode" = val ]; then
+if [ "$mode" = val ] || [ "$mode" = train ]; then
   for d in "$src"/*/; do
-    grep -q '"split": "val"' "$d/object.json" 2>/dev/null || continue
+    grep -q "\"split\": \"$mode\"" "$d/object.json" 2>/dev/null || continue
     name=$(basename "$d")
     mesh=$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['mesh'])" "$d/object.json")
     ln -sf "$(readlink -f "$mesh")" "$out/gt/$name.${mesh##*.}"
+    # what an OBJ refers to (its MTL), under the name it refers to
+    for f in "$(dirname "$mesh")/$(basename "${mesh%.*}")".mtl; do
+      [ -f "$f" ] && ln -sf "$(readlink -f "$f")" "$out/gt/"
+    done
     subset "$d/views" "$out/views/$name"
     n=$((n + 1))
   done
@@ -73,9 +77,12 @@ for v in "$out"/views/*/; do
     echo "$name: sphere failed: $(tail -1 "$out/logs/$name.sphere.log")" >&2
   "$bin" baseline "$v" --kind hull --grid 64 --out "$out/hull/$name.glb" >"$out/logs/$name.hull.log" 2>&1 ||
     echo "$name: hull failed: $(tail -1 "$out/logs/$name.hull.log")" >&2
+  gt=$(find "$out/gt" -maxdepth 1 -name "$name.*" | head -1)
+  { "$bin" sdf "$gt" --res 64 --out "$out/logs/$name.sdf" && "$bin" extract "$out/logs/$name.sdf" --method dmc --out "$out/oracle/$name.glb"; } \
+    >"$out/logs/$name.oracle.log" 2>&1 || echo "$name: oracle failed: $(tail -1 "$out/logs/$name.oracle.log")" >&2
 done
 echo "method,objects,cd_l2_mean,f1_mean,failed" >"$out/summary.csv"
-for m in model sphere hull; do
+for m in model sphere hull oracle; do
   "$bin" eval --pred "$out/$m" --gt "$out/gt" --out "$out/eval-$m" >"$out/logs/eval-$m.log" 2>&1
   python3 - "$out/eval-$m/eval.csv" "$m" >>"$out/summary.csv" <<'EOF'
 import csv, sys

@@ -27,6 +27,8 @@ push_block! {
 }
 
 const WG: u32 = 256;
+/// Elements per invocation along the last dimension (`CH` in the shader).
+const CH: usize = 8;
 
 /// A strided view of a tensor's buffer: the element offset of index 0 and one stride (in
 /// elements) per dimension of the copied index space.
@@ -65,12 +67,14 @@ fn launch(
     check_u32(op, dst.numel())?;
     let (cs, st) = coalesce(shape, &[sstr, dstr]);
     check_rank(op, &cs, shape)?;
+    let inner = cs.last().copied().unwrap_or(1); // no dims left: one element
+    let items = n / inner * inner.div_ceil(CH);
     let mut a = Args::new();
     let push = Push {
         src: a.read(src),
         // With `acc` the kernel reads dst too; a write covers both.
         dst: a.write(dst),
-        n: n as u32,
+        n: items as u32,
         src_off: src_off as u32,
         dst_off: dst_off as u32,
         acc: acc as u32,
@@ -81,7 +85,7 @@ fn launch(
         ..Default::default()
     };
     let flops = if acc { n as u64 } else { 0 };
-    src.ctx().launch(Shader::Layout, &push, a.spec(&[WG]).flops(flops), grid_1d(n as u64, WG))?;
+    src.ctx().launch(Shader::Layout, &push, a.spec(&[WG, CH as u32]).flops(flops), grid_1d(items as u64, WG))?;
     Ok(())
 }
 
