@@ -125,15 +125,24 @@ impl Weights {
     /// 0): enough for shape and parity tests. PyTorch-default initialisation lives in the
     /// `init-weights` code.
     pub fn random(ctx: &Context, config: Config, seed: u64) -> Result<Weights> {
-        let mut s = seed.wrapping_mul(0x9E3779B97F4A7C15) ^ 0xD1B54A32D192ED03;
-        let mut uniform = move || {
-            s = s.wrapping_add(0x9E3779B97F4A7C15);
-            let mut z = s;
+        // SplitMix64: the i-th draw (from 1) mixes s0 + i·γ, so any draw can be computed from its
+        // index and the tensors are filled in parallel with the values of one sequential stream.
+        const GAMMA: u64 = 0x9E3779B97F4A7C15;
+        let s0 = seed.wrapping_mul(GAMMA) ^ 0xD1B54A32D192ED03;
+        let uniform = |draw: u64| {
+            let mut z = s0.wrapping_add(draw.wrapping_mul(GAMMA));
             z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
             z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
             ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
         };
+        // Box–Muller from draws 2k + 1 and 2k + 2 for the k-th normal value.
+        let normal = |k: u64| {
+            let (u1, u2) = (uniform(2 * k + 1).max(1e-300), uniform(2 * k + 2));
+            ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos() * 0.02) as f32
+        };
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(16);
         let mut tensors = BTreeMap::new();
+        let mut drawn = 0u64; // normal values drawn before this tensor
         for (name, shape) in expected_keys(&config) {
             let n: usize = shape.iter().product();
             let is_norm = name.contains("norm") && !name.contains("proj");
@@ -142,12 +151,22 @@ impl Weights {
             } else if is_norm && name.ends_with(".weight") {
                 vec![1.0; n]
             } else {
-                (0..n)
-                    .map(|_| {
-                        let (u1, u2) = (uniform().max(1e-300), uniform());
-                        ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos() * 0.02) as f32
-                    })
-                    .collect()
+                let mut v = vec![0f32; n];
+                let per = n.div_ceil(threads).max(1 << 14);
+                let first = drawn;
+                std::thread::scope(|sc| {
+                    for (c, part) in v.chunks_mut(per).enumerate() {
+                        let normal = &normal;
+                        sc.spawn(move || {
+                            let base = first + (c * per) as u64;
+                            for (j, x) in part.iter_mut().enumerate() {
+                                *x = normal(base + j as u64);
+                            }
+                        });
+                    }
+                });
+                drawn += n as u64;
+                v
             };
             tensors.insert(name, Tensor::from_f32(ctx, &data, shape)?);
         }
