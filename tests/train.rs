@@ -373,3 +373,59 @@ fn a_batch_of_copies_takes_the_single_sample_step() {
     }
     assert!(two.step_batch(&[]).is_err());
 }
+
+/// `--sdf-bias`: the default random init starts the SDF head's output bias at the training
+/// objects' mean GT SDF (read here from their cache files), a number sets it, `none` keeps 0, and
+/// a bad value is an error naming the option. One step of Adam moves it by at most ~lr.
+#[test]
+fn cli_train_initialises_the_sdf_bias_from_the_data() {
+    let tmp = tmp_dir("train-sdf-bias");
+    let meshes = tmp.join("meshes");
+    std::fs::create_dir_all(&meshes).unwrap();
+    std::fs::write(meshes.join("cube.obj"), common::cube_obj(0.6)).unwrap();
+    std::fs::write(meshes.join("slab.obj"), common::cube_obj(0.3)).unwrap();
+    let data = tmp.join("data");
+    let out = common::dimer()
+        .args(["dataset", meshes.to_str().unwrap(), "--out", data.to_str().unwrap(), "--views", "3"])
+        .args(["--res", "64", "--grid", "12"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (mut sum, mut n) = (0f64, 0usize);
+    for e in std::fs::read_dir(&data).unwrap().flatten() {
+        let info = e.path().join("object.json");
+        if std::fs::read_to_string(&info).is_ok_and(|t| t.contains("\"split\": \"train\"")) {
+            let c = dimer::geometry::SdfCache::load(e.path().join("sdf.sdf")).unwrap();
+            sum += c.values.iter().map(|&v| v as f64).sum::<f64>();
+            n += c.values.len();
+        }
+    }
+    assert!(n > 0, "no training object");
+    let mean = sum / n as f64;
+    let ctx = own_ctx();
+    let run = |name: &str, bias: &str| {
+        let dir = tmp.join(name);
+        let out = common::dimer()
+            .args(["train", "--data", data.to_str().unwrap(), "--out", dir.to_str().unwrap(), "--steps", "1"])
+            .args(["--eik-points", "500", "--lr", "1e-3", "--warmup", "1", "--views", "3", "--sup-views", "1"])
+            .args(["--sup-res", "32", "--val-objects", "0", "--sdf-bias", bias])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr).into_owned();
+        if !out.status.success() {
+            return (None, err);
+        }
+        let w = dimer::model::load_weights(&ctx, dir.join("model.safetensors").to_str().unwrap(), None).unwrap();
+        let b = w.get("synthesizer.decoder.net_sdf.6.bias").unwrap().to_vec_f32().unwrap()[0] as f64;
+        (Some(b), err)
+    };
+    let (b, err) = run("mean", "mean");
+    assert!(err.contains(&format!("initialised to {mean:.4}")), "mean {mean}: {err}");
+    assert!((b.unwrap() - mean).abs() < 2e-3, "bias {b:?} after one step, data mean {mean}");
+    let (b, _) = run("fixed", "0.25");
+    assert!((b.unwrap() - 0.25).abs() < 2e-3, "bias {b:?}");
+    let (b, err) = run("none", "none");
+    assert!(b.unwrap().abs() < 2e-3 && !err.contains("initialised"), "bias {b:?}: {err}");
+    let (b, err) = run("bad", "lots");
+    assert!(b.is_none() && err.contains("--sdf-bias") && err.contains("lots"), "{err}");
+}

@@ -77,7 +77,7 @@ for v in "$out"/views/*/; do
     echo "$name: sphere failed: $(tail -1 "$out/logs/$name.sphere.log")" >&2
   "$bin" baseline "$v" --kind hull --grid 64 --out "$out/hull/$name.glb" >"$out/logs/$name.hull.log" 2>&1 ||
     echo "$name: hull failed: $(tail -1 "$out/logs/$name.hull.log")" >&2
-  gt=$(find "$out/gt" -maxdepth 1 -name "$name.*" | head -1)
+  gt=$(find "$out/gt" -maxdepth 1 \( -name "$name.obj" -o -name "$name.glb" -o -name "$name.gltf" -o -name "$name.ply" \) | head -1)
   { "$bin" sdf "$gt" --res 64 --out "$out/logs/$name.sdf" && "$bin" extract "$out/logs/$name.sdf" --method dmc --out "$out/oracle/$name.glb"; } \
     >"$out/logs/$name.oracle.log" 2>&1 || echo "$name: oracle failed: $(tail -1 "$out/logs/$name.oracle.log")" >&2
 done

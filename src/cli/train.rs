@@ -34,6 +34,12 @@ pub struct Args {
     /// Initial weights: `random:CONFIG[:SEED]` or a safetensors file (default: random, seeded).
     #[arg(long)]
     pub init: Option<String>,
+    /// Initial bias of the SDF head's output layer for the default random init (geometry):
+    /// `mean` (the training objects' mean GT SDF on their grids), a number, or `none` (0, the
+    /// PyTorch default). A zero-mean start leaves every grid vertex ≈ 0.4 off the targets, which
+    /// Adam (≈ lr per step) takes hundreds of steps to shift; see README, "Training".
+    #[arg(long, default_value = "mean")]
+    pub sdf_bias: String,
     /// Total steps (with --resume: the new total).
     #[arg(long, default_value_t = 1000)]
     pub steps: u32,
@@ -128,6 +134,27 @@ pub struct Args {
     pub collective_timeout: u64,
 }
 
+/// The SDF head's output bias (`net_sdf.6`: Lin(H, 1)).
+const SDF_OUT_BIAS: &str = "synthesizer.decoder.net_sdf.6.bias";
+
+/// `--sdf-bias`: `none` → None, `mean` → the mean over the objects' GT grids, else the number.
+fn sdf_bias(spec: &str, data: &Dataset) -> anyhow::Result<Option<f32>> {
+    Ok(match spec {
+        "none" => None,
+        "mean" => {
+            let (sum, n) = data
+                .objects
+                .iter()
+                .fold((0f64, 0usize), |(s, n), o| (s + o.sdf.iter().map(|&v| v as f64).sum::<f64>(), n + o.sdf.len()));
+            (n > 0).then(|| (sum / n as f64) as f32)
+        }
+        v => match v.parse::<f32>() {
+            Ok(b) if b.is_finite() => Some(b),
+            _ => anyhow::bail!("--sdf-bias {v:?}: expected `mean`, `none` or a finite number"),
+        },
+    })
+}
+
 #[derive(Clone, Copy, clap::ValueEnum)]
 pub enum CollectiveArg {
     Tcp,
@@ -184,7 +211,18 @@ fn train_rank(
     }
     let init = match &a.init {
         Some(spec) => load_weights(ctx, spec, Some(&a.config))?,
-        None => crate::model::Weights::random(ctx, config.clone(), a.seed)?,
+        None => {
+            let mut w = crate::model::Weights::random(ctx, config.clone(), a.seed)?;
+            // (With --resume the checkpoint's weights win; nothing to initialise.)
+            let bias = if a.resume { None } else { sdf_bias(&a.sdf_bias, &data)? };
+            if let (Branch::Geometry, Some(b)) = (a.branch, bias) {
+                w.replace(SDF_OUT_BIAS, &[b])?;
+                if rank == 0 {
+                    eprintln!("dimer train: SDF head output bias initialised to {b:.4} (--sdf-bias {})", a.sdf_bias);
+                }
+            }
+            w
+        }
     };
     let envs = if a.envs.is_empty() { shipped_envs() } else { a.envs.clone() };
     let cfg = RunConfig {

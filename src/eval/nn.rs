@@ -169,11 +169,10 @@ impl NnBackend {
     /// `Host` on a device of type CPU (lavapipe, SwiftShader), `Device` otherwise;
     /// `DIMER_NN=host|device` overrides.
     pub fn auto(ctx: &Context) -> NnBackend {
-        match std::env::var("DIMER_NN").as_deref() {
-            Ok("host") => NnBackend::Host,
-            Ok("device") => NnBackend::Device,
-            _ if ctx.info().kind == "CPU" => NnBackend::Host,
-            _ => NnBackend::Device,
+        if crate::gpu::prefer_host(ctx, "DIMER_NN") {
+            NnBackend::Host
+        } else {
+            NnBackend::Device
         }
     }
 

@@ -149,11 +149,10 @@ impl SdfBackend {
     /// `Host` on a device of type CPU (lavapipe, SwiftShader: their scattered loads, all a BVH
     /// traversal does, run at ≈ 0.1 G/s), `Device` otherwise; `DIMER_SDF=host|device` overrides.
     pub fn auto(ctx: &Context) -> SdfBackend {
-        match std::env::var("DIMER_SDF").as_deref() {
-            Ok("host") => SdfBackend::Host,
-            Ok("device") => SdfBackend::Device,
-            _ if ctx.info().kind == "CPU" => SdfBackend::Host,
-            _ => SdfBackend::Device,
+        if crate::gpu::prefer_host(ctx, "DIMER_SDF") {
+            SdfBackend::Host
+        } else {
+            SdfBackend::Device
         }
     }
 }

@@ -74,6 +74,17 @@ pub(crate) fn set_name<H: vk::Handle>(names: Option<&ash::ext::debug_utils::Devi
     let _ = unsafe { du.set_debug_utils_object_name(&info) };
 }
 
+/// Whether work that has both a kernel and a host-thread version should run on the host: `var`
+/// (e.g. `DIMER_NN`) set to `host` or `device` decides, else the host on a device of type CPU
+/// (lavapipe, SwiftShader), where a kernel's scattered loads run lane by lane.
+pub fn prefer_host(ctx: &Context, var: &str) -> bool {
+    match std::env::var(var).as_deref() {
+        Ok("host") => true,
+        Ok("device") => false,
+        _ => ctx.info().kind == "CPU",
+    }
+}
+
 /// Work-group grid for `n` invocations of `wg` threads each, spilling over 65535 groups into y.
 /// Kernels recover the linear index with `linear_id()` from glsl/include/common.glsl.
 pub fn grid_1d(n: u64, wg: u32) -> [u32; 3] {

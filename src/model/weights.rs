@@ -173,6 +173,21 @@ impl Weights {
         Weights::new(config, tensors, "<random>")
     }
 
+    /// Replaces the tensor called `name` by one of the same shape (f32), e.g. an initial value
+    /// chosen from the data (`dimer train --sdf-bias`).
+    pub fn replace(&mut self, name: &str, values: &[f32]) -> Result<()> {
+        let old = self.get(name)?;
+        if old.numel() != values.len() {
+            return Err(Error::invalid(
+                "weights",
+                format!("`{name}` has {} values, {} given", old.numel(), values.len()),
+            ));
+        }
+        let t = Tensor::from_f32(old.ctx(), values, old.dims().to_vec())?;
+        self.tensors.insert(name.to_string(), t);
+        Ok(())
+    }
+
     /// The tensor called `name`, or an error naming it.
     pub fn get(&self, name: &str) -> Result<&Tensor> {
         self.tensors.get(name).ok_or_else(|| Error::invalid("weights", format!("no tensor `{name}`")))
