@@ -214,7 +214,7 @@ fn train_rank(
         None => {
             let mut w = crate::model::Weights::random(ctx, config.clone(), a.seed)?;
             // (With --resume the checkpoint's weights win; nothing to initialise.)
-            let bias = if a.resume { None } else { sdf_bias(&a.sdf_bias, &data)? };
+            let bias = if a.resume { None } else { sdf_bias(&a.sdf_bias, data)? };
             if let (Branch::Geometry, Some(b)) = (a.branch, bias) {
                 w.replace(SDF_OUT_BIAS, &[b])?;
                 if rank == 0 {
