@@ -380,17 +380,7 @@ fn a_batch_of_copies_takes_the_single_sample_step() {
 #[test]
 fn cli_train_initialises_the_sdf_bias_from_the_data() {
     let tmp = tmp_dir("train-sdf-bias");
-    let meshes = tmp.join("meshes");
-    std::fs::create_dir_all(&meshes).unwrap();
-    std::fs::write(meshes.join("cube.obj"), common::cube_obj(0.6)).unwrap();
-    std::fs::write(meshes.join("slab.obj"), common::cube_obj(0.3)).unwrap();
-    let data = tmp.join("data");
-    let out = common::dimer()
-        .args(["dataset", meshes.to_str().unwrap(), "--out", data.to_str().unwrap(), "--views", "3"])
-        .args(["--res", "64", "--grid", "12"])
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let data = common::tiny_dataset(&tmp, 3);
     let (mut sum, mut n) = (0f64, 0usize);
     for e in std::fs::read_dir(&data).unwrap().flatten() {
         let info = e.path().join("object.json");

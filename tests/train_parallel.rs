@@ -234,22 +234,6 @@ fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
-/// A dataset of two box objects (`dimer dataset`, 4 views of 64², grid 12) under `tmp`.
-fn tiny_dataset(tmp: &Path) -> std::path::PathBuf {
-    let meshes = tmp.join("meshes");
-    std::fs::create_dir_all(&meshes).unwrap();
-    std::fs::write(meshes.join("cube.obj"), common::cube_obj(0.6)).unwrap();
-    std::fs::write(meshes.join("slab.obj"), common::cube_obj(0.3)).unwrap();
-    let data = tmp.join("data");
-    let out = common::dimer()
-        .args(["dataset", meshes.to_str().unwrap(), "--out", data.to_str().unwrap(), "--views", "4"])
-        .args(["--res", "64", "--grid", "12"])
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    data
-}
-
 /// `dimer train` on `data` into `run` for `steps` steps of `batch` objects per rank.
 fn train(data: &Path, run: &Path, steps: u32, batch: usize) -> Command {
     let mut c = common::dimer();
@@ -314,7 +298,7 @@ fn model_of(run: &Path) -> Host {
 #[test]
 fn two_processes_with_batch_b_take_the_steps_of_one_with_batch_2b() {
     let tmp = tmp_dir("train-parallel");
-    let data = tiny_dataset(&tmp);
+    let data = common::tiny_dataset(&tmp, 4);
     let (one, two, two_r1) = (tmp.join("one"), tmp.join("two"), tmp.join("two-rank1"));
     let t0 = Instant::now();
     let r = train(&data, &one, 3, 4).output().unwrap();
@@ -364,7 +348,7 @@ fn two_processes_with_batch_b_take_the_steps_of_one_with_batch_2b() {
 #[test]
 fn a_signal_to_one_rank_stops_both_and_both_resume() {
     let tmp = tmp_dir("train-parallel-resume");
-    let data = tiny_dataset(&tmp);
+    let data = common::tiny_dataset(&tmp, 4);
     let (one, two) = (tmp.join("one"), tmp.join("two"));
     let r = train(&data, &one, 4, 2).output().unwrap();
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));

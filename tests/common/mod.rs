@@ -314,6 +314,22 @@ pub fn lively_weights(
 }
 
 /// An axis-aligned cube of half-size `h` as OBJ text (12 triangles).
+/// A dataset of two box objects (`dimer dataset`, `views` views of 64², grid 12) under `tmp`.
+pub fn tiny_dataset(tmp: &Path, views: usize) -> PathBuf {
+    let meshes = tmp.join("meshes");
+    std::fs::create_dir_all(&meshes).unwrap();
+    std::fs::write(meshes.join("cube.obj"), cube_obj(0.6)).unwrap();
+    std::fs::write(meshes.join("slab.obj"), cube_obj(0.3)).unwrap();
+    let data = tmp.join("data");
+    let out = dimer()
+        .args(["dataset", meshes.to_str().unwrap(), "--out", data.to_str().unwrap(), "--views", &views.to_string()])
+        .args(["--res", "64", "--grid", "12"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    data
+}
+
 pub fn cube_obj(h: f32) -> String {
     let mut s = String::new();
     for i in 0..8 {
