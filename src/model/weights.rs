@@ -4,6 +4,7 @@
 
 use super::Config;
 use crate::gpu::Context;
+use crate::seeded::SplitMix64;
 use crate::tensor::Tensor;
 use crate::{Error, Result};
 use std::collections::BTreeMap;
@@ -125,19 +126,12 @@ impl Weights {
     /// 0): enough for shape and parity tests. PyTorch-default initialisation lives in the
     /// `init-weights` code.
     pub fn random(ctx: &Context, config: Config, seed: u64) -> Result<Weights> {
-        // SplitMix64: the i-th draw (from 1) mixes s0 + i·γ, so any draw can be computed from its
-        // index and the tensors are filled in parallel with the values of one sequential stream.
-        const GAMMA: u64 = 0x9E3779B97F4A7C15;
-        let s0 = seed.wrapping_mul(GAMMA) ^ 0xD1B54A32D192ED03;
-        let uniform = |draw: u64| {
-            let mut z = s0.wrapping_add(draw.wrapping_mul(GAMMA));
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
-            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-        };
-        // Box–Muller from draws 2k + 1 and 2k + 2 for the k-th normal value.
-        let normal = |k: u64| {
-            let (u1, u2) = (uniform(2 * k + 1).max(1e-300), uniform(2 * k + 2));
+        // One SplitMix64 stream, two draws per normal value (Box–Muller); `skip` puts each
+        // thread's part at its place in the stream, so the tensors fill in parallel with the
+        // values a sequential pass would draw.
+        let s0 = seed.wrapping_mul(0x9E3779B97F4A7C15) ^ 0xD1B54A32D192ED03;
+        let normal = |g: &mut SplitMix64| {
+            let (u1, u2) = (g.uniform().max(1e-300), g.uniform());
             ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos() * 0.02) as f32
         };
         let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(16);
@@ -158,10 +152,9 @@ impl Weights {
                     for (c, part) in v.chunks_mut(per).enumerate() {
                         let normal = &normal;
                         sc.spawn(move || {
-                            let base = first + (c * per) as u64;
-                            for (j, x) in part.iter_mut().enumerate() {
-                                *x = normal(base + j as u64);
-                            }
+                            let mut g = SplitMix64::new(s0);
+                            g.skip(2 * (first + (c * per) as u64));
+                            part.iter_mut().for_each(|x| *x = normal(&mut g));
                         });
                     }
                 });
