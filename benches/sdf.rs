@@ -177,8 +177,8 @@ fn main() {
     match std::process::Command::new("python3")
         .arg(&script)
         .arg(dir.join("mesh.bin"))
-        .arg(res.to_string())
-        .arg("2.1")
+        .arg(grid.res.to_string())
+        .arg(grid.scale.to_string())
         .arg(dir.join("ours.f32"))
         .output()
     {

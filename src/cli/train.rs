@@ -142,10 +142,8 @@ fn sdf_bias(spec: &str, data: &Dataset) -> anyhow::Result<Option<f32>> {
     Ok(match spec {
         "none" => None,
         "mean" => {
-            let (sum, n) = data
-                .objects
-                .iter()
-                .fold((0f64, 0usize), |(s, n), o| (s + o.sdf.iter().map(|&v| v as f64).sum::<f64>(), n + o.sdf.len()));
+            let n: usize = data.objects.iter().map(|o| o.sdf.len()).sum();
+            let sum: f64 = data.objects.iter().flat_map(|o| &o.sdf).map(|&v| v as f64).sum();
             (n > 0).then(|| (sum / n as f64) as f32)
         }
         v => match v.parse::<f32>() {

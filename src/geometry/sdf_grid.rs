@@ -223,8 +223,7 @@ impl SdfMesh {
             Store::Device { nodes, tris } => (nodes, tris),
             Store::Host(bvh) => {
                 let flat = points.to_vec_f32()?;
-                let pts: Vec<[f32; 3]> = flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
-                return self.upload(HostSdf::new(bvh, BETA).points(&pts, with_winding));
+                return self.upload(HostSdf::new(bvh, BETA).points(bytemuck::cast_slice(&flat), with_winding));
             }
         };
         let q = Query {

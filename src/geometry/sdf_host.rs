@@ -101,10 +101,11 @@ fn tri_winding(q: V3, a: V3, b: V3, c: V3) -> f32 {
     2.0 * det.atan2(den) * INV_4PI
 }
 
-/// A BVH and what the host queries need of it.
+/// A BVH and the far-field acceptance ratio: what the host queries read.
 pub(super) struct HostSdf<'a> {
     nodes: &'a [GpuNode],
-    tris: Vec<[V3; 3]>,
+    /// [a.xyz, 0, b.xyz, 0, c.xyz, 0] per triangle, in leaf order (`Bvh::tris`).
+    tris: &'a [[f32; 12]],
     beta: f32,
 }
 
@@ -117,13 +118,19 @@ struct Walker {
 
 impl<'a> HostSdf<'a> {
     pub(super) fn new(bvh: &'a Bvh, beta: f32) -> HostSdf<'a> {
-        let tris = bvh.tris.iter().map(|t| [[t[0], t[1], t[2]], [t[4], t[5], t[6]], [t[8], t[9], t[10]]]).collect();
-        HostSdf { nodes: &bvh.nodes, tris, beta }
+        HostSdf { nodes: &bvh.nodes, tris: &bvh.tris, beta }
+    }
+
+    /// The corners of triangle `t` (leaf order).
+    #[inline(always)]
+    fn corners(&self, t: u32) -> [V3; 3] {
+        let v = &self.tris[t as usize];
+        [[v[0], v[1], v[2]], [v[4], v[5], v[6]], [v[8], v[9], v[10]]]
     }
 
     /// The kernel's `unsigned_dist2`, seeded with the distance to `w.last`.
     fn unsigned_dist2(&self, w: &mut Walker, q: V3) -> f32 {
-        let [a, b, c] = self.tris[w.last as usize];
+        let [a, b, c] = self.corners(w.last);
         let mut best = tri_dist2(q, a, b, c);
         let mut sp = 1;
         w.node[0] = 0;
@@ -137,7 +144,7 @@ impl<'a> HostSdf<'a> {
             let n = &self.nodes[i];
             if n.count > 0 {
                 for t in n.first..n.first + n.count {
-                    let [a, b, c] = self.tris[t as usize];
+                    let [a, b, c] = self.corners(t);
                     let d = tri_dist2(q, a, b, c);
                     if d < best {
                         best = d;
@@ -180,7 +187,7 @@ impl<'a> HostSdf<'a> {
             }
             if n.count > 0 {
                 for t in n.first..n.first + n.count {
-                    let [a, b, c] = self.tris[t as usize];
+                    let [a, b, c] = self.corners(t);
                     sum += tri_winding(q, a, b, c);
                 }
             } else if sp + 2 <= STACK {
@@ -205,16 +212,20 @@ impl<'a> HostSdf<'a> {
         let mut wn = vec![0f32; if with_winding { points.len() } else { 0 }];
         const RUN: usize = 1024;
         let jobs = Mutex::new(points.chunks(RUN).zip(sdf.chunks_mut(RUN)).zip(optional_chunks(&mut wn, RUN)));
-        parallel(jobs, |((pts, out), mut w)| {
-            let mut walker = Walker::new();
-            for (i, &q) in pts.iter().enumerate() {
-                let (s, wi) = self.signed(&mut walker, q);
-                out[i] = s;
-                if let Some(w) = w.as_deref_mut() {
-                    w[i] = wi;
+        parallel(
+            jobs,
+            |((pts, out), mut w)| {
+                let mut walker = Walker::new();
+                for (i, &q) in pts.iter().enumerate() {
+                    let (s, wi) = self.signed(&mut walker, q);
+                    out[i] = s;
+                    if let Some(w) = w.as_deref_mut() {
+                        w[i] = wi;
+                    }
                 }
-            }
-        });
+            },
+            &mut || {},
+        );
         (sdf, with_winding.then_some(wn))
     }
 
@@ -251,7 +262,7 @@ impl<'a> HostSdf<'a> {
             }
             done.fetch_add(out.len(), Ordering::Relaxed);
         };
-        parallel_with_progress(jobs, work, &mut || progress(done.load(Ordering::Relaxed) as u64, total as u64));
+        parallel(jobs, work, &mut || progress(done.load(Ordering::Relaxed) as u64, total as u64));
         progress(total as u64, total as u64);
         (sdf, with_winding.then_some(wn))
     }
@@ -273,17 +284,9 @@ fn threads() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get()).min(64)
 }
 
-/// Runs `work` on every job of the shared queue on all cores.
-fn parallel<J: Send, I: Iterator<Item = J> + Send>(jobs: Mutex<I>, work: impl Fn(J) + Sync) {
-    parallel_with_progress(jobs, work, &mut || {});
-}
-
-/// [`parallel`], calling `tick` on the calling thread after each job it ran.
-fn parallel_with_progress<J: Send, I: Iterator<Item = J> + Send>(
-    jobs: Mutex<I>,
-    work: impl Fn(J) + Sync,
-    tick: &mut dyn FnMut(),
-) {
+/// Runs `work` on every job of the shared queue on all cores, calling `tick` on the calling
+/// thread after each job it ran.
+fn parallel<J: Send, I: Iterator<Item = J> + Send>(jobs: Mutex<I>, work: impl Fn(J) + Sync, tick: &mut dyn FnMut()) {
     let jobs = &jobs;
     let next = || jobs.lock().unwrap_or_else(|e| e.into_inner()).next();
     std::thread::scope(|sc| {
