@@ -14,6 +14,8 @@
 //! variant roof_shared PASS_SHARED
 //! variant roof_local PASS_LOCAL
 //! variant roof_empty PASS_EMPTY
+//! variant roof_window PASS_WINDOW
+//! variant roof_window_same PASS_WINDOW_SAME
 // The device's limits, measured with tiny kernels (src/roofline.rs, `dimer info --bench`,
 // `cargo bench --bench roofline`). Every pass writes one value per invocation (or the data it
 // streams) so that nothing is optimised away, and src/roofline.rs checks each value against the
@@ -37,6 +39,9 @@
 //   sh[(lid·5 + k) mod 1024] over `iters` steps.
 // * local: a 32-float per-invocation array filled from src, summed at the run-time index
 //   (i + 7k) mod 32: the cost of private arrays indexed by a value the compiler cannot fold.
+// * window: the read1 pattern from a uniform-buffer window (include/window.glsl) of the first
+//   16384 floats of src: invocation i reads v[(i + k·T) mod 16384].
+// * window_same: every invocation reads v[k mod 16384] of the window (the uniform pattern).
 // * empty: writes dst[i] = i for i < n (n = a work group or less): dispatch and barrier costs.
 #extension GL_GOOGLE_include_directive : require
 #extension GL_KHR_shader_subgroup_basic : require
@@ -45,6 +50,9 @@
 #extension GL_EXT_shader_explicit_arithmetic_types_float16 : require
 #endif
 #include "common.glsl"
+#if defined(PASS_WINDOW) || defined(PASS_WINDOW_SAME)
+#include "window.glsl"
+#endif
 
 #extension GL_EXT_control_flow_attributes : require
 
@@ -157,6 +165,14 @@ void main() {
     float s = 0.0;
     for (uint k = 0; k < p.iters; ++k) s += arr[(i + 7u * k) & 31u];
     p.dst.v[i] = s;
+#elif defined(PASS_WINDOW)
+    float s = 0.0;
+    for (uint k = 0; k < p.iters; ++k) s += win[0].v[(i + k * p.total) & (WINDOW_FLOATS - 1)];
+    p.dst.v[i] = s;
+#elif defined(PASS_WINDOW_SAME)
+    float s = 0.0;
+    for (uint k = 0; k < p.iters; ++k) s += win[0].v[k & (WINDOW_FLOATS - 1)];
+    p.dst.v[i] = s + float(i);
 #elif defined(PASS_EMPTY)
     if (i < p.n) p.dst.v[i] = float(i);
 #endif

@@ -6,6 +6,7 @@
 //! variant triplane_mlp_fixed PASS_FIXED
 //! variant triplane_mlp_sg PASS_SG
 //! variant triplane_mlp_sg_save PASS_SG PASS_SAVE
+//! variant triplane_mlp_sgw PASS_SG WINDOWED
 //! variant triplane_mlp_proj PASS_PROJ
 // Fused triplane sampling + MLP head (§2.3, §2.4; src/model/heads.rs), one invocation per query
 // point. planes [3, C, R, R] (xy, xz, zy; bilinear, align_corners=False, zero padding) → 3C
@@ -52,6 +53,17 @@ layout(constant_id = 3) const uint K = 1;
 layout(constant_id = 4) const uint LANES = 8; // sg: the subgroup size the host expects
 layout(constant_id = 5) const uint TM = 4;    // sg: points per subgroup
 layout(local_size_x_id = 0) in;
+#if defined(WINDOWED)
+// sgw: the sg forward reading wsg from uniform window 0, params from window 1 and, when
+// PLANE_WINDOWS, the planes from windows 2.. (include/window.glsl: gathers instead of lavapipe's
+// per-lane load loops). The host guarantees the sizes, and for PLANE_WINDOWS that the LANES
+// channels a subgroup samples together (an aligned group) lie in one window.
+#include "window.glsl"
+layout(constant_id = 6) const bool PLANE_WINDOWS = false;
+#define PARAM(i) win[1].v[i]
+#else
+#define PARAM(i) p.params.v[i]
+#endif
 
 layout(push_constant, scalar) uniform Push {
     F32Buf planes;
@@ -128,6 +140,12 @@ void taps(vec2 g, out uvec4 o, out vec4 w, out vec4 wdx, out vec4 wdy) {
 }
 
 float tap_sum(uint base, uvec4 o, vec4 w) {
+#if defined(WINDOWED)
+    if (PLANE_WINDOWS) {
+        uint s = 2u + base / WINDOW_FLOATS, b = base % WINDOW_FLOATS;
+        return w.x * win[s].v[b + o.x] + w.y * win[s].v[b + o.y] + w.z * win[s].v[b + o.z] + w.w * win[s].v[b + o.w];
+    }
+#endif
     return w.x * p.planes.v[base + o.x] + w.y * p.planes.v[base + o.y] + w.z * p.planes.v[base + o.z]
          + w.w * p.planes.v[base + o.w];
 }
@@ -262,6 +280,9 @@ float out_transform(float s, uint o) {
 // side by side): as TN/2 64-bit loads when TN is even (llvmpipe's per-lane load loop costs the
 // same per component whatever its width: half the loads), else one by one.
 void load_units(uint base, out float w[TN]) {
+#if defined(WINDOWED)
+    [[unroll]] for (uint t = 0; t < TN; ++t) w[t] = win[0].v[base + t];
+#else
     if (TN % 2u == 0u) {
         [[unroll]] for (uint tp = 0; tp < TN / 2u; ++tp) {
             uint64_t x = U64Buf(uint64_t(p.wsg)).v[base / 2u + tp];
@@ -271,6 +292,7 @@ void load_units(uint base, out float w[TN]) {
     } else {
         [[unroll]] for (uint t = 0; t < TN; ++t) w[t] = p.wsg.v[base + t];
     }
+#endif
 }
 
 // One dense layer + ReLU over the subgroup's TM points: out[q][t] (unit lane + LANES·t) =
@@ -282,7 +304,7 @@ void NAME(float src[TM][TI], uint off_w, uint off_b, out float dst[TM][TN]) {   
     uint lane = gl_SubgroupInvocationID;                                                          \
     float acc[TM][TN];                                                                            \
     [[unroll]] for (uint t = 0; t < TN; ++t) {                                                    \
-        float b = p.params.v[off_b + min(lane + LANES * t, H - 1)];                               \
+        float b = PARAM(off_b + min(lane + LANES * t, H - 1));                                 \
         [[unroll]] for (uint q = 0; q < TM; ++q) acc[q][t] = b;                                   \
     }                                                                                             \
     [[dont_unroll]] for (uint kb = 0; kb < TI; ++kb) {                                                            \
@@ -366,7 +388,7 @@ void main() {
             uint r0 = ix * n1 + iy, r1 = n1 * n1 + ix * n1 + iz, r2 = 2 * n1 * n1 + iz * n1 + iy;
             [[unroll]] for (uint t = 0; t < TN; ++t) {
                 uint j = min(lane + LANES * t, H - 1);
-                float v = p.params.v[OFF_B0 + j] + p.acts.v[r0 * H + j] + p.acts.v[r1 * H + j] + p.acts.v[r2 * H + j];
+                float v = PARAM(OFF_B0 + j) + p.acts.v[r0 * H + j] + p.acts.v[r1 * H + j] + p.acts.v[r2 * H + j];
                 h[q][t] = lane + LANES * t < H ? max(v, 0.0) : 0.0;
             }
         }
@@ -413,7 +435,7 @@ void main() {
     // Layer 3: H → K, lane l owning outputs l, l + LANES, …
     float y[TM][TK];
     [[unroll]] for (uint t = 0; t < TK; ++t) {
-        float b = p.params.v[OFF_B3 + min(lane + LANES * t, K - 1)];
+        float b = PARAM(OFF_B3 + min(lane + LANES * t, K - 1));
         [[unroll]] for (uint q = 0; q < TM; ++q) y[q][t] = b;
     }
     [[dont_unroll]] for (uint kb = 0; kb < TN; ++kb) {
@@ -422,7 +444,7 @@ void main() {
         [[unroll]] for (uint l = 0; l < LANES; ++l) {
             uint k = min(kb * LANES + l, H - 1);
             float w[TK];
-            [[unroll]] for (uint t = 0; t < TK; ++t) w[t] = p.params.v[OFF_W3 + min(lane + LANES * t, K - 1) * H + k];
+            [[unroll]] for (uint t = 0; t < TK; ++t) w[t] = PARAM(OFF_W3 + min(lane + LANES * t, K - 1) * H + k);
             [[unroll]] for (uint q = 0; q < TM; ++q) {
                 float b = subgroupBroadcast(v[q], l);
                 [[unroll]] for (uint t = 0; t < TK; ++t) y[q][t] += w[t] * b;

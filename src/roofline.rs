@@ -26,6 +26,8 @@ push_block! {
 const WG: u32 = 64;
 const A: f32 = 0.5;
 const B: f32 = 0.25;
+/// Floats of one uniform window (glsl/include/window.glsl).
+const WINDOW_FLOATS: usize = (crate::gpu::WINDOW_BYTES / 4) as usize;
 
 /// One measured limit: what it is, the rate and its unit.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -120,10 +122,12 @@ pub enum Pass {
     BroadcastUnrolled,
     Shared,
     Local,
+    Window,
+    WindowSame,
 }
 
 impl Pass {
-    pub const ALL: [Pass; 14] = [
+    pub const ALL: [Pass; 16] = [
         Pass::FmaF32,
         Pass::FmaF16,
         Pass::Read1,
@@ -138,6 +142,8 @@ impl Pass {
         Pass::BroadcastUnrolled,
         Pass::Shared,
         Pass::Local,
+        Pass::Window,
+        Pass::WindowSame,
     ];
 
     fn shader(self) -> Shader {
@@ -156,6 +162,8 @@ impl Pass {
             Pass::BroadcastUnrolled => Shader::RoofBroadcastUnrolled,
             Pass::Shared => Shader::RoofShared,
             Pass::Local => Shader::RoofLocal,
+            Pass::Window => Shader::RoofWindow,
+            Pass::WindowSame => Shader::RoofWindowSame,
         }
     }
 
@@ -176,6 +184,8 @@ impl Pass {
             Pass::BroadcastUnrolled => ("subgroup broadcasts, constant lane", "G lane-values/s"),
             Pass::Shared => ("shared-memory reads", "GB/s"),
             Pass::Local => ("private array, run-time index", "G loads/s"),
+            Pass::Window => ("uniform window, 4-byte loads", "GB/s"),
+            Pass::WindowSame => ("uniform window, same address", "G lane-values/s"),
         }
     }
 
@@ -217,6 +227,7 @@ fn setup(ctx: &Context, pass: Pass, size: Size) -> Result<Setup> {
         Pass::Gather => 1 << 20,
         Pass::Broadcast | Pass::BroadcastUnrolled => t,
         Pass::Shared | Pass::Local => 1 << 16,
+        Pass::Window | Pass::WindowSame => WINDOW_FLOATS,
         _ => 1,
     };
     // Small integers: every sum the passes form is exact in f32.
@@ -229,6 +240,9 @@ fn setup(ctx: &Context, pass: Pass, size: Size) -> Result<Setup> {
 
 fn launch(ctx: &Context, pass: Pass, size: Size, s: &Setup) -> Result<()> {
     let mut g = Args::new();
+    if matches!(pass, Pass::Window | Pass::WindowSame) {
+        g.uniform(&s.src, 0, WINDOW_FLOATS as u64 * 4);
+    }
     let push = Push {
         src: g.read(&s.src),
         dst: g.write(&s.dst),
@@ -256,7 +270,7 @@ fn work(pass: Pass, size: Size, subgroup: u32) -> f64 {
     match pass {
         Pass::FmaF32 | Pass::FmaF16 => steps * 64.0,
         p if p.is_stream() => steps * 4.0 * p.width() as f64,
-        Pass::Shared => steps * 4.0,
+        Pass::Shared | Pass::Window => steps * 4.0,
         Pass::Uniform4 => steps * 4.0,
         Pass::BroadcastUnrolled => steps * subgroup as f64,
         _ => steps,
@@ -312,6 +326,8 @@ fn expected(pass: Pass, size: Size, src: &[f32], subgroup: u32) -> Vec<f32> {
                 (0..it).map(|k| src[(group * 1024 + ((lid * 5 + k) & 1023)) % n]).sum()
             }
             Pass::Local => (0..it).map(|k| src[(i * 32 + ((i + 7 * k) & 31)) % n]).sum(),
+            Pass::Window => (0..it).map(|k| src[(i + k * t) & (WINDOW_FLOATS - 1)]).sum(),
+            Pass::WindowSame => (0..it).map(|k| src[k & (WINDOW_FLOATS - 1)]).sum::<f32>() + i as f32,
             _ => unreachable!(),
         })
         .collect()
@@ -319,7 +335,11 @@ fn expected(pass: Pass, size: Size, src: &[f32], subgroup: u32) -> Vec<f32> {
 
 /// Whether this device can run `pass`.
 pub fn supported(ctx: &Context, pass: Pass) -> bool {
-    pass != Pass::FmaF16 || ctx.caps().shader_float16
+    match pass {
+        Pass::FmaF16 => ctx.caps().shader_float16,
+        Pass::Window | Pass::WindowSame => ctx.caps().uniform_slots > 0,
+        _ => true,
+    }
 }
 
 /// Runs `pass` once at `size` and compares its output with the CPU; an error names the pass and

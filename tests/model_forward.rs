@@ -541,63 +541,71 @@ fn whole_triplane_decoder_matches_the_reference() {
     });
 }
 
-/// Random planes and heads at awkward sizes (C = 5, hidden 13, planes 6×6), points inside and
-/// outside [-1, 1]³ (zero padding), exactly on texel centres and plane edges; all three heads,
-/// arbitrary points and the grid mode.
+/// Random planes and heads at awkward sizes (C = 5, hidden 13, planes 6×6, and 8×8, where the
+/// sg kernel reads the planes from uniform windows too), points inside and outside [-1, 1]³
+/// (zero padding), exactly on texel centres and plane edges; all three heads, arbitrary points
+/// and the grid mode.
 #[test]
 fn fused_triplane_sampler_and_mlp_match_the_reference_at_awkward_sizes() {
     gpu_test(|ctx| {
-        let mut c = Config::tiny();
-        c.triplane_dim = 5;
-        c.mlp_hidden = 13;
-        c.triplane_low_res = 3;
-        let (w, h) = random_weights(ctx, c.clone(), 16);
-        let mut rng = Rng::new(6);
-        let r = c.plane_res();
-        let planes = rand_f64(&mut rng, 3 * c.triplane_dim * r * r, -2.0, 2.0);
-        let pt = upload(ctx, &planes, &[3, c.triplane_dim, r, r]);
-        let m = 1037;
-        let mut pts: Vec<[f64; 3]> =
-            (0..m - 5).map(|_| [0; 3].map(|_: i32| rng.range(-1.3, 1.3) as f32 as f64)).collect();
-        pts.extend([
-            [-1.0, 1.0, 0.0],
-            [1.0, -1.0, 1.0],
-            [1.0 / 6.0 - 1.0, 0.0, 0.5],
-            [0.0, 0.0, 0.0],
-            [-1.2, 0.3, 1.05],
-        ]);
-        let flat: Vec<f64> = pts.iter().flatten().copied().collect();
-        let ptens = upload(ctx, &flat, &[m, 3]);
-        // Every forward kernel: the subgroup-tiled one, its in-shader fallback (specialised for a
-        // subgroup size the device does not have) and the one-point-per-invocation one.
-        for kernel in [HeadKernel::Subgroup, HeadKernel::SubgroupFallback, HeadKernel::Point] {
-            for head in [Head::Sdf, Head::Rgb, Head::Material] {
-                let mut ph = PackedHead::new(&w, head).unwrap();
+        for low_res in [3, 4] {
+            let mut c = Config::tiny();
+            c.triplane_dim = 5;
+            c.mlp_hidden = 13;
+            c.triplane_low_res = low_res;
+            let (w, h) = random_weights(ctx, c.clone(), 16);
+            let mut rng = Rng::new(6);
+            let r = c.plane_res();
+            let planes = rand_f64(&mut rng, 3 * c.triplane_dim * r * r, -2.0, 2.0);
+            let pt = upload(ctx, &planes, &[3, c.triplane_dim, r, r]);
+            let m = 1037;
+            let mut pts: Vec<[f64; 3]> =
+                (0..m - 5).map(|_| [0; 3].map(|_: i32| rng.range(-1.3, 1.3) as f32 as f64)).collect();
+            pts.extend([
+                [-1.0, 1.0, 0.0],
+                [1.0, -1.0, 1.0],
+                [1.0 / 6.0 - 1.0, 0.0, 0.5],
+                [0.0, 0.0, 0.0],
+                [-1.2, 0.3, 1.05],
+            ]);
+            let flat: Vec<f64> = pts.iter().flatten().copied().collect();
+            let ptens = upload(ctx, &flat, &[m, 3]);
+            // Every forward kernel: the subgroup-tiled one, its in-shader fallback (specialised for a
+            // subgroup size the device does not have) and the one-point-per-invocation one.
+            for kernel in
+                [HeadKernel::Subgroup, HeadKernel::SubgroupBuffers, HeadKernel::SubgroupFallback, HeadKernel::Point]
+            {
+                for head in [Head::Sdf, Head::Rgb, Head::Material] {
+                    let mut ph = PackedHead::new(&w, head).unwrap();
+                    ph.kernel = kernel;
+                    let got = ph.query(&pt, &ptens).unwrap();
+                    assert_eq!(got.dims(), &[m, head.outputs()]);
+                    check(
+                        &format!("{kernel:?} {head:?} at {m} points, planes {r}²"),
+                        &host(&got),
+                        &ref_head(&c, &h, head, &planes, &pts),
+                    );
+                }
+                let mut ph = PackedHead::new(&w, Head::Sdf).unwrap();
                 ph.kernel = kernel;
-                let got = ph.query(&pt, &ptens).unwrap();
-                assert_eq!(got.dims(), &[m, head.outputs()]);
+                let n = 7;
+                let got = ph.query_grid(&pt, n, 2.1).unwrap();
+                assert_eq!(got.dims(), &[(n + 1).pow(3), 1]);
                 check(
-                    &format!("{kernel:?} {head:?} at {m} points"),
+                    &format!("{kernel:?} sdf on the 8³ grid"),
                     &host(&got),
-                    &ref_head(&c, &h, head, &planes, &pts),
+                    &ref_head(&c, &h, Head::Sdf, &planes, &grid_points(n, 2.1)),
                 );
             }
-            let mut ph = PackedHead::new(&w, Head::Sdf).unwrap();
-            ph.kernel = kernel;
-            let n = 7;
-            let got = ph.query_grid(&pt, n, 2.1).unwrap();
-            assert_eq!(got.dims(), &[(n + 1).pow(3), 1]);
-            check(
-                &format!("{kernel:?} sdf on the 8³ grid"),
-                &host(&got),
-                &ref_head(&c, &h, Head::Sdf, &planes, &grid_points(n, 2.1)),
-            );
+            if low_res == 4 {
+                continue;
+            }
+            let ph = PackedHead::new(&w, Head::Sdf).unwrap();
+            // Wrong planes, wrong points: errors.
+            assert!(ph.query(&Tensor::zeros(ctx, [3, 4, r, r], dimer::DType::F32).unwrap(), &ptens).is_err());
+            assert!(ph.query(&pt, &Tensor::zeros(ctx, [4, 2], dimer::DType::F32).unwrap()).is_err());
+            assert_eq!(ph.query(&pt, &Tensor::zeros(ctx, [0, 3], dimer::DType::F32).unwrap()).unwrap().dims(), &[0, 1]);
         }
-        let ph = PackedHead::new(&w, Head::Sdf).unwrap();
-        // Wrong planes, wrong points: errors.
-        assert!(ph.query(&Tensor::zeros(ctx, [3, 4, r, r], dimer::DType::F32).unwrap(), &ptens).is_err());
-        assert!(ph.query(&pt, &Tensor::zeros(ctx, [4, 2], dimer::DType::F32).unwrap()).is_err());
-        assert_eq!(ph.query(&pt, &Tensor::zeros(ctx, [0, 3], dimer::DType::F32).unwrap()).unwrap().dims(), &[0, 1]);
     });
 }
 

@@ -61,6 +61,14 @@ macro_rules! push_block {
 }
 pub(crate) use push_block;
 
+/// A uniform-buffer window of one dispatch.
+#[derive(Clone, Copy)]
+pub(crate) struct Window<'a> {
+    pub buffer: &'a Buffer,
+    pub offset: u64,
+    pub bytes: u64,
+}
+
 /// The buffers one dispatch reads and writes, its specialization constants and its flop count
 /// (for the profiler). Addresses for the push block come only from here.
 #[derive(Default)]
@@ -68,6 +76,7 @@ pub(crate) use push_block;
 pub struct Args<'a> {
     reads: Vec<&'a Buffer>,
     writes: Vec<&'a Buffer>,
+    uniforms: Vec<Window<'a>>,
     spec: Vec<u32>,
     flops: u64,
     bytes: Option<u64>,
@@ -88,6 +97,17 @@ impl<'a> Args<'a> {
     pub fn write<B: Bind + ?Sized>(&mut self, b: &'a B) -> u64 {
         self.writes.push(b.bound_buffer());
         b.bound_address()
+    }
+
+    /// Binds bytes `[offset, offset + bytes)` of `b` as the next uniform-buffer window (set 0,
+    /// binding 0, array element = the returned slot) and declares the read. The caller checks
+    /// [`Caps::uniform_slots`](super::Caps), the range and the alignment first
+    /// (`Context::uniform_window_ok`); slots left unbound repeat the first window.
+    pub fn uniform<B: Bind + ?Sized>(&mut self, b: &'a B, offset: u64, bytes: u64) -> u32 {
+        let buf = b.bound_buffer();
+        self.reads.push(buf);
+        self.uniforms.push(Window { buffer: buf, offset, bytes });
+        self.uniforms.len() as u32 - 1
     }
 
     /// `read` for an optional input; 0 (the kernels' "absent") when `None`.
@@ -129,6 +149,7 @@ impl<'a> Args<'a> {
             groups,
             reads: &self.reads,
             writes: &self.writes,
+            uniforms: &self.uniforms,
             flops: self.flops,
             bytes,
         }

@@ -47,7 +47,22 @@ pub struct Caps {
     /// every loop without an error (llvmpipe: 65,535, Mesa `LP_MAX_TGSI_LOOP_ITERATIONS`);
     /// `None` where there is no such cap. Kernels with long per-invocation loops check it.
     pub max_loop_iterations: Option<u32>,
+    /// Uniform-buffer windows a kernel may bind ([`UNIFORM_SLOTS`] through
+    /// VK_KHR_push_descriptor; 0 where the extension is missing). On llvmpipe a uniform-buffer
+    /// load is a scalar load + broadcast (subgroup-uniform offset) or a hardware gather, where
+    /// a buffer-reference load is a loop over the lanes.
+    pub uniform_slots: u32,
+    /// Bytes one window may span (`maxUniformBufferRange`, at most 64 KiB is assumed by kernels).
+    pub max_uniform_range: u32,
+    /// `minUniformBufferOffsetAlignment`: a window's start must be a multiple of it.
+    pub uniform_align: u64,
 }
+
+/// Uniform-buffer bindings in set 0 (binding 0, an array), pushed per dispatch
+/// (`WINDOW_SLOTS` in glsl/include/window.glsl).
+pub const UNIFORM_SLOTS: u32 = 8;
+/// Bytes of one uniform window as the kernels declare it (`WINDOW_FLOATS` f32).
+pub const WINDOW_BYTES: u64 = 65536;
 
 /// How to create a `Context`.
 #[derive(Clone, Debug, Default)]
@@ -92,6 +107,7 @@ pub(crate) struct Shared {
     pub caps: Caps,
     pub memory: Arc<MemoryState>,
     pub pipelines: Mutex<PipelineCache>,
+    pub push_descriptor: Option<ash::khr::push_descriptor::Device>,
     pub recorder: Mutex<Recorder>,
     pub profiler: Option<Mutex<Profiler>>,
     pub messages: Box<MessageSink>,
@@ -216,6 +232,17 @@ impl Context {
             heaps,
             max_loop_iterations: (driver_props.driver_id == vk::DriverId::MESA_LLVMPIPE).then_some(65535),
             driver: driver.trim().to_string(),
+            uniform_slots: if has_ext(ash::khr::push_descriptor::NAME)
+                && limits.max_per_stage_descriptor_uniform_buffers >= UNIFORM_SLOTS
+                && limits.max_uniform_buffer_range as u64 >= WINDOW_BYTES
+                && !env_flag("DIMER_DISABLE_UNIFORM")
+            {
+                UNIFORM_SLOTS
+            } else {
+                0
+            },
+            max_uniform_range: limits.max_uniform_buffer_range,
+            uniform_align: limits.min_uniform_buffer_offset_alignment.max(4),
         };
         if caps.max_push_constants < 128 {
             return Err(GpuError::MissingFeature { device: info.name.clone(), feature: "128 bytes of push constants" });
@@ -239,6 +266,9 @@ impl Context {
         if atomic_float_add {
             dev_exts.push(ash::ext::shader_atomic_float::NAME.as_ptr());
         }
+        if caps.uniform_slots > 0 {
+            dev_exts.push(ash::khr::push_descriptor::NAME.as_ptr());
+        }
         let mut dinfo = vk::DeviceCreateInfo::default()
             .queue_create_infos(&qinfo)
             .enabled_features(&base_enable)
@@ -258,7 +288,8 @@ impl Context {
         let cap = opts.memory_budget.or_else(|| std::env::var("DIMER_MEMORY_BUDGET").ok().and_then(|v| v.parse().ok()));
         let mut memory = MemoryState::new(inst, &device, physical, &caps, cap)?;
         Arc::get_mut(&mut memory).expect("fresh").names = names.clone();
-        let mut pipelines = PipelineCache::new(&device, &info)?;
+        let mut pipelines = PipelineCache::new(&device, &info, caps.uniform_slots)?;
+        let push_descriptor = (caps.uniform_slots > 0).then(|| ash::khr::push_descriptor::Device::new(inst, &device));
         pipelines.names = names;
         let recorder = Recorder::new(&device, queue_family, profile && timestamps)?;
         let profiler = (profile && timestamps).then(|| Mutex::new(Profiler::default()));
@@ -274,6 +305,7 @@ impl Context {
             caps,
             memory,
             pipelines: Mutex::new(pipelines),
+            push_descriptor,
             recorder: Mutex::new(recorder),
             profiler,
             messages,

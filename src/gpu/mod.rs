@@ -14,7 +14,7 @@ mod record;
 
 pub(crate) use args::push_block;
 pub use args::{Args, Bind, PushBlock};
-pub use device::{Caps, Context, ContextOptions, DeviceInfo, Tuning};
+pub use device::{Caps, Context, ContextOptions, DeviceInfo, Tuning, UNIFORM_SLOTS, WINDOW_BYTES};
 pub use instance::list_devices;
 pub use memory::{Buffer, MemoryStats};
 

@@ -12,6 +12,8 @@ pub const PUSH_BYTES: u32 = 128;
 
 pub(crate) struct PipelineCache {
     pub layout: vk::PipelineLayout,
+    /// Set 0: `UNIFORM_SLOTS` uniform buffers (push descriptors); null without them.
+    set_layout: vk::DescriptorSetLayout,
     cache: vk::PipelineCache,
     modules: HashMap<Shader, vk::ShaderModule>,
     pipelines: HashMap<(Shader, Vec<u32>), vk::Pipeline>,
@@ -31,10 +33,26 @@ fn cache_path(info: &DeviceInfo) -> Option<PathBuf> {
 }
 
 impl PipelineCache {
-    pub(crate) fn new(device: &ash::Device, info: &DeviceInfo) -> Result<Self, GpuError> {
+    pub(crate) fn new(device: &ash::Device, info: &DeviceInfo, uniform_slots: u32) -> Result<Self, GpuError> {
         let ranges =
             [vk::PushConstantRange::default().stage_flags(vk::ShaderStageFlags::COMPUTE).offset(0).size(PUSH_BYTES)];
-        let linfo = vk::PipelineLayoutCreateInfo::default().push_constant_ranges(&ranges);
+        let mut set_layout = vk::DescriptorSetLayout::null();
+        if uniform_slots > 0 {
+            let bindings = [vk::DescriptorSetLayoutBinding::default()
+                .binding(0)
+                .descriptor_type(vk::DescriptorType::UNIFORM_BUFFER)
+                .descriptor_count(uniform_slots)
+                .stage_flags(vk::ShaderStageFlags::COMPUTE)];
+            let sinfo = vk::DescriptorSetLayoutCreateInfo::default()
+                .flags(vk::DescriptorSetLayoutCreateFlags::PUSH_DESCRIPTOR_KHR)
+                .bindings(&bindings);
+            // SAFETY: valid create info; destroyed in `destroy`.
+            set_layout = unsafe { device.create_descriptor_set_layout(&sinfo, None) }
+                .map_err(|r| GpuError::vk("vkCreateDescriptorSetLayout", r))?;
+        }
+        let sets = [set_layout];
+        let sets: &[vk::DescriptorSetLayout] = if uniform_slots > 0 { &sets } else { &[] };
+        let linfo = vk::PipelineLayoutCreateInfo::default().push_constant_ranges(&ranges).set_layouts(sets);
         // SAFETY: valid create info; destroyed in `destroy`.
         let layout = unsafe { device.create_pipeline_layout(&linfo, None) }
             .map_err(|r| GpuError::vk("vkCreatePipelineLayout", r))?;
@@ -50,7 +68,15 @@ impl PipelineCache {
             Ok(c) => c,
             Err(_) => mk(&[]).map_err(|r| GpuError::vk("vkCreatePipelineCache", r))?,
         };
-        Ok(PipelineCache { layout, cache, modules: HashMap::new(), pipelines: HashMap::new(), path, names: None })
+        Ok(PipelineCache {
+            layout,
+            set_layout,
+            cache,
+            modules: HashMap::new(),
+            pipelines: HashMap::new(),
+            path,
+            names: None,
+        })
     }
 
     pub(crate) fn get(&mut self, device: &ash::Device, shader: Shader, spec: &[u32]) -> Result<vk::Pipeline, GpuError> {
@@ -114,6 +140,9 @@ impl PipelineCache {
             }
             device.destroy_pipeline_cache(self.cache, None);
             device.destroy_pipeline_layout(self.layout, None);
+            if self.set_layout != vk::DescriptorSetLayout::null() {
+                device.destroy_descriptor_set_layout(self.set_layout, None);
+            }
         }
     }
 }

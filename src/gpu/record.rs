@@ -24,6 +24,7 @@ pub(crate) struct Kernel<'a> {
     pub groups: [u32; 3],
     pub reads: &'a [&'a Buffer],
     pub writes: &'a [&'a Buffer],
+    pub uniforms: &'a [super::args::Window<'a>],
     pub flops: u64,
     pub bytes: u64,
 }
@@ -129,6 +130,7 @@ impl Recorder {
                 .src_access_mask(vk::AccessFlags::SHADER_WRITE | vk::AccessFlags::TRANSFER_WRITE)
                 .dst_access_mask(
                     vk::AccessFlags::SHADER_READ
+                        | vk::AccessFlags::UNIFORM_READ
                         | vk::AccessFlags::SHADER_WRITE
                         | vk::AccessFlags::TRANSFER_READ
                         | vk::AccessFlags::TRANSFER_WRITE
@@ -251,6 +253,42 @@ impl Recorder {
     }
 }
 
+/// Binds the pipeline, its push block and its uniform windows (push descriptors; unused slots
+/// repeat the first window so that every array element the shader may index is valid).
+///
+/// # Safety
+/// `cmd` is recording; `layout` and `pipeline` are alive; the windows lie inside their buffers.
+unsafe fn bind(
+    sh: &Shared,
+    cmd: vk::CommandBuffer,
+    layout: vk::PipelineLayout,
+    pipeline: vk::Pipeline,
+    k: &Kernel<'_>,
+) {
+    sh.device.cmd_bind_pipeline(cmd, vk::PipelineBindPoint::COMPUTE, pipeline);
+    if !k.push.is_empty() {
+        sh.device.cmd_push_constants(cmd, layout, vk::ShaderStageFlags::COMPUTE, 0, k.push);
+    }
+    if let Some(first) = k.uniforms.first() {
+        let pd =
+            sh.push_descriptor.as_ref().expect("uniform windows need VK_KHR_push_descriptor (Caps::uniform_slots)");
+        let n = sh.caps.uniform_slots as usize;
+        assert!(k.uniforms.len() <= n, "{}: {} uniform windows, {n} slots", k.shader.name(), k.uniforms.len());
+        let infos: Vec<vk::DescriptorBufferInfo> = (0..n)
+            .map(|i| {
+                let w = k.uniforms.get(i).unwrap_or(first);
+                vk::DescriptorBufferInfo::default().buffer(w.buffer.raw()).offset(w.offset).range(w.bytes)
+            })
+            .collect();
+        let write = [vk::WriteDescriptorSet::default()
+            .dst_binding(0)
+            .dst_array_element(0)
+            .descriptor_type(vk::DescriptorType::UNIFORM_BUFFER)
+            .buffer_info(&infos)];
+        pd.cmd_push_descriptor_set(cmd, vk::PipelineBindPoint::COMPUTE, layout, 0, &write);
+    }
+}
+
 impl Context {
     /// Records one kernel dispatch. Nothing runs until `sync` or a read-back.
     pub(crate) fn dispatch(&self, k: &Kernel<'_>) -> Result<(), GpuError> {
@@ -272,10 +310,7 @@ impl Context {
         r.hazard(&sh.device, k.reads, k.writes);
         // SAFETY: recording is active; pipeline and layout are alive; the push block fits.
         unsafe {
-            sh.device.cmd_bind_pipeline(r.cmd, vk::PipelineBindPoint::COMPUTE, pipeline);
-            if !k.push.is_empty() {
-                sh.device.cmd_push_constants(r.cmd, layout, vk::ShaderStageFlags::COMPUTE, 0, k.push);
-            }
+            bind(sh, r.cmd, layout, pipeline, k);
             sh.device.cmd_dispatch(r.cmd, k.groups[0], k.groups[1], k.groups[2]);
         }
         r.after_command(sh, Some((k.shader, k.flops, k.bytes)))
@@ -304,10 +339,7 @@ impl Context {
         // SAFETY: recording is active; pipeline and layout are alive; the push block fits; the
         // arguments lie inside `args`, which has INDIRECT_BUFFER usage.
         unsafe {
-            sh.device.cmd_bind_pipeline(r.cmd, vk::PipelineBindPoint::COMPUTE, pipeline);
-            if !k.push.is_empty() {
-                sh.device.cmd_push_constants(r.cmd, layout, vk::ShaderStageFlags::COMPUTE, 0, k.push);
-            }
+            bind(sh, r.cmd, layout, pipeline, k);
             sh.device.cmd_dispatch_indirect(r.cmd, args.raw(), offset);
         }
         r.after_command(sh, Some((k.shader, k.flops, k.bytes)))

@@ -11,12 +11,13 @@
 
 use super::Weights;
 use crate::autodiff::{record, Backward};
-use crate::gpu::{codes, grid_1d, push_block, Args, Shader};
+use crate::gpu::{codes, grid_1d, push_block, Args, Shader, UNIFORM_SLOTS, WINDOW_BYTES};
 use crate::ops::axpy::add;
 use crate::ops::gemm::{gemm, GemmOpts};
 use crate::ops::layout::{concat, permute, reshape, slice};
 use crate::ops::reduce::sum_cols;
 use crate::tensor::{DType, Tensor};
+use crate::Context;
 use crate::{Error, Result};
 
 const OP: &str = "triplane_mlp";
@@ -83,6 +84,9 @@ pub enum HeadKernel {
     /// `triplane_mlp_sg` specialised for a subgroup size the device does not have, so that it
     /// takes its one-point-per-invocation fallback (tests that path).
     SubgroupFallback,
+    /// `triplane_mlp_sg` reading every input through buffer references, never uniform windows:
+    /// what `Subgroup` runs on devices without them (for tests and same-run comparisons).
+    SubgroupBuffers,
 }
 
 impl PackedHead {
@@ -137,7 +141,7 @@ impl PackedHead {
         let h = self.hidden;
         // Grid mode in the sg kernel: layer 0 factored by plane (the proj pass), so a grid
         // vertex costs three row reads instead of 3C bilinear samples and a 3C × H product.
-        let rows = if grid.0 > 0 && self.kernel == HeadKernel::Subgroup {
+        let rows = if grid.0 > 0 && matches!(self.kernel, HeadKernel::Subgroup | HeadKernel::SubgroupBuffers) {
             Some(self.plane_rows(planes, r, grid)?)
         } else {
             None
@@ -156,14 +160,22 @@ impl PackedHead {
             HeadKernel::Point => {
                 ctx.launch(Shader::TriplaneMlp, &push, a.spec(&self.spec()).flops(flops), grid_1d(m as u64, WG))?
             }
-            HeadKernel::Subgroup | HeadKernel::SubgroupFallback => {
-                let (spec, per_group) = self.sg_spec(self.lanes(ctx));
-                ctx.launch(
-                    Shader::TriplaneMlpSg,
-                    &push,
-                    a.spec(&spec).flops(flops),
-                    grid_1d(m.div_ceil(per_group) as u64, 1),
-                )?
+            HeadKernel::Subgroup | HeadKernel::SubgroupFallback | HeadKernel::SubgroupBuffers => {
+                let lanes = self.lanes(ctx);
+                let (spec, per_group) = self.sg_spec(lanes);
+                let groups = grid_1d(m.div_ceil(per_group) as u64, 1);
+                match self.sg_windows(ctx, planes, r, lanes) {
+                    Some(plane_windows) => {
+                        bind_windows(&mut a, &[&self.wsg, &self.params]);
+                        if plane_windows {
+                            bind_windows(&mut a, &[planes]);
+                        }
+                        let mut spec = spec.to_vec();
+                        spec.push(plane_windows as u32);
+                        ctx.launch(Shader::TriplaneMlpSgw, &push, a.spec(&spec).flops(flops), groups)?
+                    }
+                    None => ctx.launch(Shader::TriplaneMlpSg, &push, a.spec(&spec).flops(flops), groups)?,
+                }
             }
         }
         let mut inputs = vec![planes, &self.params];
@@ -220,6 +232,22 @@ impl PackedHead {
         let tm = (32 / tn).clamp(1, 8);
         let spec = [WG, self.channels as u32, self.hidden as u32, self.head.outputs() as u32, lanes, tm];
         (spec, ((WG / lanes) * tm) as usize)
+    }
+
+    /// Whether the sg forward runs as `triplane_mlp_sgw` (uniform windows, see
+    /// glsl/include/window.glsl): `None` without windows on this device, for the fallback
+    /// kernel, or when wsg or the parameters exceed a window; `Some(true)` when the planes fit
+    /// the six windows left too and every aligned group of `lanes` channels lies in one window
+    /// (`lanes`·R² divides a window; the small config's 3 × 32 × 32² planes fill six exactly).
+    fn sg_windows(&self, ctx: &Context, planes: &Tensor, res: usize, lanes: u32) -> Option<bool> {
+        let floats = (WINDOW_BYTES / 4) as usize;
+        let ok = self.kernel == HeadKernel::Subgroup
+            && ctx.caps().uniform_slots >= UNIFORM_SLOTS
+            && self.wsg.numel() <= floats
+            && self.params.numel() <= floats;
+        let group = lanes as usize * res * res;
+        let planes_fit = planes.numel() <= (UNIFORM_SLOTS as usize - 2) * floats && floats % group == 0;
+        ok.then_some(planes_fit)
     }
 
     fn spec(&self) -> [u32; 4] {
@@ -484,5 +512,15 @@ impl Backward for HeadBwd {
     }
     fn name(&self) -> &'static str {
         OP
+    }
+}
+
+/// Binds `tensors` (f32) as consecutive uniform windows of [`WINDOW_BYTES`] each, in order.
+fn bind_windows<'a>(a: &mut Args<'a>, tensors: &[&'a Tensor]) {
+    for t in tensors {
+        let bytes = (t.numel() * 4) as u64;
+        for off in (0..bytes).step_by(WINDOW_BYTES as usize) {
+            a.uniform(*t, off, WINDOW_BYTES.min(bytes - off));
+        }
     }
 }

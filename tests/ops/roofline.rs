@@ -9,7 +9,7 @@ fn every_roofline_pass_computes_what_the_cpu_does() {
     gpu_test(|c| {
         for pass in Pass::ALL {
             if !supported(c, pass) {
-                eprintln!("{pass:?}: skipped, the device lacks f16 arithmetic");
+                eprintln!("{pass:?}: skipped, the device lacks what it measures (f16 arithmetic, uniform windows)");
                 continue;
             }
             check(c, pass, check_size(pass)).unwrap_or_else(|e| panic!("{pass:?}: {e}"));
