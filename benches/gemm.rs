@@ -2,7 +2,9 @@
 //! min wall time of a few runs after a warm-up, timed around `ctx.sync()`; then numpy's
 //! `a @ b` on the same CPU (tools/bench_numpy.py) and the ratio.
 //!
-//! `cargo bench --bench gemm [-- SIZE ...]`. `DIMER_GEMM_TILE=sg_rows,sg_cols,tm,tn` overrides
+//! `cargo bench --bench gemm [-- SIZE ... MxKxN ...]`: a plain SIZE times the square products,
+//! an `MxKxN` argument times `linear` ([M, K] · [N, K]ᵀ) at that shape (the model's projections,
+//! e.g. the small triplane transformer's 768x256x768 and 768x1024x256), best of 5, no numpy. `DIMER_GEMM_TILE=sg_rows,sg_cols,tm,tn` overrides
 //! the large-matrix tile (see src/ops/gemm.rs) for tuning.
 
 mod common;
@@ -33,8 +35,16 @@ fn show(what: &str, n: usize, (wall, cpu): (f64, f64)) -> f64 {
 }
 
 fn main() -> dimer::Result<()> {
-    let sizes: Vec<usize> = std::env::args().skip(1).filter_map(|a| a.parse().ok()).collect();
-    let sizes = if sizes.is_empty() { vec![1024, 2048] } else { sizes };
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let sizes: Vec<usize> = args.iter().filter_map(|a| a.parse().ok()).collect();
+    let shapes: Vec<[usize; 3]> = args
+        .iter()
+        .filter_map(|a| {
+            let v: Vec<usize> = a.split('x').map(|d| d.parse().ok()).collect::<Option<_>>()?;
+            <[usize; 3]>::try_from(v).ok()
+        })
+        .collect();
+    let sizes = if sizes.is_empty() && shapes.is_empty() { vec![1024, 2048] } else { sizes };
     let ctx = Context::new()?;
     println!("device: {} ({}), subgroup {}", ctx.info().name, ctx.caps().driver, ctx.caps().subgroup_size);
     if let Ok(t) = std::env::var("DIMER_GEMM_TILE") {
@@ -43,6 +53,18 @@ fn main() -> dimer::Result<()> {
     let f16 = ctx.caps().storage_16bit;
     if !f16 {
         println!("f16: skipped, the device lacks 16-bit storage");
+    }
+    for &[m, k, n] in &shapes {
+        let x = Tensor::from_f32(&ctx, &random(m * k, 1), [m, k])?;
+        let w = Tensor::from_f32(&ctx, &random(n * k, 2), [n, k])?;
+        drop(linear(&x, &w, None)?);
+        ctx.sync()?;
+        let best = best_synced(&ctx, 5, &|| linear(&x, &w, None))?;
+        let g = 2.0 * (m * k * n) as f64 / best / 1e9;
+        println!("dimer linear f32 {m}x{k}x{n} (x [M, K] . W [N, K]t): {:8.3} ms, {g:7.2} GFLOP/s", best * 1e3);
+    }
+    if sizes.is_empty() {
+        return Ok(());
     }
     let mut ours: HashMap<usize, f64> = HashMap::new();
     for &n in &sizes {

@@ -16,7 +16,7 @@
 
 use super::unary::{unary, Unary};
 use crate::autodiff::{grad_if, record, Backward};
-use crate::gpu::{codes, grid_1d, push_block, Args, Shader};
+use crate::gpu::{codes, grid_1d, push_block, Args, Shader, UNIFORM_SLOTS, WINDOW_BYTES};
 use crate::tensor::{DType, Shape, Tensor};
 use crate::{Error, Result};
 
@@ -247,6 +247,12 @@ fn raw(
         }
     }
     let linear = flags & (VEC_A | VEC_B) == VEC_A | VEC_B;
+    if shader == Shader::GemmF32 && linear && batch == 1 {
+        if let Some(plan) = WindowPlan::new(ctx, m, n, k) {
+            plan.run(a, b, bias, &out, alpha, act)?;
+            return Ok(out);
+        }
+    }
     let tile = pick_tile(ctx.caps().subgroup_size, ctx.tuning().gemm_tile, m, n, batch * m * n * k, linear);
     // 64-bit loads of B rows: 2 (f32) or 4 (f16) adjacent columns per load.
     let vw = 8 / esz as usize;
@@ -289,6 +295,109 @@ fn raw(
     let g = g.spec(&[tile.wg, tile.bm, tile.bn, tile.tm, tile.tn, tile.lanes, path]);
     ctx.launch(shader, &push, g.flops(2 * (batch * m * n * k) as u64), groups)?;
     Ok(out)
+}
+
+push_block! {
+    /// Mirrors `Push` in glsl/gemm_window.comp.
+    struct WindowPush {
+        bias: u64,
+        c: u64,
+        n: u32,
+        k: u32,
+        r0: u32,
+        c0: u32,
+        rows: u32,
+        cols: u32,
+        ra: u32,
+        rw: u32,
+        na: u32,
+        act: u32,
+        alpha: f32,
+        _pad: u32,
+    }
+}
+
+/// The window GEMM's tile (glsl/gemm_window.comp): TM rows × TN columns per subgroup, `WIN_WG`
+/// invocations per work group.
+const WIN_TM: usize = 16;
+const WIN_TN: usize = 16;
+const WIN_WG: u32 = 32;
+
+/// How the window GEMM covers an M × N × K `linear` product: blocks of `na` windows of `ra` A
+/// rows and `UNIFORM_SLOTS − na` windows of `rw` W rows, one dispatch per block.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct WindowPlan {
+    m: usize,
+    n: usize,
+    k: usize,
+    na: usize,
+    ra: usize,
+    rw: usize,
+    lanes: u32,
+}
+
+impl WindowPlan {
+    /// `None` off CPU devices (where uniform windows are not what binds a GEMM), without
+    /// windows, for K above 1024 (fewer than 16 rows per window) or when a window's start
+    /// would break the device's uniform-offset alignment.
+    fn new(ctx: &crate::Context, m: usize, n: usize, k: usize) -> Option<WindowPlan> {
+        let caps = ctx.caps();
+        let lanes = caps.subgroup_size;
+        if ctx.info().kind != "CPU" || caps.uniform_slots < UNIFORM_SLOTS || !(2..=WIN_WG).contains(&lanes) || k == 0 {
+            return None;
+        }
+        let per = (WINDOW_BYTES as usize / 4) / k;
+        let (ra, rw) = (per / WIN_TM * WIN_TM, per / WIN_TN * WIN_TN);
+        let align = caps.uniform_align as usize;
+        if ra == 0 || rw == 0 || (ra * k * 4) % align != 0 || (rw * k * 4) % align != 0 {
+            return None;
+        }
+        let slots = UNIFORM_SLOTS as usize;
+        let na = (1..slots).min_by_key(|&na| m.div_ceil(na * ra) * n.div_ceil((slots - na) * rw))?;
+        Some(WindowPlan { m, n, k, na, ra, rw, lanes })
+    }
+
+    /// One dispatch per block of C, its A and W rows bound as windows (slots past the matrix
+    /// repeat the block's first window of that operand).
+    fn run(&self, a: &Tensor, w: &Tensor, bias: Option<&Tensor>, out: &Tensor, alpha: f32, act: Act) -> Result<()> {
+        let WindowPlan { m, n, k, na, ra, rw, lanes } = *self;
+        let nw = UNIFORM_SLOTS as usize - na;
+        let row_bytes = (k * 4) as u64;
+        for r0 in (0..m).step_by(na * ra) {
+            for c0 in (0..n).step_by(nw * rw) {
+                let (rows, cols) = ((na * ra).min(m - r0), (nw * rw).min(n - c0));
+                let mut g = Args::new();
+                for (t, first, count, per, total) in [(a, r0, na, ra, m), (w, c0, nw, rw, n)] {
+                    for s in 0..count {
+                        let start = if first + s * per < total { first + s * per } else { first };
+                        let len = per.min(total - start);
+                        g.uniform(t, start as u64 * row_bytes, len as u64 * row_bytes);
+                    }
+                }
+                let push = WindowPush {
+                    bias: g.read_opt(bias),
+                    c: g.write(out),
+                    n: n as u32,
+                    k: k as u32,
+                    r0: r0 as u32,
+                    c0: c0 as u32,
+                    rows: rows as u32,
+                    cols: cols as u32,
+                    ra: ra as u32,
+                    rw: rw as u32,
+                    na: na as u32,
+                    act: act.code(),
+                    alpha,
+                    _pad: 0,
+                };
+                let tiles = rows.div_ceil(WIN_TM) * cols.div_ceil(WIN_TN);
+                let groups = grid_1d(tiles.div_ceil((WIN_WG / lanes) as usize) as u64, 1);
+                let spec = [WIN_WG, WIN_TM as u32, WIN_TN as u32, lanes];
+                a.ctx().launch(Shader::GemmWindow, &push, g.spec(&spec).flops(2 * (rows * cols * k) as u64), groups)?;
+            }
+        }
+        Ok(())
+    }
 }
 
 /// Column sums of `x` read as a row-major [rows, cols] f32 matrix, as a tensor of `out_dims`
