@@ -59,9 +59,14 @@ fn main() -> dimer::Result<()> {
         let w = Tensor::from_f32(&ctx, &random(n * k, 2), [n, k])?;
         drop(linear(&x, &w, None)?);
         ctx.sync()?;
+        let cpu0 = cpu_seconds();
         let best = best_synced(&ctx, 5, &|| linear(&x, &w, None))?;
+        let cores = (cpu_seconds() - cpu0) / (5.0 * best);
         let g = 2.0 * (m * k * n) as f64 / best / 1e9;
-        println!("dimer linear f32 {m}x{k}x{n} (x [M, K] . W [N, K]t): {:8.3} ms, {g:7.2} GFLOP/s", best * 1e3);
+        println!(
+            "dimer linear f32 {m}x{k}x{n} (x [M, K] . W [N, K]t): {:8.3} ms, {g:7.2} GFLOP/s, ~{cores:.1} cores busy",
+            best * 1e3
+        );
     }
     if sizes.is_empty() {
         return Ok(());

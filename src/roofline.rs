@@ -27,7 +27,7 @@ const WG: u32 = 64;
 const A: f32 = 0.5;
 const B: f32 = 0.25;
 /// Floats of one uniform window (glsl/include/window.glsl).
-const WINDOW_FLOATS: usize = (crate::gpu::WINDOW_BYTES / 4) as usize;
+const WINDOW_FLOATS: usize = crate::gpu::codes::WINDOW_FLOATS as usize;
 
 /// One measured limit: what it is, the rate and its unit.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]

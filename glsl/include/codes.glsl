@@ -4,6 +4,10 @@
 #ifndef DIMER_CODES_GLSL
 #define DIMER_CODES_GLSL
 
+// Uniform windows (include/window.glsl): slots of binding 0 in set 0 and floats per window.
+#define WINDOW_SLOTS 15u
+#define WINDOW_FLOATS 16384u
+
 // Elementwise functions (include/act.glsl): unary.comp's `op`, gemm.comp's fused `act`.
 #define ACT_IDENTITY 0u
 #define ACT_RELU 1u

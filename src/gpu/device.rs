@@ -59,10 +59,10 @@ pub struct Caps {
 }
 
 /// Uniform-buffer bindings in set 0 (binding 0, an array), pushed per dispatch
-/// (`WINDOW_SLOTS` in glsl/include/window.glsl).
-pub const UNIFORM_SLOTS: u32 = 8;
+/// (`WINDOW_SLOTS` in glsl/include/codes.glsl; lavapipe allows 15 per stage).
+pub const UNIFORM_SLOTS: u32 = super::codes::WINDOW_SLOTS;
 /// Bytes of one uniform window as the kernels declare it (`WINDOW_FLOATS` f32).
-pub const WINDOW_BYTES: u64 = 65536;
+pub const WINDOW_BYTES: u64 = super::codes::WINDOW_FLOATS as u64 * 4;
 
 /// How to create a `Context`.
 #[derive(Clone, Debug, Default)]
@@ -191,7 +191,12 @@ impl Context {
 
         let mut sub = vk::PhysicalDeviceSubgroupProperties::default();
         let mut p11 = vk::PhysicalDeviceVulkan11Properties::default();
+        let mut ppush = vk::PhysicalDevicePushDescriptorPropertiesKHR::default();
+        let has_push = has_ext(ash::khr::push_descriptor::NAME);
         let mut p2 = vk::PhysicalDeviceProperties2::default().push_next(&mut sub).push_next(&mut p11);
+        if has_push {
+            p2 = p2.push_next(&mut ppush);
+        }
         // SAFETY: as above.
         unsafe { inst.get_physical_device_properties2(physical, &mut p2) };
         let limits = props.limits;
@@ -232,7 +237,8 @@ impl Context {
             heaps,
             max_loop_iterations: (driver_props.driver_id == vk::DriverId::MESA_LLVMPIPE).then_some(65535),
             driver: driver.trim().to_string(),
-            uniform_slots: if has_ext(ash::khr::push_descriptor::NAME)
+            uniform_slots: if has_push
+                && ppush.max_push_descriptors >= UNIFORM_SLOTS
                 && limits.max_per_stage_descriptor_uniform_buffers >= UNIFORM_SLOTS
                 && limits.max_uniform_buffer_range as u64 >= WINDOW_BYTES
                 && !env_flag("DIMER_DISABLE_UNIFORM")

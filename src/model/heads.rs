@@ -237,8 +237,8 @@ impl PackedHead {
     /// Whether the sg forward runs as `triplane_mlp_sgw` (uniform windows, see
     /// glsl/include/window.glsl): `None` without windows on this device, for the fallback
     /// kernel, or when wsg or the parameters exceed a window; `Some(true)` when the planes fit
-    /// the six windows left too and every aligned group of `lanes` channels lies in one window
-    /// (`lanes`·R² divides a window; the small config's 3 × 32 × 32² planes fill six exactly).
+    /// the windows left too and every aligned group of `lanes` channels lies in one window
+    /// (`lanes`·R² divides a window; the small config's 3 × 32 × 32² planes fill six).
     fn sg_windows(&self, ctx: &Context, planes: &Tensor, res: usize, lanes: u32) -> Option<bool> {
         let floats = (WINDOW_BYTES / 4) as usize;
         let ok = self.kernel == HeadKernel::Subgroup

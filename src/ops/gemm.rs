@@ -247,9 +247,9 @@ fn raw(
         }
     }
     let linear = flags & (VEC_A | VEC_B) == VEC_A | VEC_B;
-    if shader == Shader::GemmF32 && linear && batch == 1 {
+    if shader == Shader::GemmF32 && batch == 1 && !va.trans {
         if let Some(plan) = WindowPlan::new(ctx, m, n, k) {
-            plan.run(a, b, bias, &out, alpha, act)?;
+            plan.run(a, b, vb.trans, bias, &out, alpha, act)?;
             return Ok(out);
         }
     }
@@ -307,24 +307,22 @@ push_block! {
         r0: u32,
         c0: u32,
         rows: u32,
-        cols: u32,
+        panels: u32,
         ra: u32,
-        rw: u32,
         na: u32,
         act: u32,
         alpha: f32,
-        _pad: u32,
     }
 }
 
-/// The window GEMM's tile (glsl/gemm_window.comp): TM rows × TN columns per subgroup, `WIN_WG`
-/// invocations per work group.
+/// The window GEMM's shape (glsl/gemm_window.comp): a subgroup owns `WIN_TM` rows of one
+/// panel of `WIN_PANEL` columns; `WIN_WG` invocations per work group.
 const WIN_TM: usize = 16;
-const WIN_TN: usize = 16;
-const WIN_WG: u32 = 32;
+const WIN_PANEL: usize = 64;
+const WIN_WG: u32 = 8;
 
 /// How the window GEMM covers an M × N × K `linear` product: blocks of `na` windows of `ra` A
-/// rows and `UNIFORM_SLOTS − na` windows of `rw` W rows, one dispatch per block.
+/// rows by `panels` panels of W (packed, see the shader), one dispatch per block.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 struct WindowPlan {
     m: usize,
@@ -332,47 +330,83 @@ struct WindowPlan {
     k: usize,
     na: usize,
     ra: usize,
-    rw: usize,
+    panels: usize,
     lanes: u32,
 }
 
 impl WindowPlan {
-    /// `None` off CPU devices (where uniform windows are not what binds a GEMM), without
-    /// windows, for K above 1024 (fewer than 16 rows per window) or when a window's start
-    /// would break the device's uniform-offset alignment.
+    /// `None` off CPU devices (elsewhere uniform windows are not what binds a GEMM), without
+    /// windows, unless N is a multiple of 64 and K ≤ 1024 (a window holds ≥ 16 rows of A), or
+    /// when a window's start would break the device's uniform-offset alignment. The caller
+    /// checks the rest: f32, one batch, A stored [M, K].
     fn new(ctx: &crate::Context, m: usize, n: usize, k: usize) -> Option<WindowPlan> {
         let caps = ctx.caps();
-        let lanes = caps.subgroup_size;
-        if ctx.info().kind != "CPU" || caps.uniform_slots < UNIFORM_SLOTS || !(2..=WIN_WG).contains(&lanes) || k == 0 {
+        let lanes = caps.subgroup_size as usize;
+        if ctx.info().kind != "CPU"
+            || caps.uniform_slots < UNIFORM_SLOTS
+            || !(2..=WIN_PANEL).contains(&lanes)
+            || WIN_PANEL % lanes != 0
+            || k == 0
+            || n % WIN_PANEL != 0
+        {
             return None;
         }
-        let per = (WINDOW_BYTES as usize / 4) / k;
-        let (ra, rw) = (per / WIN_TM * WIN_TM, per / WIN_TN * WIN_TN);
+        let floats = WINDOW_BYTES as usize / 4;
+        let ra = floats / k / WIN_TM * WIN_TM;
         let align = caps.uniform_align as usize;
-        if ra == 0 || rw == 0 || (ra * k * 4) % align != 0 || (rw * k * 4) % align != 0 {
+        if ra == 0 || (ra * k * 4) % align != 0 || (floats * 4) % align != 0 {
             return None;
         }
+        // Panels per block: the W windows must hold `panels` panels of K rows of 64 floats.
         let slots = UNIFORM_SLOTS as usize;
-        let na = (1..slots).min_by_key(|&na| m.div_ceil(na * ra) * n.div_ceil((slots - na) * rw))?;
-        Some(WindowPlan { m, n, k, na, ra, rw, lanes })
+        let total = n / WIN_PANEL;
+        let (na, panels) = (1..slots)
+            .filter_map(|na| {
+                let panels = ((slots - na) * floats / (k * WIN_PANEL)).min(total);
+                (panels > 0).then_some((na, panels))
+            })
+            .min_by_key(|&(na, panels)| m.div_ceil(na * ra) * total.div_ceil(panels))?;
+        Some(WindowPlan { m, n, k, na, ra, panels, lanes: lanes as u32 })
     }
 
-    /// One dispatch per block of C, its A and W rows bound as windows (slots past the matrix
-    /// repeat the block's first window of that operand).
-    fn run(&self, a: &Tensor, w: &Tensor, bias: Option<&Tensor>, out: &Tensor, alpha: f32, act: Act) -> Result<()> {
-        let WindowPlan { m, n, k, na, ra, rw, lanes } = *self;
-        let nw = UNIFORM_SLOTS as usize - na;
-        let row_bytes = (k * 4) as u64;
+    /// Packs op(B) into panels (B stored [N, K] when `trans_b`, the `linear` layout, else
+    /// [K, N]), then one dispatch per block of C with its rows of A and its panels bound as
+    /// windows (A slots past the matrix repeat the block's first one).
+    #[allow(clippy::too_many_arguments)]
+    fn run(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        trans_b: bool,
+        bias: Option<&Tensor>,
+        out: &Tensor,
+        alpha: f32,
+        act: Act,
+    ) -> Result<()> {
+        use super::layout::{permute, reshape};
+        let WindowPlan { m, n, k, na, ra, panels, lanes } = *self;
+        let b = b.detach();
+        let wp = if trans_b {
+            permute(&reshape(&b, [n / WIN_PANEL, WIN_PANEL, k])?, &[0, 2, 1])?
+        } else {
+            permute(&reshape(&b, [k, n / WIN_PANEL, WIN_PANEL])?, &[1, 0, 2])?
+        };
+        let (row_bytes, panel_bytes) = ((k * 4) as u64, (k * WIN_PANEL * 4) as u64);
+        let wp_bytes = (n * k * 4) as u64;
         for r0 in (0..m).step_by(na * ra) {
-            for c0 in (0..n).step_by(nw * rw) {
-                let (rows, cols) = ((na * ra).min(m - r0), (nw * rw).min(n - c0));
+            for c0 in (0..n).step_by(panels * WIN_PANEL) {
+                let rows = (na * ra).min(m - r0);
+                let block_panels = panels.min((n - c0) / WIN_PANEL);
                 let mut g = Args::new();
-                for (t, first, count, per, total) in [(a, r0, na, ra, m), (w, c0, nw, rw, n)] {
-                    for s in 0..count {
-                        let start = if first + s * per < total { first + s * per } else { first };
-                        let len = per.min(total - start);
-                        g.uniform(t, start as u64 * row_bytes, len as u64 * row_bytes);
-                    }
+                for s in 0..na {
+                    let start = if r0 + s * ra < m { r0 + s * ra } else { r0 };
+                    g.uniform(a, start as u64 * row_bytes, ra.min(m - start) as u64 * row_bytes);
+                }
+                let first = (c0 / WIN_PANEL) as u64 * panel_bytes;
+                let end = first + block_panels as u64 * panel_bytes;
+                for s in 0..UNIFORM_SLOTS as u64 - na as u64 {
+                    let start = if first + s * WINDOW_BYTES < end { first + s * WINDOW_BYTES } else { first };
+                    g.uniform(&wp, start, WINDOW_BYTES.min(wp_bytes - start));
                 }
                 let push = WindowPush {
                     bias: g.read_opt(bias),
@@ -382,18 +416,17 @@ impl WindowPlan {
                     r0: r0 as u32,
                     c0: c0 as u32,
                     rows: rows as u32,
-                    cols: cols as u32,
+                    panels: block_panels as u32,
                     ra: ra as u32,
-                    rw: rw as u32,
                     na: na as u32,
                     act: act.code(),
                     alpha,
-                    _pad: 0,
                 };
-                let tiles = rows.div_ceil(WIN_TM) * cols.div_ceil(WIN_TN);
+                let tiles = rows.div_ceil(WIN_TM) * block_panels;
                 let groups = grid_1d(tiles.div_ceil((WIN_WG / lanes) as usize) as u64, 1);
-                let spec = [WIN_WG, WIN_TM as u32, WIN_TN as u32, lanes];
-                a.ctx().launch(Shader::GemmWindow, &push, g.spec(&spec).flops(2 * (rows * cols * k) as u64), groups)?;
+                let spec = [WIN_WG, WIN_TM as u32, lanes];
+                let flops = 2 * (rows * block_panels * WIN_PANEL * k) as u64;
+                a.ctx().launch(Shader::GemmWindow, &push, g.spec(&spec).flops(flops), groups)?;
             }
         }
         Ok(())

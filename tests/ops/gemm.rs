@@ -130,6 +130,51 @@ fn gemm_awkward_sizes_match_f64_reference() {
     });
 }
 
+/// Shapes the window GEMM takes on CPU devices (N a multiple of 64, K ≤ 1024;
+/// glsl/gemm_window.comp), `linear` and plain layouts: one row, K not a multiple of 8, several
+/// blocks of rows and of panels, K = 1024 (16 rows of A per window), bias, alpha and
+/// activations; K = 1028 falls back to the general kernel. On a device with uniform windows a profiled context shows the
+/// window kernel ran.
+#[test]
+fn linear_window_gemm_matches_f64_reference() {
+    gpu_test(|c| {
+        let mut rng = Rng::new(7);
+        let lin = GemmOpts { trans_b: true, ..Default::default() };
+        for &(m, n, k, bias) in &[
+            (1, 64, 4, false),
+            (37, 192, 132, true),
+            (300, 640, 256, true),
+            (70, 128, 1024, false),
+            (129, 64, 1028, true),
+            (33, 1024, 20, false),
+        ] {
+            check(&mut rng, None, None, m, n, k, bias, lin);
+        }
+        for act in [Act::Relu, Act::Gelu] {
+            check(&mut rng, None, None, 45, 256, 1020, true, GemmOpts { alpha: -0.75, act, ..lin });
+        }
+        // The plain layout (B stored [K, N]) through the same kernel.
+        for &(m, n, k) in &[(1, 64, 3), (37, 192, 130), (300, 640, 256), (20, 128, 1024)] {
+            check(&mut rng, None, None, m, n, k, true, GemmOpts::default());
+        }
+        if c.info().kind == "CPU" && c.caps().uniform_slots > 0 {
+            let pc = dimer::Context::with_options(dimer::ContextOptions {
+                validate: c.validation_enabled(),
+                profile: true,
+                ..Default::default()
+            })
+            .unwrap();
+            let x = Tensor::from_f32(&pc, &rng.vec_uniform(40 * 96, -1.0, 1.0), [40, 96]).unwrap();
+            let w = Tensor::from_f32(&pc, &rng.vec_uniform(128 * 96, -1.0, 1.0), [128, 96]).unwrap();
+            linear(&x, &w, None).unwrap().to_vec_f32().unwrap();
+            let report = pc.profile_report().unwrap_or_default();
+            assert!(report.contains("gemm_window"), "the window GEMM did not run:\n{report}");
+            let msgs = pc.validation_messages();
+            assert!(msgs.is_empty(), "Vulkan validation messages:\n{}", msgs.join("\n"));
+        }
+    });
+}
+
 #[test]
 fn gemm_batched_broadcast_alpha_and_activations() {
     gpu_test(|_| {
