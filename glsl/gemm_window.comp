@@ -4,7 +4,8 @@
 // packed in panels of 64 columns: Wp [N / 64, K, 64], Wp[p, k, c] = B[k, 64 p + c] (the host
 // packs it from B [K, N] or, for `linear`, from W = Bᵀ [N, K]). Both are read from
 // uniform windows (include/window.glsl), so every load is one gather on lavapipe instead of a
-// loop over the lanes. Used on CPU devices for K ≤ 1024 (src/ops/gemm.rs `WindowPlan`).
+// loop over the lanes. Used on CPU devices (src/ops/gemm.rs `WindowPlan`); K above 1024 comes
+// in chunks (`mode`), each a separate A [M, chunk] copy and its own packed panels.
 //
 // The host splits C into blocks of rows × (64 · panels) and binds, per block: slots 0..NA-1,
 // RA rows of A each from the block's first row r0 (RA a multiple of TM, so a tile never
@@ -43,6 +44,7 @@ layout(push_constant, scalar) uniform Push {
     uint na;         // windows holding A (the rest hold Wp)
     uint act;        // ACT_* code
     float alpha;
+    uint mode;       // GEMM_WRITE, or GEMM_FIRST / GEMM_ADD / GEMM_LAST for a chunk of K
 } p;
 
 void main() {
@@ -82,9 +84,14 @@ void main() {
     bool has_bias = p.bias != 0;
     [[unroll]] for (uint j = 0; j < TN; j++) {
         uint c = p.c0 + pl * PANEL + lane + LANES * j;
-        float bj = has_bias ? bias.v[c] : 0.0;
+        float bj = has_bias && (p.mode == GEMM_WRITE || p.mode == GEMM_LAST) ? bias.v[c] : 0.0;
         [[unroll]] for (uint i = 0; i < TM; i++) {
-            if (i0 + i < p.rows) C.v[(p.r0 + i0 + i) * p.n + c] = act_fwd(p.act, p.alpha * acc[i * TN + j] + bj, 1.0, 0.0);
+            if (i0 + i >= p.rows) continue;
+            uint o = (p.r0 + i0 + i) * p.n + c;
+            float v = p.alpha * acc[i * TN + j];
+            if (p.mode == GEMM_ADD || p.mode == GEMM_LAST) v += C.v[o];
+            if (p.mode == GEMM_WRITE || p.mode == GEMM_LAST) v = act_fwd(p.act, v + bj, 1.0, 0.0);
+            C.v[o] = v;
         }
     }
 }

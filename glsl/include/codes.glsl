@@ -7,6 +7,12 @@
 // Uniform windows (include/window.glsl): slots of binding 0 in set 0 and floats per window.
 #define WINDOW_SLOTS 15u
 #define WINDOW_FLOATS 16384u
+// gemm_window.comp's `mode`, for K split into chunks: write C = act(alpha·AB + bias); the first
+// chunk's C = alpha·AB; a middle chunk's C += alpha·AB; the last chunk's C = act(C + alpha·AB + bias).
+#define GEMM_WRITE 0u
+#define GEMM_FIRST 1u
+#define GEMM_ADD 2u
+#define GEMM_LAST 3u
 
 // Elementwise functions (include/act.glsl): unary.comp's `op`, gemm.comp's fused `act`.
 #define ACT_IDENTITY 0u

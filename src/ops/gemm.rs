@@ -14,6 +14,7 @@
 //! the batch. A fused activation is differentiated exactly by splitting the op when anything is
 //! tracked: the pre-activation comes from the kernel, the activation from `ops::unary`.
 
+use super::layout::{permute, reshape, slice};
 use super::unary::{unary, Unary};
 use crate::autodiff::{grad_if, record, Backward};
 use crate::gpu::{codes, grid_1d, push_block, Args, Shader, UNIFORM_SLOTS, WINDOW_BYTES};
@@ -247,11 +248,12 @@ fn raw(
         }
     }
     let linear = flags & (VEC_A | VEC_B) == VEC_A | VEC_B;
-    if shader == Shader::GemmF32 && batch == 1 && !va.trans {
-        if let Some(plan) = WindowPlan::new(ctx, m, n, k) {
-            plan.run(a, b, vb.trans, bias, &out, alpha, act)?;
-            return Ok(out);
-        }
+    if shader == Shader::GemmF32
+        && batch == 1
+        && !va.trans
+        && windowed(a, b, vb.trans, bias, &out, [m, n, k], alpha, act)?
+    {
+        return Ok(out);
     }
     let tile = pick_tile(ctx.caps().subgroup_size, ctx.tuning().gemm_tile, m, n, batch * m * n * k, linear);
     // 64-bit loads of B rows: 2 (f32) or 4 (f16) adjacent columns per load.
@@ -312,14 +314,62 @@ push_block! {
         na: u32,
         act: u32,
         alpha: f32,
+        mode: u32,
+        _pad: u32,
     }
 }
 
 /// The window GEMM's shape (glsl/gemm_window.comp): a subgroup owns `WIN_TM` rows of one
-/// panel of `WIN_PANEL` columns; `WIN_WG` invocations per work group.
+/// panel of `WIN_PANEL` columns; `WIN_WG` invocations per work group (one subgroup on lavapipe:
+/// the most work groups per dispatch for its threads to share).
 const WIN_TM: usize = 16;
 const WIN_PANEL: usize = 64;
 const WIN_WG: u32 = 8;
+/// The longest K one window pass takes (16 rows of A per window); longer ones go in chunks.
+const WIN_MAX_K: usize = (WINDOW_BYTES as usize / 4) / WIN_TM;
+
+/// C (f32 [M, N], A stored [M, K], one batch) through the window GEMM when it applies
+/// (`WindowPlan::new`); K beyond `WIN_MAX_K` in equal chunks accumulated in C. `Ok(false)`:
+/// not taken, nothing written.
+#[allow(clippy::too_many_arguments)]
+fn windowed(
+    a: &Tensor,
+    b: &Tensor,
+    trans_b: bool,
+    bias: Option<&Tensor>,
+    out: &Tensor,
+    [m, n, k]: [usize; 3],
+    alpha: f32,
+    act: Act,
+) -> Result<bool> {
+    let chunks = k.div_ceil(WIN_MAX_K).max(1);
+    let kc = k.div_ceil(chunks);
+    if WindowPlan::new(a.ctx(), m, n, kc).is_none() {
+        return Ok(false);
+    }
+    if chunks == 1 {
+        let plan = WindowPlan::new(a.ctx(), m, n, k).expect("checked");
+        plan.run(a, b, trans_b, bias, out, alpha, act, codes::GEMM_WRITE)?;
+        return Ok(true);
+    }
+    let a = reshape(&a.detach(), [m, k])?;
+    let b = reshape(&b.detach(), if trans_b { [n, k] } else { [k, n] })?;
+    for c in 0..chunks {
+        let (k0, len) = (c * kc, kc.min(k - c * kc));
+        let Some(plan) = WindowPlan::new(a.ctx(), m, n, len) else {
+            return Err(Error::invalid("gemm", format!("no window plan for a chunk of {len} of K = {k}")));
+        };
+        let ac = slice(&a, 1, k0, len)?;
+        let bc = if trans_b { slice(&b, 1, k0, len)? } else { slice(&b, 0, k0, len)? };
+        let mode = match c {
+            0 => codes::GEMM_FIRST,
+            c if c + 1 == chunks => codes::GEMM_LAST,
+            _ => codes::GEMM_ADD,
+        };
+        plan.run(&ac, &bc, trans_b, bias, out, alpha, act, mode)?;
+    }
+    Ok(true)
+}
 
 /// How the window GEMM covers an M × N × K `linear` product: blocks of `na` windows of `ra` A
 /// rows by `panels` panels of W (packed, see the shader), one dispatch per block.
@@ -382,8 +432,8 @@ impl WindowPlan {
         out: &Tensor,
         alpha: f32,
         act: Act,
+        mode: u32,
     ) -> Result<()> {
-        use super::layout::{permute, reshape};
         let WindowPlan { m, n, k, na, ra, panels, lanes } = *self;
         let b = b.detach();
         let wp = if trans_b {
@@ -421,6 +471,8 @@ impl WindowPlan {
                     na: na as u32,
                     act: act.code(),
                     alpha,
+                    mode,
+                    _pad: 0,
                 };
                 let tiles = rows.div_ceil(WIN_TM) * block_panels;
                 let groups = grid_1d(tiles.div_ceil((WIN_WG / lanes) as usize) as u64, 1);

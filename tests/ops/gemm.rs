@@ -133,7 +133,7 @@ fn gemm_awkward_sizes_match_f64_reference() {
 /// Shapes the window GEMM takes on CPU devices (N a multiple of 64, K ≤ 1024;
 /// glsl/gemm_window.comp), `linear` and plain layouts: one row, K not a multiple of 8, several
 /// blocks of rows and of panels, K = 1024 (16 rows of A per window), bias, alpha and
-/// activations; K = 1028 falls back to the general kernel. On a device with uniform windows a profiled context shows the
+/// activations; K above 1024 in chunks (K = 1028: two of 514). On a device with uniform windows a profiled context shows the
 /// window kernel ran.
 #[test]
 fn linear_window_gemm_matches_f64_reference() {
@@ -157,6 +157,10 @@ fn linear_window_gemm_matches_f64_reference() {
         for &(m, n, k) in &[(1, 64, 3), (37, 192, 130), (300, 640, 256), (20, 128, 1024)] {
             check(&mut rng, None, None, m, n, k, true, GemmOpts::default());
         }
+        // K in chunks accumulated in C (two equal, three with a shorter last one), both layouts.
+        check(&mut rng, None, None, 40, 128, 2048, true, lin);
+        check(&mut rng, None, None, 33, 64, 1500, true, GemmOpts { act: Act::Silu, ..Default::default() });
+        check(&mut rng, None, None, 17, 192, 2100, true, GemmOpts { alpha: 0.5, act: Act::Relu, ..lin });
         if c.info().kind == "CPU" && c.caps().uniform_slots > 0 {
             let pc = dimer::Context::with_options(dimer::ContextOptions {
                 validate: c.validation_enabled(),
