@@ -133,7 +133,7 @@ impl<'a> Args<'a> {
     }
 
     /// Bytes the kernel moves to and from memory, for the profiler's GB/s column (default: the
-    /// sizes of the buffers it declares, i.e. each read and written once).
+    /// sizes of the distinct buffers it declares, i.e. each read and written once).
     pub fn bytes(mut self, bytes: u64) -> Self {
         self.bytes = Some(bytes);
         self
@@ -141,7 +141,11 @@ impl<'a> Args<'a> {
 
     /// The recorder's view of this dispatch.
     fn kernel<'s>(&'s self, shader: Shader, push: &'s [u8], groups: [u32; 3]) -> Kernel<'s> {
-        let bytes = self.bytes.unwrap_or_else(|| self.reads.iter().chain(&self.writes).map(|b| b.size()).sum());
+        // Each buffer once (a buffer bound as several uniform windows is also one read).
+        let bytes = self.bytes.unwrap_or_else(|| {
+            let mut seen = std::collections::HashSet::new();
+            self.reads.iter().chain(&self.writes).filter(|b| seen.insert(b.id())).map(|b| b.size()).sum()
+        });
         Kernel {
             shader,
             spec: &self.spec,
