@@ -71,17 +71,18 @@ fn main() -> dimer::Result<()> {
     if sizes.is_empty() {
         return Ok(());
     }
-    let mut ours: HashMap<usize, f64> = HashMap::new();
+    let mut ours: HashMap<usize, (f64, f64)> = HashMap::new();
     for &n in &sizes {
         let reps = if n <= 1024 { 3 } else { 2 };
         let a = Tensor::from_f32(&ctx, &random(n * n, 1), [n, n])?;
         let b = Tensor::from_f32(&ctx, &random(n * n, 2), [n, n])?;
         let g = show("matmul f32", n, time(&ctx, n, reps, &|| matmul(&a, &b))?);
-        ours.insert(n, g);
-        show("linear f32 (x.Wt)", n, time(&ctx, n, reps, &|| linear(&a, &b, None))?);
+        let gl = show("linear f32 (x.Wt)", n, time(&ctx, n, reps, &|| linear(&a, &b, None))?);
+        ours.insert(n, (g, gl));
         if f16 {
             let (ah, bh) = (to_f16(&a)?, to_f16(&b)?);
             show("matmul f16 (f32 acc, f32 C)", n, time(&ctx, n, reps, &|| matmul(&ah, &bh))?);
+            show("linear f16 (x.Wt, --f16's)", n, time(&ctx, n, reps, &|| linear(&ah, &bh, None))?);
         }
     }
     let args: Vec<String> = sizes.iter().map(|s| s.to_string()).collect();
@@ -93,8 +94,8 @@ fn main() -> dimer::Result<()> {
                 let parts: Vec<&str> = line.split_whitespace().collect();
                 if let ["numpy", n, g] = parts[..] {
                     if let (Ok(n), Ok(g)) = (n.parse::<usize>(), g.parse::<f64>()) {
-                        if let Some(o) = ours.get(&n) {
-                            println!("ratio f32 {n}^3 dimer/numpy: {:.4}x", o / g);
+                        if let Some((mm, lin)) = ours.get(&n) {
+                            println!("ratio f32 {n}^3 dimer/numpy: matmul {:.4}x, linear {:.4}x", mm / g, lin / g);
                         }
                     }
                 }

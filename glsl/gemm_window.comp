@@ -1,5 +1,6 @@
 #version 460
 //! variant gemm_window
+//! variant gemm_window_f16 T_F16
 // C = act(alpha · A · B + bias) for one block of C, f32, A [M, K] row-major and B [K, N] given
 // packed in panels of 64 columns: Wp [N / 64, K, 64], Wp[p, k, c] = B[k, 64 p + c] (the host
 // packs it from B [K, N] or, for `linear`, from W = Bᵀ [N, K]). Both are read from
@@ -11,6 +12,10 @@
 // RA rows of A each from the block's first row r0 (RA a multiple of TM, so a tile never
 // straddles two windows); slots NA.., the block's panels of Wp back to back from panel c0 / 64
 // (a window holds 256 k-rows of a panel: 16384 floats / 64).
+//
+// gemm_window_f16: A and W f16 (the `linear` layout, K even), read as u32 words of two
+// adjacent k's: the host plans and packs in words (`k` below counts words, a window row of Wp
+// holds two k's of 64 columns), each word is unpacked to two f32 and accumulated in f32; C f32.
 //
 // A subgroup owns TM rows × one panel: lane l owns columns l + LANES·j (j < TN, LANES·TN = 64)
 // and, for each k, reads its TN values of Wp's k-row (a gather) and the TM values A(i, k) that
@@ -71,12 +76,21 @@ void main() {
         uint row = pl * K + k; // the k-row of Wp within the block's panels
         uint sw = p.na + row / PANEL_ROWS;
         uint base = (row % PANEL_ROWS) * PANEL + lane;
+#if defined(T_F16)
+        vec2 b[TN];
+        [[unroll]] for (uint j = 0; j < TN; j++) b[j] = unpackHalf2x16(floatBitsToUint(win[sw].v[base + LANES * j]));
+        [[unroll]] for (uint i = 0; i < TM; i++) {
+            vec2 a = unpackHalf2x16(floatBitsToUint(win[sa].v[ao[i] + k]));
+            [[unroll]] for (uint j = 0; j < TN; j++) acc[i * TN + j] += a.x * b[j].x + a.y * b[j].y;
+        }
+#else
         float b[TN];
         [[unroll]] for (uint j = 0; j < TN; j++) b[j] = win[sw].v[base + LANES * j];
         [[unroll]] for (uint i = 0; i < TM; i++) {
             float a = win[sa].v[ao[i] + k];
             [[unroll]] for (uint j = 0; j < TN; j++) acc[i * TN + j] += a * b[j];
         }
+#endif
     }
 
     F32Buf C = F32Buf(p.c);

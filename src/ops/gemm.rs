@@ -248,7 +248,9 @@ fn raw(
         }
     }
     let linear = flags & (VEC_A | VEC_B) == VEC_A | VEC_B;
-    if shader == Shader::GemmF32
+    // The window GEMM: f32, or f16 in the `linear` layout with K even (read as words).
+    let f16_linear = shader == Shader::GemmF16 && vb.trans && k % 2 == 0;
+    if (shader == Shader::GemmF32 || f16_linear)
         && batch == 1
         && !va.trans
         && windowed(a, b, vb.trans, bias, &out, [m, n, k], alpha, act)?
@@ -330,7 +332,8 @@ const WIN_MAX_K: usize = (WINDOW_BYTES as usize / 4) / WIN_TM;
 
 /// C (f32 [M, N], A stored [M, K], one batch) through the window GEMM when it applies
 /// (`WindowPlan::new`); K beyond `WIN_MAX_K` in equal chunks accumulated in C. `Ok(false)`:
-/// not taken, nothing written.
+/// not taken, nothing written. f16 operands (the `linear` layout, K even) are planned and
+/// packed as u32 words of two k's each (`gemm_window_f16`), so K counts words below.
 #[allow(clippy::too_many_arguments)]
 fn windowed(
     a: &Tensor,
@@ -342,6 +345,9 @@ fn windowed(
     alpha: f32,
     act: Act,
 ) -> Result<bool> {
+    let f16 = a.dtype() == DType::F16;
+    let (a, b, k) = if f16 { (a.as_words("gemm")?, b.as_words("gemm")?, k / 2) } else { (a.clone(), b.clone(), k) };
+    let (a, b) = (&a, &b);
     let chunks = k.div_ceil(WIN_MAX_K).max(1);
     let kc = k.div_ceil(chunks);
     if WindowPlan::new(a.ctx(), m, n, kc).is_none() {
@@ -349,7 +355,7 @@ fn windowed(
     }
     if chunks == 1 {
         let plan = WindowPlan::new(a.ctx(), m, n, k).expect("checked");
-        plan.run(a, b, trans_b, bias, out, alpha, act, codes::GEMM_WRITE)?;
+        plan.run(a, b, trans_b, bias, out, alpha, act, codes::GEMM_WRITE, f16)?;
         return Ok(true);
     }
     let a = reshape(&a.detach(), [m, k])?;
@@ -366,7 +372,7 @@ fn windowed(
             c if c + 1 == chunks => codes::GEMM_LAST,
             _ => codes::GEMM_ADD,
         };
-        plan.run(&ac, &bc, trans_b, bias, out, alpha, act, mode)?;
+        plan.run(&ac, &bc, trans_b, bias, out, alpha, act, mode, f16)?;
     }
     Ok(true)
 }
@@ -433,6 +439,7 @@ impl WindowPlan {
         alpha: f32,
         act: Act,
         mode: u32,
+        f16: bool,
     ) -> Result<()> {
         let WindowPlan { m, n, k, na, ra, panels, lanes } = *self;
         let b = b.detach();
@@ -477,8 +484,9 @@ impl WindowPlan {
                 let tiles = rows.div_ceil(WIN_TM) * block_panels;
                 let groups = grid_1d(tiles.div_ceil((WIN_WG / lanes) as usize) as u64, 1);
                 let spec = [WIN_WG, WIN_TM as u32, lanes];
-                let flops = 2 * (rows * block_panels * WIN_PANEL * k) as u64;
-                a.ctx().launch(Shader::GemmWindow, &push, g.spec(&spec).flops(flops), groups)?;
+                let (shader, per_word) = if f16 { (Shader::GemmWindowF16, 4) } else { (Shader::GemmWindow, 2) };
+                let flops = per_word * (rows * block_panels * WIN_PANEL * k) as u64;
+                a.ctx().launch(shader, &push, g.spec(&spec).flops(flops), groups)?;
             }
         }
         Ok(())

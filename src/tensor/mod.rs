@@ -182,6 +182,18 @@ impl Tensor {
         Tensor { shape, id: next_id(), tape: None, ..self.clone() }
     }
 
+    /// An f16 tensor whose last dim is even, read as u32 words (two adjacent halves each, the
+    /// last dim halved): same buffer, new identity, untracked. For copies that move pairs.
+    pub(crate) fn as_words(&self, op: &'static str) -> Result<Tensor> {
+        self.expect_dtype(op, DType::F16)?;
+        let mut dims = self.dims().to_vec();
+        match dims.last_mut() {
+            Some(d) if *d % 2 == 0 => *d /= 2,
+            _ => return Err(Error::invalid(op, format!("f16 {:?} as words needs an even last dim", self.dims()))),
+        }
+        Ok(Tensor { shape: Shape::new(dims), dtype: DType::U32, id: next_id(), tape: None, ..self.clone() })
+    }
+
     pub(crate) fn new_identity(&self) -> Tensor {
         Tensor { id: next_id(), tape: None, ..self.clone() }
     }

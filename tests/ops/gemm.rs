@@ -259,6 +259,13 @@ fn gemm_f16_storage_matches_reference_of_rounded_inputs() {
             (96, 64, 40, false, false),
             (40, 132, 36, false, true),
             (64, 200, 20, false, false),
+            // `linear` with N % 64 == 0 and K even: the window GEMM on CPU devices (words of two
+            // k's; one row; several blocks; K in two chunks of 1026 halves); K odd falls back.
+            (1, 64, 2, false, true),
+            (37, 192, 132, false, true),
+            (300, 640, 256, false, true),
+            (40, 128, 2052, false, true),
+            (20, 64, 33, false, true),
         ] {
             let a = f16_round(&rng.vec_uniform(m * k, -1.0, 1.0));
             let b = f16_round(&rng.vec_uniform(k * n, -1.0, 1.0));
@@ -272,7 +279,10 @@ fn gemm_f16_storage_matches_reference_of_rounded_inputs() {
             let y = gemm(&at, &bt, Some(&biast), &o).unwrap();
             assert_eq!(y.dtype(), DType::F32);
             let want = reference(&a, &b, Some(&bias), 1, 1, 1, m, n, k, &o);
-            assert_close(&format!("gemm_f16 {m}x{n}x{k} ta={ta} tb={tb}"), &y.to_vec_f32().unwrap(), &want, 1e-5, 1e-5);
+            // 1e-5; the K = 2052 case (f32 accumulation over 2052 terms) gets the f32 cases'
+            // K-dependent tolerance.
+            let tol = if k > 1024 { 2e-6 * (k as f64).sqrt() + 1e-6 * k as f64 / 16.0 } else { 1e-5 };
+            assert_close(&format!("gemm_f16 {m}x{n}x{k} ta={ta} tb={tb}"), &y.to_vec_f32().unwrap(), &want, tol, tol);
         }
         // f16 via the cast ops into linear; mixing dtypes is an error; tracked f16 is refused.
         let x = rng.vec_uniform(5 * 12, -1.0, 1.0);
