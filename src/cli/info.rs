@@ -36,6 +36,11 @@ pub fn run(opts: ContextOptions, args: Args) -> anyhow::Result<()> {
     println!("  i64 atomics:             {}", yes(c.int64_atomics));
     println!("  cooperative matrix:      {}", yes(c.cooperative_matrix));
     println!("  unified memory:          {}", yes(c.unified_memory));
+    if c.uniform_slots > 0 {
+        println!("  uniform windows:         {} of {} bytes (push descriptors)", c.uniform_slots, c.max_uniform_range);
+    } else {
+        println!("  uniform windows:         no (VK_KHR_push_descriptor or 15 uniform buffers per stage missing, or DIMER_DISABLE_UNIFORM)");
+    }
     println!("  timestamps:              {} ({} ns/tick)", yes(c.timestamps), c.timestamp_period_ns);
     for (k, (size, local)) in c.heaps.iter().enumerate() {
         println!(
