@@ -1,8 +1,11 @@
 #version 460
 //! variant attention_fwd PASS_FWD
+//! variant attention_fwd_w PASS_FWD WINDOWED
 //! variant attention_bwd_delta PASS_DELTA
 //! variant attention_bwd_dkdv PASS_DKDV
+//! variant attention_bwd_dkdv_w PASS_DKDV WINDOWED
 //! variant attention_bwd_dq PASS_DQ
+//! variant attention_bwd_dq_w PASS_DQ WINDOWED
 // Flash-style multi-head scaled-dot-product attention, f32, contiguous [BH, N, D] per tensor.
 //
 // Memory is linear in the sequence lengths: the Nq x Nk score matrix is never stored. Each
@@ -34,6 +37,14 @@
 #include "common.glsl"
 #extension GL_EXT_control_flow_attributes : require
 #extension GL_KHR_shader_subgroup_ballot : require
+#if defined(WINDOWED)
+// *_w: the row passes reading the two matrices they stream (fwd, dq: k and v; dkdv: q and dO)
+// from uniform windows (include/window.glsl): slots [0, G·wk) hold the first one's rows of the
+// dispatch's G heads, wk windows each from a head's start, and [G·wk, 2·G·wk) the second's;
+// G = gl_NumWorkGroups.y. A row (HD floats, HD dividing a window) lies in one window, so the
+// window index is subgroup-uniform.
+#include "window.glsl"
+#endif
 
 layout(constant_id = 0) const uint WG = 64;
 layout(constant_id = 1) const uint HD = 64;
@@ -55,6 +66,8 @@ layout(push_constant, scalar) uniform Push {
     uint nk;
     uint bh;
     float scale;
+    uint head0;    // *_w: the first head of this dispatch (y + 65535 z counts from it)
+    uint wk;       // *_w: windows per head of each streamed matrix
 } p;
 
 const float LOG2E = 1.4426950408889634;
@@ -90,8 +103,32 @@ float chunk(F32Buf m, uint r, uint c) {
     return e < HD ? m.v[r * HD + min(e, HD - 1)] : 0.0;
 }
 
+#if defined(WINDOWED)
+// chunk() of row r of the head whose windows start at `slot`.
+float chunk_w(uint slot, uint r, uint c) {
+    uint e = c * SG + gl_SubgroupInvocationID;
+    uint g = r * HD + min(e, HD - 1);
+    return e < HD ? win[slot + g / WINDOW_FLOATS].v[g % WINDOW_FLOATS] : 0.0;
+}
+#endif
+
 void main() {
+#if defined(WINDOWED)
+    uint local_head = gl_WorkGroupID.z * 65535u + gl_WorkGroupID.y;
+    uint head = p.head0 + local_head;
+    uint slot0 = local_head * p.wk, slot1 = (gl_NumWorkGroups.y + local_head) * p.wk;
+#define CHUNK_S0(j, c) chunk_w(slot0, j, c)
+#define CHUNK_S1(j, c) chunk_w(slot1, j, c)
+#else
     uint head = gl_WorkGroupID.z * 65535u + gl_WorkGroupID.y;
+#if defined(PASS_DKDV)
+#define CHUNK_S0(j, c) chunk(Q, j, c)
+#define CHUNK_S1(j, c) chunk(DO, j, c)
+#else
+#define CHUNK_S0(j, c) chunk(K, j, c)
+#define CHUNK_S1(j, c) chunk(V, j, c)
+#endif
+#endif
     if (head >= p.bh) return;  // uniform over the group
     uint64_t qoff = uint64_t(head) * p.nq * HD;
     uint64_t koff = uint64_t(head) * p.nk * HD;
@@ -132,7 +169,7 @@ void main() {
             float s[RQ];
             [[unroll]] for (uint t = 0; t < RQ; t++) s[t] = 0.0;
             [[unroll]] for (uint c = 0; c < NC; c++) {
-                float part = chunk(K, j, c);
+                float part = CHUNK_S0(j, c);
                 [[unroll]] for (uint i = 0; i < SG; i++) {
                     if (c * SG + i < HD) {
                         float kv = subgroupBroadcast(part, i);
@@ -159,7 +196,7 @@ void main() {
                 l[t] += pj[t];
             }
             [[unroll]] for (uint c = 0; c < NC; c++) {
-                float part = chunk(V, j, c);
+                float part = CHUNK_S1(j, c);
                 [[unroll]] for (uint i = 0; i < SG; i++) {
                     if (c * SG + i < HD) {
                         float vv = subgroupBroadcast(part, i);
@@ -205,8 +242,8 @@ void main() {
             dp[t] = 0.0;
         }
         [[unroll]] for (uint c = 0; c < NC; c++) {
-            kp[c] = chunk(K, j, c);
-            float vp = chunk(V, j, c);
+            kp[c] = CHUNK_S0(j, c);
+            float vp = CHUNK_S1(j, c);
             [[unroll]] for (uint i = 0; i < SG; i++) {
                 if (c * SG + i < HD) {
                     float kv = subgroupBroadcast(kp[c], i);
@@ -263,8 +300,8 @@ void main() {
             dp[t] = 0.0;
         }
         [[unroll]] for (uint c = 0; c < NC; c++) {
-            qp[c] = chunk(Q, i, c);
-            gp[c] = chunk(DO, i, c);
+            qp[c] = CHUNK_S0(i, c);
+            gp[c] = CHUNK_S1(i, c);
             [[unroll]] for (uint e = 0; e < SG; e++) {
                 if (c * SG + e < HD) {
                     float qv = subgroupBroadcast(qp[c], e);

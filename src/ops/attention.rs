@@ -4,7 +4,7 @@
 //! never stored; the forward saves the per-row logsumexp for the backward.
 
 use crate::autodiff::{record, Backward};
-use crate::gpu::{grid_1d, push_block, Args, Shader};
+use crate::gpu::{codes, grid_1d, push_block, Args, Shader, UNIFORM_SLOTS};
 use crate::tensor::{DType, Tensor};
 use crate::{Error, Result};
 
@@ -24,6 +24,8 @@ push_block! {
         nk: u32,
         bh: u32,
         scale: f32,
+        head0: u32,
+        wk: u32,
     }
 }
 
@@ -81,6 +83,64 @@ impl Dims {
         let (y, z) = if bh <= 65535 { (bh, 1) } else { (65535, bh.div_ceil(65535)) };
         [(rows as u32).div_ceil(self.wg), y, z]
     }
+}
+
+const WINDOW_FLOATS: usize = codes::WINDOW_FLOATS as usize;
+
+/// Heads per dispatch of a windowed row pass (`attention_*_w`) streaming rows of `n` × D per
+/// head, `None` where it does not apply: off CPU devices (elsewhere windows are not what binds
+/// attention), without uniform windows, when a row could straddle two windows (D must divide a
+/// window), when a head's rows do not start at the device's uniform-offset alignment, or when
+/// the two streamed matrices of one head need more than the slots (n·D > 7 windows).
+fn window_heads(ctx: &crate::Context, dm: &Dims, n: usize) -> Option<usize> {
+    let caps = ctx.caps();
+    let slots = caps.uniform_slots as usize;
+    let aligned = (n * dm.d * 4) as u64 % caps.uniform_align == 0;
+    if ctx.info().kind != "CPU" || slots < UNIFORM_SLOTS as usize || WINDOW_FLOATS % dm.d != 0 || !aligned {
+        return None;
+    }
+    let wk = (n * dm.d).div_ceil(WINDOW_FLOATS);
+    let heads = slots / (2 * wk);
+    (heads > 0).then_some(heads)
+}
+
+/// Launches a row pass (`shader`, a `_w` variant) over groups of heads with the two matrices it
+/// streams (`streams`, [BH, n, D] each) in uniform windows: slots [0, G·wk) the first one's
+/// rows of the group's G heads, wk windows per head, then the second's. `rows`: row
+/// invocations per head. `push` fills the addresses (head0 and wk are set here). `Ok(false)`:
+/// `window_heads` says no, nothing launched.
+#[allow(clippy::too_many_arguments)]
+fn windowed_rows<'a>(
+    dm: &Dims,
+    shader: Shader,
+    streams: [&'a Tensor; 2],
+    n: usize,
+    rows: usize,
+    rq: usize,
+    flops_per_head: u64,
+    push: impl Fn(&mut Args<'a>) -> Push,
+) -> Result<bool> {
+    let ctx = streams[0].ctx();
+    let Some(heads) = window_heads(ctx, dm, n) else { return Ok(false) };
+    let head_floats = n * dm.d;
+    let wk = head_floats.div_ceil(WINDOW_FLOATS);
+    for h0 in (0..dm.bh()).step_by(heads) {
+        let g = heads.min(dm.bh() - h0);
+        let mut a = Args::new();
+        for t in streams {
+            for h in h0..h0 + g {
+                for w in 0..wk {
+                    let start = h * head_floats + w * WINDOW_FLOATS;
+                    let len = WINDOW_FLOATS.min((h + 1) * head_floats - start);
+                    a.uniform(t, start as u64 * 4, len as u64 * 4);
+                }
+            }
+        }
+        let p = Push { head0: h0 as u32, wk: wk as u32, ..push(&mut a) };
+        let a = a.spec(&dm.spec(rq)).flops(flops_per_head * g as u64);
+        ctx.launch(shader, &p, a, [(rows as u32).div_ceil(dm.wg), g as u32, 1])?;
+    }
+    Ok(true)
 }
 
 fn shape_err(expected: String, got: &Tensor) -> Error {
@@ -153,9 +213,20 @@ pub fn attention_fwd(q: &Tensor, k: &Tensor, v: &Tensor, scale: Option<f32>) -> 
     let ctx = q.ctx();
     let o = Tensor::empty(ctx, q.shape().clone(), DType::F32)?;
     let lse = Tensor::empty(ctx, [dm.b, dm.h, dm.nq], DType::F32)?;
+    let rq = fwd_rows(dm.d);
+    let flops = (4 * dm.nq * dm.nk * dm.d) as u64; // per head
+    if windowed_rows(&dm, Shader::AttentionFwdW, [k, v], dm.nk, dm.nq.div_ceil(rq), rq, flops, |a| Push {
+        q: a.read(q),
+        k: a.read(k),
+        v: a.read(v),
+        o: a.write(&o),
+        lse: a.write(&lse),
+        ..dm.push(scale)
+    })? {
+        return Ok((o, lse));
+    }
     let mut a = Args::new();
     let push = Push { q: a.read(q), k: a.read(k), v: a.read(v), o: a.write(&o), lse: a.write(&lse), ..dm.push(scale) };
-    let rq = fwd_rows(dm.d);
     let a = a.spec(&dm.spec(rq)).flops((4 * dm.bh() * dm.nq * dm.nk * dm.d) as u64);
     ctx.launch(Shader::AttentionFwd, &push, a, dm.groups(dm.nq.div_ceil(rq)))?;
     Ok((o, lse))
@@ -232,19 +303,34 @@ pub fn attention_bwd(
     if need_kv {
         let dk = Tensor::empty(ctx, k.shape().clone(), DType::F32)?;
         let dv = Tensor::empty(ctx, k.shape().clone(), DType::F32)?;
-        let mut a = Args::new();
-        let push = Push { g0: a.write(&dk), g1: a.write(&dv), ..inputs(&mut a, saved, dm.push(scale)) };
-        let a = a.spec(&dm.spec(rq)).flops(8 * pairs);
-        ctx.launch(Shader::AttentionBwdDkdv, &push, a, dm.groups(dm.nk.div_ceil(rq)))?;
+        let per_head = 8 * pairs / dm.bh() as u64;
+        let rows = dm.nk.div_ceil(rq);
+        if !windowed_rows(&dm, Shader::AttentionBwdDkdvW, [q, dout], dm.nq, rows, rq, per_head, |a| Push {
+            g0: a.write(&dk),
+            g1: a.write(&dv),
+            ..inputs(a, saved, dm.push(scale))
+        })? {
+            let mut a = Args::new();
+            let push = Push { g0: a.write(&dk), g1: a.write(&dv), ..inputs(&mut a, saved, dm.push(scale)) };
+            let a = a.spec(&dm.spec(rq)).flops(8 * pairs);
+            ctx.launch(Shader::AttentionBwdDkdv, &push, a, dm.groups(rows))?;
+        }
         grads.dk = Some(dk);
         grads.dv = Some(dv);
     }
     if need_q {
         let dq = Tensor::empty(ctx, q.shape().clone(), DType::F32)?;
-        let mut a = Args::new();
-        let push = Push { g0: a.write(&dq), ..inputs(&mut a, saved, dm.push(scale)) };
-        let a = a.spec(&dm.spec(rq)).flops(6 * pairs);
-        ctx.launch(Shader::AttentionBwdDq, &push, a, dm.groups(dm.nq.div_ceil(rq)))?;
+        let per_head = 6 * pairs / dm.bh() as u64;
+        let rows = dm.nq.div_ceil(rq);
+        if !windowed_rows(&dm, Shader::AttentionBwdDqW, [k, v], dm.nk, rows, rq, per_head, |a| Push {
+            g0: a.write(&dq),
+            ..inputs(a, saved, dm.push(scale))
+        })? {
+            let mut a = Args::new();
+            let push = Push { g0: a.write(&dq), ..inputs(&mut a, saved, dm.push(scale)) };
+            let a = a.spec(&dm.spec(rq)).flops(6 * pairs);
+            ctx.launch(Shader::AttentionBwdDq, &push, a, dm.groups(rows))?;
+        }
         grads.dq = Some(dq);
     }
     Ok(grads)

@@ -151,6 +151,12 @@ fn attention_fwd_bwd_match_f64_reference() {
             case(1, 1, 5, 70, 128),
             case(3, 1, 2, 129, 1),
             case(1, 1, 1, 300, 64),
+            // On CPU devices with uniform windows the forward reads k and v from them
+            // (attention_fwd_w): 3 windows per head, 2 heads per dispatch (4 dispatches); a
+            // partial last window, 3 + 2 heads; 7 windows per head, one head per dispatch.
+            case(2, 4, 37, 768, 64),
+            case(1, 5, 20, 384, 64),
+            case(1, 2, 9, 1700, 64),
         ] {
             check_case(ctx, c, &mut rng, 1.0, None, 2e-4);
         }
@@ -252,7 +258,15 @@ fn attention_backward_is_deterministic() {
 
 #[test]
 fn attention_memory_is_linear_in_sequence_length() {
-    gpu_test(|ctx| {
+    gpu_test(|shared| {
+        // A context of its own: the peak it measures must not see the allocations of the tests
+        // that run beside it on the shared one.
+        let own = dimer::Context::with_options(dimer::ContextOptions {
+            validate: shared.validation_enabled(),
+            ..Default::default()
+        })
+        .unwrap();
+        let ctx = &own;
         let (n, d) = (4096usize, 64usize);
         let mut rng = Rng::new(27);
         let c = case(1, 1, n, n, d);
@@ -288,6 +302,8 @@ fn attention_memory_is_linear_in_sequence_length() {
             assert_close(&format!("o row {i}"), &got[i * d..(i + 1) * d], &want.o[r * d..(r + 1) * d], 2e-4, 2e-4);
             assert_close(&format!("lse row {i}"), &lse[i..i + 1], &want.lse[r..r + 1], 2e-4, 2e-4);
         }
+        let msgs = own.validation_messages();
+        assert!(msgs.is_empty(), "Vulkan validation messages:\n{}", msgs.join("\n"));
     });
 }
 
