@@ -101,8 +101,10 @@ impl<'a> Args<'a> {
 
     /// Binds bytes `[offset, offset + bytes)` of `b` as the next uniform-buffer window (set 0,
     /// binding 0, array element = the returned slot) and declares the read. The caller checks
-    /// [`Caps::uniform_slots`](super::Caps), the range and the alignment first
-    /// (`Context::uniform_window_ok`); slots left unbound repeat the first window.
+    /// first that the device has windows ([`Caps::uniform_slots`](super::Caps)), that `offset`
+    /// is a multiple of `Caps::uniform_align` and that `bytes` ≤ `WINDOW_BYTES`; the dispatch
+    /// panics on a window that breaks them or leaves its buffer (a kernel bug, not bad input).
+    /// Slots left unbound repeat the first window.
     pub fn uniform<B: Bind + ?Sized>(&mut self, b: &'a B, offset: u64, bytes: u64) -> u32 {
         let buf = b.bound_buffer();
         self.reads.push(buf);

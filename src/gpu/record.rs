@@ -274,6 +274,20 @@ unsafe fn bind(
             sh.push_descriptor.as_ref().expect("uniform windows need VK_KHR_push_descriptor (Caps::uniform_slots)");
         let n = sh.caps.uniform_slots as usize;
         assert!(k.uniforms.len() <= n, "{}: {} uniform windows, {n} slots", k.shader.name(), k.uniforms.len());
+        for w in k.uniforms {
+            assert!(
+                w.offset % sh.caps.uniform_align == 0
+                    && w.bytes > 0
+                    && w.bytes <= super::WINDOW_BYTES
+                    && w.offset + w.bytes <= w.buffer.size(),
+                "{}: uniform window of {} bytes at {} (buffer of {}, alignment {})",
+                k.shader.name(),
+                w.bytes,
+                w.offset,
+                w.buffer.size(),
+                sh.caps.uniform_align
+            );
+        }
         let infos: Vec<vk::DescriptorBufferInfo> = (0..n)
             .map(|i| {
                 let w = k.uniforms.get(i).unwrap_or(first);
