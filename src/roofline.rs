@@ -11,7 +11,7 @@
 //! fantastic number. Times are the best of three wall-clock measurements of `reps` back-to-back
 //! dispatches around `ctx.sync()`, `reps` doubled until one measurement takes ≥ 40 ms.
 
-use crate::gpu::{push_block, Args, Shader};
+use crate::gpu::{push_block, Args, Shader, WINDOW_FLOATS};
 use crate::tensor::{DType, Tensor};
 use crate::{Context, Error, Result};
 use serde::{Deserialize, Serialize};
@@ -26,8 +26,6 @@ push_block! {
 const WG: u32 = 64;
 const A: f32 = 0.5;
 const B: f32 = 0.25;
-/// Floats of one uniform window (glsl/include/window.glsl).
-const WINDOW_FLOATS: usize = crate::gpu::codes::WINDOW_FLOATS as usize;
 
 /// One measured limit: what it is, the rate and its unit.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]

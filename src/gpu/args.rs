@@ -112,6 +112,16 @@ impl<'a> Args<'a> {
         self.uniforms.len() as u32 - 1
     }
 
+    /// Binds bytes `[offset, offset + bytes)` of `b` as consecutive windows of
+    /// `WINDOW_BYTES` (the last one shorter), as `uniform` does; returns the first slot.
+    pub fn uniform_range<B: Bind + ?Sized>(&mut self, b: &'a B, offset: u64, bytes: u64) -> u32 {
+        let first = self.uniforms.len() as u32;
+        for off in (offset..offset + bytes).step_by(super::WINDOW_BYTES as usize) {
+            self.uniform(b, off, super::WINDOW_BYTES.min(offset + bytes - off));
+        }
+        first
+    }
+
     /// `read` for an optional input; 0 (the kernels' "absent") when `None`.
     pub fn read_opt<B: Bind>(&mut self, b: Option<&'a B>) -> u64 {
         b.map_or(0, |b| self.read(b))

@@ -61,8 +61,10 @@ pub struct Caps {
 /// Uniform-buffer bindings in set 0 (binding 0, an array), pushed per dispatch
 /// (`WINDOW_SLOTS` in glsl/include/codes.glsl; lavapipe allows 15 per stage).
 pub const UNIFORM_SLOTS: u32 = super::codes::WINDOW_SLOTS;
-/// Bytes of one uniform window as the kernels declare it (`WINDOW_FLOATS` f32).
-pub const WINDOW_BYTES: u64 = super::codes::WINDOW_FLOATS as u64 * 4;
+/// f32 values of one uniform window as the kernels declare it (`WINDOW_FLOATS`).
+pub const WINDOW_FLOATS: usize = super::codes::WINDOW_FLOATS as usize;
+/// Bytes of one uniform window.
+pub const WINDOW_BYTES: u64 = WINDOW_FLOATS as u64 * 4;
 
 /// How to create a `Context`.
 #[derive(Clone, Debug, Default)]

@@ -14,7 +14,7 @@ mod record;
 
 pub(crate) use args::push_block;
 pub use args::{Args, Bind, PushBlock};
-pub use device::{Caps, Context, ContextOptions, DeviceInfo, Tuning, UNIFORM_SLOTS, WINDOW_BYTES};
+pub use device::{Caps, Context, ContextOptions, DeviceInfo, Tuning, UNIFORM_SLOTS, WINDOW_BYTES, WINDOW_FLOATS};
 pub use instance::list_devices;
 pub use memory::{Buffer, MemoryStats};
 
@@ -83,6 +83,12 @@ pub fn prefer_host(ctx: &Context, var: &str) -> bool {
         Ok("device") => false,
         _ => ctx.info().kind == "CPU",
     }
+}
+
+/// Whether kernels whose loads bind them on CPU devices should take their uniform-window
+/// variants: a device of type CPU (lavapipe) that has the windows (`Caps::uniform_slots`).
+pub fn cpu_windows(ctx: &Context) -> bool {
+    ctx.info().kind == "CPU" && ctx.caps().uniform_slots >= UNIFORM_SLOTS
 }
 
 /// Work-group grid for `n` invocations of `wg` threads each, spilling over 65535 groups into y.

@@ -11,7 +11,7 @@
 
 use super::Weights;
 use crate::autodiff::{record, Backward};
-use crate::gpu::{codes, grid_1d, push_block, Args, Shader, UNIFORM_SLOTS, WINDOW_BYTES};
+use crate::gpu::{codes, grid_1d, push_block, Args, Shader, UNIFORM_SLOTS, WINDOW_FLOATS};
 use crate::ops::axpy::add;
 use crate::ops::gemm::{gemm, GemmOpts};
 use crate::ops::layout::{concat, permute, reshape, slice};
@@ -166,9 +166,10 @@ impl PackedHead {
                 let groups = grid_1d(m.div_ceil(per_group) as u64, 1);
                 match self.sg_windows(ctx, planes, r, lanes) {
                     Some(plane_windows) => {
-                        bind_windows(&mut a, &[&self.wsg, &self.params]);
-                        if plane_windows {
-                            bind_windows(&mut a, &[planes]);
+                        let tensors: &[&Tensor] =
+                            if plane_windows { &[&self.wsg, &self.params, planes] } else { &[&self.wsg, &self.params] };
+                        for t in tensors {
+                            a.uniform_range(*t, 0, (t.numel() * 4) as u64);
                         }
                         let mut spec = spec.to_vec();
                         spec.push(plane_windows as u32);
@@ -240,7 +241,7 @@ impl PackedHead {
     /// the windows left too and every aligned group of `lanes` channels lies in one window
     /// (`lanes`·R² divides a window; the small config's 3 × 32 × 32² planes fill six).
     fn sg_windows(&self, ctx: &Context, planes: &Tensor, res: usize, lanes: u32) -> Option<bool> {
-        let floats = (WINDOW_BYTES / 4) as usize;
+        let floats = WINDOW_FLOATS;
         let ok = self.kernel == HeadKernel::Subgroup
             && ctx.caps().uniform_slots >= UNIFORM_SLOTS
             && self.wsg.numel() <= floats
@@ -512,15 +513,5 @@ impl Backward for HeadBwd {
     }
     fn name(&self) -> &'static str {
         OP
-    }
-}
-
-/// Binds `tensors` (f32) as consecutive uniform windows of [`WINDOW_BYTES`] each, in order.
-fn bind_windows<'a>(a: &mut Args<'a>, tensors: &[&'a Tensor]) {
-    for t in tensors {
-        let bytes = (t.numel() * 4) as u64;
-        for off in (0..bytes).step_by(WINDOW_BYTES as usize) {
-            a.uniform(*t, off, WINDOW_BYTES.min(bytes - off));
-        }
     }
 }

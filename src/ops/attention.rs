@@ -4,7 +4,7 @@
 //! never stored; the forward saves the per-row logsumexp for the backward.
 
 use crate::autodiff::{record, Backward};
-use crate::gpu::{codes, grid_1d, push_block, Args, Shader, UNIFORM_SLOTS};
+use crate::gpu::{cpu_windows, grid_1d, push_block, Args, Shader, WINDOW_FLOATS};
 use crate::tensor::{DType, Tensor};
 use crate::{Error, Result};
 
@@ -85,20 +85,17 @@ impl Dims {
     }
 }
 
-const WINDOW_FLOATS: usize = codes::WINDOW_FLOATS as usize;
-
 /// Heads per dispatch of a windowed row pass (`attention_*_w`) streaming rows of `n` × D per
 /// head, `None` where it does not apply: off CPU devices (elsewhere windows are not what binds
 /// attention), without uniform windows, when a row could straddle two windows (D must divide a
 /// window), when a head's rows do not start at the device's uniform-offset alignment, or when
 /// the two streamed matrices of one head need more than the slots (n·D > 7 windows).
 fn window_heads(ctx: &crate::Context, dm: &Dims, n: usize) -> Option<usize> {
-    let caps = ctx.caps();
-    let slots = caps.uniform_slots as usize;
-    let aligned = (n * dm.d * 4) as u64 % caps.uniform_align == 0;
-    if ctx.info().kind != "CPU" || slots < UNIFORM_SLOTS as usize || WINDOW_FLOATS % dm.d != 0 || !aligned {
+    let aligned = (n * dm.d * 4) as u64 % ctx.caps().uniform_align == 0;
+    if !cpu_windows(ctx) || WINDOW_FLOATS % dm.d != 0 || !aligned {
         return None;
     }
+    let slots = ctx.caps().uniform_slots as usize;
     let wk = (n * dm.d).div_ceil(WINDOW_FLOATS);
     let heads = slots / (2 * wk);
     (heads > 0).then_some(heads)
@@ -129,11 +126,7 @@ fn windowed_rows<'a>(
         let mut a = Args::new();
         for t in streams {
             for h in h0..h0 + g {
-                for w in 0..wk {
-                    let start = h * head_floats + w * WINDOW_FLOATS;
-                    let len = WINDOW_FLOATS.min((h + 1) * head_floats - start);
-                    a.uniform(t, start as u64 * 4, len as u64 * 4);
-                }
+                a.uniform_range(t, (h * head_floats * 4) as u64, (head_floats * 4) as u64);
             }
         }
         let p = Push { head0: h0 as u32, wk: wk as u32, ..push(&mut a) };

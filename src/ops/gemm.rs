@@ -17,7 +17,7 @@
 use super::layout::{permute, reshape, slice};
 use super::unary::{unary, Unary};
 use crate::autodiff::{grad_if, record, Backward};
-use crate::gpu::{codes, grid_1d, push_block, Args, Shader, UNIFORM_SLOTS, WINDOW_BYTES};
+use crate::gpu::{codes, cpu_windows, grid_1d, push_block, Args, Shader, UNIFORM_SLOTS, WINDOW_FLOATS};
 use crate::tensor::{DType, Shape, Tensor};
 use crate::{Error, Result};
 
@@ -322,13 +322,12 @@ push_block! {
 }
 
 /// The window GEMM's shape (glsl/gemm_window.comp): a subgroup owns `WIN_TM` rows of one
-/// panel of `WIN_PANEL` columns; `WIN_WG` invocations per work group (one subgroup on lavapipe:
-/// the most work groups per dispatch for its threads to share).
+/// panel of `WIN_PANEL` columns; a work group is one subgroup (the most work groups per
+/// dispatch for lavapipe's threads to share).
 const WIN_TM: usize = 16;
 const WIN_PANEL: usize = 64;
-const WIN_WG: u32 = 8;
 /// The longest K one window pass takes (16 rows of A per window); longer ones go in chunks.
-const WIN_MAX_K: usize = (WINDOW_BYTES as usize / 4) / WIN_TM;
+const WIN_MAX_K: usize = WINDOW_FLOATS / WIN_TM;
 
 /// C (f32 [M, N], A stored [M, K], one batch) through the window GEMM when it applies
 /// (`WindowPlan::new`); K beyond `WIN_MAX_K` in equal chunks accumulated in C. `Ok(false)`:
@@ -350,11 +349,8 @@ fn windowed(
     let (a, b) = (&a, &b);
     let chunks = k.div_ceil(WIN_MAX_K).max(1);
     let kc = k.div_ceil(chunks);
-    if WindowPlan::new(a.ctx(), m, n, kc).is_none() {
-        return Ok(false);
-    }
+    let Some(plan) = WindowPlan::new(a.ctx(), m, n, kc) else { return Ok(false) };
     if chunks == 1 {
-        let plan = WindowPlan::new(a.ctx(), m, n, k).expect("checked");
         plan.run(a, b, trans_b, bias, out, alpha, act, codes::GEMM_WRITE, f16)?;
         return Ok(true);
     }
@@ -362,8 +358,12 @@ fn windowed(
     let b = reshape(&b.detach(), if trans_b { [n, k] } else { [k, n] })?;
     for c in 0..chunks {
         let (k0, len) = (c * kc, kc.min(k - c * kc));
-        let Some(plan) = WindowPlan::new(a.ctx(), m, n, len) else {
-            return Err(Error::invalid("gemm", format!("no window plan for a chunk of {len} of K = {k}")));
+        // Only the last chunk can be shorter; it gets its own plan (more A rows per window).
+        let plan = if len == kc {
+            plan
+        } else {
+            WindowPlan::new(a.ctx(), m, n, len)
+                .ok_or_else(|| Error::invalid("gemm", format!("no window plan for a chunk of {len} of K = {k}")))?
         };
         let ac = slice(&a, 1, k0, len)?;
         let bc = if trans_b { slice(&b, 1, k0, len)? } else { slice(&b, 0, k0, len)? };
@@ -398,8 +398,7 @@ impl WindowPlan {
     fn new(ctx: &crate::Context, m: usize, n: usize, k: usize) -> Option<WindowPlan> {
         let caps = ctx.caps();
         let lanes = caps.subgroup_size as usize;
-        if ctx.info().kind != "CPU"
-            || caps.uniform_slots < UNIFORM_SLOTS
+        if !cpu_windows(ctx)
             || !(2..=WIN_PANEL).contains(&lanes)
             || WIN_PANEL % lanes != 0
             || k == 0
@@ -407,7 +406,7 @@ impl WindowPlan {
         {
             return None;
         }
-        let floats = WINDOW_BYTES as usize / 4;
+        let floats = WINDOW_FLOATS;
         let ra = floats / k / WIN_TM * WIN_TM;
         let align = caps.uniform_align as usize;
         if ra == 0 || (ra * k * 4) % align != 0 || (floats * 4) % align != 0 {
@@ -427,7 +426,8 @@ impl WindowPlan {
 
     /// Packs op(B) into panels (B stored [N, K] when `trans_b`, the `linear` layout, else
     /// [K, N]), then one dispatch per block of C with its rows of A and its panels bound as
-    /// windows (A slots past the matrix repeat the block's first one).
+    /// windows (A slots past the matrix repeat the block's first one, so the panels always
+    /// start at slot `na`).
     #[allow(clippy::too_many_arguments)]
     fn run(
         &self,
@@ -449,7 +449,6 @@ impl WindowPlan {
             permute(&reshape(&b, [k, n / WIN_PANEL, WIN_PANEL])?, &[1, 0, 2])?
         };
         let (row_bytes, panel_bytes) = ((k * 4) as u64, (k * WIN_PANEL * 4) as u64);
-        let wp_bytes = (n * k * 4) as u64;
         for r0 in (0..m).step_by(na * ra) {
             for c0 in (0..n).step_by(panels * WIN_PANEL) {
                 let rows = (na * ra).min(m - r0);
@@ -459,12 +458,7 @@ impl WindowPlan {
                     let start = if r0 + s * ra < m { r0 + s * ra } else { r0 };
                     g.uniform(a, start as u64 * row_bytes, ra.min(m - start) as u64 * row_bytes);
                 }
-                let first = (c0 / WIN_PANEL) as u64 * panel_bytes;
-                let end = first + block_panels as u64 * panel_bytes;
-                for s in 0..UNIFORM_SLOTS as u64 - na as u64 {
-                    let start = if first + s * WINDOW_BYTES < end { first + s * WINDOW_BYTES } else { first };
-                    g.uniform(&wp, start, WINDOW_BYTES.min(wp_bytes - start));
-                }
+                g.uniform_range(&wp, (c0 / WIN_PANEL) as u64 * panel_bytes, block_panels as u64 * panel_bytes);
                 let push = WindowPush {
                     bias: g.read_opt(bias),
                     c: g.write(out),
@@ -482,8 +476,8 @@ impl WindowPlan {
                     _pad: 0,
                 };
                 let tiles = rows.div_ceil(WIN_TM) * block_panels;
-                let groups = grid_1d(tiles.div_ceil((WIN_WG / lanes) as usize) as u64, 1);
-                let spec = [WIN_WG, WIN_TM as u32, lanes];
+                let groups = grid_1d(tiles as u64, 1);
+                let spec = [lanes, WIN_TM as u32, lanes];
                 let (shader, per_word) = if f16 { (Shader::GemmWindowF16, 4) } else { (Shader::GemmWindow, 2) };
                 let flops = per_word * (rows * block_panels * WIN_PANEL * k) as u64;
                 a.ctx().launch(shader, &push, g.spec(&spec).flops(flops), groups)?;
