@@ -30,7 +30,8 @@
 // streamed lengths above that cap on llvmpipe.
 //
 // Specialization constants: 0 WG (invocations per group, a multiple of SG), 1 HD (head dim
-// D), 2 SG (the device's subgroup size), 3 RQ (query rows per invocation of the forward).
+// D), 2 SG (the device's subgroup size), 3 RQ (query rows per invocation of the forward), 4 VEC4
+// (whole rows as vec4s, below).
 // Grid: x = row blocks, y + 65535 z = head; groups past
 // the heads exit (uniformly). Exponentials run in base 2: scores carry scale * log2(e).
 #extension GL_GOOGLE_include_directive : require
@@ -50,6 +51,10 @@ layout(constant_id = 0) const uint WG = 64;
 layout(constant_id = 1) const uint HD = 64;
 layout(constant_id = 2) const uint SG = 8;  // subgroup size (the device's, fixed)
 layout(constant_id = 3) const uint RQ = 1;  // forward: query rows per invocation
+// 1: HD % 4 == 0 and every [*, HD] matrix a row pass loads or stores whole is 16-byte aligned
+// (the host checks), so its owned rows move as vec4s: on lavapipe each buffer-reference access
+// is a loop over the lanes, and 4x fewer of them made the forward's LLVM compile ~2x faster.
+layout(constant_id = 4) const uint VEC4 = 0;
 layout(local_size_x_id = 0) in;
 
 layout(push_constant, scalar) uniform Push {
@@ -76,6 +81,28 @@ const float LN2 = 0.6931471805599453;
 const float NEG = -1e30;
 
 F32Buf at(F32Buf b, uint64_t elem) { return F32Buf(uint64_t(b) + elem * 4ul); }
+
+// DST[OFF + d] = B[R, d] · SCALE for d < HD (a row an invocation owns), and the store back.
+#define LOAD_ROW(DST, OFF, B, R, SCALE)                                                          \
+    if (VEC4 != 0) {                                                                             \
+        [[unroll]] for (uint d_ = 0; d_ < HD; d_ += 4) {                                         \
+            vec4 x_ = load_vec4(Vec4Buf(uint64_t(B)), ((R) * HD + d_) / 4) * (SCALE);            \
+            DST[(OFF) + d_] = x_.x;                                                              \
+            DST[(OFF) + d_ + 1] = x_.y;                                                          \
+            DST[(OFF) + d_ + 2] = x_.z;                                                          \
+            DST[(OFF) + d_ + 3] = x_.w;                                                          \
+        }                                                                                        \
+    } else {                                                                                     \
+        [[unroll]] for (uint d_ = 0; d_ < HD; d_++) DST[(OFF) + d_] = (B).v[(R) * HD + d_] * (SCALE); \
+    }
+#define STORE_ROW(B, R, SRC, OFF, SCALE)                                                         \
+    if (VEC4 != 0) {                                                                             \
+        [[unroll]] for (uint d_ = 0; d_ < HD; d_ += 4)                                           \
+            Vec4Buf(uint64_t(B)).v[((R) * HD + d_) / 4] =                                        \
+                vec4(SRC[(OFF) + d_], SRC[(OFF) + d_ + 1], SRC[(OFF) + d_ + 2], SRC[(OFF) + d_ + 3]) * (SCALE); \
+    } else {                                                                                     \
+        [[unroll]] for (uint d_ = 0; d_ < HD; d_++) (B).v[(R) * HD + d_] = SRC[(OFF) + d_] * (SCALE); \
+    }
 
 #if defined(PASS_DELTA)
 void main() {
@@ -153,10 +180,8 @@ void main() {
     float l[RQ];
     [[unroll]] for (uint t = 0; t < RQ; t++) {
         uint r = min(row0 + t, p.nq - 1);
-        [[unroll]] for (uint d = 0; d < HD; d++) {
-            qr[t * HD + d] = Q.v[r * HD + d] * qs;
-            acc[t * HD + d] = 0.0;
-        }
+        LOAD_ROW(qr, t * HD, Q, r, qs)
+        [[unroll]] for (uint d = 0; d < HD; d++) acc[t * HD + d] = 0.0;
         m[t] = NEG;
         l[t] = 0.0;
     }
@@ -211,7 +236,7 @@ void main() {
         uint r = row0 + t;
         if (r < p.nq) {
             float inv = 1.0 / l[t];
-            [[unroll]] for (uint d = 0; d < HD; d++) O.v[r * HD + d] = acc[t * HD + d] * inv;
+            STORE_ROW(O, r, acc, t * HD, inv)
             LSE.v[r] = m[t] * LN2 + log(l[t]);
         }
     }
@@ -225,11 +250,9 @@ void main() {
     float dl[RQ];
     [[unroll]] for (uint t = 0; t < RQ; t++) {
         uint r = min(row0 + t, p.nq - 1);
-        [[unroll]] for (uint d = 0; d < HD; d++) {
-            qr[t * HD + d] = Q.v[r * HD + d] * qs;
-            dor[t * HD + d] = DO.v[r * HD + d];
-            acc[t * HD + d] = 0.0;
-        }
+        LOAD_ROW(qr, t * HD, Q, r, qs)
+        LOAD_ROW(dor, t * HD, DO, r, 1.0)
+        [[unroll]] for (uint d = 0; d < HD; d++) acc[t * HD + d] = 0.0;
         l2[t] = LSE.v[r] * LOG2E;
         dl[t] = DL.v[r];
     }
@@ -270,7 +293,7 @@ void main() {
     [[unroll]] for (uint t = 0; t < RQ; t++) {
         uint r = row0 + t;
         if (r < p.nq) {
-            [[unroll]] for (uint d = 0; d < HD; d++) DQ.v[r * HD + d] = acc[t * HD + d] * p.scale;
+            STORE_ROW(DQ, r, acc, t * HD, p.scale)
         }
     }
 
@@ -283,9 +306,9 @@ void main() {
     float dv[RQ * HD];
     [[unroll]] for (uint t = 0; t < RQ; t++) {
         uint r = min(row0 + t, p.nk - 1);
+        LOAD_ROW(kr, t * HD, K, r, qs)
+        LOAD_ROW(vr, t * HD, V, r, 1.0)
         [[unroll]] for (uint d = 0; d < HD; d++) {
-            kr[t * HD + d] = K.v[r * HD + d] * qs;
-            vr[t * HD + d] = V.v[r * HD + d];
             dk[t * HD + d] = 0.0;
             dv[t * HD + d] = 0.0;
         }
@@ -339,10 +362,8 @@ void main() {
     [[unroll]] for (uint t = 0; t < RQ; t++) {
         uint r = row0 + t;
         if (r < p.nk) {
-            [[unroll]] for (uint d = 0; d < HD; d++) {
-                DK.v[r * HD + d] = dk[t * HD + d] * p.scale;
-                DV.v[r * HD + d] = dv[t * HD + d];
-            }
+            STORE_ROW(DK, r, dk, t * HD, p.scale)
+            STORE_ROW(DV, r, dv, t * HD, 1.0)
         }
     }
 #endif

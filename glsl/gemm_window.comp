@@ -17,11 +17,14 @@
 // adjacent k's: the host plans and packs in words (`k` below counts words, a window row of Wp
 // holds two k's of 64 columns), each word is unpacked to two f32 and accumulated in f32; C f32.
 //
-// A subgroup owns TM rows × one panel: lane l owns columns l + LANES·j (j < TN, LANES·TN = 64)
-// and, for each k, reads its TN values of Wp's k-row (a gather) and the TM values A(i, k) that
-// every lane shares (a gather of equal addresses: no broadcasts, no reduction, no barriers),
-// then adds the TM · TN products to registers. Rows past the block are clamped on load and
-// masked on store; columns are whole panels (the host requires N % 64 == 0).
+// A subgroup owns TM rows × one panel: lane l owns the TN contiguous columns TN·l + j (j < TN,
+// LANES·TN = 64) and, for each k, reads its TN values of Wp's k-row (TN gathers: a gather costs
+// the same whatever its addresses) and the TM values A(i, k) that every lane shares (a gather of
+// equal addresses: no broadcasts, no reduction, no barriers), then adds the TM · TN products to
+// registers. A lane's contiguous columns leave as vec4 stores (C 16-byte aligned, N % 64 == 0),
+// 4× fewer per-lane store loops than scalar stores, which also halved the kernel's LLVM compile
+// time on lavapipe. Rows past the block are clamped on load and masked on store; columns are
+// whole panels (the host requires N % 64 == 0).
 #extension GL_GOOGLE_include_directive : require
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_EXT_control_flow_attributes : require
@@ -75,17 +78,17 @@ void main() {
     for (uint k = 0; k < K; k++) {
         uint row = pl * K + k; // the k-row of Wp within the block's panels
         uint sw = p.na + row / PANEL_ROWS;
-        uint base = (row % PANEL_ROWS) * PANEL + lane;
+        uint base = (row % PANEL_ROWS) * PANEL + lane * TN;
 #if defined(T_F16)
         vec2 b[TN];
-        [[unroll]] for (uint j = 0; j < TN; j++) b[j] = unpackHalf2x16(floatBitsToUint(win[sw].v[base + LANES * j]));
+        [[unroll]] for (uint j = 0; j < TN; j++) b[j] = unpackHalf2x16(floatBitsToUint(win[sw].v[base + j]));
         [[unroll]] for (uint i = 0; i < TM; i++) {
             vec2 a = unpackHalf2x16(floatBitsToUint(win[sa].v[ao[i] + k]));
             [[unroll]] for (uint j = 0; j < TN; j++) acc[i * TN + j] += a.x * b[j].x + a.y * b[j].y;
         }
 #else
         float b[TN];
-        [[unroll]] for (uint j = 0; j < TN; j++) b[j] = win[sw].v[base + LANES * j];
+        [[unroll]] for (uint j = 0; j < TN; j++) b[j] = win[sw].v[base + j];
         [[unroll]] for (uint i = 0; i < TM; i++) {
             float a = win[sa].v[ao[i] + k];
             [[unroll]] for (uint j = 0; j < TN; j++) acc[i * TN + j] += a * b[j];
@@ -93,19 +96,27 @@ void main() {
 #endif
     }
 
-    F32Buf C = F32Buf(p.c);
+    // Each lane's TN columns are contiguous: the row goes out as TN / 4 vec4 stores (a
+    // buffer-reference access is a loop over the lanes on lavapipe, so one per vec4, not one
+    // per float; and far less code for LLVM to compile).
+    Vec4Buf C = Vec4Buf(p.c);
     F32Buf bias = F32Buf(p.bias);
-    bool has_bias = p.bias != 0;
-    [[unroll]] for (uint j = 0; j < TN; j++) {
-        uint c = p.c0 + pl * PANEL + lane + LANES * j;
-        float bj = has_bias && (p.mode == GEMM_WRITE || p.mode == GEMM_LAST) ? bias.v[c] : 0.0;
-        [[unroll]] for (uint i = 0; i < TM; i++) {
-            if (i0 + i >= p.rows) continue;
-            uint o = (p.r0 + i0 + i) * p.n + c;
-            float v = p.alpha * acc[i * TN + j];
-            if (p.mode == GEMM_ADD || p.mode == GEMM_LAST) v += C.v[o];
-            if (p.mode == GEMM_WRITE || p.mode == GEMM_LAST) v = act_fwd(p.act, v + bj, 1.0, 0.0);
-            C.v[o] = v;
+    bool first_pass = p.mode == GEMM_WRITE || p.mode == GEMM_FIRST;
+    bool last_pass = p.mode == GEMM_WRITE || p.mode == GEMM_LAST;
+    uint c = p.c0 + pl * PANEL + lane * TN;
+    float bj[TN];
+    [[unroll]] for (uint j = 0; j < TN; j++) bj[j] = p.bias != 0 && last_pass ? bias.v[c + j] : 0.0;
+    [[unroll]] for (uint i = 0; i < TM; i++) {
+        if (i0 + i >= p.rows) continue;
+        uint o = ((p.r0 + i0 + i) * p.n + c) / 4;
+        [[unroll]] for (uint q = 0; q < TN / 4; q++) {
+            vec4 v = p.alpha * vec4(acc[i * TN + 4 * q], acc[i * TN + 4 * q + 1], acc[i * TN + 4 * q + 2], acc[i * TN + 4 * q + 3]);
+            if (!first_pass) v += load_vec4(C, o + q);
+            if (last_pass) {
+                v += vec4(bj[4 * q], bj[4 * q + 1], bj[4 * q + 2], bj[4 * q + 3]);
+                v = vec4(act_fwd(p.act, v.x, 1.0, 0.0), act_fwd(p.act, v.y, 1.0, 0.0), act_fwd(p.act, v.z, 1.0, 0.0), act_fwd(p.act, v.w, 1.0, 0.0));
+            }
+            C.v[o + q] = v;
         }
     }
 }

@@ -240,3 +240,63 @@ fn walk_count(d: &std::path::Path) -> usize {
         .map(|rd| rd.flatten().map(|e| if e.path().is_dir() { walk_count(&e.path()) } else { 1 }).sum())
         .unwrap_or(0)
 }
+
+#[test]
+fn a_pipeline_plan_is_learned_used_and_never_changes_the_mesh() {
+    // `dimer reconstruct` names a plan (src/gpu/pipeline.rs): a helper context compiles its
+    // kernels ahead from the end. The run writes what it used as the plan for next time; a run
+    // with that plan, one with a corrupt plan file and one with plans off write the same mesh,
+    // and validation (on for the helper's zero-work-group dispatches too) stays silent.
+    let dir = common::tmp_dir("cli-plan");
+    let views = dir.join("views");
+    let o = dimer()
+        .args(["render", "tests/data/spot/spot.obj", "--views", "demo4", "--res", "32", "--out"])
+        .arg(&views)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let cache = dir.join("cache");
+    let run = |out: &str, extra_env: Option<(&str, &str)>| -> Vec<u8> {
+        let mut c = dimer();
+        c.args(["--validate", "reconstruct", "--normals"])
+            .arg(&views)
+            .arg("--rgb")
+            .arg(&views)
+            .arg("--cameras")
+            .arg(views.join("cameras.json"))
+            .args(["--weights", "random:tiny", "--texture-weights", "random:tiny", "--grid-res", "16", "--out"])
+            .arg(dir.join(out))
+            .env("DIMER_CACHE_DIR", &cache);
+        if let Some((k, v)) = extra_env {
+            c.env(k, v);
+        }
+        let o = c.output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success(), "{out}: {err}");
+        assert!(!err.contains("validation"), "{out}: validation messages:\n{err}");
+        std::fs::read(dir.join(out)).unwrap()
+    };
+    let plans = cache.join("plans");
+    let plan_file = || -> std::path::PathBuf {
+        let files: Vec<_> = std::fs::read_dir(&plans).unwrap().flatten().map(|e| e.path()).collect();
+        assert_eq!(files.len(), 1, "{files:?}");
+        files[0].clone()
+    };
+    // First run: on lavapipe the shipped reconstruct-tiny-rgb plan applies; either way the run
+    // leaves this machine's plan.
+    let first = run("a.glb", None);
+    let learned = std::fs::read_to_string(plan_file()).unwrap();
+    assert!(plan_file().file_name().unwrap().to_string_lossy().starts_with("reconstruct-tiny-rgb-"));
+    assert!(learned.contains("# signature: "), "{learned}");
+    let kernels = learned.lines().filter(|l| !l.starts_with('#')).count();
+    assert!(kernels >= 10, "only {kernels} pipelines in the plan:\n{learned}");
+    for name in ["layer_norm_fwd", "fc_faces", "triplane_mlp"] {
+        assert!(learned.contains(name), "no {name} in the plan:\n{learned}");
+    }
+    assert_eq!(run("b.glb", None), first, "the learned plan changed the mesh");
+    std::fs::write(plan_file(), "# signature: garbage\nnot_a_variant 1,2\n").unwrap();
+    assert_eq!(run("c.glb", None), first, "a corrupt plan changed the mesh");
+    assert_eq!(std::fs::read_to_string(plan_file()).unwrap(), learned, "the corrupt plan was not rewritten");
+    assert_eq!(run("d.glb", Some(("DIMER_NO_PREFETCH", "1"))), first, "plans off changed the mesh");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -288,6 +288,12 @@ fn load_model(ctx: &Context, opts: &BatchOptions) -> Result<Model> {
             ));
         }
     }
+    // The first item compiles the kernels; a plan lets a helper compile the later stages' ahead
+    // (`Context::prefetch_plan`). Feed-forward only: a fit's kernels depend on its schedule.
+    if let (Mode::Feedforward, Some(g)) = (opts.mode, &geometry) {
+        let tex = if texture.is_some() { "-rgb" } else { "" };
+        ctx.prefetch_plan(&format!("batch-{}{tex}", g.config.name));
+    }
     Ok(Model { geometry, texture })
 }
 

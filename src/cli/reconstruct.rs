@@ -100,6 +100,9 @@ pub fn run(opts: ContextOptions, a: Args) -> anyhow::Result<()> {
         }
     };
     let geo_w = load_model(&ctx, &weights, a.config.as_deref(), a.f16)?;
+    let f16 = if a.f16 { "-f16" } else { "" };
+    let tex = if rgb.is_some() { "-rgb" } else { "" };
+    ctx.prefetch_plan(&format!("reconstruct-{}{f16}{tex}", geo_w.config.name));
     ctx.sync()?;
     let mut stages = vec![StageTime { stage: "weights", seconds: t0.elapsed().as_secs_f64(), flops: 0 }];
     let cams: Vec<CameraInput> = views.iter().map(|v| CameraInput::Embedding(v.embedding)).collect();

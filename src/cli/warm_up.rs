@@ -4,6 +4,12 @@
 //! pays tens of seconds of compilation (README, "Performance"). This renders the shipped spot cow
 //! (6 zero123pp views) and reconstructs it with seeded random weights of each config, plus the
 //! shipped model, in a scratch folder, by running this same binary; `tools/setup.sh` calls it.
+//!
+//! `dimer warm-up --plan NAME` instead compiles pipeline plan NAME's kernels (this machine's, or
+//! the one shipped in `assets/pipelines/`, see `gpu::pipeline`) in this process, one at a
+//! time with nothing run (`Context::compile_plan`), and prints each kernel's compile time,
+//! slowest first: the per-kernel measure of a first run's cost (on a fresh
+//! `MESA_SHADER_CACHE_DIR`).
 
 use anyhow::{bail, Context as _};
 use std::path::{Path, PathBuf};
@@ -21,9 +27,26 @@ pub struct Args {
     /// Input view resolution.
     #[arg(long, default_value_t = 128)]
     res: u32,
+    /// Compile this pipeline plan's kernels and print their compile times instead.
+    #[arg(long)]
+    plan: Option<String>,
 }
 
 pub fn run(opts: crate::ContextOptions, a: Args) -> anyhow::Result<()> {
+    if let Some(plan) = &a.plan {
+        let ctx = crate::Context::with_options(opts)?;
+        let t = Instant::now();
+        let mut times = ctx.compile_plan(plan)?;
+        if times.is_empty() {
+            bail!("warm-up: no pipeline plan `{plan}` for this device (none learned here, none shipped for its signature)");
+        }
+        times.sort_by(|a, b| b.ms.total_cmp(&a.ms));
+        for k in &times {
+            println!("{:9.0} ms  {} {:?}", k.ms, k.variant, k.spec);
+        }
+        println!("warm-up: plan {plan}: {} kernels compiled in {:.1} s", times.len(), t.elapsed().as_secs_f64());
+        return Ok(());
+    }
     let exe = std::env::current_exe().context("cannot find the dimer binary")?;
     let mesh = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/spot/spot.obj"));
     if !mesh.is_file() {

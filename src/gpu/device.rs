@@ -2,7 +2,7 @@
 
 use super::instance::{self, MessageSink};
 use super::memory::MemoryState;
-use super::pipeline::PipelineCache;
+use super::pipeline::{PipelineCache, Prefetch};
 use super::profile::Profiler;
 use super::record::Recorder;
 use super::GpuError;
@@ -108,7 +108,9 @@ pub(crate) struct Shared {
     pub info: DeviceInfo,
     pub caps: Caps,
     pub memory: Arc<MemoryState>,
-    pub pipelines: Mutex<PipelineCache>,
+    pub pipelines: Arc<PipelineCache>,
+    /// The plan workers `Context::prefetch_plan` started, if any.
+    pub prefetch: Mutex<Option<Prefetch>>,
     pub push_descriptor: Option<ash::khr::push_descriptor::Device>,
     pub recorder: Mutex<Recorder>,
     pub profiler: Option<Mutex<Profiler>>,
@@ -296,9 +298,8 @@ impl Context {
         let cap = opts.memory_budget.or_else(|| std::env::var("DIMER_MEMORY_BUDGET").ok().and_then(|v| v.parse().ok()));
         let mut memory = MemoryState::new(inst, &device, physical, &caps, cap)?;
         Arc::get_mut(&mut memory).expect("fresh").names = names.clone();
-        let mut pipelines = PipelineCache::new(&device, &info, caps.uniform_slots)?;
+        let pipelines = PipelineCache::new(&device, &info, caps.uniform_slots, names)?;
         let push_descriptor = (caps.uniform_slots > 0).then(|| ash::khr::push_descriptor::Device::new(inst, &device));
-        pipelines.names = names;
         let recorder = Recorder::new(&device, queue_family, profile && timestamps)?;
         let profiler = (profile && timestamps).then(|| Mutex::new(Profiler::default()));
         let shared = Shared {
@@ -312,7 +313,8 @@ impl Context {
             info,
             caps,
             memory,
-            pipelines: Mutex::new(pipelines),
+            pipelines: Arc::new(pipelines),
+            prefetch: Mutex::new(None),
             push_descriptor,
             recorder: Mutex::new(recorder),
             profiler,
@@ -369,7 +371,29 @@ impl Context {
     /// The roof column reads the roofline `dimer info --bench` cached for this device.
     pub fn profile_report(&self) -> Option<String> {
         let _ = self.sync();
-        self.shared.profiler.as_ref().map(|p| p.lock().unwrap().take_report(cached_peaks(&self.shared.info)))
+        let table = self.shared.profiler.as_ref()?.lock().unwrap().take_report(cached_peaks(&self.shared.info));
+        Some(table + &self.pipeline_report())
+    }
+
+    /// One paragraph on pipeline creation (`vkCreateComputePipelines`: the whole compile on
+    /// most drivers; on lavapipe the translation only, LLVM runs at a kernel's first dispatch):
+    /// how many, the total, the recording threads' stall, the slowest five, and the plan.
+    pub fn pipeline_report(&self) -> String {
+        let (mut c, stalled) = self.pipeline_creations();
+        let total: f64 = c.iter().map(|c| c.ms).sum();
+        let plan = self.shared.prefetch.lock().unwrap().as_ref().map(|p| p.name.clone());
+        let mut s = format!(
+            "pipelines: {} created in {:.0} ms (recording waited {:.0} ms); plan {}\n",
+            c.len(),
+            total,
+            stalled,
+            plan.as_deref().unwrap_or("-")
+        );
+        c.sort_by(|a, b| b.ms.total_cmp(&a.ms));
+        for k in c.iter().take(5) {
+            s += &format!("  {:8.0} ms  {} {:?}\n", k.ms, k.variant, k.spec);
+        }
+        s
     }
 
     /// Forgets the profile so far (after a warm-up, whose first dispatches include lavapipe's
@@ -383,8 +407,79 @@ impl Context {
 
     /// Persists the VkPipelineCache now (it is also saved when the last Context clone drops).
     pub fn save_pipeline_cache(&self) {
-        self.shared.pipelines.lock().unwrap().save(&self.shared.device);
+        self.shared.pipelines.save();
     }
+
+    /// Starts creating the pipelines of plan `name` (a command and what selects its kernels,
+    /// e.g. `reconstruct-small-rgb`) on worker threads, ahead of the kernels that will need
+    /// them: this machine's last run of that plan, else the plan shipped for this device's
+    /// signature, else nothing (see `gpu::pipeline`). At exit the pipelines this process asked
+    /// for become the plan's next version. `DIMER_NO_PREFETCH=1` turns it off; a second call
+    /// is ignored.
+    pub fn prefetch_plan(&self, name: &str) {
+        let mut slot = self.shared.prefetch.lock().unwrap();
+        if slot.is_some() || env_flag("DIMER_NO_PREFETCH") {
+            return;
+        }
+        let sig = super::pipeline::signature(&self.shared.info, &self.shared.caps);
+        let keys = super::pipeline::plan_keys(name, &sig);
+        let opts = ContextOptions {
+            device: Some(self.shared.info.index.to_string()),
+            validate: self.shared.debug.is_some(),
+            ..Default::default()
+        };
+        let open = move || Context::with_options(opts).ok();
+        *slot = Some(Prefetch::start(name.to_string(), keys, self.shared.pipelines.clone(), open));
+    }
+
+    /// Compiles the pipelines of plan `name` (see `prefetch_plan`) without running anything:
+    /// each gets a dispatch of zero work groups, submitted and waited for one by one, which is
+    /// where lavapipe JIT-compiles a kernel (and stores it in Mesa's shader cache). Returns each
+    /// pipeline's variant, specialization and milliseconds, in plan order.
+    pub fn compile_plan(&self, name: &str) -> Result<Vec<PipelineTime>, GpuError> {
+        let sig = super::pipeline::signature(&self.shared.info, &self.shared.caps);
+        let keys = super::pipeline::plan_keys(name, &sig);
+        let dummy = self.alloc(super::WINDOW_BYTES, "compile_plan dummy")?;
+        let mut out = Vec::with_capacity(keys.len());
+        for (shader, spec) in keys {
+            let t = std::time::Instant::now();
+            self.dispatch_empty(shader, &spec, &dummy)?;
+            self.sync()?;
+            out.push(PipelineTime { variant: shader.name(), spec, ms: t.elapsed().as_secs_f64() * 1e3 });
+        }
+        Ok(out)
+    }
+
+    /// Pipelines created so far — (variant, specialization, ms) — and the milliseconds
+    /// recording threads spent creating or waiting for them.
+    pub fn pipeline_creations(&self) -> (Vec<PipelineTime>, f64) {
+        let (c, stalled) = self.shared.pipelines.creations();
+        (c.into_iter().map(|c| PipelineTime { variant: c.key.0.name(), spec: c.key.1, ms: c.ms }).collect(), stalled)
+    }
+}
+
+/// How long one pipeline took (to create, or to compile in `Context::compile_plan`).
+#[derive(Clone, Debug)]
+pub struct PipelineTime {
+    /// The shader variant (`//! variant` name).
+    pub variant: &'static str,
+    /// Its specialization constants.
+    pub spec: Vec<u32>,
+    pub ms: f64,
+}
+
+/// Writes plan `name` (the pipelines this process asked for, in order) for the next run;
+/// failures are not fatal, and a process that created no pipeline leaves the plan as it was.
+fn save_plan(name: &str, info: &DeviceInfo, caps: &Caps, keys: &[super::pipeline::Key]) {
+    let sig = super::pipeline::signature(info, caps);
+    let Some(path) = super::pipeline::learned_path(name, &sig) else { return };
+    if keys.is_empty() {
+        return;
+    }
+    if let Some(dir) = path.parent() {
+        let _ = std::fs::create_dir_all(dir);
+    }
+    let _ = crate::io::write_file(&path, super::pipeline::format_plan(name, &sig, keys).as_bytes());
 }
 
 /// The peaks of the roofline `dimer info --bench` cached for this device, if any.
@@ -395,6 +490,11 @@ fn cached_peaks(info: &DeviceInfo) -> Option<super::profile::Peaks> {
 
 impl Drop for Shared {
     fn drop(&mut self) {
+        // Plan workers first: they create pipelines through the device until joined.
+        if let Some(mut p) = self.prefetch.get_mut().unwrap().take() {
+            p.finish();
+            save_plan(&p.name, &self.info, &self.caps, &self.pipelines.demanded());
+        }
         // Finish outstanding work so buffers kept alive by the recorder can go.
         if let Ok(mut r) = self.recorder.lock() {
             let _ = r.flush_raw(&self.device, self.queue, self.profiler.as_ref());
@@ -411,9 +511,8 @@ impl Drop for Shared {
         unsafe {
             let _ = self.device.device_wait_idle();
             self.recorder.get_mut().unwrap().destroy(&self.device);
-            let pc = self.pipelines.get_mut().unwrap();
-            pc.save(&self.device);
-            pc.destroy(&self.device);
+            self.pipelines.save();
+            self.pipelines.destroy();
             self.memory.destroy();
             self.device.destroy_device(None);
             if let Some((du, m)) = self.debug.take() {

@@ -14,7 +14,9 @@ mod record;
 
 pub(crate) use args::push_block;
 pub use args::{Args, Bind, PushBlock};
-pub use device::{Caps, Context, ContextOptions, DeviceInfo, Tuning, UNIFORM_SLOTS, WINDOW_BYTES, WINDOW_FLOATS};
+pub use device::{
+    Caps, Context, ContextOptions, DeviceInfo, PipelineTime, Tuning, UNIFORM_SLOTS, WINDOW_BYTES, WINDOW_FLOATS,
+};
 pub use instance::list_devices;
 pub use memory::{Buffer, MemoryStats};
 

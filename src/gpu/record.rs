@@ -317,8 +317,8 @@ impl Context {
             return Ok(());
         }
         let sh = &*self.shared;
-        let pipeline = sh.pipelines.lock().unwrap().get(&sh.device, k.shader, k.spec)?;
-        let layout = sh.pipelines.lock().unwrap().layout;
+        let pipeline = sh.pipelines.get(k.shader, k.spec)?;
+        let layout = sh.pipelines.layout;
         let mut r = sh.recorder.lock().unwrap();
         r.begin(&sh.device)?;
         r.hazard(&sh.device, k.reads, k.writes);
@@ -328,6 +328,39 @@ impl Context {
             sh.device.cmd_dispatch(r.cmd, k.groups[0], k.groups[1], k.groups[2]);
         }
         r.after_command(sh, Some((k.shader, k.flops, k.bytes)))
+    }
+
+    /// Records a dispatch of zero work groups of `shader` with `spec`: nothing runs, but
+    /// lavapipe JIT-compiles a kernel at its first dispatch (pipeline creation only translates
+    /// it), so this compiles it, on the queue's thread, when the work is submitted. The push
+    /// block is zeros; uniform windows, where the device has them, all view `dummy`.
+    pub(crate) fn dispatch_empty(&self, shader: Shader, spec: &[u32], dummy: &Buffer) -> Result<(), GpuError> {
+        let sh = &*self.shared;
+        let pipeline = sh.pipelines.get(shader, spec)?;
+        let push = [0u8; PUSH_BYTES as usize];
+        let bytes = dummy.size().min(super::WINDOW_BYTES);
+        let window = [super::args::Window { buffer: dummy, offset: 0, bytes }];
+        let uniforms: &[super::args::Window] = if sh.caps.uniform_slots > 0 { &window } else { &[] };
+        let k = Kernel {
+            shader,
+            spec,
+            push: &push,
+            groups: [0, 0, 0],
+            reads: &[dummy],
+            writes: &[],
+            uniforms,
+            flops: 0,
+            bytes: 0,
+        };
+        let mut r = sh.recorder.lock().unwrap();
+        r.begin(&sh.device)?;
+        r.hazard(&sh.device, k.reads, k.writes);
+        // SAFETY: recording is active; pipeline and layout are alive; the window lies in `dummy`.
+        unsafe {
+            bind(sh, r.cmd, sh.pipelines.layout, pipeline, &k);
+            sh.device.cmd_dispatch(r.cmd, 0, 0, 0);
+        }
+        r.after_command(sh, None)
     }
 
     /// Records a dispatch whose work-group counts are three u32 at byte `offset` of `args`,
@@ -343,8 +376,8 @@ impl Context {
         assert!(k.push.len() % 4 == 0, "{}: push block must be a multiple of 4 bytes", k.shader.name());
         assert!(offset % 4 == 0 && offset + 12 <= args.size(), "{}: indirect arguments out of bounds", k.shader.name());
         let sh = &*self.shared;
-        let pipeline = sh.pipelines.lock().unwrap().get(&sh.device, k.shader, k.spec)?;
-        let layout = sh.pipelines.lock().unwrap().layout;
+        let pipeline = sh.pipelines.get(k.shader, k.spec)?;
+        let layout = sh.pipelines.layout;
         let mut r = sh.recorder.lock().unwrap();
         r.begin(&sh.device)?;
         let mut reads: Vec<&Buffer> = k.reads.to_vec();

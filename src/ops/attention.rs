@@ -63,6 +63,9 @@ struct Dims {
     /// Subgroup size (rows stream through subgroup broadcasts) and rows per group.
     sg: u32,
     wg: u32,
+    /// D % 4 == 0 and q, k, v (and, in the backward, dO) 16-byte aligned: the row passes move
+    /// whole rows as vec4s (spec constant VEC4; their outputs are fresh, aligned buffers).
+    vec4: bool,
 }
 
 impl Dims {
@@ -74,8 +77,8 @@ impl Dims {
         Push { nq: self.nq as u32, nk: self.nk as u32, bh: self.bh() as u32, scale, ..Default::default() }
     }
     /// Specialisation constants of the row passes: WG, HD, SG and `rq` rows per invocation.
-    fn spec(&self, rq: usize) -> [u32; 4] {
-        [self.wg, self.d as u32, self.sg, rq as u32]
+    fn spec(&self, rq: usize) -> [u32; 5] {
+        [self.wg, self.d as u32, self.sg, rq as u32, self.vec4 as u32]
     }
     /// Groups for `rows` rows per head: x = row blocks, y + 65535·z = head.
     fn groups(&self, rows: usize) -> [u32; 3] {
@@ -162,7 +165,8 @@ fn check(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Dims> {
         return Err(shape_err(format!("head dim D <= {MAX_HEAD_DIM}"), q));
     }
     let sg = q.ctx().caps().subgroup_size.max(1);
-    let dims = Dims { b, h, nq, nk, d, sg, wg: WG.max(sg) };
+    let vec4 = d % 4 == 0 && [q, k, v].iter().all(|t| t.addr() % 16 == 0);
+    let dims = Dims { b, h, nq, nk, d, sg, wg: WG.max(sg), vec4 };
     // Kernels index within one head in 32 bits (heads are reached by 64-bit pointer offsets).
     let n = nq.max(nk);
     let too_big = dims.bh().checked_mul(n).is_none_or(|x| x > u32::MAX as usize)
@@ -257,7 +261,8 @@ pub fn attention_bwd(
     need_q: bool,
     need_kv: bool,
 ) -> Result<AttentionGrads> {
-    let dm = check(q, k, v)?;
+    let mut dm = check(q, k, v)?;
+    dm.vec4 &= dout.addr() % 16 == 0;
     check_stream(q, "Nk", dm.nk)?;
     check_stream(q, "Nq", dm.nq)?;
     let scale = resolve_scale(scale, dm.d);

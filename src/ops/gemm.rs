@@ -344,6 +344,9 @@ fn windowed(
     alpha: f32,
     act: Act,
 ) -> Result<bool> {
+    if out.addr() % 16 != 0 {
+        return Ok(false); // the kernel stores vec4s
+    }
     let f16 = a.dtype() == DType::F16;
     let (a, b, k) = if f16 { (a.as_words("gemm")?, b.as_words("gemm")?, k / 2) } else { (a.clone(), b.clone(), k) };
     let (a, b) = (&a, &b);
