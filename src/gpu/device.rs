@@ -109,7 +109,7 @@ pub(crate) struct Shared {
     pub caps: Caps,
     pub memory: Arc<MemoryState>,
     pub pipelines: Arc<PipelineCache>,
-    /// The plan workers `Context::prefetch_plan` started, if any.
+    /// The plan helper `Context::prefetch_plan` started, if any.
     pub prefetch: Mutex<Option<Prefetch>>,
     pub push_descriptor: Option<ash::khr::push_descriptor::Device>,
     pub recorder: Mutex<Recorder>,
@@ -410,12 +410,12 @@ impl Context {
         self.shared.pipelines.save();
     }
 
-    /// Starts creating the pipelines of plan `name` (a command and what selects its kernels,
-    /// e.g. `reconstruct-small-rgb`) on worker threads, ahead of the kernels that will need
-    /// them: this machine's last run of that plan, else the plan shipped for this device's
-    /// signature, else nothing (see `gpu::pipeline`). At exit the pipelines this process asked
-    /// for become the plan's next version. `DIMER_NO_PREFETCH=1` turns it off; a second call
-    /// is ignored.
+    /// Starts compiling the kernels of plan `name` (a command and what selects its kernels,
+    /// e.g. `reconstruct-small-rgb`) ahead of the command: a helper thread with a second context
+    /// on this device compiles them from the plan's end (see `gpu::pipeline`). The plan is this
+    /// machine's last run of it, else the one shipped for this device's signature, else empty.
+    /// At exit the pipelines this process asked for become the plan's next version.
+    /// `DIMER_NO_PREFETCH=1` turns it off; a second call is ignored.
     pub fn prefetch_plan(&self, name: &str) {
         let mut slot = self.shared.prefetch.lock().unwrap();
         if slot.is_some() || env_flag("DIMER_NO_PREFETCH") {
@@ -490,7 +490,7 @@ fn cached_peaks(info: &DeviceInfo) -> Option<super::profile::Peaks> {
 
 impl Drop for Shared {
     fn drop(&mut self) {
-        // Plan workers first: they create pipelines through the device until joined.
+        // The plan helper first (its context compiles through this device's driver until joined).
         if let Some(mut p) = self.prefetch.get_mut().unwrap().take() {
             p.finish();
             save_plan(&p.name, &self.info, &self.caps, &self.pipelines.demanded());
