@@ -60,6 +60,10 @@ layout(local_size_x_id = 0) in;
 // channels a subgroup samples together (an aligned group) lie in one window.
 #include "window.glsl"
 layout(constant_id = 6) const bool PLANE_WINDOWS = false;
+// Grid mode with the proj pass's rows (true) or sampled features (false), fixed per pipeline so
+// that each specialisation compiles only the path it runs (lavapipe's LLVM time is most of a
+// first run; the SDF grid takes one path, vertex colours the other).
+layout(constant_id = 7) const bool FACTORED = false;
 #define PARAM(i) win[1].v[i]
 #else
 #define PARAM(i) p.params.v[i]
@@ -160,7 +164,9 @@ void main() {
 // Grid mode's layer 0, factored by plane: on the (N+1)³ grid the xy plane is sampled at
 // (ix, iy) whatever iz, so W0·[f_xy; f_xz; f_zy] = P_xy[ix, iy] + P_xz[ix, iz] + P_zy[iz, iy]
 // with P_pl[a, b] = W0[:, pl·C .. pl·C + C] · f_pl(a, b). Invocation i of 3·(N+1)² writes
-// P[i] (H values, dst [3, (N+1)², H]); the sg pass adds the three rows and the bias.
+// P[i] (H values, dst [3, (N+1)², H]); the sg pass adds the three rows and the bias. When
+// LANES divides H the H values of a row are stored lane-major (unit j at (j % LANES)·H/LANES +
+// j / LANES), so the sg lane owning units lane + LANES·t reads them as one contiguous run.
 void main() {
     uint i = linear_id(WG);
     uint n1 = p.grid_n + 1;
@@ -178,7 +184,7 @@ void main() {
     [[dont_unroll]] for (uint j = 0; j < H; ++j) {
         float s = 0.0;
         [[dont_unroll]] for (uint c = 0; c < C; ++c) s += p.params.v[j * F + pl * C + c] * f[c];
-        p.dst.v[i * H + j] = s;
+        p.dst.v[i * H + (H % LANES == 0 ? (j % LANES) * (H / LANES) + j / LANES : j)] = s;
     }
 }
 #elif defined(PASS_FWD) || defined(PASS_SAVE) || defined(PASS_SG)
@@ -340,6 +346,32 @@ float out_derivative(float s, uint o) {
     return 1.0;
 }
 
+// This lane's units lane + LANES·t (t < TN) of row `row` of the proj pass's output: lane-major
+// when LANES divides H (contiguous: vec4 or 64-bit loads, each one lavapipe per-lane loop
+// instead of TN), else plain [H] rows.
+void row_units(uint row, out float v[TN]) {
+    uint lane = gl_SubgroupInvocationID;
+    if (H % LANES == 0 && TN % 4u == 0u) {
+        [[unroll]] for (uint t = 0; t < TN; t += 4u) {
+            vec4 x = load_vec4(Vec4Buf(uint64_t(p.acts)), (row * H + lane * TN + t) / 4u);
+            v[t] = x.x;
+            v[t + 1u] = x.y;
+            v[t + 2u] = x.z;
+            v[t + 3u] = x.w;
+        }
+    } else if (H % LANES == 0 && TN % 2u == 0u) {
+        [[unroll]] for (uint t = 0; t < TN; t += 2u) {
+            uint64_t x = U64Buf(uint64_t(p.acts)).v[(row * H + lane * TN + t) / 2u];
+            v[t] = uintBitsToFloat(uint(x));
+            v[t + 1u] = uintBitsToFloat(uint(x >> 32));
+        }
+    } else if (H % LANES == 0) {
+        [[unroll]] for (uint t = 0; t < TN; ++t) v[t] = p.acts.v[row * H + lane * TN + t];
+    } else {
+        [[unroll]] for (uint t = 0; t < TN; ++t) v[t] = p.acts.v[row * H + min(lane + LANES * t, H - 1)];
+    }
+}
+
 // Writes the subgroup's hidden units v[q][t] (unit lane + LANES·t of point p0 + q) to acts
 // from `off` ([m, H], planar like the save pass's).
 void save_units(float v[TM][TN], uint off) {
@@ -376,6 +408,8 @@ void main() {
     // the weight gradients need the features, so no factored rows.
     uint off_a0 = p.m * F;
     const bool factored = false;
+#elif defined(WINDOWED)
+    const bool factored = FACTORED;
 #else
     bool factored = p.grid_n > 0 && uint64_t(p.acts) != 0;
 #endif
@@ -386,9 +420,13 @@ void main() {
             uint gi = min(p0 + q, p.m - 1);
             uint ix = gi / (n1 * n1), iy = (gi / n1) % n1, iz = gi % n1;
             uint r0 = ix * n1 + iy, r1 = n1 * n1 + ix * n1 + iz, r2 = 2 * n1 * n1 + iz * n1 + iy;
+            float v0[TN], v1[TN], v2[TN];
+            row_units(r0, v0);
+            row_units(r1, v1);
+            row_units(r2, v2);
             [[unroll]] for (uint t = 0; t < TN; ++t) {
                 uint j = min(lane + LANES * t, H - 1);
-                float v = PARAM(OFF_B0 + j) + p.acts.v[r0 * H + j] + p.acts.v[r1 * H + j] + p.acts.v[r2 * H + j];
+                float v = PARAM(OFF_B0 + j) + v0[t] + v1[t] + v2[t];
                 h[q][t] = lane + LANES * t < H ? max(v, 0.0) : 0.0;
             }
         }

@@ -293,6 +293,20 @@ fn a_pipeline_plan_is_learned_used_and_never_changes_the_mesh() {
     for name in ["layer_norm_fwd", "fc_faces", "triplane_mlp"] {
         assert!(learned.contains(name), "no {name} in the plan:\n{learned}");
     }
+    // On lavapipe the shipped plan (recorded at a larger grid, which adds a scan pass) must hold
+    // every kernel this run used (else a kernel or its specialisation changed: regenerate
+    // assets/pipelines/, README "Runtime design").
+    let kernels_of = |t: &str| -> std::collections::BTreeSet<String> {
+        t.lines().filter(|l| !l.starts_with('#') && !l.trim().is_empty()).map(str::to_string).collect()
+    };
+    let shipped = include_str!("../assets/pipelines/reconstruct-tiny-rgb.txt");
+    let sig = |t: &str| t.lines().find_map(|l| l.strip_prefix("# signature: ").map(str::to_string));
+    if sig(shipped) == sig(&learned) {
+        let missing: Vec<_> = kernels_of(&learned).difference(&kernels_of(shipped)).cloned().collect();
+        assert!(missing.is_empty(), "assets/pipelines/reconstruct-tiny-rgb.txt is stale: it lacks {missing:?}");
+    } else {
+        eprintln!("not lavapipe's signature: the shipped plan is not compared");
+    }
     assert_eq!(run("b.glb", None), first, "the learned plan changed the mesh");
     std::fs::write(plan_file(), "# signature: garbage\nnot_a_variant 1,2\n").unwrap();
     assert_eq!(run("c.glb", None), first, "a corrupt plan changed the mesh");

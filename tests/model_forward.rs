@@ -600,6 +600,24 @@ fn fused_triplane_sampler_and_mlp_match_the_reference_at_awkward_sizes() {
             if low_res == 4 {
                 continue;
             }
+            // The proj pass stores its rows lane-major when the subgroup size divides H, read
+            // as vec4s (H = 32 on 8 lanes), 64-bit pairs (16) or one by one (24); 13 above is
+            // the plain layout.
+            for hidden in [16, 24, 32] {
+                let mut c2 = c.clone();
+                c2.mlp_hidden = hidden;
+                let (w2, h2) = random_weights(ctx, c2.clone(), 17);
+                for kernel in [HeadKernel::Subgroup, HeadKernel::SubgroupBuffers] {
+                    let mut ph = PackedHead::new(&w2, Head::Sdf).unwrap();
+                    ph.kernel = kernel;
+                    let got = ph.query_grid(&pt, 9, 2.1).unwrap();
+                    check(
+                        &format!("{kernel:?} sdf on the 10³ grid, H = {hidden}"),
+                        &host(&got),
+                        &ref_head(&c2, &h2, Head::Sdf, &planes, &grid_points(9, 2.1)),
+                    );
+                }
+            }
             let ph = PackedHead::new(&w, Head::Sdf).unwrap();
             // Wrong planes, wrong points: errors.
             assert!(ph.query(&Tensor::zeros(ctx, [3, 4, r, r], dimer::DType::F32).unwrap(), &ptens).is_err());

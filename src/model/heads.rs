@@ -172,7 +172,7 @@ impl PackedHead {
                             a.uniform_range(*t, 0, (t.numel() * 4) as u64);
                         }
                         let mut spec = spec.to_vec();
-                        spec.push(plane_windows as u32);
+                        spec.extend([plane_windows as u32, rows.is_some() as u32]);
                         ctx.launch(Shader::TriplaneMlpSgw, &push, a.spec(&spec).flops(flops), groups)?
                     }
                     None => ctx.launch(Shader::TriplaneMlpSg, &push, a.spec(&spec).flops(flops), groups)?,
@@ -205,12 +205,11 @@ impl PackedHead {
         let mut a = Args::new();
         let push = Push { dst: a.write(&rows), ..self.inputs(&mut a, planes, None, self.push(count, 0, res, grid)) };
         let flops = (count * (2 * self.channels * self.hidden + 8 * self.channels)) as u64;
-        planes.ctx().launch(
-            Shader::TriplaneMlpProj,
-            &push,
-            a.spec(&self.spec()).flops(flops),
-            grid_1d(count as u64, WG),
-        )?;
+        // LANES (spec constant 4) picks the rows' layout the sg pass reads (lane-major when it
+        // divides H; see the shader).
+        let [wg, c, h, k] = self.spec();
+        let spec = [wg, c, h, k, self.lanes(planes.ctx())];
+        planes.ctx().launch(Shader::TriplaneMlpProj, &push, a.spec(&spec).flops(flops), grid_1d(count as u64, WG))?;
         Ok(rows)
     }
 
