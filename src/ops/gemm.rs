@@ -14,7 +14,8 @@
 //! the batch. A fused activation is differentiated exactly by splitting the op when anything is
 //! tracked: the pre-activation comes from the kernel, the activation from `ops::unary`.
 
-use super::layout::{permute, reshape, slice};
+use super::cast::{to_f16, to_f32};
+use super::layout::{permute, reshape, slice, transpose};
 use super::unary::{unary, Unary};
 use crate::autodiff::{grad_if, record, Backward};
 use crate::gpu::{codes, cpu_windows, grid_1d, push_block, Args, Shader, UNIFORM_SLOTS, WINDOW_FLOATS};
@@ -248,9 +249,10 @@ fn raw(
         }
     }
     let linear = flags & (VEC_A | VEC_B) == VEC_A | VEC_B;
-    // The window GEMM: f32, or f16 in the `linear` layout with K even (read as words).
-    let f16_linear = shader == Shader::GemmF16 && vb.trans && k % 2 == 0;
-    if (shader == Shader::GemmF32 || f16_linear)
+    // The window GEMM: f32, or f16 with K even (read as words of two k's; a plain-layout B is
+    // transposed to the `linear` layout first, see `windowed`).
+    let f16_words = shader == Shader::GemmF16 && k % 2 == 0;
+    if (shader == Shader::GemmF32 || f16_words)
         && batch == 1
         && !va.trans
         && windowed(a, b, vb.trans, bias, &out, [m, n, k], alpha, act)?
@@ -348,6 +350,17 @@ fn windowed(
         return Ok(false); // the kernel stores vec4s
     }
     let f16 = a.dtype() == DType::F16;
+    if f16 && !trans_b {
+        let words = k / 2;
+        if WindowPlan::new(a.ctx(), m, n, words.div_ceil(words.div_ceil(WIN_MAX_K).max(1))).is_none() {
+            return Ok(false);
+        }
+        // Words of two k's need B's k-pairs adjacent: B [K, N] → Bᵀ [N, K] (the `linear`
+        // layout) through f32, as the layout kernels move 32-bit words. Three passes over B,
+        // against M·N·K multiply-adds.
+        let bt = to_f16(&transpose(&reshape(&to_f32(&b.detach())?, [k, n])?, 0, 1)?)?;
+        return windowed(a, &bt, true, bias, out, [m, n, k], alpha, act);
+    }
     let (a, b, k) = if f16 { (a.as_words("gemm")?, b.as_words("gemm")?, k / 2) } else { (a.clone(), b.clone(), k) };
     let (a, b) = (&a, &b);
     let chunks = k.div_ceil(WIN_MAX_K).max(1);

@@ -266,6 +266,11 @@ fn gemm_f16_storage_matches_reference_of_rounded_inputs() {
             (300, 640, 256, false, true),
             (40, 128, 2052, false, true),
             (20, 64, 33, false, true),
+            // Plain-layout B [K, N] f16 takes the window GEMM too, transposed to the `linear`
+            // layout first (one row, several blocks, chunked K); (96, 64, 40) above as well.
+            (1, 128, 8, false, false),
+            (37, 192, 132, false, false),
+            (40, 128, 2052, false, false),
         ] {
             let a = f16_round(&rng.vec_uniform(m * k, -1.0, 1.0));
             let b = f16_round(&rng.vec_uniform(k * n, -1.0, 1.0));
