@@ -255,10 +255,10 @@ impl PipelineCache {
     }
 
     /// Destroys every pipeline, module and the layouts. The caller has stopped the plan
-    /// workers and made the device idle.
+    /// helper and made the device idle.
     pub(crate) fn destroy(&self) {
         let mut st = self.state.lock().unwrap();
-        // SAFETY: called once from Shared::drop after the device went idle and the workers joined.
+        // SAFETY: called once from Shared::drop after the device went idle and the helper joined.
         unsafe {
             for (_, slot) in st.pipelines.drain() {
                 if let Slot::Ready(p) = slot {
@@ -347,7 +347,7 @@ pub(crate) fn learned_path(name: &str, sig: &str) -> Option<PathBuf> {
     Some(crate::io::cache_dir()?.join("plans").join(format!("{name}-{sig}.txt")))
 }
 
-/// The keys to create ahead for plan `name`: this machine's learned plan, else the shipped one
+/// The keys to compile ahead for plan `name`: this machine's learned plan, else the shipped one
 /// when its signature matches, else none. A learned file that does not parse is ignored (it
 /// is rewritten at exit).
 pub(crate) fn plan_keys(name: &str, sig: &str) -> Vec<Key> {
@@ -367,12 +367,11 @@ pub(crate) fn plan_keys(name: &str, sig: &str) -> Vec<Key> {
 
 /// The helper compiling a plan from its end on a second context (see the module header);
 /// `finish` stops it after its current kernel and waits for it (`Shared::drop` does, before
-/// destroying anything). `compiled` counts the kernels it compiled.
+/// destroying anything).
 pub(crate) struct Prefetch {
     pub name: String,
     stop: Arc<AtomicBool>,
-    handle: Option<std::thread::JoinHandle<usize>>,
-    pub compiled: usize,
+    handle: Option<std::thread::JoinHandle<()>>,
 }
 
 impl Prefetch {
@@ -386,37 +385,37 @@ impl Prefetch {
     ) -> Prefetch {
         let stop = Arc::new(AtomicBool::new(false));
         let flag = stop.clone();
-        let handle = (!keys.is_empty()).then(|| {
-            std::thread::spawn(move || {
-                let Some(ctx) = open() else { return 0 };
-                let Ok(dummy) = ctx.alloc(super::WINDOW_BYTES, "prefetch dummy") else { return 0 };
-                let mut done = 0;
-                for key in keys.iter().rev() {
-                    if flag.load(Ordering::Relaxed) || main.was_demanded(key) {
-                        break;
+        // No thread for an empty plan; a thread that cannot be spawned only loses the head start.
+        let handle = (!keys.is_empty())
+            .then(|| {
+                std::thread::Builder::new().name("dimer-plan".into()).spawn(move || {
+                    let Some(ctx) = open() else { return };
+                    let Ok(dummy) = ctx.alloc(super::WINDOW_BYTES, "plan helper dummy") else { return };
+                    for key in keys.iter().rev() {
+                        if flag.load(Ordering::Relaxed) || main.was_demanded(key) {
+                            break;
+                        }
+                        // A failure is left for the kernel that needs the pipeline to report.
+                        if ctx.dispatch_empty(key.0, &key.1, &dummy).and_then(|_| ctx.sync()).is_err() {
+                            break;
+                        }
                     }
-                    // A failure is left for the kernel that needs the pipeline to report.
-                    if ctx.dispatch_empty(key.0, &key.1, &dummy).and_then(|_| ctx.sync()).is_err() {
-                        break;
+                    // With validation on, the helper's dispatches are checked too; nobody else
+                    // reads its messages, so they go to stderr (a validated run's test sees them).
+                    for m in ctx.validation_messages() {
+                        eprintln!("dimer: pipeline plan helper: validation: {m}");
                     }
-                    done += 1;
-                }
-                // With validation on, the helper's dispatches are checked too; nobody else reads
-                // its messages, so they go to stderr (a test of a validated run sees them).
-                for m in ctx.validation_messages() {
-                    eprintln!("dimer: pipeline plan helper: validation: {m}");
-                }
-                done
+                })
             })
-        });
-        Prefetch { name, stop, handle, compiled: 0 }
+            .and_then(Result::ok);
+        Prefetch { name, stop, handle }
     }
 
     /// Stops the helper after its current kernel and waits for it.
     pub(crate) fn finish(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
         if let Some(h) = self.handle.take() {
-            self.compiled = h.join().unwrap_or(0);
+            let _ = h.join();
         }
     }
 }
