@@ -38,10 +38,14 @@ const WG: u32 = 64;
 /// each broadcast element of a streamed key or value row then feeds that many FMAs, which is
 /// what binds the kernel on lavapipe. `cargo bench --bench attention` (4 heads × 1024 tokens,
 /// D = 64): 1 / 2 / 4 / 8 rows ran at 2.2 / 3.3 / 7.0 / 10.3 GFLOP/s, our GEMM at 5.2–5.7 in
-/// the same runs; the registers (2·RQ·D floats) and the unrolled code grow with RQ·D, so
-/// RQ·D stays ≤ 512 (pipeline creation ≈ 7.6 s at 8 × 64 on lavapipe).
+/// the same runs. The registers (2·RQ·D floats) and the unrolled code grow with RQ·D, and so
+/// does compilation: at D = 64, 8 rows took 4.8–7.5 s to compile on lavapipe, 4 rows 1.7–2.9 s,
+/// and loading the compiled kernel from Mesa's cache 330–450 vs 125–170 ms. RQ·D ≤ 256: in
+/// `dimer reconstruct` (small, triplane tokens) 4 rows also ran faster (1.20–1.22 vs
+/// 1.42–1.56 s warm, same-run alternation; the isolated bench above is ~15% slower, best
+/// 76 vs 65 ms) and the first run fell from 12.0–14.5 s to 8.4–10.9 s.
 fn fwd_rows(d: usize) -> usize {
-    (512 / d.max(1)).clamp(1, 8)
+    (256 / d.max(1)).clamp(1, 8)
 }
 
 /// Rows per invocation of the backward's dQ and dK/dV passes, which keep three and four
