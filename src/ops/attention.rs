@@ -39,12 +39,19 @@ const WG: u32 = 64;
 /// what binds the kernel on lavapipe. `cargo bench --bench attention` (4 heads × 1024 tokens,
 /// D = 64): 1 / 2 / 4 / 8 rows ran at 2.2 / 3.3 / 7.0 / 10.3 GFLOP/s, our GEMM at 5.2–5.7 in
 /// the same runs. The registers (2·RQ·D floats) and the unrolled code grow with RQ·D, and so
-/// does compilation: at D = 64, 8 rows took 4.8–7.5 s to compile on lavapipe, 4 rows 1.7–2.9 s,
-/// and loading the compiled kernel from Mesa's cache 330–450 vs 125–170 ms. RQ·D ≤ 256: in
-/// `dimer reconstruct` (small, triplane tokens) 4 rows also ran faster (1.20–1.22 vs
-/// 1.42–1.56 s warm, same-run alternation; the isolated bench above is ~15% slower, best
-/// 76 vs 65 ms) and the first run fell from 12.0–14.5 s to 8.4–10.9 s.
+/// does compilation. The buffer-reference kernel (long sequences on CPU devices, every GPU)
+/// keeps RQ·D ≤ 512: with `DIMER_DISABLE_UNIFORM=1` 8 rows ran 130–160 ms, 4 rows 138–195 ms.
 fn fwd_rows(d: usize) -> usize {
+    (512 / d.max(1)).clamp(1, 8)
+}
+
+/// [`fwd_rows`] of the windowed kernel (`attention_fwd_w`, CPU devices, what a first `dimer
+/// reconstruct` compiles): RQ·D ≤ 256. At D = 64, 8 rows took 4.8–7.5 s to compile on
+/// lavapipe, 4 rows 1.7–2.9 s, and loading it from Mesa's cache 330–450 vs 125–170 ms; in the
+/// small reconstruct 4 rows also ran faster (1.20–1.22 vs 1.42–1.56 s warm, alternating; the
+/// isolated bench above ~15% slower, best 76 vs 65 ms), and its first run fell from 12.0–14.5
+/// s to 8.4–10.9 s.
+fn fwd_rows_windowed(d: usize) -> usize {
     (256 / d.max(1)).clamp(1, 8)
 }
 
@@ -214,9 +221,9 @@ pub fn attention_fwd(q: &Tensor, k: &Tensor, v: &Tensor, scale: Option<f32>) -> 
     let ctx = q.ctx();
     let o = Tensor::empty(ctx, q.shape().clone(), DType::F32)?;
     let lse = Tensor::empty(ctx, [dm.b, dm.h, dm.nq], DType::F32)?;
-    let rq = fwd_rows(dm.d);
     let flops = (4 * dm.nq * dm.nk * dm.d) as u64; // per head
-    if windowed_rows(&dm, Shader::AttentionFwdW, [k, v], dm.nk, dm.nq.div_ceil(rq), rq, flops, |a| Push {
+    let rw = fwd_rows_windowed(dm.d);
+    if windowed_rows(&dm, Shader::AttentionFwdW, [k, v], dm.nk, dm.nq.div_ceil(rw), rw, flops, |a| Push {
         q: a.read(q),
         k: a.read(k),
         v: a.read(v),
@@ -226,6 +233,7 @@ pub fn attention_fwd(q: &Tensor, k: &Tensor, v: &Tensor, scale: Option<f32>) -> 
     })? {
         return Ok((o, lse));
     }
+    let rq = fwd_rows(dm.d);
     let mut a = Args::new();
     let push = Push { q: a.read(q), k: a.read(k), v: a.read(v), o: a.write(&o), lse: a.write(&lse), ..dm.push(scale) };
     let a = a.spec(&dm.spec(rq)).flops((4 * dm.bh() * dm.nq * dm.nk * dm.d) as u64);
