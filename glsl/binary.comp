@@ -2,8 +2,8 @@
 //! variant binary_f32 PASS_BINARY
 //! variant sum_to_shape_f32 PASS_SUM
 // binary_f32: y[i] = a[ai] OP b[bi] over the (broadcast) output index space of rank <= 6,
-// leading dims padded with size 1; broadcast dims carry stride 0. OP: 0 add, 1 sub, 2 mul,
-// 3 div, 4 a + s, 5 a * s (b unread).
+// leading dims padded with size 1; broadcast dims carry stride 0; rank 0: flat, in vec4s.
+// OP: 0 add, 1 sub, 2 mul, 3 div, 4 a + s, 5 a * s (b unread).
 // sum_to_shape_f32: deterministic reduction. Output t = j * chunks + c sums, in index order,
 // the reduced elements [c * chunk_len, min(r, (c + 1) * chunk_len)) of output j; j walks the
 // kept dims (kshape/kstr) and k walks the reduced dims (rshape/rstr), strides into x.
@@ -28,9 +28,30 @@ layout(push_constant, scalar) uniform Push {
     uint bstr[6];
 } p;
 
+// One op on a vec4 (a flat launch) or a float.
+#define APPLY(x, bv, r) \
+    switch (p.op) { \
+        case BIN_ADD: r = x + (bv); break; \
+        case BIN_SUB: r = x - (bv); break; \
+        case BIN_MUL: r = x * (bv); break; \
+        case BIN_DIV: r = x / (bv); break; \
+        case BIN_ADD_SCALAR: r = x + p.s; break; \
+        default: r = x * p.s; break; \
+    }
+
 void main() {
     uint i = linear_id(WG);
     if (i >= p.n) return;
+    if (p.rank == 0u) {
+        // Flat (the host's choice): a, b and y contiguous, one shape, 16-byte aligned; n and i
+        // count vec4s. No index decomposition (integer divisions run lane by lane on llvmpipe)
+        // and a quarter of the loads.
+        vec4 x4 = load_vec4(Vec4Buf(uint64_t(p.a)), i);
+        vec4 r4;
+        APPLY(x4, load_vec4(Vec4Buf(uint64_t(p.b)), i), r4)
+        Vec4Buf(uint64_t(p.y)).v[i] = r4;
+        return;
+    }
     uint ai = 0u;
     uint bi = 0u;
     uint rem = i;
@@ -42,14 +63,7 @@ void main() {
     }
     float x = p.a.v[ai];
     float r;
-    switch (p.op) {
-        case BIN_ADD: r = x + p.b.v[bi]; break;
-        case BIN_SUB: r = x - p.b.v[bi]; break;
-        case BIN_MUL: r = x * p.b.v[bi]; break;
-        case BIN_DIV: r = x / p.b.v[bi]; break;
-        case BIN_ADD_SCALAR: r = x + p.s; break;
-        default: r = x * p.s; break;
-    }
+    APPLY(x, p.b.v[bi], r)
     p.y.v[i] = r;
 }
 #else

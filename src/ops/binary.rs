@@ -107,20 +107,28 @@ fn launch(op: &'static str, code: u32, a: &Tensor, b: &Tensor, s: f32, out_dims:
     let sb = broadcast_strides(b.dims(), out_dims);
     let (shape, st) = coalesce(out_dims, &[&sa, &sb]);
     check_rank(op, &shape, out_dims)?;
+    // Flat in vec4s (rank 0 in the shader): one contiguous index space for a, b and y.
+    let flat = shape.len() == 1
+        && st.iter().all(|s| s[0] == 1)
+        && n % 4 == 0
+        && [a, b, &out].iter().all(|t| t.addr() % 16 == 0);
+    // One element coalesces to rank 0; rank 1 of size 1 reads it the same way.
+    let (rank, invocations) = if flat { (0, n / 4) } else { (shape.len().max(1) as u32, n) };
     let mut g = Args::new();
     let push = Push {
         a: g.read(a),
         b: g.read(b),
         y: g.write(&out),
-        n: n as u32,
+        n: invocations as u32,
         op: code,
         s,
-        rank: shape.len() as u32,
+        rank,
         shape: pack(&shape, 1),
         astr: pack(&st[0], 0),
         bstr: pack(&st[1], 0),
     };
-    a.ctx().launch(Shader::BinaryF32, &push, g.spec(&[WG]).flops(n as u64), grid_1d(n as u64, WG))?;
+    let grid = grid_1d(invocations as u64, WG);
+    a.ctx().launch(Shader::BinaryF32, &push, g.spec(&[WG]).flops(n as u64), grid)?;
     Ok(out)
 }
 

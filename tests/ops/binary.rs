@@ -56,6 +56,9 @@ const CASES: &[(&[usize], &[usize])] = &[
     (&[6, 1, 1, 1, 1, 2], &[6, 5, 4, 3, 2, 2]),
     (&[0, 3], &[3]),
     (&[257, 1], &[1, 259]),
+    // Same shape, a multiple of 4: the flat vec4 launch (1025 invocations: a partial last work group).
+    (&[4, 3, 16], &[4, 3, 16]),
+    (&[1, 4100], &[4100]),
 ];
 
 #[test]
@@ -93,7 +96,7 @@ fn binary_broadcast_matches_reference() {
 fn scalar_ops_match_reference() {
     gpu_test(|c| {
         let mut rng = Rng::new(22);
-        for dims in [vec![1usize], vec![5, 7, 3], vec![70001]] {
+        for dims in [vec![1usize], vec![5, 7, 3], vec![70001], vec![4, 17, 4], vec![70000]] {
             let n: usize = dims.iter().product();
             let x = rng.vec_normal(n, 3.0);
             let xt = Tensor::from_f32(c, &x, dims.clone()).unwrap();
