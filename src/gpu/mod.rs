@@ -76,6 +76,25 @@ pub(crate) fn set_name<H: vk::Handle>(names: Option<&ash::ext::debug_utils::Devi
     let _ = unsafe { du.set_debug_utils_object_name(&info) };
 }
 
+/// Sets lavapipe's compute threads (`LP_NUM_THREADS`; Mesa's default is one per CPU) to twice
+/// the CPUs on machines of up to 4 CPUs, unless the user has set it. A dispatch's work groups
+/// are shared among those threads, and on the 2-vCPU VM a thread often starts late (a window
+/// GEMM's "cores busy" read 1.1–2.2), so more threads than cores keep both busy: `dimer
+/// reconstruct --weights random:small` warm ran 4.1–6.0 s with 4 threads against 5.7–6.5 s with
+/// 2, faster in 10 of 11 alternating pairs, the same GLB (README "Performance"). Larger machines
+/// keep Mesa's default (not measured). Mesa reads the variable when a device is enumerated, and
+/// changing the environment is only sound while no other thread runs: the CLI calls this first
+/// thing in `main`; library users set the variable themselves.
+pub fn default_lavapipe_threads() {
+    if std::env::var_os("LP_NUM_THREADS").is_some() {
+        return;
+    }
+    let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+    if cpus <= 4 {
+        std::env::set_var("LP_NUM_THREADS", (2 * cpus).to_string());
+    }
+}
+
 /// Whether work that has both a kernel and a host-thread version should run on the host: `var`
 /// (e.g. `DIMER_NN`) set to `host` or `device` decides, else the host on a device of type CPU
 /// (lavapipe, SwiftShader), where a kernel's scattered loads run lane by lane.
