@@ -80,8 +80,8 @@ pub(crate) fn set_name<H: vk::Handle>(names: Option<&ash::ext::debug_utils::Devi
 /// the CPUs on machines of up to 4 CPUs, unless the user has set it. A dispatch's work groups
 /// are shared among those threads, and on the 2-vCPU VM a thread often starts late (a window
 /// GEMM's "cores busy" read 1.1–2.2), so more threads than cores keep both busy: `dimer
-/// reconstruct --weights random:small` warm ran 4.1–6.0 s with 4 threads against 5.7–6.5 s with
-/// 2, faster in 10 of 11 alternating pairs, the same GLB (README "Performance"). Larger machines
+/// reconstruct --weights random:small` warm ran 4.1–6.3 s with 4 threads against 5.4–6.6 s with
+/// 2, faster in 12 of 15 alternating pairs, the same GLB (README "Performance"). Larger machines
 /// keep Mesa's default (not measured). Mesa reads the variable when a device is enumerated, and
 /// changing the environment is only sound while no other thread runs: the CLI calls this first
 /// thing in `main`; library users set the variable themselves.
