@@ -14,7 +14,7 @@
 // ROWS rows in turn (gl_NumSubgroups apart), so any subgroup size the pipeline gets is correct.
 // bwd_wb (grid: ceil(cols/WG) × chunks): per column, partial sums over `chunk` rows of dy·x̂
 //   (dw) and dy (db) into [chunks, cols]; the host sums the chunks with reduce_cols.
-// flags: bit 0 = has w, bit 1 = has b, bit 2 (fwd) = vec4 rows. WG is a power of two.
+// flags: bit 0 = has w, bit 1 = has b. WG is a power of two.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 #if !defined(PASS_BWD_WB)
@@ -68,33 +68,6 @@ void main() {
         uint base = row * p.cols;
 #if defined(PASS_FWD)
         bool has_b = (p.flags & 2u) != 0;
-        if ((p.flags & 4u) != 0) {
-            // vec4s (cols % 4 == 0, every operand 16-byte aligned): a quarter of the loads,
-            // which run lane by lane on llvmpipe.
-            Vec4Buf x4 = Vec4Buf(uint64_t(p.x));
-            uint b4 = base / 4u;
-            uint c4 = p.cols / 4u;
-            vec4 s4 = vec4(0.0);
-            for (uint j = t; j < c4; j += SG) s4 += load_vec4(x4, b4 + j);
-            float mu = subgroupAdd((s4.x + s4.y) + (s4.z + s4.w)) / fn;
-            vec4 q4 = vec4(0.0);
-            for (uint j = t; j < c4; j += SG) {
-                vec4 d = load_vec4(x4, b4 + j) - mu;
-                q4 += d * d;
-            }
-            float rs = inversesqrt(subgroupAdd((q4.x + q4.y) + (q4.z + q4.w)) / fn + p.eps);
-            for (uint j = t; j < c4; j += SG) {
-                vec4 v = (load_vec4(x4, b4 + j) - mu) * rs;
-                if (has_w) v *= load_vec4(Vec4Buf(uint64_t(p.w)), j);
-                if (has_b) v += load_vec4(Vec4Buf(uint64_t(p.b)), j);
-                Vec4Buf(uint64_t(p.y)).v[b4 + j] = v;
-            }
-            if (t == 0) {
-                p.mean.v[row] = mu;
-                p.rstd.v[row] = rs;
-            }
-            continue;
-        }
         float s = 0.0;
         for (uint j = t; j < p.cols; j += SG) s += p.x.v[base + j];
         float mu = subgroupAdd(s) / fn;

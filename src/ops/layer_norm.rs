@@ -77,8 +77,6 @@ pub fn layer_norm_fwd(
     let y = Tensor::empty(ctx, x.shape().clone(), DType::F32)?;
     let mean = Tensor::empty(ctx, rows, DType::F32)?;
     let rstd = Tensor::empty(ctx, rows, DType::F32)?;
-    // Rows as vec4s when every operand allows it (bit 2 of flags).
-    let vec4 = cols % 4 == 0 && [Some(x), Some(&y), weight, bias].into_iter().flatten().all(|t| t.addr() % 16 == 0);
     let mut a = Args::new();
     let push = Push {
         x: a.read(x),
@@ -90,7 +88,7 @@ pub fn layer_norm_fwd(
         rows: rows as u32,
         cols: cols as u32,
         eps,
-        flags: flags(weight.is_some(), bias.is_some()) | (vec4 as u32) << 2,
+        flags: flags(weight.is_some(), bias.is_some()),
         ..Default::default()
     };
     let (spec, groups) = row_launch(x, rows);

@@ -50,23 +50,9 @@ fn ln_bwd_ref(x: &[f32], cols: usize, w: Option<&[f32]>, dy: &[f32], eps: f64) -
     (dx, dw, db)
 }
 
-/// (rows, cols) pairs covering every awkward row count and column count; those with cols % 4
-/// == 0 take the forward's vec4 rows (4 and 12: fewer vec4s than lanes).
-const SHAPES: [(usize, usize); 13] = [
-    (1, 1),
-    (7, 7),
-    (33, 33),
-    (1000, 1),
-    (1, 3072),
-    (7, 1000),
-    (1000, 7),
-    (33, 3072),
-    (1000, 33),
-    (300, 1000),
-    (5, 4),
-    (9, 12),
-    (17, 768),
-];
+/// (rows, cols) pairs covering every awkward row count and column count.
+const SHAPES: [(usize, usize); 10] =
+    [(1, 1), (7, 7), (33, 33), (1000, 1), (1, 3072), (7, 1000), (1000, 7), (33, 3072), (1000, 33), (300, 1000)];
 
 #[test]
 fn layer_norm_fwd_matches_f64_reference() {
