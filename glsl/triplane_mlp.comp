@@ -460,15 +460,23 @@ void main() {
         // Layer 0 (F → H), then layers 1 and 2 (H → H), ReLU after each.
         layer(x, 0, OFF_B0, h);
     }
+#if defined(PASS_SAVE)
     float g[TM][TN];
     hidden(h, F * LANES * TN, OFF_B1, g);
-#if defined(PASS_SAVE)
     save_units(h, off_a0);
     save_units(g, off_a0 + p.m * H);
-#endif
     hidden(g, (F + H) * LANES * TN, OFF_B2, h);
-#if defined(PASS_SAVE)
     save_units(h, off_a0 + 2 * p.m * H);
+#else
+    // Layers 1 and 2 (H → H) as a loop: one copy of the unrolled dense code, not two (LLVM's
+    // time on lavapipe grows with every copy; the offsets were lane-dependent gathers already).
+    [[dont_unroll]] for (uint li = 0u; li < 2u; ++li) {
+        float g[TM][TN];
+        hidden(h, (F + li * H) * LANES * TN, OFF_B1 + li * (H * H + H), g);
+        [[unroll]] for (uint q = 0; q < TM; ++q) {
+            [[unroll]] for (uint t = 0; t < TN; ++t) h[q][t] = g[q][t];
+        }
+    }
 #endif
     // Layer 3: H → K, lane l owning outputs l, l + LANES, …
     float y[TM][TK];
