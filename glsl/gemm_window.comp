@@ -112,11 +112,19 @@ void main() {
         [[unroll]] for (uint q = 0; q < TN / 4; q++) {
             vec4 v = p.alpha * vec4(acc[i * TN + 4 * q], acc[i * TN + 4 * q + 1], acc[i * TN + 4 * q + 2], acc[i * TN + 4 * q + 3]);
             if (!first_pass) v += load_vec4(C, o + q);
-            if (last_pass) {
-                v += vec4(bj[4 * q], bj[4 * q + 1], bj[4 * q + 2], bj[4 * q + 3]);
-                v = vec4(act_fwd(p.act, v.x, 1.0, 0.0), act_fwd(p.act, v.y, 1.0, 0.0), act_fwd(p.act, v.z, 1.0, 0.0), act_fwd(p.act, v.w, 1.0, 0.0));
-            }
+            if (last_pass) v += vec4(bj[4 * q], bj[4 * q + 1], bj[4 * q + 2], bj[4 * q + 3]);
             C.v[o + q] = v;
+        }
+    }
+    // The activation in a loop of its own over what this lane just stored: one copy of
+    // act_fwd's code instead of TM·TN unrolled ones (they were 1.0–1.5 s of this kernel's
+    // 1.9–2.4 s LLVM compile on lavapipe); the same values, a tile's extra read and write.
+    if (last_pass && p.act != ACT_IDENTITY) {
+        uint nr = min(TM, p.rows - i0);
+        [[dont_unroll]] for (uint x = 0; x < nr * (TN / 4); x++) {
+            uint o = ((p.r0 + i0 + x / (TN / 4)) * p.n + c) / 4 + x % (TN / 4);
+            vec4 v = C.v[o];
+            C.v[o] = vec4(act_fwd(p.act, v.x, 1.0, 0.0), act_fwd(p.act, v.y, 1.0, 0.0), act_fwd(p.act, v.z, 1.0, 0.0), act_fwd(p.act, v.w, 1.0, 0.0));
         }
     }
 }
