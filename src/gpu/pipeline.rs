@@ -139,12 +139,6 @@ impl PipelineCache {
     pub(crate) fn get(&self, shader: Shader, spec: &[u32]) -> Result<vk::Pipeline, GpuError> {
         let t = Instant::now();
         let key = (shader, spec.to_vec());
-        {
-            let mut st = self.state.lock().unwrap();
-            if !st.demanded.contains(&key) {
-                st.demanded.push(key.clone());
-            }
-        }
         let r = match self.claim(&key)? {
             Claim::Ready(p, false) => return Ok(p),
             Claim::Ready(p, true) => Ok(p),
@@ -154,10 +148,14 @@ impl PipelineCache {
         r
     }
 
-    /// The pipeline if it exists (`true`: after waiting for another thread to finish it), else
-    /// the claim to create it (its slot marked `Building`, the shader module ready).
+    /// Records `key` as demanded, then: the pipeline if it exists (`true`: after waiting for
+    /// another thread to finish it), else the claim to create it (its slot marked `Building`,
+    /// the shader module ready). One lock when the pipeline exists, the common case.
     fn claim(&self, key: &Key) -> Result<Claim, GpuError> {
         let mut st = self.state.lock().unwrap();
+        if !st.demanded.contains(key) {
+            st.demanded.push(key.clone());
+        }
         let mut waited = false;
         loop {
             match st.pipelines.get(key) {

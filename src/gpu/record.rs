@@ -316,18 +316,23 @@ impl Context {
         if k.groups.contains(&0) {
             return Ok(());
         }
+        self.record_dispatch(k, Some((k.shader, k.flops, k.bytes)))
+    }
+
+    /// Records `k` as it is (zero groups included); `profiled` goes to the profiler.
+    fn record_dispatch(&self, k: &Kernel<'_>, profiled: Option<(Shader, u64, u64)>) -> Result<(), GpuError> {
         let sh = &*self.shared;
         let pipeline = sh.pipelines.get(k.shader, k.spec)?;
-        let layout = sh.pipelines.layout;
         let mut r = sh.recorder.lock().unwrap();
         r.begin(&sh.device)?;
         r.hazard(&sh.device, k.reads, k.writes);
-        // SAFETY: recording is active; pipeline and layout are alive; the push block fits.
+        // SAFETY: recording is active; pipeline and layout are alive; the push block fits, and
+        // the windows lie in their buffers (checked by `Args`, or `dispatch_empty`'s dummy).
         unsafe {
-            bind(sh, r.cmd, layout, pipeline, k);
+            bind(sh, r.cmd, sh.pipelines.layout, pipeline, k);
             sh.device.cmd_dispatch(r.cmd, k.groups[0], k.groups[1], k.groups[2]);
         }
-        r.after_command(sh, Some((k.shader, k.flops, k.bytes)))
+        r.after_command(sh, profiled)
     }
 
     /// Records a dispatch of zero work groups of `shader` with `spec`: nothing runs, but
@@ -336,7 +341,6 @@ impl Context {
     /// block is zeros; uniform windows, where the device has them, all view `dummy`.
     pub(crate) fn dispatch_empty(&self, shader: Shader, spec: &[u32], dummy: &Buffer) -> Result<(), GpuError> {
         let sh = &*self.shared;
-        let pipeline = sh.pipelines.get(shader, spec)?;
         let push = [0u8; PUSH_BYTES as usize];
         let bytes = dummy.size().min(super::WINDOW_BYTES);
         let window = [super::args::Window { buffer: dummy, offset: 0, bytes }];
@@ -352,15 +356,7 @@ impl Context {
             flops: 0,
             bytes: 0,
         };
-        let mut r = sh.recorder.lock().unwrap();
-        r.begin(&sh.device)?;
-        r.hazard(&sh.device, k.reads, k.writes);
-        // SAFETY: recording is active; pipeline and layout are alive; the window lies in `dummy`.
-        unsafe {
-            bind(sh, r.cmd, sh.pipelines.layout, pipeline, &k);
-            sh.device.cmd_dispatch(r.cmd, 0, 0, 0);
-        }
-        r.after_command(sh, None)
+        self.record_dispatch(&k, None)
     }
 
     /// Records a dispatch whose work-group counts are three u32 at byte `offset` of `args`,

@@ -351,8 +351,7 @@ fn windowed(
     }
     let f16 = a.dtype() == DType::F16;
     if f16 && !trans_b {
-        let words = k / 2;
-        if WindowPlan::new(a.ctx(), m, n, words.div_ceil(words.div_ceil(WIN_MAX_K).max(1))).is_none() {
+        if WindowPlan::new(a.ctx(), m, n, chunk_len(k / 2).1).is_none() {
             return Ok(false);
         }
         // Words of two k's need B's k-pairs adjacent: B [K, N] → Bᵀ [N, K] (the `linear`
@@ -363,8 +362,7 @@ fn windowed(
     }
     let (a, b, k) = if f16 { (a.as_words("gemm")?, b.as_words("gemm")?, k / 2) } else { (a.clone(), b.clone(), k) };
     let (a, b) = (&a, &b);
-    let chunks = k.div_ceil(WIN_MAX_K).max(1);
-    let kc = k.div_ceil(chunks);
+    let (chunks, kc) = chunk_len(k);
     let Some(plan) = WindowPlan::new(a.ctx(), m, n, kc) else { return Ok(false) };
     if chunks == 1 {
         plan.run(a, b, trans_b, bias, out, alpha, act, codes::GEMM_WRITE, f16)?;
@@ -391,6 +389,13 @@ fn windowed(
         plan.run(&ac, &bc, trans_b, bias, out, alpha, act, mode, f16)?;
     }
     Ok(true)
+}
+
+/// K's chunks in the window GEMM: (count, length of all but the last), equal chunks of at most
+/// `WIN_MAX_K`.
+fn chunk_len(k: usize) -> (usize, usize) {
+    let chunks = k.div_ceil(WIN_MAX_K).max(1);
+    (chunks, k.div_ceil(chunks))
 }
 
 /// How the window GEMM covers an M × N × K `linear` product: blocks of `na` windows of `ra` A
