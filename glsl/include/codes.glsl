@@ -7,6 +7,8 @@
 // Uniform windows (include/window.glsl): slots of binding 0 in set 0 and floats per window.
 #define WINDOW_SLOTS 15u
 #define WINDOW_FLOATS 16384u
+// Uniform texel buffers (RGBA32F views of whole buffers): slots of binding 1 in set 0.
+#define TEXEL_SLOTS 2u
 // gemm_window.comp's `mode`, for K split into chunks: write C = act(alpha·AB + bias); the first
 // chunk's C = alpha·AB; a middle chunk's C += alpha·AB; the last chunk's C = act(C + alpha·AB + bias).
 #define GEMM_WRITE 0u

@@ -77,6 +77,7 @@ pub struct Args<'a> {
     reads: Vec<&'a Buffer>,
     writes: Vec<&'a Buffer>,
     uniforms: Vec<Window<'a>>,
+    texels: Vec<(&'a Buffer, ash::vk::BufferView)>,
     spec: Vec<u32>,
     flops: u64,
     bytes: Option<u64>,
@@ -120,6 +121,19 @@ impl<'a> Args<'a> {
             self.uniform(b, off, super::WINDOW_BYTES.min(offset + bytes - off));
         }
         first
+    }
+
+    /// Binds the whole of `b`'s buffer as the next uniform texel buffer (RGBA32F, set 0,
+    /// binding 1, array element = the returned slot) and declares the read. The caller checks
+    /// first that the device has the binding (`Caps::uniform_slots` > 0) and that the buffer's
+    /// texels fit `Caps::max_texels`; at most `TEXEL_SLOTS` per dispatch (more panics at the
+    /// dispatch, a kernel bug). Slots left unbound repeat the first.
+    pub fn texel<B: Bind + ?Sized>(&mut self, b: &'a B) -> Result<u32, GpuError> {
+        let buf = b.bound_buffer();
+        let view = buf.texel_view()?;
+        self.reads.push(buf);
+        self.texels.push((buf, view));
+        Ok(self.texels.len() as u32 - 1)
     }
 
     /// `read` for an optional input; 0 (the kernels' "absent") when `None`.
@@ -166,6 +180,7 @@ impl<'a> Args<'a> {
             reads: &self.reads,
             writes: &self.writes,
             uniforms: &self.uniforms,
+            texels: &self.texels,
             flops: self.flops,
             bytes,
         }

@@ -56,6 +56,9 @@ pub struct Caps {
     pub max_uniform_range: u32,
     /// `minUniformBufferOffsetAlignment`: a window's start must be a multiple of it.
     pub uniform_align: u64,
+    /// `maxTexelBufferElements`: the most RGBA32F texels a whole-buffer texel view
+    /// (`TEXEL_SLOTS` of binding 1, present wherever `uniform_slots` > 0) may hold.
+    pub max_texels: u64,
 }
 
 /// Uniform-buffer bindings in set 0 (binding 0, an array), pushed per dispatch
@@ -87,12 +90,18 @@ pub struct ContextOptions {
     /// Cap on the device memory dimer allocates, in bytes (below the heap's size: sharing a
     /// GPU, or tests of the out-of-memory paths); falls back to `DIMER_MEMORY_BUDGET`.
     pub memory_budget: Option<u64>,
+    /// On CPU devices, take the window GEMM (glsl/gemm_window.comp) even where the texel GEMM
+    /// (glsl/gemm_texel.comp) applies (to test that path, and for A/B timings); also turned
+    /// on by `DIMER_NO_TEXEL_GEMM=1`.
+    pub window_gemm: bool,
 }
 
 /// Environment knobs and tuning overrides, resolved once at context creation.
 #[derive(Clone, Debug, Default)]
 pub struct Tuning {
     pub gemm_tile: Option<[u32; 4]>,
+    /// `ContextOptions::window_gemm`.
+    pub window_gemm: bool,
     pub cas_atomics: bool,
     pub scratch_bytes: usize,
 }
@@ -242,7 +251,7 @@ impl Context {
             max_loop_iterations: (driver_props.driver_id == vk::DriverId::MESA_LLVMPIPE).then_some(65535),
             driver: driver.trim().to_string(),
             uniform_slots: if has_push
-                && ppush.max_push_descriptors >= UNIFORM_SLOTS
+                && ppush.max_push_descriptors >= UNIFORM_SLOTS + super::codes::TEXEL_SLOTS
                 && limits.max_per_stage_descriptor_uniform_buffers >= UNIFORM_SLOTS
                 && limits.max_uniform_buffer_range as u64 >= WINDOW_BYTES
                 && !env_flag("DIMER_DISABLE_UNIFORM")
@@ -252,6 +261,7 @@ impl Context {
                 0
             },
             max_uniform_range: limits.max_uniform_buffer_range,
+            max_texels: limits.max_texel_buffer_elements as u64,
             uniform_align: limits.min_uniform_buffer_offset_alignment.max(4),
         };
         if caps.max_push_constants < 128 {
@@ -321,6 +331,7 @@ impl Context {
             messages,
             tuning: Tuning {
                 gemm_tile: opts.gemm_tile.or_else(|| parse_tile(std::env::var("DIMER_GEMM_TILE").ok())),
+                window_gemm: opts.window_gemm || env_flag("DIMER_NO_TEXEL_GEMM"),
                 cas_atomics: opts.cas_atomics || env_flag("DIMER_CAS_ATOMICS"),
                 scratch_bytes: opts.scratch_bytes.unwrap_or(128 << 20),
             },

@@ -100,6 +100,7 @@ impl MemoryState {
             .usage(
                 vk::BufferUsageFlags::STORAGE_BUFFER
                     | vk::BufferUsageFlags::UNIFORM_BUFFER
+                    | vk::BufferUsageFlags::UNIFORM_TEXEL_BUFFER
                     | vk::BufferUsageFlags::INDIRECT_BUFFER
                     | vk::BufferUsageFlags::SHADER_DEVICE_ADDRESS
                     | vk::BufferUsageFlags::TRANSFER_SRC
@@ -155,6 +156,7 @@ impl MemoryState {
             mapped,
             mem: self.clone(),
             id,
+            view: std::sync::OnceLock::new(),
         })))
     }
 }
@@ -175,6 +177,8 @@ pub(crate) struct BufferInner {
     mapped: Option<usize>,
     mem: Arc<MemoryState>,
     pub id: u64,
+    /// The whole buffer as a uniform texel buffer of RGBA32F, made on first use (`texel_view`).
+    view: std::sync::OnceLock<vk::BufferView>,
 }
 
 /// A device buffer. Cheap to clone; freed when the last clone (including the recorder's, which
@@ -201,6 +205,32 @@ impl Buffer {
     }
     pub(crate) fn raw(&self) -> vk::Buffer {
         self.0.raw
+    }
+
+    /// The whole buffer as an RGBA32F uniform texel buffer (one texel = 16 bytes; the size is a
+    /// multiple of 16), created on first use and destroyed with the buffer. The caller checks
+    /// that its texels fit the device's `maxTexelBufferElements` ([`Caps::max_texels`]).
+    ///
+    /// [`Caps::max_texels`]: super::Caps::max_texels
+    pub(crate) fn texel_view(&self) -> Result<vk::BufferView, GpuError> {
+        if let Some(v) = self.0.view.get() {
+            return Ok(*v);
+        }
+        let info = vk::BufferViewCreateInfo::default()
+            .buffer(self.0.raw)
+            .format(vk::Format::R32G32B32A32_SFLOAT)
+            .offset(0)
+            .range(self.0.size);
+        // SAFETY: the buffer is alive and was created with UNIFORM_TEXEL_BUFFER usage; the
+        // view is destroyed in BufferInner::drop, after the recorder released the buffer.
+        let view = unsafe { self.0.mem.device.create_buffer_view(&info, None) }
+            .map_err(|r| GpuError::vk("vkCreateBufferView", r))?;
+        if let Err(view) = self.0.view.set(view) {
+            // Another thread made one first: keep theirs.
+            // SAFETY: ours was never used.
+            unsafe { self.0.mem.device.destroy_buffer_view(view, None) };
+        }
+        Ok(*self.0.view.get().expect("set above"))
     }
 
     /// Copies `bytes` to the start of a mapped buffer. The caller guarantees the GPU is not
@@ -234,8 +264,13 @@ impl Drop for BufferInner {
                 let _ = alloc.free(a);
             }
             // SAFETY: the recorder held this buffer until its work completed, so the GPU no
-            // longer uses it; the device is alive while the allocator is.
-            unsafe { self.mem.device.destroy_buffer(self.raw, None) };
+            // longer uses it or its view; the device is alive while the allocator is.
+            unsafe {
+                if let Some(v) = self.view.get() {
+                    self.mem.device.destroy_buffer_view(*v, None);
+                }
+                self.mem.device.destroy_buffer(self.raw, None)
+            };
             self.mem.live.fetch_sub(self.size, Ordering::Relaxed);
         }
     }

@@ -25,6 +25,7 @@ pub(crate) struct Kernel<'a> {
     pub reads: &'a [&'a Buffer],
     pub writes: &'a [&'a Buffer],
     pub uniforms: &'a [super::args::Window<'a>],
+    pub texels: &'a [(&'a Buffer, vk::BufferView)],
     pub flops: u64,
     pub bytes: u64,
 }
@@ -269,9 +270,12 @@ unsafe fn bind(
     if !k.push.is_empty() {
         sh.device.cmd_push_constants(cmd, layout, vk::ShaderStageFlags::COMPUTE, 0, k.push);
     }
+    if k.uniforms.is_empty() && k.texels.is_empty() {
+        return;
+    }
+    let pd = sh.push_descriptor.as_ref().expect("uniform windows need VK_KHR_push_descriptor (Caps::uniform_slots)");
+    let mut infos = Vec::new();
     if let Some(first) = k.uniforms.first() {
-        let pd =
-            sh.push_descriptor.as_ref().expect("uniform windows need VK_KHR_push_descriptor (Caps::uniform_slots)");
         let n = sh.caps.uniform_slots as usize;
         assert!(k.uniforms.len() <= n, "{}: {} uniform windows, {n} slots", k.shader.name(), k.uniforms.len());
         for w in k.uniforms {
@@ -288,19 +292,39 @@ unsafe fn bind(
                 sh.caps.uniform_align
             );
         }
-        let infos: Vec<vk::DescriptorBufferInfo> = (0..n)
+        infos = (0..n)
             .map(|i| {
                 let w = k.uniforms.get(i).unwrap_or(first);
                 vk::DescriptorBufferInfo::default().buffer(w.buffer.raw()).offset(w.offset).range(w.bytes)
             })
             .collect();
-        let write = [vk::WriteDescriptorSet::default()
-            .dst_binding(0)
-            .dst_array_element(0)
-            .descriptor_type(vk::DescriptorType::UNIFORM_BUFFER)
-            .buffer_info(&infos)];
-        pd.cmd_push_descriptor_set(cmd, vk::PipelineBindPoint::COMPUTE, layout, 0, &write);
     }
+    let slots = super::codes::TEXEL_SLOTS as usize;
+    assert!(k.texels.len() <= slots, "{}: {} texel buffers, {slots} slots", k.shader.name(), k.texels.len());
+    let views: Vec<vk::BufferView> = match k.texels.first() {
+        Some(first) => (0..slots).map(|i| k.texels.get(i).unwrap_or(first).1).collect(),
+        None => Vec::new(),
+    };
+    let mut writes = Vec::with_capacity(2);
+    if !infos.is_empty() {
+        writes.push(
+            vk::WriteDescriptorSet::default()
+                .dst_binding(0)
+                .dst_array_element(0)
+                .descriptor_type(vk::DescriptorType::UNIFORM_BUFFER)
+                .buffer_info(&infos),
+        );
+    }
+    if !views.is_empty() {
+        writes.push(
+            vk::WriteDescriptorSet::default()
+                .dst_binding(1)
+                .dst_array_element(0)
+                .descriptor_type(vk::DescriptorType::UNIFORM_TEXEL_BUFFER)
+                .texel_buffer_view(&views),
+        );
+    }
+    pd.cmd_push_descriptor_set(cmd, vk::PipelineBindPoint::COMPUTE, layout, 0, &writes);
 }
 
 impl Context {
@@ -338,13 +362,15 @@ impl Context {
     /// Records a dispatch of zero work groups of `shader` with `spec`: nothing runs, but
     /// lavapipe JIT-compiles a kernel at its first dispatch (pipeline creation only translates
     /// it), so this compiles it, on the queue's thread, when the work is submitted. The push
-    /// block is zeros; uniform windows, where the device has them, all view `dummy`.
+    /// block is zeros; uniform windows and texel buffers, where the device has them, all view `dummy`.
     pub(crate) fn dispatch_empty(&self, shader: Shader, spec: &[u32], dummy: &Buffer) -> Result<(), GpuError> {
         let sh = &*self.shared;
         let push = [0u8; PUSH_BYTES as usize];
         let bytes = dummy.size().min(super::WINDOW_BYTES);
         let window = [super::args::Window { buffer: dummy, offset: 0, bytes }];
         let uniforms: &[super::args::Window] = if sh.caps.uniform_slots > 0 { &window } else { &[] };
+        let texel = [(dummy, if sh.caps.uniform_slots > 0 { dummy.texel_view()? } else { vk::BufferView::null() })];
+        let texels: &[(&Buffer, vk::BufferView)] = if sh.caps.uniform_slots > 0 { &texel } else { &[] };
         let k = Kernel {
             shader,
             spec,
@@ -353,6 +379,7 @@ impl Context {
             reads: &[dummy],
             writes: &[],
             uniforms,
+            texels,
             flops: 0,
             bytes: 0,
         };

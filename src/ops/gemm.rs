@@ -252,6 +252,13 @@ fn raw(
     // The window GEMM: f32, or f16 with K even (read as words of two k's; a plain-layout B is
     // transposed to the `linear` layout first, see `windowed`).
     let f16_words = shader == Shader::GemmF16 && k % 2 == 0;
+    if (shader == Shader::GemmF32 || shader == Shader::GemmF16)
+        && batch == 1
+        && !va.trans
+        && texeled(a, b, vb.trans, bias, &out, [m, n, k], alpha, act)?
+    {
+        return Ok(out);
+    }
     if (shader == Shader::GemmF32 || f16_words)
         && batch == 1
         && !va.trans
@@ -463,12 +470,7 @@ impl WindowPlan {
         f16: bool,
     ) -> Result<()> {
         let WindowPlan { m, n, k, na, ra, panels, lanes } = *self;
-        let b = b.detach();
-        let wp = if trans_b {
-            permute(&reshape(&b, [n / WIN_PANEL, WIN_PANEL, k])?, &[0, 2, 1])?
-        } else {
-            permute(&reshape(&b, [k, n / WIN_PANEL, WIN_PANEL])?, &[1, 0, 2])?
-        };
+        let wp = pack_panels(b, trans_b, n, k)?;
         let (row_bytes, panel_bytes) = ((k * 4) as u64, (k * WIN_PANEL * 4) as u64);
         for r0 in (0..m).step_by(na * ra) {
             for c0 in (0..n).step_by(panels * WIN_PANEL) {
@@ -506,6 +508,97 @@ impl WindowPlan {
         }
         Ok(())
     }
+}
+
+/// op(B) packed in panels of `WIN_PANEL` columns, Wp [N / 64, K, 64] (B stored [N, K] when
+/// `trans_b`, the `linear` layout, else [K, N]): what the window and texel GEMMs read.
+fn pack_panels(b: &Tensor, trans_b: bool, n: usize, k: usize) -> Result<Tensor> {
+    let b = b.detach();
+    if trans_b {
+        permute(&reshape(&b, [n / WIN_PANEL, WIN_PANEL, k])?, &[0, 2, 1])
+    } else {
+        permute(&reshape(&b, [k, n / WIN_PANEL, WIN_PANEL])?, &[1, 0, 2])
+    }
+}
+
+push_block! {
+    /// Mirrors `Push` in glsl/gemm_texel.comp.
+    struct TexelPush {
+        bias: u64,
+        c: u64,
+        n: u32,
+        k: u32,
+        m: u32,
+        panels: u32,
+        a0: u32,
+        act: u32,
+        alpha: f32,
+        _pad: u32,
+    }
+}
+
+/// C (f32 [M, N], A stored [M, K], one batch) through the texel GEMM (glsl/gemm_texel.comp)
+/// when it applies: a CPU device with texel buffers, f32 with K a multiple of 4 or f16 with K a
+/// multiple of 8, N a multiple of 64, C 16-byte aligned, A and the packed panels within
+/// `maxTexelBufferElements`. One dispatch for all of C: no windows to plan, no chunks of K.
+/// f16 panels are packed as u32 words of two k's (a plain-layout B is transposed to the
+/// `linear` layout first, as in `windowed`). `Ok(false)`: not taken, nothing written.
+#[allow(clippy::too_many_arguments)]
+fn texeled(
+    a: &Tensor,
+    b: &Tensor,
+    trans_b: bool,
+    bias: Option<&Tensor>,
+    out: &Tensor,
+    [m, n, k]: [usize; 3],
+    alpha: f32,
+    act: Act,
+) -> Result<bool> {
+    let ctx = a.ctx();
+    let caps = ctx.caps();
+    let lanes = caps.subgroup_size as usize;
+    let f16 = a.dtype() == DType::F16;
+    let (esz, per_texel) = if f16 { (2, 8) } else { (4, 4) };
+    if !cpu_windows(ctx)
+        || ctx.tuning().window_gemm
+        || !(2..=WIN_PANEL).contains(&lanes)
+        || WIN_PANEL % lanes != 0
+        || k % per_texel != 0
+        || n % WIN_PANEL != 0
+        || out.addr() % 16 != 0
+        || a.buffer().size() / 16 > caps.max_texels
+        || (k * n * esz / 16) as u64 > caps.max_texels
+        || k / per_texel > caps.max_loop_iterations.unwrap_or(u32::MAX) as usize
+    {
+        return Ok(false);
+    }
+    if f16 && !trans_b {
+        // As in `windowed`: words of two k's need B's k-pairs adjacent.
+        let bt = to_f16(&transpose(&reshape(&to_f32(&b.detach())?, [k, n])?, 0, 1)?)?;
+        return texeled(a, &bt, true, bias, out, [m, n, k], alpha, act);
+    }
+    let wp = if f16 { pack_panels(&b.as_words("gemm")?, true, n, k / 2)? } else { pack_panels(b, trans_b, n, k)? };
+    let mut g = Args::new();
+    g.texel(a)?;
+    g.texel(&wp)?;
+    let panels = n / WIN_PANEL;
+    let push = TexelPush {
+        bias: g.read_opt(bias),
+        c: g.write(out),
+        n: n as u32,
+        k: k as u32,
+        m: m as u32,
+        panels: panels as u32,
+        a0: 0,
+        act: act.code(),
+        alpha,
+        _pad: 0,
+    };
+    let tiles = m.div_ceil(WIN_TM) * panels;
+    let spec = [lanes as u32, WIN_TM as u32, lanes as u32];
+    let shader = if f16 { Shader::GemmTexelF16 } else { Shader::GemmTexel };
+    ctx.launch(shader, &push, g.spec(&spec).flops(2 * (m * n * k) as u64), grid_1d(tiles as u64, 1))?;
+    Ok(true)
 }
 
 /// Column sums of `x` read as a row-major [rows, cols] f32 matrix, as a tensor of `out_dims`

@@ -3,7 +3,7 @@
 use crate::common::*;
 use dimer::ops::cast::{to_f16, to_f32};
 use dimer::ops::gemm::{gemm, linear, linear_act, matmul, Act, GemmOpts};
-use dimer::{DType, Error, Tape, Tensor};
+use dimer::{Context, DType, Error, Tape, Tensor};
 
 fn act64(act: Act, x: f64) -> f64 {
     match act {
@@ -68,7 +68,38 @@ fn check(
     with_bias: bool,
     o: GemmOpts,
 ) {
-    let c = ctx();
+    check_on(&ctx(), rng, ba, bb, m, n, k, with_bias, o)
+}
+
+/// On CPU devices with uniform windows and texel buffers, a second (validated, profiled)
+/// context that takes the window GEMM wherever the texel GEMM would run
+/// (`ContextOptions::window_gemm`), so that both kernels see the same cases; `None` elsewhere.
+fn window_gemm_ctx(c: &Context) -> Option<Context> {
+    (c.info().kind == "CPU" && c.caps().uniform_slots > 0).then(|| {
+        Context::with_options(dimer::ContextOptions {
+            validate: c.validation_enabled(),
+            profile: true,
+            window_gemm: true,
+            ..Default::default()
+        })
+        .unwrap()
+    })
+}
+
+/// `check` on a given context.
+#[allow(clippy::too_many_arguments)]
+fn check_on(
+    c: &Context,
+    rng: &mut Rng,
+    ba: Option<usize>,
+    bb: Option<usize>,
+    m: usize,
+    n: usize,
+    k: usize,
+    with_bias: bool,
+    o: GemmOpts,
+) {
+    let c = c.clone();
     let batch = ba.unwrap_or(1).max(bb.unwrap_or(1));
     let a = rng.vec_uniform(ba.unwrap_or(1) * m * k, -1.0, 1.0);
     let b = rng.vec_uniform(bb.unwrap_or(1) * k * n, -1.0, 1.0);
@@ -130,53 +161,70 @@ fn gemm_awkward_sizes_match_f64_reference() {
     });
 }
 
-/// Shapes the window GEMM takes on CPU devices (N a multiple of 64, K ≤ 1024;
-/// glsl/gemm_window.comp), `linear` and plain layouts: one row, K not a multiple of 8, several
-/// blocks of rows and of panels, K = 1024 (16 rows of A per window), bias, alpha and
-/// activations; K above 1024 in chunks (K = 1028: two of 514). On a device with uniform windows a profiled context shows the
-/// window kernel ran.
+/// Shapes the window and texel GEMMs take on CPU devices (N a multiple of 64; the window GEMM
+/// K ≤ 1024 per pass, glsl/gemm_window.comp; the texel GEMM K a multiple of 4,
+/// glsl/gemm_texel.comp), `linear` and plain layouts: one row, K not a multiple of 4 (the
+/// window GEMM either way), several blocks of rows and of panels, K = 1024, bias, alpha and
+/// activations; K above 1024 (the window GEMM in chunks: K = 1028 is two of 514; the texel GEMM
+/// in one pass). Every case runs on the shared context (the texel GEMM where it applies) and, on
+/// a device with both, on one that takes the window GEMM instead; profiled contexts show that
+/// each kernel ran.
 #[test]
-fn linear_window_gemm_matches_f64_reference() {
+fn linear_window_and_texel_gemm_match_f64_reference() {
     gpu_test(|c| {
-        let mut rng = Rng::new(7);
-        let lin = GemmOpts { trans_b: true, ..Default::default() };
-        for &(m, n, k, bias) in &[
-            (1, 64, 4, false),
-            (37, 192, 132, true),
-            (300, 640, 256, true),
-            (70, 128, 1024, false),
-            (129, 64, 1028, true),
-            (33, 1024, 20, false),
-        ] {
-            check(&mut rng, None, None, m, n, k, bias, lin);
+        let window = window_gemm_ctx(c);
+        let mut contexts = vec![c.clone()];
+        contexts.extend(window.clone());
+        for cc in &contexts {
+            let mut rng = Rng::new(7);
+            let lin = GemmOpts { trans_b: true, ..Default::default() };
+            for &(m, n, k, bias) in &[
+                (1, 64, 4, false),
+                (37, 192, 132, true),
+                (300, 640, 256, true),
+                (70, 128, 1024, false),
+                (129, 64, 1028, true),
+                (33, 1024, 20, false),
+                (17, 64, 6, true),
+            ] {
+                check_on(cc, &mut rng, None, None, m, n, k, bias, lin);
+            }
+            for act in [Act::Relu, Act::Gelu] {
+                check_on(cc, &mut rng, None, None, 45, 256, 1020, true, GemmOpts { alpha: -0.75, act, ..lin });
+            }
+            // The plain layout (B stored [K, N]) through the same kernels.
+            for &(m, n, k) in &[(1, 64, 3), (37, 192, 130), (300, 640, 256), (20, 128, 1024), (16, 64, 8)] {
+                check_on(cc, &mut rng, None, None, m, n, k, true, GemmOpts::default());
+            }
+            // Long K: chunks accumulated in C for the window GEMM (two equal, three with a
+            // shorter last one), both layouts.
+            check_on(cc, &mut rng, None, None, 40, 128, 2048, true, lin);
+            check_on(cc, &mut rng, None, None, 33, 64, 1500, true, GemmOpts { act: Act::Silu, ..Default::default() });
+            check_on(cc, &mut rng, None, None, 17, 192, 2100, true, GemmOpts { alpha: 0.5, act: Act::Relu, ..lin });
         }
-        for act in [Act::Relu, Act::Gelu] {
-            check(&mut rng, None, None, 45, 256, 1020, true, GemmOpts { alpha: -0.75, act, ..lin });
-        }
-        // The plain layout (B stored [K, N]) through the same kernel.
-        for &(m, n, k) in &[(1, 64, 3), (37, 192, 130), (300, 640, 256), (20, 128, 1024)] {
-            check(&mut rng, None, None, m, n, k, true, GemmOpts::default());
-        }
-        // K in chunks accumulated in C (two equal, three with a shorter last one), both layouts.
-        check(&mut rng, None, None, 40, 128, 2048, true, lin);
-        check(&mut rng, None, None, 33, 64, 1500, true, GemmOpts { act: Act::Silu, ..Default::default() });
-        check(&mut rng, None, None, 17, 192, 2100, true, GemmOpts { alpha: 0.5, act: Act::Relu, ..lin });
-        if c.info().kind == "CPU" && c.caps().uniform_slots > 0 {
-            let pc = dimer::Context::with_options(dimer::ContextOptions {
-                validate: c.validation_enabled(),
-                profile: true,
-                ..Default::default()
-            })
-            .unwrap();
-            let x = Tensor::from_f32(&pc, &rng.vec_uniform(40 * 96, -1.0, 1.0), [40, 96]).unwrap();
-            let w = Tensor::from_f32(&pc, &rng.vec_uniform(128 * 96, -1.0, 1.0), [128, 96]).unwrap();
-            linear(&x, &w, None).unwrap().to_vec_f32().unwrap();
-            let report = pc.profile_report().unwrap_or_default();
-            assert!(report.contains("gemm_window"), "the window GEMM did not run:\n{report}");
-            let msgs = pc.validation_messages();
-            assert!(msgs.is_empty(), "Vulkan validation messages:\n{}", msgs.join("\n"));
+        if let Some(w) = &window {
+            for (cc, kernel) in [(w, "gemm_window"), (&profiled(c), "gemm_texel")] {
+                let mut rng = Rng::new(8);
+                let x = Tensor::from_f32(cc, &rng.vec_uniform(40 * 96, -1.0, 1.0), [40, 96]).unwrap();
+                let wt = Tensor::from_f32(cc, &rng.vec_uniform(128 * 96, -1.0, 1.0), [128, 96]).unwrap();
+                linear(&x, &wt, None).unwrap().to_vec_f32().unwrap();
+                let report = cc.profile_report().unwrap_or_default();
+                assert!(report.contains(kernel), "{kernel} did not run:\n{report}");
+                let msgs = cc.validation_messages();
+                assert!(msgs.is_empty(), "Vulkan validation messages:\n{}", msgs.join("\n"));
+            }
         }
     });
+}
+
+/// A validated (as `c` is), profiled context with the default GEMM choice.
+fn profiled(c: &Context) -> Context {
+    Context::with_options(dimer::ContextOptions {
+        validate: c.validation_enabled(),
+        profile: true,
+        ..Default::default()
+    })
+    .unwrap()
 }
 
 #[test]
@@ -243,6 +291,33 @@ fn f16_round(v: &[f32]) -> Vec<f32> {
     v.iter().map(|&x| half::f16::from_f32(x).to_f32()).collect()
 }
 
+/// f16 gemm cases (m, n, k, trans_a, trans_b).
+const F16_CASES: &[(usize, usize, usize, bool, bool)] = &[
+    (1, 7, 33, false, false),
+    (100, 33, 64, false, true),
+    (70, 130, 36, true, false),
+    (33, 65, 100, false, false),
+    (96, 64, 40, false, false),
+    (40, 132, 36, false, true),
+    (64, 200, 20, false, false),
+    // `linear` with N % 64 == 0 and K even: the window GEMM on CPU devices (words of two
+    // k's; one row; several blocks; K in two chunks of 1026 halves), or the texel GEMM
+    // where K % 8 == 0 (one pass, also at K = 2048); K odd falls back.
+    (1, 64, 2, false, true),
+    (37, 192, 132, false, true),
+    (300, 640, 256, false, true),
+    (40, 128, 2052, false, true),
+    (40, 128, 2048, false, true),
+    (37, 192, 136, false, true),
+    (20, 64, 33, false, true),
+    // Plain-layout B [K, N] f16 takes the window or texel GEMM too, transposed to the
+    // `linear` layout first (one row, several blocks, chunked K); (96, 64, 40) above too.
+    (1, 128, 8, false, false),
+    (37, 192, 132, false, false),
+    (40, 128, 2052, false, false),
+    (37, 192, 136, false, false),
+];
+
 #[test]
 fn gemm_f16_storage_matches_reference_of_rounded_inputs() {
     gpu_test(|c| {
@@ -250,28 +325,12 @@ fn gemm_f16_storage_matches_reference_of_rounded_inputs() {
             eprintln!("skipping gemm_f16: device `{}` lacks 16-bit storage / shaderFloat16", c.info().name);
             return;
         }
-        let mut rng = Rng::new(4);
-        for &(m, n, k, ta, tb) in &[
-            (1usize, 7usize, 33usize, false, false),
-            (100, 33, 64, false, true),
-            (70, 130, 36, true, false),
-            (33, 65, 100, false, false),
-            (96, 64, 40, false, false),
-            (40, 132, 36, false, true),
-            (64, 200, 20, false, false),
-            // `linear` with N % 64 == 0 and K even: the window GEMM on CPU devices (words of two
-            // k's; one row; several blocks; K in two chunks of 1026 halves); K odd falls back.
-            (1, 64, 2, false, true),
-            (37, 192, 132, false, true),
-            (300, 640, 256, false, true),
-            (40, 128, 2052, false, true),
-            (20, 64, 33, false, true),
-            // Plain-layout B [K, N] f16 takes the window GEMM too, transposed to the `linear`
-            // layout first (one row, several blocks, chunked K); (96, 64, 40) above as well.
-            (1, 128, 8, false, false),
-            (37, 192, 132, false, false),
-            (40, 128, 2052, false, false),
-        ] {
+        let window = window_gemm_ctx(c);
+        let mut contexts = vec![c.clone()];
+        contexts.extend(window.clone());
+        for (cc, &(m, n, k, ta, tb)) in contexts.iter().flat_map(|cc| F16_CASES.iter().map(move |case| (cc, case))) {
+            let c = cc;
+            let mut rng = Rng::new(4 + (m * 31 + n * 7 + k) as u64);
             let a = f16_round(&rng.vec_uniform(m * k, -1.0, 1.0));
             let b = f16_round(&rng.vec_uniform(k * n, -1.0, 1.0));
             let bias = rng.vec_uniform(n, -1.0, 1.0);
@@ -289,6 +348,11 @@ fn gemm_f16_storage_matches_reference_of_rounded_inputs() {
             let tol = if k > 1024 { 2e-6 * (k as f64).sqrt() + 1e-6 * k as f64 / 16.0 } else { 1e-5 };
             assert_close(&format!("gemm_f16 {m}x{n}x{k} ta={ta} tb={tb}"), &y.to_vec_f32().unwrap(), &want, tol, tol);
         }
+        if let Some(w) = &window {
+            let msgs = w.validation_messages();
+            assert!(msgs.is_empty(), "Vulkan validation messages:\n{}", msgs.join("\n"));
+        }
+        let mut rng = Rng::new(4);
         // f16 via the cast ops into linear; mixing dtypes is an error; tracked f16 is refused.
         let x = rng.vec_uniform(5 * 12, -1.0, 1.0);
         let w = rng.vec_uniform(9 * 12, -1.0, 1.0);
