@@ -15,7 +15,7 @@
 //! tracked: the pre-activation comes from the kernel, the activation from `ops::unary`.
 
 use super::cast::{to_f16, to_f32};
-use super::layout::{permute, reshape, slice, transpose};
+use super::layout::{concat, permute, reshape, slice, transpose};
 use super::unary::{unary, Unary};
 use crate::autodiff::{grad_if, record, Backward};
 use crate::gpu::{codes, cpu_windows, grid_1d, push_block, Args, Shader, UNIFORM_SLOTS, WINDOW_FLOATS};
@@ -538,8 +538,8 @@ push_block! {
 }
 
 /// C (f32 [M, N], A stored [M, K], one batch) through the texel GEMM (glsl/gemm_texel.comp)
-/// when it applies: a CPU device with texel buffers, f32 with K a multiple of 4 or f16 with K a
-/// multiple of 8, N a multiple of 64, C 16-byte aligned, A and the packed panels within
+/// when it applies: a CPU device with texel buffers, f32 (K padded to a multiple of 4 with zeros
+/// where it is not) or f16 with K a multiple of 8, N a multiple of 64, C 16-byte aligned, A and the packed panels within
 /// `maxTexelBufferElements`. One dispatch for all of C: no windows to plan, no chunks of K.
 /// f16 panels are packed as u32 words of two k's (a plain-layout B is transposed to the
 /// `linear` layout first, as in `windowed`). `Ok(false)`: not taken, nothing written.
@@ -563,7 +563,7 @@ fn texeled(
         || ctx.tuning().window_gemm
         || !(2..=WIN_PANEL).contains(&lanes)
         || WIN_PANEL % lanes != 0
-        || k % per_texel != 0
+        || (f16 && k % per_texel != 0)
         || n % WIN_PANEL != 0
         || out.addr() % 16 != 0
         || a.buffer().size() / 16 > caps.max_texels
@@ -571,6 +571,19 @@ fn texeled(
         || k / per_texel > caps.max_loop_iterations.unwrap_or(u32::MAX) as usize
     {
         return Ok(false);
+    }
+    if k % per_texel != 0 {
+        // f32 with K % 4 != 0 (e.g. the position-embedding resize, K = 197): A's rows and B
+        // padded with zeros to K4 = K rounded up to 4, so that rows start on texels. The extra
+        // products are 0 · 0 added to sums that start at +0: the same results, bit for bit.
+        let k4 = k.next_multiple_of(per_texel);
+        let ap = concat(&[&reshape(&a.detach(), [m, k])?, &Tensor::zeros(ctx, [m, k4 - k], a.dtype())?], 1)?;
+        let bp = if trans_b {
+            concat(&[&reshape(&b.detach(), [n, k])?, &Tensor::zeros(ctx, [n, k4 - k], b.dtype())?], 1)?
+        } else {
+            concat(&[&reshape(&b.detach(), [k, n])?, &Tensor::zeros(ctx, [k4 - k, n], b.dtype())?], 0)?
+        };
+        return texeled(&ap, &bp, trans_b, bias, out, [m, n, k4], alpha, act);
     }
     if f16 && !trans_b {
         // As in `windowed`: words of two k's need B's k-pairs adjacent.
