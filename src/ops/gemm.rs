@@ -539,10 +539,10 @@ push_block! {
 
 /// C (f32 [M, N], A stored [M, K], one batch) through the texel GEMM (glsl/gemm_texel.comp)
 /// when it applies: a CPU device with texel buffers, f32 (K padded to a multiple of 4 with zeros
-/// where it is not) or f16 with K a multiple of 8, N a multiple of 64, C 16-byte aligned, A and the packed panels within
-/// `maxTexelBufferElements`. One dispatch for all of C: no windows to plan, no chunks of K.
-/// f16 panels are packed as u32 words of two k's (a plain-layout B is transposed to the
-/// `linear` layout first, as in `windowed`). `Ok(false)`: not taken, nothing written.
+/// where it is not) or f16 with K a multiple of 8, N a multiple of 64, C 16-byte aligned, A and W within
+/// `maxTexelBufferElements`. One dispatch for all of C: no windows to plan, no chunks of K, no
+/// panels to pack: the kernel reads W [N, K] as it is (a plain-layout B [K, N] is transposed
+/// first). `Ok(false)`: not taken, nothing written.
 #[allow(clippy::too_many_arguments)]
 fn texeled(
     a: &Tensor,
@@ -558,7 +558,7 @@ fn texeled(
     let caps = ctx.caps();
     let lanes = caps.subgroup_size as usize;
     let f16 = a.dtype() == DType::F16;
-    let (esz, per_texel) = if f16 { (2, 8) } else { (4, 4) };
+    let per_texel = if f16 { 8 } else { 4 };
     if !cpu_windows(ctx)
         || ctx.tuning().window_gemm
         || !(2..=WIN_PANEL).contains(&lanes)
@@ -567,7 +567,7 @@ fn texeled(
         || n % WIN_PANEL != 0
         || out.addr() % 16 != 0
         || a.buffer().size() / 16 > caps.max_texels
-        || (k * n * esz / 16) as u64 > caps.max_texels
+        || b.buffer().size() / 16 > caps.max_texels
         || k / per_texel > caps.max_loop_iterations.unwrap_or(u32::MAX) as usize
     {
         return Ok(false);
@@ -585,15 +585,19 @@ fn texeled(
         };
         return texeled(&ap, &bp, trans_b, bias, out, [m, n, k4], alpha, act);
     }
-    if f16 && !trans_b {
-        // As in `windowed`: words of two k's need B's k-pairs adjacent.
-        let bt = to_f16(&transpose(&reshape(&to_f32(&b.detach())?, [k, n])?, 0, 1)?)?;
+    if !trans_b {
+        // The kernel reads W = Bᵀ [N, K] (a texel is KPT k's of one column): B [K, N] is
+        // transposed first, one pass (f16 through f32, as the layout kernels move 32-bit words).
+        let bt = if f16 {
+            to_f16(&transpose(&reshape(&to_f32(&b.detach())?, [k, n])?, 0, 1)?)?
+        } else {
+            transpose(&reshape(&b.detach(), [k, n])?, 0, 1)?
+        };
         return texeled(a, &bt, true, bias, out, [m, n, k], alpha, act);
     }
-    let wp = if f16 { pack_panels(&b.as_words("gemm")?, true, n, k / 2)? } else { pack_panels(b, trans_b, n, k)? };
     let mut g = Args::new();
     g.texel(a)?;
-    g.texel(&wp)?;
+    g.texel(b)?;
     let panels = n / WIN_PANEL;
     let push = TexelPush {
         bias: g.read_opt(bias),
