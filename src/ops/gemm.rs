@@ -252,18 +252,8 @@ fn raw(
     // The window GEMM: f32, or f16 with K even (read as words of two k's; a plain-layout B is
     // transposed to the `linear` layout first, see `windowed`).
     let f16_words = shader == Shader::GemmF16 && k % 2 == 0;
-    if (shader == Shader::GemmF32 || shader == Shader::GemmF16)
-        && batch == 1
-        && !va.trans
-        && texeled(a, b, vb.trans, bias, &out, [m, n, k], alpha, act)?
-    {
-        return Ok(out);
-    }
-    if (shader == Shader::GemmF32 || f16_words)
-        && batch == 1
-        && !va.trans
-        && windowed(a, b, vb.trans, bias, &out, [m, n, k], alpha, act)?
-    {
+    let job = Job { a, b, trans_b: vb.trans, bias, out: &out, m, n, k, alpha, act };
+    if batch == 1 && !va.trans && (job.texeled()? || (f16_words || shader == Shader::GemmF32) && job.windowed()?) {
         return Ok(out);
     }
     let tile = pick_tile(ctx.caps().subgroup_size, ctx.tuning().gemm_tile, m, n, batch * m * n * k, linear);
@@ -338,64 +328,145 @@ const WIN_PANEL: usize = 64;
 /// The longest K one window pass takes (16 rows of A per window); longer ones go in chunks.
 const WIN_MAX_K: usize = WINDOW_FLOATS / WIN_TM;
 
-/// C (f32 [M, N], A stored [M, K], one batch) through the window GEMM when it applies
-/// (`WindowPlan::new`); K beyond `WIN_MAX_K` in equal chunks accumulated in C. `Ok(false)`:
-/// not taken, nothing written. f16 operands (the `linear` layout, K even) are planned and
-/// packed as u32 words of two k's each (`gemm_window_f16`), so K counts words below.
-#[allow(clippy::too_many_arguments)]
-fn windowed(
-    a: &Tensor,
-    b: &Tensor,
+/// One product C = act(alpha · A · op(B) + bias) for the CPU-device kernels: A stored [M, K], one
+/// batch, C `out` (f32 [M, N]); B stored [N, K] when `trans_b` (the `linear` layout), else [K, N].
+#[derive(Clone, Copy)]
+struct Job<'a> {
+    a: &'a Tensor,
+    b: &'a Tensor,
     trans_b: bool,
-    bias: Option<&Tensor>,
-    out: &Tensor,
-    [m, n, k]: [usize; 3],
+    bias: Option<&'a Tensor>,
+    out: &'a Tensor,
+    m: usize,
+    n: usize,
+    k: usize,
     alpha: f32,
     act: Act,
-) -> Result<bool> {
-    if out.addr() % 16 != 0 {
-        return Ok(false); // the kernel stores vec4s
+}
+
+impl Job<'_> {
+    /// C (f32 [M, N], A stored [M, K], one batch) through the window GEMM when it applies
+    /// (`WindowPlan::new`); K beyond `WIN_MAX_K` in equal chunks accumulated in C. `Ok(false)`:
+    /// not taken, nothing written. f16 operands (the `linear` layout, K even) are planned and
+    /// packed as u32 words of two k's each (`gemm_window_f16`), so K counts words below.
+    fn windowed(&self) -> Result<bool> {
+        let Job { a, b, trans_b, bias, out, m, n, k, alpha, act } = *self;
+        if out.addr() % 16 != 0 {
+            return Ok(false); // the kernel stores vec4s
+        }
+        let f16 = a.dtype() == DType::F16;
+        if f16 && !trans_b {
+            if WindowPlan::new(a.ctx(), m, n, chunk_len(k / 2).1).is_none() {
+                return Ok(false);
+            }
+            // Words of two k's need B's k-pairs adjacent: B [K, N] → Bᵀ [N, K] (the `linear`
+            // layout) through f32, as the layout kernels move 32-bit words. Three passes over B,
+            // against M·N·K multiply-adds.
+            let bt = to_f16(&transpose(&reshape(&to_f32(&b.detach())?, [k, n])?, 0, 1)?)?;
+            return Job { b: &bt, trans_b: true, ..*self }.windowed();
+        }
+        let (a, b, k) = if f16 { (a.as_words("gemm")?, b.as_words("gemm")?, k / 2) } else { (a.clone(), b.clone(), k) };
+        let (a, b) = (&a, &b);
+        let (chunks, kc) = chunk_len(k);
+        let Some(plan) = WindowPlan::new(a.ctx(), m, n, kc) else { return Ok(false) };
+        if chunks == 1 {
+            plan.run(a, b, trans_b, bias, out, alpha, act, codes::GEMM_WRITE, f16)?;
+            return Ok(true);
+        }
+        let a = reshape(&a.detach(), [m, k])?;
+        let b = reshape(&b.detach(), if trans_b { [n, k] } else { [k, n] })?;
+        for c in 0..chunks {
+            let (k0, len) = (c * kc, kc.min(k - c * kc));
+            // Only the last chunk can be shorter; it gets its own plan (more A rows per window).
+            let plan = if len == kc {
+                plan
+            } else {
+                WindowPlan::new(a.ctx(), m, n, len)
+                    .ok_or_else(|| Error::invalid("gemm", format!("no window plan for a chunk of {len} of K = {k}")))?
+            };
+            let ac = slice(&a, 1, k0, len)?;
+            let bc = if trans_b { slice(&b, 1, k0, len)? } else { slice(&b, 0, k0, len)? };
+            let mode = match c {
+                0 => codes::GEMM_FIRST,
+                c if c + 1 == chunks => codes::GEMM_LAST,
+                _ => codes::GEMM_ADD,
+            };
+            plan.run(&ac, &bc, trans_b, bias, out, alpha, act, mode, f16)?;
+        }
+        Ok(true)
     }
-    let f16 = a.dtype() == DType::F16;
-    if f16 && !trans_b {
-        if WindowPlan::new(a.ctx(), m, n, chunk_len(k / 2).1).is_none() {
+
+    /// C (f32 [M, N], A stored [M, K], one batch) through the texel GEMM (glsl/gemm_texel.comp)
+    /// when it applies: a CPU device with texel buffers, f32 (K padded to a multiple of 4 with zeros
+    /// where it is not) or f16 with K a multiple of 8, N a multiple of 64, C 16-byte aligned, A and W within
+    /// `maxTexelBufferElements`. One dispatch for all of C: no windows to plan, no chunks of K, no
+    /// panels to pack: the kernel reads W [N, K] as it is (a plain-layout B [K, N] is transposed
+    /// first). `Ok(false)`: not taken, nothing written.
+    fn texeled(&self) -> Result<bool> {
+        let Job { a, b, trans_b, bias, out, m, n, k, alpha, act } = *self;
+        let ctx = a.ctx();
+        let caps = ctx.caps();
+        let lanes = caps.subgroup_size as usize;
+        let f16 = a.dtype() == DType::F16;
+        let per_texel = if f16 { 8 } else { 4 };
+        if !cpu_windows(ctx)
+            || ctx.tuning().window_gemm
+            || !(2..=WIN_PANEL).contains(&lanes)
+            || WIN_PANEL % lanes != 0
+            || (f16 && k % per_texel != 0)
+            || n % WIN_PANEL != 0
+            || out.addr() % 16 != 0
+            || a.buffer().size() / 16 > caps.max_texels
+            || b.buffer().size() / 16 > caps.max_texels
+            || k / per_texel > caps.max_loop_iterations.unwrap_or(u32::MAX) as usize
+        {
             return Ok(false);
         }
-        // Words of two k's need B's k-pairs adjacent: B [K, N] → Bᵀ [N, K] (the `linear`
-        // layout) through f32, as the layout kernels move 32-bit words. Three passes over B,
-        // against M·N·K multiply-adds.
-        let bt = to_f16(&transpose(&reshape(&to_f32(&b.detach())?, [k, n])?, 0, 1)?)?;
-        return windowed(a, &bt, true, bias, out, [m, n, k], alpha, act);
-    }
-    let (a, b, k) = if f16 { (a.as_words("gemm")?, b.as_words("gemm")?, k / 2) } else { (a.clone(), b.clone(), k) };
-    let (a, b) = (&a, &b);
-    let (chunks, kc) = chunk_len(k);
-    let Some(plan) = WindowPlan::new(a.ctx(), m, n, kc) else { return Ok(false) };
-    if chunks == 1 {
-        plan.run(a, b, trans_b, bias, out, alpha, act, codes::GEMM_WRITE, f16)?;
-        return Ok(true);
-    }
-    let a = reshape(&a.detach(), [m, k])?;
-    let b = reshape(&b.detach(), if trans_b { [n, k] } else { [k, n] })?;
-    for c in 0..chunks {
-        let (k0, len) = (c * kc, kc.min(k - c * kc));
-        // Only the last chunk can be shorter; it gets its own plan (more A rows per window).
-        let plan = if len == kc {
-            plan
-        } else {
-            WindowPlan::new(a.ctx(), m, n, len)
-                .ok_or_else(|| Error::invalid("gemm", format!("no window plan for a chunk of {len} of K = {k}")))?
+        if k % per_texel != 0 {
+            // f32 with K % 4 != 0 (e.g. the position-embedding resize, K = 197): A's rows and B
+            // padded with zeros to K4 = K rounded up to 4, so that rows start on texels. The extra
+            // products are 0 · 0 added to sums that start at +0: the same results, bit for bit.
+            let k4 = k.next_multiple_of(per_texel);
+            let ap = concat(&[&reshape(&a.detach(), [m, k])?, &Tensor::zeros(ctx, [m, k4 - k], a.dtype())?], 1)?;
+            let bp = if trans_b {
+                concat(&[&reshape(&b.detach(), [n, k])?, &Tensor::zeros(ctx, [n, k4 - k], b.dtype())?], 1)?
+            } else {
+                concat(&[&reshape(&b.detach(), [k, n])?, &Tensor::zeros(ctx, [k4 - k, n], b.dtype())?], 0)?
+            };
+            return Job { a: &ap, b: &bp, k: k4, ..*self }.texeled();
+        }
+        if !trans_b {
+            // The kernel reads W = Bᵀ [N, K] (a texel is KPT k's of one column): B [K, N] is
+            // transposed first, one pass (f16 through f32, as the layout kernels move 32-bit words).
+            let bt = if f16 {
+                to_f16(&transpose(&reshape(&to_f32(&b.detach())?, [k, n])?, 0, 1)?)?
+            } else {
+                transpose(&reshape(&b.detach(), [k, n])?, 0, 1)?
+            };
+            return Job { b: &bt, trans_b: true, ..*self }.texeled();
+        }
+        let mut g = Args::new();
+        g.texel(a)?;
+        g.texel(b)?;
+        let panels = n / WIN_PANEL;
+        let push = TexelPush {
+            bias: g.read_opt(bias),
+            c: g.write(out),
+            n: n as u32,
+            k: k as u32,
+            m: m as u32,
+            panels: panels as u32,
+            a0: 0,
+            act: act.code(),
+            alpha,
+            _pad: 0,
         };
-        let ac = slice(&a, 1, k0, len)?;
-        let bc = if trans_b { slice(&b, 1, k0, len)? } else { slice(&b, 0, k0, len)? };
-        let mode = match c {
-            0 => codes::GEMM_FIRST,
-            c if c + 1 == chunks => codes::GEMM_LAST,
-            _ => codes::GEMM_ADD,
-        };
-        plan.run(&ac, &bc, trans_b, bias, out, alpha, act, mode, f16)?;
+        let tiles = m.div_ceil(WIN_TM) * panels;
+        let spec = [lanes as u32, WIN_TM as u32, lanes as u32];
+        let shader = if f16 { Shader::GemmTexelF16 } else { Shader::GemmTexel };
+        ctx.launch(shader, &push, g.spec(&spec).flops(2 * (m * n * k) as u64), grid_1d(tiles as u64, 1))?;
+        Ok(true)
     }
-    Ok(true)
 }
 
 /// K's chunks in the window GEMM: (count, length of all but the last), equal chunks of at most
@@ -535,87 +606,6 @@ push_block! {
         alpha: f32,
         _pad: u32,
     }
-}
-
-/// C (f32 [M, N], A stored [M, K], one batch) through the texel GEMM (glsl/gemm_texel.comp)
-/// when it applies: a CPU device with texel buffers, f32 (K padded to a multiple of 4 with zeros
-/// where it is not) or f16 with K a multiple of 8, N a multiple of 64, C 16-byte aligned, A and W within
-/// `maxTexelBufferElements`. One dispatch for all of C: no windows to plan, no chunks of K, no
-/// panels to pack: the kernel reads W [N, K] as it is (a plain-layout B [K, N] is transposed
-/// first). `Ok(false)`: not taken, nothing written.
-#[allow(clippy::too_many_arguments)]
-fn texeled(
-    a: &Tensor,
-    b: &Tensor,
-    trans_b: bool,
-    bias: Option<&Tensor>,
-    out: &Tensor,
-    [m, n, k]: [usize; 3],
-    alpha: f32,
-    act: Act,
-) -> Result<bool> {
-    let ctx = a.ctx();
-    let caps = ctx.caps();
-    let lanes = caps.subgroup_size as usize;
-    let f16 = a.dtype() == DType::F16;
-    let per_texel = if f16 { 8 } else { 4 };
-    if !cpu_windows(ctx)
-        || ctx.tuning().window_gemm
-        || !(2..=WIN_PANEL).contains(&lanes)
-        || WIN_PANEL % lanes != 0
-        || (f16 && k % per_texel != 0)
-        || n % WIN_PANEL != 0
-        || out.addr() % 16 != 0
-        || a.buffer().size() / 16 > caps.max_texels
-        || b.buffer().size() / 16 > caps.max_texels
-        || k / per_texel > caps.max_loop_iterations.unwrap_or(u32::MAX) as usize
-    {
-        return Ok(false);
-    }
-    if k % per_texel != 0 {
-        // f32 with K % 4 != 0 (e.g. the position-embedding resize, K = 197): A's rows and B
-        // padded with zeros to K4 = K rounded up to 4, so that rows start on texels. The extra
-        // products are 0 · 0 added to sums that start at +0: the same results, bit for bit.
-        let k4 = k.next_multiple_of(per_texel);
-        let ap = concat(&[&reshape(&a.detach(), [m, k])?, &Tensor::zeros(ctx, [m, k4 - k], a.dtype())?], 1)?;
-        let bp = if trans_b {
-            concat(&[&reshape(&b.detach(), [n, k])?, &Tensor::zeros(ctx, [n, k4 - k], b.dtype())?], 1)?
-        } else {
-            concat(&[&reshape(&b.detach(), [k, n])?, &Tensor::zeros(ctx, [k4 - k, n], b.dtype())?], 0)?
-        };
-        return texeled(&ap, &bp, trans_b, bias, out, [m, n, k4], alpha, act);
-    }
-    if !trans_b {
-        // The kernel reads W = Bᵀ [N, K] (a texel is KPT k's of one column): B [K, N] is
-        // transposed first, one pass (f16 through f32, as the layout kernels move 32-bit words).
-        let bt = if f16 {
-            to_f16(&transpose(&reshape(&to_f32(&b.detach())?, [k, n])?, 0, 1)?)?
-        } else {
-            transpose(&reshape(&b.detach(), [k, n])?, 0, 1)?
-        };
-        return texeled(a, &bt, true, bias, out, [m, n, k], alpha, act);
-    }
-    let mut g = Args::new();
-    g.texel(a)?;
-    g.texel(b)?;
-    let panels = n / WIN_PANEL;
-    let push = TexelPush {
-        bias: g.read_opt(bias),
-        c: g.write(out),
-        n: n as u32,
-        k: k as u32,
-        m: m as u32,
-        panels: panels as u32,
-        a0: 0,
-        act: act.code(),
-        alpha,
-        _pad: 0,
-    };
-    let tiles = m.div_ceil(WIN_TM) * panels;
-    let spec = [lanes as u32, WIN_TM as u32, lanes as u32];
-    let shader = if f16 { Shader::GemmTexelF16 } else { Shader::GemmTexel };
-    ctx.launch(shader, &push, g.spec(&spec).flops(2 * (m * n * k) as u64), grid_1d(tiles as u64, 1))?;
-    Ok(true)
 }
 
 /// Column sums of `x` read as a row-major [rows, cols] f32 matrix, as a tensor of `out_dims`

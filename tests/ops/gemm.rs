@@ -56,21 +56,6 @@ fn dims(batch: Option<usize>, r: usize, c: usize) -> Vec<usize> {
     }
 }
 
-/// Runs one gemm case on the device and checks it against the reference.
-#[allow(clippy::too_many_arguments)]
-fn check(
-    rng: &mut Rng,
-    ba: Option<usize>,
-    bb: Option<usize>,
-    m: usize,
-    n: usize,
-    k: usize,
-    with_bias: bool,
-    o: GemmOpts,
-) {
-    check_on(&ctx(), rng, ba, bb, m, n, k, with_bias, o)
-}
-
 /// On CPU devices with uniform windows and texel buffers, a second (validated, profiled)
 /// context that takes the window GEMM wherever the texel GEMM would run
 /// (`ContextOptions::window_gemm`), so that both kernels see the same cases; `None` elsewhere.
@@ -86,9 +71,9 @@ fn window_gemm_ctx(c: &Context) -> Option<Context> {
     })
 }
 
-/// `check` on a given context.
+/// Runs one gemm case on `c` and checks it against the reference.
 #[allow(clippy::too_many_arguments)]
-fn check_on(
+fn check(
     c: &Context,
     rng: &mut Rng,
     ba: Option<usize>,
@@ -132,13 +117,14 @@ fn gemm_awkward_sizes_match_f64_reference() {
             for &n in &sizes {
                 for &k in &[1usize, 7, 33, 100] {
                     let o = GemmOpts { trans_a: (m + k) % 2 == 0, trans_b: (n + k) % 3 == 0, ..Default::default() };
-                    check(&mut rng, None, None, m, n, k, (m * n) % 2 == 1, o);
+                    check(&ctx(), &mut rng, None, None, m, n, k, (m * n) % 2 == 1, o);
                 }
             }
         }
         // Larger tiles with partial edges on every side, all transpose combinations.
         for (ta, tb) in [(false, false), (false, true), (true, false), (true, true)] {
             check(
+                &ctx(),
                 &mut rng,
                 None,
                 None,
@@ -149,15 +135,15 @@ fn gemm_awkward_sizes_match_f64_reference() {
                 GemmOpts { trans_a: ta, trans_b: tb, ..Default::default() },
             );
         }
-        check(&mut rng, None, None, 130, 257, 64, false, GemmOpts::default());
+        check(&ctx(), &mut rng, None, None, 130, 257, 64, false, GemmOpts::default());
         // The large tile (32 x 8 per lane) with 64-bit B loads, for matmul and linear layouts;
         // off the linear layout it needs 2^28 multiply-adds (BIG_TILE_MIN_MACS), below that the
         // 8 x 4 tile runs (the first case).
-        check(&mut rng, None, None, 100, 258, 72, true, GemmOpts::default());
-        check(&mut rng, None, None, 257, 1030, 1020, true, GemmOpts::default());
-        check(&mut rng, None, None, 257, 1030, 1020, false, GemmOpts { trans_a: true, ..Default::default() });
-        check(&mut rng, None, None, 70, 300, 36, true, GemmOpts { trans_b: true, ..Default::default() });
-        check(&mut rng, Some(2), Some(2), 33, 130, 40, false, GemmOpts { trans_b: true, ..Default::default() });
+        check(&ctx(), &mut rng, None, None, 100, 258, 72, true, GemmOpts::default());
+        check(&ctx(), &mut rng, None, None, 257, 1030, 1020, true, GemmOpts::default());
+        check(&ctx(), &mut rng, None, None, 257, 1030, 1020, false, GemmOpts { trans_a: true, ..Default::default() });
+        check(&ctx(), &mut rng, None, None, 70, 300, 36, true, GemmOpts { trans_b: true, ..Default::default() });
+        check(&ctx(), &mut rng, Some(2), Some(2), 33, 130, 40, false, GemmOpts { trans_b: true, ..Default::default() });
     });
 }
 
@@ -187,20 +173,20 @@ fn linear_window_and_texel_gemm_match_f64_reference() {
                 (33, 1024, 20, false),
                 (17, 64, 6, true),
             ] {
-                check_on(cc, &mut rng, None, None, m, n, k, bias, lin);
+                check(cc, &mut rng, None, None, m, n, k, bias, lin);
             }
             for act in [Act::Relu, Act::Gelu] {
-                check_on(cc, &mut rng, None, None, 45, 256, 1020, true, GemmOpts { alpha: -0.75, act, ..lin });
+                check(cc, &mut rng, None, None, 45, 256, 1020, true, GemmOpts { alpha: -0.75, act, ..lin });
             }
             // The plain layout (B stored [K, N]) through the same kernels.
             for &(m, n, k) in &[(1, 64, 3), (37, 192, 130), (300, 640, 256), (20, 128, 1024), (16, 64, 8)] {
-                check_on(cc, &mut rng, None, None, m, n, k, true, GemmOpts::default());
+                check(cc, &mut rng, None, None, m, n, k, true, GemmOpts::default());
             }
             // Long K: chunks accumulated in C for the window GEMM (two equal, three with a
             // shorter last one), both layouts.
-            check_on(cc, &mut rng, None, None, 40, 128, 2048, true, lin);
-            check_on(cc, &mut rng, None, None, 33, 64, 1500, true, GemmOpts { act: Act::Silu, ..Default::default() });
-            check_on(cc, &mut rng, None, None, 17, 192, 2100, true, GemmOpts { alpha: 0.5, act: Act::Relu, ..lin });
+            check(cc, &mut rng, None, None, 40, 128, 2048, true, lin);
+            check(cc, &mut rng, None, None, 33, 64, 1500, true, GemmOpts { act: Act::Silu, ..Default::default() });
+            check(cc, &mut rng, None, None, 17, 192, 2100, true, GemmOpts { alpha: 0.5, act: Act::Relu, ..lin });
         }
         if let Some(w) = &window {
             for (cc, kernel) in [(w, "gemm_window"), (&profiled(c), "gemm_texel")] {
@@ -232,15 +218,15 @@ fn gemm_batched_broadcast_alpha_and_activations() {
     gpu_test(|_| {
         let mut rng = Rng::new(2);
         let all = |ta, tb| GemmOpts { trans_a: ta, trans_b: tb, ..Default::default() };
-        check(&mut rng, Some(3), Some(3), 33, 7, 100, false, all(false, false));
-        check(&mut rng, Some(3), Some(3), 65, 70, 33, true, all(true, true));
-        check(&mut rng, Some(4), None, 33, 40, 20, true, all(false, false)); // b broadcast (flattened)
-        check(&mut rng, Some(2), None, 33, 40, 20, false, all(true, false)); // b broadcast, strided a
-        check(&mut rng, None, Some(3), 7, 100, 33, false, all(false, true)); // a broadcast
+        check(&ctx(), &mut rng, Some(3), Some(3), 33, 7, 100, false, all(false, false));
+        check(&ctx(), &mut rng, Some(3), Some(3), 65, 70, 33, true, all(true, true));
+        check(&ctx(), &mut rng, Some(4), None, 33, 40, 20, true, all(false, false)); // b broadcast (flattened)
+        check(&ctx(), &mut rng, Some(2), None, 33, 40, 20, false, all(true, false)); // b broadcast, strided a
+        check(&ctx(), &mut rng, None, Some(3), 7, 100, 33, false, all(false, true)); // a broadcast
         for act in [Act::Relu, Act::Gelu, Act::Silu] {
             let o = GemmOpts { alpha: -0.75, act, ..Default::default() };
-            check(&mut rng, None, None, 70, 65, 33, true, o);
-            check(&mut rng, Some(2), Some(2), 1, 7, 100, true, GemmOpts { trans_b: true, ..o });
+            check(&ctx(), &mut rng, None, None, 70, 65, 33, true, o);
+            check(&ctx(), &mut rng, Some(2), Some(2), 1, 7, 100, true, GemmOpts { trans_b: true, ..o });
         }
     });
 }
