@@ -1,6 +1,7 @@
 #version 460
 //! variant attention_fwd PASS_FWD
 //! variant attention_fwd_w PASS_FWD WINDOWED
+//! variant attention_fwd_t PASS_FWD TEXELS
 //! variant attention_bwd_delta PASS_DELTA
 //! variant attention_bwd_dkdv PASS_DKDV
 //! variant attention_bwd_dkdv_w PASS_DKDV WINDOWED
@@ -45,6 +46,16 @@
 // G = gl_NumWorkGroups.y. A row (HD floats, HD dividing a window) lies in one window, so the
 // window index is subgroup-uniform.
 #include "window.glsl"
+#endif
+#if defined(TEXELS)
+// attention_fwd_t (CPU devices, D % 4 == 0): k and v read as RGBA32F uniform texel buffers
+// (set 0, binding 1: 0 = k, 1 = v, views of whole buffers). Every lane fetches the same texel,
+// 4 elements of the streamed row at once, so no subgroup broadcasts: on lavapipe a broadcast
+// inside a loop also scans the execution mask for its first active lane (a small loop per
+// broadcast, ~30 instructions), which made the broadcasts about half of the windowed forward's
+// work. The additions are the same, in the same order (d ascending), as the other variants'.
+#include "codes.glsl"
+layout(set = 0, binding = 1) uniform samplerBuffer texels[TEXEL_SLOTS];
 #endif
 
 layout(constant_id = 0) const uint WG = 64;
@@ -174,6 +185,9 @@ void main() {
     // Each broadcast element of a streamed row feeds RQ FMAs (one per owned query row), so the
     // broadcasts, which bind this kernel on lavapipe, are amortised over RQ rows.
     uint row0 = (gl_WorkGroupID.x * WG + gl_LocalInvocationID.x) * RQ;
+#if defined(TEXELS)
+    uint tbase = head * p.nk * (HD / 4); // the head's first texel of k and v
+#endif
     float qr[RQ * HD];
     float acc[RQ * HD];
     float m[RQ];
@@ -193,6 +207,13 @@ void main() {
             uint j = min(j0 + b, p.nk - 1);
             float s[RQ];
             [[unroll]] for (uint t = 0; t < RQ; t++) s[t] = 0.0;
+#if defined(TEXELS)
+            [[unroll]] for (uint c4 = 0; c4 < HD / 4; c4++) {
+                vec4 kv = texelFetch(texels[0], int(tbase + j * (HD / 4) + c4));
+                [[unroll]] for (uint e = 0; e < 4; e++)
+                    [[unroll]] for (uint t = 0; t < RQ; t++) s[t] += qr[t * HD + 4 * c4 + e] * kv[e];
+            }
+#else
             [[unroll]] for (uint c = 0; c < NC; c++) {
                 float part = CHUNK_S0(j, c);
                 [[unroll]] for (uint i = 0; i < SG; i++) {
@@ -202,6 +223,7 @@ void main() {
                     }
                 }
             }
+#endif
             [[unroll]] for (uint t = 0; t < RQ; t++) {
                 x[t * KB + b] = j0 + b < p.nk ? s[t] : NEG;
                 mt[t] = max(mt[t], x[t * KB + b]);
@@ -220,6 +242,13 @@ void main() {
                 pj[t] = exp2(x[t * KB + b] - m[t]);
                 l[t] += pj[t];
             }
+#if defined(TEXELS)
+            [[unroll]] for (uint c4 = 0; c4 < HD / 4; c4++) {
+                vec4 vv = texelFetch(texels[1], int(tbase + j * (HD / 4) + c4));
+                [[unroll]] for (uint e = 0; e < 4; e++)
+                    [[unroll]] for (uint t = 0; t < RQ; t++) acc[t * HD + 4 * c4 + e] += pj[t] * vv[e];
+            }
+#else
             [[unroll]] for (uint c = 0; c < NC; c++) {
                 float part = CHUNK_S1(j, c);
                 [[unroll]] for (uint i = 0; i < SG; i++) {
@@ -229,6 +258,7 @@ void main() {
                     }
                 }
             }
+#endif
         }
     }
     F32Buf O = at(p.o, qoff);

@@ -94,6 +94,9 @@ pub struct ContextOptions {
     /// (glsl/gemm_texel.comp) applies (to test that path, and for A/B timings); also turned
     /// on by `DIMER_NO_TEXEL_GEMM=1`.
     pub window_gemm: bool,
+    /// On CPU devices, take attention's windowed forward (`attention_fwd_w`) even where the
+    /// texel forward (`attention_fwd_t`) applies; also turned on by `DIMER_NO_TEXEL_ATTENTION=1`.
+    pub window_attention: bool,
 }
 
 /// Environment knobs and tuning overrides, resolved once at context creation.
@@ -102,6 +105,8 @@ pub struct Tuning {
     pub gemm_tile: Option<[u32; 4]>,
     /// `ContextOptions::window_gemm`.
     pub window_gemm: bool,
+    /// `ContextOptions::window_attention`.
+    pub window_attention: bool,
     pub cas_atomics: bool,
     pub scratch_bytes: usize,
 }
@@ -332,6 +337,7 @@ impl Context {
             tuning: Tuning {
                 gemm_tile: opts.gemm_tile.or_else(|| parse_tile(std::env::var("DIMER_GEMM_TILE").ok())),
                 window_gemm: opts.window_gemm || env_flag("DIMER_NO_TEXEL_GEMM"),
+                window_attention: opts.window_attention || env_flag("DIMER_NO_TEXEL_ATTENTION"),
                 cas_atomics: opts.cas_atomics || env_flag("DIMER_CAS_ATOMICS"),
                 scratch_bytes: opts.scratch_bytes.unwrap_or(128 << 20),
             },

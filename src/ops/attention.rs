@@ -150,6 +150,16 @@ fn windowed_rows<'a>(
     Ok(true)
 }
 
+/// Whether a forward streams `streams` (k and v) through uniform texel buffers
+/// (`attention_fwd_t`): CPU devices with the texel binding, D % 4 == 0 (a texel is 4 elements of
+/// a row, so every head's rows start on a texel), both buffers within `maxTexelBufferElements`.
+fn texels_apply(ctx: &crate::Context, dm: &Dims, streams: [&Tensor; 2]) -> bool {
+    cpu_windows(ctx)
+        && !ctx.tuning().window_attention
+        && dm.d % 4 == 0
+        && streams.iter().all(|t| t.buffer().size() / 16 <= ctx.caps().max_texels)
+}
+
 fn shape_err(expected: String, got: &Tensor) -> Error {
     Error::Shape { op: "attention", expected, got: got.dims().to_vec() }
 }
@@ -223,6 +233,15 @@ pub fn attention_fwd(q: &Tensor, k: &Tensor, v: &Tensor, scale: Option<f32>) -> 
     let lse = Tensor::empty(ctx, [dm.b, dm.h, dm.nq], DType::F32)?;
     let flops = (4 * dm.nq * dm.nk * dm.d) as u64; // per head
     let rw = fwd_rows_windowed(dm.d);
+    if texels_apply(ctx, &dm, [k, v]) {
+        let mut a = Args::new();
+        a.texel(k)?;
+        a.texel(v)?;
+        let push = Push { q: a.read(q), o: a.write(&o), lse: a.write(&lse), ..dm.push(scale) };
+        let a = a.spec(&dm.spec(rw)).flops(flops * dm.bh() as u64);
+        ctx.launch(Shader::AttentionFwdT, &push, a, dm.groups(dm.nq.div_ceil(rw)))?;
+        return Ok((o, lse));
+    }
     if windowed_rows(&dm, Shader::AttentionFwdW, [k, v], dm.nk, dm.nq.div_ceil(rw), rw, flops, |a| Push {
         q: a.read(q),
         k: a.read(k),

@@ -138,27 +138,65 @@ fn check_case(ctx: &Context, c: Case, rng: &mut Rng, std: f32, scale: Option<f32
     assert_close(&format!("dv {what}"), &gr.dv.unwrap().to_vec_f32().unwrap(), &want.dv, tol, gtol(&want.dv));
 }
 
+/// On CPU devices with uniform windows and texel buffers, a second (validated, profiled) context
+/// whose forward takes `attention_fwd_w` where `attention_fwd_t` would run
+/// (`ContextOptions::window_attention`); `None` elsewhere.
+fn window_attention_ctx(c: &Context) -> Option<Context> {
+    (c.info().kind == "CPU" && c.caps().uniform_slots > 0).then(|| {
+        Context::with_options(dimer::ContextOptions {
+            validate: c.validation_enabled(),
+            profile: true,
+            window_attention: true,
+            ..Default::default()
+        })
+        .unwrap()
+    })
+}
+
 #[test]
 fn attention_fwd_bwd_match_f64_reference() {
-    gpu_test(|ctx| {
-        let mut rng = Rng::new(21);
-        for c in [
-            case(1, 1, 1, 1, 1),
-            case(1, 2, 7, 33, 7),
-            case(2, 3, 33, 100, 64),
-            case(1, 1, 257, 130, 40),
-            case(1, 2, 65, 9, 33),
-            case(1, 1, 5, 70, 128),
-            case(3, 1, 2, 129, 1),
-            case(1, 1, 1, 300, 64),
-            // On CPU devices with uniform windows the forward reads k and v from them
-            // (attention_fwd_w): 3 windows per head, 2 heads per dispatch (4 dispatches); a
-            // partial last window, 3 + 2 heads; 7 windows per head, one head per dispatch.
-            case(2, 4, 37, 768, 64),
-            case(1, 5, 20, 384, 64),
-            case(1, 2, 9, 1700, 64),
-        ] {
-            check_case(ctx, c, &mut rng, 1.0, None, 2e-4);
+    gpu_test(|shared| {
+        let window = window_attention_ctx(shared);
+        let mut contexts = vec![shared.clone()];
+        contexts.extend(window.clone());
+        for ctx in &contexts {
+            let mut rng = Rng::new(21);
+            for c in [
+                case(1, 1, 1, 1, 1),
+                case(1, 2, 7, 33, 7),
+                case(2, 3, 33, 100, 64),
+                case(1, 1, 257, 130, 40),
+                case(1, 2, 65, 9, 33),
+                case(1, 1, 5, 70, 128),
+                case(3, 1, 2, 129, 1),
+                case(1, 1, 1, 300, 64),
+                // On CPU devices the forward reads k and v from texel buffers (attention_fwd_t,
+                // D % 4 == 0: all but D = 1, 7, 33 above) or, on the window context, from uniform
+                // windows (attention_fwd_w): 3 windows per head, 2 heads per dispatch (4
+                // dispatches); a partial last window, 3 + 2 heads; 7 windows per head, one head per
+                // dispatch.
+                case(2, 4, 37, 768, 64),
+                case(1, 5, 20, 384, 64),
+                case(1, 2, 9, 1700, 64),
+            ] {
+                check_case(ctx, c, &mut rng, 1.0, None, 2e-4);
+            }
+        }
+        if let Some(w) = &window {
+            let profiled = Context::with_options(dimer::ContextOptions {
+                validate: shared.validation_enabled(),
+                profile: true,
+                ..Default::default()
+            })
+            .unwrap();
+            for (ctx, kernel) in [(w, "attention_fwd_w"), (&profiled, "attention_fwd_t")] {
+                let mut rng = Rng::new(24);
+                check_case(ctx, case(1, 2, 40, 256, 64), &mut rng, 1.0, None, 2e-4);
+                let report = ctx.profile_report().unwrap_or_default();
+                assert!(report.contains(kernel), "{kernel} did not run:\n{report}");
+                let msgs = ctx.validation_messages();
+                assert!(msgs.is_empty(), "Vulkan validation messages:\n{}", msgs.join("\n"));
+            }
         }
     });
 }
