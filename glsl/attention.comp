@@ -5,8 +5,10 @@
 //! variant attention_bwd_delta PASS_DELTA
 //! variant attention_bwd_dkdv PASS_DKDV
 //! variant attention_bwd_dkdv_w PASS_DKDV WINDOWED
+//! variant attention_bwd_dkdv_t PASS_DKDV TEXELS
 //! variant attention_bwd_dq PASS_DQ
 //! variant attention_bwd_dq_w PASS_DQ WINDOWED
+//! variant attention_bwd_dq_t PASS_DQ TEXELS
 // Flash-style multi-head scaled-dot-product attention, f32, contiguous [BH, N, D] per tensor.
 //
 // Memory is linear in the sequence lengths: the Nq x Nk score matrix is never stored. Each
@@ -48,8 +50,9 @@
 #include "window.glsl"
 #endif
 #if defined(TEXELS)
-// attention_fwd_t (CPU devices, D % 4 == 0): k and v read as RGBA32F uniform texel buffers
-// (set 0, binding 1: 0 = k, 1 = v, views of whole buffers). Every lane fetches the same texel,
+// *_t (CPU devices, D % 4 == 0): the two streamed matrices (fwd, dq: k and v; dkdv: q and dO)
+// read as RGBA32F uniform texel buffers (set 0, binding 1, views of whole buffers, in that
+// order). Every lane fetches the same texel,
 // 4 elements of the streamed row at once, so no subgroup broadcasts: on lavapipe a broadcast
 // inside a loop also scans the execution mask for its first active lane (a small loop per
 // broadcast, ~30 instructions), which made the broadcasts about half of the windowed forward's
@@ -273,6 +276,9 @@ void main() {
 #elif defined(PASS_DQ)
     // ---- rows are queries, RQ of them per invocation; stream keys and values ----
     uint row0 = (gl_WorkGroupID.x * WG + gl_LocalInvocationID.x) * RQ;
+#if defined(TEXELS)
+    uint tbase = head * p.nk * (HD / 4); // the head's first texel of k and v
+#endif
     float qr[RQ * HD];
     float dor[RQ * HD];
     float acc[RQ * HD];
@@ -294,6 +300,24 @@ void main() {
             s[t] = 0.0;
             dp[t] = 0.0;
         }
+#if defined(TEXELS)
+        vec4 kt[HD / 4];
+        [[unroll]] for (uint c4 = 0; c4 < HD / 4; c4++) {
+            kt[c4] = texelFetch(texels[0], int(tbase + j * (HD / 4) + c4));
+            vec4 vt = texelFetch(texels[1], int(tbase + j * (HD / 4) + c4));
+            [[unroll]] for (uint e = 0; e < 4; e++) {
+                [[unroll]] for (uint t = 0; t < RQ; t++) {
+                    s[t] += qr[t * HD + 4 * c4 + e] * kt[c4][e];
+                    dp[t] += dor[t * HD + 4 * c4 + e] * vt[e];
+                }
+            }
+        }
+        float ds[RQ];
+        [[unroll]] for (uint t = 0; t < RQ; t++) ds[t] = exp2(s[t] - l2[t]) * (dp[t] - dl[t]);
+        [[unroll]] for (uint c4 = 0; c4 < HD / 4; c4++)
+            [[unroll]] for (uint e = 0; e < 4; e++)
+                [[unroll]] for (uint t = 0; t < RQ; t++) acc[t * HD + 4 * c4 + e] += ds[t] * kt[c4][e];
+#else
         [[unroll]] for (uint c = 0; c < NC; c++) {
             kp[c] = CHUNK_S0(j, c);
             float vp = CHUNK_S1(j, c);
@@ -318,6 +342,7 @@ void main() {
                 }
             }
         }
+#endif
     }
     F32Buf DQ = at(p.g0, qoff);
     [[unroll]] for (uint t = 0; t < RQ; t++) {
@@ -330,6 +355,9 @@ void main() {
 #elif defined(PASS_DKDV)
     // ---- rows are keys, RQ of them per invocation; stream queries, dO, lse and delta ----
     uint row0 = (gl_WorkGroupID.x * WG + gl_LocalInvocationID.x) * RQ;
+#if defined(TEXELS)
+    uint tbase = head * p.nq * (HD / 4); // the head's first texel of q and dO
+#endif
     float kr[RQ * HD];
     float vr[RQ * HD];
     float dk[RQ * HD];
@@ -352,6 +380,20 @@ void main() {
             s[t] = 0.0;
             dp[t] = 0.0;
         }
+#if defined(TEXELS)
+        vec4 qt[HD / 4];
+        vec4 gt[HD / 4];
+        [[unroll]] for (uint c4 = 0; c4 < HD / 4; c4++) {
+            qt[c4] = texelFetch(texels[0], int(tbase + i * (HD / 4) + c4));
+            gt[c4] = texelFetch(texels[1], int(tbase + i * (HD / 4) + c4));
+            [[unroll]] for (uint e = 0; e < 4; e++) {
+                [[unroll]] for (uint t = 0; t < RQ; t++) {
+                    s[t] += kr[t * HD + 4 * c4 + e] * qt[c4][e];
+                    dp[t] += vr[t * HD + 4 * c4 + e] * gt[c4][e];
+                }
+            }
+        }
+#else
         [[unroll]] for (uint c = 0; c < NC; c++) {
             qp[c] = CHUNK_S0(i, c);
             gp[c] = CHUNK_S1(i, c);
@@ -366,6 +408,7 @@ void main() {
                 }
             }
         }
+#endif
         float li = LSE.v[i] * LOG2E;
         float di = DL.v[i];
         float pi[RQ];
@@ -374,6 +417,16 @@ void main() {
             pi[t] = exp2(s[t] - li);
             ds[t] = pi[t] * (dp[t] - di);
         }
+#if defined(TEXELS)
+        [[unroll]] for (uint c4 = 0; c4 < HD / 4; c4++) {
+            [[unroll]] for (uint e = 0; e < 4; e++) {
+                [[unroll]] for (uint t = 0; t < RQ; t++) {
+                    dv[t * HD + 4 * c4 + e] += pi[t] * gt[c4][e];
+                    dk[t * HD + 4 * c4 + e] += ds[t] * qt[c4][e];
+                }
+            }
+        }
+#else
         [[unroll]] for (uint c = 0; c < NC; c++) {
             [[unroll]] for (uint e = 0; e < SG; e++) {
                 if (c * SG + e < HD) {
@@ -386,6 +439,7 @@ void main() {
                 }
             }
         }
+#endif
     }
     F32Buf DK = at(p.g0, koff);
     F32Buf DV = at(p.g1, koff);

@@ -150,14 +150,40 @@ fn windowed_rows<'a>(
     Ok(true)
 }
 
-/// Whether a forward streams `streams` (k and v) through uniform texel buffers
-/// (`attention_fwd_t`): CPU devices with the texel binding, D % 4 == 0 (a texel is 4 elements of
-/// a row, so every head's rows start on a texel), both buffers within `maxTexelBufferElements`.
-fn texels_apply(ctx: &crate::Context, dm: &Dims, streams: [&Tensor; 2]) -> bool {
-    cpu_windows(ctx)
-        && !ctx.tuning().window_attention
-        && dm.d % 4 == 0
-        && streams.iter().all(|t| t.buffer().size() / 16 <= ctx.caps().max_texels)
+/// Launches a row pass (`shader`, a `_t` variant) for all heads with the two matrices it streams
+/// (`streams`, [BH, n, D] each) bound as uniform texel buffers 0 and 1, where that applies: CPU
+/// devices with the texel binding, D % 4 == 0 (a texel is 4 elements of a row, so every head's
+/// rows start on a texel), both buffers within `maxTexelBufferElements`, and not
+/// `ContextOptions::window_attention`. `rows`: row invocations per head; `push` fills the
+/// addresses. `Ok(false)`: nothing launched.
+fn texel_rows<'a>(
+    dm: &Dims,
+    shader: Shader,
+    streams: [&'a Tensor; 2],
+    rows: usize,
+    rq: usize,
+    flops_per_head: u64,
+    push: impl Fn(&mut Args<'a>) -> Push,
+) -> Result<bool> {
+    let ctx = streams[0].ctx();
+    let fits = streams.iter().all(|t| t.buffer().size() / 16 <= ctx.caps().max_texels);
+    if !cpu_windows(ctx) || ctx.tuning().window_attention || dm.d % 4 != 0 || !fits {
+        return Ok(false);
+    }
+    let mut a = Args::new();
+    for t in streams {
+        a.texel(t)?;
+    }
+    let p = push(&mut a);
+    let a = a.spec(&dm.spec(rq)).flops(flops_per_head * dm.bh() as u64);
+    ctx.launch(shader, &p, a, dm.groups(rows))?;
+    Ok(true)
+}
+
+/// Gives a push-filling closure one `Args` lifetime (not a higher-ranked one), so that the same
+/// closure can go to `texel_rows` and then to `windowed_rows`.
+fn pusher<'a, F: Fn(&mut Args<'a>) -> Push + Copy>(f: F) -> F {
+    f
 }
 
 fn shape_err(expected: String, got: &Tensor) -> Error {
@@ -233,13 +259,12 @@ pub fn attention_fwd(q: &Tensor, k: &Tensor, v: &Tensor, scale: Option<f32>) -> 
     let lse = Tensor::empty(ctx, [dm.b, dm.h, dm.nq], DType::F32)?;
     let flops = (4 * dm.nq * dm.nk * dm.d) as u64; // per head
     let rw = fwd_rows_windowed(dm.d);
-    if texels_apply(ctx, &dm, [k, v]) {
-        let mut a = Args::new();
-        a.texel(k)?;
-        a.texel(v)?;
-        let push = Push { q: a.read(q), o: a.write(&o), lse: a.write(&lse), ..dm.push(scale) };
-        let a = a.spec(&dm.spec(rw)).flops(flops * dm.bh() as u64);
-        ctx.launch(Shader::AttentionFwdT, &push, a, dm.groups(dm.nq.div_ceil(rw)))?;
+    if texel_rows(&dm, Shader::AttentionFwdT, [k, v], dm.nq.div_ceil(rw), rw, flops, |a| Push {
+        q: a.read(q),
+        o: a.write(&o),
+        lse: a.write(&lse),
+        ..dm.push(scale)
+    })? {
         return Ok((o, lse));
     }
     if windowed_rows(&dm, Shader::AttentionFwdW, [k, v], dm.nk, dm.nq.div_ceil(rw), rw, flops, |a| Push {
@@ -334,11 +359,10 @@ pub fn attention_bwd(
         let dv = Tensor::empty(ctx, k.shape().clone(), DType::F32)?;
         let per_head = 8 * pairs / dm.bh() as u64;
         let rows = dm.nk.div_ceil(rq);
-        if !windowed_rows(&dm, Shader::AttentionBwdDkdvW, [q, dout], dm.nq, rows, rq, per_head, |a| Push {
-            g0: a.write(&dk),
-            g1: a.write(&dv),
-            ..inputs(a, saved, dm.push(scale))
-        })? {
+        let push = pusher(|a| Push { g0: a.write(&dk), g1: a.write(&dv), ..inputs(a, saved, dm.push(scale)) });
+        if !texel_rows(&dm, Shader::AttentionBwdDkdvT, [q, dout], rows, rq, per_head, push)?
+            && !windowed_rows(&dm, Shader::AttentionBwdDkdvW, [q, dout], dm.nq, rows, rq, per_head, push)?
+        {
             let mut a = Args::new();
             let push = Push { g0: a.write(&dk), g1: a.write(&dv), ..inputs(&mut a, saved, dm.push(scale)) };
             let a = a.spec(&dm.spec(rq)).flops(8 * pairs);
@@ -351,10 +375,10 @@ pub fn attention_bwd(
         let dq = Tensor::empty(ctx, q.shape().clone(), DType::F32)?;
         let per_head = 6 * pairs / dm.bh() as u64;
         let rows = dm.nq.div_ceil(rq);
-        if !windowed_rows(&dm, Shader::AttentionBwdDqW, [k, v], dm.nk, rows, rq, per_head, |a| Push {
-            g0: a.write(&dq),
-            ..inputs(a, saved, dm.push(scale))
-        })? {
+        let push = pusher(|a| Push { g0: a.write(&dq), ..inputs(a, saved, dm.push(scale)) });
+        if !texel_rows(&dm, Shader::AttentionBwdDqT, [k, v], rows, rq, per_head, push)?
+            && !windowed_rows(&dm, Shader::AttentionBwdDqW, [k, v], dm.nk, rows, rq, per_head, push)?
+        {
             let mut a = Args::new();
             let push = Push { g0: a.write(&dq), ..inputs(&mut a, saved, dm.push(scale)) };
             let a = a.spec(&dm.spec(rq)).flops(6 * pairs);
