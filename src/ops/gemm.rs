@@ -256,6 +256,16 @@ fn raw(
     if batch == 1 && !va.trans && (job.texeled()? || (f16_words || shader == Shader::GemmF32) && job.windowed()?) {
         return Ok(out);
     }
+    // A stored transposed ([K, M], e.g. the backward's dW = Gᵀ·X): on CPU devices one transpose
+    // to [M, K] (M·K moves against M·N·K multiply-adds) puts it on the texel GEMM, where the
+    // tile kernel's per-lane loads ran at 0.6 GFLOP/s in a mini train step. f32 only (the layout
+    // kernels move 32-bit words; f16 would go through f32 twice).
+    if batch == 1 && va.trans && shader == Shader::GemmF32 && n % WIN_PANEL == 0 && texel_gemm(ctx) {
+        let at = transpose(&reshape(&a.detach(), [k, m])?, 0, 1)?;
+        if (Job { a: &at, ..job }).texeled()? {
+            return Ok(out);
+        }
+    }
     let tile = pick_tile(ctx.caps().subgroup_size, ctx.tuning().gemm_tile, m, n, batch * m * n * k, linear);
     // 64-bit loads of B rows: 2 (f32) or 4 (f16) adjacent columns per load.
     let vw = 8 / esz as usize;
@@ -327,6 +337,12 @@ const WIN_TM: usize = 16;
 const WIN_PANEL: usize = 64;
 /// The longest K one window pass takes (16 rows of A per window); longer ones go in chunks.
 const WIN_MAX_K: usize = WINDOW_FLOATS / WIN_TM;
+
+/// Whether the texel GEMM may run on this context: a CPU device with uniform windows (and so the
+/// texel binding), unless `ContextOptions::window_gemm` asks for the window GEMM.
+fn texel_gemm(ctx: &crate::Context) -> bool {
+    cpu_windows(ctx) && !ctx.tuning().window_gemm
+}
 
 /// One product C = act(alpha · A · op(B) + bias) for the CPU-device kernels: A stored [M, K], one
 /// batch, C `out` (f32 [M, N]); B stored [N, K] when `trans_b` (the `linear` layout), else [K, N].
@@ -409,8 +425,7 @@ impl Job<'_> {
         let lanes = caps.subgroup_size as usize;
         let f16 = a.dtype() == DType::F16;
         let per_texel = if f16 { 8 } else { 4 };
-        if !cpu_windows(ctx)
-            || ctx.tuning().window_gemm
+        if !texel_gemm(ctx)
             || !(2..=WIN_PANEL).contains(&lanes)
             || WIN_PANEL % lanes != 0
             || (f16 && k % per_texel != 0)

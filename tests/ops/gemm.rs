@@ -182,6 +182,14 @@ fn linear_window_and_texel_gemm_match_f64_reference() {
             for &(m, n, k) in &[(1, 64, 3), (37, 192, 130), (300, 640, 256), (20, 128, 1024), (16, 64, 8)] {
                 check(cc, &mut rng, None, None, m, n, k, true, GemmOpts::default());
             }
+            // A stored transposed (the backward's dW = Gᵀ·X): transposed once onto the texel
+            // GEMM (f32, N % 64 == 0), both layouts of B, K odd too; the tile kernel elsewhere.
+            for &(m, n, k, tb) in
+                &[(37, 192, 132, false), (1, 64, 3, true), (70, 128, 1027, false), (16, 256, 20, true)]
+            {
+                let o = GemmOpts { trans_a: true, trans_b: tb, alpha: 0.5, ..Default::default() };
+                check(cc, &mut rng, None, None, m, n, k, true, o);
+            }
             // Long K: chunks accumulated in C for the window GEMM (two equal, three with a
             // shorter last one), both layouts.
             check(cc, &mut rng, None, None, 40, 128, 2048, true, lin);
