@@ -17,7 +17,9 @@
 // addresses) and the TM rows' texels of A (equal addresses across the lanes), then adds the
 // TM · TN · KPT products in k order: per output the same additions, in the same order, as the
 // window GEMM's one k at a time (acc starts at +0), so both kernels give identical results.
-// Rows past C are clamped on load and masked on store; N is a multiple of 64 (the host checks).
+// Rows past C are clamped on load and masked on store, as are the lanes past a last, partial
+// panel (N is a multiple of TN = 8, the host checks, so a lane's columns are all in or all out).
+// Batches: z = gl_WorkGroupID.z, A and W `sa` / `sw` texels apart (0: shared), C M·N floats.
 #extension GL_GOOGLE_include_directive : require
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_EXT_control_flow_attributes : require
@@ -43,10 +45,10 @@ layout(set = 0, binding = 1) uniform samplerBuffer texels[TEXEL_SLOTS]; // 0: A,
 layout(push_constant, scalar) uniform Push {
     uint64_t bias;   // [N] f32, 0: none
     uint64_t c;      // [M, N] f32
-    uint n, k;       // C's columns, the reduction length (a multiple of KPT)
+    uint n, k;       // C's columns (a multiple of TN), the reduction length (a multiple of KPT)
     uint m;          // C's rows
-    uint panels;     // N / 64
-    uint a0;         // A's first texel in texels[0]
+    uint panels;     // ceil(N / 64)
+    uint sa, sw;     // texels from one batch's A / W to the next (0: broadcast)
     uint act;        // ACT_* code
     float alpha;
 } p;
@@ -62,12 +64,14 @@ void main() {
     uint lane = gl_SubgroupInvocationID;
     uint i0 = (tile / p.panels) * TM;
     uint c = (tile % p.panels) * PANEL + lane * TN; // this lane's first column
+    bool live = c < p.n; // lanes past a last, partial panel compute on clamped columns, store nothing
     uint KT = p.k / KPT;
+    uint z = gl_WorkGroupID.z; // the batch
 
     // Each row's first texel in A, each column's in W.
     uint ao[TM];
-    [[unroll]] for (uint i = 0; i < TM; i++) ao[i] = p.a0 + min(i0 + i, p.m - 1) * KT;
-    uint wo = c * KT;
+    [[unroll]] for (uint i = 0; i < TM; i++) ao[i] = z * p.sa + min(i0 + i, p.m - 1) * KT;
+    uint wo = z * p.sw + min(c, p.n - TN) * KT;
 
     float acc[TM * TN];
     [[unroll]] for (uint x = 0; x < TM * TN; x++) acc[x] = 0.0;
@@ -103,7 +107,8 @@ void main() {
     }
 
     // A lane's TN columns are contiguous: each row goes out as TN / 4 vec4 stores.
-    Vec4Buf C = Vec4Buf(p.c);
+    if (!live) return; // after the last texel fetch; no barriers follow
+    Vec4Buf C = Vec4Buf(p.c + uint64_t(z) * p.m * p.n * 4);
     F32Buf bias = F32Buf(p.bias);
     float bj[TN];
     [[unroll]] for (uint j = 0; j < TN; j++) bj[j] = p.bias != 0 ? bias.v[c + j] : 0.0;

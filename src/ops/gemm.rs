@@ -252,16 +252,19 @@ fn raw(
     // The window GEMM: f32, or f16 with K even (read as words of two k's; a plain-layout B is
     // transposed to the `linear` layout first, see `windowed`).
     let f16_words = shader == Shader::GemmF16 && k % 2 == 0;
-    let job = Job { a, b, trans_b: vb.trans, bias, out: &out, m, n, k, alpha, act };
-    if batch == 1 && !va.trans && (job.texeled()? || (f16_words || shader == Shader::GemmF32) && job.windowed()?) {
+    let job = Job { a, b, trans_b: vb.trans, bias, out: &out, m, n, k, alpha, act, batch, ba: va.batch, bb: vb.batch };
+    if !va.trans && job.texeled()? {
+        return Ok(out);
+    }
+    if batch == 1 && !va.trans && (f16_words || shader == Shader::GemmF32) && job.windowed()? {
         return Ok(out);
     }
     // A stored transposed ([K, M], e.g. the backward's dW = Gᵀ·X): on CPU devices one transpose
     // to [M, K] (M·K moves against M·N·K multiply-adds) puts it on the texel GEMM, where the
     // tile kernel's per-lane loads ran at 0.6 GFLOP/s in a mini train step. f32 only (the layout
     // kernels move 32-bit words; f16 would go through f32 twice).
-    if batch == 1 && va.trans && shader == Shader::GemmF32 && n % WIN_PANEL == 0 && texel_gemm(ctx) {
-        let at = transpose(&reshape(&a.detach(), [k, m])?, 0, 1)?;
+    if va.trans && shader == Shader::GemmF32 && n % 8 == 0 && texel_gemm(ctx) {
+        let at = transpose(&reshape(&a.detach(), [va.batch, k, m])?, 1, 2)?;
         if (Job { a: &at, ..job }).texeled()? {
             return Ok(out);
         }
@@ -358,6 +361,10 @@ struct Job<'a> {
     k: usize,
     alpha: f32,
     act: Act,
+    /// Products (C [batch, M, N]); A and B hold `ba` and `bb` of them, each 1 (shared) or `batch`.
+    batch: usize,
+    ba: usize,
+    bb: usize,
 }
 
 impl Job<'_> {
@@ -366,7 +373,7 @@ impl Job<'_> {
     /// not taken, nothing written. f16 operands (the `linear` layout, K even) are planned and
     /// packed as u32 words of two k's each (`gemm_window_f16`), so K counts words below.
     fn windowed(&self) -> Result<bool> {
-        let Job { a, b, trans_b, bias, out, m, n, k, alpha, act } = *self;
+        let Job { a, b, trans_b, bias, out, m, n, k, alpha, act, .. } = *self;
         if out.addr() % 16 != 0 {
             return Ok(false); // the kernel stores vec4s
         }
@@ -419,7 +426,7 @@ impl Job<'_> {
     /// panels to pack: the kernel reads W [N, K] as it is (a plain-layout B [K, N] is transposed
     /// first). `Ok(false)`: not taken, nothing written.
     fn texeled(&self) -> Result<bool> {
-        let Job { a, b, trans_b, bias, out, m, n, k, alpha, act } = *self;
+        let Job { a, b, trans_b, bias, out, m, n, k, alpha, act, batch, ba, bb } = *self;
         let ctx = a.ctx();
         let caps = ctx.caps();
         let lanes = caps.subgroup_size as usize;
@@ -428,8 +435,9 @@ impl Job<'_> {
         if !texel_gemm(ctx)
             || !(2..=WIN_PANEL).contains(&lanes)
             || WIN_PANEL % lanes != 0
-            || (f16 && k % per_texel != 0)
-            || n % WIN_PANEL != 0
+            || ((f16 || batch > 1) && k % per_texel != 0)
+            || batch > 65535
+            || n % (WIN_PANEL / lanes) != 0
             || out.addr() % 16 != 0
             || a.buffer().size() / 16 > caps.max_texels
             || b.buffer().size() / 16 > caps.max_texels
@@ -454,16 +462,18 @@ impl Job<'_> {
             // The kernel reads W = Bᵀ [N, K] (a texel is KPT k's of one column): B [K, N] is
             // transposed first, one pass (f16 through f32, as the layout kernels move 32-bit words).
             let bt = if f16 {
-                to_f16(&transpose(&reshape(&to_f32(&b.detach())?, [k, n])?, 0, 1)?)?
+                to_f16(&transpose(&reshape(&to_f32(&b.detach())?, [bb, k, n])?, 1, 2)?)?
             } else {
-                transpose(&reshape(&b.detach(), [k, n])?, 0, 1)?
+                transpose(&reshape(&b.detach(), [bb, k, n])?, 1, 2)?
             };
             return Job { b: &bt, trans_b: true, ..*self }.texeled();
         }
         let mut g = Args::new();
         g.texel(a)?;
         g.texel(b)?;
-        let panels = n / WIN_PANEL;
+        let panels = n.div_ceil(WIN_PANEL);
+        // Texels per batch (k is a multiple of the texel's k's, so these are whole).
+        let texels = |rows: usize, of: usize| if of == 1 { 0 } else { (rows * k / per_texel) as u32 };
         let push = TexelPush {
             bias: g.read_opt(bias),
             c: g.write(out),
@@ -471,15 +481,18 @@ impl Job<'_> {
             k: k as u32,
             m: m as u32,
             panels: panels as u32,
-            a0: 0,
+            sa: texels(m, ba),
+            sw: texels(n, bb),
             act: act.code(),
             alpha,
-            _pad: 0,
         };
         let tiles = m.div_ceil(WIN_TM) * panels;
         let spec = [lanes as u32, WIN_TM as u32, lanes as u32];
         let shader = if f16 { Shader::GemmTexelF16 } else { Shader::GemmTexel };
-        ctx.launch(shader, &push, g.spec(&spec).flops(2 * (m * n * k) as u64), grid_1d(tiles as u64, 1))?;
+        let mut groups = grid_1d(tiles as u64, 1);
+        groups[2] = batch as u32;
+        let flops = 2 * (batch * m * n * k) as u64;
+        ctx.launch(shader, &push, g.spec(&spec).flops(flops), groups)?;
         Ok(true)
     }
 }
@@ -616,10 +629,10 @@ push_block! {
         k: u32,
         m: u32,
         panels: u32,
-        a0: u32,
+        sa: u32,
+        sw: u32,
         act: u32,
         alpha: f32,
-        _pad: u32,
     }
 }
 

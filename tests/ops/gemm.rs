@@ -190,6 +190,16 @@ fn linear_window_and_texel_gemm_match_f64_reference() {
                 let o = GemmOpts { trans_a: true, trans_b: tb, alpha: 0.5, ..Default::default() };
                 check(cc, &mut rng, None, None, m, n, k, true, o);
             }
+            // N a multiple of 8 but not of 64 (a last, partial panel), and batches (z groups;
+            // A or B shared across them), both layouts, A transposed too: the texel GEMM on CPU
+            // devices (batches need K % 4 == 0), the tile kernel otherwise.
+            check(cc, &mut rng, None, None, 37, 72, 132, true, lin);
+            check(cc, &mut rng, None, None, 5, 8, 4, false, GemmOpts::default());
+            check(cc, &mut rng, Some(3), Some(3), 33, 96, 64, true, GemmOpts::default());
+            check(cc, &mut rng, Some(4), None, 20, 32, 40, false, lin);
+            check(cc, &mut rng, None, Some(3), 7, 48, 16, true, lin);
+            check(cc, &mut rng, Some(2), Some(2), 32, 32, 400, false, GemmOpts { trans_a: true, ..Default::default() });
+            check(cc, &mut rng, Some(3), Some(3), 17, 40, 30, true, GemmOpts { trans_a: true, ..lin });
             // Long K: chunks accumulated in C for the window GEMM (two equal, three with a
             // shorter last one), both layouts.
             check(cc, &mut rng, None, None, 40, 128, 2048, true, lin);
