@@ -16,6 +16,8 @@
 //! variant roof_empty PASS_EMPTY
 //! variant roof_window PASS_WINDOW
 //! variant roof_window_same PASS_WINDOW_SAME
+//! variant roof_texel PASS_TEXEL
+//! variant roof_texel_same PASS_TEXEL_SAME
 // The device's limits, measured with tiny kernels (src/roofline.rs, `dimer info --bench`,
 // `cargo bench --bench roofline`). Every pass writes one value per invocation (or the data it
 // streams) so that nothing is optimised away, and src/roofline.rs checks each value against the
@@ -42,6 +44,10 @@
 // * window: the read1 pattern from a uniform-buffer window (include/window.glsl) of the first
 //   16384 floats of src: invocation i reads v[(i + k·T) mod 16384].
 // * window_same: every invocation reads v[k mod 16384] of the window (the uniform pattern).
+// * texel: the read1 pattern over the RGBA32F texels of the same 16384 floats, bound as a
+//   uniform texel buffer (set 0, binding 1): invocation i fetches texel (i + k·T) mod 4096.
+// * texel_same: every invocation fetches texel k mod 4096 (the equal-index pattern of the texel
+//   GEMM's A and attention's streamed rows).
 // * empty: writes dst[i] = i for i < n (n = a work group or less): dispatch and barrier costs.
 #extension GL_GOOGLE_include_directive : require
 #extension GL_KHR_shader_subgroup_basic : require
@@ -52,6 +58,10 @@
 #include "common.glsl"
 #if defined(PASS_WINDOW) || defined(PASS_WINDOW_SAME)
 #include "window.glsl"
+#endif
+#if defined(PASS_TEXEL) || defined(PASS_TEXEL_SAME)
+#include "codes.glsl"
+layout(set = 0, binding = 1) uniform samplerBuffer texels[TEXEL_SLOTS];
 #endif
 
 #extension GL_EXT_control_flow_attributes : require
@@ -173,6 +183,14 @@ void main() {
     float s = 0.0;
     for (uint k = 0; k < p.iters; ++k) s += win[0].v[k & (WINDOW_FLOATS - 1)];
     p.dst.v[i] = s + float(i);
+#elif defined(PASS_TEXEL)
+    vec4 s = vec4(0.0);
+    for (uint k = 0; k < p.iters; ++k) s += texelFetch(texels[0], int((i + k * p.total) & (p.n / 4 - 1)));
+    p.dst.v[i] = (s.x + s.y) + (s.z + s.w);
+#elif defined(PASS_TEXEL_SAME)
+    vec4 s = vec4(0.0);
+    for (uint k = 0; k < p.iters; ++k) s += texelFetch(texels[0], int(k & (p.n / 4 - 1)));
+    p.dst.v[i] = (s.x + s.y) + (s.z + s.w) + float(i);
 #elif defined(PASS_EMPTY)
     if (i < p.n) p.dst.v[i] = float(i);
 #endif

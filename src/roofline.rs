@@ -122,10 +122,12 @@ pub enum Pass {
     Local,
     Window,
     WindowSame,
+    Texel,
+    TexelSame,
 }
 
 impl Pass {
-    pub const ALL: [Pass; 16] = [
+    pub const ALL: [Pass; 18] = [
         Pass::FmaF32,
         Pass::FmaF16,
         Pass::Read1,
@@ -142,6 +144,8 @@ impl Pass {
         Pass::Local,
         Pass::Window,
         Pass::WindowSame,
+        Pass::Texel,
+        Pass::TexelSame,
     ];
 
     fn shader(self) -> Shader {
@@ -162,6 +166,8 @@ impl Pass {
             Pass::Local => Shader::RoofLocal,
             Pass::Window => Shader::RoofWindow,
             Pass::WindowSame => Shader::RoofWindowSame,
+            Pass::Texel => Shader::RoofTexel,
+            Pass::TexelSame => Shader::RoofTexelSame,
         }
     }
 
@@ -184,6 +190,8 @@ impl Pass {
             Pass::Local => ("private array, run-time index", "G loads/s"),
             Pass::Window => ("uniform window, 4-byte loads", "GB/s"),
             Pass::WindowSame => ("uniform window, same address", "G lane-values/s"),
+            Pass::Texel => ("texel buffer, 16-byte fetches", "GB/s"),
+            Pass::TexelSame => ("texel buffer, same texel", "G lane-values/s"),
         }
     }
 
@@ -225,7 +233,7 @@ fn setup(ctx: &Context, pass: Pass, size: Size) -> Result<Setup> {
         Pass::Gather => 1 << 20,
         Pass::Broadcast | Pass::BroadcastUnrolled => t,
         Pass::Shared | Pass::Local => 1 << 16,
-        Pass::Window | Pass::WindowSame => WINDOW_FLOATS,
+        Pass::Window | Pass::WindowSame | Pass::Texel | Pass::TexelSame => WINDOW_FLOATS,
         _ => 1,
     };
     // Small integers: every sum the passes form is exact in f32.
@@ -240,6 +248,9 @@ fn launch(ctx: &Context, pass: Pass, size: Size, s: &Setup) -> Result<()> {
     let mut g = Args::new();
     if matches!(pass, Pass::Window | Pass::WindowSame) {
         g.uniform(&s.src, 0, WINDOW_FLOATS as u64 * 4);
+    }
+    if matches!(pass, Pass::Texel | Pass::TexelSame) {
+        g.texel(&s.src)?;
     }
     let push = Push {
         src: g.read(&s.src),
@@ -269,7 +280,8 @@ fn work(pass: Pass, size: Size, subgroup: u32) -> f64 {
         Pass::FmaF32 | Pass::FmaF16 => steps * 64.0,
         p if p.is_stream() => steps * 4.0 * p.width() as f64,
         Pass::Shared | Pass::Window => steps * 4.0,
-        Pass::Uniform4 => steps * 4.0,
+        Pass::Uniform4 | Pass::TexelSame => steps * 4.0,
+        Pass::Texel => steps * 16.0,
         Pass::BroadcastUnrolled => steps * subgroup as f64,
         _ => steps,
     }
@@ -326,6 +338,12 @@ fn expected(pass: Pass, size: Size, src: &[f32], subgroup: u32) -> Vec<f32> {
             Pass::Local => (0..it).map(|k| src[(i * 32 + ((i + 7 * k) & 31)) % n]).sum(),
             Pass::Window => (0..it).map(|k| src[(i + k * t) & (WINDOW_FLOATS - 1)]).sum(),
             Pass::WindowSame => (0..it).map(|k| src[k & (WINDOW_FLOATS - 1)]).sum::<f32>() + i as f32,
+            Pass::Texel | Pass::TexelSame => {
+                let texels = WINDOW_FLOATS / 4;
+                let at = |k: usize| if pass == Pass::Texel { (i + k * t) & (texels - 1) } else { k & (texels - 1) };
+                let c = |o: usize| (0..it).map(|k| src[4 * at(k) + o]).sum::<f32>();
+                (c(0) + c(1)) + (c(2) + c(3)) + if pass == Pass::TexelSame { i as f32 } else { 0.0 }
+            }
             _ => unreachable!(),
         })
         .collect()
@@ -335,7 +353,7 @@ fn expected(pass: Pass, size: Size, src: &[f32], subgroup: u32) -> Vec<f32> {
 pub fn supported(ctx: &Context, pass: Pass) -> bool {
     match pass {
         Pass::FmaF16 => ctx.caps().shader_float16,
-        Pass::Window | Pass::WindowSame => ctx.caps().uniform_slots > 0,
+        Pass::Window | Pass::WindowSame | Pass::Texel | Pass::TexelSame => ctx.caps().uniform_slots > 0,
         _ => true,
     }
 }
