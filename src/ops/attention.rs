@@ -181,7 +181,7 @@ fn texel_rows<'a>(
 }
 
 /// Gives a push-filling closure one `Args` lifetime (not a higher-ranked one), so that the same
-/// closure can go to `texel_rows` and then to `windowed_rows`.
+/// closure can go to `texel_rows`, then to `windowed_rows`, then to the plain launch.
 fn pusher<'a, F: Fn(&mut Args<'a>) -> Push + Copy>(f: F) -> F {
     f
 }
@@ -364,7 +364,7 @@ pub fn attention_bwd(
             && !windowed_rows(&dm, Shader::AttentionBwdDkdvW, [q, dout], dm.nq, rows, rq, per_head, push)?
         {
             let mut a = Args::new();
-            let push = Push { g0: a.write(&dk), g1: a.write(&dv), ..inputs(&mut a, saved, dm.push(scale)) };
+            let push = push(&mut a);
             let a = a.spec(&dm.spec(rq)).flops(8 * pairs);
             ctx.launch(Shader::AttentionBwdDkdv, &push, a, dm.groups(rows))?;
         }
@@ -380,7 +380,7 @@ pub fn attention_bwd(
             && !windowed_rows(&dm, Shader::AttentionBwdDqW, [k, v], dm.nk, rows, rq, per_head, push)?
         {
             let mut a = Args::new();
-            let push = Push { g0: a.write(&dq), ..inputs(&mut a, saved, dm.push(scale)) };
+            let push = push(&mut a);
             let a = a.spec(&dm.spec(rq)).flops(6 * pairs);
             ctx.launch(Shader::AttentionBwdDq, &push, a, dm.groups(rows))?;
         }

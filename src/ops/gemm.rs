@@ -252,22 +252,27 @@ fn raw(
     // The window GEMM: f32, or f16 with K even (read as words of two k's; a plain-layout B is
     // transposed to the `linear` layout first, see `windowed`).
     let f16_words = shader == Shader::GemmF16 && k % 2 == 0;
-    let job = Job { a, b, trans_b: vb.trans, bias, out: &out, m, n, k, alpha, act, batch, ba: va.batch, bb: vb.batch };
-    if !va.trans && job.texeled()? {
+    let job = Job {
+        a,
+        b,
+        trans_a: va.trans,
+        trans_b: vb.trans,
+        bias,
+        out: &out,
+        m,
+        n,
+        k,
+        alpha,
+        act,
+        batch,
+        ba: va.batch,
+        bb: vb.batch,
+    };
+    if job.texeled()? {
         return Ok(out);
     }
     if batch == 1 && !va.trans && (f16_words || shader == Shader::GemmF32) && job.windowed()? {
         return Ok(out);
-    }
-    // A stored transposed ([K, M], e.g. the backward's dW = Gᵀ·X): on CPU devices one transpose
-    // to [M, K] (M·K moves against M·N·K multiply-adds) puts it on the texel GEMM, where the
-    // tile kernel's per-lane loads ran at 0.6 GFLOP/s in a mini train step. f32 only (the layout
-    // kernels move 32-bit words; f16 would go through f32 twice).
-    if va.trans && shader == Shader::GemmF32 && n % 8 == 0 && texel_gemm(ctx) {
-        let at = transpose(&reshape(&a.detach(), [va.batch, k, m])?, 1, 2)?;
-        if (Job { a: &at, ..job }).texeled()? {
-            return Ok(out);
-        }
     }
     let tile = pick_tile(ctx.caps().subgroup_size, ctx.tuning().gemm_tile, m, n, batch * m * n * k, linear);
     // 64-bit loads of B rows: 2 (f32) or 4 (f16) adjacent columns per load.
@@ -353,6 +358,8 @@ fn texel_gemm(ctx: &crate::Context) -> bool {
 struct Job<'a> {
     a: &'a Tensor,
     b: &'a Tensor,
+    /// A stored [K, M] (the texel GEMM transposes it first; the window GEMM does not take it).
+    trans_a: bool,
     trans_b: bool,
     bias: Option<&'a Tensor>,
     out: &'a Tensor,
@@ -382,10 +389,8 @@ impl Job<'_> {
             if WindowPlan::new(a.ctx(), m, n, chunk_len(k / 2).1).is_none() {
                 return Ok(false);
             }
-            // Words of two k's need B's k-pairs adjacent: B [K, N] → Bᵀ [N, K] (the `linear`
-            // layout) through f32, as the layout kernels move 32-bit words. Three passes over B,
-            // against M·N·K multiply-adds.
-            let bt = to_f16(&transpose(&reshape(&to_f32(&b.detach())?, [k, n])?, 0, 1)?)?;
+            // Words of two k's need B's k-pairs adjacent: the `linear` layout.
+            let bt = to_linear(b, 1, k, n)?;
             return Job { b: &bt, trans_b: true, ..*self }.windowed();
         }
         let (a, b, k) = if f16 { (a.as_words("gemm")?, b.as_words("gemm")?, k / 2) } else { (a.clone(), b.clone(), k) };
@@ -426,7 +431,7 @@ impl Job<'_> {
     /// panels to pack: the kernel reads W [N, K] as it is (a plain-layout B [K, N] is transposed
     /// first). `Ok(false)`: not taken, nothing written.
     fn texeled(&self) -> Result<bool> {
-        let Job { a, b, trans_b, bias, out, m, n, k, alpha, act, batch, ba, bb } = *self;
+        let Job { a, b, trans_a, trans_b, bias, out, m, n, k, alpha, act, batch, ba, bb } = *self;
         let ctx = a.ctx();
         let caps = ctx.caps();
         let lanes = caps.subgroup_size as usize;
@@ -436,6 +441,7 @@ impl Job<'_> {
             || !(2..=WIN_PANEL).contains(&lanes)
             || WIN_PANEL % lanes != 0
             || ((f16 || batch > 1) && k % per_texel != 0)
+            || (f16 && trans_a)
             || batch > 65535
             || n % (WIN_PANEL / lanes) != 0
             || out.addr() % 16 != 0
@@ -444,6 +450,13 @@ impl Job<'_> {
             || k / per_texel > caps.max_loop_iterations.unwrap_or(u32::MAX) as usize
         {
             return Ok(false);
+        }
+        if trans_a {
+            // A stored [K, M] (e.g. the backward's dW = Gᵀ·X): one transpose to [M, K] (M·K
+            // moves against M·N·K multiply-adds; the tile kernel's per-lane loads ran these at
+            // 0.6 GFLOP/s in a mini train step). f32 only: f16 would go through f32 twice.
+            let at = transpose(&reshape(&a.detach(), [ba, k, m])?, 1, 2)?;
+            return Job { a: &at, trans_a: false, ..*self }.texeled();
         }
         if k % per_texel != 0 {
             // f32 with K % 4 != 0 (e.g. the position-embedding resize, K = 197): A's rows and B
@@ -461,11 +474,7 @@ impl Job<'_> {
         if !trans_b {
             // The kernel reads W = Bᵀ [N, K] (a texel is KPT k's of one column): B [K, N] is
             // transposed first, one pass (f16 through f32, as the layout kernels move 32-bit words).
-            let bt = if f16 {
-                to_f16(&transpose(&reshape(&to_f32(&b.detach())?, [bb, k, n])?, 1, 2)?)?
-            } else {
-                transpose(&reshape(&b.detach(), [bb, k, n])?, 1, 2)?
-            };
+            let bt = to_linear(b, bb, k, n)?;
             return Job { b: &bt, trans_b: true, ..*self }.texeled();
         }
         let mut g = Args::new();
@@ -606,6 +615,18 @@ impl WindowPlan {
             }
         }
         Ok(())
+    }
+}
+
+/// B stored [bb, K, N] as Bᵀ [bb, N, K] (the `linear` layout the window and texel GEMMs read);
+/// f16 through f32, as the layout kernels move 32-bit words (three passes over B, against
+/// M·N·K multiply-adds).
+fn to_linear(b: &Tensor, bb: usize, k: usize, n: usize) -> Result<Tensor> {
+    let b = b.detach();
+    if b.dtype() == DType::F16 {
+        to_f16(&transpose(&reshape(&to_f32(&b)?, [bb, k, n])?, 1, 2)?)
+    } else {
+        transpose(&reshape(&b, [bb, k, n])?, 1, 2)
     }
 }
 
