@@ -36,7 +36,7 @@ fn main() -> dimer::Result<()> {
     let grid_pts = (n + 1).pow(3);
     let mut rates = Vec::new();
     let only = std::env::var("DIMER_BENCH_KERNEL").ok();
-    for kernel in [HeadKernel::Subgroup, HeadKernel::SubgroupBuffers, HeadKernel::Point] {
+    for kernel in [HeadKernel::Texel, HeadKernel::Subgroup, HeadKernel::SubgroupBuffers, HeadKernel::Point] {
         if only.as_ref().is_some_and(|k| !format!("{kernel:?}").eq_ignore_ascii_case(k)) {
             continue;
         }

@@ -8,6 +8,7 @@
 //! variant triplane_mlp_sg_save PASS_SG PASS_SAVE
 //! variant triplane_mlp_sgw PASS_SG WINDOWED
 //! variant triplane_mlp_proj PASS_PROJ
+//! variant triplane_mlp_t PASS_TEXEL
 // Fused triplane sampling + MLP head (§2.3, §2.4; src/model/heads.rs), one invocation per query
 // point. planes [3, C, R, R] (xy, xz, zy; bilinear, align_corners=False, zero padding) → 3C
 // features → Lin(3C,H) ReLU Lin(H,H) ReLU Lin(H,H) ReLU Lin(H,K) → output transform.
@@ -50,8 +51,13 @@ layout(constant_id = 0) const uint WG = 64;
 layout(constant_id = 1) const uint C = 8;
 layout(constant_id = 2) const uint H = 16;
 layout(constant_id = 3) const uint K = 1;
+#if defined(PASS_TEXEL)
+layout(constant_id = 4) const uint TP = 4;    // points per invocation
+layout(constant_id = 5) const bool FACTORED = false; // grid mode from the proj pass's rows
+#else
 layout(constant_id = 4) const uint LANES = 8; // sg: the subgroup size the host expects
 layout(constant_id = 5) const uint TM = 4;    // sg: points per subgroup
+#endif
 layout(local_size_x_id = 0) in;
 #if defined(WINDOWED)
 // sgw: the sg forward reading wsg from uniform window 0, params from window 1 and, when
@@ -99,6 +105,29 @@ const uint OFF_B3 = OFF_W3 + K * H;
 
 float sigmoid(float x) {
     return 1.0 / (1.0 + exp(-x));
+}
+
+// The head's output transform (HEAD_*) of pre-transform output s, channel o.
+float out_transform(float s, uint o) {
+    if (p.transform == HEAD_RGB) return sigmoid(s) * 1.002 - 0.001;
+    if (p.transform == HEAD_MATERIAL) {
+        float g = sigmoid(s);
+        return o == 1 ? g * (1.0 - 0.0016) + 0.0016 : g;
+    }
+    return s;
+}
+
+// d(output transform)/d(pre-transform output).
+float out_derivative(float s, uint o) {
+    if (p.transform == HEAD_RGB) {
+        float g = sigmoid(s);
+        return 1.002 * g * (1.0 - g);
+    }
+    if (p.transform == HEAD_MATERIAL) {
+        float g = sigmoid(s);
+        return (o == 1 ? 1.0 - 0.0016 : 1.0) * g * (1.0 - g);
+    }
+    return 1.0;
 }
 
 vec3 point_of(uint gi) {
@@ -187,6 +216,136 @@ void main() {
         p.dst.v[i * H + (H % LANES == 0 ? (j % LANES) * (H / LANES) + j / LANES : j)] = s;
     }
 }
+#elif defined(PASS_TEXEL)
+// The texel forward (CPU devices, src/model/heads.rs `HeadKernel::Texel`): TP consecutive points
+// per invocation with all H units of each in its registers. Every weight and bias is fetched from
+// a uniform texel buffer 4 at a time, at the same texel in every lane (on llvmpipe one 16-byte
+// load per lane: no subgroup broadcasts, which cost a scan of the exec mask each inside a loop,
+// and no per-lane gathers), and used for the TP points. Texel slot 0: the packed params (C and H
+// are multiples of 4, so every row and bias starts on a texel); slot 1: the planes channel-last
+// [3, R, R, C] (a texel is 4 channels of one plane texel) or, when FACTORED, the proj pass's rows
+// [3, (N+1)², H] in the plain layout. Each output is b + Σ_k W[j, k]·x_k added in k order, as
+// the one-point-per-invocation pass does.
+layout(set = 0, binding = 1) uniform samplerBuffer texels[TEXEL_SLOTS];
+
+const uint C4 = C / 4;
+const uint H4 = H / 4;
+
+vec4 param4(uint off) {
+    return texelFetch(texels[0], int(off / 4));
+}
+
+// dst[q][j] = Σ_k W[j, k]·src[q][k] added to dst's initial value (the bias), for a layer of NO
+// outputs stored from `off_w` (rows of H, so H4 texels each); the loop over blocks of 4 inputs
+// stays a loop (src read at a run-time index), the NO rows and TP points inside it are unrolled.
+#define DENSE_T(NAME, NO)                                                                         \
+void NAME(float src[TP][H], uint off_w, inout float dst[TP][NO]) {                                \
+    [[dont_unroll]] for (uint kb = 0; kb < H4; ++kb) {                                            \
+        vec4 x[TP];                                                                               \
+        [[unroll]] for (uint q = 0; q < TP; ++q)                                                  \
+            x[q] = vec4(src[q][4 * kb], src[q][4 * kb + 1], src[q][4 * kb + 2], src[q][4 * kb + 3]); \
+        [[unroll]] for (uint j = 0; j < NO; ++j) {                                                \
+            vec4 w = texelFetch(texels[0], int(off_w / 4 + j * H4 + kb));                         \
+            [[unroll]] for (uint q = 0; q < TP; ++q) {                                            \
+                float s = dst[q][j];                                                              \
+                s += w.x * x[q].x;                                                                \
+                s += w.y * x[q].y;                                                                \
+                s += w.z * x[q].z;                                                                \
+                s += w.w * x[q].w;                                                                \
+                dst[q][j] = s;                                                                    \
+            }                                                                                     \
+        }                                                                                         \
+    }                                                                                             \
+}
+DENSE_T(hidden_t, H)
+DENSE_T(out_t, K)
+
+void main() {
+    uint i0 = linear_id(WG) * TP;
+    if (i0 >= p.m) return;
+    float h[TP][H];
+    [[unroll]] for (uint jb = 0; jb < H4; ++jb) {
+        vec4 b = param4(OFF_B0 + 4 * jb);
+        [[unroll]] for (uint q = 0; q < TP; ++q) {
+            [[unroll]] for (uint u = 0; u < 4; ++u) h[q][4 * jb + u] = b[u];
+        }
+    }
+    if (FACTORED) {
+        // Grid mode: layer 0 = b0 + the three planes' rows (the proj pass), added in that order.
+        uint n1 = p.grid_n + 1;
+        [[unroll]] for (uint q = 0; q < TP; ++q) {
+            uint gi = min(i0 + q, p.m - 1);
+            uint ix = gi / (n1 * n1), iy = (gi / n1) % n1, iz = gi % n1;
+            uint r0 = ix * n1 + iy, r1 = n1 * n1 + ix * n1 + iz, r2 = 2 * n1 * n1 + iz * n1 + iy;
+            [[unroll]] for (uint jb = 0; jb < H4; ++jb) {
+                vec4 v0 = texelFetch(texels[1], int(r0 * H4 + jb));
+                vec4 v1 = texelFetch(texels[1], int(r1 * H4 + jb));
+                vec4 v2 = texelFetch(texels[1], int(r2 * H4 + jb));
+                [[unroll]] for (uint u = 0; u < 4; ++u) h[q][4 * jb + u] = ((h[q][4 * jb + u] + v0[u]) + v1[u]) + v2[u];
+            }
+        }
+    } else {
+        // Layer 0 over the sampled features, 4 channels of one plane at a time: a texel per tap.
+        uint rr = p.res * p.res;
+        [[dont_unroll]] for (uint pl = 0; pl < 3; ++pl) {
+            uvec4 o[TP];
+            vec4 w[TP];
+            [[unroll]] for (uint q = 0; q < TP; ++q) {
+                vec4 dx, dy;
+                taps(plane_coords(point_of(p.first + min(i0 + q, p.m - 1)), pl), o[q], w[q], dx, dy);
+                o[q] = (o[q] + pl * rr) * C4;
+            }
+            [[dont_unroll]] for (uint cb = 0; cb < C4; ++cb) {
+                vec4 x[TP];
+                [[unroll]] for (uint q = 0; q < TP; ++q) {
+                    x[q] = w[q].x * texelFetch(texels[1], int(o[q].x + cb)) + w[q].y * texelFetch(texels[1], int(o[q].y + cb))
+                         + w[q].z * texelFetch(texels[1], int(o[q].z + cb)) + w[q].w * texelFetch(texels[1], int(o[q].w + cb));
+                }
+                uint col = pl * C4 + cb; // W0's texel column
+                [[unroll]] for (uint j = 0; j < H; ++j) {
+                    vec4 wt = texelFetch(texels[0], int(j * (F / 4) + col));
+                    [[unroll]] for (uint q = 0; q < TP; ++q) {
+                        float s = h[q][j];
+                        s += wt.x * x[q].x;
+                        s += wt.y * x[q].y;
+                        s += wt.z * x[q].z;
+                        s += wt.w * x[q].w;
+                        h[q][j] = s;
+                    }
+                }
+            }
+        }
+    }
+    [[unroll]] for (uint q = 0; q < TP; ++q) {
+        [[unroll]] for (uint j = 0; j < H; ++j) h[q][j] = max(h[q][j], 0.0);
+    }
+    // Layers 1 and 2 (H → H) as a loop: one copy of the dense code.
+    [[dont_unroll]] for (uint li = 0u; li < 2u; ++li) {
+        uint off = OFF_W1 + li * (H * H + H);
+        float g[TP][H];
+        [[unroll]] for (uint jb = 0; jb < H4; ++jb) {
+            vec4 b = param4(off + H * H + 4 * jb);
+            [[unroll]] for (uint q = 0; q < TP; ++q) {
+                [[unroll]] for (uint u = 0; u < 4; ++u) g[q][4 * jb + u] = b[u];
+            }
+        }
+        hidden_t(h, off, g);
+        [[unroll]] for (uint q = 0; q < TP; ++q) {
+            [[unroll]] for (uint j = 0; j < H; ++j) h[q][j] = max(g[q][j], 0.0);
+        }
+    }
+    // Layer 3 (H → K) and the output transform.
+    float y[TP][K];
+    vec4 b3 = param4(OFF_B3);
+    [[unroll]] for (uint q = 0; q < TP; ++q) {
+        [[unroll]] for (uint o = 0; o < K; ++o) y[q][o] = b3[o];
+    }
+    out_t(h, OFF_W3, y);
+    [[unroll]] for (uint q = 0; q < TP; ++q) {
+        if (i0 + q >= p.m) break;
+        [[unroll]] for (uint o = 0; o < K; ++o) p.dst.v[(i0 + q) * K + o] = out_transform(y[q][o], o);
+    }
+}
 #elif defined(PASS_FWD) || defined(PASS_SAVE) || defined(PASS_SG)
 // One point per invocation (fwd, save; the sg pass's fallback when the pipeline's subgroup size
 // is not LANES).
@@ -273,14 +432,6 @@ const uint TF = (F + LANES - 1) / LANES;
 const uint TN = (H + LANES - 1) / LANES;
 const uint TK = (K + LANES - 1) / LANES;
 
-float out_transform(float s, uint o) {
-    if (p.transform == HEAD_RGB) return sigmoid(s) * 1.002 - 0.001;
-    if (p.transform == HEAD_MATERIAL) {
-        float g = sigmoid(s);
-        return o == 1 ? g * (1.0 - 0.0016) + 0.0016 : g;
-    }
-    return s;
-}
 
 // A lane's TN weights of one input from the sg weight layout `wsg` ([input][lane][t], so they are
 // side by side): as TN/2 64-bit loads when TN is even (llvmpipe's per-lane load loop costs the
@@ -333,18 +484,6 @@ void NAME(float src[TM][TI], uint off_w, uint off_b, out float dst[TM][TN]) {   
 DENSE(layer, TF, F)
 DENSE(hidden, TN, H)
 
-// d(output transform)/d(pre-transform output).
-float out_derivative(float s, uint o) {
-    if (p.transform == HEAD_RGB) {
-        float g = sigmoid(s);
-        return 1.002 * g * (1.0 - g);
-    }
-    if (p.transform == HEAD_MATERIAL) {
-        float g = sigmoid(s);
-        return (o == 1 ? 1.0 - 0.0016 : 1.0) * g * (1.0 - g);
-    }
-    return 1.0;
-}
 
 // This lane's units lane + LANES·t (t < TN) of row `row` of the proj pass's output: lane-major
 // when LANES divides H (contiguous: vec4 or 64-bit loads, each one lavapipe per-lane loop

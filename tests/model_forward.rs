@@ -627,6 +627,89 @@ fn fused_triplane_sampler_and_mlp_match_the_reference_at_awkward_sizes() {
     });
 }
 
+/// The texel forward (`HeadKernel::Texel`, CPU devices with texel buffers) at the sizes it takes:
+/// C and H multiples of 4, with 8, 4 and 2 points per invocation (H = 12, 32, 64; 1037 points, so
+/// the last invocation's points run past M), planes 6² and 8², points inside and outside the
+/// planes, all three heads and the grid mode (the proj pass's plain rows). `Auto` takes it there
+/// (the profile names the kernel); with C or H not a multiple of 4 it is an error and `Auto` takes
+/// the subgroup kernel.
+#[test]
+fn texel_heads_match_the_reference() {
+    gpu_test(|shared| {
+        let profiled = Context::with_options(dimer::ContextOptions {
+            validate: shared.validation_enabled(),
+            profile: true,
+            ..Default::default()
+        })
+        .unwrap();
+        let ctx = &profiled;
+        let mut c = Config::tiny();
+        c.triplane_dim = 8;
+        c.mlp_hidden = 12;
+        let (w, _) = random_weights(ctx, c.clone(), 16);
+        let ph = PackedHead::new(&w, Head::Sdf).unwrap();
+        let r = c.plane_res();
+        let planes = Tensor::zeros(ctx, [3, c.triplane_dim, r, r], dimer::DType::F32).unwrap();
+        if !ph.texel_applies(&planes) {
+            eprintln!("skipped: {} has no texel buffers (the texel heads are CPU-device kernels)", ctx.info().name);
+            return;
+        }
+        let mut rng = Rng::new(7);
+        for (low_res, channels, hidden) in [(3, 8, 12), (4, 4, 32), (3, 12, 64), (4, 8, 4)] {
+            let mut c = Config::tiny();
+            c.triplane_dim = channels;
+            c.mlp_hidden = hidden;
+            c.triplane_low_res = low_res;
+            let (w, h) = random_weights(ctx, c.clone(), 18 + hidden as u64);
+            let r = c.plane_res();
+            let planes = rand_f64(&mut rng, 3 * channels * r * r, -2.0, 2.0);
+            let pt = upload(ctx, &planes, &[3, channels, r, r]);
+            let m = 1037;
+            let mut pts: Vec<[f64; 3]> =
+                (0..m - 3).map(|_| [0; 3].map(|_: i32| rng.range(-1.3, 1.3) as f32 as f64)).collect();
+            pts.extend([[-1.0, 1.0, 0.0], [1.0 / r as f64 - 1.0, 0.0, 0.5], [-1.2, 0.3, 1.05]]);
+            let flat: Vec<f64> = pts.iter().flatten().copied().collect();
+            let ptens = upload(ctx, &flat, &[m, 3]);
+            for kernel in [HeadKernel::Texel, HeadKernel::Auto] {
+                let what = |x: &str| format!("{kernel:?} {x}, C {channels}, H {hidden}, planes {r}²");
+                for head in [Head::Sdf, Head::Rgb, Head::Material] {
+                    let mut ph = PackedHead::new(&w, head).unwrap();
+                    ph.kernel = kernel;
+                    let got = ph.query(&pt, &ptens).unwrap();
+                    let want = ref_head(&c, &h, head, &planes, &pts);
+                    check(&what(&format!("{head:?} at {m} points")), &host(&got), &want);
+                }
+                let mut ph = PackedHead::new(&w, Head::Sdf).unwrap();
+                ph.kernel = kernel;
+                let n = 9;
+                let got = ph.query_grid(&pt, n, 2.1).unwrap();
+                check(&what("sdf on the 10³ grid"), &host(&got), &ref_head(&c, &h, Head::Sdf, &planes, &grid_points(n, 2.1)));
+            }
+        }
+        let report = ctx.profile_report().unwrap_or_default();
+        assert!(report.contains("triplane_mlp_t"), "the texel heads did not run:\n{report}");
+        assert!(!report.contains("triplane_mlp_sg"), "Auto took the subgroup kernel:\n{report}");
+        // Sizes it does not take: an error when asked for, the subgroup kernel under Auto.
+        let mut c = Config::tiny();
+        c.triplane_dim = 5;
+        c.mlp_hidden = 12;
+        let (w, h) = random_weights(ctx, c.clone(), 19);
+        let r = c.plane_res();
+        let planes = rand_f64(&mut rng, 3 * 5 * r * r, -2.0, 2.0);
+        let pt = upload(ctx, &planes, &[3, 5, r, r]);
+        let mut ph = PackedHead::new(&w, Head::Rgb).unwrap();
+        assert!(!ph.texel_applies(&pt));
+        let pts = vec![[0.1, -0.2, 0.3]; 5];
+        let ptens = upload(ctx, &pts.iter().flatten().copied().collect::<Vec<_>>(), &[5, 3]);
+        check("Auto, C 5", &host(&ph.query(&pt, &ptens).unwrap()), &ref_head(&c, &h, Head::Rgb, &planes, &pts));
+        ph.kernel = HeadKernel::Texel;
+        let err = ph.query(&pt, &ptens).unwrap_err().to_string();
+        assert!(err.contains("multiples of 4"), "{err}");
+        let msgs = ctx.validation_messages();
+        assert!(msgs.is_empty(), "Vulkan validation messages:\n{}", msgs.join("\n"));
+    });
+}
+
 /// Central differences of the f64 reference head, one input entry at a time.
 fn fd(f: &mut dyn FnMut(f64) -> f64, x: f64) -> f64 {
     let e = 1e-6 * x.abs().max(1.0);

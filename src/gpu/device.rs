@@ -97,6 +97,9 @@ pub struct ContextOptions {
     /// On CPU devices, take attention's windowed forward (`attention_fwd_w`) even where the
     /// texel forward (`attention_fwd_t`) applies; also turned on by `DIMER_NO_TEXEL_ATTENTION=1`.
     pub window_attention: bool,
+    /// On CPU devices, run the heads' subgroup forward (`triplane_mlp_sgw`) even where the texel
+    /// forward (`triplane_mlp_t`) applies; also turned on by `DIMER_NO_TEXEL_HEADS=1`.
+    pub window_heads: bool,
 }
 
 /// Environment knobs and tuning overrides, resolved once at context creation.
@@ -107,6 +110,8 @@ pub struct Tuning {
     pub window_gemm: bool,
     /// `ContextOptions::window_attention`.
     pub window_attention: bool,
+    /// `ContextOptions::window_heads`.
+    pub window_heads: bool,
     pub cas_atomics: bool,
     pub scratch_bytes: usize,
 }
@@ -338,6 +343,7 @@ impl Context {
                 gemm_tile: opts.gemm_tile.or_else(|| parse_tile(std::env::var("DIMER_GEMM_TILE").ok())),
                 window_gemm: opts.window_gemm || env_flag("DIMER_NO_TEXEL_GEMM"),
                 window_attention: opts.window_attention || env_flag("DIMER_NO_TEXEL_ATTENTION"),
+                window_heads: opts.window_heads || env_flag("DIMER_NO_TEXEL_HEADS"),
                 cas_atomics: opts.cas_atomics || env_flag("DIMER_CAS_ATOMICS"),
                 scratch_bytes: opts.scratch_bytes.unwrap_or(128 << 20),
             },

@@ -11,7 +11,7 @@
 
 use super::Weights;
 use crate::autodiff::{record, Backward};
-use crate::gpu::{codes, grid_1d, push_block, Args, Shader, UNIFORM_SLOTS, WINDOW_FLOATS};
+use crate::gpu::{codes, cpu_windows, grid_1d, push_block, Args, Shader, UNIFORM_SLOTS, WINDOW_FLOATS};
 use crate::ops::axpy::add;
 use crate::ops::gemm::{gemm, GemmOpts};
 use crate::ops::layout::{concat, permute, reshape, slice};
@@ -73,10 +73,16 @@ pub struct PackedHead {
 /// The forward kernels of glsl/triplane_mlp.comp.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum HeadKernel {
+    /// `Texel` where it applies (see [`PackedHead::texel_applies`]), else `Subgroup`.
+    #[default]
+    Auto,
+    /// `triplane_mlp_t`: TP points per invocation, every weight fetched from a uniform texel
+    /// buffer at the same texel in every lane (CPU devices; C and H multiples of 4, K ≤ 4). An
+    /// error where it does not apply.
+    Texel,
     /// `triplane_mlp_sg`: TM points per subgroup, hidden units spread over the lanes, inputs
     /// shared by subgroup broadcasts (falls back to one point per invocation in-shader when
     /// the pipeline's subgroup size is not the device's reported one).
-    #[default]
     Subgroup,
     /// `triplane_mlp`: one point per invocation (the reference layout; also what the backward
     /// passes use).
@@ -139,14 +145,48 @@ impl PackedHead {
         }
         let f = 3 * self.channels;
         let h = self.hidden;
+        let kernel = match self.kernel {
+            HeadKernel::Auto if self.texel_applies(planes) => HeadKernel::Texel,
+            HeadKernel::Auto => HeadKernel::Subgroup,
+            HeadKernel::Texel if !self.texel_applies(planes) => {
+                return Err(Error::invalid(
+                    OP,
+                    format!(
+                        "the texel kernel needs a CPU device with texel buffers, channels ({}) and hidden ({h}) multiples of 4 and at most 4 outputs",
+                        self.channels
+                    ),
+                ))
+            }
+            k => k,
+        };
         // Grid mode in the sg kernel: layer 0 factored by plane (the proj pass), so a grid
         // vertex costs three row reads instead of 3C bilinear samples and a 3C × H product.
-        let rows = if grid.0 > 0 && matches!(self.kernel, HeadKernel::Subgroup | HeadKernel::SubgroupBuffers) {
-            Some(self.plane_rows(planes, r, grid)?)
-        } else {
-            None
+        let rows = match kernel {
+            _ if grid.0 == 0 => None,
+            HeadKernel::Subgroup | HeadKernel::SubgroupBuffers => Some(self.plane_rows(planes, r, grid, self.lanes(ctx))?),
+            // Plain rows (one "lane"): the texel kernel reads a point's H values as H / 4 texels.
+            HeadKernel::Texel => Some(self.plane_rows(planes, r, grid, 1)?),
+            _ => None,
         };
-        let wsg = (self.kernel != HeadKernel::Point).then_some(&self.wsg);
+        let layer0 = if rows.is_some() { 3 * h } else { f * h + 4 * f };
+        let flops = m as u64 * (2 * (layer0 + 2 * h * h + h * k)) as u64;
+        if kernel == HeadKernel::Texel {
+            // Slot 0: the packed params; slot 1: the rows, or the planes channel-last.
+            let cl = match rows {
+                Some(_) => None,
+                None => Some(permute(&planes.detach(), &[0, 2, 3, 1])?),
+            };
+            let mut a = Args::new();
+            a.texel(&self.params)?;
+            a.texel(rows.as_ref().or(cl.as_ref()).expect("one of the two"))?;
+            let push = Push { dst: a.write(&out), ..self.inputs(&mut a, planes, points, self.push(m, 0, r, grid)) };
+            let tp = texel_points(h);
+            let [wg, c, h, k] = self.spec();
+            let spec = [wg, c, h, k, tp as u32, rows.is_some() as u32];
+            ctx.launch(Shader::TriplaneMlpT, &push, a.spec(&spec).flops(flops), grid_1d(m.div_ceil(tp) as u64, WG))?;
+            return Ok(self.recorded(planes, points, m, grid, out));
+        }
+        let wsg = (kernel != HeadKernel::Point).then_some(&self.wsg);
         let mut a = Args::new();
         let push = Push {
             dst: a.write(&out),
@@ -154,13 +194,11 @@ impl PackedHead {
             wsg: a.read_opt(wsg),
             ..self.inputs(&mut a, planes, points, self.push(m, 0, r, grid))
         };
-        let layer0 = if rows.is_some() { 3 * h } else { f * h + 4 * f };
-        let flops = m as u64 * (2 * (layer0 + 2 * h * h + h * k)) as u64;
-        match self.kernel {
+        match kernel {
             HeadKernel::Point => {
                 ctx.launch(Shader::TriplaneMlp, &push, a.spec(&self.spec()).flops(flops), grid_1d(m as u64, WG))?
             }
-            HeadKernel::Subgroup | HeadKernel::SubgroupFallback | HeadKernel::SubgroupBuffers => {
+            _ => {
                 let lanes = self.lanes(ctx);
                 let (spec, per_group) = self.sg_spec(lanes);
                 let groups = grid_1d(m.div_ceil(per_group) as u64, 1);
@@ -179,9 +217,14 @@ impl PackedHead {
                 }
             }
         }
+        Ok(self.recorded(planes, points, m, grid, out))
+    }
+
+    /// `out` with the tape's record of the query (inputs: planes, packed params[, points]).
+    fn recorded(&self, planes: &Tensor, points: Option<&Tensor>, m: usize, grid: (u32, f32), out: Tensor) -> Tensor {
         let mut inputs = vec![planes, &self.params];
         inputs.extend(points);
-        Ok(record(&inputs, out, || {
+        record(&inputs, out, || {
             Box::new(HeadBwd {
                 head: self.detached(),
                 planes: planes.detach(),
@@ -189,7 +232,20 @@ impl PackedHead {
                 m,
                 grid,
             })
-        }))
+        })
+    }
+
+    /// Whether the texel forward (`triplane_mlp_t`) applies: a CPU device with texel buffers, C
+    /// and H multiples of 4 (rows and biases start on texels), K ≤ 4 (b3 is one texel) and the
+    /// planes within `maxTexelBufferElements`.
+    pub fn texel_applies(&self, planes: &Tensor) -> bool {
+        let ctx = planes.ctx();
+        cpu_windows(ctx)
+            && !ctx.tuning().window_heads
+            && self.channels % 4 == 0
+            && self.hidden % 4 == 0
+            && self.head.outputs() <= 4
+            && (planes.numel() as u64).div_ceil(4) <= ctx.caps().max_texels
     }
 
     fn detached(&self) -> PackedHead {
@@ -198,17 +254,18 @@ impl PackedHead {
 
     /// The proj pass: P [3, (N+1)², H], plane pl's share of layer 0 at each pair of grid
     /// coordinates (see glsl/triplane_mlp.comp).
-    fn plane_rows(&self, planes: &Tensor, res: usize, grid: (u32, f32)) -> Result<Tensor> {
+    /// `lanes`: the sg pass's subgroup size (rows lane-major when it divides H), or 1 (plain).
+    fn plane_rows(&self, planes: &Tensor, res: usize, grid: (u32, f32), lanes: u32) -> Result<Tensor> {
         let n1 = grid.0 as usize + 1;
         let count = 3 * n1 * n1;
         let rows = Tensor::empty(planes.ctx(), [3, n1 * n1, self.hidden], DType::F32)?;
         let mut a = Args::new();
         let push = Push { dst: a.write(&rows), ..self.inputs(&mut a, planes, None, self.push(count, 0, res, grid)) };
         let flops = (count * (2 * self.channels * self.hidden + 8 * self.channels)) as u64;
-        // LANES (spec constant 4) picks the rows' layout the sg pass reads (lane-major when it
-        // divides H; see the shader).
+        // LANES (spec constant 4) picks the rows' layout (lane-major when it divides H; see the
+        // shader).
         let [wg, c, h, k] = self.spec();
-        let spec = [wg, c, h, k, self.lanes(planes.ctx())];
+        let spec = [wg, c, h, k, lanes];
         planes.ctx().launch(Shader::TriplaneMlpProj, &push, a.spec(&spec).flops(flops), grid_1d(count as u64, WG))?;
         Ok(rows)
     }
@@ -427,6 +484,12 @@ fn sg_weights(params: &Tensor, channels: usize, h: usize, lanes: u32) -> Result<
         parts.push(reshape(&w, [nin * lanes * tn])?);
     }
     concat(&parts.iter().collect::<Vec<_>>(), 0)
+}
+
+/// Points per invocation of the texel forward: TP · H accumulators near 128 (the texel GEMM's
+/// tile; more spill, fewer fetch each weight for fewer points).
+fn texel_points(hidden: usize) -> usize {
+    (128 / hidden).clamp(1, 8)
 }
 
 /// Rows per block of a weight gradient's sum over query points (see [`weight_grad`]); the
