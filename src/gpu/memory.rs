@@ -87,7 +87,7 @@ impl MemoryState {
         location: MemoryLocation,
         name: &str,
     ) -> Result<Buffer, GpuError> {
-        let size = size.max(16).next_multiple_of(16);
+        let size = variant_stable_size(size);
         if size > self.max_alloc {
             return Err(GpuError::TooLarge { requested: size, max: self.max_alloc });
         }
@@ -274,4 +274,23 @@ impl Drop for BufferInner {
             self.mem.live.fetch_sub(self.size, Ordering::Relaxed);
         }
     }
+}
+
+/// The bytes allocated for a request of `size`: a multiple of 16 (a texel) that is neither a
+/// power of two nor has bits 8–15 all zero. llvmpipe keys each compiled kernel on the state of
+/// every texel buffer it reads, and two fields of that state come from the buffer's byte size:
+/// `pot_width` (a power of two) and `level_zero_only` (read from the view's `u.tex.last_level`,
+/// which shares its bits with bits 8–15 of `u.buf.size`). Without this, a texel kernel compiled
+/// for one set of tensor sizes was compiled again for the next (a second run still compiled),
+/// and the plan helper's zero-work-group dispatches, on a 64 KiB dummy, compiled a variant no
+/// command used. At most 272 bytes more per buffer.
+pub(crate) fn variant_stable_size(size: u64) -> u64 {
+    let mut s = size.max(16).next_multiple_of(16);
+    if s.is_power_of_two() {
+        s += 16;
+    }
+    if (s >> 8) & 0xff == 0 {
+        s += 256; // bit 8 set; not a power of two (s had bits 8-15 clear and was not one)
+    }
+    s
 }
