@@ -9,6 +9,7 @@
 //! variant triplane_mlp_sgw PASS_SG WINDOWED
 //! variant triplane_mlp_proj PASS_PROJ
 //! variant triplane_mlp_t PASS_TEXEL
+//! variant triplane_mlp_t_proj PASS_TEXEL TEXEL_PROJ
 // Fused triplane sampling + MLP head (§2.3, §2.4; src/model/heads.rs), one invocation per query
 // point. planes [3, C, R, R] (xy, xz, zy; bilinear, align_corners=False, zero padding) → 3C
 // features → Lin(3C,H) ReLU Lin(H,H) ReLU Lin(H,H) ReLU Lin(H,K) → output transform.
@@ -260,6 +261,65 @@ void NAME(float src[TP][H], uint off_w, inout float dst[TP][NO]) {              
 DENSE_T(hidden_t, H)
 DENSE_T(out_t, K)
 
+// Layer 0's share of plane `pl` for TP samples of it at plane coordinates g[q]: added to acc[q][j]
+// as Σ_c W0[j, pl·C + c]·f_c in c order (f_c bilinear in the channel-last planes, slot 1).
+void plane_layer0(uint pl, vec2 g[TP], inout float acc[TP][H]) {
+    uvec4 o[TP];
+    vec4 w[TP];
+    [[unroll]] for (uint q = 0; q < TP; ++q) {
+        vec4 dx, dy;
+        taps(g[q], o[q], w[q], dx, dy);
+        o[q] = (o[q] + pl * p.res * p.res) * C4;
+    }
+    [[dont_unroll]] for (uint cb = 0; cb < C4; ++cb) {
+        vec4 x[TP];
+        [[unroll]] for (uint q = 0; q < TP; ++q) {
+            x[q] = w[q].x * texelFetch(texels[1], int(o[q].x + cb)) + w[q].y * texelFetch(texels[1], int(o[q].y + cb))
+                 + w[q].z * texelFetch(texels[1], int(o[q].z + cb)) + w[q].w * texelFetch(texels[1], int(o[q].w + cb));
+        }
+        uint col = pl * C4 + cb; // W0's texel column
+        [[unroll]] for (uint j = 0; j < H; ++j) {
+            vec4 wt = texelFetch(texels[0], int(j * (F / 4) + col));
+            [[unroll]] for (uint q = 0; q < TP; ++q) {
+                float s = acc[q][j];
+                s += wt.x * x[q].x;
+                s += wt.y * x[q].y;
+                s += wt.z * x[q].z;
+                s += wt.w * x[q].w;
+                acc[q][j] = s;
+            }
+        }
+    }
+}
+
+#if defined(TEXEL_PROJ)
+// The proj pass (see PASS_PROJ) on texels: TP rows of one plane per invocation, stored plain
+// (dst [3, (N+1)², H], a row as H / 4 vec4s); each value is 0 + Σ_c in c order, as there.
+void main() {
+    uint n1 = p.grid_n + 1, nn = n1 * n1;
+    uint per_plane = (nn + TP - 1) / TP;
+    uint id = linear_id(WG);
+    if (id >= 3 * per_plane) return;
+    uint pl = id / per_plane;
+    uint ab0 = (id % per_plane) * TP;
+    float fn = float(p.grid_n);
+    vec2 g[TP];
+    float acc[TP][H];
+    [[unroll]] for (uint q = 0; q < TP; ++q) {
+        uint ab = min(ab0 + q, nn - 1);
+        g[q] = (vec2(float(ab / n1) / fn, float(ab % n1) / fn) - 0.5) * p.grid_scale;
+        [[unroll]] for (uint j = 0; j < H; ++j) acc[q][j] = 0.0;
+    }
+    plane_layer0(pl, g, acc);
+    Vec4Buf dst = Vec4Buf(uint64_t(p.dst));
+    [[unroll]] for (uint q = 0; q < TP; ++q) {
+        if (ab0 + q >= nn) break;
+        uint row = pl * nn + ab0 + q;
+        [[unroll]] for (uint jb = 0; jb < H4; ++jb)
+            dst.v[row * H4 + jb] = vec4(acc[q][4 * jb], acc[q][4 * jb + 1], acc[q][4 * jb + 2], acc[q][4 * jb + 3]);
+    }
+}
+#else
 void main() {
     uint i0 = linear_id(WG) * TP;
     if (i0 >= p.m) return;
@@ -286,34 +346,10 @@ void main() {
         }
     } else {
         // Layer 0 over the sampled features, 4 channels of one plane at a time: a texel per tap.
-        uint rr = p.res * p.res;
         [[dont_unroll]] for (uint pl = 0; pl < 3; ++pl) {
-            uvec4 o[TP];
-            vec4 w[TP];
-            [[unroll]] for (uint q = 0; q < TP; ++q) {
-                vec4 dx, dy;
-                taps(plane_coords(point_of(p.first + min(i0 + q, p.m - 1)), pl), o[q], w[q], dx, dy);
-                o[q] = (o[q] + pl * rr) * C4;
-            }
-            [[dont_unroll]] for (uint cb = 0; cb < C4; ++cb) {
-                vec4 x[TP];
-                [[unroll]] for (uint q = 0; q < TP; ++q) {
-                    x[q] = w[q].x * texelFetch(texels[1], int(o[q].x + cb)) + w[q].y * texelFetch(texels[1], int(o[q].y + cb))
-                         + w[q].z * texelFetch(texels[1], int(o[q].z + cb)) + w[q].w * texelFetch(texels[1], int(o[q].w + cb));
-                }
-                uint col = pl * C4 + cb; // W0's texel column
-                [[unroll]] for (uint j = 0; j < H; ++j) {
-                    vec4 wt = texelFetch(texels[0], int(j * (F / 4) + col));
-                    [[unroll]] for (uint q = 0; q < TP; ++q) {
-                        float s = h[q][j];
-                        s += wt.x * x[q].x;
-                        s += wt.y * x[q].y;
-                        s += wt.z * x[q].z;
-                        s += wt.w * x[q].w;
-                        h[q][j] = s;
-                    }
-                }
-            }
+            vec2 g[TP];
+            [[unroll]] for (uint q = 0; q < TP; ++q) g[q] = plane_coords(point_of(p.first + min(i0 + q, p.m - 1)), pl);
+            plane_layer0(pl, g, h);
         }
     }
     [[unroll]] for (uint q = 0; q < TP; ++q) {
@@ -346,6 +382,7 @@ void main() {
         [[unroll]] for (uint o = 0; o < K; ++o) p.dst.v[(i0 + q) * K + o] = out_transform(y[q][o], o);
     }
 }
+#endif
 #elif defined(PASS_FWD) || defined(PASS_SAVE) || defined(PASS_SG)
 // One point per invocation (fwd, save; the sg pass's fallback when the pipeline's subgroup size
 // is not LANES).

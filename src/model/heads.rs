@@ -161,31 +161,18 @@ impl PackedHead {
         };
         // Grid mode in the sg kernel: layer 0 factored by plane (the proj pass), so a grid
         // vertex costs three row reads instead of 3C bilinear samples and a 3C × H product.
-        let rows = match kernel {
-            _ if grid.0 == 0 => None,
-            HeadKernel::Subgroup | HeadKernel::SubgroupBuffers => Some(self.plane_rows(planes, r, grid, self.lanes(ctx))?),
-            // Plain rows (one "lane"): the texel kernel reads a point's H values as H / 4 texels.
-            HeadKernel::Texel => Some(self.plane_rows(planes, r, grid, 1)?),
-            _ => None,
-        };
-        let layer0 = if rows.is_some() { 3 * h } else { f * h + 4 * f };
+        let layer0 = if grid.0 > 0 && kernel != HeadKernel::Point { 3 * h } else { f * h + 4 * f };
         let flops = m as u64 * (2 * (layer0 + 2 * h * h + h * k)) as u64;
         if kernel == HeadKernel::Texel {
-            // Slot 0: the packed params; slot 1: the rows, or the planes channel-last.
-            let cl = match rows {
-                Some(_) => None,
-                None => Some(permute(&planes.detach(), &[0, 2, 3, 1])?),
-            };
-            let mut a = Args::new();
-            a.texel(&self.params)?;
-            a.texel(rows.as_ref().or(cl.as_ref()).expect("one of the two"))?;
-            let push = Push { dst: a.write(&out), ..self.inputs(&mut a, planes, points, self.push(m, 0, r, grid)) };
-            let tp = texel_points(h);
-            let [wg, c, h, k] = self.spec();
-            let spec = [wg, c, h, k, tp as u32, rows.is_some() as u32];
-            ctx.launch(Shader::TriplaneMlpT, &push, a.spec(&spec).flops(flops), grid_1d(m.div_ceil(tp) as u64, WG))?;
+            self.texel_forward(planes, points, m, grid, &out, flops)?;
             return Ok(self.recorded(planes, points, m, grid, out));
         }
+        let rows = match kernel {
+            HeadKernel::Subgroup | HeadKernel::SubgroupBuffers if grid.0 > 0 => {
+                Some(self.plane_rows(planes, r, grid, self.lanes(ctx))?)
+            }
+            _ => None,
+        };
         let wsg = (kernel != HeadKernel::Point).then_some(&self.wsg);
         let mut a = Args::new();
         let push = Push {
@@ -233,6 +220,41 @@ impl PackedHead {
                 grid,
             })
         })
+    }
+
+    /// The texel forward into `out`: texel slot 0 the packed params, slot 1 the planes
+    /// channel-last [3, R, R, C] (one permute) or, in grid mode, the rows of the texel proj pass
+    /// (`triplane_mlp_t_proj`, plain layout) made from them.
+    fn texel_forward(&self, planes: &Tensor, points: Option<&Tensor>, m: usize, grid: (u32, f32), out: &Tensor, flops: u64) -> Result<()> {
+        let ctx = planes.ctx();
+        let r = self.check_planes(planes)?;
+        let (c, h) = (self.channels, self.hidden);
+        let tp = texel_points(h);
+        let [wg, cs, hs, ks] = self.spec();
+        let cl = permute(&planes.detach(), &[0, 2, 3, 1])?;
+        let rows = match grid.0 {
+            0 => None,
+            n => {
+                let nn = (n as usize + 1).pow(2);
+                let rows = Tensor::empty(ctx, [3, nn, h], DType::F32)?;
+                let mut a = Args::new();
+                a.texel(&self.params)?;
+                a.texel(&cl)?;
+                let push = Push { dst: a.write(&rows), ..self.push(3 * nn, 0, r, grid) };
+                let spec = [wg, cs, hs, ks, tp as u32];
+                let flops = (3 * nn * (2 * c * h + 8 * c)) as u64;
+                let invocations = 3 * nn.div_ceil(tp);
+                ctx.launch(Shader::TriplaneMlpTProj, &push, a.spec(&spec).flops(flops), grid_1d(invocations as u64, WG))?;
+                Some(rows)
+            }
+        };
+        let mut a = Args::new();
+        a.texel(&self.params)?;
+        a.texel(rows.as_ref().unwrap_or(&cl))?;
+        let push = Push { dst: a.write(out), points: a.read_opt(points), ..self.push(m, 0, r, grid) };
+        let spec = [wg, cs, hs, ks, tp as u32, rows.is_some() as u32];
+        ctx.launch(Shader::TriplaneMlpT, &push, a.spec(&spec).flops(flops), grid_1d(m.div_ceil(tp) as u64, WG))?;
+        Ok(())
     }
 
     /// Whether the texel forward (`triplane_mlp_t`) applies: a CPU device with texel buffers, C
