@@ -628,8 +628,8 @@ fn fused_triplane_sampler_and_mlp_match_the_reference_at_awkward_sizes() {
 }
 
 /// The texel forward (`HeadKernel::Texel`, CPU devices with texel buffers) at the sizes it takes:
-/// C and H multiples of 4, with 8, 4 and 2 points per invocation (H = 12, 32, 64; 1037 points, so
-/// the last invocation's points run past M), planes 6² and 8², points inside and outside the
+/// C and H multiples of 4, with 5, 2, 1 and 8 points per invocation (H = 12, 32, 64, 4; 1037
+/// points, so the last invocation's points run past M), planes 6² and 8², points inside and outside the
 /// planes, all three heads and the grid mode (the proj pass's plain rows). `Auto` takes it there
 /// (the profile names the kernel); with C or H not a multiple of 4 it is an error and `Auto` takes
 /// the subgroup kernel.

@@ -508,10 +508,12 @@ fn sg_weights(params: &Tensor, channels: usize, h: usize, lanes: u32) -> Result<
     concat(&parts.iter().collect::<Vec<_>>(), 0)
 }
 
-/// Points per invocation of the texel forward: TP · H accumulators near 128 (the texel GEMM's
-/// tile; more spill, fewer fetch each weight for fewer points).
+/// Points per invocation of the texel forward: TP · H accumulators near 64. Each weight texel
+/// serves TP points, but lavapipe's compile time grows faster than TP (small config, H = 32: TP 1 /
+/// 2 / 4 / 8 compile in 0.35 / 0.6–0.7 / 1.6–1.8 / 5.2–5.5 s per kernel; TP 4 ran the grid ~25%
+/// faster than TP 2 and cost a cold reconstruct 6.1–7.6 s against 5.2 s).
 fn texel_points(hidden: usize) -> usize {
-    (128 / hidden).clamp(1, 8)
+    (64 / hidden).clamp(1, 8)
 }
 
 /// Rows per block of a weight gradient's sum over query points (see [`weight_grad`]); the
