@@ -55,6 +55,14 @@ fn fwd_rows_windowed(d: usize) -> usize {
     (256 / d.max(1)).clamp(1, 8)
 }
 
+/// [`fwd_rows`] of the texel kernel (`attention_fwd_t`, CPU devices with texel buffers): RQ·D ≤
+/// 128. At D = 64, 2 rows compile in 0.63 s on lavapipe against 1.39 s for 4 (fresh caches), run
+/// the small reconstruct's attention as fast (profiled 424 vs 414 ms) and the bench 7% slower
+/// (46.6–46.8 vs 42.7–43.8 ms): the compile is on a first run's path, the 7% is not.
+fn fwd_rows_texel(d: usize) -> usize {
+    (128 / d.max(1)).clamp(1, 8)
+}
+
 /// Rows per invocation of the backward's dQ and dK/dV passes, which keep three and four
 /// vectors per row in registers: RQ·D ≤ 256, at most 4.
 fn bwd_rows(d: usize) -> usize {
@@ -258,8 +266,8 @@ pub fn attention_fwd(q: &Tensor, k: &Tensor, v: &Tensor, scale: Option<f32>) -> 
     let o = Tensor::empty(ctx, q.shape().clone(), DType::F32)?;
     let lse = Tensor::empty(ctx, [dm.b, dm.h, dm.nq], DType::F32)?;
     let flops = (4 * dm.nq * dm.nk * dm.d) as u64; // per head
-    let rw = fwd_rows_windowed(dm.d);
-    if texel_rows(&dm, Shader::AttentionFwdT, [k, v], dm.nq.div_ceil(rw), rw, flops, |a| Push {
+    let rt = fwd_rows_texel(dm.d);
+    if texel_rows(&dm, Shader::AttentionFwdT, [k, v], dm.nq.div_ceil(rt), rt, flops, |a| Push {
         q: a.read(q),
         o: a.write(&o),
         lse: a.write(&lse),
@@ -267,6 +275,7 @@ pub fn attention_fwd(q: &Tensor, k: &Tensor, v: &Tensor, scale: Option<f32>) -> 
     })? {
         return Ok((o, lse));
     }
+    let rw = fwd_rows_windowed(dm.d);
     if windowed_rows(&dm, Shader::AttentionFwdW, [k, v], dm.nk, dm.nq.div_ceil(rw), rw, flops, |a| Push {
         q: a.read(q),
         k: a.read(k),
