@@ -3,6 +3,7 @@
 //! variant triplane_mlp_save PASS_SAVE
 //! variant triplane_mlp_bwd PASS_BWD FIXED_ATOMICS
 //! variant triplane_mlp_bwd_cas PASS_BWD CAS_ATOMICS
+//! variant triplane_mlp_bwd_t PASS_BWD FIXED_ATOMICS TEXEL_BWD
 //! variant triplane_mlp_fixed PASS_FIXED
 //! variant triplane_mlp_sg PASS_SG
 //! variant triplane_mlp_sg_save PASS_SG PASS_SAVE
@@ -686,6 +687,108 @@ void main() {
     }
 }
 #endif
+#elif defined(TEXEL_BWD)
+// The bwd pass (below) on texels (CPU devices, where the texel forward applies): the params from
+// texel slot 0, 4 per fetch at the same texel in every lane, and for d(points) the planes
+// channel-last [3, R, R, C] from slot 1 (a tap's 4 channels per fetch), where the buffer-reference
+// pass loads every weight in every lane one by one. The same additions in the same order, so the
+// same bits; the scatter into d(planes) is unchanged.
+layout(set = 0, binding = 1) uniform samplerBuffer texels[TEXEL_SLOTS];
+const uint C4 = C / 4;
+const uint H4 = H / 4;
+
+// dst[k] = Σ_j W[j, k]·src[j] (j ascending) for the [H, H] matrix at `off` (a multiple of 4).
+void back_t(uint off, float src[H], out float dst[H]) {
+    [[unroll]] for (uint k = 0; k < H; ++k) dst[k] = 0.0;
+    [[dont_unroll]] for (uint j = 0; j < H; ++j) {
+        float s = src[j];
+        [[unroll]] for (uint kb = 0; kb < H4; ++kb) {
+            vec4 w = texelFetch(texels[0], int(off / 4 + j * H4 + kb));
+            [[unroll]] for (uint u = 0; u < 4; ++u) dst[4 * kb + u] += w[u] * s;
+        }
+    }
+}
+
+void main() {
+    uint i = linear_id(WG);
+    if (i >= p.m) return;
+    uint gi = p.first + i;
+    uint off_a0 = p.m * F;
+    // D2 = (W3ᵀ D3) ∘ [A2 > 0]
+    float d[H];
+    [[unroll]] for (uint k = 0; k < H; ++k) d[k] = 0.0;
+    [[unroll]] for (uint o = 0; o < K; ++o) {
+        float g = p.grads.v[3 * p.m * H + i * K + o];
+        [[unroll]] for (uint kb = 0; kb < H4; ++kb) {
+            vec4 w = texelFetch(texels[0], int((OFF_W3 + o * H) / 4 + kb));
+            [[unroll]] for (uint u = 0; u < 4; ++u) d[4 * kb + u] += w[u] * g;
+        }
+    }
+    [[unroll]] for (uint k = 0; k < H; ++k) {
+        if (p.acts.v[off_a0 + (2 * p.m + i) * H + k] <= 0.0) d[k] = 0.0;
+        p.grads.v[(2 * p.m + i) * H + k] = d[k];
+    }
+    // D1 = (W2ᵀ D2) ∘ [A1 > 0], D0 = (W1ᵀ D1) ∘ [A0 > 0]
+    float e[H];
+    back_t(OFF_W2, d, e);
+    [[unroll]] for (uint k = 0; k < H; ++k) {
+        if (p.acts.v[off_a0 + (p.m + i) * H + k] <= 0.0) e[k] = 0.0;
+        p.grads.v[(p.m + i) * H + k] = e[k];
+    }
+    back_t(OFF_W1, e, d);
+    [[unroll]] for (uint k = 0; k < H; ++k) {
+        if (p.acts.v[off_a0 + i * H + k] <= 0.0) d[k] = 0.0;
+        p.grads.v[i * H + k] = d[k];
+    }
+    bool want_planes = uint64_t(p.dplanes) != 0;
+    bool want_points = uint64_t(p.dpoints) != 0 && p.grid_n == 0;
+    if (!want_planes && !want_points) return;
+    vec3 pt = point_of(gi);
+    vec3 dpt = vec3(0.0);
+    uint plane_size = p.res * p.res;
+    U64Buf acc = U64Buf(uint64_t(p.dplanes));
+    [[dont_unroll]] for (uint pl = 0; pl < 3; ++pl) {
+        uvec4 o;
+        vec4 w, wdx, wdy;
+        taps(plane_coords(pt, pl), o, w, wdx, wdy);
+        uvec4 t = (o + pl * plane_size) * C4; // the taps' first texels in the channel-last planes
+        vec2 dg = vec2(0.0);
+        [[dont_unroll]] for (uint cb = 0; cb < C4; ++cb) {
+            // d(features) of 4 channels: Σ_j W0[j, col]·D0[j], j ascending.
+            vec4 df = vec4(0.0);
+            [[dont_unroll]] for (uint j = 0; j < H; ++j) df += texelFetch(texels[0], int(j * (F / 4) + pl * C4 + cb)) * d[j];
+            vec4 f00 = vec4(0.0), f10 = vec4(0.0), f01 = vec4(0.0), f11 = vec4(0.0);
+            if (want_points) {
+                f00 = texelFetch(texels[1], int(t.x + cb));
+                f10 = texelFetch(texels[1], int(t.y + cb));
+                f01 = texelFetch(texels[1], int(t.z + cb));
+                f11 = texelFetch(texels[1], int(t.w + cb));
+            }
+            [[unroll]] for (uint u = 0; u < 4; ++u) {
+                uint base = (pl * C + 4 * cb + u) * plane_size;
+                if (want_planes) {
+                    if (w.x != 0.0) atomic_add_fixed(acc, base + o.x, w.x * df[u]);
+                    if (w.y != 0.0) atomic_add_fixed(acc, base + o.y, w.y * df[u]);
+                    if (w.z != 0.0) atomic_add_fixed(acc, base + o.z, w.z * df[u]);
+                    if (w.w != 0.0) atomic_add_fixed(acc, base + o.w, w.w * df[u]);
+                }
+                if (want_points) {
+                    float sx = wdx.x * f00[u] + wdx.y * f10[u] + wdx.z * f01[u] + wdx.w * f11[u];
+                    float sy = wdy.x * f00[u] + wdy.y * f10[u] + wdy.z * f01[u] + wdy.w * f11[u];
+                    dg += df[u] * vec2(sx, sy);
+                }
+            }
+        }
+        if (pl == 0) dpt.xy += dg;
+        else if (pl == 1) dpt.xz += dg;
+        else dpt.zy += dg;
+    }
+    if (want_points) {
+        p.dpoints.v[3 * gi] = dpt.x;
+        p.dpoints.v[3 * gi + 1] = dpt.y;
+        p.dpoints.v[3 * gi + 2] = dpt.z;
+    }
+}
 #else
 void main() {
     uint i = linear_id(WG);

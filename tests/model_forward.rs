@@ -720,17 +720,21 @@ fn fd(f: &mut dyn FnMut(f64) -> f64, x: f64) -> f64 {
 /// reference, entry by entry: every plane texel, every weight and bias of the head, every point
 /// coordinate; all three heads, arbitrary points and the grid mode, with the native float atomics
 /// and with the compare-and-swap fallback (there in chunks of 10 points, through a 4 KiB scratch
-/// budget).
+/// budget); and at C = 8, H = 12 under `Auto`, which on CPU devices with texel buffers runs the
+/// texel forward and the texel bwd pass (the profile says so).
 #[test]
 fn fused_head_backward_matches_finite_differences_of_the_reference() {
-    for cas in [false, true] {
+    for (cas, channels, hidden, kernel) in
+        [(false, 5, 13, HeadKernel::Subgroup), (true, 5, 13, HeadKernel::SubgroupFallback), (false, 8, 12, HeadKernel::Auto)]
+    {
         let scratch_bytes = cas.then_some(4096);
-        let opts = dimer::ContextOptions { validate: true, cas_atomics: cas, scratch_bytes, ..Default::default() };
+        let profile = kernel == HeadKernel::Auto;
+        let opts = dimer::ContextOptions { validate: true, cas_atomics: cas, scratch_bytes, profile, ..Default::default() };
         let own = Context::with_options(opts).unwrap();
         let ctx = &own;
         let mut c = Config::tiny();
-        c.triplane_dim = 5;
-        c.mlp_hidden = 13;
+        c.triplane_dim = channels;
+        c.mlp_hidden = hidden;
         c.triplane_low_res = 3;
         let (w, h) = random_weights(ctx, c.clone(), 21);
         let mut rng = Rng::new(9);
@@ -756,7 +760,7 @@ fn fused_head_backward_matches_finite_differences_of_the_reference() {
             // The sg save pass; with CAS, its one-point-per-invocation fallback (the `Point`
             // kernel's save code).
             let mut ph = PackedHead::new(&ww, head).unwrap();
-            ph.kernel = if cas { HeadKernel::SubgroupFallback } else { HeadKernel::Subgroup };
+            ph.kernel = kernel;
             let out = match grid {
                 Some(n) => ph.query_grid(&pt, n, 2.3).unwrap(),
                 None => ph.query(&pt, &pp).unwrap(),
@@ -764,7 +768,7 @@ fn fused_head_backward_matches_finite_differences_of_the_reference() {
             let rt = upload(ctx, &wr, &[nq, k]);
             let loss = dimer::ops::reduce::sum_all(&dimer::ops::binary::mul(&out, &rt).unwrap()).unwrap();
             let grads = tape.backward(&loss).unwrap();
-            let what = format!("{head:?} {} (cas {cas})", if grid.is_some() { "grid" } else { "points" });
+            let what = format!("{head:?} {} (cas {cas}, {kernel:?}, C {channels}, H {hidden})", if grid.is_some() { "grid" } else { "points" });
             if !cas {
                 // The fixed-point scatter: a second backward gives the same bits.
                 assert!(ctx.deterministic_scatter(), "lavapipe has 64-bit atomics");
@@ -850,6 +854,12 @@ fn fused_head_backward_matches_finite_differences_of_the_reference() {
         }
         own.sync().unwrap();
         assert!(own.validation_messages().is_empty(), "{:?}", own.validation_messages());
+        if profile && dimer::gpu::cpu_windows(ctx) {
+            let report = ctx.profile_report().unwrap_or_default();
+            for kernel in ["triplane_mlp_t", "triplane_mlp_bwd_t"] {
+                assert!(report.contains(&format!("{kernel} ")), "{kernel} did not run:\n{report}");
+            }
+        }
     }
 }
 

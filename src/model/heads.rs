@@ -399,7 +399,15 @@ impl PackedHead {
         let per_point = 4 * (f + 6 * h + k);
         let chunk = (ctx.tuning().scratch_bytes / per_point).clamp(1, m.max(1));
         let chunk = if chunk > SPLIT_K { chunk / SPLIT_K * SPLIT_K } else { chunk };
-        let bwd = if fixed { Shader::TriplaneMlpBwd } else { Shader::TriplaneMlpBwdCas };
+        // The texel bwd pass (same bits as TriplaneMlpBwd) where the texel forward would run; it
+        // reads the planes channel-last for d(points).
+        let texel_bwd = fixed && matches!(self.kernel, HeadKernel::Auto | HeadKernel::Texel) && self.texel_applies(planes);
+        let cl = if texel_bwd { Some(permute(&planes.detach(), &[0, 2, 3, 1])?) } else { None };
+        let bwd = match (texel_bwd, fixed) {
+            (true, _) => Shader::TriplaneMlpBwdT,
+            (false, true) => Shader::TriplaneMlpBwd,
+            (false, false) => Shader::TriplaneMlpBwdCas,
+        };
         let mut first = 0;
         let wsg = (self.kernel != HeadKernel::Point).then_some(&self.wsg);
         while first < m {
@@ -422,6 +430,10 @@ impl PackedHead {
                 ctx.launch(Shader::TriplaneMlpSgSave, &push, a.spec(&spec), grid_1d(mc.div_ceil(per_group) as u64, 1))?;
             }
             let mut a = Args::new();
+            if let Some(cl) = &cl {
+                a.texel(&self.params)?;
+                a.texel(cl)?;
+            }
             let push = Push {
                 acts: a.read(&acts),
                 grads: a.write(&grads),
