@@ -11,6 +11,7 @@
 //! variant triplane_mlp_proj PASS_PROJ
 //! variant triplane_mlp_t PASS_TEXEL
 //! variant triplane_mlp_t_proj PASS_TEXEL TEXEL_PROJ
+//! variant triplane_mlp_t_save PASS_TEXEL TEXEL_SAVE
 // Fused triplane sampling + MLP head (§2.3, §2.4; src/model/heads.rs), one invocation per query
 // point. planes [3, C, R, R] (xy, xz, zy; bilinear, align_corners=False, zero padding) → 3C
 // features → Lin(3C,H) ReLU Lin(H,H) ReLU Lin(H,H) ReLU Lin(H,K) → output transform.
@@ -264,7 +265,7 @@ DENSE_T(out_t, K)
 
 // Layer 0's share of plane `pl` for TP samples of it at plane coordinates g[q]: added to acc[q][j]
 // as Σ_c W0[j, pl·C + c]·f_c in c order (f_c bilinear in the channel-last planes, slot 1).
-void plane_layer0(uint pl, vec2 g[TP], inout float acc[TP][H]) {
+void plane_layer0(uint pl, vec2 g[TP], uint i0, inout float acc[TP][H]) {
     uvec4 o[TP];
     vec4 w[TP];
     [[unroll]] for (uint q = 0; q < TP; ++q) {
@@ -277,6 +278,10 @@ void plane_layer0(uint pl, vec2 g[TP], inout float acc[TP][H]) {
         [[unroll]] for (uint q = 0; q < TP; ++q) {
             x[q] = w[q].x * texelFetch(texels[1], int(o[q].x + cb)) + w[q].y * texelFetch(texels[1], int(o[q].y + cb))
                  + w[q].z * texelFetch(texels[1], int(o[q].z + cb)) + w[q].w * texelFetch(texels[1], int(o[q].w + cb));
+#if defined(TEXEL_SAVE)
+            // The save pass's features F [m, 3C] (4 channels, one vec4 store).
+            if (i0 + q < p.m) Vec4Buf(uint64_t(p.acts)).v[((i0 + q) * F + pl * C) / 4 + cb] = x[q];
+#endif
         }
         uint col = pl * C4 + cb; // W0's texel column
         [[unroll]] for (uint j = 0; j < H; ++j) {
@@ -311,7 +316,7 @@ void main() {
         g[q] = (vec2(float(ab / n1) / fn, float(ab % n1) / fn) - 0.5) * p.grid_scale;
         [[unroll]] for (uint j = 0; j < H; ++j) acc[q][j] = 0.0;
     }
-    plane_layer0(pl, g, acc);
+    plane_layer0(pl, g, 0, acc);
     Vec4Buf dst = Vec4Buf(uint64_t(p.dst));
     [[unroll]] for (uint q = 0; q < TP; ++q) {
         if (ab0 + q >= nn) break;
@@ -321,6 +326,21 @@ void main() {
     }
 }
 #else
+#if defined(TEXEL_SAVE)
+// The save pass (see the header) of the texel forward: features, A0, A1, A2 into `acts` and D3
+// into `grads`, for the m points from `first` (grid mode samples the grid points: no proj rows).
+void save_acts(float h[TP][H], uint i0, uint off) {
+    [[unroll]] for (uint q = 0; q < TP; ++q) {
+        if (i0 + q >= p.m) break;
+        [[unroll]] for (uint jb = 0; jb < H4; ++jb)
+            Vec4Buf(uint64_t(p.acts)).v[(off + (i0 + q) * H) / 4 + jb] = vec4(h[q][4 * jb], h[q][4 * jb + 1], h[q][4 * jb + 2], h[q][4 * jb + 3]);
+    }
+}
+const bool factored = false;
+#else
+const bool factored = FACTORED;
+#endif
+
 void main() {
     uint i0 = linear_id(WG) * TP;
     if (i0 >= p.m) return;
@@ -331,7 +351,7 @@ void main() {
             [[unroll]] for (uint u = 0; u < 4; ++u) h[q][4 * jb + u] = b[u];
         }
     }
-    if (FACTORED) {
+    if (factored) {
         // Grid mode: layer 0 = b0 + the three planes' rows (the proj pass), added in that order.
         uint n1 = p.grid_n + 1;
         [[unroll]] for (uint q = 0; q < TP; ++q) {
@@ -350,12 +370,15 @@ void main() {
         [[dont_unroll]] for (uint pl = 0; pl < 3; ++pl) {
             vec2 g[TP];
             [[unroll]] for (uint q = 0; q < TP; ++q) g[q] = plane_coords(point_of(p.first + min(i0 + q, p.m - 1)), pl);
-            plane_layer0(pl, g, h);
+            plane_layer0(pl, g, i0, h);
         }
     }
     [[unroll]] for (uint q = 0; q < TP; ++q) {
         [[unroll]] for (uint j = 0; j < H; ++j) h[q][j] = max(h[q][j], 0.0);
     }
+#if defined(TEXEL_SAVE)
+    save_acts(h, i0, p.m * F);
+#endif
     // Layers 1 and 2 (H → H) as a loop: one copy of the dense code.
     [[dont_unroll]] for (uint li = 0u; li < 2u; ++li) {
         uint off = OFF_W1 + li * (H * H + H);
@@ -370,6 +393,9 @@ void main() {
         [[unroll]] for (uint q = 0; q < TP; ++q) {
             [[unroll]] for (uint j = 0; j < H; ++j) h[q][j] = max(g[q][j], 0.0);
         }
+#if defined(TEXEL_SAVE)
+        save_acts(h, i0, p.m * F + (li + 1) * p.m * H);
+#endif
     }
     // Layer 3 (H → K) and the output transform.
     float y[TP][K];
@@ -380,7 +406,12 @@ void main() {
     out_t(h, OFF_W3, y);
     [[unroll]] for (uint q = 0; q < TP; ++q) {
         if (i0 + q >= p.m) break;
+#if defined(TEXEL_SAVE)
+        uint i = i0 + q;
+        [[unroll]] for (uint o = 0; o < K; ++o) p.grads.v[3 * p.m * H + i * K + o] = p.gy.v[(p.first + i) * K + o] * out_derivative(y[q][o], o);
+#else
         [[unroll]] for (uint o = 0; o < K; ++o) p.dst.v[(i0 + q) * K + o] = out_transform(y[q][o], o);
+#endif
     }
 }
 #endif

@@ -683,7 +683,11 @@ fn texel_heads_match_the_reference() {
                 ph.kernel = kernel;
                 let n = 9;
                 let got = ph.query_grid(&pt, n, 2.1).unwrap();
-                check(&what("sdf on the 10³ grid"), &host(&got), &ref_head(&c, &h, Head::Sdf, &planes, &grid_points(n, 2.1)));
+                check(
+                    &what("sdf on the 10³ grid"),
+                    &host(&got),
+                    &ref_head(&c, &h, Head::Sdf, &planes, &grid_points(n, 2.1)),
+                );
             }
         }
         let report = ctx.profile_report().unwrap_or_default();
@@ -721,15 +725,18 @@ fn fd(f: &mut dyn FnMut(f64) -> f64, x: f64) -> f64 {
 /// coordinate; all three heads, arbitrary points and the grid mode, with the native float atomics
 /// and with the compare-and-swap fallback (there in chunks of 10 points, through a 4 KiB scratch
 /// budget); and at C = 8, H = 12 under `Auto`, which on CPU devices with texel buffers runs the
-/// texel forward and the texel bwd pass (the profile says so).
+/// texel forward, save and bwd passes (the profile says so).
 #[test]
 fn fused_head_backward_matches_finite_differences_of_the_reference() {
-    for (cas, channels, hidden, kernel) in
-        [(false, 5, 13, HeadKernel::Subgroup), (true, 5, 13, HeadKernel::SubgroupFallback), (false, 8, 12, HeadKernel::Auto)]
-    {
+    for (cas, channels, hidden, kernel) in [
+        (false, 5, 13, HeadKernel::Subgroup),
+        (true, 5, 13, HeadKernel::SubgroupFallback),
+        (false, 8, 12, HeadKernel::Auto),
+    ] {
         let scratch_bytes = cas.then_some(4096);
         let profile = kernel == HeadKernel::Auto;
-        let opts = dimer::ContextOptions { validate: true, cas_atomics: cas, scratch_bytes, profile, ..Default::default() };
+        let opts =
+            dimer::ContextOptions { validate: true, cas_atomics: cas, scratch_bytes, profile, ..Default::default() };
         let own = Context::with_options(opts).unwrap();
         let ctx = &own;
         let mut c = Config::tiny();
@@ -768,7 +775,10 @@ fn fused_head_backward_matches_finite_differences_of_the_reference() {
             let rt = upload(ctx, &wr, &[nq, k]);
             let loss = dimer::ops::reduce::sum_all(&dimer::ops::binary::mul(&out, &rt).unwrap()).unwrap();
             let grads = tape.backward(&loss).unwrap();
-            let what = format!("{head:?} {} (cas {cas}, {kernel:?}, C {channels}, H {hidden})", if grid.is_some() { "grid" } else { "points" });
+            let what = format!(
+                "{head:?} {} (cas {cas}, {kernel:?}, C {channels}, H {hidden})",
+                if grid.is_some() { "grid" } else { "points" }
+            );
             if !cas {
                 // The fixed-point scatter: a second backward gives the same bits.
                 assert!(ctx.deterministic_scatter(), "lavapipe has 64-bit atomics");
@@ -856,7 +866,7 @@ fn fused_head_backward_matches_finite_differences_of_the_reference() {
         assert!(own.validation_messages().is_empty(), "{:?}", own.validation_messages());
         if profile && dimer::gpu::cpu_windows(ctx) {
             let report = ctx.profile_report().unwrap_or_default();
-            for kernel in ["triplane_mlp_t", "triplane_mlp_bwd_t"] {
+            for kernel in ["triplane_mlp_t", "triplane_mlp_t_save", "triplane_mlp_bwd_t"] {
                 assert!(report.contains(&format!("{kernel} ")), "{kernel} did not run:\n{report}");
             }
         }

@@ -225,7 +225,15 @@ impl PackedHead {
     /// The texel forward into `out`: texel slot 0 the packed params, slot 1 the planes
     /// channel-last [3, R, R, C] (one permute) or, in grid mode, the rows of the texel proj pass
     /// (`triplane_mlp_t_proj`, plain layout) made from them.
-    fn texel_forward(&self, planes: &Tensor, points: Option<&Tensor>, m: usize, grid: (u32, f32), out: &Tensor, flops: u64) -> Result<()> {
+    fn texel_forward(
+        &self,
+        planes: &Tensor,
+        points: Option<&Tensor>,
+        m: usize,
+        grid: (u32, f32),
+        out: &Tensor,
+        flops: u64,
+    ) -> Result<()> {
         let ctx = planes.ctx();
         let r = self.check_planes(planes)?;
         let (c, h) = (self.channels, self.hidden);
@@ -244,7 +252,12 @@ impl PackedHead {
                 let spec = [wg, cs, hs, ks, tp as u32];
                 let flops = (3 * nn * (2 * c * h + 8 * c)) as u64;
                 let invocations = 3 * nn.div_ceil(tp);
-                ctx.launch(Shader::TriplaneMlpTProj, &push, a.spec(&spec).flops(flops), grid_1d(invocations as u64, WG))?;
+                ctx.launch(
+                    Shader::TriplaneMlpTProj,
+                    &push,
+                    a.spec(&spec).flops(flops),
+                    grid_1d(invocations as u64, WG),
+                )?;
                 Some(rows)
             }
         };
@@ -399,9 +412,10 @@ impl PackedHead {
         let per_point = 4 * (f + 6 * h + k);
         let chunk = (ctx.tuning().scratch_bytes / per_point).clamp(1, m.max(1));
         let chunk = if chunk > SPLIT_K { chunk / SPLIT_K * SPLIT_K } else { chunk };
-        // The texel bwd pass (same bits as TriplaneMlpBwd) where the texel forward would run; it
-        // reads the planes channel-last for d(points).
-        let texel_bwd = fixed && matches!(self.kernel, HeadKernel::Auto | HeadKernel::Texel) && self.texel_applies(planes);
+        // The texel save and bwd passes where the texel forward would run (with the fixed-point
+        // scatter); they read the planes channel-last. The bwd pass adds as TriplaneMlpBwd does.
+        let texel_bwd =
+            fixed && matches!(self.kernel, HeadKernel::Auto | HeadKernel::Texel) && self.texel_applies(planes);
         let cl = if texel_bwd { Some(permute(&planes.detach(), &[0, 2, 3, 1])?) } else { None };
         let bwd = match (texel_bwd, fixed) {
             (true, _) => Shader::TriplaneMlpBwdT,
@@ -416,6 +430,10 @@ impl PackedHead {
             let grads = Tensor::empty(ctx, mc * (3 * h + k), DType::F32)?;
             let groups = grid_1d(mc as u64, WG);
             let mut a = Args::new();
+            if let Some(cl) = &cl {
+                a.texel(&self.params)?;
+                a.texel(cl)?;
+            }
             let push = Push {
                 acts: a.write(&acts),
                 grads: a.write(&grads),
@@ -423,7 +441,13 @@ impl PackedHead {
                 wsg: a.read_opt(wsg),
                 ..self.inputs(&mut a, planes, points, self.push(mc, first, r, grid))
             };
-            if self.kernel == HeadKernel::Point {
+            if cl.is_some() {
+                // The texel save pass (sampled features also in grid mode: no proj rows).
+                let tp = texel_points(h);
+                let [wg, cs, hs, ks] = self.spec();
+                let spec = [wg, cs, hs, ks, tp as u32, 0];
+                ctx.launch(Shader::TriplaneMlpTSave, &push, a.spec(&spec), grid_1d(mc.div_ceil(tp) as u64, WG))?;
+            } else if self.kernel == HeadKernel::Point {
                 ctx.launch(Shader::TriplaneMlpSave, &push, a.spec(&self.spec()), groups)?;
             } else {
                 let (spec, per_group) = self.sg_spec(self.lanes(ctx));
