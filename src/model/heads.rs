@@ -14,7 +14,7 @@ use crate::autodiff::{record, Backward};
 use crate::gpu::{codes, cpu_windows, grid_1d, push_block, Args, Shader, UNIFORM_SLOTS, WINDOW_FLOATS};
 use crate::ops::axpy::add;
 use crate::ops::gemm::{gemm, GemmOpts};
-use crate::ops::layout::{concat, permute, reshape, slice};
+use crate::ops::layout::{concat, copy_strided, permute, reshape, slice, View};
 use crate::ops::reduce::sum_cols;
 use crate::tensor::{DType, Tensor};
 use crate::Context;
@@ -467,17 +467,19 @@ impl PackedHead {
             };
             ctx.launch(bwd, &push, a.spec(&self.spec()), groups)?;
             if needs.params {
-                let block = |t: &Tensor, off: usize, cols: usize| -> Result<Tensor> {
-                    reshape(&slice(t, 0, off * mc, cols * mc)?, [mc, cols])
-                };
-                let (feat, a0, a1, a2) =
-                    (block(&acts, 0, f)?, block(&acts, f, h)?, block(&acts, f + h, h)?, block(&acts, f + 2 * h, h)?);
-                let (d0, d1, d2, d3) =
-                    (block(&grads, 0, h)?, block(&grads, h, h)?, block(&grads, 2 * h, h)?, block(&grads, 3 * h, k)?);
+                // Layer l's D (in `grads`) and its input X (in `acts`): (first column, width) of
+                // each planar [mc, ·] block.
+                let layers =
+                    [((0, h), (0, f)), ((h, h), (f, h)), ((2 * h, h), (f + h, h)), ((3 * h, k), (f + 2 * h, h))];
                 let mut parts = Vec::with_capacity(8);
-                for (d, x, cols) in [(&d0, &feat, h), (&d1, &a0, h), (&d2, &a1, h), (&d3, &a2, k)] {
-                    parts.push(weight_grad(d, x)?);
-                    parts.push(sum_cols(OP, d, None, 1, mc, cols)?);
+                for ((dc, p), (xc, q)) in layers {
+                    let (dw, db) = weight_grad(
+                        Block { t: &grads, off: dc * mc, cols: p },
+                        Block { t: &acts, off: xc * mc, cols: q },
+                        mc,
+                    )?;
+                    parts.push(dw);
+                    parts.push(db);
                 }
                 let refs: Vec<&Tensor> = parts.iter().collect();
                 let packed = concat(&refs, 0)?;
@@ -556,31 +558,69 @@ fn texel_points(hidden: usize) -> usize {
 /// backward's chunks of points are multiples of it.
 const SPLIT_K: usize = 4096;
 
-/// dW = Dᵀ·X for D [m, p], X [m, q] → [p·q] (flat), summed per block of SPLIT_K rows (one
-/// batched GEMM) and then over the blocks by a tree reduction. A single f32 accumulator over
-/// every query point (1.2M at the paper's 200K eikonal points) drifts by percents from the f64
-/// sum (tests/train_jax.rs, docs/training-checks.md).
-fn weight_grad(d: &Tensor, x: &Tensor) -> Result<Tensor> {
-    let (m, p) = d.shape().dims2(OP)?;
-    let (_, q) = x.shape().dims2(OP)?;
-    let tn = GemmOpts { trans_a: true, ..Default::default() };
-    let rows = |t: &Tensor, r0: usize, n: usize| if n == m { Ok(t.clone()) } else { slice(t, 0, r0, n) };
+/// A planar block of the backward's scratch: rows of `cols` floats from element `off` of `t`.
+#[derive(Clone, Copy)]
+struct Block<'a> {
+    t: &'a Tensor,
+    off: usize,
+    cols: usize,
+}
+
+/// (dW, db) = (Dᵀ·X [p·q] flat, Σ_rows D [p]) for D [m, p] and X [m, q] read in place from
+/// their planar blocks, summed per block of SPLIT_K rows (one batched GEMM) and then over the
+/// blocks by a tree reduction. A single f32 accumulator over every query point (1.2M at the
+/// paper's 200K eikonal points) drifts by percents from the f64 sum (tests/train_jax.rs,
+/// docs/training-checks.md). One strided copy each puts D and X in the `linear` layout the
+/// GEMM reads (Dᵀ [p, rows], X with a row of ones and 7 of zeros [q + 8, rows] per block), so the
+/// GEMM's column q is the bias gradient, summed the same way, and N stays a multiple of 8 (the
+/// texel GEMM's): no slices of the scratch and no further transposes.
+fn weight_grad(d: Block, x: Block, m: usize) -> Result<(Tensor, Tensor)> {
+    let ctx = d.t.ctx();
+    let (p, q) = (d.cols, x.cols);
+    let qa = q + 8;
     let blocks = m / SPLIT_K;
     let body = blocks * SPLIT_K;
-    let mut dw = None;
-    if blocks > 0 {
-        let db = reshape(&rows(d, 0, body)?, [blocks, SPLIT_K, p])?;
-        let xb = reshape(&rows(x, 0, body)?, [blocks, SPLIT_K, q])?;
-        dw = Some(sum_cols(OP, &gemm(&db, &xb, None, &tn)?, None, 1, blocks, p * q)?);
-    }
-    if body < m {
-        let tail = reshape(&gemm(&rows(d, body, m - body)?, &rows(x, body, m - body)?, None, &tn)?, [p * q])?;
-        dw = Some(match dw {
-            None => tail,
-            Some(a) => add(&a, &tail)?,
+    let ones = Tensor::from_f32(ctx, &vec![1.0; SPLIT_K.min(m)], [SPLIT_K.min(m)])?;
+    let mut sum: Option<Tensor> = None;
+    for (r0, rows, nb) in [(0, SPLIT_K, blocks), (body, m - body, usize::from(body < m))] {
+        if nb == 0 {
+            continue;
+        }
+        let dt = Tensor::empty(ctx, [nb, p, rows], DType::F32)?;
+        let src = View { offset: d.off + r0 * p, strides: &[rows * p, 1, p] };
+        copy_strided(d.t, src, &dt, View { offset: 0, strides: &[p * rows, rows, 1] }, &[nb, p, rows], false)?;
+        let xa = Tensor::zeros(ctx, [nb, qa, rows], DType::F32)?;
+        let src = View { offset: x.off + r0 * q, strides: &[rows * q, 1, q] };
+        copy_strided(x.t, src, &xa, View { offset: 0, strides: &[qa * rows, rows, 1] }, &[nb, q, rows], false)?;
+        let one = View { offset: 0, strides: &[0, 0, 1] };
+        copy_strided(
+            &ones,
+            one,
+            &xa,
+            View { offset: q * rows, strides: &[qa * rows, rows, 1] },
+            &[nb, 1, rows],
+            false,
+        )?;
+        let g = gemm(&dt, &xa, None, &GemmOpts { trans_b: true, ..Default::default() })?;
+        let s = if nb > 1 { sum_cols(OP, &g, None, 1, nb, p * qa)? } else { reshape(&g, [p * qa])? };
+        sum = Some(match sum {
+            None => s,
+            Some(a) => add(&a, &s)?,
         });
     }
-    dw.ok_or_else(|| Error::invalid(OP, "no points"))
+    let full = sum.ok_or_else(|| Error::invalid(OP, "no points"))?;
+    let dw = Tensor::empty(ctx, [p * q], DType::F32)?;
+    copy_strided(
+        &full,
+        View { offset: 0, strides: &[qa, 1] },
+        &dw,
+        View { offset: 0, strides: &[q, 1] },
+        &[p, q],
+        false,
+    )?;
+    let db = Tensor::empty(ctx, [p], DType::F32)?;
+    copy_strided(&full, View { offset: q, strides: &[qa] }, &db, View { offset: 0, strides: &[1] }, &[p], false)?;
+    Ok((dw, db))
 }
 
 push_block! {
