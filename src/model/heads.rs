@@ -145,14 +145,17 @@ impl PackedHead {
         }
         let f = 3 * self.channels;
         let h = self.hidden;
+        // The texel kernel's grid rows are a texel buffer too.
+        let rows_fit = (3 * (grid.0 as u64 + 1).pow(2) * h as u64).div_ceil(4) <= ctx.caps().max_texels;
+        let texel = self.texel_applies(planes) && (grid.0 == 0 || rows_fit);
         let kernel = match self.kernel {
-            HeadKernel::Auto if self.texel_applies(planes) => HeadKernel::Texel,
+            HeadKernel::Auto if texel => HeadKernel::Texel,
             HeadKernel::Auto => HeadKernel::Subgroup,
-            HeadKernel::Texel if !self.texel_applies(planes) => {
+            HeadKernel::Texel if !texel => {
                 return Err(Error::invalid(
                     OP,
                     format!(
-                        "the texel kernel needs a CPU device with texel buffers, channels ({}) and hidden ({h}) multiples of 4 and at most 4 outputs",
+                        "the texel kernel needs a CPU device with texel buffers, channels ({}) and hidden ({h}) multiples of 4, at most 4 outputs and planes (and grid rows) within maxTexelBufferElements",
                         self.channels
                     ),
                 ))
