@@ -84,8 +84,8 @@ pub enum HeadKernel {
     /// shared by subgroup broadcasts (falls back to one point per invocation in-shader when
     /// the pipeline's subgroup size is not the device's reported one).
     Subgroup,
-    /// `triplane_mlp`: one point per invocation (the reference layout; also what the backward
-    /// passes use).
+    /// `triplane_mlp`: one point per invocation (the reference layout; its save pass and the
+    /// buffer-reference bwd pass serve the backward except where the texel passes apply).
     Point,
     /// `triplane_mlp_sg` specialised for a subgroup size the device does not have, so that it
     /// takes its one-point-per-invocation fallback (tests that path).
