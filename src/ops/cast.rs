@@ -12,6 +12,8 @@ push_block! {
         x: u64,
         y: u64,
         n: u32,
+        rows: u32,
+        cols: u32,
         _pad: u32,
     }
 }
@@ -44,6 +46,33 @@ pub fn to_f16(x: &Tensor) -> Result<Tensor> {
 pub fn to_f32(x: &Tensor) -> Result<Tensor> {
     let y = launch("to_f32", x, DType::F16, DType::F32, Shader::CastF16ToF32)?;
     Ok(record(&[x], y, || Box::new(CastBwd { to: DType::F16 })))
+}
+
+/// f16 x [batch, rows, cols] (its elements in that order, any shape) → [batch, cols, rows] in one
+/// pass of 16-bit moves (the layout ops move 32-bit words, so an f16 transpose through them is
+/// three passes: to f32, transpose, back). Not recorded on a tape: for the kernels' operand layouts
+/// (the f16 GEMM's B), on detached tensors.
+pub fn transpose_f16(x: &Tensor, batch: usize, rows: usize, cols: usize) -> Result<Tensor> {
+    const OP: &str = "transpose_f16";
+    x.expect_dtype(OP, DType::F16)?;
+    if batch * rows * cols != x.numel() {
+        return Err(Error::invalid(OP, format!("[{batch}, {rows}, {cols}] does not cover {} elements", x.numel())));
+    }
+    if x.is_tracked() {
+        return Err(Error::invalid(OP, "the input is tracked by a tape; transpose_f16 records no backward"));
+    }
+    if !x.ctx().caps().storage_16bit {
+        return Err(Error::invalid(OP, format!("device `{}` lacks 16-bit storage", x.ctx().info().name)));
+    }
+    if x.numel() > u32::MAX as usize {
+        return Err(Error::invalid(OP, format!("{} elements exceed the 2^32 index range", x.numel())));
+    }
+    let out = Tensor::empty(x.ctx(), [batch, cols, rows], DType::F16)?;
+    let n = x.numel() as u32;
+    let mut g = Args::new();
+    let push = Push { x: g.read(x), y: g.write(&out), n, rows: rows as u32, cols: cols as u32, ..Default::default() };
+    x.ctx().launch(Shader::TransposeF16, &push, g.spec(&[WG]), grid_1d(n as u64, WG))?;
+    Ok(out)
 }
 
 struct CastBwd {

@@ -14,7 +14,7 @@
 //! the batch. A fused activation is differentiated exactly by splitting the op when anything is
 //! tracked: the pre-activation comes from the kernel, the activation from `ops::unary`.
 
-use super::cast::{to_f16, to_f32};
+use super::cast::transpose_f16;
 use super::layout::{concat, permute, reshape, slice, transpose};
 use super::unary::{unary, Unary};
 use crate::autodiff::{grad_if, record, Backward};
@@ -619,12 +619,11 @@ impl WindowPlan {
 }
 
 /// B stored [bb, K, N] as Bᵀ [bb, N, K] (the `linear` layout the window and texel GEMMs read);
-/// f16 through f32, as the layout kernels move 32-bit words (three passes over B, against
-/// M·N·K multiply-adds).
+/// f16 in one pass of 16-bit moves (`cast::transpose_f16`; the layout kernels move 32-bit words).
 fn to_linear(b: &Tensor, bb: usize, k: usize, n: usize) -> Result<Tensor> {
     let b = b.detach();
     if b.dtype() == DType::F16 {
-        to_f16(&transpose(&reshape(&to_f32(&b)?, [bb, k, n])?, 1, 2)?)
+        transpose_f16(&b, bb, k, n)
     } else {
         transpose(&reshape(&b, [bb, k, n])?, 1, 2)
     }

@@ -83,6 +83,32 @@ fn transpose_matches_reference() {
     });
 }
 
+/// `cast::transpose_f16` ([batch, rows, cols] → [batch, cols, rows] in 16-bit moves) at odd
+/// sizes (elements straddle 32-bit words), one row, one column, batches; bad inputs are errors.
+#[test]
+fn transpose_f16_matches_reference() {
+    gpu_test(|c| {
+        if !c.caps().storage_16bit {
+            eprintln!("skipped: {} lacks 16-bit storage", c.info().name);
+            return;
+        }
+        for (b, r, k) in [(1usize, 7usize, 5usize), (2, 3, 9), (3, 1, 11), (1, 13, 1), (2, 64, 40), (1, 1, 1)] {
+            // Distinct values, exact in f16 (integers below 2048).
+            let x: Vec<f32> = (0..b * r * k).map(|i| ((i * 37) % 2039) as f32 - 1000.0).collect();
+            let xh: Vec<half::f16> = x.iter().map(|&v| half::f16::from_f32(v)).collect();
+            let xt = Tensor::from_f16(c, &xh, [b, r, k]).unwrap();
+            let y = dimer::ops::cast::transpose_f16(&xt, b, r, k).unwrap();
+            assert_eq!(y.dims(), &[b, k, r]);
+            assert_eq!(y.dtype(), DType::F16);
+            assert_eq!(y.to_vec_f32().unwrap(), cpu_permute(&x, &[b, r, k], &[0, 2, 1]), "transpose_f16 {b}x{r}x{k}");
+        }
+        let xh = Tensor::from_f16(c, &[half::f16::ONE; 6], [2, 3]).unwrap();
+        assert!(dimer::ops::cast::transpose_f16(&xh, 1, 2, 4).is_err(), "a shape that does not cover the tensor");
+        let xf = Tensor::from_f32(c, &[1.0; 6], [2, 3]).unwrap();
+        assert!(matches!(dimer::ops::cast::transpose_f16(&xf, 1, 2, 3), Err(Error::DType { .. })));
+    });
+}
+
 fn cpu_slice(x: &[u32], dims: &[usize], dim: usize, start: usize, len: usize) -> Vec<u32> {
     let mut od = dims.to_vec();
     od[dim] = len;
