@@ -15,7 +15,7 @@ use crate::gpu::{codes, cpu_windows, grid_1d, push_block, Args, Shader, UNIFORM_
 use crate::ops::axpy::add;
 use crate::ops::gemm::{gemm, GemmOpts};
 use crate::ops::layout::{concat, copy_strided, permute, reshape, slice, View};
-use crate::ops::reduce::sum_cols;
+use crate::ops::reduce::{sum_cols, sum_cols_at};
 use crate::tensor::{DType, Tensor};
 use crate::Context;
 use crate::{Error, Result};
@@ -570,21 +570,18 @@ struct Block<'a> {
 }
 
 /// (dW, db) = (Dᵀ·X [p·q] flat, Σ_rows D [p]) for D [m, p] and X [m, q] read in place from
-/// their planar blocks, summed per block of SPLIT_K rows (one batched GEMM) and then over the
-/// blocks by a tree reduction. A single f32 accumulator over every query point (1.2M at the
-/// paper's 200K eikonal points) drifts by percents from the f64 sum (tests/train_jax.rs,
-/// docs/training-checks.md). One strided copy each puts D and X in the `linear` layout the
-/// GEMM reads (Dᵀ [p, rows], X with a row of ones and 7 of zeros [q + 8, rows] per block), so the
-/// GEMM's column q is the bias gradient, summed the same way, and N stays a multiple of 8 (the
-/// texel GEMM's): no slices of the scratch and no further transposes.
+/// their planar blocks: dW summed per block of SPLIT_K rows (one batched GEMM) and then over the
+/// blocks by a tree reduction (a single f32 accumulator over every query point, 1.2M at the
+/// paper's 200K eikonal points, drifts by percents from the f64 sum: tests/train_jax.rs,
+/// docs/training-checks.md); db by `sum_cols` over the block where it lies. One strided copy each
+/// puts D and X in the `linear` layout the GEMM reads (Dᵀ [p, rows], Xᵀ [q, rows] per block):
+/// no slices of the scratch, no further transposes, the same sums as before in the same order.
 fn weight_grad(d: Block, x: Block, m: usize) -> Result<(Tensor, Tensor)> {
     let ctx = d.t.ctx();
     let (p, q) = (d.cols, x.cols);
-    let qa = q + 8;
     let blocks = m / SPLIT_K;
     let body = blocks * SPLIT_K;
-    let ones = Tensor::from_f32(ctx, &vec![1.0; SPLIT_K.min(m)], [SPLIT_K.min(m)])?;
-    let mut sum: Option<Tensor> = None;
+    let mut dw: Option<Tensor> = None;
     for (r0, rows, nb) in [(0, SPLIT_K, blocks), (body, m - body, usize::from(body < m))] {
         if nb == 0 {
             continue;
@@ -592,38 +589,18 @@ fn weight_grad(d: Block, x: Block, m: usize) -> Result<(Tensor, Tensor)> {
         let dt = Tensor::empty(ctx, [nb, p, rows], DType::F32)?;
         let src = View { offset: d.off + r0 * p, strides: &[rows * p, 1, p] };
         copy_strided(d.t, src, &dt, View { offset: 0, strides: &[p * rows, rows, 1] }, &[nb, p, rows], false)?;
-        let xa = Tensor::zeros(ctx, [nb, qa, rows], DType::F32)?;
+        let xt = Tensor::empty(ctx, [nb, q, rows], DType::F32)?;
         let src = View { offset: x.off + r0 * q, strides: &[rows * q, 1, q] };
-        copy_strided(x.t, src, &xa, View { offset: 0, strides: &[qa * rows, rows, 1] }, &[nb, q, rows], false)?;
-        let one = View { offset: 0, strides: &[0, 0, 1] };
-        copy_strided(
-            &ones,
-            one,
-            &xa,
-            View { offset: q * rows, strides: &[qa * rows, rows, 1] },
-            &[nb, 1, rows],
-            false,
-        )?;
-        let g = gemm(&dt, &xa, None, &GemmOpts { trans_b: true, ..Default::default() })?;
-        let s = if nb > 1 { sum_cols(OP, &g, None, 1, nb, p * qa)? } else { reshape(&g, [p * qa])? };
-        sum = Some(match sum {
+        copy_strided(x.t, src, &xt, View { offset: 0, strides: &[q * rows, rows, 1] }, &[nb, q, rows], false)?;
+        let g = gemm(&dt, &xt, None, &GemmOpts { trans_b: true, ..Default::default() })?;
+        let s = if nb > 1 { sum_cols(OP, &g, None, 1, nb, p * q)? } else { reshape(&g, [p * q])? };
+        dw = Some(match dw {
             None => s,
             Some(a) => add(&a, &s)?,
         });
     }
-    let full = sum.ok_or_else(|| Error::invalid(OP, "no points"))?;
-    let dw = Tensor::empty(ctx, [p * q], DType::F32)?;
-    copy_strided(
-        &full,
-        View { offset: 0, strides: &[qa, 1] },
-        &dw,
-        View { offset: 0, strides: &[q, 1] },
-        &[p, q],
-        false,
-    )?;
-    let db = Tensor::empty(ctx, [p], DType::F32)?;
-    copy_strided(&full, View { offset: q, strides: &[qa] }, &db, View { offset: 0, strides: &[1] }, &[p], false)?;
-    Ok((dw, db))
+    let dw = dw.ok_or_else(|| Error::invalid(OP, "no points"))?;
+    Ok((dw, sum_cols_at(OP, d.t, d.off, None, 1, m, p)?))
 }
 
 push_block! {

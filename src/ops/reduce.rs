@@ -115,15 +115,36 @@ pub(crate) fn sum_cols(
     rows: usize,
     cols: usize,
 ) -> Result<Tensor> {
+    sum_cols_at(op, a, 0, b, batches, rows, cols)
+}
+
+/// [`sum_cols`] of the batches·rows·cols elements of `a` from element `offset` (a block inside a
+/// larger scratch tensor, read in place: the same sums, in the same order, as of a copy of it).
+pub(crate) fn sum_cols_at(
+    op: &'static str,
+    a: &Tensor,
+    offset: usize,
+    b: Option<&Tensor>,
+    batches: usize,
+    rows: usize,
+    cols: usize,
+) -> Result<Tensor> {
     if batches > MAX_GRID {
         return Err(Error::invalid(op, format!("{batches} batches exceed the grid limit of {MAX_GRID}")));
     }
+    if offset + batches * rows * cols > a.numel() || b.is_some_and(|b| b.numel() < batches * rows * cols) {
+        return Err(Error::invalid(
+            op,
+            format!("[{batches}, {rows}, {cols}] from element {offset} exceeds a tensor of {}", a.numel()),
+        ));
+    }
     let ctx = a.ctx();
     let mut cur = a.detach();
+    let mut off = offset as u64;
     let mut mul = b.map(|t| t.detach());
     let mut r = rows;
     loop {
-        if r == 1 && mul.is_none() {
+        if r == 1 && mul.is_none() && off == 0 {
             return Ok(cur.with_shape(Shape::new([batches * cols])));
         }
         let chunk = CHUNK.max(r.div_ceil(MAX_GRID));
@@ -131,7 +152,7 @@ pub(crate) fn sum_cols(
         let out = Tensor::empty(ctx, batches * chunks * cols, DType::F32)?;
         let mut g = Args::new();
         let push = Push {
-            a: g.read(&cur),
+            a: g.read(&cur) + 4 * off,
             b: g.read_opt(mul.as_ref()),
             d: g.write(&out),
             n0: batches as u32,
@@ -145,6 +166,7 @@ pub(crate) fn sum_cols(
         let groups = [cols.div_ceil(COLS_WG as usize) as u32, chunks as u32, batches as u32];
         ctx.launch(Shader::ReduceCols, &push, g.spec(&[COLS_WG]).flops((batches * r * cols) as u64), groups)?;
         cur = out;
+        off = 0;
         mul = None;
         r = chunks;
     }
