@@ -294,3 +294,28 @@ pub(crate) fn variant_stable_size(size: u64) -> u64 {
     }
     s
 }
+
+#[cfg(test)]
+mod tests {
+    use super::variant_stable_size;
+
+    /// Every request gets a size that holds it, is whole texels, is never a power of two and never
+    /// has bits 8–15 clear (llvmpipe's `pot_width` and `level_zero_only` stay false), within 272
+    /// bytes of the request.
+    #[test]
+    fn allocation_sizes_keep_llvmpipes_texel_key_constant() {
+        let mut sizes: Vec<u64> = (0..70_000).collect();
+        for k in 4..40 {
+            let p = 1u64 << k;
+            sizes.extend([257, 256, 255, 16, 1].map(|d| p.saturating_sub(d)));
+            sizes.extend([0, 1, 16, 255, 256].map(|d| p + d));
+        }
+        for s in sizes {
+            let a = variant_stable_size(s);
+            assert!(a >= s.max(16) && a % 16 == 0, "{s} -> {a}");
+            assert!(!a.is_power_of_two(), "{s} -> {a}: a power of two");
+            assert_ne!((a >> 8) & 0xff, 0, "{s} -> {a}: bits 8-15 clear");
+            assert!(a - s.max(16).next_multiple_of(16) <= 272, "{s} -> {a}: too much padding");
+        }
+    }
+}
