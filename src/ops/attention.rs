@@ -123,75 +123,81 @@ fn window_heads(ctx: &crate::Context, dm: &Dims, n: usize) -> Option<usize> {
     (heads > 0).then_some(heads)
 }
 
-/// Launches a row pass (`shader`, a `_w` variant) over groups of heads with the two matrices it
-/// streams (`streams`, [BH, n, D] each) in uniform windows: slots [0, G·wk) the first one's
-/// rows of the group's G heads, wk windows per head, then the second's. `rows`: row
-/// invocations per head. `push` fills the addresses (head0 and wk are set here). `Ok(false)`:
-/// `window_heads` says no, nothing launched.
-#[allow(clippy::too_many_arguments)]
-fn windowed_rows<'a>(
-    dm: &Dims,
-    shader: Shader,
+/// One row pass of attention (fwd, dK/dV or dQ) in its three kernels: the texel variant where
+/// it applies, else the windowed one, else the buffer-reference one.
+struct RowPass<'a> {
+    /// The `_t`, `_w` and buffer-reference shaders.
+    shaders: [Shader; 3],
+    /// The two matrices the pass streams (fwd, dQ: k and v; dK/dV: q and dO), [BH, n, D] each.
     streams: [&'a Tensor; 2],
+    /// Rows each of them has per head.
     n: usize,
-    rows: usize,
-    rq: usize,
+    /// Rows the pass owns per head (queries or keys), `rq[i]` per invocation of shader i.
+    owned: usize,
+    rq: [usize; 3],
     flops_per_head: u64,
-    push: impl Fn(&mut Args<'a>) -> Push,
-) -> Result<bool> {
-    let ctx = streams[0].ctx();
-    let Some(heads) = window_heads(ctx, dm, n) else { return Ok(false) };
-    let head_floats = n * dm.d;
-    let wk = head_floats.div_ceil(WINDOW_FLOATS);
-    for h0 in (0..dm.bh()).step_by(heads) {
-        let g = heads.min(dm.bh() - h0);
-        let mut a = Args::new();
-        for t in streams {
-            for h in h0..h0 + g {
-                a.uniform_range(t, (h * head_floats * 4) as u64, (head_floats * 4) as u64);
-            }
+}
+
+impl<'a> RowPass<'a> {
+    /// Launches the pass for all heads; `push` fills the addresses (the windowed variant sets
+    /// head0 and wk).
+    fn launch(&self, dm: &Dims, push: impl Fn(&mut Args<'a>) -> Push) -> Result<()> {
+        if self.texels(dm, &push)? || self.windows(dm, &push)? {
+            return Ok(());
         }
-        let p = Push { head0: h0 as u32, wk: wk as u32, ..push(&mut a) };
-        let a = a.spec(&dm.spec(rq)).flops(flops_per_head * g as u64);
-        ctx.launch(shader, &p, a, [(rows as u32).div_ceil(dm.wg), g as u32, 1])?;
+        let rq = self.rq[2];
+        let mut a = Args::new();
+        let p = push(&mut a);
+        let a = a.spec(&dm.spec(rq)).flops(self.flops_per_head * dm.bh() as u64);
+        self.streams[0].ctx().launch(self.shaders[2], &p, a, dm.groups(self.owned.div_ceil(rq)))?;
+        Ok(())
     }
-    Ok(true)
-}
 
-/// Launches a row pass (`shader`, a `_t` variant) for all heads with the two matrices it streams
-/// (`streams`, [BH, n, D] each) bound as uniform texel buffers 0 and 1, where that applies: CPU
-/// devices with the texel binding, D % 4 == 0 (a texel is 4 elements of a row, so every head's
-/// rows start on a texel), both buffers within `maxTexelBufferElements`, and not
-/// `ContextOptions::window_attention`. `rows`: row invocations per head; `push` fills the
-/// addresses. `Ok(false)`: nothing launched.
-fn texel_rows<'a>(
-    dm: &Dims,
-    shader: Shader,
-    streams: [&'a Tensor; 2],
-    rows: usize,
-    rq: usize,
-    flops_per_head: u64,
-    push: impl Fn(&mut Args<'a>) -> Push,
-) -> Result<bool> {
-    let ctx = streams[0].ctx();
-    let fits = streams.iter().all(|t| t.buffer().size() / 16 <= ctx.caps().max_texels);
-    if !cpu_windows(ctx) || ctx.tuning().window_attention || dm.d % 4 != 0 || !fits {
-        return Ok(false);
+    /// The texel variant, with the streamed matrices bound as uniform texel buffers 0 and 1,
+    /// where that applies: CPU devices with the texel binding, D % 4 == 0 (a texel is 4 elements
+    /// of a row, so every head's rows start on a texel), both buffers within
+    /// `maxTexelBufferElements`, and not `ContextOptions::window_attention`. `Ok(false)`:
+    /// nothing launched.
+    fn texels(&self, dm: &Dims, push: &impl Fn(&mut Args<'a>) -> Push) -> Result<bool> {
+        let ctx = self.streams[0].ctx();
+        let fits = self.streams.iter().all(|t| t.buffer().size() / 16 <= ctx.caps().max_texels);
+        if !cpu_windows(ctx) || ctx.tuning().window_attention || dm.d % 4 != 0 || !fits {
+            return Ok(false);
+        }
+        let rq = self.rq[0];
+        let mut a = Args::new();
+        for t in self.streams {
+            a.texel(t)?;
+        }
+        let p = push(&mut a);
+        let a = a.spec(&dm.spec(rq)).flops(self.flops_per_head * dm.bh() as u64);
+        ctx.launch(self.shaders[0], &p, a, dm.groups(self.owned.div_ceil(rq)))?;
+        Ok(true)
     }
-    let mut a = Args::new();
-    for t in streams {
-        a.texel(t)?;
-    }
-    let p = push(&mut a);
-    let a = a.spec(&dm.spec(rq)).flops(flops_per_head * dm.bh() as u64);
-    ctx.launch(shader, &p, a, dm.groups(rows))?;
-    Ok(true)
-}
 
-/// Gives a push-filling closure one `Args` lifetime (not a higher-ranked one), so that the same
-/// closure can go to `texel_rows`, then to `windowed_rows`, then to the plain launch.
-fn pusher<'a, F: Fn(&mut Args<'a>) -> Push + Copy>(f: F) -> F {
-    f
+    /// The windowed variant over groups of heads, the streamed matrices in uniform windows:
+    /// slots [0, G·wk) the first one's rows of the group's G heads, wk windows per head, then the
+    /// second's. `Ok(false)`: `window_heads` says no, nothing launched.
+    fn windows(&self, dm: &Dims, push: &impl Fn(&mut Args<'a>) -> Push) -> Result<bool> {
+        let ctx = self.streams[0].ctx();
+        let Some(heads) = window_heads(ctx, dm, self.n) else { return Ok(false) };
+        let rq = self.rq[1];
+        let head_floats = self.n * dm.d;
+        let wk = head_floats.div_ceil(WINDOW_FLOATS);
+        for h0 in (0..dm.bh()).step_by(heads) {
+            let g = heads.min(dm.bh() - h0);
+            let mut a = Args::new();
+            for t in self.streams {
+                for h in h0..h0 + g {
+                    a.uniform_range(t, (h * head_floats * 4) as u64, (head_floats * 4) as u64);
+                }
+            }
+            let p = Push { head0: h0 as u32, wk: wk as u32, ..push(&mut a) };
+            let a = a.spec(&dm.spec(rq)).flops(self.flops_per_head * g as u64);
+            ctx.launch(self.shaders[1], &p, a, [(self.owned.div_ceil(rq) as u32).div_ceil(dm.wg), g as u32, 1])?;
+        }
+        Ok(true)
+    }
 }
 
 fn shape_err(expected: String, got: &Tensor) -> Error {
@@ -265,32 +271,22 @@ pub fn attention_fwd(q: &Tensor, k: &Tensor, v: &Tensor, scale: Option<f32>) -> 
     let ctx = q.ctx();
     let o = Tensor::empty(ctx, q.shape().clone(), DType::F32)?;
     let lse = Tensor::empty(ctx, [dm.b, dm.h, dm.nq], DType::F32)?;
-    let flops = (4 * dm.nq * dm.nk * dm.d) as u64; // per head
-    let rt = fwd_rows_texel(dm.d);
-    if texel_rows(&dm, Shader::AttentionFwdT, [k, v], dm.nq.div_ceil(rt), rt, flops, |a| Push {
-        q: a.read(q),
-        o: a.write(&o),
-        lse: a.write(&lse),
-        ..dm.push(scale)
-    })? {
-        return Ok((o, lse));
-    }
-    let rw = fwd_rows_windowed(dm.d);
-    if windowed_rows(&dm, Shader::AttentionFwdW, [k, v], dm.nk, dm.nq.div_ceil(rw), rw, flops, |a| Push {
+    let pass = RowPass {
+        shaders: [Shader::AttentionFwdT, Shader::AttentionFwdW, Shader::AttentionFwd],
+        streams: [k, v],
+        n: dm.nk,
+        owned: dm.nq,
+        rq: [fwd_rows_texel(dm.d), fwd_rows_windowed(dm.d), fwd_rows(dm.d)],
+        flops_per_head: (4 * dm.nq * dm.nk * dm.d) as u64,
+    };
+    pass.launch(&dm, |a| Push {
         q: a.read(q),
         k: a.read(k),
         v: a.read(v),
         o: a.write(&o),
         lse: a.write(&lse),
         ..dm.push(scale)
-    })? {
-        return Ok((o, lse));
-    }
-    let rq = fwd_rows(dm.d);
-    let mut a = Args::new();
-    let push = Push { q: a.read(q), k: a.read(k), v: a.read(v), o: a.write(&o), lse: a.write(&lse), ..dm.push(scale) };
-    let a = a.spec(&dm.spec(rq)).flops((4 * dm.bh() * dm.nq * dm.nk * dm.d) as u64);
-    ctx.launch(Shader::AttentionFwd, &push, a, dm.groups(dm.nq.div_ceil(rq)))?;
+    })?;
     Ok((o, lse))
 }
 
@@ -366,33 +362,29 @@ pub fn attention_bwd(
     if need_kv {
         let dk = Tensor::empty(ctx, k.shape().clone(), DType::F32)?;
         let dv = Tensor::empty(ctx, k.shape().clone(), DType::F32)?;
-        let per_head = 8 * pairs / dm.bh() as u64;
-        let rows = dm.nk.div_ceil(rq);
-        let push = pusher(|a| Push { g0: a.write(&dk), g1: a.write(&dv), ..inputs(a, saved, dm.push(scale)) });
-        if !texel_rows(&dm, Shader::AttentionBwdDkdvT, [q, dout], rows, rq, per_head, push)?
-            && !windowed_rows(&dm, Shader::AttentionBwdDkdvW, [q, dout], dm.nq, rows, rq, per_head, push)?
-        {
-            let mut a = Args::new();
-            let push = push(&mut a);
-            let a = a.spec(&dm.spec(rq)).flops(8 * pairs);
-            ctx.launch(Shader::AttentionBwdDkdv, &push, a, dm.groups(rows))?;
-        }
+        let pass = RowPass {
+            shaders: [Shader::AttentionBwdDkdvT, Shader::AttentionBwdDkdvW, Shader::AttentionBwdDkdv],
+            streams: [q, dout],
+            n: dm.nq,
+            owned: dm.nk,
+            rq: [rq; 3],
+            flops_per_head: 8 * pairs / dm.bh() as u64,
+        };
+        pass.launch(&dm, |a| Push { g0: a.write(&dk), g1: a.write(&dv), ..inputs(a, saved, dm.push(scale)) })?;
         grads.dk = Some(dk);
         grads.dv = Some(dv);
     }
     if need_q {
         let dq = Tensor::empty(ctx, q.shape().clone(), DType::F32)?;
-        let per_head = 6 * pairs / dm.bh() as u64;
-        let rows = dm.nq.div_ceil(rq);
-        let push = pusher(|a| Push { g0: a.write(&dq), ..inputs(a, saved, dm.push(scale)) });
-        if !texel_rows(&dm, Shader::AttentionBwdDqT, [k, v], rows, rq, per_head, push)?
-            && !windowed_rows(&dm, Shader::AttentionBwdDqW, [k, v], dm.nk, rows, rq, per_head, push)?
-        {
-            let mut a = Args::new();
-            let push = push(&mut a);
-            let a = a.spec(&dm.spec(rq)).flops(6 * pairs);
-            ctx.launch(Shader::AttentionBwdDq, &push, a, dm.groups(rows))?;
-        }
+        let pass = RowPass {
+            shaders: [Shader::AttentionBwdDqT, Shader::AttentionBwdDqW, Shader::AttentionBwdDq],
+            streams: [k, v],
+            n: dm.nk,
+            owned: dm.nq,
+            rq: [rq; 3],
+            flops_per_head: 6 * pairs / dm.bh() as u64,
+        };
+        pass.launch(&dm, |a| Push { g0: a.write(&dq), ..inputs(a, saved, dm.push(scale)) })?;
         grads.dq = Some(dq);
     }
     Ok(grads)
