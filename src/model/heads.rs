@@ -167,7 +167,7 @@ impl PackedHead {
         let layer0 = if grid.0 > 0 && kernel != HeadKernel::Point { 3 * h } else { f * h + 4 * f };
         let flops = m as u64 * (2 * (layer0 + 2 * h * h + h * k)) as u64;
         if kernel == HeadKernel::Texel {
-            self.texel_forward(planes, points, m, grid, &out, flops)?;
+            self.texel_forward(planes, r, points, m, grid, &out, flops)?;
             return Ok(self.recorded(planes, points, m, grid, out));
         }
         let rows = match kernel {
@@ -228,9 +228,11 @@ impl PackedHead {
     /// The texel forward into `out`: texel slot 0 the packed params, slot 1 the planes
     /// channel-last [3, R, R, C] (one permute) or, in grid mode, the rows of the texel proj pass
     /// (`triplane_mlp_t_proj`, plain layout) made from them.
+    #[allow(clippy::too_many_arguments)]
     fn texel_forward(
         &self,
         planes: &Tensor,
+        r: usize,
         points: Option<&Tensor>,
         m: usize,
         grid: (u32, f32),
@@ -238,39 +240,52 @@ impl PackedHead {
         flops: u64,
     ) -> Result<()> {
         let ctx = planes.ctx();
-        let r = self.check_planes(planes)?;
         let (c, h) = (self.channels, self.hidden);
         let tp = texel_points(h);
-        let [wg, cs, hs, ks] = self.spec();
         let cl = permute(&planes.detach(), &[0, 2, 3, 1])?;
         let rows = match grid.0 {
             0 => None,
             n => {
                 let nn = (n as usize + 1).pow(2);
                 let rows = Tensor::empty(ctx, [3, nn, h], DType::F32)?;
-                let mut a = Args::new();
-                a.texel(&self.params)?;
-                a.texel(&cl)?;
+                let mut a = self.texel_args(Some(&cl))?;
                 let push = Push { dst: a.write(&rows), ..self.push(3 * nn, 0, r, grid) };
-                let spec = [wg, cs, hs, ks, tp as u32];
+                // The proj pass has no FACTORED constant.
+                let spec = &self.texel_spec(false)[..5];
                 let flops = (3 * nn * (2 * c * h + 8 * c)) as u64;
                 let invocations = 3 * nn.div_ceil(tp);
                 ctx.launch(
                     Shader::TriplaneMlpTProj,
                     &push,
-                    a.spec(&spec).flops(flops),
+                    a.spec(spec).flops(flops),
                     grid_1d(invocations as u64, WG),
                 )?;
                 Some(rows)
             }
         };
-        let mut a = Args::new();
-        a.texel(&self.params)?;
-        a.texel(rows.as_ref().unwrap_or(&cl))?;
+        let mut a = self.texel_args(Some(rows.as_ref().unwrap_or(&cl)))?;
         let push = Push { dst: a.write(out), points: a.read_opt(points), ..self.push(m, 0, r, grid) };
-        let spec = [wg, cs, hs, ks, tp as u32, rows.is_some() as u32];
+        let spec = self.texel_spec(rows.is_some());
         ctx.launch(Shader::TriplaneMlpT, &push, a.spec(&spec).flops(flops), grid_1d(m.div_ceil(tp) as u64, WG))?;
         Ok(())
+    }
+
+    /// Arguments of a texel pass: the packed params bound as texel slot 0 and `slot1` (the
+    /// channel-last planes or the proj rows) as slot 1; no texels without `slot1` (the other
+    /// backward passes).
+    fn texel_args<'a>(&'a self, slot1: Option<&'a Tensor>) -> Result<Args<'a>> {
+        let mut a = Args::new();
+        if let Some(t) = slot1 {
+            a.texel(&self.params)?;
+            a.texel(t)?;
+        }
+        Ok(a)
+    }
+
+    /// The texel passes' specialisation: WG, C, H, K, TP and FACTORED.
+    fn texel_spec(&self, factored: bool) -> [u32; 6] {
+        let [wg, c, h, k] = self.spec();
+        [wg, c, h, k, texel_points(self.hidden) as u32, factored as u32]
     }
 
     /// Whether the texel forward (`triplane_mlp_t`) applies: a CPU device with texel buffers, C
@@ -432,11 +447,7 @@ impl PackedHead {
             let acts = Tensor::empty(ctx, mc * (f + 3 * h), DType::F32)?;
             let grads = Tensor::empty(ctx, mc * (3 * h + k), DType::F32)?;
             let groups = grid_1d(mc as u64, WG);
-            let mut a = Args::new();
-            if let Some(cl) = &cl {
-                a.texel(&self.params)?;
-                a.texel(cl)?;
-            }
+            let mut a = self.texel_args(cl.as_ref())?;
             let push = Push {
                 acts: a.write(&acts),
                 grads: a.write(&grads),
@@ -446,21 +457,15 @@ impl PackedHead {
             };
             if cl.is_some() {
                 // The texel save pass (sampled features also in grid mode: no proj rows).
-                let tp = texel_points(h);
-                let [wg, cs, hs, ks] = self.spec();
-                let spec = [wg, cs, hs, ks, tp as u32, 0];
-                ctx.launch(Shader::TriplaneMlpTSave, &push, a.spec(&spec), grid_1d(mc.div_ceil(tp) as u64, WG))?;
+                let groups = grid_1d(mc.div_ceil(texel_points(h)) as u64, WG);
+                ctx.launch(Shader::TriplaneMlpTSave, &push, a.spec(&self.texel_spec(false)), groups)?;
             } else if self.kernel == HeadKernel::Point {
                 ctx.launch(Shader::TriplaneMlpSave, &push, a.spec(&self.spec()), groups)?;
             } else {
                 let (spec, per_group) = self.sg_spec(self.lanes(ctx));
                 ctx.launch(Shader::TriplaneMlpSgSave, &push, a.spec(&spec), grid_1d(mc.div_ceil(per_group) as u64, 1))?;
             }
-            let mut a = Args::new();
-            if let Some(cl) = &cl {
-                a.texel(&self.params)?;
-                a.texel(cl)?;
-            }
+            let mut a = self.texel_args(cl.as_ref())?;
             let push = Push {
                 acts: a.read(&acts),
                 grads: a.write(&grads),
